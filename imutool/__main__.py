@@ -1,0 +1,3 @@
+from imutool.cli import main
+
+main()

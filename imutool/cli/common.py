@@ -1,0 +1,112 @@
+"""Shared pieces of the CLI: error handling, stderr console, input/unit options, JSON output."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+
+import click
+
+from imutool.errors import ImutoolError
+
+
+def run_guarded(call, debug: bool = False):
+    """Run a command; user errors become ``imutool: error: …`` on stderr and exit code 1."""
+    try:
+        return call()
+    except (click.ClickException, click.exceptions.Exit, click.Abort, SystemExit):
+        raise
+    except ImutoolError as exc:
+        if debug:
+            raise
+        fail(str(exc))
+    except BrokenPipeError:
+        _silence_stdout()
+        sys.exit(0)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        fail("interrupted")
+    except (OSError, MemoryError) as exc:
+        if debug:
+            raise
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        fail(f"{where}{exc.strerror or exc}")
+
+
+def fail(message: str):
+    """Print one error line to stderr and exit 1."""
+    click.echo(f"imutool: error: {message}", err=True)
+    sys.exit(1)
+
+
+def _silence_stdout():
+    """After a closed pipe: point stdout at /dev/null so the interpreter's final flush stays quiet."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
+def console():
+    """A rich console on stderr (plain, no colour or animation when stderr is not a terminal)."""
+    from rich.console import Console
+    return Console(stderr=True)
+
+
+def print_json(obj) -> None:
+    """One JSON object on stdout (numpy values converted)."""
+    click.echo(json.dumps(obj, default=_json_default))
+
+
+def _json_default(value):
+    import numpy as np
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def parse_mapping(text: str | None, what: str = "--columns") -> dict:
+    """``"time=t_ms,ax=AccX"`` -> ``{"time": "t_ms", "ax": "AccX"}``."""
+    mapping = {}
+    for item in filter(None, (part.strip() for part in (text or "").split(","))):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise click.BadParameter(f"expected NAME=VALUE, got {item!r}", param_hint=what)
+        mapping[key.strip()] = value.strip()
+    return mapping
+
+
+def input_options(command):
+    """Options for reading recordings (CSV column maps and units, MCAP topics); adds ``read_options``."""
+    from imutool.units import unit_names  # light module, no numpy
+
+    options = [
+        click.option("--columns", metavar="MAP",
+                     help="Foreign CSV column map, e.g. time=t_ms,ax=AccX,ay=AccY,az=AccZ,gx=GyrX,…"),
+        click.option("--time-unit", type=click.Choice(unit_names("time")), default="s", show_default=True),
+        click.option("--acc-unit", type=click.Choice(unit_names("acc")), default="m/s^2", show_default=True),
+        click.option("--gyr-unit", type=click.Choice(unit_names("gyr")), default="rad/s", show_default=True),
+        click.option("--mag-unit", type=click.Choice(unit_names("mag")), default="uT", show_default=True),
+        click.option("--skip-bad-rows", is_flag=True, help="Skip (and count) CSV rows that do not parse."),
+        click.option("--imu-topic", metavar="TOPIC", help="MCAP topic with sensor_msgs/msg/Imu."),
+        click.option("--mag-topic", metavar="TOPIC", help="MCAP topic with sensor_msgs/msg/MagneticField."),
+    ]
+
+    @functools.wraps(command)
+    def wrapper(*args, columns, time_unit, acc_unit, gyr_unit, mag_unit, skip_bad_rows, imu_topic,
+                mag_topic, **kwargs):
+        from imutool.formats import ReadOptions
+        kwargs["read_options"] = ReadOptions(
+            columns=parse_mapping(columns), time_unit=time_unit, acc_unit=acc_unit, gyr_unit=gyr_unit,
+            mag_unit=mag_unit, skip_bad_rows=skip_bad_rows, imu_topic=imu_topic, mag_topic=mag_topic)
+        return command(*args, **kwargs)
+
+    for option in reversed(options):
+        wrapper = option(wrapper)
+    return wrapper

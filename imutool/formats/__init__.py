@@ -1,0 +1,94 @@
+"""File formats: one module per format (csv.py, mcap.py), chosen by suffix or, for stdin, by content.
+
+Each format module provides ``read(source, options) -> Recording`` and ``write(recording, dest)``,
+and orientation output ``write_orientation(orientation, dest)``; CSV also reads orientation files.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+from imutool.errors import ImutoolError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@dataclass
+class ReadOptions:
+    """How to read a recording. CSV: ``columns`` maps imutool names (time, ax…mz) to the file's header
+    names; units are those the file is in. MCAP: the topics to read (None = the only/first suitable one)."""
+
+    columns: dict = field(default_factory=dict)
+    time_unit: str = "s"
+    acc_unit: str = "m/s^2"
+    gyr_unit: str = "rad/s"
+    mag_unit: str = "uT"
+    skip_bad_rows: bool = False
+    imu_topic: str | None = None
+    mag_topic: str | None = None
+
+
+def format_of(path, content: bytes = b"") -> str:
+    """'mcap' or 'csv', from the suffix of ``path`` or, for '-' / unknown suffixes, the first bytes."""
+    suffix = os.path.splitext(str(path))[1].lower()
+    if suffix == ".mcap":
+        return "mcap"
+    if suffix in (".csv", ".tsv", ".txt"):
+        return "csv"
+    if content.startswith(MCAP_MAGIC):
+        return "mcap"
+    if str(path) == "-" or content:
+        return "csv"
+    raise ImutoolError(f"{path}: unknown file type (use .mcap or .csv)")
+
+
+def _module(kind: str):
+    if kind == "mcap":
+        from imutool.formats import mcap as module
+    else:
+        from imutool.formats import csv as module
+    return module
+
+
+def load(path, options: ReadOptions | None = None, **kwargs):
+    """Read a recording (.mcap or .csv, '-' for stdin) into a :class:`~imutool.Recording`.
+
+    Keyword arguments are :class:`ReadOptions` fields, e.g. ``load("x.csv", acc_unit="g")``.
+    """
+    options = options or ReadOptions(**kwargs)
+    return _module(_sniff(path)).read(path, options)
+
+
+def save(recording, path, **kwargs) -> None:
+    """Write a recording to ``path`` (.mcap or .csv, '-' for stdout as CSV unless ``format="mcap"``)."""
+    kind = kwargs.pop("format", None) or (format_of(path) if str(path) != "-" else "csv")
+    _module(kind).write(recording, path, **kwargs)
+
+
+def save_orientation(orientation, path, **kwargs) -> None:
+    """Write an orientation series: orientation CSV (DESIGN §4) or MCAP (/imu/data + /tf)."""
+    kind = kwargs.pop("format", None) or (format_of(path) if str(path) != "-" else "csv")
+    _module(kind).write_orientation(orientation, path, **kwargs)
+
+
+def load_orientation(path):
+    """Read an orientation CSV (``time,qw,qx,qy,qz[,roll,pitch,yaw]``) into an :class:`~imutool.Orientation`."""
+    return _module("csv").read_orientation(path)
+
+
+def _sniff(path) -> str:
+    path = str(path)
+    if path == "-":
+        import sys
+        head = sys.stdin.buffer.peek(len(MCAP_MAGIC))[:len(MCAP_MAGIC)]
+        return "mcap" if head.startswith(MCAP_MAGIC) else "csv"
+    if not os.path.exists(path):
+        raise ImutoolError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise ImutoolError(f"{path}: is a directory, not a recording")
+    with open(path, "rb") as stream:
+        head = stream.read(len(MCAP_MAGIC))
+    if not head:
+        raise ImutoolError(f"{path}: empty file")
+    return format_of(path, head) if not head.startswith(MCAP_MAGIC) else "mcap"

@@ -1,0 +1,155 @@
+"""Recording: the in-memory data model every part of imutool shares (DESIGN §3).
+
+Units: time s (float64), acc m/s² (specific force), gyr rad/s, mag µT, temperature °C.
+All sensor axes are in the sensor frame (the accelerometer's axes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from imutool.errors import ImutoolError
+
+
+def _as_array(name: str, value, columns: int | None) -> np.ndarray:
+    try:
+        array = np.ascontiguousarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ImutoolError(f"Recording.{name}: not numeric ({exc})") from None
+    if columns is None:
+        if array.ndim != 1:
+            raise ImutoolError(f"Recording.{name}: expected shape (N,), got {array.shape}")
+    elif array.ndim != 2 or array.shape[1] != columns:
+        raise ImutoolError(f"Recording.{name}: expected shape (N, {columns}), got {array.shape}")
+    return array
+
+
+def _check_time(name: str, time: np.ndarray) -> None:
+    bad = np.flatnonzero(~np.isfinite(time))
+    if bad.size:
+        raise ImutoolError(f"Recording.{name}: non-finite timestamp at sample {bad[0]}")
+    back = np.flatnonzero(np.diff(time) < 0)
+    if back.size:
+        i = back[0] + 1
+        raise ImutoolError(
+            f"Recording.{name}: time goes backwards at sample {i} ({time[i - 1]:.9g} s -> {time[i]:.9g} s)")
+
+
+def _check_values(name: str, values: np.ndarray) -> None:
+    bad = np.argwhere(np.isinf(values))
+    if bad.size:
+        raise ImutoolError(f"Recording.{name}: infinite value at sample {bad[0][0]} (use NaN for a missing sample)")
+
+
+@dataclass(eq=False)
+class Recording:
+    """IMU samples at ``time`` and, optionally, magnetometer samples at their own ``mag_time``.
+
+    ``acc``/``gyr``: (N, 3); NaN marks a sensor missing from a sample. ``mag``: (M, 3) at ``mag_time`` (M,).
+    ``temperature``: optional (N,). ``meta``: what the device really sent (device, port, protocol,
+    raw units, notes). Validated on construction; arrays are contiguous float64.
+    """
+
+    time: np.ndarray
+    acc: np.ndarray
+    gyr: np.ndarray
+    mag: np.ndarray | None = None
+    mag_time: np.ndarray | None = None
+    temperature: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.time = _as_array("time", self.time, None)
+        self.acc = _as_array("acc", self.acc, 3)
+        self.gyr = _as_array("gyr", self.gyr, 3)
+        n = len(self.time)
+        for name in ("acc", "gyr"):
+            if len(getattr(self, name)) != n:
+                raise ImutoolError(f"Recording.{name}: {len(getattr(self, name))} samples but time has {n}")
+            _check_values(name, getattr(self, name))
+        _check_time("time", self.time)
+        if (self.mag is None) != (self.mag_time is None):
+            raise ImutoolError("Recording: mag and mag_time must be given together")
+        if self.mag is not None:
+            self.mag = _as_array("mag", self.mag, 3)
+            self.mag_time = _as_array("mag_time", self.mag_time, None)
+            if len(self.mag) != len(self.mag_time):
+                raise ImutoolError(
+                    f"Recording.mag: {len(self.mag)} samples but mag_time has {len(self.mag_time)}")
+            _check_time("mag_time", self.mag_time)
+            _check_values("mag", self.mag)
+        if self.temperature is not None:
+            self.temperature = _as_array("temperature", self.temperature, None)
+            if len(self.temperature) != n:
+                raise ImutoolError(f"Recording.temperature: {len(self.temperature)} samples but time has {n}")
+            _check_values("temperature", self.temperature)
+        self.meta = dict(self.meta or {})
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+    def __repr__(self) -> str:
+        mag = f", {len(self.mag_time)} mag samples" if self.has_mag else ""
+        return f"<Recording {len(self)} samples, {self.duration:.3f} s{mag}>"
+
+    @property
+    def has_mag(self) -> bool:
+        """True when the recording has at least one magnetometer sample."""
+        return self.mag is not None and len(self.mag) > 0
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last IMU sample (0 for fewer than two)."""
+        return float(self.time[-1] - self.time[0]) if len(self.time) > 1 else 0.0
+
+    @property
+    def rate(self) -> float:
+        """Median IMU sample rate in Hz (NaN for fewer than two distinct timestamps)."""
+        return median_rate(self.time)
+
+    @property
+    def mag_rate(self) -> float:
+        """Median magnetometer sample rate in Hz (NaN without magnetometer)."""
+        return median_rate(self.mag_time) if self.has_mag else float("nan")
+
+    def slice(self, t0: float | None = None, t1: float | None = None) -> "Recording":
+        """The samples with ``t0 <= time < t1`` (either bound may be None); mag sliced the same way."""
+        keep = _window(self.time, t0, t1)
+        mag = mag_time = None
+        if self.mag is not None:
+            mkeep = _window(self.mag_time, t0, t1)
+            mag, mag_time = self.mag[mkeep], self.mag_time[mkeep]
+        temperature = None if self.temperature is None else self.temperature[keep]
+        return Recording(self.time[keep], self.acc[keep], self.gyr[keep], mag, mag_time, temperature,
+                         dict(self.meta))
+
+    def mag_held(self) -> np.ndarray:
+        """(N, 3) magnetometer value in force at each IMU time (zero-order hold; NaN before the first).
+
+        Never invents samples: each IMU sample gets the latest mag sample with ``mag_time <= time``.
+        """
+        held = np.full((len(self.time), 3), np.nan)
+        if not self.has_mag:
+            return held
+        index = np.searchsorted(self.mag_time, self.time, side="right") - 1
+        ok = index >= 0
+        held[ok] = self.mag[index[ok]]
+        return held
+
+
+def _window(time: np.ndarray, t0, t1) -> np.ndarray:
+    keep = np.ones(len(time), dtype=bool)
+    if t0 is not None:
+        keep &= time >= t0
+    if t1 is not None:
+        keep &= time < t1
+    return keep
+
+
+def median_rate(time: np.ndarray) -> float:
+    """Median sample rate (Hz) from the positive time steps of ``time`` (NaN when there are none)."""
+    steps = np.diff(time)
+    steps = steps[steps > 0]
+    return float(1.0 / np.median(steps)) if steps.size else float("nan")
