@@ -1,7 +1,14 @@
 """File formats: one module per format (csv.py, mcap.py), chosen by suffix or, for stdin, by content.
 
-Each format module provides ``read(source, options) -> Recording`` and ``write(recording, dest)``,
-and orientation output ``write_orientation(orientation, dest)``; CSV also reads orientation files.
+Each format module provides
+- ``read(source, options: ReadOptions) -> Recording``
+- ``write(recording, dest)`` (atomic: a failed write leaves no file behind)
+- ``RecordingWriter(dest, meta=None)``: a streaming writer for live recording, a context manager with
+  ``add_imu(time (k,), acc (k,3), gyr (k,3), mag=None (k,3; NaN rows = no mag at that time))``,
+  ``add_mag(time (k,), mag (k,3))`` for magnetometer samples at their own times, and ``close()``.
+  Samples arrive in time order; what was added before a crash is readable afterwards (MCAP: all but
+  the last 64 KiB chunk).
+- ``write_orientation(orientation, dest)``; the CSV module also has ``read_orientation(source)``.
 """
 
 from __future__ import annotations
@@ -64,6 +71,12 @@ def save(recording, path, **kwargs) -> None:
     """Write a recording to ``path`` (.mcap or .csv, '-' for stdout as CSV unless ``format="mcap"``)."""
     kind = kwargs.pop("format", None) or (format_of(path) if str(path) != "-" else "csv")
     _module(kind).write(recording, path, **kwargs)
+
+
+def open_writer(path, meta: dict | None = None, format: str | None = None):
+    """A streaming :class:`RecordingWriter` for ``path`` (format from the suffix; '-' is CSV on stdout)."""
+    kind = format or (format_of(path) if str(path) != "-" else "csv")
+    return _module(kind).RecordingWriter(path, meta=meta)
 
 
 def save_orientation(orientation, path, **kwargs) -> None:
