@@ -1,0 +1,88 @@
+"""Orientation fusion: ``fuse(recording)`` → Orientation, and the batch filters on bare arrays.
+
+    from imutool.fusion import fuse, madgwick
+    ori = fuse(rec, algorithm="madgwick", frame="enu", beta=0.05)
+    quat = madgwick(gyr, acc, mag, dt=0.01, beta=0.1)        # (N, 4) [w, x, y, z], NED by default
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from imutool import rotations
+from imutool.errors import ImutoolError
+from imutool.fusion import arrays, registry
+from imutool.fusion.ecompass import ecompass, triad
+from imutool.fusion.madgwick import madgwick
+from imutool.fusion.mahony import mahony
+from imutool.fusion.registry import algorithms
+from imutool.orientation import Orientation
+from imutool.recording import Recording
+
+__all__ = ["fuse", "algorithms", "madgwick", "mahony", "ecompass", "triad", "MAX_GAP"]
+
+#: seconds without a sample after which a filter re-initialises from the accelerometer (+ magnetometer)
+MAX_GAP = 0.5
+
+
+def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned", calibration=None,
+         mag: bool | None = None, max_gap: float = MAX_GAP, **params) -> Orientation:
+    """Orientation (body→earth in ``frame``, "ned" or "enu") of every IMU sample of ``recording``.
+
+    ``algorithm``: a registry name (None → the default, see ``registry.DEFAULT``); ``params`` its parameters.
+    ``calibration``: a Calibration or a YAML path, applied first (``recording`` itself is not modified).
+    ``mag``: None uses the magnetometer when the recording has one; True requires it; False runs 6D.
+    A gap longer than ``max_gap`` s re-initialises the filter; the restart times are in ``meta["restarts"]``.
+    NaN samples: NaN gyro holds the orientation, NaN acc/mag skips that correction; rows before the first
+    usable accelerometer sample are NaN (``meta["unknown"]`` counts them).
+    """
+    algo = registry.get(algorithm)
+    values = algo.resolve(params)
+    frame = frame.lower()
+    if frame not in rotations.FRAMES:
+        raise ImutoolError(f"unknown earth frame {frame!r} (choose from ned, enu)")
+    if not max_gap > 0:
+        raise ImutoolError(f"max_gap must be positive seconds, got {max_gap!r}")
+    if len(recording) == 0:
+        raise ImutoolError("recording has no IMU samples")
+    if calibration is not None:
+        if isinstance(calibration, (str, os.PathLike)):
+            from imutool.calibration.model import load_calibration
+            calibration = load_calibration(calibration)
+        recording = calibration.apply(recording)
+    recording = _choose_mag(recording, algo, mag)
+    dt = arrays.timesteps(recording.time)
+    starts = np.concatenate([[0], np.flatnonzero(dt[1:] > max_gap) + 1, [len(recording)]])
+    if len(starts) == 2:
+        quat = algo.run(recording, values)
+    else:
+        quat = np.empty((len(recording), 4))
+        for a, b in zip(starts[:-1], starts[1:]):
+            t1 = recording.time[b] if b < len(recording) else None
+            quat[a:b] = algo.run(recording.slice(recording.time[a], t1), values)
+    quat = arrays.to_frame(quat, algo.frame, frame)
+    meta = {
+        "algorithm": algo.name, "params": values, "frame": frame, "mag": recording.has_mag,
+        "restarts": recording.time[starts[1:-1]].tolist(), "max_gap": max_gap,
+        "nan_gyr": int(np.isnan(recording.gyr).any(axis=1).sum()),
+        "nan_acc": int(np.isnan(recording.acc).any(axis=1).sum()),
+        "unknown": int(np.isnan(quat).any(axis=1).sum()),
+        "source": dict(recording.meta),
+    }
+    return Orientation(recording.time, quat, frame, meta)
+
+
+def _choose_mag(recording: Recording, algo, mag) -> Recording:
+    if mag is False:
+        if algo.needs_mag:
+            raise ImutoolError(f"{algo.name} needs a magnetometer; it cannot run without (drop --no-mag)")
+        if recording.mag is None:
+            return recording
+        return Recording(recording.time, recording.acc, recording.gyr, None, None, recording.temperature,
+                         recording.meta)
+    if not recording.has_mag and (mag or algo.needs_mag):
+        raise ImutoolError(f"{algo.name}: the recording has no magnetometer samples, so it cannot run 9D "
+                           f"(use --no-mag / mag=False for 6D)")
+    return recording

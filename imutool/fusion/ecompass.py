@@ -36,3 +36,46 @@ def triad(acc, mag=None, frame: str = "ned") -> np.ndarray:
         from scipy.spatial.transform import Rotation
         quat[ok] = rotations.from_scipy(Rotation.from_matrix(dcm[ok]))
     return rotations.change_frame(quat, "ned", frame) if frame != "ned" else quat
+
+
+STANDARD_GRAVITY = 9.80665  # m/s²
+
+
+def ecompass(acc, mag, min_g: float = 0.9, max_g: float = 1.1, frame: str = "ned") -> np.ndarray:
+    """(N, 4) body→earth [w, x, y, z] from acc (N, 3) m/s² and mag (N, 3) any unit, sample by sample.
+
+    Same construction as :func:`triad` (compiled). A sample whose |acc| is outside [min_g, max_g] g, or with
+    a NaN/zero vector, is not trusted: the last good orientation is held (NaN before the first good one).
+    """
+    from imutool.fusion import _kernels, arrays
+
+    acc = arrays.vectors("acc", acc)
+    mag = arrays.vectors("mag", mag, len(acc))
+    out = np.empty((len(acc), 4))
+    _kernels.ecompass(acc, mag, out, min_g * STANDARD_GRAVITY, max_g * STANDARD_GRAVITY)
+    return arrays.to_frame(out, "ned", frame)
+
+
+def _run(recording, params) -> np.ndarray:
+    if not params["min_g"] < params["max_g"]:
+        from imutool.errors import ImutoolError
+        raise ImutoolError(f"ecompass: min_g ({params['min_g']}) must be below max_g ({params['max_g']})")
+    return ecompass(recording.acc, recording.mag_held(), params["min_g"], params["max_g"])
+
+
+def _algorithm():
+    from imutool.fusion.base import Algorithm, Param
+    return Algorithm(
+        name="ecompass",
+        doc="Accelerometer + magnetometer only (TRIAD per sample); holds the last good sample.",
+        run=_run,
+        frame="ned",
+        needs_mag=True,
+        params={
+            "min_g": Param(0.9, "lowest trusted |acc|, in g", 0.0, 10.0),
+            "max_g": Param(1.1, "highest trusted |acc|, in g", 0.0, 10.0),
+        },
+    )
+
+
+ALGORITHM = _algorithm()

@@ -1,0 +1,112 @@
+"""Input checks and set-up shared by the batch filters: array shapes, time steps, initial orientation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from imutool import rotations
+from imutool.errors import ImutoolError
+
+
+def vectors(name: str, value, n: int | None = None) -> np.ndarray:
+    """(N, 3) contiguous float64; NaN allowed (a missing sample), inf is an error."""
+    array = np.ascontiguousarray(value, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] != 3 or (n is not None and len(array) != n):
+        want = f"({n}, 3)" if n is not None else "(N, 3)"
+        raise ImutoolError(f"{name}: expected shape {want}, got {array.shape}")
+    bad = np.flatnonzero(np.isinf(array).any(axis=1))
+    if bad.size:
+        raise ImutoolError(f"{name}: infinite value at sample {bad[0]}")
+    return array
+
+
+def timesteps(time) -> np.ndarray:
+    """Per-sample dt (s) from timestamps: dt[i] = t[i] − t[i−1], dt[0] = the median step.
+
+    Time that does not advance (duplicate timestamp) or goes back is an error naming the sample.
+    """
+    time = np.asarray(time, dtype=np.float64)
+    steps = np.diff(time)
+    bad = np.flatnonzero(~(steps > 0))
+    if bad.size:
+        i = bad[0] + 1
+        what = "does not advance (duplicate timestamp)" if steps[bad[0]] == 0 else "goes backwards"
+        raise ImutoolError(f"time {what} at sample {i} ({time[i - 1]:.9g} s -> {time[i]:.9g} s)")
+    first = np.median(steps) if steps.size else 0.01
+    return np.concatenate([[first], steps])
+
+
+def step_array(dt, n: int) -> np.ndarray:
+    """dt given as a scalar or (N,) array of seconds → (N,) positive float64."""
+    steps = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=np.float64), (n,)))
+    bad = np.flatnonzero(~(np.isfinite(steps) & (steps > 0)))
+    if bad.size:
+        raise ImutoolError(f"dt must be positive and finite, got {steps[bad[0]]!r} at sample {bad[0]}")
+    return steps
+
+
+def prepare(gyr, acc, mag=None, dt=None, time=None):
+    """Checked (gyr, acc, mag or None, dt) for a kernel; exactly one of ``dt``/``time`` must be given."""
+    gyr = vectors("gyr", gyr)
+    acc = vectors("acc", acc, len(gyr))
+    mag = None if mag is None else vectors("mag", mag, len(gyr))
+    if (dt is None) == (time is None):
+        raise ImutoolError("give either dt (s, scalar or per sample) or time (s, per sample)")
+    if time is not None:
+        time = np.asarray(time, dtype=np.float64)
+        if time.shape != (len(gyr),):
+            raise ImutoolError(f"time: expected shape ({len(gyr)},), got {time.shape}")
+        steps = timesteps(time)
+    else:
+        steps = step_array(dt, len(gyr))
+    return gyr, acc, mag, steps
+
+
+def first_valid(acc, mag=None) -> int:
+    """Index of the first sample with a finite, non-zero accelerometer vector (−1 if none)."""
+    ok = np.isfinite(acc).all(axis=1) & (np.abs(acc).sum(axis=1) > 0)
+    return int(np.argmax(ok)) if ok.any() else -1
+
+
+def initial_quaternion(acc, mag=None, frame: str = "ned", start: int = 0) -> np.ndarray:
+    """TRIAD orientation (4,) at sample ``start`` in earth ``frame``.
+
+    The heading comes from the first finite magnetometer sample at or after ``start``; without one, yaw = 0.
+    """
+    from imutool.fusion.ecompass import triad
+
+    m = None
+    if mag is not None:
+        rows = np.flatnonzero(np.isfinite(mag[start:]).all(axis=1) & (np.abs(mag[start:]).sum(axis=1) > 0))
+        m = mag[start + rows[0]] if rows.size else None
+    return triad(acc[start], m, frame=frame)[0]
+
+
+def start_quaternion(q0, acc, mag, frame: str, native: str) -> tuple[np.ndarray, int]:
+    """(q0 in the kernel's ``native`` frame, index of the first sample to run from).
+
+    ``q0`` (given in ``frame``) or, when None, TRIAD of the first valid sample.
+    """
+    if q0 is not None:
+        q0 = np.asarray(q0, dtype=np.float64).reshape(4)
+        if not np.all(np.isfinite(q0)) or not np.linalg.norm(q0) > 0:
+            raise ImutoolError(f"q0 must be a finite non-zero quaternion [w, x, y, z], got {q0.tolist()}")
+        return np.ascontiguousarray(rotations.change_frame(q0 / np.linalg.norm(q0), frame, native)), 0
+    start = first_valid(acc)
+    if start < 0:
+        return np.array([1.0, 0.0, 0.0, 0.0]), len(acc)
+    return np.ascontiguousarray(initial_quaternion(acc, mag, native, start)), start
+
+
+def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
+    """(N, 4) output of ``kernel`` run from sample ``start`` (rows before it are NaN: orientation unknown)."""
+    out = np.full((len(gyr), 4), np.nan)
+    if start < len(gyr):
+        tail = out[start:]
+        kernel(gyr[start:], acc[start:], None if mag is None else mag[start:], dt[start:], q0, tail, *args)
+    return out
+
+
+def to_frame(quat, native: str, frame: str) -> np.ndarray:
+    """Kernel output in its ``native`` earth frame re-expressed in ``frame`` (no copy when equal)."""
+    return quat if native == frame.lower() else rotations.change_frame(quat, native, frame)

@@ -1,0 +1,56 @@
+"""Madgwick's gradient-descent orientation filter (S. Madgwick, 2010 internal report), 6D and 9D.
+
+Each sample: q̇ = ½ q ⊗ ω − β ∇f/‖∇f‖ with f the accelerometer (and magnetometer) objective, then
+q ← normalise(q + q̇·dt). Native earth frame NWU (gravity reference +z, field reference in the x-z plane).
+
+``variant="paper"`` follows the report's equations; ``variant="xio"`` reproduces the original x-io C code,
+whose variables named ``_2bx/_2bz`` hold bx/bz (the field reference is half the paper's), which is what the
+published BROAD numbers were computed with.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from imutool.fusion import arrays
+from imutool.fusion.base import Algorithm, Param
+
+NATIVE = "nwu"
+VARIANTS = ("paper", "xio")
+
+
+def madgwick(gyr, acc, mag=None, dt=None, beta: float = 0.1, variant: str = "paper", q0=None,
+             frame: str = "ned", time=None) -> np.ndarray:
+    """(N, 4) body→earth [w, x, y, z] in earth ``frame`` from (N, 3) arrays.
+
+    gyr rad/s; acc and mag any unit (directions only); mag None → 6D; a NaN mag row → 6D for that sample
+    (pass ``Recording.mag_held()`` for a zero-order hold). ``dt`` s (scalar or (N,)) or ``time`` s (N,).
+    ``beta`` rad/s. ``q0`` initial orientation in ``frame`` (default: TRIAD of the first sample).
+    """
+    from imutool.fusion import _kernels
+
+    if variant not in VARIANTS:
+        raise ValueError(f"madgwick: variant must be one of {VARIANTS}, got {variant!r}")
+    gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt, time)
+    q0, start = arrays.start_quaternion(q0, acc, mag, frame, NATIVE)
+    out = arrays.run_kernel(_kernels.madgwick, gyr, acc, mag, dt, q0, start, float(beta), variant == "xio")
+    return arrays.to_frame(out, NATIVE, frame)
+
+
+def run(recording, params) -> np.ndarray:
+    mag = recording.mag_held() if recording.has_mag else None
+    return madgwick(recording.gyr, recording.acc, mag, dt=arrays.timesteps(recording.time), frame=NATIVE,
+                    beta=params["beta"], variant=params["variant"])
+
+
+ALGORITHM = Algorithm(
+    name="madgwick",
+    doc="Madgwick gradient-descent filter (2010 report; variant=xio: the x-io C code).",
+    run=run,
+    frame=NATIVE,
+    params={
+        "beta": Param(0.1, "gain of the gradient step, rad/s", 0.0, 10.0),
+        "variant": Param("paper", "paper: the report's equations; xio: the x-io C code (bx/bz halved)",
+                         choices=VARIANTS),
+    },
+)

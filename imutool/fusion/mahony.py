@@ -1,0 +1,50 @@
+"""Mahony's explicit complementary filter (Mahony, Hamel, Pflimlin 2008) with an integral term.
+
+Each sample: e = a × v̂ + m × ŵ (measured × estimated directions in the body frame), integral += Ki·e·dt,
+q ← normalise(q + ½ q ⊗ (ω + Kp·e + integral)·dt). The integral term converges to −(gyro bias).
+Native earth frame NWU (field reference in the x-z plane, from the current estimate as in the x-io code).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from imutool.fusion import arrays
+from imutool.fusion.base import Algorithm, Param
+
+NATIVE = "nwu"
+
+
+def mahony(gyr, acc, mag=None, dt=None, kp: float = 0.5, ki: float = 0.0, q0=None, frame: str = "ned",
+           time=None, integral=None) -> np.ndarray:
+    """(N, 4) body→earth [w, x, y, z] in earth ``frame`` from (N, 3) arrays.
+
+    gyr rad/s; acc and mag any unit; mag None → 6D, NaN mag rows → 6D for that sample. ``kp`` rad/s,
+    ``ki`` rad/s²; ``integral`` (3,) rad/s initial integral term (default zeros). Other arguments as
+    :func:`imutool.fusion.madgwick`.
+    """
+    from imutool.fusion import _kernels
+
+    gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt, time)
+    q0, start = arrays.start_quaternion(q0, acc, mag, frame, NATIVE)
+    state = np.zeros(3) if integral is None else np.array(integral, dtype=np.float64).reshape(3)
+    out = arrays.run_kernel(_kernels.mahony, gyr, acc, mag, dt, q0, start, float(kp), float(ki), state)
+    return arrays.to_frame(out, NATIVE, frame)
+
+
+def run(recording, params) -> np.ndarray:
+    mag = recording.mag_held() if recording.has_mag else None
+    return mahony(recording.gyr, recording.acc, mag, dt=arrays.timesteps(recording.time), frame=NATIVE,
+                  kp=params["kp"], ki=params["ki"])
+
+
+ALGORITHM = Algorithm(
+    name="mahony",
+    doc="Mahony explicit complementary filter with proportional and integral gains.",
+    run=run,
+    frame=NATIVE,
+    params={
+        "kp": Param(0.5, "proportional gain, rad/s", 0.0, 100.0),
+        "ki": Param(0.01, "integral gain (gyro-bias estimation), rad/s²", 0.0, 100.0),
+    },
+)
