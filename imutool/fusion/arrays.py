@@ -21,7 +21,8 @@ def vectors(name: str, value, n: int | None = None) -> np.ndarray:
 
 
 def timesteps(time) -> np.ndarray:
-    """Per-sample dt (s) from timestamps: dt[i] = t[i] − t[i−1], dt[0] = the median step.
+    """Per-sample dt (s) from timestamps: dt[i] = t[i] − t[i−1], dt[0] = the median step (unused by the
+    filters, which start at sample 0 from their initial orientation).
 
     Time that does not advance (duplicate timestamp) or goes back is an error naming the sample.
     """
@@ -99,11 +100,13 @@ def start_quaternion(q0, acc, mag, frame: str, native: str) -> tuple[np.ndarray,
 
 
 def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
-    """(N, 4) output of ``kernel`` run from sample ``start`` (rows before it are NaN: orientation unknown)."""
+    """(N, 4) output of ``kernel``: row ``start`` is ``q0`` (the orientation at that sample), the filter
+    updates from the next sample on; rows before ``start`` are NaN (orientation unknown)."""
     out = np.full((len(gyr), 4), np.nan)
     if start < len(gyr):
-        tail = out[start:]
-        kernel(gyr[start:], acc[start:], None if mag is None else mag[start:], dt[start:], q0, tail, *args)
+        out[start] = q0
+        s = start + 1
+        kernel(gyr[s:], acc[s:], None if mag is None else mag[s:], dt[s:], q0, out[s:], *args)
     return out
 
 

@@ -25,7 +25,8 @@ def madgwick(gyr, acc, mag=None, dt=None, beta: float = 0.1, variant: str = "pap
 
     gyr rad/s; acc and mag any unit (directions only); mag None → 6D; a NaN mag row → 6D for that sample
     (pass ``Recording.mag_held()`` for a zero-order hold). ``dt`` s (scalar or (N,)) or ``time`` s (N,).
-    ``beta`` rad/s. ``q0`` initial orientation in ``frame`` (default: TRIAD of the first sample).
+    ``beta`` rad/s. ``q0``: orientation at the first sample in ``frame`` (default: TRIAD of the first sample);
+    the filter updates from the second sample on (row i uses the gyro rate over (t[i-1], t[i]]).
     """
     from imutool.fusion import _kernels
 

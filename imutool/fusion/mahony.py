@@ -20,14 +20,18 @@ def mahony(gyr, acc, mag=None, dt=None, kp: float = 0.5, ki: float = 0.0, q0=Non
     """(N, 4) body→earth [w, x, y, z] in earth ``frame`` from (N, 3) arrays.
 
     gyr rad/s; acc and mag any unit; mag None → 6D, NaN mag rows → 6D for that sample. ``kp`` rad/s,
-    ``ki`` rad/s²; ``integral`` (3,) rad/s initial integral term (default zeros). Other arguments as
+    ``ki`` rad/s²; ``integral``: a float64 (3,) array, rad/s, the initial integral term, updated in place to
+    its final value (≈ −gyro bias; default zeros). Other arguments as
     :func:`imutool.fusion.madgwick`.
     """
     from imutool.fusion import _kernels
 
     gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt, time)
     q0, start = arrays.start_quaternion(q0, acc, mag, frame, NATIVE)
-    state = np.zeros(3) if integral is None else np.array(integral, dtype=np.float64).reshape(3)
+    state = np.zeros(3) if integral is None else integral
+    if not (isinstance(state, np.ndarray) and state.dtype == np.float64 and state.shape == (3,)
+            and state.flags.c_contiguous and state.flags.writeable):
+        raise ValueError("mahony: integral must be a writable float64 array of shape (3,)")
     out = arrays.run_kernel(_kernels.mahony, gyr, acc, mag, dt, q0, start, float(kp), float(ki), state)
     return arrays.to_frame(out, NATIVE, frame)
 
