@@ -1,0 +1,215 @@
+"""``imutool fuse``: recordings (+ calibration) → orientation CSV or MCAP."""
+
+from __future__ import annotations
+
+import os
+
+import click
+
+from imutool.cli.common import input_options
+
+
+def _params(values) -> dict:
+    params = {}
+    for item in values:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint="--param")
+        params[key.strip()] = value.strip()
+    return params
+
+
+@click.command("fuse")
+@click.argument("inputs", nargs=-1, metavar="INPUT...")
+@click.option("-c", "--calibration", metavar="YAML", help="Calibration file applied before fusion.")
+@click.option("-a", "--algorithm", metavar="NAME", help="Fusion algorithm (default: the most accurate on BROAD).")
+@click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE", help="Algorithm parameter (repeatable).")
+@click.option("--frame", type=click.Choice(["ned", "enu"]), default="ned", show_default=True,
+              help="Earth frame of the output orientation.")
+@click.option("--no-mag", is_flag=True, help="Ignore the magnetometer (6D: heading is relative).")
+@click.option("--max-gap", type=float, default=0.5, show_default=True, metavar="S",
+              help="A gap longer than this re-initialises the filter.")
+@click.option("-o", "--output", default="-", show_default=True, metavar="OUT",
+              help="Output file (.csv or .mcap), '-' for stdout, or a directory DIR/ (one file per input).")
+@click.option("--format", "out_format", type=click.Choice(["csv", "mcap"]),
+              help="Output format for stdout and directories (default csv; files: from the suffix).")
+@click.option("-j", "--jobs", type=click.IntRange(1), help="Inputs processed in parallel (default: CPU count).")
+@click.option("--list", "list_only", is_flag=True, help="List the algorithms and their parameters, then exit.")
+@input_options
+def command(inputs, calibration, algorithm, params, frame, no_mag, max_gap, output, out_format, jobs, list_only,
+            read_options):
+    """Fuse recordings into orientation (time,qw,qx,qy,qz,roll,pitch,yaw).
+
+    \b
+    Examples:
+      imutool fuse run.mcap | head                      CSV on stdout (default algorithm)
+      imutool fuse run.mcap -c cal.yaml -a madgwick -p beta=0.05 -o ori.csv
+      imutool fuse run.mcap --frame enu -o ori.mcap     /imu/data + /tf for Foxglove
+      imutool fuse a.mcap b.mcap c.csv -o out/          in parallel, out/a.csv, out/b.csv, out/c.csv
+      imutool fuse --list                               algorithms, parameters, defaults
+    """
+    from imutool.errors import ImutoolError
+    from imutool.fusion import registry
+
+    if list_only:
+        click.echo(_listing(registry.algorithms()), nl=False)
+        return
+    if not inputs:
+        raise click.UsageError("give at least one INPUT (or --list)")
+    if max_gap <= 0:
+        raise click.BadParameter("must be positive seconds", param_hint="--max-gap")
+    algo = registry.get(algorithm)
+    options = {"algorithm": algo.name, "frame": frame, "mag": False if no_mag else None, "max_gap": max_gap,
+               **algo.resolve(_params(params))}
+    if calibration:
+        from imutool.calibration.model import load_calibration
+        load_calibration(calibration)  # validate once, before any work
+    if "-" in inputs and len(inputs) > 1:
+        raise ImutoolError("stdin ('-') can only be fused alone")
+    jobs_list = _outputs(inputs, output, out_format)
+    from imutool.cli.common import console
+
+    con = console()
+    if len(jobs_list) == 1:
+        source, dest = jobs_list[0]
+        notes = _fuse_one(source, dest, out_format, calibration, read_options, options, _Stages(con, source))
+        _print_notes(con, source, notes)
+        return
+    _run_parallel(con, jobs_list, out_format, calibration, read_options, options, jobs)
+
+
+def _outputs(inputs, output, out_format) -> list[tuple[str, str]]:
+    """(input, output) pairs; several inputs need ``-o DIR/``."""
+    from imutool.errors import ImutoolError
+
+    is_dir = output.endswith(os.sep) or os.path.isdir(output)
+    if not is_dir:
+        if len(inputs) > 1:
+            raise ImutoolError(f"{len(inputs)} inputs need an output directory: -o DIR/")
+        return [(inputs[0], output)]
+    os.makedirs(output, exist_ok=True)
+    suffix = "." + (out_format or "csv")
+    pairs, seen = [], {}
+    for source in inputs:
+        stem = "stdin" if source == "-" else os.path.splitext(os.path.basename(source))[0]
+        dest = os.path.join(output, stem + suffix)
+        if dest in seen:
+            raise ImutoolError(f"{source} and {seen[dest]} would both be written to {dest}")
+        seen[dest] = source
+        pairs.append((source, dest))
+    return pairs
+
+
+class _Stages:
+    """Per-stage progress (reading, fusing, writing) on stderr, only on a terminal and for long files."""
+
+    def __init__(self, con, name):
+        self.con, self.name, self.status = con, name, None
+
+    def __call__(self, stage, samples=None):
+        if not self.con.is_terminal or (samples is not None and samples < 200_000):
+            return
+        if self.status is None:
+            self.status = self.con.status(f"{self.name}: {stage}")
+            self.status.start()
+        else:
+            self.status.update(f"{self.name}: {stage}")
+
+    def done(self):
+        if self.status is not None:
+            self.status.stop()
+
+
+def _fuse_one(source, dest, out_format, calibration, read_options, options, stage=None) -> list[str]:
+    """Read, fuse and write one input; returns notes for the user (gaps, 6D, unknown rows)."""
+    from imutool import formats
+    from imutool.fusion import fuse
+
+    from imutool.errors import ImutoolError
+
+    stage = stage or (lambda *a, **k: None)
+    try:
+        recording = formats.load(source, read_options)
+        stage("fusing", len(recording))
+        try:
+            ori = fuse(recording, calibration=calibration, **options)
+        except ImutoolError as exc:
+            raise ImutoolError(f"{source}: {exc}") from None
+        stage("writing", len(recording))
+        kwargs = {"format": out_format} if out_format else {}
+        formats.save_orientation(ori, dest, **kwargs)
+    finally:
+        if hasattr(stage, "done"):
+            stage.done()
+    notes = []
+    if not ori.meta["mag"] and options["mag"] is not False:
+        notes.append("no magnetometer in the recording: 6D fusion (heading is relative)")
+    if ori.meta["restarts"]:
+        times = ", ".join(f"{t:.3f}" for t in ori.meta["restarts"][:5])
+        more = " …" if len(ori.meta["restarts"]) > 5 else ""
+        notes.append(f"{len(ori.meta['restarts'])} gap(s) longer than {options['max_gap']} s: "
+                     f"re-initialised at t = {times}{more} s")
+    if ori.meta["unknown"]:
+        notes.append(f"{ori.meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")
+    return notes
+
+
+def _worker(source, dest, out_format, calibration, read_options, options):
+    from imutool.errors import ImutoolError
+    try:
+        return _fuse_one(source, dest, out_format, calibration, read_options, options), None
+    except ImutoolError as exc:
+        return None, str(exc)
+    except OSError as exc:
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        return None, f"{where}{exc.strerror or exc}"
+
+
+def _run_parallel(con, pairs, out_format, calibration, read_options, options, jobs):
+    import concurrent.futures as cf
+    import multiprocessing
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from imutool.errors import ImutoolError
+
+    workers = min(jobs or os.cpu_count() or 1, len(pairs))
+    failed = 0
+    with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        futures = {pool.submit(_worker, s, d, out_format, calibration, read_options, options): (s, d)
+                   for s, d in pairs}
+        columns = (TextColumn("fusing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+        with Progress(*columns, console=con, disable=not con.is_terminal, transient=True) as progress:
+            task = progress.add_task("fuse", total=len(pairs))
+            for future in cf.as_completed(futures):
+                source, dest = futures[future]
+                notes, error = future.result()
+                if error:
+                    failed += 1
+                    con.print(f"imutool: error: {error}", markup=False, highlight=False)
+                else:
+                    _print_notes(con, source, notes)
+                progress.advance(task)
+    if failed:
+        raise ImutoolError(f"{failed} of {len(pairs)} inputs failed")
+
+
+def _print_notes(con, source, notes):
+    for note in notes:
+        con.print(f"note: {source}: {note}", markup=False, highlight=False)
+
+
+def _listing(table) -> str:
+    from imutool.fusion import registry
+
+    lines = []
+    for name, algo in table.items():
+        default = "  (default)" if name == registry.DEFAULT else ""
+        lines.append(f"{name}{default}  [{algo.frame.upper()} native{', needs mag' if algo.needs_mag else ''}]")
+        lines.append(f"    {algo.doc}")
+        for key, param in algo.params.items():
+            rng = f" {'|'.join(param.choices)}" if param.choices else (
+                f" [{param.low:g}, {param.high:g}]" if param.low is not None else "")
+            lines.append(f"    --param {key}={param.default}{rng}  {param.doc}")
+        lines.append("")
+    return "\n".join(lines)
