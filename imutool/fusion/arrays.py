@@ -14,27 +14,26 @@ def vectors(name: str, value, n: int | None = None) -> np.ndarray:
     if array.ndim != 2 or array.shape[1] != 3 or (n is not None and len(array) != n):
         want = f"({n}, 3)" if n is not None else "(N, 3)"
         raise ImutoolError(f"{name}: expected shape {want}, got {array.shape}")
-    bad = np.flatnonzero(np.isinf(array).any(axis=1))
-    if bad.size:
+    if np.isinf(array).any():
+        bad = np.flatnonzero(np.isinf(array).any(axis=1))
         raise ImutoolError(f"{name}: infinite value at sample {bad[0]}")
     return array
 
 
 def timesteps(time) -> np.ndarray:
-    """Per-sample dt (s) from timestamps: dt[i] = t[i] − t[i−1], dt[0] = the median step (unused by the
-    filters, which start at sample 0 from their initial orientation).
+    """Per-sample dt (s) from timestamps: dt[i] = t[i] − t[i−1], dt[0] = dt[1] (unused by the filters, which
+    start at sample 0 from their initial orientation).
 
     Time that does not advance (duplicate timestamp) or goes back is an error naming the sample.
     """
     time = np.asarray(time, dtype=np.float64)
     steps = np.diff(time)
-    bad = np.flatnonzero(~(steps > 0))
-    if bad.size:
+    if not (steps > 0).all():
+        bad = np.flatnonzero(~(steps > 0))
         i = bad[0] + 1
         what = "does not advance (duplicate timestamp)" if steps[bad[0]] == 0 else "goes backwards"
         raise ImutoolError(f"time {what} at sample {i} ({time[i - 1]:.9g} s -> {time[i]:.9g} s)")
-    first = np.median(steps) if steps.size else 0.01
-    return np.concatenate([[first], steps])
+    return np.concatenate([steps[:1] if steps.size else [0.01], steps])
 
 
 def step_array(dt, n: int) -> np.ndarray:
@@ -63,10 +62,18 @@ def prepare(gyr, acc, mag=None, dt=None, time=None):
     return gyr, acc, mag, steps
 
 
-def first_valid(acc, mag=None) -> int:
-    """Index of the first sample with a finite, non-zero accelerometer vector (−1 if none)."""
-    ok = np.isfinite(acc).all(axis=1) & (np.abs(acc).sum(axis=1) > 0)
-    return int(np.argmax(ok)) if ok.any() else -1
+def first_valid(vectors, start: int = 0) -> int:
+    """Index of the first row at or after ``start`` with a finite, non-zero vector (−1 if none).
+
+    Looks at growing blocks, so a valid first sample costs nothing on a long recording."""
+    size = 256
+    while start < len(vectors):
+        block = vectors[start:start + size]
+        ok = np.isfinite(block).all(axis=1) & (np.abs(block).sum(axis=1) > 0)
+        if ok.any():
+            return start + int(np.argmax(ok))
+        start, size = start + size, size * 4
+    return -1
 
 
 def initial_quaternion(acc, mag=None, frame: str = "ned", start: int = 0) -> np.ndarray:
@@ -76,11 +83,8 @@ def initial_quaternion(acc, mag=None, frame: str = "ned", start: int = 0) -> np.
     """
     from imutool.fusion.ecompass import triad
 
-    m = None
-    if mag is not None:
-        rows = np.flatnonzero(np.isfinite(mag[start:]).all(axis=1) & (np.abs(mag[start:]).sum(axis=1) > 0))
-        m = mag[start + rows[0]] if rows.size else None
-    return triad(acc[start], m, frame=frame)[0]
+    row = -1 if mag is None else first_valid(mag, start)
+    return triad(acc[start], mag[row] if row >= 0 else None, frame=frame)[0]
 
 
 def start_quaternion(q0, acc, mag, frame: str, native: str) -> tuple[np.ndarray, int]:
@@ -108,6 +112,15 @@ def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
         s = start + 1
         kernel(gyr[s:], acc[s:], None if mag is None else mag[s:], dt[s:], q0, out[s:], *args)
     return out
+
+
+def held_mag(recording):
+    """(N, 3) magnetometer in force at each IMU sample (zero-order hold), None without magnetometer."""
+    if not recording.has_mag:
+        return None
+    if len(recording.mag_time) == len(recording.time) and np.array_equal(recording.mag_time, recording.time):
+        return recording.mag
+    return recording.mag_held()
 
 
 def to_frame(quat, native: str, frame: str) -> np.ndarray:

@@ -60,7 +60,8 @@ def _run(recording, params) -> np.ndarray:
     if not params["min_g"] < params["max_g"]:
         from imutool.errors import ImutoolError
         raise ImutoolError(f"ecompass: min_g ({params['min_g']}) must be below max_g ({params['max_g']})")
-    return ecompass(recording.acc, recording.mag_held(), params["min_g"], params["max_g"])
+    from imutool.fusion import arrays
+    return ecompass(recording.acc, arrays.held_mag(recording), params["min_g"], params["max_g"])
 
 
 def _algorithm():

@@ -39,7 +39,7 @@ def madgwick(gyr, acc, mag=None, dt=None, beta: float = 0.1, variant: str = "pap
 
 
 def run(recording, params) -> np.ndarray:
-    mag = recording.mag_held() if recording.has_mag else None
+    mag = arrays.held_mag(recording)
     return madgwick(recording.gyr, recording.acc, mag, dt=arrays.timesteps(recording.time), frame=NATIVE,
                     beta=params["beta"], variant=params["variant"])
 

@@ -37,7 +37,7 @@ def mahony(gyr, acc, mag=None, dt=None, kp: float = 0.5, ki: float = 0.0, q0=Non
 
 
 def run(recording, params) -> np.ndarray:
-    mag = recording.mag_held() if recording.has_mag else None
+    mag = arrays.held_mag(recording)
     return mahony(recording.gyr, recording.acc, mag, dt=arrays.timesteps(recording.time), frame=NATIVE,
                   kp=params["kp"], ki=params["ki"])
 

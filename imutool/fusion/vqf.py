@@ -47,7 +47,7 @@ def _zeros_for_nan(values: np.ndarray) -> np.ndarray:
 
 def run(recording, params) -> np.ndarray:
     dt = float(np.median(arrays.timesteps(recording.time)))
-    mag = recording.mag_held() if recording.has_mag else None
+    mag = arrays.held_mag(recording)
     options = {"tauAcc": params["tau_acc"], "tauMag": params["tau_mag"],
                "motionBiasEstEnabled": params["motion_bias"], "restBiasEstEnabled": params["rest_bias"],
                "magDistRejectionEnabled": params["mag_rejection"]}

@@ -1,0 +1,148 @@
+"""Speed of the fusion algorithms next to the peers, measured in the same run.
+
+    python benchmarks/bench_fusion.py [--samples 1000000] [--skip-e2e]
+
+In-process samples/s (best of 3, wall clock) on one synthetic 100 Hz recording. The peers: vqf (C++ batch),
+imufusion (C, one Python call per sample) and ahrs (pure Python) — the last two run on a subset and are
+extrapolated (said so in the table). End to end: `imutool fuse` on a MCAP of the same samples → CSV file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+G = 9.80665
+
+
+def recording(n: int, seed: int = 0):
+    """Smooth random motion (exactly integrated) with sensor noise, 100 Hz, NED, field 20/0/45 µT."""
+    from scipy.spatial.transform import Rotation
+
+    from imutool.recording import Recording
+
+    rng = np.random.default_rng(seed)
+    dt = 0.01
+    t = np.arange(n) * dt
+    omega = np.stack([np.sin(0.7 * t), 0.8 * np.cos(0.5 * t), 0.6 * np.sin(0.3 * t + 1)], axis=1)
+    rot = Rotation.from_rotvec(np.cumsum(omega * dt, axis=0))  # not the exact composition; fine for speed
+    acc = rot.inv().apply([0.0, 0.0, -G]) + rng.normal(0, 0.05, (n, 3))
+    mag = rot.inv().apply([20.0, 0.0, 45.0]) + rng.normal(0, 0.3, (n, 3))
+    gyr = omega + rng.normal(0, 0.005, (n, 3))
+    return Recording(t, acc, gyr, mag, t.copy())
+
+
+def best_of(fn, repeat=3) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def ours(rec):
+    from imutool import fusion
+    from imutool.fusion import arrays, registry
+
+    dt = arrays.timesteps(rec.time)
+    mag = rec.mag_held()
+    rows = {
+        "madgwick 9D (paper)": lambda: fusion.madgwick(rec.gyr, rec.acc, mag, dt=dt, frame="nwu"),
+        "madgwick 9D (xio)": lambda: fusion.madgwick(rec.gyr, rec.acc, mag, dt=dt, variant="xio", frame="nwu"),
+        "madgwick 6D": lambda: fusion.madgwick(rec.gyr, rec.acc, None, dt=dt, frame="nwu"),
+        "mahony 9D": lambda: fusion.mahony(rec.gyr, rec.acc, mag, dt=dt, ki=0.01, frame="nwu"),
+        "ecompass": lambda: fusion.ecompass(rec.acc, mag),
+    }
+    if "ekf" in registry.algorithms():
+        algo = registry.get("ekf")
+        params = algo.resolve({})
+        rows["ekf 9D"] = lambda: algo.run(rec, params)
+    rows["fuse() default (vqf)"] = lambda: fusion.fuse(rec)
+    rows["fuse() madgwick, NED out"] = lambda: fusion.fuse(rec, "madgwick")
+    return {name: (len(rec) / best_of(fn), "") for name, fn in rows.items()}
+
+
+def peers(rec, subset_imufusion=50_000, subset_ahrs=5_000):
+    import vqf
+
+    out = {}
+    mag = rec.mag_held()
+    out["vqf 9D (C++ batch)"] = (len(rec) / best_of(lambda: vqf.VQF(0.01).updateBatch(rec.gyr, rec.acc, mag)), "")
+    try:
+        import imufusion
+    except ImportError:
+        imufusion = None
+    if imufusion:
+        n = min(subset_imufusion, len(rec))
+        gyr, acc, m = np.degrees(rec.gyr[:n]), rec.acc[:n] / G, mag[:n]
+
+        def run_imufusion():
+            ahrs = imufusion.Ahrs()
+            ahrs.set_sample_period(0.01)
+            for k in range(n):
+                ahrs.update(gyr[k], acc[k], m[k])
+                ahrs.get_quaternion()
+        out["imufusion 9D (per-sample calls)"] = (n / best_of(run_imufusion, 1), f"{n} samples, extrapolated")
+    try:
+        from ahrs.filters import Madgwick
+    except ImportError:
+        Madgwick = None
+    if Madgwick:
+        n = min(subset_ahrs, len(rec))
+        out["ahrs Madgwick 9D (Python)"] = (
+            n / best_of(lambda: Madgwick(gyr=rec.gyr[:n], acc=rec.acc[:n], mag=mag[:n], frequency=100.0), 1),
+            f"{n} samples, extrapolated")
+    return out
+
+
+def end_to_end(rec, workdir: Path) -> dict:
+    import imutool
+    from imutool import formats
+
+    try:
+        from imutool.formats import mcap  # noqa: F401
+        source = workdir / "bench.mcap"
+    except ImportError:
+        source = workdir / "bench.csv"
+    imutool.save(rec, source)
+    exe = Path(sys.executable).with_name("imutool")
+    cmd = [str(exe) if exe.exists() else sys.executable] + ([] if exe.exists() else ["-m", "imutool"])
+    results = {}
+    for algorithm in ("madgwick", "vqf"):
+        out = workdir / f"ori-{algorithm}.csv"
+        wall = best_of(lambda: subprocess.run(cmd + ["fuse", str(source), "-a", algorithm, "-o", str(out)],
+                                              check=True), 2)
+        assert len(formats.load_orientation(out)) == len(rec)
+        results[f"imutool fuse {source.suffix[1:].upper()}→CSV, {algorithm}"] = (
+            len(rec) / wall, f"{wall:.2f} s wall, {source.stat().st_size / 1e6:.0f} MB in")
+    return results
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=1_000_000)
+    parser.add_argument("--skip-e2e", action="store_true")
+    args = parser.parse_args(argv)
+    rec = recording(args.samples)
+    rows = {**ours(rec), **peers(rec)}
+    if not args.skip_e2e:
+        with tempfile.TemporaryDirectory() as tmp:
+            rows.update(end_to_end(rec, Path(tmp)))
+    vqf_rate = rows["vqf 9D (C++ batch)"][0]
+    print(f"{args.samples} samples at 100 Hz, {os.cpu_count()} CPUs, best of 3 (peers' subsets: 1 run)\n")
+    print(f"| {'what':34} | {'M samples/s':>11} | {'× vqf':>6} | note |")
+    print(f"|{'-' * 36}|{'-' * 13}|{'-' * 8}|------|")
+    for name, (rate, note) in rows.items():
+        print(f"| {name:34} | {rate / 1e6:11.2f} | {rate / vqf_rate:6.2f} | {note} |")
+
+
+if __name__ == "__main__":
+    main()
