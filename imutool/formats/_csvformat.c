@@ -1,0 +1,426 @@
+/* Fast CSV number parsing and formatting for imutool.formats.csv (CPython buffer protocol, no numpy C API).
+ *
+ * parse(data, out, lines, colmap, nout, delim, skip_bad) -> (rows, skipped, first_bad)
+ *     Parses the complete lines of the bytes object ``data`` into the float64 buffer ``out``
+ *     (rows x nout, C order) and the int64 buffer ``lines`` (0-based line index of each row in ``data``).
+ *     ``colmap[i]`` is the output column of file field i (-1: field ignored, not parsed). An empty field
+ *     becomes the NaN EMPTY (bit pattern 0x7ff8dead00000000) so that Python can tell "" from "nan".
+ *     Blank lines and lines starting with '#' are skipped. A bad line (a field that is not a number,
+ *     too few fields, extra non-empty fields) stops parsing unless skip_bad; first_bad is None or
+ *     (line_index, field_index, token bytes, reason) with reason 0 = not a number, 1 = too few fields,
+ *     2 = too many fields. ``delim`` is the byte code of the separator; 32 (space) means runs of blanks.
+ *
+ * format_rows(values, ncols, specs, delim) -> bytes
+ *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines. specs[j] < 0: the
+ *     shortest of 15/16/17 significant digits that reads back to the same double; specs[j] = d >= 0:
+ *     fixed point with d decimals, trailing zeros dropped. The NaN EMPTY is written as an empty field,
+ *     any other NaN as "nan".
+ *
+ * Exactness: the fast paths compute m * 10^k / m / 10^k in x87 long double (64-bit mantissa, 10^k exact
+ * for k <= 27) and round once more to double, which agrees with correctly rounded conversion except in
+ * rare double-rounding ties (then 1 ulp off); anything outside the fast paths uses CPython's own
+ * correctly rounded conversions.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+static const uint64_t EMPTY_BITS = 0x7ff8dead00000000ULL;
+static long double P10[28];
+
+static double empty_value(void) {
+    double v;
+    memcpy(&v, &EMPTY_BITS, sizeof v);
+    return v;
+}
+
+/* ---------------------------------------------------------------- parsing */
+
+/* Half the gap between ax and its neighbour on the side of r (ax > 0 normal). */
+static long double half_gap(double ax, long double r) {
+    int e2;
+    double f = frexp(ax, &e2);
+    return ldexpl(1.0L, (f == 0.5 && r < (long double)ax) ? e2 - 55 : e2 - 54);
+}
+
+/* Does m * 10^-k certainly round to ax? (r carries a 2^-64 relative error: stay clear of ties.) */
+static int reads_back(uint64_t m, int k, double ax) {
+    if (k < -27 || k > 27) return 0;
+    long double r = k >= 0 ? (long double)m / P10[k] : (long double)m * P10[-k];
+    long double gap = half_gap(ax, r);
+    return fabsl(r - (long double)ax) < gap - gap / 32;
+}
+
+
+/* Parse [s, end) as a number; return 0 on success. */
+static int parse_number(const char *s, const char *end, double *value) {
+    const char *p = s;
+    int negative = 0;
+    if (p < end && (*p == '+' || *p == '-')) {
+        negative = (*p == '-');
+        p++;
+    }
+    uint64_t m = 0;
+    int digits = 0, exp10 = 0, any = 0;
+    while (p < end && *p == '0') { p++; any = 1; }
+    while (p < end && *p >= '0' && *p <= '9') {
+        if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; } else { exp10++; if (*p != '0') goto slow; }
+        p++; any = 1;
+    }
+    if (p < end && *p == '.') {
+        p++;
+        if (digits == 0) while (p < end && *p == '0') { p++; exp10--; any = 1; }
+        while (p < end && *p >= '0' && *p <= '9') {
+            if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; exp10--; } else if (*p != '0') goto slow;
+            p++; any = 1;
+        }
+    }
+    if (!any) goto slow;
+    if (p < end && (*p == 'e' || *p == 'E')) {
+        p++;
+        int eneg = 0, e = 0, edigits = 0;
+        if (p < end && (*p == '+' || *p == '-')) { eneg = (*p == '-'); p++; }
+        while (p < end && *p >= '0' && *p <= '9') {
+            if (e < 10000) e = e * 10 + (*p - '0');
+            p++; edigits++;
+        }
+        if (!edigits) return -1;
+        exp10 += eneg ? -e : e;
+    }
+    if (p != end) return -1;
+    if (m == 0) { *value = negative ? -0.0 : 0.0; return 0; }
+    if (exp10 > 27 || exp10 < -27) goto slow;
+    {
+        long double r = exp10 >= 0 ? (long double)m * P10[exp10] : (long double)m / P10[-exp10];
+        double d = (double)r;
+        if (d == 0.0 || !isfinite(d)) goto slow;
+        long double gap = half_gap(d, r), off = fabsl(r - (long double)d);
+        if (gap - off < gap / 32) goto slow; /* too close to a tie for double rounding to be safe */
+        *value = negative ? -d : d;
+        return 0;
+    }
+slow: {
+        char buffer[128];
+        size_t n = (size_t)(end - s);
+        if (n >= sizeof buffer) return -1;
+        memcpy(buffer, s, n);
+        buffer[n] = 0;
+        char *stop = NULL;
+        double d = PyOS_string_to_double(buffer, &stop, NULL);
+        if (PyErr_Occurred()) { PyErr_Clear(); return -1; }
+        if (stop != buffer + n) return -1;
+        *value = d;
+        return 0;
+    }
+}
+
+static int is_blank(char c) { return c == ' ' || c == '\t' || c == '\r'; }
+
+static PyObject *parse(PyObject *self, PyObject *args) {
+    Py_buffer out, lines;
+    PyObject *data, *colmap_obj;
+    Py_ssize_t nout;
+    int delim, skip_bad;
+    if (!PyArg_ParseTuple(args, "Sw*w*Onip", &data, &out, &lines, &colmap_obj, &nout, &delim, &skip_bad))
+        return NULL;
+    PyObject *result = NULL, *first_bad = NULL;
+    Py_ssize_t *colmap = NULL;
+    PyObject *seq = PySequence_Fast(colmap_obj, "colmap must be a sequence");
+    if (!seq) goto done;
+    Py_ssize_t nfields = PySequence_Fast_GET_SIZE(seq);
+    colmap = PyMem_Malloc(sizeof(Py_ssize_t) * (nfields ? nfields : 1));
+    if (!colmap) { PyErr_NoMemory(); goto done; }
+    Py_ssize_t last_needed = -1;
+    for (Py_ssize_t i = 0; i < nfields; i++) {
+        colmap[i] = PyLong_AsSsize_t(PySequence_Fast_GET_ITEM(seq, i));
+        if (colmap[i] == -1 && PyErr_Occurred()) goto done;
+        if (colmap[i] >= nout) { PyErr_SetString(PyExc_ValueError, "colmap index out of range"); goto done; }
+        if (colmap[i] >= 0) last_needed = i;
+    }
+    double *values = (double *)out.buf;
+    int64_t *line_of = (int64_t *)lines.buf;
+    Py_ssize_t capacity = out.len / (Py_ssize_t)sizeof(double) / (nout ? nout : 1);
+    if (lines.len / (Py_ssize_t)sizeof(int64_t) < capacity) capacity = lines.len / (Py_ssize_t)sizeof(int64_t);
+    const char *p = PyBytes_AS_STRING(data), *stop = p + PyBytes_GET_SIZE(data);
+    const double empty = empty_value();
+    Py_ssize_t rows = 0, skipped = 0;
+    int64_t line = -1;
+    while (p < stop) {
+        const char *eol = memchr(p, '\n', (size_t)(stop - p));
+        if (!eol) eol = stop;
+        line++;
+        const char *q = p, *line_end = eol;
+        p = eol + 1;
+        while (q < line_end && is_blank(*q)) q++;
+        while (line_end > q && is_blank(line_end[-1])) line_end--;
+        if (q == line_end || *q == '#') continue;
+        if (rows >= capacity) { PyErr_SetString(PyExc_ValueError, "output buffer too small"); goto done; }
+        double *row = values + rows * nout;
+        for (Py_ssize_t j = 0; j < nout; j++) row[j] = empty;
+        Py_ssize_t field = 0;
+        int reason = -1;
+        const char *bad_start = q, *bad_end = q;
+        for (;;) {
+            const char *f = q, *fend;
+            if (delim == ' ') {
+                while (q < line_end && *q != ' ' && *q != '\t') q++;
+                fend = q;
+                while (q < line_end && (*q == ' ' || *q == '\t')) q++;
+            } else {
+                while (q < line_end && *q != delim) q++;
+                fend = q;
+                while (f < fend && is_blank(*f)) f++;
+                while (fend > f && is_blank(fend[-1])) fend--;
+                if (fend - f >= 2 && *f == '"' && fend[-1] == '"') { f++; fend--; }
+            }
+            if (field < nfields) {
+                Py_ssize_t column = colmap[field];
+                if (column >= 0 && fend > f && parse_number(f, fend, &row[column]) != 0) {
+                    reason = 0; bad_start = f; bad_end = fend; break;
+                }
+            } else if (fend > f) {
+                reason = 2; bad_start = f; bad_end = fend; break;
+            }
+            field++;
+            if (q >= line_end) break;
+            if (delim != ' ') q++; /* past the delimiter */
+        }
+        if (reason < 0 && field <= last_needed) { reason = 1; bad_start = bad_end = line_end; }
+        if (reason >= 0) {
+            if (!first_bad) {
+                first_bad = Py_BuildValue("(Lny#i)", (long long)line, field, bad_start,
+                                          (Py_ssize_t)(bad_end - bad_start), reason);
+                if (!first_bad) goto done;
+            }
+            if (!skip_bad) break;
+            skipped++;
+            continue;
+        }
+        line_of[rows] = line;
+        rows++;
+    }
+    result = Py_BuildValue("(nnO)", rows, skipped, first_bad ? first_bad : Py_None);
+done:
+    Py_XDECREF(first_bad);
+    Py_XDECREF(seq);
+    PyMem_Free(colmap);
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&lines);
+    return result;
+}
+
+/* ---------------------------------------------------------------- formatting */
+
+static char DIGIT_PAIRS[200];
+static double POW10D[23];
+
+/* Decimal digits of v (no sign), two at a time. */
+static char *put_uint(char *o, uint64_t v) {
+    char tmp[24];
+    char *t = tmp + sizeof tmp;
+    while (v >= 100) {
+        unsigned r = (unsigned)(v % 100);
+        v /= 100;
+        t -= 2;
+        memcpy(t, DIGIT_PAIRS + 2 * r, 2);
+    }
+    if (v >= 10) { t -= 2; memcpy(t, DIGIT_PAIRS + 2 * v, 2); } else *--t = (char)('0' + v);
+    size_t n = (size_t)(tmp + sizeof tmp - t);
+    memcpy(o, t, n);
+    return o + n;
+}
+
+/* Decimal exponent e with 10^e <= ax < 10^(e+1), for 1e-11 <= ax < 1e27 (else -1000). */
+static int decimal_exponent(double ax) {
+    int e2;
+    frexp(ax, &e2);
+    int e = (int)floor((e2 - 1) * 0.30102999566398120);
+    if (e < -11 || e > 27) return -1000;
+    long double la = ax;
+    long double p = e >= 0 ? P10[e] : 1.0L / P10[-e];
+    if (la < p) e--;
+    else if (e + 1 >= 0 ? la >= P10[e + 1] : la >= 1.0L / P10[-(e + 1)]) e++;
+    return e;
+}
+
+
+/* The shortest of 15/16/17 significant digits of |x| reading back to x: x = m * 10^(e - P + 1). */
+static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
+    int e = decimal_exponent(ax);
+    if (e == -1000) return -1;
+    int k = 16 - e;
+    if (k > 27 || k < -27) return -1;
+    uint64_t m17 = (uint64_t)llrintl(k >= 0 ? (long double)ax * P10[k] : (long double)ax / P10[-k]);
+    if (m17 >= (uint64_t)P10[17]) { m17 = (m17 + 5) / 10; e++; k--; } /* rounded up to 10^17 */
+    uint64_t m15 = (m17 + 50) / 100;
+    if (reads_back(m15, k - 2, ax)) {
+        *m_out = m15; *P_out = 15; *e_out = m15 >= (uint64_t)P10[15] ? e + 1 : e;
+        if (m15 >= (uint64_t)P10[15]) *m_out = m15 / 10;
+        return 0;
+    }
+    uint64_t m16 = (m17 + 5) / 10;
+    if (reads_back(m16, k - 1, ax)) {
+        *m_out = m16; *P_out = 16; *e_out = m16 >= (uint64_t)P10[16] ? e + 1 : e;
+        if (m16 >= (uint64_t)P10[16]) *m_out = m16 / 10;
+        return 0;
+    }
+    *m_out = m17; *P_out = 17; *e_out = e;
+    return 0;
+}
+
+static char *put_shortest(char *o, double x) {
+    if (x == 0.0) { *o++ = '0'; return o; }
+    if (!isfinite(x)) {
+        if (x < 0) *o++ = '-';
+        memcpy(o, "inf", 3);
+        return o + 3;
+    }
+    double ax = fabs(x);
+    uint64_t m;
+    int P, e;
+    if (shortest_digits(ax, &m, &P, &e) != 0) {
+        char *s = PyOS_double_to_string(x, 'r', 0, 0, NULL);
+        if (!s) return NULL;
+        size_t n = strlen(s);
+        memcpy(o, s, n);
+        PyMem_Free(s);
+        return o + n;
+    }
+    while (m % 10 == 0 && m) m /= 10;
+    char digits[24];
+    int nd = (int)(put_uint(digits, m) - digits);
+    if (x < 0) *o++ = '-';
+    if (e >= 0 && e < 17) {
+        if (nd <= e + 1) {
+            memcpy(o, digits, nd); o += nd;
+            for (int i = nd; i <= e; i++) *o++ = '0';
+        } else {
+            memcpy(o, digits, e + 1); o += e + 1;
+            *o++ = '.';
+            memcpy(o, digits + e + 1, nd - e - 1); o += nd - e - 1;
+        }
+    } else if (e < 0 && e >= -5) {
+        *o++ = '0'; *o++ = '.';
+        for (int i = -1; i > e; i--) *o++ = '0';
+        memcpy(o, digits, nd); o += nd;
+    } else {
+        *o++ = digits[0];
+        if (nd > 1) { *o++ = '.'; memcpy(o, digits + 1, nd - 1); o += nd - 1; }
+        *o++ = 'e';
+        if (e < 0) { *o++ = '-'; e = -e; }
+        if (e < 10) *o++ = '0';
+        o = put_uint(o, (uint64_t)e);
+    }
+    return o;
+}
+
+/* ``width`` decimal digits of v, zero-padded, written two at a time from the right. */
+static void put_padded(char *o, uint32_t v, int width) {
+    char *t = o + width;
+    while (t - o >= 2) {
+        unsigned r = v % 100;
+        v /= 100;
+        t -= 2;
+        memcpy(t, DIGIT_PAIRS + 2 * r, 2);
+    }
+    if (t > o) *--t = (char)('0' + v % 10);
+}
+
+/* Fixed point with ``decimals`` (<= 9) decimals, trailing zeros dropped; |x| >= 1e9 falls back. */
+static char *put_fixed(char *o, double x, int decimals) {
+    double ax = fabs(x);
+    if (!(ax < 1e9) || decimals > 9 || decimals < 0) return put_shortest(o, x);
+    uint64_t m = (uint64_t)(ax * POW10D[decimals] + 0.5);
+    if (m == 0) { *o++ = '0'; return o; }
+    if (x < 0) *o++ = '-';
+    uint64_t ip;
+    uint32_t frac;
+    switch (decimals) { /* constant divisors compile to multiplications */
+    case 9: ip = m / 1000000000u; frac = (uint32_t)(m % 1000000000u); break;
+    case 6: ip = m / 1000000u; frac = (uint32_t)(m % 1000000u); break;
+    default: {
+        uint64_t unit = (uint64_t)POW10D[decimals];
+        ip = m / unit; frac = (uint32_t)(m % unit);
+    }
+    }
+    if (ip < 10) *o++ = (char)('0' + ip); else o = put_uint(o, ip);
+    if (frac) {
+        *o++ = '.';
+        put_padded(o, frac, decimals);
+        o += decimals;
+        while (o[-1] == '0') o--;
+    }
+    return o;
+}
+
+#define MAX_FIELD 40
+
+static PyObject *format_rows(PyObject *self, PyObject *args) {
+    Py_buffer values;
+    Py_ssize_t ncols;
+    PyObject *specs_obj;
+    int delim = ',';
+    if (!PyArg_ParseTuple(args, "y*nO|i", &values, &ncols, &specs_obj, &delim)) return NULL;
+    PyObject *result = NULL;
+    int *specs = NULL;
+    PyObject *seq = PySequence_Fast(specs_obj, "specs must be a sequence");
+    if (!seq) goto done;
+    if (ncols <= 0 || PySequence_Fast_GET_SIZE(seq) != ncols) {
+        PyErr_SetString(PyExc_ValueError, "need one spec per column");
+        goto done;
+    }
+    specs = PyMem_Malloc(sizeof(int) * ncols);
+    if (!specs) { PyErr_NoMemory(); goto done; }
+    for (Py_ssize_t j = 0; j < ncols; j++) {
+        specs[j] = (int)PyLong_AsLong(PySequence_Fast_GET_ITEM(seq, j));
+        if (specs[j] == -1 && PyErr_Occurred()) goto done;
+    }
+    Py_ssize_t count = values.len / (Py_ssize_t)sizeof(double);
+    Py_ssize_t rows = count / ncols;
+    const double *v = (const double *)values.buf;
+    result = PyBytes_FromStringAndSize(NULL, rows * ncols * (MAX_FIELD + 1) + 1);
+    if (!result) goto done;
+    char *start = PyBytes_AS_STRING(result), *o = start;
+    for (Py_ssize_t i = 0; i < rows; i++) {
+        for (Py_ssize_t j = 0; j < ncols; j++) {
+            double x = v[i * ncols + j];
+            if (j) *o++ = (char)delim;
+            if (isnan(x)) {
+                uint64_t bits;
+                memcpy(&bits, &x, sizeof bits);
+                if (bits != EMPTY_BITS) { memcpy(o, "nan", 3); o += 3; }
+                continue;
+            }
+            o = specs[j] < 0 ? put_shortest(o, x) : put_fixed(o, x, specs[j]);
+            if (!o) { Py_CLEAR(result); goto done; }
+        }
+        *o++ = '\n';
+    }
+    _PyBytes_Resize(&result, o - start);
+done:
+    Py_XDECREF(seq);
+    PyMem_Free(specs);
+    PyBuffer_Release(&values);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"parse", parse, METH_VARARGS, "Parse complete CSV lines into a float64 buffer (see module docs)."},
+    {"format_rows", format_rows, METH_VARARGS, "Format a float64 buffer as CSV lines (see module docs)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_csvformat",
+                                    "Fast CSV number parsing and formatting (see the C source header).", -1,
+                                    methods};
+
+PyMODINIT_FUNC PyInit__csvformat(void) {
+    P10[0] = 1.0L;
+    for (int i = 1; i < 28; i++) P10[i] = P10[i - 1] * 10.0L;
+    POW10D[0] = 1.0;
+    for (int i = 1; i < 23; i++) POW10D[i] = POW10D[i - 1] * 10.0;
+    for (int i = 0; i < 100; i++) { DIGIT_PAIRS[2 * i] = (char)('0' + i / 10); DIGIT_PAIRS[2 * i + 1] = (char)('0' + i % 10); }
+    return PyModule_Create(&module);
+}

@@ -1,0 +1,435 @@
+"""CSV recordings and orientation series (DESIGN §4), parsed and formatted in C, streamed in chunks.
+
+Recording CSV: header ``time,ax,ay,az,gx,gy,gz[,mx,my,mz][,temperature]`` in s, m/s², rad/s, µT, °C.
+A magnetometer sample sits on the row of the IMU sample with the same timestamp; a magnetometer sample
+at another time has a row of its own with the IMU columns empty. Foreign files are read through
+``ReadOptions.columns`` (imutool name -> header name) and unit options; the delimiter (``,`` ``;`` tab
+or blanks) is sniffed from the header. Blank lines and ``#`` comment lines are ignored.
+
+Orientation CSV: optional first line ``# frame: ned`` (or ``enu``/``nwu``; absent means ned), then
+``time,qw,qx,qy,qz,roll,pitch,yaw``: body→earth quaternion, angles in degrees (yaw-pitch-roll).
+"""
+
+from __future__ import annotations
+
+import csv as _pycsv
+import io
+import os
+import warnings
+
+import numpy as np
+
+from imutool import units
+from imutool.errors import ImutoolError
+from imutool.fileio import atomic_output, open_input
+from imutool.formats import _csvformat
+from imutool.orientation import Orientation
+from imutool.recording import Recording
+
+#: The native recording columns, in file order, and their position in the parsed block.
+NAMES = ("time", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "temperature")
+_T, _ACC, _GYR, _MAG, _TEMP = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10
+_REQUIRED = NAMES[:7]
+ORIENTATION_NAMES = ("time", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw")
+
+CHUNK = 1 << 22            # bytes read per step
+WRITE_BLOCK = 1 << 16      # rows formatted per step
+SHORTEST = -1              # format spec: shortest repr that reads back to the same double
+_EMPTY = np.float64(np.frombuffer(np.uint64(0x7FF8DEAD00000000).tobytes(), np.float64)[0])
+_EMPTY_BITS = np.uint64(0x7FF8DEAD00000000)
+_DELIMITERS = (",", ";", "\t")
+
+
+class SkippedRowsWarning(UserWarning):
+    """Rows that did not parse were skipped (``skip_bad_rows``); the count is in ``meta['skipped_rows']``."""
+
+
+# --------------------------------------------------------------------------- reading
+
+def _name(source) -> str:
+    return "<stdin>" if str(source) == "-" else str(source)
+
+
+class _Lines:
+    """Complete lines of a binary stream, in chunks, with the 1-based number of each chunk's first line."""
+
+    def __init__(self, stream, name: str):
+        self.stream, self.name = stream, name
+        self.carry = b""
+        self.line = 1   # number of the next line to be handed out
+
+    def header(self) -> tuple[list[str], int]:
+        """Skip blank and ``#`` lines; return (the comment lines, the header line's number, its text)."""
+        comments = []
+        while True:
+            raw = self._readline()
+            if raw is None:
+                raise ImutoolError(f"{self.name}: empty file (no header row)" if self.line <= 2 and not comments
+                                   else f"{self.name}: no header row")
+            text = raw.decode("utf-8-sig" if self.line == 2 else "utf-8", errors="replace").strip()
+            if text and not text.startswith("#"):
+                return comments, self.line - 1, text
+            if text:
+                comments.append(text)
+
+    def _readline(self) -> bytes | None:
+        while b"\n" not in self.carry:
+            more = self.stream.read(CHUNK)
+            if not more:
+                if not self.carry:
+                    return None
+                line, self.carry = self.carry, b""
+                self.line += 1
+                return line
+            self.carry += more
+        line, self.carry = self.carry.split(b"\n", 1)
+        self.line += 1
+        return line
+
+    def chunks(self):
+        """Yield (bytes of complete lines, number of its first line)."""
+        while True:
+            more = self.stream.read(CHUNK)
+            data = self.carry + more
+            if not more:
+                if data:
+                    yield data, self.line
+                return
+            cut = data.rfind(b"\n")
+            if cut < 0:
+                self.carry = data
+                continue
+            block, self.carry = data[:cut + 1], data[cut + 1:]
+            yield block, self.line
+            self.line += block.count(b"\n")
+
+
+def _split_header(text: str) -> tuple[str, list[str]]:
+    counts = {d: text.count(d) for d in _DELIMITERS}
+    delimiter = max(counts, key=counts.get) if max(counts.values()) else " "
+    if delimiter == " ":
+        fields = text.split()
+    else:
+        fields = [f.strip() for f in next(_pycsv.reader([text], delimiter=delimiter))]
+    return delimiter, fields
+
+
+def _looks_numeric(fields: list[str]) -> bool:
+    try:
+        float(fields[0])
+        return True
+    except ValueError:
+        return False
+
+
+def _column_map(fields, wanted, columns, name, line, optional=()):
+    """colmap[i] = output index of file field i (or -1), from imutool names ``wanted`` and the user map."""
+    unknown = sorted(set(columns) - set(wanted))
+    if unknown:
+        raise ImutoolError(f"--columns: unknown name(s) {', '.join(unknown)} (choose from {', '.join(wanted)})")
+    lookup = {f.lower(): i for i, f in reversed(list(enumerate(fields)))}
+    colmap = [-1] * len(fields)
+    found, missing = set(), []
+    for out, key in enumerate(wanted):
+        header_name = columns.get(key, key)
+        index = lookup.get(header_name.lower())
+        if index is None:
+            if key not in optional:
+                missing.append(key if header_name == key else f"{header_name} (for {key})")
+            continue
+        colmap[index] = out
+        found.add(key)
+    for group in (("mx", "my", "mz"),):
+        if found & set(group) and not set(group) <= found:
+            missing += [k for k in group if k not in found]
+    if missing:
+        raise ImutoolError(f"{name} line {line}: header lacks column(s) {', '.join(missing)} "
+                           f"(found: {', '.join(fields) or 'nothing'})")
+    return colmap, found
+
+
+def _parse_block(data, first_line, colmap, nout, delimiter, skip, name, header):
+    """Parse one chunk; returns (values (k, nout), line numbers (k,), skipped count)."""
+    capacity = data.count(b"\n") + 1
+    values = np.empty((capacity, nout))
+    lines = np.empty(capacity, dtype=np.int64)
+    rows, skipped, bad = _csvformat.parse(data, values, lines, colmap, nout, ord(delimiter), skip)
+    if bad is not None and not skip:
+        line, field, token, reason = bad
+        where = f"{name} line {first_line + line}"
+        if reason == 0:
+            token = token.decode("utf-8", errors="replace")
+            raise ImutoolError(f"{where}: column {header[field]!r}: {token!r} is not a number")
+        if reason == 1:
+            raise ImutoolError(f"{where}: row has {field} field(s), the header has {len(header)}")
+        raise ImutoolError(f"{where}: row has more fields than the header ({len(header)})")
+    return values[:rows], lines[:rows] + first_line, skipped
+
+
+def _parse(source, wanted, options_columns, skip, optional=()):
+    """Parse a CSV into (values (N, len(wanted)), line numbers (N,), found names, skipped, comments)."""
+    name = _name(source)
+    with open_input(source) as stream:
+        reader = _Lines(stream, name)
+        comments, header_line, text = reader.header()
+        delimiter, fields = _split_header(text)
+        if _looks_numeric(fields):
+            raise ImutoolError(f"{name} line {header_line}: no header row (expected {','.join(wanted)}, "
+                               f"found numbers: {text[:60]})")
+        colmap, found = _column_map(fields, wanted, options_columns, name, header_line, optional)
+        blocks, line_blocks, skipped = [], [], 0
+        for data, first in reader.chunks():
+            values, lines, n = _parse_block(data, first, colmap, len(wanted), delimiter, skip, name, fields)
+            blocks.append(values)
+            line_blocks.append(lines)
+            skipped += n
+    values = np.concatenate(blocks) if blocks else np.empty((0, len(wanted)))
+    lines = np.concatenate(line_blocks) if line_blocks else np.empty(0, dtype=np.int64)
+    if not len(values) and not skipped:
+        raise ImutoolError(f"{name}: no data rows after the header (line {header_line})")
+    return values, lines, found, skipped, comments
+
+
+def _is_empty(values) -> np.ndarray:
+    return values.view(np.uint64) == _EMPTY_BITS
+
+
+def _check_rows(values, lines, found, name, skip):
+    """Rows a reader must refuse: empty time, no values, a partial magnetometer triple. Returns keep mask."""
+    empty = _is_empty(values)
+    problems = [(empty[:, _T], "column 'time' is empty")]
+    problems.append((empty[:, 1:].all(axis=1), "row has a time but no values"))
+    if "mx" in found:
+        partial = empty[:, _MAG].any(axis=1) & ~empty[:, _MAG].all(axis=1)
+        problems.append((partial, "magnetometer columns mx,my,mz must be all set or all empty"))
+    keep = np.ones(len(values), dtype=bool)
+    for bad, message in problems:
+        if bad.any():
+            if not skip:
+                raise ImutoolError(f"{name} line {lines[np.flatnonzero(bad)[0]]}: {message}")
+            keep &= ~bad
+    return keep
+
+
+def _check_monotonic(time, lines, name, what):
+    back = np.flatnonzero(np.diff(time) < 0)
+    if back.size:
+        i = back[0] + 1
+        raise ImutoolError(f"{name} line {lines[i]}: {what}time goes backwards ({time[i - 1]:.9g} -> "
+                           f"{time[i]:.9g}, line {lines[i - 1]})")
+    bad = np.flatnonzero(~np.isfinite(time))
+    if bad.size:
+        raise ImutoolError(f"{name} line {lines[bad[0]]}: {what}time is not finite")
+
+
+def read(source, options=None) -> Recording:
+    """Read a recording CSV (path or '-' for stdin) into SI units (see the module docstring).
+
+    With ``options.skip_bad_rows`` rows that do not parse are dropped, counted in
+    ``meta['skipped_rows']`` and reported once through :class:`SkippedRowsWarning`.
+    """
+    from imutool.formats import ReadOptions
+    options = options or ReadOptions()
+    name = _name(source)
+    scale = {key: units.factor(key, getattr(options, f"{key}_unit")) for key in ("time", "acc", "gyr", "mag")}
+    values, lines, found, skipped, _ = _parse(source, NAMES, options.columns, options.skip_bad_rows,
+                                              optional=NAMES[7:])
+    keep = _check_rows(values, lines, found, name, options.skip_bad_rows)
+    if not keep.all():
+        skipped += int((~keep).sum())
+        values, lines = values[keep], lines[keep]
+    empty = _is_empty(values)
+    imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
+    has_mag = ~empty[:, _MAG].all(axis=1) if "mx" in found else np.zeros(len(values), dtype=bool)
+    values[empty] = np.nan
+    time = values[imu, _T] * scale["time"]
+    _check_monotonic(time, lines[imu], name, "")
+    mag = mag_time = None
+    if "mx" in found:
+        mag_time = values[has_mag, _T] * scale["time"]
+        _check_monotonic(mag_time, lines[has_mag], name, "magnetometer ")
+        mag = values[has_mag][:, _MAG] * scale["mag"]
+    temperature = values[imu, _TEMP] if "temperature" in found else None
+    meta = {"source": name, "format": "csv",
+            "raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
+                          "mag": options.mag_unit}}
+    if options.columns:
+        meta["columns"] = dict(options.columns)
+    if options.skip_bad_rows:
+        meta["skipped_rows"] = skipped
+        if skipped:
+            warnings.warn(f"{name}: skipped {skipped} bad row(s)", SkippedRowsWarning, stacklevel=2)
+    if not len(time) and mag_time is None:
+        raise ImutoolError(f"{name}: no samples")
+    try:
+        return Recording(time, values[imu][:, _ACC] * scale["acc"], values[imu][:, _GYR] * scale["gyr"],
+                         mag, mag_time, temperature, meta)
+    except ImutoolError as exc:
+        raise ImutoolError(f"{name}: {exc}") from None
+
+
+def read_orientation(source) -> Orientation:
+    """Read an orientation CSV (``time,qw,qx,qy,qz[,roll,pitch,yaw]``, optional ``# frame: X`` line)."""
+    name = _name(source)
+    values, lines, _, _, comments = _parse(source, ORIENTATION_NAMES[:5], {}, False)
+    frame = "ned"
+    for comment in comments:
+        key, _, value = comment.lstrip("#").partition(":")
+        if key.strip().lower() == "frame":
+            frame = value.strip().lower()
+    if _is_empty(values).any():
+        row = np.flatnonzero(_is_empty(values).any(axis=1))[0]
+        raise ImutoolError(f"{name} line {lines[row]}: empty field")
+    _check_monotonic(values[:, 0], lines, name, "")
+    try:
+        return Orientation(values[:, 0], values[:, 1:5], frame, {"source": name})
+    except ImutoolError as exc:
+        raise ImutoolError(f"{name}: {exc}") from None
+
+
+# --------------------------------------------------------------------------- writing
+
+def _write_table(stream, header: str, table: np.ndarray, specs) -> None:
+    stream.write(header.encode() + b"\n")
+    table = np.ascontiguousarray(table, dtype=np.float64)
+    for start in range(0, len(table), WRITE_BLOCK):
+        stream.write(_csvformat.format_rows(table[start:start + WRITE_BLOCK], table.shape[1], specs))
+
+
+def _merged_table(recording: Recording) -> tuple[list[str], np.ndarray]:
+    """The recording as CSV rows: IMU rows (with the mag sample of the same time) and mag-only rows."""
+    names = list(NAMES[:7])
+    has_mag = recording.mag is not None
+    has_temp = recording.temperature is not None
+    if has_mag:
+        names += ["mx", "my", "mz"]
+    if has_temp:
+        names.append("temperature")
+    n = len(recording.time)
+    imu = np.full((n, len(names)), _EMPTY)
+    imu[:, 0], imu[:, 1:4], imu[:, 4:7] = recording.time, recording.acc, recording.gyr
+    if has_temp:
+        imu[:, -1] = recording.temperature
+    if not has_mag or not len(recording.mag_time):
+        return names, imu
+    mag_time, mag = recording.mag_time, recording.mag
+    j = np.searchsorted(mag_time, recording.time, side="left")
+    match = j < len(mag_time)
+    match[match] = mag_time[j[match]] == recording.time[match]
+    rows = np.flatnonzero(match)
+    mags, first = np.unique(j[rows], return_index=True)   # one mag sample per IMU row, the first at that time
+    rows = rows[first]
+    imu[rows, 7:10] = mag[mags]
+    alone = np.ones(len(mag_time), dtype=bool)
+    alone[mags] = False
+    extra = np.full((int(alone.sum()), len(names)), _EMPTY)
+    extra[:, 0], extra[:, 7:10] = mag_time[alone], mag[alone]
+    table = np.concatenate([imu, extra])
+    order = np.argsort(table[:, 0], kind="stable")   # equal times: IMU rows first
+    return names, table[order]
+
+
+def _specs(count: int) -> list[int]:
+    return [SHORTEST] * count
+
+
+def write(recording: Recording, dest) -> None:
+    """Write ``recording`` as a recording CSV to ``dest`` ('-' = stdout); atomic for files.
+
+    Numbers are written with the shortest decimal that reads back to the same double (≤ 17 digits);
+    a NaN value of an IMU sample is written ``nan`` (an empty field means "no value on this row").
+    """
+    names, table = _merged_table(recording)
+    with atomic_output(dest, "wb") as stream:
+        _write_table(stream, ",".join(names), table, _specs(len(names)))
+
+
+def write_orientation(orientation: Orientation, dest) -> None:
+    """Write ``# frame: X`` and ``time,qw,qx,qy,qz,roll,pitch,yaw`` rows (quaternion to 1e-9, angles to
+    1e-6 degrees, time exact) to ``dest`` ('-' = stdout); atomic for files."""
+    table = np.empty((len(orientation), 8))
+    table[:, 0], table[:, 1:5] = orientation.time, orientation.quat
+    table[:, 5:8] = _euler_deg(orientation.quat)
+    with atomic_output(dest, "wb") as stream:
+        stream.write(f"# frame: {orientation.frame}\n".encode())
+        _write_table(stream, ",".join(ORIENTATION_NAMES), table, [SHORTEST, 9, 9, 9, 9, 6, 6, 6])
+
+
+def _euler_deg(quat: np.ndarray) -> np.ndarray:
+    """[roll, pitch, yaw] degrees (intrinsic Z-Y-X), the closed form of ``Orientation.euler_deg()``:
+    the same angles (to 1e-10 degrees away from pitch = ±90°), three times faster than scipy."""
+    quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    w, x, y, z = quat.T
+    angles = np.empty((len(quat), 3))
+    angles[:, 0] = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    angles[:, 1] = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    angles[:, 2] = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.degrees(angles, out=angles)
+
+
+class RecordingWriter:
+    """Streaming recording CSV for live recording.
+
+    A file path is written in place (no temp file): every ``add_*`` call writes and flushes its rows,
+    so a recorder that is killed leaves a valid CSV with every sample added so far (at worst a partial
+    last line, which ``--skip-bad-rows`` drops). ``dest='-'`` writes to stdout. Magnetometer samples
+    given with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own.
+    """
+
+    def __init__(self, dest, meta: dict | None = None, temperature: bool = False):
+        self.dest, self.meta = dest, dict(meta or {})
+        self.temperature = temperature
+        self.names = list(NAMES[:10]) + (["temperature"] if temperature else [])
+        if str(dest) == "-":
+            import sys
+            self._stream, self._owned = sys.stdout.buffer, False
+        else:
+            self._stream, self._owned = open(dest, "wb"), True
+        self._stream.write(",".join(self.names).encode() + b"\n")
+        self._stream.flush()
+        self.samples = self.mag_samples = 0
+
+    def add_imu(self, time, acc, gyr, mag=None, temperature=None) -> None:
+        """IMU samples (k,), (k,3), (k,3) in SI units; ``mag`` (k,3) with NaN rows where there is none."""
+        time = np.atleast_1d(np.asarray(time, dtype=np.float64))
+        table = np.full((len(time), len(self.names)), _EMPTY)
+        table[:, 0], table[:, 1:4], table[:, 4:7] = time, acc, gyr
+        if mag is not None:
+            mag = np.asarray(mag, dtype=np.float64).reshape(-1, 3)
+            present = ~np.isnan(mag).all(axis=1)
+            table[present, 7:10] = mag[present]
+            self.mag_samples += int(present.sum())
+        if self.temperature and temperature is not None:
+            table[:, 10] = temperature
+        self.samples += len(time)
+        self._emit(table)
+
+    def add_mag(self, time, mag) -> None:
+        """Magnetometer samples at their own times: (k,) s and (k,3) µT."""
+        time = np.atleast_1d(np.asarray(time, dtype=np.float64))
+        table = np.full((len(time), len(self.names)), _EMPTY)
+        table[:, 0], table[:, 7:10] = time, mag
+        self.mag_samples += len(time)
+        self._emit(table)
+
+    def _emit(self, table) -> None:
+        if len(table):
+            self._stream.write(_csvformat.format_rows(table, table.shape[1], _specs(table.shape[1])))
+            self._stream.flush()
+
+    def close(self) -> None:
+        if self._stream is None:
+            return
+        try:
+            self._stream.flush()
+        finally:
+            if self._owned:
+                self._stream.close()
+            self._stream = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

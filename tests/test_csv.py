@@ -1,0 +1,265 @@
+"""CSV reader/writer: hand-written files with known values, foreign files with units, errors, round trips."""
+
+import math
+import re
+import warnings
+
+import numpy as np
+import pytest
+
+from imutool import rotations
+from imutool.errors import ImutoolError
+from imutool.formats import ReadOptions, _csvformat
+from imutool.formats import csv as csvformat
+from imutool.orientation import Orientation
+from imutool.recording import Recording
+
+G = 9.80665
+
+
+def write_text(tmp_path, text, name="run.csv", mode="w"):
+    path = tmp_path / name
+    if mode == "wb":
+        path.write_bytes(text)
+    else:
+        path.write_text(text)
+    return path
+
+
+def read(path, **options):
+    return csvformat.read(str(path), ReadOptions(**options))
+
+
+NATIVE = """time,ax,ay,az,gx,gy,gz,mx,my,mz
+0.00,0.1,-0.2,9.81,0.01,0.02,-0.03,20.5,-3.25,40
+0.01,0.2,-0.1,9.80,0.02,0.01,-0.02,,,
+0.015,,,,,,,21.5,-3.5,41
+0.02,0.3,0.0,9.79,0.03,0.00,-0.01,,,
+"""
+
+
+def test_native_file_with_mag_on_imu_rows_and_mag_only_rows(tmp_path):
+    rec = read(write_text(tmp_path, NATIVE))
+    assert rec.time.tolist() == [0.0, 0.01, 0.02]
+    assert rec.acc.tolist() == [[0.1, -0.2, 9.81], [0.2, -0.1, 9.80], [0.3, 0.0, 9.79]]
+    assert rec.gyr.tolist() == [[0.01, 0.02, -0.03], [0.02, 0.01, -0.02], [0.03, 0.0, -0.01]]
+    assert rec.mag_time.tolist() == [0.0, 0.015]
+    assert rec.mag.tolist() == [[20.5, -3.25, 40.0], [21.5, -3.5, 41.0]]
+    assert rec.temperature is None
+    assert rec.meta["raw_units"] == {"time": "s", "acc": "m/s^2", "gyr": "rad/s", "mag": "uT"}
+
+
+def test_file_without_mag_and_with_temperature_nan_and_comments(tmp_path):
+    text = ("# exported by a test\n\ntime,ax,ay,az,gx,gy,gz,temperature\r\n"
+            "1,1,2,3,4,5,6,25.5\r\n\r\n# a comment row\n2,nan,2,3,,5,6,26\r\n")
+    rec = read(write_text(tmp_path, text))
+    assert rec.mag is None
+    assert rec.time.tolist() == [1.0, 2.0]
+    assert rec.temperature.tolist() == [25.5, 26.0]
+    assert math.isnan(rec.acc[1, 0]) and math.isnan(rec.gyr[1, 0])
+    assert rec.acc[1, 1:].tolist() == [2.0, 3.0]
+
+
+def test_foreign_semicolon_file_with_units(tmp_path):
+    text = ('"t_ms";"AccX";"AccY";"AccZ";"GyrX";"GyrY";"GyrZ";"MagX";"MagY";"MagZ";"status"\n'
+            "1000;0;0;1;180;-90;0;0.5;-0.25;0.4;ok\n"
+            "1010;0.5;-1;2;360;0;45;;;;still ok\n")
+    rec = read(write_text(tmp_path, text, "log.txt"),
+               columns={"time": "t_ms", "ax": "AccX", "ay": "AccY", "az": "AccZ", "gx": "GyrX", "gy": "GyrY",
+                        "gz": "GyrZ", "mx": "MagX", "my": "MagY", "mz": "MagZ"},
+               time_unit="ms", acc_unit="g", gyr_unit="deg/s", mag_unit="gauss")
+    np.testing.assert_allclose(rec.time, [1.0, 1.01], rtol=1e-15)
+    np.testing.assert_allclose(rec.acc, [[0, 0, G], [0.5 * G, -G, 2 * G]], rtol=1e-15)
+    np.testing.assert_allclose(rec.gyr, [[math.pi, -math.pi / 2, 0], [2 * math.pi, 0, math.pi / 4]], rtol=1e-15)
+    np.testing.assert_allclose(rec.mag, [[50.0, -25.0, 40.0]], rtol=1e-15)
+    np.testing.assert_allclose(rec.mag_time, [1.0])
+    assert rec.meta["raw_units"] == {"time": "ms", "acc": "g", "gyr": "deg/s", "mag": "gauss"}
+    assert rec.meta["columns"]["ax"] == "AccX"
+
+
+@pytest.mark.parametrize("separator", ["\t", " ", "  \t "])
+def test_tab_and_blank_separated_files(tmp_path, separator):
+    rows = ["time ax ay az gx gy gz", " 0 1 2 3 4 5 6 ", "0.5 -1 -2 -3 -4 -5 -6"]
+    rec = read(write_text(tmp_path, "\n".join(r.strip().replace(" ", separator) for r in rows)))
+    assert rec.acc.tolist() == [[1, 2, 3], [-1, -2, -3]]
+    assert rec.time.tolist() == [0.0, 0.5]
+
+
+def test_utf8_bom_and_upper_case_header(tmp_path):
+    path = write_text(tmp_path, "\ufeffTime,AX,AY,AZ,GX,GY,GZ\n0,1,2,3,4,5,6\n".encode(), mode="wb")
+    assert read(path).acc.tolist() == [[1, 2, 3]]
+
+
+@pytest.mark.parametrize("token, value", [
+    ("1e-320", 1e-320), ("-0", 0.0), ("+5", 5.0), (".5", 0.5), ("5.", 5.0), ("1E5", 1e5),
+    ("123456789012345678901234567890", 1.2345678901234568e29), ("0.1000000000000000055511151231257827", 0.1),
+    ("2.2250738585072014e-308", 2.2250738585072014e-308), ("1.7976931348623157e308", 1.7976931348623157e308),
+    ("0.30000000000000004", 0.30000000000000004), ("9007199254740993", 9007199254740992.0),
+])
+def test_number_parser_agrees_with_python(token, value):
+    out, lines = np.empty((1, 1)), np.empty(1, dtype=np.int64)
+    assert _csvformat.parse(f"{token}\n".encode(), out, lines, [0], 1, ord(","), False) == (1, 0, None)
+    assert out[0, 0] == value == float(token)
+
+
+@pytest.mark.parametrize("token", ["abc", "1.2.3", "1e", "0x10", "--1", "1,5e3x", "e5", "."])
+def test_number_parser_rejects_garbage(token):
+    out, lines = np.empty((1, 1)), np.empty(1, dtype=np.int64)
+    rows, skipped, bad = _csvformat.parse(f"{token}\n".encode(), out, lines, [0], 1, ord(";"), False)
+    assert rows == 0 and bad[3] == 0
+
+
+def test_formatter_reads_back_exactly_with_python_float():
+    rng = np.random.default_rng(7)
+    values = rng.normal(size=(20000, 6)) * 10.0 ** rng.uniform(-14, 24, size=(20000, 6))
+    values[:8, 0] = [0.1, 0.07, 1e-7, 1e300, 5e-324, -0.0, 123.456, 2.0 ** 60]
+    text = _csvformat.format_rows(values, 6, [-1] * 6).decode()
+    back = np.array([[float(v) for v in line.split(",")] for line in text.splitlines()])
+    assert np.array_equal(back, values)
+    assert text.split(",")[0] == "0.1" and text.splitlines()[1].startswith("0.07,")
+
+
+def test_bad_number_names_file_line_and_column(tmp_path):
+    path = write_text(tmp_path, "time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,abc,5,6\n")
+    with pytest.raises(ImutoolError, match=r"^.*run\.csv line 3: column 'gx': 'abc' is not a number$"):
+        read(path)
+
+
+def test_bad_row_in_a_later_chunk_has_the_right_line_number(tmp_path, monkeypatch):
+    monkeypatch.setattr(csvformat, "CHUNK", 64)
+    body = "".join(f"{i * 0.01:.2f},1,2,3,4,5,6\n" for i in range(100))
+    path = write_text(tmp_path, "time,ax,ay,az,gx,gy,gz\n" + body + "1.00,1,2,3,4,5,x7\n")
+    with pytest.raises(ImutoolError, match=r"line 102: column 'gz': 'x7' is not a number"):
+        read(path)
+    path = write_text(tmp_path, "time,ax,ay,az,gx,gy,gz\n" + body)
+    rec = read(path)
+    assert len(rec) == 100 and rec.time[-1] == 0.99
+
+
+def test_skip_bad_rows_counts_and_warns(tmp_path):
+    text = ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,abc,5,6\n0.2,1,2,3\n,1,2,3,4,5,6\n"
+            "0.3,7,8,9,10,11,12\n")
+    with pytest.warns(csvformat.SkippedRowsWarning, match="skipped 3 bad row"):
+        rec = read(write_text(tmp_path, text), skip_bad_rows=True)
+    assert rec.time.tolist() == [0.0, 0.3]
+    assert rec.acc[1].tolist() == [7, 8, 9]
+    assert rec.meta["skipped_rows"] == 3
+
+
+@pytest.mark.parametrize("text, message", [
+    ("", "empty file"),
+    ("\n\n", "no header row"),
+    ("0,1,2,3,4,5,6\n", "line 1: no header row"),
+    ("time,ax,ay,az,gx,gy,gz\n", "no data rows"),
+    ("time,ax,ay,az\n0,1,2,3\n", "header lacks column(s) gx, gy, gz (found: time, ax, ay, az)"),
+    ("time,ax,ay,az,gx,gy,gz,mx,my\n", "header lacks column(s) mz"),
+    ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5\n", "line 2: row has 6 field(s), the header has 7"),
+    ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6,7\n", "line 2: row has more fields than the header"),
+    ("time,ax,ay,az,gx,gy,gz\n,1,2,3,4,5,6\n", "line 2: column 'time' is empty"),
+    ("time,ax,ay,az,gx,gy,gz\n1,,,,,,\n", "line 2: row has a time but no values"),
+    ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n1,1,2,3,4,5,6,1,,3\n", "line 2: magnetometer columns"),
+    ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.2,1,2,3,4,5,6\n0.1,1,2,3,4,5,6\n",
+     "line 4: time goes backwards (0.2 -> 0.1, line 3)"),
+    ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n0,1,2,3,4,5,6,1,2,3\n0.2,,,,,,,1,2,3\n0.1,,,,,,,1,2,3\n",
+     "line 4: magnetometer time goes backwards"),
+    ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,inf\n", "infinite value"),
+])
+def test_garbage_gives_one_clear_error(tmp_path, text, message):
+    with pytest.raises(ImutoolError, match=re.escape(message)) as info:
+        read(write_text(tmp_path, text))
+    assert "\n" not in str(info.value) and "run.csv" in str(info.value)
+
+
+def test_column_map_errors_name_the_problem(tmp_path):
+    path = write_text(tmp_path, "t,AccX,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n")
+    expected = "lacks column(s) ax, AccY (for ay) (found: t, AccX, ay, az, gx, gy, gz)"
+    with pytest.raises(ImutoolError, match=re.escape(expected)):
+        read(path, columns={"time": "t", "ay": "AccY"})
+    with pytest.raises(ImutoolError, match="unknown name.*bogus"):
+        read(path, columns={"bogus": "t"})
+    assert read(path, columns={"time": "t", "ax": "AccX"}).acc.tolist() == [[1, 2, 3]]
+
+
+def random_recording(n=3000, seed=3, temperature=True):
+    rng = np.random.default_rng(seed)
+    time = np.cumsum(rng.uniform(0.001, 0.01, n)) + 1.7e9 * (seed % 2)
+    mag_time = np.sort(np.concatenate([time[::4], rng.uniform(time[0], time[-1], n // 10)]))
+    acc = rng.normal(0, 9.81, (n, 3))
+    gyr = rng.normal(0, 1, (n, 3)) * 10.0 ** rng.uniform(-8, 1, (n, 3))
+    acc[5] = np.nan          # a sample whose accelerometer is missing
+    acc[6], gyr[6] = np.nan, np.nan   # a sample with no IMU values at all
+    return Recording(time, acc, gyr, rng.normal(0, 40, (len(mag_time), 3)), mag_time,
+                     rng.normal(25, 3, n) if temperature else None, {"device": "test"})
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_write_read_round_trip_is_exact(tmp_path, seed):
+    rec = random_recording(seed=seed)
+    csvformat.write(rec, tmp_path / "out.csv")
+    back = read(tmp_path / "out.csv")
+    for name in ("time", "acc", "gyr", "mag_time", "mag", "temperature"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(rec, name), err_msg=name)
+
+
+def test_writer_puts_mag_on_the_imu_row_of_the_same_time(tmp_path):
+    rec = Recording([0.0, 0.5, 1.0], [[1, 2, 3]] * 3, [[0.5, 0.25, 0.125]] * 3,
+                    [[10, 20, 30], [11, 21, 31], [12, 22, 32], [13, 23, 33]], [0.5, 0.75, 1.0, 1.0])
+    csvformat.write(rec, tmp_path / "m.csv")
+    assert (tmp_path / "m.csv").read_text() == (
+        "time,ax,ay,az,gx,gy,gz,mx,my,mz\n"
+        "0,1,2,3,0.5,0.25,0.125,,,\n"
+        "0.5,1,2,3,0.5,0.25,0.125,10,20,30\n"
+        "0.75,,,,,,,11,21,31\n"
+        "1,1,2,3,0.5,0.25,0.125,12,22,32\n"
+        "1,,,,,,,13,23,33\n")
+
+
+def test_failed_write_leaves_no_file(tmp_path, monkeypatch):
+    def explode(*args):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(_csvformat, "format_rows", explode)
+    (tmp_path / "keep.csv").write_text("old content")
+    with pytest.raises(OSError):
+        csvformat.write(random_recording(200), tmp_path / "keep.csv")
+    assert (tmp_path / "keep.csv").read_text() == "old content"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.csv"]
+
+
+def test_streaming_writer_is_readable_before_close_and_merges_mag(tmp_path):
+    path = tmp_path / "live.csv"
+    writer = csvformat.RecordingWriter(str(path), meta={"port": "/dev/ttyUSB0"})
+    writer.add_imu([0.0, 0.01], [[0, 0, 9.8]] * 2, [[0.1, 0.2, 0.3]] * 2, mag=[[1, 2, 3], [np.nan] * 3])
+    writer.add_mag([0.015], [[4, 5, 6]])
+    writer.add_imu([0.02], [[0, 0, 9.7]], [[0.0, 0.0, 0.0]])
+    # the recorder is killed here: no close(); what was added must already be in the file
+    rec = read(path)
+    assert rec.time.tolist() == [0.0, 0.01, 0.02]
+    assert rec.mag_time.tolist() == [0.0, 0.015]
+    assert rec.mag.tolist() == [[1, 2, 3], [4, 5, 6]]
+    writer.close()
+    writer.close()
+    assert (writer.samples, writer.mag_samples) == (3, 2)
+
+
+def test_orientation_round_trip_and_angles_match_scipy(tmp_path):
+    rng = np.random.default_rng(11)
+    quat = rng.normal(size=(500, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    ori = Orientation(np.arange(500) * 0.01, quat, frame="enu")
+    csvformat.write_orientation(ori, tmp_path / "o.csv")
+    lines = (tmp_path / "o.csv").read_text().splitlines()
+    assert lines[0] == "# frame: enu" and lines[1] == "time,qw,qx,qy,qz,roll,pitch,yaw"
+    table = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=2)
+    np.testing.assert_allclose(table[:, 5:], rotations.euler_deg(quat), atol=1e-6)
+    back = csvformat.read_orientation(str(tmp_path / "o.csv"))
+    assert back.frame == "enu"
+    np.testing.assert_array_equal(back.time, ori.time)
+    np.testing.assert_allclose(back.quat, quat, atol=5e-10, rtol=0)
+
+
+def test_orientation_without_frame_line_is_ned_and_euler_optional(tmp_path):
+    path = write_text(tmp_path, "time,qw,qx,qy,qz\n0,1,0,0,0\n1,0.5,0.5,0.5,0.5\n")
+    back = csvformat.read_orientation(str(path))
+    assert back.frame == "ned" and back.quat.tolist() == [[1, 0, 0, 0], [0.5, 0.5, 0.5, 0.5]]
+    with pytest.raises(ImutoolError, match="lacks column"):
+        csvformat.read_orientation(str(write_text(tmp_path, "time,w,x,y,z\n0,1,0,0,0\n")))
