@@ -1,0 +1,165 @@
+"""Sensor error models: what a MEMS accelerometer, gyroscope and magnetometer make of the true motion.
+
+accelerometer  raw = A @ f + offset + white noise            A symmetric (scale on the diagonal,
+                                                             misalignment off it), f specific force
+gyroscope      raw = ω + b(t) + white noise                  b(t) = constant bias + random walk
+magnetometer   raw = S @ m + hard_iron + noise (+ spikes)    S symmetric soft-iron distortion,
+                                                             m the true field in the sensor frame
+White noise of density N (unit/√Hz) sampled at f_s Hz has standard deviation N·√f_s per sample.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from imutool.errors import ImutoolError
+
+
+@dataclass
+class SensorErrors:
+    """Sensor errors and the environment. Defaults: a typical consumer MEMS 9-axis IMU (MPU-9250 /
+    ICM-20948 class) in a mid-latitude field. ``SensorErrors.ideal()`` is a perfect sensor."""
+
+    acc_offset: object = (0.15, -0.10, 0.25)        #: m/s², added to every sample
+    acc_scale: object = (1.010, 0.985, 1.020)       #: sensitivity per axis (1 = perfect)
+    #: a scalar θ tilts every sensing axis θ degrees off its nominal direction (pairs xy, xz, yz get
+    #: +θ/√2, −θ/√2, +θ/√2); three values give the pairs (xy, xz, yz) directly
+    acc_misalignment_deg: object = 0.5
+    acc_noise_density: float = 2.5e-3               #: m/s²/√Hz (≈ 250 µg/√Hz)
+    gyro_bias: object = (0.008, -0.005, 0.012)      #: rad/s at t = 0 (≈ 0.46, −0.29, 0.69 °/s)
+    gyro_bias_walk: float = 1e-5                    #: rad/s/√s, bias random walk
+    gyro_noise_density: float = 1.75e-4             #: rad/s/√Hz (0.01 °/s/√Hz)
+    mag_hard_iron: object = (12.0, -25.0, 8.0)      #: µT, added to every sample
+    #: symmetric positive definite soft-iron distortion S: raw = S @ true + hard_iron
+    mag_soft_iron: object = ((1.05, 0.03, -0.02), (0.03, 0.97, 0.04), (-0.02, 0.04, 1.01))
+    mag_noise: float = 0.4                          #: µT, standard deviation per sample and axis
+    mag_outliers: float = 0.0                       #: fraction of mag samples hit by a 20–60 µT spike
+    #: magnetic disturbances: ((start s, end s, (north, east, down) µT added to the earth field), …)
+    mag_disturbances: tuple = ()
+    field_strength: float = 50.0                    #: µT
+    field_inclination_deg: float = 60.0             #: dip, positive downwards (northern hemisphere)
+    #: declination 0 puts magnetic north on the truth's north axis, so magnetic heading = true heading
+    field_declination_deg: float = 0.0
+    gravity: float = 9.80665                        #: m/s²
+
+    def __post_init__(self):
+        for name in ("acc_offset", "acc_scale", "gyro_bias", "mag_hard_iron"):
+            setattr(self, name, _vector(name, getattr(self, name)))
+        angles = np.atleast_1d(np.asarray(self.acc_misalignment_deg, float))
+        if angles.shape == (1,):
+            angles = angles[0] / np.sqrt(2) * np.array([1.0, -1.0, 1.0])
+        if angles.shape != (3,) or not np.all(np.isfinite(angles)):
+            raise ImutoolError(f"SensorErrors.acc_misalignment_deg: expected one angle or three (xy, xz, yz), "
+                               f"got {self.acc_misalignment_deg!r}")
+        self.acc_misalignment_deg = angles
+        soft = np.asarray(self.mag_soft_iron, float)
+        if soft.shape != (3, 3) or not np.all(np.isfinite(soft)):
+            raise ImutoolError(f"SensorErrors.mag_soft_iron: expected a 3x3 matrix, got shape {soft.shape}")
+        if not np.allclose(soft, soft.T, atol=1e-12) or np.linalg.eigvalsh(soft).min() <= 0:
+            raise ImutoolError("SensorErrors.mag_soft_iron must be symmetric positive definite")
+        self.mag_soft_iron = soft
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, (int, float)) and not np.isfinite(value):
+                raise ImutoolError(f"SensorErrors.{f.name}: not finite ({value!r})")
+        for name in ("acc_noise_density", "gyro_bias_walk", "gyro_noise_density", "mag_noise"):
+            if getattr(self, name) < 0:
+                raise ImutoolError(f"SensorErrors.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.mag_outliers <= 1:
+            raise ImutoolError(f"SensorErrors.mag_outliers is a fraction in [0, 1], got {self.mag_outliers!r}")
+        if self.field_strength <= 0 or self.gravity <= 0:
+            raise ImutoolError("SensorErrors: field_strength and gravity must be positive")
+        self.mag_disturbances = tuple(_disturbance(d) for d in self.mag_disturbances)
+        if np.linalg.eigvalsh(self.acc_matrix).min() <= 0:
+            raise ImutoolError("SensorErrors: accelerometer scale/misalignment is not positive definite")
+
+    @classmethod
+    def ideal(cls, **changes) -> "SensorErrors":
+        """A perfect sensor (no offsets, scale 1, no noise or outliers), same field and gravity;
+        ``changes`` set individual fields, e.g. ``SensorErrors.ideal(mag_noise=0.5)``."""
+        perfect = cls(acc_offset=0.0, acc_scale=1.0, acc_misalignment_deg=0.0, acc_noise_density=0.0,
+                      gyro_bias=0.0, gyro_bias_walk=0.0, gyro_noise_density=0.0, mag_hard_iron=0.0,
+                      mag_soft_iron=np.eye(3), mag_noise=0.0, mag_outliers=0.0)
+        return replace(perfect, **changes)
+
+    @property
+    def acc_matrix(self) -> np.ndarray:
+        """The accelerometer's symmetric sensitivity matrix A (raw = A f + offset)."""
+        s = np.sqrt(self.acc_scale)
+        xy, xz, yz = np.sin(np.radians(self.acc_misalignment_deg))
+        shape = np.array([[1.0, xy, xz], [xy, 1.0, yz], [xz, yz, 1.0]])
+        return s[:, None] * shape * s[None, :]
+
+    def field_ned(self) -> np.ndarray:
+        """The earth's magnetic field in NED, µT."""
+        inc, dec = np.radians(self.field_inclination_deg), np.radians(self.field_declination_deg)
+        return self.field_strength * np.array([np.cos(inc) * np.cos(dec), np.cos(inc) * np.sin(dec), np.sin(inc)])
+
+
+def _vector(name, value) -> np.ndarray:
+    try:
+        array = np.broadcast_to(np.asarray(value, float), (3,)).copy()
+    except ValueError:
+        raise ImutoolError(f"SensorErrors.{name}: expected one number or three, got {value!r}") from None
+    if not np.all(np.isfinite(array)):
+        raise ImutoolError(f"SensorErrors.{name}: not finite ({value!r})")
+    return array
+
+
+def _disturbance(item):
+    try:
+        start, end, vector = item
+        vector = np.broadcast_to(np.asarray(vector, float), (3,)).copy()
+        start, end = float(start), float(end)
+    except (TypeError, ValueError):
+        raise ImutoolError(f"SensorErrors.mag_disturbances: expected (start, end, (north, east, down)), "
+                           f"got {item!r}") from None
+    if not end > start:
+        raise ImutoolError(f"SensorErrors.mag_disturbances: end must be after start in {item!r}")
+    return start, end, vector
+
+
+def white(rng, shape, sigma) -> np.ndarray:
+    return rng.normal(0.0, sigma, size=shape) if sigma > 0 else np.zeros(shape)
+
+
+def accelerometer(specific_force, errors: SensorErrors, rate, rng) -> np.ndarray:
+    """Raw accelerometer samples (m/s²) from the true specific force in the sensor frame."""
+    noise = white(rng, specific_force.shape, errors.acc_noise_density * np.sqrt(rate))
+    return specific_force @ errors.acc_matrix.T + errors.acc_offset + noise
+
+
+def gyroscope(omega, time, errors: SensorErrors, rate, rng):
+    """(raw gyroscope samples, true bias at each sample), rad/s."""
+    steps = np.sqrt(np.diff(time, prepend=time[:1]))[:, None]
+    walk = np.cumsum(white(rng, omega.shape, errors.gyro_bias_walk) * steps, axis=0)
+    bias = errors.gyro_bias + walk
+    return omega + bias + white(rng, omega.shape, errors.gyro_noise_density * np.sqrt(rate)), bias
+
+
+def disturbance(time, errors: SensorErrors):
+    """(field added in NED (M,3) µT, mask of disturbed samples) from ``errors.mag_disturbances``."""
+    added = np.zeros((len(time), 3))
+    mask = np.zeros(len(time), dtype=bool)
+    for start, end, vector in errors.mag_disturbances:
+        inside = (time >= start) & (time < end)
+        added[inside] += vector
+        mask |= inside
+    return added, mask
+
+
+def magnetometer(field_sensor, errors: SensorErrors, rng):
+    """(raw magnetometer samples µT, mask of samples with an outlier spike) from the true sensor-frame field."""
+    raw = field_sensor @ errors.mag_soft_iron.T + errors.mag_hard_iron
+    raw += white(rng, raw.shape, errors.mag_noise)
+    outlier = np.zeros(len(raw), dtype=bool)
+    count = int(round(errors.mag_outliers * len(raw)))
+    if count:
+        hit = rng.choice(len(raw), size=count, replace=False)
+        direction = rng.normal(size=(count, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        raw[hit] += direction * rng.uniform(20.0, 60.0, size=(count, 1))
+        outlier[hit] = True
+    return raw, outlier
