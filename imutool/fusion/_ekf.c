@@ -1,0 +1,349 @@
+/* Multiplicative (error-state) extended Kalman filter for orientation + gyroscope bias.
+ *
+ * State: unit quaternion q (body -> NED, Hamilton, [w, x, y, z]) and gyro bias b (rad/s).
+ * Error state (6): x = [dtheta, db] with q_true = Exp(dtheta) (x) q (dtheta in the EARTH frame,
+ * a "left" / global error) and b_true = b + db.  Markley, "Attitude error representations for Kalman
+ * filtering", JGCR 26(2), 2003; Sola, "Quaternion kinematics for the error-state Kalman filter", 2017, §7.
+ *
+ *   propagation   q <- q (x) Exp((w_m - b) dt),   F = [[I, -R dt], [0, I]],
+ *                 Q = diag(gyr_var dt I, bias_var dt I)            (R = R(q), body -> earth)
+ *   accelerometer the earth-frame specific force a_e = R a should be g (0, 0, -1) (up, NED); to first order
+ *                 its horizontal part is the tilt error: z = (-a_e,y, a_e,x) / g, H = [I2 0 | 0]
+ *   magnetometer  heading only: the horizontal part of m_e = R m should point north; z = atan2(-m_e,y, m_e,x),
+ *                 H = e_3.  The gain's tilt rows are zeroed (decoupled update, Joseph form), so magnetic
+ *                 disturbance never reaches the inclination.
+ *   rejection     accelerometer: | |a| - g | > acc_norm_tol or Mahalanobis z' S^-1 z > acc_gate;
+ *                 magnetometer: | |m| - |m|_ref | > mag_norm_tol |m|_ref, |dip - dip_ref| > mag_dip_tol or
+ *                 z^2 / s > mag_gate.  After acc_recovery / mag_recovery seconds without an accepted update
+ *                 the filter trusts the measurement again (the magnetometer also adopts the new field as its
+ *                 reference) until a measurement passes the checks on its own.
+ *   gaps          dt > max_gap: no propagation over the gap, orientation covariance re-initialised and the
+ *                 next measurements accepted unconditionally.
+ * No Python objects in the loop; the GIL is released while it runs.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+typedef struct {
+    double gyr_var, bias_var, acc_var, mag_var;      /* rad^2/s, (rad/s)^2/s, rad^2, rad^2 */
+    double gravity, acc_norm_tol, acc_gate, acc_recovery;
+    double mag_norm_tol, mag_dip_tol, mag_gate, mag_recovery;
+    double max_gap, init_tilt_var, init_heading_var, init_bias_var;
+} Params;
+
+enum { F_ACC = 1, F_MAG = 2, F_ACC_REJECT = 4, F_MAG_REJECT = 8, F_RECOVERY = 16, F_GAP = 32 };
+
+typedef struct {
+    double q[4], b[3], P[6][6];
+    double t, t_acc_ok, t_mag_ok;     /* running time and the last time each sensor passed its checks */
+    double mag_norm, mag_dip;         /* magnetic reference (|m| in the input unit, dip in rad) */
+    int have_ref;
+} Filter;
+
+static void quat_normalize(double q[4])
+{
+    double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    double s = (q[0] < 0 ? -1.0 : 1.0) / n;
+    for (int i = 0; i < 4; i++) q[i] *= s;
+}
+
+/* the unit quaternion of rotation vector v (rad) */
+static void quat_exp(const double v[3], double e[4])
+{
+    double angle = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    double s = angle > 1e-9 ? sin(0.5 * angle) / angle : 0.5 - angle * angle / 48.0;
+    e[0] = cos(0.5 * angle);
+    e[1] = s * v[0];
+    e[2] = s * v[1];
+    e[3] = s * v[2];
+}
+
+static void quat_mul(const double p[4], const double q[4], double r[4])
+{
+    double w = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3];
+    double x = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2];
+    double y = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1];
+    double z = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0];
+    r[0] = w; r[1] = x; r[2] = y; r[3] = z;
+}
+
+static void quat_to_dcm(const double q[4], double R[3][3])
+{
+    double w = q[0], x = q[1], y = q[2], z = q[3];
+    R[0][0] = 1 - 2 * (y * y + z * z); R[0][1] = 2 * (x * y - w * z);     R[0][2] = 2 * (x * z + w * y);
+    R[1][0] = 2 * (x * y + w * z);     R[1][1] = 1 - 2 * (x * x + z * z); R[1][2] = 2 * (y * z - w * x);
+    R[2][0] = 2 * (x * z - w * y);     R[2][1] = 2 * (y * z + w * x);     R[2][2] = 1 - 2 * (x * x + y * y);
+}
+
+static void rotate(const double R[3][3], const double v[3], double out[3])
+{
+    for (int i = 0; i < 3; i++) out[i] = R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2];
+}
+
+static void symmetrize(double P[6][6])
+{
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < i; j++) P[i][j] = P[j][i] = 0.5 * (P[i][j] + P[j][i]);
+}
+
+/* apply the estimated error dx: q <- Exp(dtheta) (x) q, b <- b + db */
+static void inject(Filter *f, const double dx[6])
+{
+    double e[4], q[4];
+    quat_exp(dx, e);
+    quat_mul(e, f->q, q);
+    memcpy(f->q, q, sizeof q);
+    quat_normalize(f->q);
+    for (int i = 0; i < 3; i++) f->b[i] += dx[3 + i];
+}
+
+static void reset_orientation_cov(Filter *f, const Params *p)
+{
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 6; j++) f->P[i][j] = f->P[j][i] = 0.0;
+    f->P[0][0] = f->P[1][1] = p->init_tilt_var;
+    f->P[2][2] = p->init_heading_var;
+}
+
+static void propagate(Filter *f, const Params *p, const double gyr[3], double dt)
+{
+    double w[3] = {gyr[0] - f->b[0], gyr[1] - f->b[1], gyr[2] - f->b[2]};
+    double v[3] = {w[0] * dt, w[1] * dt, w[2] * dt}, e[4], q[4], R[3][3], G[3][3], GC[3][3];
+    quat_exp(v, e);
+    quat_mul(f->q, e, q);
+    memcpy(f->q, q, sizeof q);
+    quat_normalize(f->q);
+    quat_to_dcm(f->q, R);
+    double (*P)[6] = f->P;
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) G[i][j] = -R[i][j] * dt;
+    /* GC = G C, C = P[3:6, 3:6] */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            GC[i][j] = G[i][0] * P[3][3 + j] + G[i][1] * P[4][3 + j] + G[i][2] * P[5][3 + j];
+    /* A' = A + G B' + B G' + GC G' + Qg,  B' = B + GC,  C' = C + Qb  (B = P[0:3, 3:6]) */
+    double A[3][3];
+    for (int i = 0; i < 3; i++)
+        for (int j = i; j < 3; j++) {
+            double s = P[i][j];
+            for (int k = 0; k < 3; k++)
+                s += G[i][k] * P[j][3 + k] + P[i][3 + k] * G[j][k] + GC[i][k] * G[j][k];
+            A[i][j] = s;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            P[i][3 + j] += GC[i][j];
+            P[3 + j][i] = P[i][3 + j];
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = i; j < 3; j++) P[i][j] = P[j][i] = A[i][j];
+    for (int i = 0; i < 3; i++) {
+        P[i][i] += p->gyr_var * dt;
+        P[3 + i][3 + i] += p->bias_var * dt;
+    }
+}
+
+/* returns the F_* flags of this accelerometer sample */
+static int update_acc(Filter *f, const Params *p, const double acc[3])
+{
+    double norm = sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
+    if (!(norm > 0.0) || !isfinite(norm)) return 0;
+    double R[3][3], a[3], z[2];
+    quat_to_dcm(f->q, R);
+    rotate(R, acc, a);
+    /* z = (-a_e,y, a_e,x) / g: linear in the linear acceleration, so zero-mean when it averages out
+     * (normalising by |a|, or taking the exact angle, would bias the tilt during strong motion) */
+    z[0] = -a[1] / p->gravity;
+    z[1] = a[0] / p->gravity;
+    double (*P)[6] = f->P;
+    double s00 = P[0][0] + p->acc_var, s01 = P[0][1], s11 = P[1][1] + p->acc_var;
+    double det = s00 * s11 - s01 * s01;
+    double i00 = s11 / det, i01 = -s01 / det, i11 = s00 / det;
+    double d2 = z[0] * (i00 * z[0] + i01 * z[1]) + z[1] * (i01 * z[0] + i11 * z[1]);
+    int flags = 0;
+    if (fabs(norm - p->gravity) <= p->acc_norm_tol && d2 <= p->acc_gate) {
+        f->t_acc_ok = f->t;
+    } else if (f->t - f->t_acc_ok >= p->acc_recovery) {
+        flags |= F_RECOVERY;
+    } else {
+        return F_ACC_REJECT;
+    }
+    /* K = P[:, 0:2] S^-1, dx = K z, P <- P - K P[0:2, :] */
+    double K[6][2], dx[6];
+    for (int i = 0; i < 6; i++) {
+        K[i][0] = P[i][0] * i00 + P[i][1] * i01;
+        K[i][1] = P[i][0] * i01 + P[i][1] * i11;
+        dx[i] = K[i][0] * z[0] + K[i][1] * z[1];
+    }
+    double row0[6], row1[6];
+    memcpy(row0, P[0], sizeof row0);
+    memcpy(row1, P[1], sizeof row1);
+    for (int i = 0; i < 6; i++)
+        for (int j = i; j < 6; j++) P[i][j] -= K[i][0] * row0[j] + K[i][1] * row1[j];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < i; j++) P[i][j] = P[j][i];
+    inject(f, dx);
+    return flags | F_ACC;
+}
+
+static int update_mag(Filter *f, const Params *p, const double mag[3])
+{
+    double norm = sqrt(mag[0] * mag[0] + mag[1] * mag[1] + mag[2] * mag[2]);
+    if (!(norm > 0.0) || !isfinite(norm)) return 0;
+    double R[3][3], m[3];
+    quat_to_dcm(f->q, R);
+    rotate(R, mag, m);
+    double h = sqrt(m[0] * m[0] + m[1] * m[1]);
+    if (h < 1e-6 * norm) return 0;  /* field vertical: no heading information */
+    double dip = atan2(m[2], h);
+    if (!f->have_ref) {
+        f->mag_norm = norm;
+        f->mag_dip = dip;
+        f->have_ref = 1;
+    }
+    double z = atan2(-m[1], m[0]);
+    double (*P)[6] = f->P;
+    double s = P[2][2] + p->mag_var;
+    int flags = 0;
+    if (fabs(norm - f->mag_norm) <= p->mag_norm_tol * f->mag_norm && fabs(dip - f->mag_dip) <= p->mag_dip_tol
+            && z * z <= p->mag_gate * s) {
+        f->t_mag_ok = f->t;
+    } else if (f->t - f->t_mag_ok >= p->mag_recovery) {
+        f->mag_norm = norm;   /* the field has changed for good: adopt it */
+        f->mag_dip = dip;
+        flags |= F_RECOVERY;
+    } else {
+        return F_MAG_REJECT;
+    }
+    /* decoupled gain: K = P[:, 2] / s with the tilt rows zeroed; Joseph form P - K p' - p K' + s K K' */
+    double K[6], col[6], dx[6];
+    for (int i = 0; i < 6; i++) col[i] = P[i][2];
+    K[0] = K[1] = 0.0;
+    for (int i = 2; i < 6; i++) K[i] = col[i] / s;
+    for (int i = 0; i < 6; i++) dx[i] = K[i] * z;
+    for (int i = 0; i < 6; i++)
+        for (int j = i; j < 6; j++) P[i][j] += -K[i] * col[j] - col[i] * K[j] + s * K[i] * K[j];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < i; j++) P[i][j] = P[j][i];
+    inject(f, dx);
+    return flags | F_MAG;
+}
+
+static int get_buffer(PyObject *obj, Py_buffer *view, const char *name, char kind, Py_ssize_t count, int writable)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
+    Py_ssize_t itemsize = kind == 'd' ? (Py_ssize_t)sizeof(double) : 1;
+    const char *fmt = view->format ? view->format : "B";
+    if (fmt[0] == '<' || fmt[0] == '=' || fmt[0] == '@') fmt++;
+    int ok = view->itemsize == itemsize && (kind == 'd' ? fmt[0] == 'd' : (fmt[0] == 'B' || fmt[0] == '?'));
+    if (!ok || view->len != count * itemsize) {
+        PyErr_Format(PyExc_ValueError, "_ekf.run: %s must be a contiguous %s buffer of %zd items", name,
+                     kind == 'd' ? "float64" : "uint8", count);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(run_doc,
+"run(gyr, acc, mag, mag_new, dt, q0, quat_out, bias_out, flags_out, **params) -> None\n\n"
+"gyr, acc, mag: (N, 3) float64 (rad/s, m/s^2, any unit; mag held per IMU sample), mag_new: (N,) uint8\n"
+"(1 where mag holds a new sample; all zero for 6D), dt: (N,) float64 s, q0: (4,) body->NED [w, x, y, z].\n"
+"Writes quat_out (N, 4) body->NED, bias_out (N, 3) rad/s and flags_out (N,) uint8 (None: not written).\n"
+"params (keywords, floats): gyr_var, bias_var, acc_var, mag_var, gravity, acc_norm_tol, acc_gate,\n"
+"acc_recovery, mag_norm_tol, mag_dip_tol, mag_gate, mag_recovery, max_gap, init_tilt_var,\n"
+"init_heading_var, init_bias_var (SI units, rad).");
+
+static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
+{
+    static char *keywords[] = {"gyr", "acc", "mag", "mag_new", "dt", "q0", "quat_out", "bias_out", "flags_out",
+                               "gyr_var", "bias_var", "acc_var", "mag_var", "gravity", "acc_norm_tol", "acc_gate",
+                               "acc_recovery", "mag_norm_tol", "mag_dip_tol", "mag_gate", "mag_recovery",
+                               "max_gap", "init_tilt_var", "init_heading_var", "init_bias_var", NULL};
+    PyObject *o_gyr, *o_acc, *o_mag, *o_new, *o_dt, *o_q0, *o_quat, *o_bias, *o_flags;
+    Params p;
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOO$dddddddddddddddd", keywords, &o_gyr, &o_acc,
+            &o_mag, &o_new, &o_dt, &o_q0, &o_quat, &o_bias, &o_flags, &p.gyr_var, &p.bias_var, &p.acc_var,
+            &p.mag_var, &p.gravity, &p.acc_norm_tol, &p.acc_gate, &p.acc_recovery, &p.mag_norm_tol,
+            &p.mag_dip_tol, &p.mag_gate, &p.mag_recovery, &p.max_gap, &p.init_tilt_var, &p.init_heading_var,
+            &p.init_bias_var))
+        return NULL;
+    Py_buffer b_gyr;
+    if (PyObject_GetBuffer(o_gyr, &b_gyr, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t n = b_gyr.len / (3 * (Py_ssize_t)sizeof(double));
+    PyBuffer_Release(&b_gyr);
+    Py_buffer views[9];
+    PyObject *objs[9] = {o_gyr, o_acc, o_mag, o_new, o_dt, o_q0, o_quat, o_bias, o_flags};
+    const char *names[9] = {"gyr", "acc", "mag", "mag_new", "dt", "q0", "quat_out", "bias_out", "flags_out"};
+    const char kinds[9] = {'d', 'd', 'd', 'B', 'd', 'd', 'd', 'd', 'B'};
+    const Py_ssize_t counts[9] = {3 * n, 3 * n, 3 * n, n, n, 4, 4 * n, 3 * n, n};
+    int used = 0, error = 0;
+    for (; used < 9; used++) {
+        if (objs[used] == Py_None && used >= 7) {
+            views[used].buf = NULL;
+            views[used].obj = NULL;
+            continue;
+        }
+        if (get_buffer(objs[used], &views[used], names[used], kinds[used], counts[used], used >= 6) < 0) {
+            error = 1;
+            break;
+        }
+    }
+    if (!error) {
+        const double *gyr = views[0].buf, *acc = views[1].buf, *mag = views[2].buf, *dt = views[4].buf;
+        const unsigned char *mag_new = views[3].buf;
+        double *quat = views[6].buf, *bias = views[7].buf;
+        unsigned char *flags = views[8].buf;
+        Filter f;
+        memset(&f, 0, sizeof f);
+        memcpy(f.q, views[5].buf, sizeof f.q);
+        quat_normalize(f.q);
+        reset_orientation_cov(&f, &p);
+        for (int i = 3; i < 6; i++) f.P[i][i] = p.init_bias_var;
+        f.t_acc_ok = f.t_mag_ok = 0.0;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t k = 0; k < n; k++) {
+            int fl = 0;
+            double step = dt[k];
+            if (step > p.max_gap) {
+                reset_orientation_cov(&f, &p);
+                f.t += step;
+                f.t_acc_ok = f.t - p.acc_recovery;
+                f.t_mag_ok = f.t - p.mag_recovery;
+                fl |= F_GAP;
+            } else if (step > 0.0) {
+                const double *g = gyr + 3 * k;
+                if (isfinite(g[0]) && isfinite(g[1]) && isfinite(g[2])) propagate(&f, &p, g, step);
+                f.t += step;
+            }
+            const double *a = acc + 3 * k;
+            if (isfinite(a[0]) && isfinite(a[1]) && isfinite(a[2])) fl |= update_acc(&f, &p, a);
+            if (mag_new[k]) {
+                const double *m = mag + 3 * k;
+                if (isfinite(m[0]) && isfinite(m[1]) && isfinite(m[2])) fl |= update_mag(&f, &p, m);
+            }
+            if (!(k & 63)) symmetrize(f.P);
+            memcpy(quat + 4 * k, f.q, sizeof f.q);
+            if (bias) memcpy(bias + 3 * k, f.b, sizeof f.b);
+            if (flags) flags[k] = (unsigned char)fl;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < used; i++)
+        if (views[i].obj) PyBuffer_Release(&views[i]);
+    if (error) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"run", (PyCFunction)(void (*)(void))run, METH_VARARGS | METH_KEYWORDS, run_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ekf",
+    "Error-state EKF (orientation + gyro bias) over whole arrays; see imutool.fusion.ekf.", -1, methods};
+
+PyMODINIT_FUNC PyInit__ekf(void) { return PyModule_Create(&module); }

@@ -1,0 +1,152 @@
+"""``ekf``: error-state (multiplicative) Kalman filter on the orientation quaternion with gyro-bias states.
+
+Error state x = [δθ, δb] (6): q_true = Exp(δθ) ⊗ q with δθ in the earth frame (NED), b_true = b + δb
+(Markley 2003, "Attitude error representations for Kalman filtering"; Solà 2017, "Quaternion kinematics for
+the error-state Kalman filter", §7). Propagation with the bias-corrected gyro, F = [[I, −R·dt], [0, I]],
+Q = diag(σ_g²·dt·I, σ_b²·dt·I). Accelerometer update on the gravity direction (the tilt error that rotates
+R·a/|a| onto up), magnetometer update on the heading only (tilt rows of its gain zeroed, so a magnetic
+disturbance never reaches the inclination). Updates that disagree with the model are rejected — accelerometer:
+| |a| − g | too large or Mahalanobis distance too large (linear acceleration); magnetometer: |m| or the dip angle
+away from the reference of the first sample, or the innovation too large (magnetic disturbance) — and after a
+recovery time without an accepted update the filter trusts the sensor again (the magnetometer adopts the new
+field as its reference). The loop is the C extension ``imutool.fusion._ekf``; equations in docs/ekf.md.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from imutool import rotations
+from imutool.errors import ImutoolError
+from imutool.fusion.base import Algorithm, Param
+
+PARAMS = {
+    "gyr_noise": Param(0.2, "gyroscope noise density incl. unmodelled errors, deg/s/√Hz", 1e-4, 100.0),
+    "bias_walk": Param(0.002, "gyro-bias random walk, deg/s/√s", 0.0, 10.0),
+    "bias_init": Param(0.5, "1σ of the initial gyro bias (estimate starts at 0), deg/s", 0.0, 100.0),
+    "acc_noise": Param(0.5, "1σ accelerometer disagreement with gravity (noise + typical linear acc), m/s²",
+                       1e-4, 100.0),
+    "acc_norm_tol": Param(1.0, "reject the accelerometer when | |a| − gravity | exceeds this, m/s²", 0.0, 100.0),
+    "acc_gate": Param(9.21, "reject the accelerometer when its Mahalanobis distance² exceeds this (χ², 2 dof)",
+                      0.0, 1e9),
+    "acc_recovery": Param(5.0, "after this long without an accepted accelerometer update, accept it again, s",
+                          0.0, 1e9),
+    "mag_noise": Param(5.0, "1σ heading noise of one magnetometer sample, deg", 1e-3, 180.0),
+    "mag_norm_tol": Param(0.1, "reject the magnetometer when |m| departs from the reference by this fraction",
+                          0.0, 10.0),
+    "mag_dip_tol": Param(5.0, "reject the magnetometer when the dip angle departs from the reference, deg",
+                         0.0, 180.0),
+    "mag_gate": Param(9.0, "reject the magnetometer when its heading innovation² / variance exceeds this",
+                      0.0, 1e9),
+    "mag_recovery": Param(30.0, "after this long without an accepted magnetometer update, adopt the field, s",
+                          0.0, 1e9),
+    "gravity": Param(9.81, "local gravity, m/s²", 1.0, 100.0),
+    "init_tilt": Param(5.0, "1σ of the initial inclination (from the first accelerometer sample), deg",
+                       1e-3, 180.0),
+    "init_heading": Param(10.0, "1σ of the initial heading (from the first magnetometer sample), deg",
+                          1e-3, 360.0),
+    "max_gap": Param(1.0, "a time step longer than this re-initialises the orientation covariance, s",
+                     0.0, 1e9),
+}
+
+_DEFAULTS = {key: param.default for key, param in PARAMS.items()}
+
+
+def ekf(gyr, acc, mag=None, dt=None, *, mag_new=None, q0=None, frame: str = "ned", return_bias: bool = False,
+        return_flags: bool = False, **params):
+    """Run the filter over whole arrays; returns (N, 4) body→earth [w, x, y, z] in ``frame``.
+
+    gyr (N, 3) rad/s, acc (N, 3) m/s² (specific force), mag (N, 3) any unit or None (6D), one row per IMU
+    sample (zero-order hold); ``mag_new`` (N,) bool marks the rows holding a new magnetometer sample
+    (default: every finite row), so a sample is used once. ``dt``: s, scalar or (N,) per sample (dt[k] is the
+    step from sample k−1 to k). ``q0``: initial orientation in ``frame`` (default: TRIAD of the first sample).
+    ``params``: see ``PARAMS`` (degrees and SI units). ``return_bias`` adds the (N, 3) gyro-bias estimate in
+    rad/s; ``return_flags`` adds (N,) uint8 flags (1 acc used, 2 mag used, 4 acc rejected, 8 mag rejected,
+    16 recovery, 32 gap).
+    """
+    from imutool.fusion import _ekf
+    from imutool.fusion.ecompass import triad
+
+    unknown = sorted(set(params) - set(PARAMS))
+    if unknown:
+        raise ImutoolError(f"ekf: unknown parameter {unknown[0]!r} (parameters: {', '.join(sorted(PARAMS))})")
+    p = {**_DEFAULTS, **params}
+    gyr = np.ascontiguousarray(gyr, dtype=np.float64)
+    acc = np.ascontiguousarray(acc, dtype=np.float64)
+    n = len(gyr)
+    if gyr.shape != (n, 3) or acc.shape != (n, 3):
+        raise ImutoolError(f"ekf: gyr and acc must be (N, 3), got {gyr.shape} and {acc.shape}")
+    if dt is None:
+        raise ImutoolError("ekf: dt (s, scalar or per sample) is required")
+    dt = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=np.float64), (n,)))
+    if mag is None:
+        mag = np.full((n, 3), np.nan)
+        mag_new = np.zeros(n, np.uint8)
+    else:
+        mag = np.ascontiguousarray(mag, dtype=np.float64)
+        if mag.shape != (n, 3):
+            raise ImutoolError(f"ekf: mag must be (N, 3) like gyr, got {mag.shape}")
+        finite = np.all(np.isfinite(mag), axis=1)
+        mag_new = finite if mag_new is None else np.asarray(mag_new, bool) & finite
+        mag_new = np.ascontiguousarray(mag_new, dtype=np.uint8)
+    start = _first_valid(acc)
+    heading_known = bool(mag_new[:start + 1].any()) if n else False
+    if q0 is None:
+        if n == 0:
+            q0 = np.array([1.0, 0.0, 0.0, 0.0])
+        else:
+            held = mag[start] if heading_known and np.all(np.isfinite(mag[start])) else None
+            q0 = triad(acc[start], held, "ned")[0]
+            if not np.all(np.isfinite(q0)):
+                q0 = np.array([1.0, 0.0, 0.0, 0.0])
+        init_heading = p["init_heading"] if heading_known else 180.0
+    else:
+        q0 = rotations.change_frame(np.asarray(q0, float).reshape(4), frame, "ned")
+        init_heading = p["init_heading"]
+    quat = np.empty((n, 4))
+    bias = np.empty((n, 3)) if return_bias else None
+    flags = np.empty(n, np.uint8) if return_flags else None
+    rad = np.radians
+    _ekf.run(gyr, acc, mag, mag_new, dt, np.ascontiguousarray(q0, dtype=np.float64), quat, bias, flags,
+             gyr_var=rad(p["gyr_noise"]) ** 2, bias_var=rad(p["bias_walk"]) ** 2,
+             acc_var=(p["acc_noise"] / p["gravity"]) ** 2, mag_var=rad(p["mag_noise"]) ** 2,
+             gravity=p["gravity"], acc_norm_tol=p["acc_norm_tol"], acc_gate=p["acc_gate"],
+             acc_recovery=p["acc_recovery"], mag_norm_tol=p["mag_norm_tol"], mag_dip_tol=rad(p["mag_dip_tol"]),
+             mag_gate=p["mag_gate"], mag_recovery=p["mag_recovery"], max_gap=p["max_gap"],
+             init_tilt_var=rad(p["init_tilt"]) ** 2, init_heading_var=rad(init_heading) ** 2,
+             init_bias_var=rad(p["bias_init"]) ** 2)
+    if frame != "ned":
+        quat = rotations.change_frame(quat, "ned", frame)
+    extra = [x for x, wanted in ((bias, return_bias), (flags, return_flags)) if wanted]
+    return (quat, *extra) if extra else quat
+
+
+def _first_valid(acc: np.ndarray) -> int:
+    good = np.flatnonzero(np.all(np.isfinite(acc), axis=1) & (np.linalg.norm(acc, axis=1) > 0))
+    return int(good[0]) if good.size else 0
+
+
+def recording_inputs(recording) -> tuple:
+    """(gyr, acc, mag held, mag_new, dt) of a Recording: dt[0] = 0, mag_new marks each new mag sample once."""
+    time = recording.time
+    dt = np.diff(time, prepend=time[:1]) if len(time) else np.empty(0)
+    if not recording.has_mag:
+        return recording.gyr, recording.acc, None, None, dt
+    index = np.searchsorted(recording.mag_time, time, side="right") - 1
+    mag_new = (index >= 0) & (index != np.concatenate(([-1], index[:-1])))
+    return recording.gyr, recording.acc, recording.mag_held(), mag_new, dt
+
+
+def run(recording, params: dict) -> np.ndarray:
+    """Algorithm.run: (N, 4) body→NED quaternions of a calibrated Recording (6D without magnetometer)."""
+    gyr, acc, mag, mag_new, dt = recording_inputs(recording)
+    return ekf(gyr, acc, mag, dt, mag_new=mag_new, frame="ned", **params)
+
+
+ALGORITHM = Algorithm(
+    name="ekf",
+    doc="error-state Kalman filter: quaternion + gyro bias, gravity and heading updates with disturbance rejection",
+    run=run,
+    frame="ned",
+    params=PARAMS,
+)
