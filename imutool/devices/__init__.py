@@ -1,0 +1,254 @@
+"""Live sources: a serial IMU (or any object with ``.read(n)``) as a stream of small Recording batches.
+
+>>> for batch in stream("/dev/ttyUSB0", protocol="auto"):    # doctest: +SKIP
+...     print(len(batch), batch.acc[-1:] if len(batch) else "")
+
+Each batch is a :class:`~imutool.Recording` (possibly empty) about every ``interval`` seconds, in imutool
+units (DESIGN §2): time s, acc m/s², gyr rad/s, mag µT. Time is the device's timestamp when it sends one,
+else host receive time from ``time.monotonic()`` in seconds since the port opened.
+"""
+
+from __future__ import annotations
+
+import datetime
+import time as _time
+
+from imutool.devices.base import Parser, Sample, to_recording
+from imutool.devices.serial_port import list_ports, open_port, read_chunk
+from imutool.errors import ImutoolError
+
+__all__ = ["stream", "list_ports", "make_parser", "DeviceStream", "DeviceError", "Parser", "Sample"]
+
+#: Host timestamps of the samples in one read are spread over at most this many seconds before it.
+MAX_SPREAD = 0.25
+DETECT_LIMIT = 256 * 1024
+
+
+class DeviceError(ImutoolError):
+    """The device stopped being a usable source; ``reason``: "device lost", "no data" or "undetectable"."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def make_parser(protocol: str, columns: dict | None = None, prefix: str | None = None, time_unit: str = "s",
+                acc_unit: str = "m/s^2", gyr_unit: str = "rad/s", mag_unit: str | None = None) -> Parser:
+    """The parser for ``protocol`` ("csv", "motioncal", "witmotion"); unit options apply to csv
+    (and ``mag_unit`` to WitMotion's magnetometer counts)."""
+    if protocol == "csv":
+        from imutool.devices.text import TextParser
+        return TextParser(columns, prefix, time_unit, acc_unit, gyr_unit, mag_unit or "uT")
+    if protocol == "motioncal":
+        from imutool.devices.motioncal import MotionCalParser
+        return MotionCalParser()
+    if protocol == "witmotion":
+        from imutool.devices.witmotion import WitMotionParser
+        return WitMotionParser(mag_unit or "mG")
+    raise ImutoolError(f"unknown protocol {protocol!r} (choose auto, csv, motioncal or witmotion)")
+
+
+def stream(port, baud: int = 115200, protocol: str = "auto", columns: dict | None = None,
+           prefix: str | None = None, time_unit: str = "s", acc_unit: str = "m/s^2", gyr_unit: str = "rad/s",
+           mag_unit: str | None = None, timeout: float = 5.0, interval: float = 0.1,
+           detect_seconds: float = 3.0) -> "DeviceStream":
+    """Open ``port`` (a path, or any object with ``.read(n)``) and return a :class:`DeviceStream`.
+
+    Iterating yields a small Recording about every ``interval`` s. Raises :class:`DeviceError`
+    (an ImutoolError) after yielding what was received, when the device is lost, when no valid sample
+    came for ``timeout`` s, or when ``protocol="auto"`` finds nothing it knows in ``detect_seconds``.
+    Closing the stream (or leaving its ``with`` block) closes the port.
+    """
+    options = dict(columns=columns, prefix=prefix, time_unit=time_unit, acc_unit=acc_unit,
+                   gyr_unit=gyr_unit, mag_unit=mag_unit)
+    if protocol != "auto":
+        make_parser(protocol, **options)       # bad options fail before the port is opened
+    if isinstance(port, str):
+        source, name, owned = open_port(port, baud), port, True
+    else:
+        source, name, owned = port, getattr(port, "name", "<stream>"), False
+    return DeviceStream(source, name, baud, protocol, options, timeout, interval, detect_seconds, owned)
+
+
+class DeviceStream:
+    """An iterator of Recording batches from one source; ``stats()`` has the running counts."""
+
+    def __init__(self, source, name, baud, protocol, options, timeout, interval, detect_seconds, owned):
+        self.source, self.name, self.baud = source, name, baud
+        self.protocol = None if protocol == "auto" else protocol
+        self.protocol_reason = "chosen with --protocol" if self.protocol else None
+        self._options, self._timeout, self._interval = options, timeout, interval
+        self._detect_seconds, self._owned = detect_seconds, owned
+        self.parser = make_parser(self.protocol, **options) if self.protocol else None
+        self.started = datetime.datetime.now(datetime.timezone.utc)
+        self._t0 = _time.monotonic()
+        self.samples = self.mag_samples = self.bytes = 0
+        self.time_source = None
+        self._last_time = -float("inf")
+        self._last_read = 0.0
+        self._late = 0          # samples rejected by the stream itself (timestamps)
+        self._stop = False
+        self._gen = self._run()
+
+    # -- public -------------------------------------------------------------------------------
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        return next(self._gen)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def request_stop(self) -> None:
+        """End the stream: the next batch holds everything already received, then iteration stops."""
+        self._stop = True
+
+    def close(self) -> None:
+        """Stop iterating and close the port (only if this stream opened it)."""
+        self._gen.close()
+        if self._owned:
+            try:
+                self.source.close()
+            except Exception:   # noqa: BLE001 - a vanished device may fail to close; it is closed anyway
+                pass
+
+    def elapsed(self) -> float:
+        """Seconds since the port was opened."""
+        return _time.monotonic() - self._t0
+
+    def rejected(self) -> dict:
+        """Skipped input: reason -> count (banners, garbage bytes, checksum errors, bad lines …)."""
+        counts = dict(self.parser.rejected) if self.parser else {}
+        if self._late:
+            counts["time went backwards"] = self._late
+        return counts
+
+    def meta(self) -> dict:
+        """What the device really sent, for the recording's metadata."""
+        return {"source": "serial", "port": self.name, "baud": self.baud, "protocol": self.protocol,
+                "protocol_reason": self.protocol_reason,
+                "raw_units": dict(self.parser.raw_units) if self.parser else {},
+                "time_source": self.time_source, "started": self.started.isoformat(timespec="seconds")}
+
+    def stats(self) -> dict:
+        return {"protocol": self.protocol, "samples": self.samples, "mag_samples": self.mag_samples,
+                "rejected": self.rejected(), "bytes": self.bytes, "elapsed": self.elapsed()}
+
+    # -- the loop -------------------------------------------------------------------------------
+    def _run(self):
+        pending: list = []          # (sample, host time) not yet yielded
+        chunks: list = []           # (host time, bytes) kept while detecting the protocol
+        next_yield = self._interval
+        last_good = 0.0
+        while True:
+            try:
+                data = read_chunk(self.source)
+            except Exception as exc:   # noqa: BLE001 - SerialException, OSError: the device is gone
+                if self._is_port_error(exc):
+                    yield self._batch(pending + self._flush())
+                    raise DeviceError("device lost", f"{self.name}: device lost ({_reason(exc)})") from None
+                raise
+            now = self.elapsed()
+            if data:
+                self.bytes += len(data)
+                new = []
+                if self.parser is None:
+                    chunks.append((now, data))
+                    self._detect(chunks)
+                    if self.parser is not None:
+                        for when, chunk in chunks:
+                            new += self._timed(self.parser.feed(chunk), when)
+                        chunks = []
+                else:
+                    new = self._timed(self.parser.feed(data), now)
+                if new:
+                    pending += new
+                    last_good = now
+            elif not self._owned and not hasattr(self.source, "in_waiting"):
+                yield self._batch(pending + self._flush())   # end of a file or BytesIO
+                return
+            if self._stop:
+                yield self._batch(pending + self._drain())
+                return
+            if now - last_good > self._timeout:
+                yield self._batch(pending + self._flush())
+                raise DeviceError("no data", self._silence_message())
+            if now >= next_yield:
+                yield self._batch(pending)
+                pending = []
+                next_yield = now + self._interval
+
+    def _is_port_error(self, exc) -> bool:
+        try:
+            import serial
+            return isinstance(exc, (serial.SerialException, OSError))
+        except ImportError:   # pragma: no cover
+            return isinstance(exc, OSError)
+
+    def _detect(self, chunks) -> None:
+        from imutool.devices.detect import describe, detect
+        data = b"".join(chunk for _, chunk in chunks)
+        protocol, why = detect(data)
+        if protocol:
+            self.protocol, self.protocol_reason = protocol, f"auto: {why}"
+            self.parser = make_parser(protocol, **self._options)
+        elif chunks[-1][0] - chunks[0][0] > self._detect_seconds or len(data) > DETECT_LIMIT:
+            raise DeviceError("undetectable", f"{self.name}: cannot detect the protocol from "
+                              f"{describe(data)}; choose one with --protocol")
+
+    def _drain(self) -> list:
+        """After a stop request: parse what is already waiting, then what the parser holds back."""
+        out = []
+        try:
+            waiting = getattr(self.source, "in_waiting", 0)
+            if waiting and self.parser is not None:
+                out = self._timed(self.parser.feed(self.source.read(waiting)), self.elapsed())
+        except Exception:   # noqa: BLE001 - the device vanished at the same moment: keep what we have
+            pass
+        return out + self._flush()
+
+    def _flush(self) -> list:
+        return self._timed(self.parser.flush(), self.elapsed()) if self.parser else []
+
+    def _timed(self, samples: list, now: float) -> list:
+        """Pair each sample with its time (device or host), dropping ones whose time goes backwards."""
+        if not samples:
+            return []
+        if self.time_source is None:
+            self.time_source = "device" if samples[0].time is not None else "host monotonic"
+        span = min(now - self._last_read, MAX_SPREAD)
+        self._last_read = now
+        n = len(samples)
+        out = []
+        for k, sample in enumerate(samples):
+            if self.time_source == "device":
+                t = sample.time
+                if t is None or t < self._last_time:
+                    self._late += 1
+                    continue
+            else:
+                t = max(now - span * (n - 1 - k) / n, self._last_time)
+            self._last_time = t
+            out.append((sample, t))
+        self.samples += len(out)
+        self.mag_samples += sum(s.mag is not None for s, _ in out)
+        return out
+
+    def _batch(self, pending: list):
+        return to_recording(pending, self.meta())
+
+    def _silence_message(self) -> str:
+        if not self.bytes:
+            return f"{self.name}: no data for {self._timeout:g} s (is the device sending? right --baud?)"
+        rejected = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected().items()))
+        return (f"{self.name}: no valid samples for {self._timeout:g} s ({self.bytes} bytes received; "
+                f"skipped: {rejected or 'none'}; wrong --baud or --protocol?)")
+
+
+def _reason(exc) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    return text.splitlines()[0]

@@ -1,0 +1,238 @@
+"""A fake serial IMU on a pseudo-terminal, for tests and demos without hardware.
+
+It streams a :class:`~imutool.Recording` (e.g. from ``imutool.simulate``) in one of the wire protocols,
+byte for byte as the real sketches and devices send it, at a chosen rate, with optional banner text,
+garbage, corrupted lines / checksum errors, and a disappearance (the master side closes = unplugged).
+
+>>> device = FakeDevice(recording, protocol="witmotion", rate=200).start()   # doctest: +SKIP
+>>> device.path     # '/dev/pts/7': open it with pyserial, or `imutool record --port /dev/pts/7`
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import select
+import struct
+import threading
+import time
+import tty
+
+import numpy as np
+
+from imutool.devices import motioncal, witmotion
+
+PROTOCOLS = ("csv", "motioncal", "witmotion")
+BANNERS = {
+    "csv": b"IMU logger v1.2\r\nsensors ok\r\n",
+    "motioncal": b"Adafruit SensorLab - Sensor Calibration!\r\nLooking for a 9-DOF sensor... found\r\n",
+    "witmotion": b"",
+}
+
+
+class FakeDevice:
+    """A pty that sends ``recording`` as ``protocol`` at ``rate`` Hz (default: the recording's rate).
+
+    - ``layout`` (csv): 10, 9, 7 or 6 numbers per line (DESIGN §7 defaults); time in s, SI units.
+    - ``uni`` (motioncal): follow each ``Raw:`` integer line with its ``Uni:`` line, as calibration.ino does;
+      ``raw_floats``: send ``Raw:`` floats with ", " (calibrated_orientation.ino; gyro in °/s).
+    - ``garbage``: probability per sample of a burst of junk bytes before it (never contains 0x55, so
+      every intact WitMotion packet stays recoverable); ``corrupt``: probability per sample that one of its
+      lines / packets is damaged (a wrong checksum for WitMotion).
+    - ``count``: samples to send (default: the whole recording; ``loop`` repeats it forever); then
+      ``then="unplug"`` closes the pty (the device disappears) after ``linger`` s, ``"silent"`` keeps it open.
+    - ``wait_for_reader``: start sending once the port is opened (nothing is lost to pyserial's input flush).
+
+    ``sent`` lists the indices of the samples sent intact, ``sent_mag`` those whose magnetometer part is intact
+    and ``sent_at`` the monotonic time each intact sample was written.
+    """
+
+    def __init__(self, recording, protocol: str = "csv", rate: float | None = None, *, layout: int | None = None,
+                 uni: bool = True, raw_floats: bool = False, banner: bool | bytes = True, garbage: float = 0.0,
+                 corrupt: float = 0.0, count: int | None = None, loop: bool = False, then: str = "unplug",
+                 linger: float = 0.3, wait_for_reader: bool = True, seed: int = 0):
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}")
+        self.recording, self.protocol = recording, protocol
+        self.rate = float(rate or recording.rate)
+        self.layout = layout or (9 if recording.has_mag else 6)
+        self.uni, self.raw_floats = uni, raw_floats
+        self.banner = BANNERS[protocol] if banner is True else (banner or b"")
+        self.garbage, self.corrupt = garbage, corrupt
+        self.count = len(recording) if count is None else count
+        self.loop, self.then, self.linger = loop, then, linger
+        self.wait_for_reader = wait_for_reader
+        self._random = random.Random(seed)
+        self._mag = recording.mag_held() if recording.has_mag else np.zeros((len(recording), 3))
+        self._mag_ok = np.isfinite(self._mag).all(axis=1)
+        self._mag[~self._mag_ok] = 0.0
+        self.sent: list[int] = []
+        self.sent_mag: list[int] = []
+        self.sent_at: list[float] = []
+        self.bytes_sent = 0
+        self._stop = threading.Event()
+        self._thread = None
+        self.master, slave = os.openpty()
+        tty.setraw(slave)              # no echo, no CR->LF: the bytes arrive exactly as written
+        self.path = os.ttyname(slave)
+        os.close(slave)                # the reader opens it by path; POLLHUP on the master until then
+
+    # -- control ----------------------------------------------------------------------------------
+    def start(self) -> "FakeDevice":
+        """Serve in a background thread; returns self."""
+        self._thread = threading.Thread(target=self.run, name="fake-imu", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop sending and close the pty."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5)
+        self.unplug()
+
+    def unplug(self) -> None:
+        """Close the master side: a reader's next read fails as with a pulled USB cable."""
+        if self.master is not None:
+            try:
+                os.close(self.master)
+            except OSError:
+                pass
+            self.master = None
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait until the device has sent everything (True) or ``timeout`` passed (False)."""
+        if self._thread is None:
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # -- serving ----------------------------------------------------------------------------------
+    def run(self) -> None:
+        """Send the samples (blocking): the rate is kept by the clock, not by the (ignored) baud rate."""
+        try:
+            if self.wait_for_reader and not self._wait_for_reader():
+                return
+            self._write(self.banner)
+            start = time.monotonic()
+            k = 0
+            n = len(self.recording)
+            while not self._stop.is_set() and (self.loop or k < self.count):
+                due = start + k / self.rate
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(min(delay, 0.05))
+                    continue
+                self._send(k % n)
+                k += 1
+            if not self._stop.is_set():
+                if self.then == "unplug":
+                    time.sleep(self.linger)
+                    self.unplug()
+                else:
+                    self._stop.wait()
+        except OSError:          # the pty was closed under us (stop/unplug): nothing more to send
+            pass
+
+    def _wait_for_reader(self) -> bool:
+        poller = select.poll()
+        poller.register(self.master, select.POLLHUP)
+        while not self._stop.is_set():
+            if not poller.poll(10):
+                time.sleep(0.05)   # opened: let pyserial finish configuring and flushing the port
+                return True
+        return False
+
+    def _write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            written = os.write(self.master, view)
+            view = view[written:]
+        self.bytes_sent += len(data)
+
+    def _send(self, i: int) -> None:
+        if self.garbage and self._random.random() < self.garbage:
+            self._write(self._junk())
+        damaged = self.corrupt and self._random.random() < self.corrupt
+        data, intact, mag_intact = self.encode(i, damaged)
+        self._write(data)
+        if intact:
+            self.sent.append(i)
+            self.sent_at.append(time.monotonic())
+            if mag_intact:
+                self.sent_mag.append(i)
+
+    def _junk(self) -> bytes:
+        size = self._random.randint(3, 40)
+        junk = bytes(self._random.choice([b for b in range(256) if b != 0x55]) for _ in range(size))
+        junk += bytes([0xFF])       # never valid text
+        return junk + b"\r\n" if self.protocol != "witmotion" else junk
+
+    # -- encoding, as the devices do it -----------------------------------------------------------
+    def encode(self, i: int, damaged: bool = False) -> tuple[bytes, bool, bool]:
+        """Bytes for sample ``i``, and whether the sample (and its mag) is intact on the wire."""
+        if self.protocol == "csv":
+            line = self._csv(i)
+            if damaged:
+                line = line.replace(b",", b",x", 1)
+            return line, not damaged, not damaged and self.layout in (9, 10) and self._mag_ok[i]
+        if self.protocol == "motioncal":
+            lines = self._motioncal(i)
+            if damaged:
+                lines = [line.replace(b",", b",#", 1) for line in lines]
+            return b"".join(lines), not damaged, not damaged
+        packets = self._witmotion(i)
+        broken = self._random.randrange(len(packets)) if damaged else -1
+        if broken >= 0:
+            p = packets[broken]
+            packets[broken] = p[:10] + bytes([(p[10] + 1) & 0xFF])
+        kinds = [p[1] for p in packets]
+        lost = kinds[broken] if broken >= 0 else None
+        intact = lost not in (0x51, 0x52)
+        return b"".join(packets), intact, intact and 0x54 in kinds and lost != 0x54
+
+    def _csv(self, i: int) -> bytes:
+        r = self.recording
+        values = {10: [r.time[i], *r.acc[i], *r.gyr[i], *self._mag[i]], 9: [*r.acc[i], *r.gyr[i], *self._mag[i]],
+                  7: [r.time[i], *r.acc[i], *r.gyr[i]], 6: [*r.acc[i], *r.gyr[i]]}[self.layout]
+        return ",".join(f"{v:.6f}" for v in values).encode() + b"\r\n"
+
+    def _motioncal(self, i: int) -> list[bytes]:
+        r = self.recording
+        acc, gyr, mag = r.acc[i], r.gyr[i], self._mag[i]
+        dps = gyr * 180.0 / math.pi
+        if self.raw_floats:       # calibrated_orientation.ino: Serial.print(x, 4) with ", "
+            return [b"Raw: " + ", ".join(f"{v:.4f}" for v in (*acc, *dps, *mag)).encode() + b"\r\n"]
+        counts = [int(a * 8192 / motioncal.SKETCH_G) for a in acc] + [int(w * 16) for w in dps] \
+            + [int(b * 10) for b in mag]
+        lines = [b"Raw:" + ",".join(str(c) for c in counts).encode() + b"\r\n"]
+        if self.uni:              # Serial.print(float) has 2 decimals; the gyro is printed with 4
+            text = [f"{a:.2f}" for a in acc] + [f"{w:.4f}" for w in gyr] + [f"{b:.2f}" for b in mag]
+            lines.append(b"Uni:" + ",".join(text).encode() + b"\r\n")
+        return lines
+
+    def _witmotion(self, i: int) -> list[bytes]:
+        r = self.recording
+        temperature = r.temperature[i] if r.temperature is not None and np.isfinite(r.temperature[i]) else 25.0
+        acc = r.acc[i] / witmotion.ACC_SCALE
+        gyr = r.gyr[i] / witmotion.GYR_SCALE
+        roll = math.degrees(math.atan2(r.acc[i][1], r.acc[i][2]))
+        pitch = math.degrees(math.atan2(-r.acc[i][0], math.hypot(r.acc[i][1], r.acc[i][2])))
+        packets = [_packet(0x51, [*acc, temperature * 100]), _packet(0x52, [*gyr, temperature * 100]),
+                   _packet(0x53, [roll / 180 * 32768, pitch / 180 * 32768, 0, 0x1234])]
+        if self.recording.has_mag:
+            packets.append(_packet(0x54, [*(self._mag[i] / 0.1), temperature * 100]))   # counts of 1 mG
+        return packets
+
+
+def _packet(kind: int, values) -> bytes:
+    ints = [int(max(-32768, min(32767, round(v)))) for v in values]
+    body = bytes([witmotion.HEADER, kind]) + struct.pack("<4h", *ints)
+    return body + bytes([witmotion.checksum(body)])

@@ -1,0 +1,51 @@
+"""Opening a serial port with errors a person can act on, and reading it in chunks (never readline)."""
+
+from __future__ import annotations
+
+import errno
+import os
+
+from imutool.errors import ImutoolError
+
+#: Read timeout of an open port (s): how long one read may wait for the first byte.
+READ_TIMEOUT = 0.05
+
+
+def list_ports() -> list[tuple[str, str]]:
+    """The serial ports of this machine as ``(device, description)``, e.g. ``("/dev/ttyUSB0", "CP2102")``."""
+    from serial.tools import list_ports as tools
+    return sorted((p.device, p.description or "") for p in tools.comports())
+
+
+def open_port(port: str, baud: int = 115200, timeout: float = READ_TIMEOUT):
+    """Open ``port`` (exclusively) at ``baud``; raises :class:`ImutoolError` naming the reason it failed."""
+    import serial
+
+    if "://" not in port and not os.path.exists(port):
+        known = ", ".join(device for device, _ in list_ports()) or "none found"
+        raise ImutoolError(f"{port}: no such serial port (ports on this machine: {known})")
+    try:
+        return serial.Serial(port, int(baud), timeout=timeout, exclusive=True)
+    except ValueError as exc:
+        raise ImutoolError(f"{port}: cannot use baud rate {baud} ({exc})") from None
+    except (serial.SerialException, OSError) as exc:
+        code = getattr(exc, "errno", None)
+        if code in (errno.EACCES, errno.EPERM):
+            raise ImutoolError(f"{port}: permission denied (on Linux add yourself to the 'dialout' group)") from None
+        if code in (errno.EBUSY, errno.EAGAIN, errno.EWOULDBLOCK):
+            raise ImutoolError(f"{port}: port is busy (another program has it open)") from None
+        if code == errno.ENOENT:
+            raise ImutoolError(f"{port}: no such serial port") from None
+        raise ImutoolError(f"{port}: cannot open serial port ({exc})") from None
+
+
+def read_chunk(source, size: int = 65536) -> bytes:
+    """The bytes available now from ``source`` (waits up to the port timeout for the first one).
+
+    Serial ports: ``read(in_waiting)``, one system call per chunk instead of pyserial's byte-per-call
+    ``readline``. Other objects with ``.read(n)`` (files, BytesIO): ``read(size)``; ``b""`` means end.
+    """
+    waiting = getattr(source, "in_waiting", None)
+    if waiting is None:
+        return source.read(size)
+    return source.read(waiting or 1)
