@@ -8,6 +8,9 @@ import click
 
 from imutool.cli.common import input_options
 
+LONG_FILE_BYTES = 16 << 20  # progress is shown for inputs this large …
+LONG_SAMPLES = 200_000      # … or this long
+
 
 def _params(values) -> dict:
     params = {}
@@ -106,8 +109,8 @@ class _Stages:
     def __init__(self, con, name):
         self.con, self.name, self.status = con, name, None
 
-    def __call__(self, stage, samples=None):
-        if not self.con.is_terminal or (samples is not None and samples < 200_000):
+    def __call__(self, stage, long: bool):
+        if not self.con.is_terminal or not long:
             return
         if self.status is None:
             self.status = self.con.status(f"{self.name}: {stage}")
@@ -129,13 +132,14 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
 
     stage = stage or (lambda *a, **k: None)
     try:
+        stage("reading", os.path.isfile(source) and os.path.getsize(source) > LONG_FILE_BYTES)
         recording = formats.load(source, read_options)
-        stage("fusing", len(recording))
+        stage("fusing", len(recording) >= LONG_SAMPLES)
         try:
             ori = fuse(recording, calibration=calibration, **options)
         except ImutoolError as exc:
             raise ImutoolError(f"{source}: {exc}") from None
-        stage("writing", len(recording))
+        stage("writing", len(recording) >= LONG_SAMPLES)
         kwargs = {"format": out_format} if out_format else {}
         formats.save_orientation(ori, dest, **kwargs)
     finally:

@@ -48,7 +48,8 @@ ALGORITHM = Algorithm(
     run=run,
     frame=NATIVE,
     params={
-        "kp": Param(0.5, "proportional gain, rad/s", 0.0, 100.0),
-        "ki": Param(0.01, "integral gain (gyro-bias estimation), rad/s²", 0.0, 100.0),
+        # the BROAD benchmark's best single setting (Laidig et al. 2021)
+        "kp": Param(0.74, "proportional gain, rad/s", 0.0, 100.0),
+        "ki": Param(0.0012, "integral gain (gyro-bias estimation), rad/s²", 0.0, 100.0),
     },
 )
