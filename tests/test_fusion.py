@@ -124,6 +124,18 @@ def test_mahony_integral_estimates_gyro_bias():
     assert np.mean(angle_deg(quat, truth)[-2000:]) < 0.2 * np.mean(angle_deg(plain, truth)[-2000:])
 
 
+def test_madgwick_zeta_estimates_gyro_bias():
+    """The report's drift compensation (§3.6): the bias state converges to the simulated gyro bias."""
+    bias = np.array([0.02, -0.015, 0.01])
+    rec, _ = simulate(n=20000, bias=bias)
+    estimate = np.zeros(3)
+    madgwick(rec.gyr, rec.acc, rec.mag, time=rec.time, beta=0.1, zeta=0.005, bias=estimate)
+    assert np.allclose(estimate, bias, atol=1.5e-3)
+    untouched = np.zeros(3)
+    madgwick(rec.gyr, rec.acc, rec.mag, time=rec.time, bias=untouched)
+    assert not untouched.any()
+
+
 # --- oracles: the peer libraries on identical input -------------------------------------------------------
 
 def oracle_input(n=1500):

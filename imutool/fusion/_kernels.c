@@ -79,25 +79,23 @@ static inline void field_reference(const double *q, const double *m, double *bx,
     *bx = sqrt(hx * hx + hy * hy);
 }
 
-/* One Madgwick step: q ← q + (½ q ⊗ ω − β ∇f/|∇f|) dt, normalised. bscale: 2 (paper) or 1 (x-io). */
-static inline void madgwick_step(double *q, const double *g, const double *acc, const double *mag,
-                                 double dt, double beta, double bscale) {
+/* One Madgwick step: q ← q + (½ q ⊗ (ω − b) − β ∇f/‖∇f‖) dt, normalised. bscale: 2 (paper) or 1 (x-io).
+ * Gyro-bias drift compensation (report §3.6, eqs. 47–49): ω_ε = 2 q* ⊗ ∇f/‖∇f‖, b += ζ ω_ε dt (ζ = 0: off). */
+static inline void madgwick_step(double *q, double *bias, const double *g, const double *acc, const double *mag,
+                                 double dt, double beta, double bscale, double zeta) {
     double q0 = q[0], q1 = q[1], q2 = q[2], q3 = q[3];
-    double gx = g[0], gy = g[1], gz = g[2];
-    double d0 = 0.5 * (-q1 * gx - q2 * gy - q3 * gz);
-    double d1 = 0.5 * (q0 * gx + q2 * gz - q3 * gy);
-    double d2 = 0.5 * (q0 * gy - q1 * gz + q3 * gx);
-    double d3 = 0.5 * (q0 * gz + q1 * gy - q2 * gx);
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    int corrected = 0;
     double a[3] = {acc[0], acc[1], acc[2]};
     if (unit3(a)) {
         /* f_g = R(q)ᵀ [0,0,1] − a and J_gᵀ f_g (report eqs. 25–26) */
         double f1 = 2.0 * (q1 * q3 - q0 * q2) - a[0];
         double f2 = 2.0 * (q0 * q1 + q2 * q3) - a[1];
         double f3 = 1.0 - 2.0 * (q1 * q1 + q2 * q2) - a[2];
-        double s0 = -2.0 * q2 * f1 + 2.0 * q1 * f2;
-        double s1 = 2.0 * q3 * f1 + 2.0 * q0 * f2 - 4.0 * q1 * f3;
-        double s2 = -2.0 * q0 * f1 + 2.0 * q3 * f2 - 4.0 * q2 * f3;
-        double s3 = 2.0 * q1 * f1 + 2.0 * q2 * f2;
+        s0 = -2.0 * q2 * f1 + 2.0 * q1 * f2;
+        s1 = 2.0 * q3 * f1 + 2.0 * q0 * f2 - 4.0 * q1 * f3;
+        s2 = -2.0 * q0 * f1 + 2.0 * q3 * f2 - 4.0 * q2 * f3;
+        s3 = 2.0 * q1 * f1 + 2.0 * q2 * f2;
         double m[3];
         if (mag) { m[0] = mag[0]; m[1] = mag[1]; m[2] = mag[2]; }
         if (mag && unit3(m)) {
@@ -115,10 +113,23 @@ static inline void madgwick_step(double *q, const double *g, const double *acc, 
         }
         double n2 = s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3;
         if (n2 > 0.0) {
-            double r = beta / sqrt(n2);
-            d0 -= r * s0; d1 -= r * s1; d2 -= r * s2; d3 -= r * s3;
+            double r = 1.0 / sqrt(n2);
+            s0 *= r; s1 *= r; s2 *= r; s3 *= r;
+            corrected = 1;
         }
     }
+    if (corrected && zeta > 0.0) {
+        /* ω_ε = 2 q* ⊗ ŝ (vector part): 2 (q0 s_v − s0 q_v − q_v × s_v) */
+        double k = 2.0 * zeta * dt;
+        bias[0] += k * (q0 * s1 - s0 * q1 - (q2 * s3 - q3 * s2));
+        bias[1] += k * (q0 * s2 - s0 * q2 - (q3 * s1 - q1 * s3));
+        bias[2] += k * (q0 * s3 - s0 * q3 - (q1 * s2 - q2 * s1));
+    }
+    double gx = g[0] - bias[0], gy = g[1] - bias[1], gz = g[2] - bias[2];
+    double d0 = 0.5 * (-q1 * gx - q2 * gy - q3 * gz) - beta * s0;
+    double d1 = 0.5 * (q0 * gx + q2 * gz - q3 * gy) - beta * s1;
+    double d2 = 0.5 * (q0 * gy - q1 * gz + q3 * gx) - beta * s2;
+    double d3 = 0.5 * (q0 * gz + q1 * gy - q2 * gx) - beta * s3;
     q[0] = q0 + d0 * dt; q[1] = q1 + d1 * dt; q[2] = q2 + d2 * dt; q[3] = q3 + d3 * dt;
     unit4(q);
 }
@@ -170,6 +181,7 @@ static void release_args(FilterArgs *f) {
     release(&f->q0); release(&f->out); release(&f->state);
 }
 
+/* state (3,) is required by the filters that keep one (madgwick: gyro bias, mahony: integral). */
 static int filter_args(FilterArgs *f, PyObject *gyr, PyObject *acc, PyObject *mag, PyObject *dt, PyObject *q0,
                        PyObject *out, PyObject *state) {
     memset(f, 0, sizeof(*f));
@@ -181,7 +193,7 @@ static int filter_args(FilterArgs *f, PyObject *gyr, PyObject *acc, PyObject *ma
     if (get_array(dt, &f->dt, f->n, 0, 0, "dt") < 0) goto fail;
     if (get_array(q0, &f->q0, 4, 0, 0, "q0") < 0) goto fail;
     if (get_array(out, &f->out, f->n, 4, 1, "out") < 0) goto fail;
-    f->has_state = state != NULL && state != Py_None;
+    f->has_state = state != NULL;
     if (f->has_state && get_array(state, &f->state, 3, 0, 1, "state") < 0) goto fail;
     return 0;
 fail:
@@ -190,29 +202,33 @@ fail:
 }
 
 PyDoc_STRVAR(madgwick_doc,
-"madgwick(gyr, acc, mag, dt, q0, out, beta, xio) -> None\n\n"
+"madgwick(gyr, acc, mag, dt, q0, out, beta, xio, zeta, bias) -> None\n\n"
 "Madgwick filter (earth frame NWU) over (N,3) float64 arrays; mag may be None (6D). dt (N,) s,\n"
-"q0 (4,) initial [w,x,y,z], out (N,4) receives the orientation after each sample. xio: 1 = x-io code.");
+"q0 (4,) initial [w,x,y,z], out (N,4) receives the orientation after each sample. xio: 1 = x-io code.\n"
+"zeta rad/s^2: gyro-bias drift gain; bias (3,) rad/s, updated in place.");
 
 static PyObject *py_madgwick(PyObject *self, PyObject *args) {
-    PyObject *gyr, *acc, *mag, *dt, *q0, *out;
-    double beta;
+    PyObject *gyr, *acc, *mag, *dt, *q0, *out, *state;
+    double beta, zeta;
     int xio;
-    if (!PyArg_ParseTuple(args, "OOOOOOdp", &gyr, &acc, &mag, &dt, &q0, &out, &beta, &xio)) return NULL;
+    if (!PyArg_ParseTuple(args, "OOOOOOdpdO", &gyr, &acc, &mag, &dt, &q0, &out, &beta, &xio, &zeta, &state))
+        return NULL;
     FilterArgs f;
-    if (filter_args(&f, gyr, acc, mag, dt, q0, out, NULL) < 0) return NULL;
+    if (filter_args(&f, gyr, acc, mag, dt, q0, out, state) < 0) return NULL;
     const double *G = f.gyr.view.buf, *A = f.acc.view.buf, *M = f.has_mag ? f.mag.view.buf : NULL;
     const double *T = f.dt.view.buf, *Q0 = f.q0.view.buf;
-    double *O = f.out.view.buf;
+    double *O = f.out.view.buf, *S = f.state.view.buf;
     double bscale = xio ? 1.0 : 2.0;
     Py_BEGIN_ALLOW_THREADS
     double q[4] = {Q0[0], Q0[1], Q0[2], Q0[3]};
+    double bias[3] = {S[0], S[1], S[2]};
     unit4(q);
     for (Py_ssize_t i = 0; i < f.n; i++) {
         const double *g = G + 3 * i;
-        if (finite3(g)) madgwick_step(q, g, A + 3 * i, M ? M + 3 * i : NULL, T[i], beta, bscale);
+        if (finite3(g)) madgwick_step(q, bias, g, A + 3 * i, M ? M + 3 * i : NULL, T[i], beta, bscale, zeta);
         memcpy(O + 4 * i, q, sizeof q);
     }
+    S[0] = bias[0]; S[1] = bias[1]; S[2] = bias[2];
     Py_END_ALLOW_THREADS
     release_args(&f);
     Py_RETURN_NONE;

@@ -106,7 +106,8 @@ def start_quaternion(q0, acc, mag, frame: str, native: str) -> tuple[np.ndarray,
 def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
     """(N, 4) output of ``kernel``: row ``start`` is ``q0`` (the orientation at that sample), the filter
     updates from the next sample on; rows before ``start`` are NaN (orientation unknown)."""
-    out = np.full((len(gyr), 4), np.nan)
+    out = np.empty((len(gyr), 4))
+    out[:start] = np.nan
     if start < len(gyr):
         out[start] = q0
         s = start + 1
@@ -121,6 +122,16 @@ def held_mag(recording):
     if len(recording.mag_time) == len(recording.time) and np.array_equal(recording.mag_time, recording.time):
         return recording.mag
     return recording.mag_held()
+
+
+def state(name: str, value) -> np.ndarray:
+    """A filter's (3,) state vector: zeros, or the caller's float64 array (updated in place)."""
+    if value is None:
+        return np.zeros(3)
+    if not (isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (3,)
+            and value.flags.c_contiguous and value.flags.writeable):
+        raise ValueError(f"{name} must be a writable float64 array of shape (3,)")
+    return value
 
 
 def to_frame(quat, native: str, frame: str) -> np.ndarray:

@@ -28,10 +28,7 @@ def mahony(gyr, acc, mag=None, dt=None, kp: float = 0.5, ki: float = 0.0, q0=Non
 
     gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt, time)
     q0, start = arrays.start_quaternion(q0, acc, mag, frame, NATIVE)
-    state = np.zeros(3) if integral is None else integral
-    if not (isinstance(state, np.ndarray) and state.dtype == np.float64 and state.shape == (3,)
-            and state.flags.c_contiguous and state.flags.writeable):
-        raise ValueError("mahony: integral must be a writable float64 array of shape (3,)")
+    state = arrays.state("mahony: integral", integral)
     out = arrays.run_kernel(_kernels.mahony, gyr, acc, mag, dt, q0, start, float(kp), float(ki), state)
     return arrays.to_frame(out, NATIVE, frame)
 
