@@ -13,7 +13,11 @@ from imutool.errors import ImutoolError
 
 
 def run_guarded(call, debug: bool = False):
-    """Run a command; user errors become ``imutool: error: …`` on stderr and exit code 1."""
+    """Run a command; user errors become ``imutool: error: …`` on stderr and exit code 1,
+    library warnings (skipped rows, truncated files) one ``imutool: warning: …`` line each."""
+    if not debug:
+        import warnings
+        warnings.showwarning = _show_warning
     try:
         return call()
     except (click.ClickException, click.exceptions.Exit, click.Abort, SystemExit):
@@ -34,6 +38,10 @@ def run_guarded(call, debug: bool = False):
             raise
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
         fail(f"{where}{exc.strerror or exc}")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    click.echo(f"imutool: warning: {message}", err=True)
 
 
 def fail(message: str):

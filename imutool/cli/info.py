@@ -1,0 +1,34 @@
+"""``imutool info``: what a recording holds (rate, duration, gaps, channels, value ranges)."""
+
+import click
+
+from imutool.cli.common import input_options, print_json
+
+
+@click.command()
+@click.argument("path", metavar="FILE")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
+@input_options
+def command(path, as_json, read_options):
+    """Summarise a recording (.mcap or .csv; '-' reads stdin).
+
+    Prints sample counts, duration, median rate and jitter, gaps (steps longer than 1.5 median steps),
+    magnetometer samples and rate, channels and per-axis value ranges, as text or (--json) as one
+    JSON object with the keys samples, duration, rate, jitter, gaps, mag_samples, mag_rate, ranges, …
+
+    \b
+    Examples:
+      imutool info run.mcap
+      imutool info run.csv --json
+      imutool simulate static -o - | imutool info -
+      imutool info log.csv --columns time=t_ms,ax=AccX,ay=AccY,az=AccZ,gx=GyrX,gy=GyrY,gz=GyrZ \\
+          --time-unit ms --acc-unit g --gyr-unit deg/s
+    """
+    from imutool.formats import load
+    from imutool.summary import format_summary, summarize
+
+    summary = summarize(load(path, read_options))
+    if as_json:
+        print_json(summary)
+    else:
+        click.echo(format_summary(summary, "<stdin>" if path == "-" else path))

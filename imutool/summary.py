@@ -1,0 +1,163 @@
+"""What a recording holds: sample counts, rates, timing jitter, gaps, channels and value ranges.
+
+``summarize(recording)`` returns plain Python numbers (JSON-ready) in imutool's units: seconds, Hz,
+m/s², rad/s, µT, °C. ``format_summary`` renders the same dictionary as aligned text for people.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from imutool.recording import Recording
+
+#: A time step longer than this many median steps is a gap (at least one sample missing).
+GAP_FACTOR = 1.5
+MAX_LISTED_GAPS = 10
+AXES = {"acc": ("ax", "ay", "az"), "gyr": ("gx", "gy", "gz"), "mag": ("mx", "my", "mz")}
+UNITS = {"acc": "m/s^2", "gyr": "rad/s", "mag": "uT", "temperature": "degC"}
+
+
+def _float(value) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def timing(time: np.ndarray) -> dict:
+    """Rate and timing of a timestamp series: median rate (Hz), jitter (std of the steps outside gaps, s),
+    step range (s), repeated timestamps, and gaps (steps > GAP_FACTOR × median step)."""
+    steps = np.diff(time)
+    positive = steps[steps > 0]
+    result = {"samples": int(len(time)),
+              "start": _float(time[0]) if len(time) else None,
+              "end": _float(time[-1]) if len(time) else None,
+              "duration": float(time[-1] - time[0]) if len(time) > 1 else 0.0,
+              "rate": None, "jitter": None, "step_min": None, "step_median": None, "step_max": None,
+              "repeated_times": int((steps == 0).sum()),
+              "gaps": {"count": 0, "longest": 0.0, "longest_at": None, "missing_samples": 0, "list": []}}
+    if not positive.size:
+        return result
+    median = float(np.median(positive))
+    is_gap = steps > GAP_FACTOR * median
+    regular = steps[(steps > 0) & ~is_gap]
+    result.update(rate=1.0 / median, step_median=median, step_min=float(positive.min()),
+                  step_max=float(positive.max()), jitter=float(regular.std()) if regular.size else 0.0)
+    where = np.flatnonzero(is_gap)
+    if where.size:
+        lengths = steps[where]
+        longest = int(np.argmax(lengths))
+        result["gaps"] = {
+            "count": int(where.size),
+            "longest": float(lengths[longest]),
+            "longest_at": float(time[where[longest]]),
+            "missing_samples": int(np.round(lengths / median - 1).sum()),
+            "list": [[float(time[i]), float(steps[i])] for i in where[:MAX_LISTED_GAPS]],
+        }
+    return result
+
+
+def _ranges(values: np.ndarray, names) -> dict:
+    ranges = {}
+    for column, name in enumerate(names):
+        finite = values[:, column][~np.isnan(values[:, column])]
+        ranges[name] = {"min": float(finite.min()), "max": float(finite.max()), "mean": float(finite.mean())} \
+            if finite.size else None
+    return ranges
+
+
+def summarize(recording: Recording) -> dict:
+    """A JSON-ready summary of ``recording`` (see the module docstring for units).
+
+    Keys: ``samples``, ``duration``, ``rate``, ``jitter``, ``gaps``, … (IMU timing, see :func:`timing`),
+    ``mag_samples``, ``mag_rate``, ``mag_jitter``, ``mag_gaps``, ``channels`` (those with at least one
+    value), ``missing`` (NaN count per channel), ``ranges`` (per axis min/max/mean), ``meta``.
+    """
+    summary = timing(recording.time)
+    channels, missing, ranges = [], {}, {}
+    sources = {"acc": recording.acc, "gyr": recording.gyr}
+    if recording.has_mag:
+        sources["mag"] = recording.mag
+    if recording.temperature is not None:
+        sources["temperature"] = recording.temperature[:, None]
+    for channel, values in sources.items():
+        nan_rows = int(np.isnan(values).any(axis=1).sum())
+        if nan_rows < len(values):
+            channels.append(channel)
+        missing[channel] = nan_rows
+        ranges.update(_ranges(values, AXES.get(channel, (channel,))))
+    mag = timing(recording.mag_time) if recording.has_mag else timing(np.empty(0))
+    summary.update(
+        mag_samples=mag["samples"], mag_rate=mag["rate"], mag_jitter=mag["jitter"], mag_gaps=mag["gaps"],
+        mag_duration=mag["duration"], channels=channels, missing=missing, ranges=ranges, units=UNITS,
+        meta=_json_safe(recording.meta))
+    return summary
+
+
+def _json_safe(meta: dict) -> dict:
+    safe = {}
+    for key, value in (meta or {}).items():
+        try:
+            json.dumps(value)
+        except (TypeError, ValueError):
+            value = str(value)
+        safe[str(key)] = value
+    return safe
+
+
+def _number(value, fmt: str = ".6g", unit: str = "") -> str:
+    return "n/a" if value is None else f"{value:{fmt}}{unit}"
+
+
+def format_summary(summary: dict, name: str = "") -> str:
+    """The summary as aligned plain text (one ``label  value`` line each, then a table of ranges)."""
+    rows = []
+    if name:
+        source = summary.get("meta", {}).get("format")
+        rows.append(("file", f"{name}" + (f" ({source})" if source else "")))
+    rows.append(("samples", f"{summary['samples']} IMU, {summary['mag_samples']} magnetometer"))
+    start, end = summary["start"], summary["end"]
+    span = f" ({start:.6g} s to {end:.6g} s)" if start is not None else ""
+    rows.append(("duration", f"{summary['duration']:.3f} s{span}"))
+    rows.append(("rate", _rate_text(summary["rate"], summary["jitter"], summary)))
+    rows.append(("gaps", _gap_text(summary["gaps"])))
+    if summary["repeated_times"]:
+        rows.append(("repeated", f"{summary['repeated_times']} repeated timestamps"))
+    if summary["mag_samples"]:
+        rows.append(("mag rate", _rate_text(summary["mag_rate"], summary["mag_jitter"])))
+        rows.append(("mag gaps", _gap_text(summary["mag_gaps"])))
+    rows.append(("channels", ", ".join(summary["channels"]) or "none"))
+    gaps_in = [f"{k} {v}" for k, v in summary["missing"].items() if v]
+    if gaps_in:
+        rows.append(("missing", ", ".join(gaps_in) + " samples with NaN"))
+    if "skipped_rows" in summary.get("meta", {}):
+        rows.append(("skipped", f"{summary['meta']['skipped_rows']} bad rows"))
+    width = max(len(label) for label, _ in rows)
+    lines = [f"{label:<{width}}  {value}" for label, value in rows]
+    lines.append("")
+    lines.append(f"{'axis':<11}  {'min':>12}  {'max':>12}  {'mean':>12}  unit")
+    for axis, stats in summary["ranges"].items():
+        channel = next((c for c, names in AXES.items() if axis in names), axis)
+        if stats is None:
+            lines.append(f"{axis:<11}  {'(no values)':>12}")
+            continue
+        lines.append(f"{axis:<11}  {stats['min']:>12.6g}  {stats['max']:>12.6g}  {stats['mean']:>12.6g}  "
+                     f"{UNITS[channel]}")
+    return "\n".join(lines)
+
+
+def _rate_text(rate, jitter, summary=None) -> str:
+    if rate is None:
+        return "n/a (fewer than two distinct timestamps)"
+    text = f"{rate:.6g} Hz median, jitter {jitter * 1e3:.3g} ms"
+    if summary is not None:
+        text += f" (steps {summary['step_min'] * 1e3:.4g} to {summary['step_max'] * 1e3:.4g} ms)"
+    return text
+
+
+def _gap_text(gaps: dict) -> str:
+    if not gaps["count"]:
+        return "none"
+    return (f"{gaps['count']} (longest {gaps['longest']:.4g} s at {gaps['longest_at']:.6g} s, "
+            f"about {gaps['missing_samples']} samples missing)")
