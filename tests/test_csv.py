@@ -119,6 +119,17 @@ def test_formatter_reads_back_exactly_with_python_float():
     assert text.split(",")[0] == "0.1" and text.splitlines()[1].startswith("0.07,")
 
 
+@pytest.mark.parametrize("style", [repr, "{:.15g}".format, "{:.17e}".format, "{:.9f}".format])
+def test_parser_reads_other_tools_numbers_like_python_float(style):
+    rng = np.random.default_rng(8)
+    values = rng.normal(size=(20000, 5)) * 10.0 ** rng.uniform(-12, 22, size=(20000, 5))
+    text = "".join(",".join(style(float(v)) for v in row) + "\n" for row in values)
+    expected = np.array([[float(v) for v in line.split(",")] for line in text.splitlines()])
+    out, lines = np.empty((20000, 5)), np.empty(20000, dtype=np.int64)
+    assert _csvformat.parse(text.encode(), out, lines, range(5), 5, ord(","), False) == (20000, 0, None)
+    assert np.array_equal(out, expected)
+
+
 def test_bad_number_names_file_line_and_column(tmp_path):
     path = write_text(tmp_path, "time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,abc,5,6\n")
     with pytest.raises(ImutoolError, match=r"^.*run\.csv line 3: column 'gx': 'abc' is not a number$"):

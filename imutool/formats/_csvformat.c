@@ -29,6 +29,7 @@
 
 static const uint64_t EMPTY_BITS = 0x7ff8dead00000000ULL;
 static long double P10[28];
+static double POW10D[23];
 
 static double empty_value(void) {
     double v;
@@ -38,11 +39,16 @@ static double empty_value(void) {
 
 /* ---------------------------------------------------------------- parsing */
 
-/* Half the gap between ax and its neighbour on the side of r (ax > 0 normal). */
+/* Half the gap between ax and its neighbour on the side of r (ax > 0, normal, > 2^-960). */
 static long double half_gap(double ax, long double r) {
-    int e2;
-    double f = frexp(ax, &e2);
-    return ldexpl(1.0L, (f == 0.5 && r < (long double)ax) ? e2 - 55 : e2 - 54);
+    uint64_t bits;
+    memcpy(&bits, &ax, sizeof bits);
+    uint64_t exponent = (bits >> 52) & 0x7ff;
+    int below = (bits & 0xfffffffffffffULL) == 0 && r < (long double)ax; /* a power of two: closer below */
+    uint64_t half = (exponent - (below ? 54 : 53)) << 52;
+    double h;
+    memcpy(&h, &half, sizeof h);
+    return h;
 }
 
 /* Does m * 10^-k certainly round to ax? (r carries a 2^-64 relative error: stay clear of ties.) */
@@ -91,11 +97,16 @@ static int parse_number(const char *s, const char *end, double *value) {
     }
     if (p != end) return -1;
     if (m == 0) { *value = negative ? -0.0 : 0.0; return 0; }
+    if (m < (1ULL << 53) && exp10 >= -22 && exp10 <= 22) { /* exact operands: one correct rounding */
+        double d = exp10 >= 0 ? (double)m * POW10D[exp10] : (double)m / POW10D[-exp10];
+        *value = negative ? -d : d;
+        return 0;
+    }
     if (exp10 > 27 || exp10 < -27) goto slow;
     {
         long double r = exp10 >= 0 ? (long double)m * P10[exp10] : (long double)m / P10[-exp10];
         double d = (double)r;
-        if (d == 0.0 || !isfinite(d)) goto slow;
+        if (!(d > 1e-280) || !isfinite(d)) goto slow;
         long double gap = half_gap(d, r), off = fabsl(r - (long double)d);
         if (gap - off < gap / 32) goto slow; /* too close to a tie for double rounding to be safe */
         *value = negative ? -d : d;
@@ -214,7 +225,6 @@ done:
 /* ---------------------------------------------------------------- formatting */
 
 static char DIGIT_PAIRS[200];
-static double POW10D[23];
 
 /* Decimal digits of v (no sign), two at a time. */
 static char *put_uint(char *o, uint64_t v) {

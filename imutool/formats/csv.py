@@ -87,21 +87,22 @@ class _Lines:
         return line
 
     def chunks(self):
-        """Yield (bytes of complete lines, number of its first line)."""
+        """Yield (bytes of complete lines, the number of its first line, its count of newlines)."""
         while True:
             more = self.stream.read(CHUNK)
             data = self.carry + more
             if not more:
                 if data:
-                    yield data, self.line
+                    yield data, self.line, data.count(b"\n")
                 return
             cut = data.rfind(b"\n")
             if cut < 0:
                 self.carry = data
                 continue
             block, self.carry = data[:cut + 1], data[cut + 1:]
-            yield block, self.line
-            self.line += block.count(b"\n")
+            newlines = block.count(b"\n")
+            yield block, self.line, newlines
+            self.line += newlines
 
 
 def _split_header(text: str) -> tuple[str, list[str]]:
@@ -148,9 +149,8 @@ def _column_map(fields, wanted, columns, name, line, optional=()):
     return colmap, found
 
 
-def _parse_block(data, first_line, colmap, nout, delimiter, skip, name, header):
-    """Parse one chunk; returns (values (k, nout), line numbers (k,), skipped count)."""
-    capacity = data.count(b"\n") + 1
+def _parse_block(data, first_line, capacity, colmap, nout, delimiter, skip, name, header):
+    """Parse one chunk of at most ``capacity`` rows; returns (values (k, nout), line numbers (k,), skipped)."""
     values = np.empty((capacity, nout))
     lines = np.empty(capacity, dtype=np.int64)
     rows, skipped, bad = _csvformat.parse(data, values, lines, colmap, nout, ord(delimiter), skip)
@@ -166,28 +166,29 @@ def _parse_block(data, first_line, colmap, nout, delimiter, skip, name, header):
     return values[:rows], lines[:rows] + first_line, skipped
 
 
-def _parse(source, wanted, options_columns, skip, optional=()):
-    """Parse a CSV into (values (N, len(wanted)), line numbers (N,), found names, skipped, comments)."""
-    name = _name(source)
-    with open_input(source) as stream:
-        reader = _Lines(stream, name)
-        comments, header_line, text = reader.header()
-        delimiter, fields = _split_header(text)
-        if _looks_numeric(fields):
-            raise ImutoolError(f"{name} line {header_line}: no header row (expected {','.join(wanted)}, "
+class _Table:
+    """A CSV file being read: its header (delimiter, fields, column map) and its rows, chunk by chunk."""
+
+    def __init__(self, stream, name, wanted, columns, optional=()):
+        self.name, self.wanted = name, wanted
+        self.reader = _Lines(stream, name)
+        self.comments, self.header_line, text = self.reader.header()
+        self.delimiter, self.fields = _split_header(text)
+        if _looks_numeric(self.fields):
+            raise ImutoolError(f"{name} line {self.header_line}: no header row (expected {','.join(wanted)}, "
                                f"found numbers: {text[:60]})")
-        colmap, found = _column_map(fields, wanted, options_columns, name, header_line, optional)
-        blocks, line_blocks, skipped = [], [], 0
-        for data, first in reader.chunks():
-            values, lines, n = _parse_block(data, first, colmap, len(wanted), delimiter, skip, name, fields)
-            blocks.append(values)
-            line_blocks.append(lines)
-            skipped += n
-    values = np.concatenate(blocks) if blocks else np.empty((0, len(wanted)))
-    lines = np.concatenate(line_blocks) if line_blocks else np.empty(0, dtype=np.int64)
-    if not len(values) and not skipped:
-        raise ImutoolError(f"{name}: no data rows after the header (line {header_line})")
-    return values, lines, found, skipped, comments
+        self.colmap, self.found = _column_map(self.fields, wanted, columns, name, self.header_line, optional)
+        self.rows = 0
+
+    def blocks(self, skip: bool):
+        """Yield (values (k, len(wanted)) with EMPTY for empty fields, 1-based line numbers (k,), skipped)."""
+        for data, first, newlines in self.reader.chunks():
+            values, lines, skipped = _parse_block(data, first, newlines + 1, self.colmap, len(self.wanted), self.delimiter,
+                                                  skip, self.name, self.fields)
+            self.rows += len(values) + skipped
+            yield values, lines, skipped
+        if not self.rows:
+            raise ImutoolError(f"{self.name}: no data rows after the header (line {self.header_line})")
 
 
 def _is_empty(values) -> np.ndarray:
@@ -211,78 +212,121 @@ def _check_rows(values, lines, found, name, skip):
     return keep
 
 
-def _check_monotonic(time, lines, name, what):
-    back = np.flatnonzero(np.diff(time) < 0)
-    if back.size:
-        i = back[0] + 1
-        raise ImutoolError(f"{name} line {lines[i]}: {what}time goes backwards ({time[i - 1]:.9g} -> "
-                           f"{time[i]:.9g}, line {lines[i - 1]})")
-    bad = np.flatnonzero(~np.isfinite(time))
-    if bad.size:
-        raise ImutoolError(f"{name} line {lines[bad[0]]}: {what}time is not finite")
+class _Monotonic:
+    """Checks, chunk by chunk, that a time column never goes backwards (naming file and line)."""
+
+    def __init__(self, name: str, what: str = ""):
+        self.name, self.what = name, what
+        self.last_time, self.last_line = None, None
+
+    def check(self, time: np.ndarray, lines: np.ndarray) -> None:
+        if not len(time):
+            return
+        bad = np.flatnonzero(~np.isfinite(time))
+        if bad.size:
+            raise ImutoolError(f"{self.name} line {lines[bad[0]]}: {self.what}time is not finite")
+        if self.last_time is not None:
+            time, lines = np.concatenate([[self.last_time], time]), np.concatenate([[self.last_line], lines])
+        back = np.flatnonzero(np.diff(time) < 0)
+        if back.size:
+            i = back[0] + 1
+            raise ImutoolError(f"{self.name} line {lines[i]}: {self.what}time goes backwards "
+                               f"({time[i - 1]:.9g} -> {time[i]:.9g}, line {lines[i - 1]})")
+        self.last_time, self.last_line = time[-1], lines[-1]
 
 
 def read(source, options=None) -> Recording:
     """Read a recording CSV (path or '-' for stdin) into SI units (see the module docstring).
 
+    The file is parsed in chunks of CHUNK bytes, so memory holds the parsed arrays, not the text.
     With ``options.skip_bad_rows`` rows that do not parse are dropped, counted in
-    ``meta['skipped_rows']`` and reported once through :class:`SkippedRowsWarning`.
+    ``meta['skipped_rows']`` and reported once through :class:`SkippedRowsWarning`; without it the
+    first bad row is an :class:`ImutoolError` naming the file, line and column.
     """
     from imutool.formats import ReadOptions
     options = options or ReadOptions()
-    name = _name(source)
+    name, skip = _name(source), options.skip_bad_rows
     scale = {key: units.factor(key, getattr(options, f"{key}_unit")) for key in ("time", "acc", "gyr", "mag")}
-    values, lines, found, skipped, _ = _parse(source, NAMES, options.columns, options.skip_bad_rows,
-                                              optional=NAMES[7:])
-    keep = _check_rows(values, lines, found, name, options.skip_bad_rows)
-    if not keep.all():
-        skipped += int((~keep).sum())
-        values, lines = values[keep], lines[keep]
-    empty = _is_empty(values)
-    imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
-    has_mag = ~empty[:, _MAG].all(axis=1) if "mx" in found else np.zeros(len(values), dtype=bool)
-    values[empty] = np.nan
-    time = values[imu, _T] * scale["time"]
-    _check_monotonic(time, lines[imu], name, "")
-    mag = mag_time = None
-    if "mx" in found:
-        mag_time = values[has_mag, _T] * scale["time"]
-        _check_monotonic(mag_time, lines[has_mag], name, "magnetometer ")
-        mag = values[has_mag][:, _MAG] * scale["mag"]
-    temperature = values[imu, _TEMP] if "temperature" in found else None
+    parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
+    imu_order, mag_order = _Monotonic(name), _Monotonic(name, "magnetometer ")
+    skipped = 0
+    with open_input(source) as stream:
+        table = _Table(stream, name, NAMES, options.columns, optional=NAMES[7:])
+        found = table.found
+        for values, lines, n in table.blocks(skip):
+            keep = _check_rows(values, lines, found, name, skip)
+            if not keep.all():
+                n += int((~keep).sum())
+                values, lines = values[keep], lines[keep]
+            skipped += n
+            empty = _is_empty(values)
+            imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
+            values[empty] = np.nan
+            block = values[imu]
+            imu_order.check(block[:, _T], lines[imu])
+            for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
+                parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
+            if "mx" in found:
+                has_mag = ~empty[:, _MAG].all(axis=1)
+                block = values[has_mag]
+                mag_order.check(block[:, _T], lines[has_mag])
+                parts["mag_time"].append(np.ascontiguousarray(block[:, _T]))
+                parts["mag"].append(np.ascontiguousarray(block[:, _MAG]))
+    joined = {key: _join(pieces, 3 if key in ("acc", "gyr", "mag") else None) for key, pieces in parts.items()}
+    if not len(joined["time"]) and not len(joined["mag_time"]):
+        raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
     meta = {"source": name, "format": "csv",
             "raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
                           "mag": options.mag_unit}}
     if options.columns:
         meta["columns"] = dict(options.columns)
-    if options.skip_bad_rows:
+    if skip:
         meta["skipped_rows"] = skipped
         if skipped:
             warnings.warn(f"{name}: skipped {skipped} bad row(s)", SkippedRowsWarning, stacklevel=2)
-    if not len(time) and mag_time is None:
-        raise ImutoolError(f"{name}: no samples")
+    has_mag = "mx" in found
     try:
-        return Recording(time, values[imu][:, _ACC] * scale["acc"], values[imu][:, _GYR] * scale["gyr"],
-                         mag, mag_time, temperature, meta)
+        return Recording(_scaled(joined["time"], scale["time"]), _scaled(joined["acc"], scale["acc"]),
+                         _scaled(joined["gyr"], scale["gyr"]),
+                         _scaled(joined["mag"], scale["mag"]) if has_mag else None,
+                         _scaled(joined["mag_time"], scale["time"]) if has_mag else None,
+                         joined["temperature"] if "temperature" in found else None, meta)
     except ImutoolError as exc:
         raise ImutoolError(f"{name}: {exc}") from None
+
+
+def _join(pieces, columns):
+    if not pieces:
+        return np.empty((0, columns) if columns else 0)
+    return np.concatenate(pieces) if len(pieces) > 1 else np.ascontiguousarray(pieces[0])
+
+
+def _scaled(values: np.ndarray, factor: float) -> np.ndarray:
+    if factor != 1.0:
+        values *= factor
+    return values
 
 
 def read_orientation(source) -> Orientation:
     """Read an orientation CSV (``time,qw,qx,qy,qz[,roll,pitch,yaw]``, optional ``# frame: X`` line)."""
     name = _name(source)
-    values, lines, _, _, comments = _parse(source, ORIENTATION_NAMES[:5], {}, False)
+    order, times, quats = _Monotonic(name), [], []
+    with open_input(source) as stream:
+        table = _Table(stream, name, ORIENTATION_NAMES[:5], {})
+        for values, lines, _ in table.blocks(False):
+            empty = _is_empty(values).any(axis=1)
+            if empty.any():
+                raise ImutoolError(f"{name} line {lines[np.flatnonzero(empty)[0]]}: empty field")
+            order.check(values[:, 0], lines)
+            times.append(values[:, 0])
+            quats.append(values[:, 1:5])
     frame = "ned"
-    for comment in comments:
+    for comment in table.comments:
         key, _, value = comment.lstrip("#").partition(":")
         if key.strip().lower() == "frame":
             frame = value.strip().lower()
-    if _is_empty(values).any():
-        row = np.flatnonzero(_is_empty(values).any(axis=1))[0]
-        raise ImutoolError(f"{name} line {lines[row]}: empty field")
-    _check_monotonic(values[:, 0], lines, name, "")
     try:
-        return Orientation(values[:, 0], values[:, 1:5], frame, {"source": name})
+        return Orientation(_join(times, None), _join(quats, 4), frame, {"source": name})
     except ImutoolError as exc:
         raise ImutoolError(f"{name}: {exc}") from None
 
