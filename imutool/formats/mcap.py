@@ -1,0 +1,884 @@
+"""MCAP recordings, written and read as ROS 2 bags (DESIGN §4; user documentation in docs/mcap.md).
+
+Written: ``/imu/data_raw`` sensor_msgs/msg/Imu (acc m/s², gyr rad/s, orientation_covariance[0] = -1 as
+REP-145 asks when there is no orientation) and ``/imu/mag`` sensor_msgs/msg/MagneticField (**tesla** on the
+wire, µT inside imutool), frame_id ``imu_link``, CDR little-endian, ``ros2msg`` schemas with the real ROS 2
+definitions, zstd chunks of 64 KiB, ``Recording.meta`` as the metadata record ``imutool``, the calibration
+YAML as the attachment ``calibration.yaml``. header.stamp and the MCAP log_time are both the sample time.
+
+Read: any MCAP with a sensor_msgs/msg/Imu channel (+ optional sensor_msgs/msg/MagneticField), e.g. real
+ROS 2 bags. Time comes from header.stamp (float64 s); log_time is used only when every stamp is zero.
+The fast path walks the chunks, decompresses them and views the fixed-layout CDR payloads as numpy
+structured arrays; other layouts (frame_id of varying length, big-endian CDR, unchunked files) go through
+the mcap library's StreamReader + mcap_ros2 decoder. A truncated file (recorder killed) yields every
+complete chunk and a warning. Both paths hold the whole file in memory (stdin is read to its end first).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import struct
+import sys
+import warnings
+from dataclasses import dataclass, field
+from io import BytesIO
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from imutool import __version__
+from imutool.errors import ImutoolError
+from imutool.fileio import CountingWriter, atomic_output
+from imutool.formats import cdr
+
+CHUNK_SIZE = 64 * 1024
+IMU_TOPIC, MAG_TOPIC = "/imu/data_raw", "/imu/mag"
+ORIENTATION_TOPIC, TF_TOPIC = "/imu/data", "/tf"
+FRAME_ID, WORLD_FRAME = "imu_link", "world"
+IMU_TYPE, MAG_TYPE, TF_TYPE = "sensor_msgs/msg/Imu", "sensor_msgs/msg/MagneticField", "tf2_msgs/msg/TFMessage"
+METADATA_NAME = "imutool"
+CALIBRATION_ATTACHMENT = "calibration.yaml"
+TESLA_PER_UT = 1e-6
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
+_OP_CHUNK, _OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x06, 0x07, 0x0C, 0x0F
+_JSON_KEYS = "imutool.json_keys"   # metadata entry listing the keys whose values are JSON (not plain strings)
+_BLOCK = 1 << 15                   # samples per block when writing a whole recording
+
+#: The 31 bytes in front of every Message record's payload (opcode, record length, then the message fields).
+_MESSAGE_HEADER = np.dtype({
+    "names": ["opcode", "length", "channel_id", "sequence", "log_time", "publish_time"],
+    "formats": ["u1", "<u8", "<u2", "<u4", "<u8", "<u8"],
+    "offsets": [0, 1, 9, 11, 15, 23], "itemsize": 31})
+
+
+def _record_dtype(fields: list) -> np.dtype:
+    """A whole Message record: the 31-byte record header followed by a fixed-layout CDR payload."""
+    payload = cdr.layout(fields, base=_MESSAGE_HEADER.itemsize)
+    spec = {name: (_MESSAGE_HEADER.fields[name][0], _MESSAGE_HEADER.fields[name][1]) for name in _MESSAGE_HEADER.names}
+    spec.update({name: (payload.fields[name][0], payload.fields[name][1]) for name in payload.names})
+    return np.dtype({"names": list(spec), "formats": [v[0] for v in spec.values()],
+                     "offsets": [v[1] for v in spec.values()], "itemsize": payload.itemsize})
+
+
+# ---------------------------------------------------------------------------------------------- writing
+
+
+class _Container:
+    """The MCAP container: header, top-level schema/channel/metadata/attachment records, 64 KiB zstd chunks
+    with message indexes, and the summary + footer. Messages arrive as structured record arrays per channel
+    and are merged by log_time into chunks in bulk (numpy), never one Python call per message."""
+
+    def __init__(self, stream, flush_chunks: bool = False):
+        import zstandard
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Header
+
+        self._stream, self._flush_chunks = stream, flush_chunks
+        self._builder = RecordBuilder()
+        self._compressor = zstandard.ZstdCompressor()
+        self._schemas, self._channels = {}, {}
+        self._chunk_indexes, self._attachment_indexes, self._metadata_indexes = [], [], []
+        self._pending: dict[int, list] = {}
+        self._pending_bytes = 0
+        self._counts: dict[int, int] = {}
+        self._time_range = None
+        stream.write(_MAGIC)
+        self._write(Header(profile="ros2", library=f"imutool/{__version__}"))
+
+    def _write(self, record) -> tuple[int, int]:
+        record.write(self._builder)
+        data = self._builder.end()
+        offset = self._stream.tell()
+        self._stream.write(data)
+        return offset, len(data)
+
+    def add_schema(self, name: str) -> int:
+        from mcap.records import Schema
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding="ros2msg",
+                        data=cdr.DEFINITIONS[name].encode())
+        self._schemas[schema.id] = schema
+        self._write(schema)
+        return schema.id
+
+    def add_channel(self, topic: str, schema_name: str) -> int:
+        from mcap.records import Channel
+        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding="cdr", metadata={},
+                          schema_id=self.add_schema(schema_name))
+        self._channels[channel.id] = channel
+        self._counts[channel.id] = 0
+        self._write(channel)
+        return channel.id
+
+    def add_metadata(self, name: str, values: dict) -> None:
+        from mcap.records import Metadata, MetadataIndex
+        offset, length = self._write(Metadata(name=name, metadata=values))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time: int = 0) -> None:
+        from mcap.records import Attachment, AttachmentIndex
+        offset, length = self._write(Attachment(create_time=0, log_time=log_time, name=name,
+                                                media_type=media_type, data=data))
+        self._attachment_indexes.append(AttachmentIndex(
+            offset=offset, length=length, log_time=log_time, create_time=0, data_size=len(data), name=name,
+            media_type=media_type))
+
+    def add_messages(self, channel_id: int, records: np.ndarray, emit: bool = True) -> None:
+        """Queue structured Message ``records`` (see :func:`_record_dtype`; log_time set) for a channel and,
+        with ``emit``, write every chunk that is full. Each channel's messages must come in time order."""
+        if not len(records):
+            return
+        records["opcode"] = _OP_MESSAGE
+        records["length"] = records.dtype.itemsize - 9
+        records["channel_id"] = channel_id
+        records["sequence"] = (self._counts[channel_id] + np.arange(len(records))) & 0xFFFFFFFF
+        records["publish_time"] = records["log_time"]
+        self._counts[channel_id] += len(records)
+        times = records["log_time"].copy()
+        low, high = int(times.min()), int(times.max())
+        self._time_range = (low, high) if self._time_range is None else (
+            min(self._time_range[0], low), max(self._time_range[1], high))
+        raw = records.view(np.uint8).reshape(len(records), records.dtype.itemsize)   # padding included
+        self._pending.setdefault(channel_id, []).append((times, raw))
+        self._pending_bytes += raw.nbytes
+        if emit and self._pending_bytes >= CHUNK_SIZE:
+            self._emit(final=False)
+
+    def _emit(self, final: bool) -> None:
+        """Write the queued messages as chunks, merged by log_time; unless ``final``, keep the last, not yet
+        full chunk queued."""
+        ids = [cid for cid, parts in self._pending.items() if parts]
+        if not ids:
+            return
+        times = [np.concatenate([t for t, _ in self._pending[cid]]) for cid in ids]
+        raws = [np.concatenate([r for _, r in self._pending[cid]]) for cid in ids]
+        label = np.concatenate([np.full(len(t), k, dtype=np.intp) for k, t in enumerate(times)])
+        order = np.argsort(np.concatenate(times), kind="stable")
+        label = label[order]
+        sizes = np.array([r.shape[1] for r in raws], dtype=np.int64)[label]
+        ends = np.cumsum(sizes)
+        starts = ends - sizes
+        chunk_of = starts // CHUNK_SIZE
+        count = len(label) if final else int(np.searchsorted(chunk_of, chunk_of[-1]))
+        taken = [int(np.count_nonzero(label[:count] == k)) for k in range(len(ids))]
+        if count:
+            data = np.empty(int(ends[count - 1]), dtype=np.uint8)
+            merged_times = np.empty(count, dtype=np.uint64)
+            for k in range(len(ids)):
+                where = label[:count] == k
+                data[np.repeat(where, sizes[:count])] = raws[k][:taken[k]].ravel()
+                merged_times[where] = times[k][:taken[k]]
+            bounds = np.concatenate([[0], np.flatnonzero(np.diff(chunk_of[:count])) + 1, [count]])
+            for i0, i1 in zip(bounds[:-1], bounds[1:]):
+                self._write_chunk(data[starts[i0]:ends[i1 - 1]], merged_times[i0:i1], starts[i0:i1] - starts[i0],
+                                  label[i0:i1], ids)
+        self._pending = {cid: [(times[k][taken[k]:], raws[k][taken[k]:])]
+                         for k, cid in enumerate(ids) if taken[k] < len(times[k])}
+        self._pending_bytes = sum(parts[0][1].nbytes for parts in self._pending.values())
+
+    def _write_chunk(self, data: np.ndarray, times, offsets, label, ids) -> None:
+        import zlib
+
+        from mcap.records import ChunkIndex
+        raw = data.tobytes()
+        compressed = self._compressor.compress(raw)
+        start, end = int(times.min()), int(times.max())
+        content = struct.pack("<QQQI", start, end, len(raw), zlib.crc32(raw)) + struct.pack("<I", 4) + b"zstd"
+        content += struct.pack("<Q", len(compressed))
+        chunk_offset = self._stream.tell()
+        self._stream.write(struct.pack("<BQ", _OP_CHUNK, len(content) + len(compressed)) + content)
+        self._stream.write(compressed)
+        index_start = self._stream.tell()
+        index_offsets, parts = {}, []
+        for k in np.unique(label):
+            where = label == k
+            pairs = np.column_stack([times[where], offsets[where].astype(np.uint64)]).astype("<u8").tobytes()
+            index_offsets[ids[k]] = index_start + sum(map(len, parts))
+            parts.append(struct.pack("<BQHI", _OP_MESSAGE_INDEX, 6 + len(pairs), ids[k], len(pairs)) + pairs)
+        self._stream.write(b"".join(parts))
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset,
+            chunk_length=9 + len(content) + len(compressed), message_index_offsets=index_offsets,
+            message_index_length=sum(map(len, parts)), compression="zstd", compressed_size=len(compressed),
+            uncompressed_size=len(raw)))
+        if self._flush_chunks:
+            self._stream.flush()
+
+    def flush(self) -> None:
+        """Write everything queued (a short last chunk) and flush the stream."""
+        self._emit(final=True)
+        self._stream.flush()
+
+    def finish(self) -> None:
+        """Write the queued messages, data end, summary (schemas, channels, statistics, indexes), footer."""
+        import zlib
+
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import DataEnd, Statistics, SummaryOffset
+        self._emit(final=True)
+        self._write(DataEnd(data_section_crc=0))
+        summary_start = self._stream.tell()
+        builder, offsets = RecordBuilder(), []
+        start, end = self._time_range or (0, 0)
+        groups = [
+            (_OP_SCHEMA, list(self._schemas.values())),
+            (_OP_CHANNEL, list(self._channels.values())),
+            (0x0B, [Statistics(
+                message_count=sum(self._counts.values()), schema_count=len(self._schemas),
+                channel_count=len(self._channels), attachment_count=len(self._attachment_indexes),
+                metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+                message_start_time=start, message_end_time=end, channel_message_counts=dict(self._counts))]),
+            (0x08, self._chunk_indexes), (0x0A, self._attachment_indexes), (0x0D, self._metadata_indexes)]
+        for opcode, records in groups:
+            if records:
+                group_start = builder.count
+                for record in records:
+                    record.write(builder)
+                offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + group_start,
+                                             group_length=builder.count - group_start))
+        offset_start = summary_start + builder.count
+        for offset in offsets:
+            offset.write(builder)
+        summary = builder.end()
+        footer_head = struct.pack("<BQQQ", _OP_FOOTER, 20, summary_start, offset_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        self._stream.write(summary + footer_head + struct.pack("<I", crc) + _MAGIC)
+        self._stream.flush()
+
+
+def _log_time(time: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sec, nanosec, log_time ns) of sample times; MCAP/ROS 2 times must be in [0, 2^31) s."""
+    time = np.asarray(time, dtype=np.float64)
+    if len(time) and not (time.min() >= 0 and time.max() < 2**31):
+        raise ImutoolError(f"MCAP: sample times must be between 0 and 2^31 s (got {time.min():.9g} .. "
+                           f"{time.max():.9g} s)")
+    sec, nanosec = cdr.stamp(time)
+    return sec, nanosec, (sec * 1_000_000_000 + nanosec).astype(np.uint64)
+
+
+def _imu_records(time, acc, gyr, orientation=None) -> np.ndarray:
+    """Message records of sensor_msgs/msg/Imu; without ``orientation`` (N,4 xyzw): REP-145 "no estimate"."""
+    frame = cdr.frame_bytes(FRAME_ID)
+    records = np.zeros(len(time), dtype=_record_dtype(cdr.imu_fields(len(frame))))
+    sec, nanosec, records["log_time"] = _log_time(time)
+    cdr.fill_header(records, sec, nanosec, frame)
+    if orientation is None:
+        records["orientation"] = (0.0, 0.0, 0.0, 1.0)
+        records["orientation_covariance"][:, 0] = -1.0
+    else:
+        records["orientation"] = orientation
+    if gyr is None:
+        records["angular_velocity_covariance"][:, 0] = -1.0
+    else:
+        records["angular_velocity"] = gyr
+    if acc is None:
+        records["linear_acceleration_covariance"][:, 0] = -1.0
+    else:
+        records["linear_acceleration"] = acc
+    return records
+
+
+def _mag_records(time, mag_ut) -> np.ndarray:
+    """Message records of sensor_msgs/msg/MagneticField (µT in, tesla on the wire)."""
+    frame = cdr.frame_bytes(FRAME_ID)
+    records = np.zeros(len(time), dtype=_record_dtype(cdr.magnetic_field_fields(len(frame))))
+    sec, nanosec, records["log_time"] = _log_time(time)
+    cdr.fill_header(records, sec, nanosec, frame)
+    records["magnetic_field"] = np.asarray(mag_ut, dtype=np.float64) * TESLA_PER_UT
+    return records
+
+
+def _tf_records(time, quat_xyzw) -> np.ndarray:
+    """Message records of tf2_msgs/msg/TFMessage with one transform world → imu_link (rotation only)."""
+    parent, child = cdr.frame_bytes(WORLD_FRAME), cdr.frame_bytes(FRAME_ID)
+    records = np.zeros(len(time), dtype=_record_dtype(cdr.tf_message_fields(len(parent), len(child))))
+    sec, nanosec, records["log_time"] = _log_time(time)
+    records["transforms_len"] = 1
+    cdr.fill_header(records, sec, nanosec, parent)
+    records["child_frame_id_len"] = len(child)
+    records["child_frame_id"] = child
+    records["rotation"] = quat_xyzw
+    return records
+
+
+def _meta_strings(meta: dict) -> dict:
+    """Recording.meta as MCAP metadata (string → string): non-string values JSON-encoded and listed."""
+    values, json_keys = {}, []
+    for key, value in meta.items():
+        if key == "mcap":              # describes the file it was read from, not the device
+            continue
+        if isinstance(value, str):
+            values[str(key)] = value
+        else:
+            values[str(key)] = json.dumps(value, default=_json_default)
+            json_keys.append(str(key))
+    if json_keys:
+        values[_JSON_KEYS] = json.dumps(json_keys)
+    return values
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)
+
+
+def _meta_from_strings(values: dict) -> dict:
+    json_keys = set(json.loads(values.get(_JSON_KEYS, "[]")))
+    meta = {}
+    for key, value in values.items():
+        if key == _JSON_KEYS:
+            continue
+        try:
+            meta[key] = json.loads(value) if key in json_keys else value
+        except json.JSONDecodeError:
+            meta[key] = value
+    return meta
+
+
+def _calibration_bytes(calibration) -> bytes:
+    """The calibration YAML: from a Calibration, YAML text/bytes, or a path to a YAML file."""
+    if hasattr(calibration, "to_yaml"):
+        return calibration.to_yaml().encode()
+    if isinstance(calibration, bytes):
+        return calibration
+    text = str(calibration)
+    if "\n" in text:
+        return text.encode()
+    try:
+        with open(text, "rb") as stream:
+            return stream.read()
+    except OSError as exc:
+        raise ImutoolError(f"{text}: cannot read calibration ({exc.strerror})") from None
+
+
+def write(recording, dest, calibration=None) -> None:
+    """Write ``recording`` as a ROS 2 MCAP bag to ``dest`` (a path, atomically; '-' = stdout)."""
+    with atomic_output(dest, "wb") as stream:
+        container = _Container(stream)
+        imu = container.add_channel(IMU_TOPIC, IMU_TYPE)
+        mag = container.add_channel(MAG_TOPIC, MAG_TYPE) if recording.has_mag else None
+        if recording.meta:
+            container.add_metadata(METADATA_NAME, _meta_strings(recording.meta))
+        if calibration is not None:
+            log_time = int(_log_time(recording.time[:1])[2][0]) if len(recording) else 0
+            container.add_attachment(CALIBRATION_ATTACHMENT, "application/yaml", _calibration_bytes(calibration),
+                                     log_time)
+        time, done = recording.time, 0
+        for i0 in range(0, len(time), _BLOCK):
+            i1 = min(i0 + _BLOCK, len(time))
+            container.add_messages(imu, _imu_records(time[i0:i1], recording.acc[i0:i1], recording.gyr[i0:i1]),
+                                   emit=mag is None)
+            if mag:
+                upto = len(recording.mag_time) if i1 == len(time) else int(
+                    np.searchsorted(recording.mag_time, time[i1], side="left"))
+                container.add_messages(mag, _mag_records(recording.mag_time[done:upto], recording.mag[done:upto]))
+                done = upto
+        if mag and done < len(recording.mag_time):   # a recording without IMU samples
+            container.add_messages(mag, _mag_records(recording.mag_time[done:], recording.mag[done:]))
+        container.finish()
+
+
+class RecordingWriter:
+    """Streaming MCAP writer for live recording: each 64 KiB chunk reaches the file as soon as it is full.
+
+    A path is written in place as it goes (no temporary file), so a recorder killed by SIGKILL leaves a
+    readable file missing at most the last chunk; ``close()`` writes the summary and footer.
+    ``meta`` is written at the start, and again at close if it was changed (later record wins on reading).
+    """
+
+    def __init__(self, dest, meta: dict | None = None):
+        self.dest = dest
+        self.meta = dict(meta or {})
+        if str(dest) == "-":
+            self._stream, self._owned = CountingWriter(sys.stdout.buffer), False
+        else:
+            try:
+                self._stream, self._owned = open(dest, "wb"), True
+            except OSError as exc:
+                raise ImutoolError(f"{dest}: cannot write ({exc.strerror})") from None
+        self._container = _Container(self._stream, flush_chunks=True)
+        self._imu = self._container.add_channel(IMU_TOPIC, IMU_TYPE)
+        self._mag = None
+        self._written_meta = _meta_strings(self.meta)
+        if self.meta:
+            self._container.add_metadata(METADATA_NAME, self._written_meta)
+        self._stream.flush()
+        self.closed = False
+
+    def add_imu(self, time, acc, gyr, mag=None) -> None:
+        """IMU samples (k,) s, (k,3) m/s², (k,3) rad/s; ``mag`` (k,3) µT with NaN rows where there is none."""
+        time = np.atleast_1d(np.asarray(time, dtype=np.float64))
+        acc, gyr = np.reshape(acc, (-1, 3)), np.reshape(gyr, (-1, 3))
+        present = None
+        if mag is not None:
+            mag = np.reshape(np.asarray(mag, dtype=np.float64), (-1, 3))
+            present = ~np.isnan(mag).all(axis=1)
+        with_mag = present is not None and present.any()
+        self._container.add_messages(self._imu, _imu_records(time, acc, gyr), emit=not with_mag)
+        if with_mag:
+            self.add_mag(time[present], mag[present])
+
+    def add_mag(self, time, mag) -> None:
+        """Magnetometer samples at their own times: (k,) s, (k,3) µT."""
+        time = np.atleast_1d(np.asarray(time, dtype=np.float64))
+        if self._mag is None:
+            self._mag = self._container.add_channel(MAG_TOPIC, MAG_TYPE)
+        self._container.add_messages(self._mag, _mag_records(time, np.reshape(mag, (-1, 3))))
+
+    def flush(self) -> None:
+        """Write what is queued now (as a short chunk) and flush the file."""
+        self._container.flush()
+
+    def close(self) -> None:
+        """Finish the file: the last chunk, metadata if it changed, summary, footer."""
+        if self.closed:
+            return
+        self.closed = True
+        strings = _meta_strings(self.meta)
+        if strings != self._written_meta:
+            self._container.add_metadata(METADATA_NAME, strings)
+        self._container.finish()
+        if self._owned:
+            self._stream.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info):
+        self.close()
+
+
+def write_orientation(orientation, dest) -> None:
+    """Write ``/imu/data`` (sensor_msgs/msg/Imu with orientation) and ``/tf`` (world → imu_link).
+
+    ROS uses ENU world frames (REP-103), so an orientation in NED (or NWU) is re-expressed in ENU first;
+    the metadata record says so (``earth_frame: enu``, ``source_frame``). Angular velocity and linear
+    acceleration are marked "no estimate" (covariance[0] = -1).
+    """
+    enu = orientation.in_frame("enu") if orientation.frame != "enu" else orientation
+    xyzw = enu.quat[:, [1, 2, 3, 0]]
+    with atomic_output(dest, "wb") as stream:
+        container = _Container(stream)
+        imu = container.add_channel(ORIENTATION_TOPIC, IMU_TYPE)
+        tf = container.add_channel(TF_TOPIC, TF_TYPE)
+        container.add_metadata(METADATA_NAME, _meta_strings(
+            {**orientation.meta, "earth_frame": "enu", "source_frame": orientation.frame}))
+        for i0 in range(0, len(enu.time), _BLOCK):
+            part = slice(i0, i0 + _BLOCK)
+            container.add_messages(imu, _imu_records(enu.time[part], None, None, orientation=xyzw[part]), emit=False)
+            container.add_messages(tf, _tf_records(enu.time[part], xyzw[part]))
+        container.finish()
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+
+class _NotFast(Exception):
+    """A layout the fast path does not decode: use the general path."""
+
+
+@dataclass
+class _Chunk:
+    position: int          # byte offset of the Chunk record in the file
+    data: slice            # where its (compressed) records are
+    compression: str
+    uncompressed_size: int
+    indexes: dict = field(default_factory=dict)   # channel id -> message record offsets in the chunk
+
+
+@dataclass
+class _Scan:
+    schemas: dict = field(default_factory=dict)
+    channels: dict = field(default_factory=dict)
+    chunks: list = field(default_factory=list)
+    metadata: list = field(default_factory=list)
+    loose_messages: bool = False
+    data_end: bool = False
+    truncated_at: int | None = None
+
+
+def _parse(record_type, data: bytes):
+    from mcap.data_stream import ReadDataStream
+    return record_type.read(ReadDataStream(BytesIO(data)))
+
+
+def _scan(data: bytes) -> _Scan:
+    """Walk the top-level records: schemas, channels, metadata, chunks and their message indexes."""
+    from mcap.records import Channel, Metadata, Schema
+    scan, pos, size = _Scan(), len(_MAGIC), len(data)
+    while pos < size:
+        if pos + 9 > size:
+            scan.truncated_at = pos
+            break
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        body, end = pos + 9, pos + 9 + length
+        if end > size:
+            scan.truncated_at = pos
+            break
+        if opcode == _OP_CHUNK:
+            (clen,) = struct.unpack_from("<I", data, body + 28)
+            compression = data[body + 32:body + 32 + clen].decode()
+            (rlen,) = struct.unpack_from("<Q", data, body + 32 + clen)
+            start = body + 40 + clen
+            if start + rlen > end:
+                raise ImutoolError(f"chunk at byte {pos} is malformed (records run past the record)")
+            (usize,) = struct.unpack_from("<Q", data, body + 16)
+            scan.chunks.append(_Chunk(pos, slice(start, start + rlen), compression, usize))
+        elif opcode == _OP_MESSAGE_INDEX and scan.chunks and length >= 6:
+            channel_id, rlen = struct.unpack_from("<HI", data, body)
+            pairs = np.frombuffer(data, dtype="<u8", count=min(rlen, length - 6) // 8, offset=body + 6)
+            scan.chunks[-1].indexes[channel_id] = pairs[1::2].astype(np.int64)
+        elif opcode == _OP_SCHEMA:
+            schema = _parse(Schema, data[body:end])
+            scan.schemas[schema.id] = schema
+        elif opcode == _OP_CHANNEL:
+            channel = _parse(Channel, data[body:end])
+            scan.channels[channel.id] = channel
+        elif opcode == _OP_METADATA:
+            scan.metadata.append(_parse(Metadata, data[body:end]))
+        elif opcode == _OP_MESSAGE:
+            scan.loose_messages = True
+        elif opcode == _OP_DATA_END:
+            scan.data_end = True
+        elif opcode == _OP_FOOTER:
+            break
+        pos = end
+    return scan
+
+
+@functools.lru_cache(maxsize=1)
+def _zstd():
+    """One reused zstandard decompression context."""
+    import zstandard
+    return zstandard.ZstdDecompressor()
+
+
+def _decompress(data: bytes, chunk: _Chunk) -> bytes:
+    raw = memoryview(data)[chunk.data]
+    try:
+        if chunk.compression == "zstd":
+            return _zstd().decompress(raw, max_output_size=chunk.uncompressed_size)
+        if chunk.compression == "lz4":
+            import lz4.frame
+            return lz4.frame.decompress(raw)
+        if chunk.compression == "":
+            return raw.tobytes()
+    except Exception as exc:  # zstandard.ZstdError, RuntimeError from lz4: a damaged chunk
+        raise ImutoolError(f"chunk at byte {chunk.position} cannot be decompressed ({exc})") from None
+    raise ImutoolError(f"chunk at byte {chunk.position}: unsupported compression {chunk.compression!r}")
+
+
+def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> None:
+    """Find the messages of a chunk without (usable) message indexes; learn its schemas and channels."""
+    from mcap.records import Channel, Schema
+    pos, size, found = 0, len(records), {}
+    while pos + 9 <= size:
+        opcode, length = struct.unpack_from("<BQ", records, pos)
+        end = pos + 9 + length
+        if end > size:
+            raise ImutoolError(f"chunk at byte {chunk.position} is malformed (a record runs past its end)")
+        if opcode == _OP_MESSAGE:
+            found.setdefault(struct.unpack_from("<H", records, pos + 9)[0], []).append(pos)
+        elif opcode == _OP_SCHEMA:
+            schema = _parse(Schema, records[pos + 9:end])
+            scan.schemas[schema.id] = schema
+        elif opcode == _OP_CHANNEL:
+            channel = _parse(Channel, records[pos + 9:end])
+            scan.channels[channel.id] = channel
+        pos = end
+    chunk.indexes = {cid: np.array(offsets, dtype=np.int64) for cid, offsets in found.items()}
+
+
+def _schema_name(scan: _Scan, channel) -> str:
+    schema = scan.schemas.get(channel.schema_id)
+    return schema.name if schema is not None else ""
+
+
+def _channels_of(scan: _Scan, types: tuple) -> list:
+    return [c for c in scan.channels.values()
+            if c.message_encoding == "cdr" and _schema_name(scan, c) in types]
+
+
+def _pick(scan: _Scan, types: tuple, topic: str | None, what: str, option: str, required: bool):
+    """The channel of ``types`` to read: ``topic`` if given, else the only one (error when ambiguous)."""
+    candidates = _channels_of(scan, types)
+    if topic is not None:
+        for channel in candidates:
+            if channel.topic == topic:
+                return channel
+        raise ImutoolError(f"no {types[0]} topic {topic!r} (available: {_topic_list(candidates)}; "
+                           f"all topics: {_topic_list(scan.channels.values(), scan)})")
+    if len(candidates) == 1:
+        return candidates[0]
+    if len(candidates) > 1:
+        raise ImutoolError(f"several {what} topics ({_topic_list(candidates)}): choose one with {option}")
+    if required:
+        raise ImutoolError(f"no {types[0]} channel (topics: {_topic_list(scan.channels.values(), scan)})")
+    return None
+
+
+def _topic_list(channels, scan: _Scan | None = None) -> str:
+    names = [f"{c.topic} [{_schema_name(scan, c)}]" if scan else c.topic for c in channels]
+    return ", ".join(sorted(names)) or "none"
+
+
+_IMU_TYPES = (IMU_TYPE, "sensor_msgs/Imu")
+_MAG_TYPES = (MAG_TYPE, "sensor_msgs/MagneticField")
+
+
+class _Samples:
+    """Decoded messages of one channel: stamp (s), log_time (ns), frame_id and the (k, 3) vectors wanted."""
+
+    def __init__(self, kind: str, total: int = 0):
+        self.kind, self.filled, self.frame_id = kind, 0, ""
+        self.vectors = ("acc", "gyr") if kind == "imu" else ("mag",)
+        self.arrays = {"time": np.empty(total), "log_time": np.empty(total, dtype=np.uint64)}
+        self.arrays.update({name: np.empty((total, 3)) for name in self.vectors})
+
+    def put(self, **values) -> None:
+        """Store the next len(values['time']) messages."""
+        count = len(values["time"])
+        for name, value in values.items():
+            self.arrays[name][self.filled:self.filled + count] = value
+        self.filled += count
+
+    def get(self, name: str) -> np.ndarray:
+        return self.arrays[name][:self.filled]
+
+
+#: (field, source field, scale) decoded by the fast path for each kind of channel
+_VECTOR_FIELDS = {"imu": (("acc", "linear_acceleration", 1.0), ("gyr", "angular_velocity", 1.0)),
+                  "mag": (("mag", "magnetic_field", 1.0 / TESLA_PER_UT),)}
+
+
+def _gather(records: np.ndarray, positions: np.ndarray, size: int) -> np.ndarray:
+    """(k, size) bytes of ``records`` starting at each of ``positions`` (one copy, no Python loop)."""
+    return sliding_window_view(records, size)[positions]
+
+
+def _decode_fast(records: np.ndarray, offsets: np.ndarray, channel_id: int, out: _Samples) -> None:
+    """Decode the messages of ``channel_id`` whose records start at ``offsets`` in the uint8 ``records``.
+
+    Only the fields wanted are gathered; anything unexpected (different lengths, big-endian CDR, frame_id
+    of varying length) raises _NotFast.
+    """
+    head_size = _MESSAGE_HEADER.itemsize
+    if offsets.min() < 0 or offsets.max() + head_size > len(records):
+        raise _NotFast("message index points outside the chunk")
+    head = _gather(records, offsets, head_size).view(_MESSAGE_HEADER)[:, 0]
+    length = head["length"]
+    if (head["opcode"] != _OP_MESSAGE).any() or (head["channel_id"] != channel_id).any():
+        raise _NotFast("message index does not point at this channel's messages")
+    if (length != length[0]).any() or int(length[0]) < 22 + 16:
+        raise _NotFast("messages of different lengths")
+    size = int(length[0]) - 22
+    payload = offsets + head_size
+    if payload.max() + size > len(records):
+        raise _NotFast("message runs past the chunk")
+    if (records[payload] != 0).any() or (records[payload + 1] != 1).any():
+        raise _NotFast("not little-endian CDR")
+    frame_len = _gather(records, payload + 12, 4).view("<u4")[:, 0]
+    if (frame_len != frame_len[0]).any():
+        raise _NotFast("frame_id of varying length")
+    fields = (cdr.imu_fields if out.kind == "imu" else cdr.magnetic_field_fields)(int(frame_len[0]))
+    layout = cdr.layout(fields)
+    if layout.itemsize != size:
+        raise _NotFast("unexpected message length")
+    if not out.frame_id:
+        start = layout.fields["frame_id"][1] + int(payload[0])
+        out.frame_id = records[start:start + int(frame_len[0]) - 1].tobytes().decode(errors="replace")
+    stamp = _gather(records, payload + layout.fields["sec"][1], 8)
+    values = {"time": cdr.seconds(stamp[:, :4].copy().view("<i4")[:, 0], stamp[:, 4:].copy().view("<u4")[:, 0]),
+              "log_time": head["log_time"]}
+    for name, source, scale in _VECTOR_FIELDS[out.kind]:
+        vectors = _gather(records, payload + layout.fields[source][1], 24).view("<f8")
+        values[name] = vectors * scale if scale != 1.0 else vectors
+    out.put(**values)
+
+
+_GROUP_BYTES = 4 << 20   # decompressed bytes decoded together (cache-friendly, amortises the numpy calls)
+
+
+def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
+    """Decode the chosen channels: chunks decompressed into one reused buffer, a group at a time."""
+    wanted = {imu.id: _Samples("imu", sum(len(c.indexes.get(imu.id, ())) for c in scan.chunks))}
+    mag_out = _Samples("mag", sum(len(c.indexes.get(mag.id, ())) for c in scan.chunks) if mag else 0)
+    if mag is not None:
+        wanted[mag.id] = mag_out
+    buffer = np.empty(_GROUP_BYTES, dtype=np.uint8)
+    offsets, used = {cid: [] for cid in wanted}, 0
+
+    def decode_group():
+        for cid, parts in offsets.items():
+            if parts:
+                _decode_fast(buffer[:used], np.concatenate(parts), cid, wanted[cid])
+                parts.clear()
+
+    for chunk in scan.chunks:
+        if not any(cid in chunk.indexes for cid in wanted):
+            continue
+        size = chunk.uncompressed_size
+        if used + size > len(buffer):
+            decode_group()
+            used = 0
+            if size > len(buffer):
+                buffer = np.empty(size, dtype=np.uint8)
+        records = chunk.__dict__.pop("records", None) or _decompress(data, chunk)
+        if len(records) != size:
+            raise ImutoolError(f"chunk at byte {chunk.position}: {len(records)} bytes after decompression, "
+                               f"its header says {size}")
+        buffer[used:used + size] = np.frombuffer(records, dtype=np.uint8)
+        for cid in wanted:
+            if cid in chunk.indexes:
+                offsets[cid].append(chunk.indexes[cid] + used)
+        used += size
+    decode_group()
+    return wanted[imu.id], mag_out
+
+
+def _read_general(data: bytes, name: str, options) -> tuple:
+    """The mcap library's StreamReader + mcap_ros2's decoder: any layout, any chunking, one message at a time."""
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap_ros2.decoder import DecoderFactory
+
+    scan, factory, messages, truncated = _Scan(), DecoderFactory(), {}, None
+    try:
+        for record in StreamReader(BytesIO(data), record_size_limit=None).records:
+            if isinstance(record, Schema):
+                scan.schemas[record.id] = record
+            elif isinstance(record, Channel):
+                scan.channels[record.id] = record
+            elif isinstance(record, Metadata):
+                scan.metadata.append(record)
+            elif isinstance(record, Message):
+                channel = scan.channels.get(record.channel_id)
+                if channel is not None and _schema_name(scan, channel) in _IMU_TYPES + _MAG_TYPES:
+                    messages.setdefault(record.channel_id, []).append(record)
+    except Exception as exc:  # the library raises EndOfFile, struct.error, zstd errors… where a file was cut
+        truncated = f"{type(exc).__name__}: {exc}"
+    imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
+    mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
+    results = []
+    for channel, kind in ((imu, "imu"), (mag, "mag")):
+        count = len(messages.get(channel.id, ())) if channel is not None else 0
+        out = _Samples(kind, count)
+        results.append(out)
+        if not count:
+            continue
+        decoder = factory.decoder_for("cdr", scan.schemas[channel.schema_id])
+        decoded = [decoder(m.data) for m in messages[channel.id]]
+        sec = np.array([m.header.stamp.sec for m in decoded], dtype=np.int64)
+        sec = np.where(sec >= 2**31, sec - 2**32, sec)   # mcap_ros2 reads the int32 sec as uint32
+        nanosec = np.array([m.header.stamp.nanosec for m in decoded], dtype=np.int64)
+        log_time = np.array([m.log_time for m in messages[channel.id]], dtype=np.uint64)
+        if kind == "imu":
+            vectors = {"acc": _xyz([m.linear_acceleration for m in decoded]),
+                       "gyr": _xyz([m.angular_velocity for m in decoded])}
+        else:
+            vectors = {"mag": _xyz([m.magnetic_field for m in decoded]) / TESLA_PER_UT}
+        out.frame_id = decoded[0].header.frame_id
+        out.put(time=cdr.seconds(sec, nanosec), log_time=log_time, **vectors)
+    return scan, imu, mag, results[0], results[1], truncated
+
+
+def _xyz(vectors) -> np.ndarray:
+    return np.array([(v.x, v.y, v.z) for v in vectors], dtype=np.float64).reshape(-1, 3)
+
+
+def _read_source(source) -> tuple[bytes, str]:
+    if str(source) == "-":
+        return sys.stdin.buffer.read(), "<stdin>"
+    try:
+        with open(source, "rb") as stream:
+            return stream.read(), str(source)
+    except IsADirectoryError:
+        raise ImutoolError(f"{source}: is a directory, not a recording") from None
+    except OSError as exc:
+        raise ImutoolError(f"{source}: cannot read ({exc.strerror})") from None
+
+
+def read(source, options=None):
+    """Read an MCAP file ('-' = stdin) into a :class:`~imutool.Recording` (SI units, mag in µT).
+
+    ``options.imu_topic`` / ``options.mag_topic`` pick the channels when there are several.
+    """
+    from imutool.formats import ReadOptions
+    options = options or ReadOptions()
+    data, name = _read_source(source)
+    try:
+        return _read(data, name, options)
+    except ImutoolError as exc:
+        raise ImutoolError(f"{name}: {exc}") from None
+
+
+def _read(data: bytes, name: str, options):
+    if not data:
+        raise ImutoolError("empty file")
+    if not data.startswith(_MAGIC):
+        raise ImutoolError("not an MCAP file (no MCAP magic at the start)")
+    scan = _scan(data)
+    complete = scan.truncated_at is None and scan.data_end
+    try:
+        if scan.loose_messages:
+            raise _NotFast("messages outside chunks")
+        for i, chunk in enumerate(scan.chunks):
+            known = chunk.indexes and all(cid in scan.channels for cid in chunk.indexes)
+            last_of_cut_file = not complete and i == len(scan.chunks) - 1   # its indexes may be cut short
+            if not known or last_of_cut_file:
+                chunk.records = _decompress(data, chunk)
+                _walk_chunk(chunk.records, chunk, scan)
+        imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
+        mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
+        imu_samples, mag_samples = _read_fast(data, scan, imu, mag)
+        truncated = None if complete else "no data end / footer"
+    except _NotFast:
+        scan, imu, mag, imu_samples, mag_samples, truncated = _read_general(data, name, options)
+    if truncated:
+        warnings.warn(f"{name}: truncated MCAP file ({truncated}; was the recorder killed?): read every complete "
+                      f"chunk ({len(imu_samples.get('time'))} IMU samples); the rest of the file is lost",
+                      stacklevel=3)
+    return _recording(scan, imu, mag, imu_samples, mag_samples, name)
+
+
+def _times(samples: _Samples, what: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Sample times from header.stamp (log_time when all stamps are zero), and the order sorting them."""
+    time = samples.get("time")
+    if len(time) and not time.any():
+        warnings.warn(f"{name}: every {what} header.stamp is zero; using the MCAP log_time instead", stacklevel=4)
+        time = samples.get("log_time").astype(np.float64) * 1e-9
+    order = None
+    if len(time) > 1 and (np.diff(time) < 0).any():
+        order = np.argsort(time, kind="stable")
+        warnings.warn(f"{name}: {what} messages are not in header.stamp order; sorted them by stamp", stacklevel=4)
+        time = time[order]
+    return time, order
+
+
+def _recording(scan: _Scan, imu, mag, imu_samples: _Samples, mag_samples: _Samples, name: str):
+    from imutool.recording import Recording
+    time, order = _times(imu_samples, "IMU", name)
+    acc, gyr = imu_samples.get("acc"), imu_samples.get("gyr")
+    if order is not None:
+        acc, gyr = acc[order], gyr[order]
+    mag_time = mag_values = None
+    if mag is not None:
+        mag_time, order = _times(mag_samples, "magnetometer", name)
+        mag_values = mag_samples.get("mag")
+        if order is not None:
+            mag_values = mag_values[order]
+    meta = {}
+    for record in scan.metadata:
+        if record.name == METADATA_NAME:
+            meta.update(_meta_from_strings(record.metadata))
+        else:
+            meta.setdefault("mcap_metadata", {})[record.name] = dict(record.metadata)
+    meta["mcap"] = {"imu_topic": imu.topic, "frame_id": imu_samples.frame_id}
+    if mag is not None:
+        meta["mcap"]["mag_topic"] = mag.topic
+    return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, meta=meta)
