@@ -39,7 +39,7 @@ FRAME_ID, WORLD_FRAME = "imu_link", "world"
 IMU_TYPE, MAG_TYPE, TF_TYPE = "sensor_msgs/msg/Imu", "sensor_msgs/msg/MagneticField", "tf2_msgs/msg/TFMessage"
 METADATA_NAME = "imutool"
 CALIBRATION_ATTACHMENT = "calibration.yaml"
-TESLA_PER_UT = 1e-6
+UT_PER_TESLA = 1e6
 
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
@@ -286,7 +286,7 @@ def _mag_records(time, mag_ut) -> np.ndarray:
     records = np.zeros(len(time), dtype=_record_dtype(cdr.magnetic_field_fields(len(frame))))
     sec, nanosec, records["log_time"] = _log_time(time)
     cdr.fill_header(records, sec, nanosec, frame)
-    records["magnetic_field"] = np.asarray(mag_ut, dtype=np.float64) * TESLA_PER_UT
+    records["magnetic_field"] = np.asarray(mag_ut, dtype=np.float64) / UT_PER_TESLA
     return records
 
 
@@ -653,7 +653,7 @@ class _Samples:
 
 #: (field, source field, scale) decoded by the fast path for each kind of channel
 _VECTOR_FIELDS = {"imu": (("acc", "linear_acceleration", 1.0), ("gyr", "angular_velocity", 1.0)),
-                  "mag": (("mag", "magnetic_field", 1.0 / TESLA_PER_UT),)}
+                  "mag": (("mag", "magnetic_field", UT_PER_TESLA),)}
 
 
 def _gather(records: np.ndarray, positions: np.ndarray, size: int) -> np.ndarray:
@@ -743,25 +743,34 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
 
 def _read_general(data: bytes, name: str, options) -> tuple:
     """The mcap library's StreamReader + mcap_ros2's decoder: any layout, any chunking, one message at a time."""
-    from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, DataEnd, Message, Metadata, Schema
+    from mcap.stream_reader import CRCValidationError, StreamReader
     from mcap_ros2.decoder import DecoderFactory
 
     scan, factory, messages, truncated = _Scan(), DecoderFactory(), {}, None
+    cut = _scan(data).truncated_at
+    if cut is not None:          # end the stream at the last complete record: the library then stops cleanly
+        data, truncated = data[:cut], f"the last record, at byte {cut}, is incomplete"
     try:
-        for record in StreamReader(BytesIO(data), record_size_limit=None).records:
+        for record in StreamReader(BytesIO(data), validate_crcs=True, record_size_limit=None).records:
             if isinstance(record, Schema):
                 scan.schemas[record.id] = record
             elif isinstance(record, Channel):
                 scan.channels[record.id] = record
             elif isinstance(record, Metadata):
                 scan.metadata.append(record)
+            elif isinstance(record, DataEnd):
+                scan.data_end = True
             elif isinstance(record, Message):
                 channel = scan.channels.get(record.channel_id)
                 if channel is not None and _schema_name(scan, channel) in _IMU_TYPES + _MAG_TYPES:
                     messages.setdefault(record.channel_id, []).append(record)
-    except Exception as exc:  # the library raises EndOfFile, struct.error, zstd errors… where a file was cut
-        truncated = f"{type(exc).__name__}: {exc}"
+    except CRCValidationError as exc:
+        raise ImutoolError(f"the file is corrupt ({exc})") from None
+    except Exception as exc:  # EndOfFile (no footer), struct.error, zstd errors… where a file was cut
+        truncated = truncated or f"no footer ({type(exc).__name__})"
+    if scan.data_end:
+        truncated = None
     imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
     mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
     results = []
@@ -771,8 +780,11 @@ def _read_general(data: bytes, name: str, options) -> tuple:
         results.append(out)
         if not count:
             continue
-        decoder = factory.decoder_for("cdr", scan.schemas[channel.schema_id])
-        decoded = [decoder(m.data) for m in messages[channel.id]]
+        try:
+            decoder = factory.decoder_for("cdr", scan.schemas[channel.schema_id])
+            decoded = [decoder(m.data) for m in messages[channel.id]]
+        except Exception as exc:  # McapROS2DecodeError, struct.error, ValueError from a damaged message
+            raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {exc})") from None
         sec = np.array([m.header.stamp.sec for m in decoded], dtype=np.int64)
         sec = np.where(sec >= 2**31, sec - 2**32, sec)   # mcap_ros2 reads the int32 sec as uint32
         nanosec = np.array([m.header.stamp.nanosec for m in decoded], dtype=np.int64)
@@ -781,7 +793,7 @@ def _read_general(data: bytes, name: str, options) -> tuple:
             vectors = {"acc": _xyz([m.linear_acceleration for m in decoded]),
                        "gyr": _xyz([m.angular_velocity for m in decoded])}
         else:
-            vectors = {"mag": _xyz([m.magnetic_field for m in decoded]) / TESLA_PER_UT}
+            vectors = {"mag": _xyz([m.magnetic_field for m in decoded]) * UT_PER_TESLA}
         out.frame_id = decoded[0].header.frame_id
         out.put(time=cdr.seconds(sec, nanosec), log_time=log_time, **vectors)
     return scan, imu, mag, results[0], results[1], truncated
@@ -817,16 +829,17 @@ def read(source, options=None):
         raise ImutoolError(f"{name}: {exc}") from None
 
 
-def _read(data: bytes, name: str, options):
+def _read(data: bytes, name: str, options, general: bool = False):
+    """Read MCAP bytes; ``general`` forces the mcap-library path (tests compare the two paths)."""
     if not data:
         raise ImutoolError("empty file")
     if not data.startswith(_MAGIC):
         raise ImutoolError("not an MCAP file (no MCAP magic at the start)")
     scan = _scan(data)
-    complete = scan.truncated_at is None and scan.data_end
+    complete = scan.data_end        # a cut summary loses no samples
     try:
-        if scan.loose_messages:
-            raise _NotFast("messages outside chunks")
+        if scan.loose_messages or general:
+            raise _NotFast("messages outside chunks" if scan.loose_messages else "general path asked for")
         for i, chunk in enumerate(scan.chunks):
             known = chunk.indexes and all(cid in scan.channels for cid in chunk.indexes)
             last_of_cut_file = not complete and i == len(scan.chunks) - 1   # its indexes may be cut short
@@ -836,9 +849,13 @@ def _read(data: bytes, name: str, options):
         imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
         mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
         imu_samples, mag_samples = _read_fast(data, scan, imu, mag)
-        truncated = None if complete else "no data end / footer"
+        truncated = None if complete else (
+            f"the last record, at byte {scan.truncated_at}, is incomplete" if scan.truncated_at is not None
+            else "no data end / footer")
     except _NotFast:
         scan, imu, mag, imu_samples, mag_samples, truncated = _read_general(data, name, options)
+    if truncated and not len(imu_samples.get("time")):
+        raise ImutoolError(f"truncated MCAP file ({truncated}) without a single complete chunk of IMU samples")
     if truncated:
         warnings.warn(f"{name}: truncated MCAP file ({truncated}; was the recorder killed?): read every complete "
                       f"chunk ({len(imu_samples.get('time'))} IMU samples); the rest of the file is lost",

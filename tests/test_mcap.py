@@ -1,0 +1,461 @@
+"""MCAP: written as a ROS 2 bag (checked with the mcap library's own reader + mcap_ros2 decoder), ROS 2 bags
+written by mcap_ros2's own writer read back, truncated files, garbage, the streaming writer under SIGKILL."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import warnings
+
+import numpy as np
+import pytest
+from mcap.data_stream import ReadDataStream
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap_ros2.decoder import DecoderFactory
+from mcap_ros2.writer import Writer as Ros2Writer
+from scipy.spatial.transform import Rotation
+
+import imutool
+from imutool.errors import ImutoolError
+from imutool.formats import ReadOptions
+from imutool.formats import mcap as mcapfmt
+from imutool.orientation import Orientation
+from imutool.recording import Recording
+
+from conftest import run_imutool
+
+# Definitions as a different tool might store them: no comments, "MSG:" blocks, short type references.
+FOREIGN_IMU = """std_msgs/Header header
+geometry_msgs/Quaternion orientation
+float64[9] orientation_covariance
+geometry_msgs/Vector3 angular_velocity
+float64[9] angular_velocity_covariance
+geometry_msgs/Vector3 linear_acceleration
+float64[9] linear_acceleration_covariance
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x 0
+float64 y 0
+float64 z 0
+float64 w 1
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+"""
+FOREIGN_MAG = """std_msgs/Header header
+geometry_msgs/Vector3 magnetic_field
+float64[9] magnetic_field_covariance
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+"""
+
+
+def make_recording(n=2000, rate=200.0, mag_rate=50.0, t0=12.5, seed=0, meta=None):
+    rng = np.random.default_rng(seed)
+    time = t0 + np.arange(n) / rate
+    mag_time = t0 + np.arange(int(n * mag_rate / rate)) / mag_rate + 0.001
+    return Recording(time=time, acc=rng.normal(0, 3, (n, 3)), gyr=rng.normal(0, 1, (n, 3)),
+                     mag=rng.normal(0, 40, (len(mag_time), 3)), mag_time=mag_time,
+                     meta=meta if meta is not None else {"device": "test-board", "rate_hz": 200, "axes": [1, 2, 3]})
+
+
+def decoded(path):
+    """Every message of ``path`` decoded by the mcap library's reader and mcap_ros2, by topic."""
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        by_topic = {}
+        for schema, channel, message, ros in reader.iter_decoded_messages(log_time_order=True):
+            by_topic.setdefault(channel.topic, []).append((schema, channel, message, ros))
+        return by_topic, reader.get_summary(), list(reader.iter_metadata()), list(reader.iter_attachments())
+
+
+def stamp_s(ros):
+    return ros.header.stamp.sec + ros.header.stamp.nanosec * 1e-9
+
+
+def xyz(vector):
+    return [vector.x, vector.y, vector.z]
+
+
+def write_foreign_bag(path, imu_topic="/sensors/imu", mag_topic="/sensors/magnetometer", frame="base_imu",
+                      n=1000, frame_ids=None, extra_imu_topic=None, seed=3):
+    """A ROS 2 bag written by mcap_ros2's own writer (1 MiB chunks): IMU at 200 Hz, magnetometer at 50 Hz,
+    plus a std_msgs/String topic. Returns the truth: IMU (t, acc, gyr), mag (t, tesla)."""
+    rng = np.random.default_rng(seed)
+    t_imu = 1_700_000_000.0 + np.arange(n) / 200.0
+    t_mag = t_imu[::4] + 0.0007
+    acc, gyr, mag_t = rng.normal(0, 3, (n, 3)), rng.normal(0, 1, (n, 3)), rng.normal(0, 4e-5, (len(t_mag), 3))
+    with open(path, "wb") as stream:
+        writer = Ros2Writer(stream)
+        imu_schema = writer.register_msgdef("sensor_msgs/msg/Imu", FOREIGN_IMU)
+        mag_schema = writer.register_msgdef("sensor_msgs/msg/MagneticField", FOREIGN_MAG)
+        text_schema = writer.register_msgdef("std_msgs/msg/String", "string data\n")
+        events = sorted([(t, 0, i) for i, t in enumerate(t_imu)] + [(t, 1, i) for i, t in enumerate(t_mag)])
+        for t, kind, i in events:
+            sec, nanosec = int(t), int(round((t - int(t)) * 1e9))
+            log_time = int(round(t * 1e9)) + 3_000_000        # received 3 ms later: time must come from stamp
+            header = {"stamp": {"sec": sec, "nanosec": nanosec},
+                      "frame_id": frame_ids[i % len(frame_ids)] if frame_ids else frame}
+            if kind == 0:
+                message = {"header": header, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                           "orientation_covariance": [-1.0] + [0.0] * 8,
+                           "angular_velocity": dict(zip("xyz", gyr[i])),
+                           "linear_acceleration": dict(zip("xyz", acc[i]))}
+                writer.write_message(imu_topic, imu_schema, message, log_time=log_time)
+                if extra_imu_topic:
+                    writer.write_message(extra_imu_topic, imu_schema, message, log_time=log_time)
+            else:
+                writer.write_message(mag_topic, mag_schema,
+                                     {"header": header, "magnetic_field": dict(zip("xyz", mag_t[i]))},
+                                     log_time=log_time)
+            if i % 100 == 0 and kind == 0:
+                writer.write_message("/chatter", text_schema, {"data": f"hello {i}"}, log_time=log_time)
+        writer.finish()
+    return (t_imu, acc, gyr), (t_mag, mag_t)
+
+
+# ------------------------------------------------------------------------------------- what we write
+
+
+def test_written_file_decodes_with_the_mcap_library_as_a_ros2_bag(tmp_path):
+    rec = make_recording()
+    path = tmp_path / "rec.mcap"
+    calibration = "format: imutool-calibration\nversion: 1\ngyroscope:\n  offset: [0.1, 0.2, 0.3]\n"
+    mcapfmt.write(rec, path, calibration=calibration)
+    by_topic, summary, metadata, attachments = decoded(path)
+
+    assert sorted(by_topic) == ["/imu/data_raw", "/imu/mag"]
+    imu, mag = by_topic["/imu/data_raw"], by_topic["/imu/mag"]
+    assert imu[0][0].name == "sensor_msgs/msg/Imu" and imu[0][0].encoding == "ros2msg"
+    assert mag[0][0].name == "sensor_msgs/msg/MagneticField"
+    assert imu[0][1].message_encoding == "cdr"
+    assert len(imu) == len(rec) and len(mag) == len(rec.mag_time)
+    np.testing.assert_array_equal([xyz(m[3].linear_acceleration) for m in imu], rec.acc)
+    np.testing.assert_array_equal([xyz(m[3].angular_velocity) for m in imu], rec.gyr)
+    np.testing.assert_allclose([xyz(m[3].magnetic_field) for m in mag], rec.mag * 1e-6, rtol=1e-15)  # tesla
+    np.testing.assert_allclose([stamp_s(m[3]) for m in imu], rec.time, atol=1e-9, rtol=0)
+    np.testing.assert_allclose([stamp_s(m[3]) for m in mag], rec.mag_time, atol=1e-9, rtol=0)
+    assert {m[3].header.frame_id for m in imu + mag} == {"imu_link"}
+    assert all(m[3].orientation_covariance[0] == -1 for m in imu)           # REP-145: no orientation
+    assert all(m[2].log_time == round(t * 1e9) for m, t in zip(imu, rec.time))
+    assert summary.statistics.message_count == len(rec) + len(rec.mag_time)
+    assert all(c.compression == "zstd" and c.uncompressed_size <= 64 * 1024 + 400 for c in summary.chunk_indexes)
+    assert len(summary.chunk_indexes) > 5
+    assert [(m.name, m.metadata["device"]) for m in metadata] == [("imutool", "test-board")]
+    assert [(a.name, a.data.decode()) for a in attachments] == [("calibration.yaml", calibration)]
+    with open(path, "rb") as stream:   # chunk CRCs are right
+        assert sum(isinstance(r, Message) for r in StreamReader(stream, validate_crcs=True).records) == \
+            len(rec) + len(rec.mag_time)
+
+
+def test_round_trip(tmp_path):
+    rec = make_recording(meta={"device": "board", "port": "/dev/ttyUSB0", "raw_units": {"acc": "g"}, "n": 3})
+    path = tmp_path / "rec.mcap"
+    imutool.save(rec, path)
+    back = imutool.load(path)
+    np.testing.assert_allclose(back.time, rec.time, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(back.mag_time, rec.mag_time, atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(back.acc, rec.acc)
+    np.testing.assert_array_equal(back.gyr, rec.gyr)
+    np.testing.assert_allclose(back.mag, rec.mag, rtol=1e-14)
+    assert {k: v for k, v in back.meta.items() if k != "mcap"} == rec.meta
+    assert back.meta["mcap"] == {"imu_topic": "/imu/data_raw", "mag_topic": "/imu/mag", "frame_id": "imu_link"}
+
+
+def test_round_trip_without_mag_with_nan_and_large_times(tmp_path):
+    time = 1_765_000_000.0 + np.arange(500) * 0.01     # unix epoch times: 1 ns resolution survives
+    acc = np.ones((500, 3))
+    acc[10] = np.nan                                    # a sample without accelerometer
+    rec = Recording(time, acc, np.zeros((500, 3)))
+    path = tmp_path / "r.mcap"
+    mcapfmt.write(rec, path)
+    back = imutool.load(path)
+    assert not back.has_mag and back.mag is None
+    np.testing.assert_allclose(back.time, time, atol=1e-6, rtol=0)
+    np.testing.assert_array_equal(back.acc, acc)
+    assert sorted(decoded(path)[0]) == ["/imu/data_raw"]
+
+
+def test_write_rejects_times_mcap_cannot_hold_and_leaves_no_file(tmp_path):
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(b"previous")
+    rec = Recording(np.array([-1.0, 0.0]), np.zeros((2, 3)), np.zeros((2, 3)))
+    with pytest.raises(ImutoolError, match="between 0 and 2\\^31"):
+        mcapfmt.write(rec, path)
+    assert path.read_bytes() == b"previous"
+    assert os.listdir(tmp_path) == ["bad.mcap"]
+
+
+def test_write_to_stdout_pipe_and_read_from_stdin(tmp_path):
+    rec = make_recording(n=800)
+    source = tmp_path / "in.mcap"
+    mcapfmt.write(rec, source)
+    script = ("import sys, imutool; r = imutool.load(sys.argv[1]); "
+              "imutool.save(r, '-', format='mcap')")
+    piped = subprocess.run([sys.executable, "-c", script, str(source)], capture_output=True, check=True).stdout
+    assert piped[:8] == b"\x89MCAP0\r\n"
+    by_topic, summary, _, _ = decoded_bytes(piped, tmp_path)
+    assert len(by_topic["/imu/data_raw"]) == 800 and summary.statistics.message_count == 1000
+    script = "import imutool; r = imutool.load('-'); print(len(r), len(r.mag_time), repr(float(r.acc[5, 1])))"
+    out = subprocess.run([sys.executable, "-c", script], input=piped, capture_output=True, check=True).stdout
+    assert out.decode().split() == ["800", "200", repr(float(rec.acc[5, 1]))]
+
+
+def decoded_bytes(data, tmp_path):
+    path = tmp_path / "piped.mcap"
+    path.write_bytes(data)
+    return decoded(path)
+
+
+def test_write_orientation_for_foxglove(tmp_path):
+    rng = np.random.default_rng(5)
+    truth = Rotation.random(50, random_state=rng)
+    q_ned = truth.as_quat()[:, [3, 0, 1, 2]]
+    orientation = Orientation(time=np.arange(50) * 0.01, quat=q_ned, frame="ned")
+    path = tmp_path / "ori.mcap"
+    mcapfmt.write_orientation(orientation, path)
+    by_topic, _, metadata, _ = decoded(path)
+    assert sorted(by_topic) == ["/imu/data", "/tf"]
+    assert by_topic["/tf"][0][0].name == "tf2_msgs/msg/TFMessage"
+    # NED -> ENU: x_e = y_n, y_e = x_n, z_e = -z_n, applied to the earth side of body->earth rotations.
+    enu = Rotation.from_matrix([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]]) * truth
+    for (_, _, _, imu), (_, _, _, tf), expected in zip(by_topic["/imu/data"], by_topic["/tf"], enu):
+        q_imu = [imu.orientation.x, imu.orientation.y, imu.orientation.z, imu.orientation.w]
+        transform = tf.transforms[0]
+        r = transform.transform.rotation
+        assert (transform.header.frame_id, transform.child_frame_id) == ("world", "imu_link")
+        assert Rotation.from_quat(q_imu).approx_equal(expected, atol=1e-12)
+        assert Rotation.from_quat([r.x, r.y, r.z, r.w]).approx_equal(expected, atol=1e-12)
+        assert imu.angular_velocity_covariance[0] == -1 and imu.orientation_covariance[0] == 0
+    assert metadata[0].metadata["earth_frame"] == "enu" and metadata[0].metadata["source_frame"] == "ned"
+
+
+# ------------------------------------------------------------------------------------- foreign bags
+
+
+def test_reads_a_ros2_bag_written_by_mcap_ros2(tmp_path):
+    path = tmp_path / "robot.mcap"
+    (t_imu, acc, gyr), (t_mag, mag_t) = write_foreign_bag(path)
+    rec = imutool.load(path)
+    np.testing.assert_allclose(rec.time, t_imu, atol=1e-6, rtol=0)      # header.stamp, not log_time
+    np.testing.assert_array_equal(rec.acc, acc)
+    np.testing.assert_array_equal(rec.gyr, gyr)
+    np.testing.assert_allclose(rec.mag_time, t_mag, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(rec.mag, mag_t * 1e6, rtol=1e-13)        # tesla -> µT
+    assert rec.rate == pytest.approx(200, rel=1e-3) and rec.mag_rate == pytest.approx(50, rel=1e-3)
+    assert rec.meta["mcap"] == {"imu_topic": "/sensors/imu", "mag_topic": "/sensors/magnetometer",
+                                "frame_id": "base_imu"}
+
+
+def test_fast_and_general_paths_agree(tmp_path):
+    for name, maker in (("ours.mcap", lambda p: mcapfmt.write(make_recording(), p)),
+                        ("foreign.mcap", write_foreign_bag)):
+        path = tmp_path / name
+        maker(path)
+        data = path.read_bytes()
+        fast = mcapfmt._read(data, name, ReadOptions())
+        general = mcapfmt._read(data, name, ReadOptions(), general=True)
+        for field in ("time", "acc", "gyr", "mag_time", "mag"):
+            np.testing.assert_array_equal(getattr(fast, field), getattr(general, field), err_msg=field)
+        assert fast.meta == general.meta
+
+
+def test_varying_frame_id_lengths_use_the_general_path(tmp_path):
+    path = tmp_path / "frames.mcap"
+    (t_imu, acc, gyr), (t_mag, mag_t) = write_foreign_bag(path, frame_ids=["a", "imu_link_long_name"], n=400)
+    data = path.read_bytes()
+    scan = mcapfmt._scan(data)
+    imu = next(c for c in scan.channels.values() if c.topic == "/sensors/imu")
+    with pytest.raises(mcapfmt._NotFast):
+        mcapfmt._read_fast(data, scan, imu, None)
+    rec = imutool.load(path)
+    np.testing.assert_array_equal(rec.acc, acc)
+    np.testing.assert_allclose(rec.mag, mag_t * 1e6, rtol=1e-13)
+
+
+def test_several_imu_topics_need_a_choice(tmp_path):
+    path = tmp_path / "two.mcap"
+    (t_imu, acc, _), _ = write_foreign_bag(path, extra_imu_topic="/imu/filtered", n=200)
+    with pytest.raises(ImutoolError) as error:
+        imutool.load(path)
+    message = str(error.value)
+    assert "/imu/filtered" in message and "/sensors/imu" in message and "--imu-topic" in message
+    assert "\n" not in message
+    rec = imutool.load(path, imu_topic="/imu/filtered")
+    np.testing.assert_array_equal(rec.acc, acc)
+    with pytest.raises(ImutoolError, match="no sensor_msgs/msg/Imu topic '/nope'.*/imu/filtered"):
+        imutool.load(path, imu_topic="/nope")
+    with pytest.raises(ImutoolError, match="MagneticField topic '/nope'.*/sensors/magnetometer"):
+        imutool.load(path, imu_topic="/sensors/imu", mag_topic="/nope")
+
+
+def test_convert_cli_reads_a_foreign_bag(tmp_path):
+    if run_imutool("convert", "--help").returncode != 0:
+        pytest.skip("the convert command is not on this branch yet")
+    path = tmp_path / "robot.mcap"
+    (t_imu, acc, gyr), _ = write_foreign_bag(path, n=400)
+    out = tmp_path / "robot.csv"
+    run_imutool("convert", path, out, check=True)
+    back = imutool.load(out)
+    np.testing.assert_allclose(back.acc, acc, rtol=1e-12)
+    np.testing.assert_allclose(back.time, t_imu, atol=1e-6, rtol=0)
+
+
+# ------------------------------------------------------------------------------------- truncated files
+
+
+def complete_chunk_counts(path, cut):
+    """IMU and mag message counts in the chunks that end at or before byte ``cut`` (mcap library)."""
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+        topics = {c.id: c.topic for c in summary.channels.values()}
+        counts = {"/imu/data_raw": 0, "/imu/mag": 0}
+        for index in summary.chunk_indexes:
+            if index.chunk_start_offset + index.chunk_length > cut:
+                continue
+            stream.seek(index.chunk_start_offset + 9)
+            for record in breakup_chunk(Chunk.read(ReadDataStream(stream))):
+                if isinstance(record, Message):
+                    counts[topics[record.channel_id]] += 1
+    return counts["/imu/data_raw"], counts["/imu/mag"]
+
+
+def test_truncated_file_yields_every_complete_chunk_and_a_warning(tmp_path):
+    rec = make_recording(n=3000)
+    full = tmp_path / "full.mcap"
+    mcapfmt.write(rec, full)
+    data = full.read_bytes()
+    with open(full, "rb") as stream:
+        chunks = make_reader(stream).get_summary().chunk_indexes
+    second_end = chunks[1].chunk_start_offset + chunks[1].chunk_length
+    cuts = [chunks[0].chunk_start_offset + 20, second_end, second_end + 30, len(data) // 2 + 7,
+            chunks[-1].chunk_start_offset + chunks[-1].chunk_length + 3, len(data) - 10]
+    for cut in cuts:
+        path = tmp_path / f"cut{cut}.mcap"
+        path.write_bytes(data[:cut])
+        imu_expected, mag_expected = complete_chunk_counts(full, cut)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if imu_expected == 0:
+                with pytest.raises(ImutoolError):
+                    imutool.load(path)
+                continue
+            back = imutool.load(path)
+        truncation = [str(w.message) for w in caught if "truncated MCAP" in str(w.message)]
+        if cut == len(data) - 10:            # only the footer is cut: every sample is there, nothing to say
+            assert len(back) == len(rec) and not truncation
+        else:
+            assert len(truncation) == 1 and str(path) in truncation[0], cut
+        assert len(back) == imu_expected and len(back.mag_time) == mag_expected, cut
+        np.testing.assert_array_equal(back.acc, rec.acc[:imu_expected])
+        np.testing.assert_allclose(back.mag_time, rec.mag_time[:mag_expected], atol=1e-9, rtol=0)
+        np.testing.assert_allclose(back.mag, rec.mag[:mag_expected], rtol=1e-14)
+
+
+def test_recorder_killed_by_sigkill_leaves_a_readable_file(tmp_path):
+    path = tmp_path / "live.mcap"
+    script = textwrap.dedent(f"""
+        import sys, time, numpy as np
+        from imutool.formats.mcap import RecordingWriter
+        writer = RecordingWriter({str(path)!r}, meta={{"device": "fake", "port": "/dev/pty"}})
+        for k in range(300):                       # 3000 samples at 100 Hz in batches of 10
+            t = (k * 10 + np.arange(10)) / 100.0
+            values = np.column_stack([t, -t, t * 2])
+            mag = np.full((10, 3), np.nan)
+            mag[::5] = values[::5] * 10
+            writer.add_imu(t, values, values * 0.1, mag=mag)
+        print("ready", flush=True)
+        time.sleep(60)
+    """)
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE)
+    try:
+        assert child.stdout.readline().strip() == b"ready"
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    with pytest.warns(UserWarning, match="truncated"):
+        back = imutool.load(path)
+    lost = 3000 - len(back)
+    assert 0 <= lost <= (64 * 1024) // 355 + 1     # at most the last 64 KiB chunk
+    t = np.arange(len(back)) / 100.0
+    np.testing.assert_allclose(back.time, t, atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(back.acc, np.column_stack([t, -t, t * 2]))
+    np.testing.assert_array_equal(back.mag_time, back.time[::5][:len(back.mag_time)])
+    assert back.meta["device"] == "fake"
+
+
+def test_streaming_writer_close_finishes_the_file(tmp_path):
+    path = tmp_path / "live.mcap"
+    with mcapfmt.RecordingWriter(path, meta={"device": "d"}) as writer:
+        for k in range(50):
+            t = k * 0.1 + np.arange(10) * 0.01
+            writer.add_imu(t, np.ones((10, 3)) * k, np.zeros((10, 3)))
+            writer.add_mag(t[:2], np.full((2, 3), 30.0))
+        writer.meta["stop_reason"] = "ctrl-c"
+    by_topic, summary, metadata, _ = decoded(path)
+    assert len(by_topic["/imu/data_raw"]) == 500 and len(by_topic["/imu/mag"]) == 100
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back = imutool.load(path)
+    assert back.meta["stop_reason"] == "ctrl-c" and back.meta["device"] == "d"
+    np.testing.assert_allclose(back.mag, 30.0)
+
+
+# ------------------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"", "empty file"),
+    (b"time,ax\n1,2\n", "not an MCAP file"),
+    (os.urandom(5000), "not an MCAP file"),
+    (b"\x89MCAP0\r\n" + b"\x07" * 300, "no sensor_msgs/msg/Imu channel"),
+    (b"\x89MCAP0\r\n", "no sensor_msgs/msg/Imu channel"),
+])
+def test_garbage_gives_a_one_line_error(tmp_path, content, message):
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(content)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ImutoolError, match=message) as error:
+            mcapfmt.read(path)
+    assert "\n" not in str(error.value) and str(path) in str(error.value)
+
+
+def test_bag_without_imu_lists_its_topics(tmp_path):
+    path = tmp_path / "chatter.mcap"
+    with open(path, "wb") as stream:
+        writer = Ros2Writer(stream)
+        schema = writer.register_msgdef("std_msgs/msg/String", "string data\n")
+        writer.write_message("/chatter", schema, {"data": "hi"}, log_time=1)
+        writer.finish()
+    with pytest.raises(ImutoolError, match=r"no sensor_msgs/msg/Imu channel \(topics: /chatter \[std_msgs/msg/String\]\)"):
+        imutool.load(path)
+
+
+def test_corrupt_chunk_is_an_error_not_a_traceback(tmp_path):
+    path = tmp_path / "rec.mcap"
+    mcapfmt.write(make_recording(n=500), path)
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as stream:
+        first = make_reader(stream).get_summary().chunk_indexes[0]
+    middle = first.chunk_start_offset + first.chunk_length // 2
+    data[middle:middle + 64] = bytes(64)
+    path.write_bytes(bytes(data))
+    with pytest.raises(ImutoolError, match="chunk at byte"):
+        imutool.load(path)
