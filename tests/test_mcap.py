@@ -94,7 +94,7 @@ def xyz(vector):
 
 
 def write_foreign_bag(path, imu_topic="/sensors/imu", mag_topic="/sensors/magnetometer", frame="base_imu",
-                      n=1000, frame_ids=None, extra_imu_topic=None, seed=3):
+                      n=1000, frame_ids=None, extra_imu_topic=None, seed=3, chunk_size=1024 * 1024):
     """A ROS 2 bag written by mcap_ros2's own writer (1 MiB chunks): IMU at 200 Hz, magnetometer at 50 Hz,
     plus a std_msgs/String topic. Returns the truth: IMU (t, acc, gyr), mag (t, tesla)."""
     rng = np.random.default_rng(seed)
@@ -102,7 +102,7 @@ def write_foreign_bag(path, imu_topic="/sensors/imu", mag_topic="/sensors/magnet
     t_mag = t_imu[::4] + 0.0007
     acc, gyr, mag_t = rng.normal(0, 3, (n, 3)), rng.normal(0, 1, (n, 3)), rng.normal(0, 4e-5, (len(t_mag), 3))
     with open(path, "wb") as stream:
-        writer = Ros2Writer(stream)
+        writer = Ros2Writer(stream, chunk_size=chunk_size)
         imu_schema = writer.register_msgdef("sensor_msgs/msg/Imu", FOREIGN_IMU)
         mag_schema = writer.register_msgdef("sensor_msgs/msg/MagneticField", FOREIGN_MAG)
         text_schema = writer.register_msgdef("std_msgs/msg/String", "string data\n")
@@ -320,12 +320,12 @@ def test_convert_cli_reads_a_foreign_bag(tmp_path):
 # ------------------------------------------------------------------------------------- truncated files
 
 
-def complete_chunk_counts(path, cut):
+def complete_chunk_counts(path, cut, imu_topic="/imu/data_raw", mag_topic="/imu/mag"):
     """IMU and mag message counts in the chunks that end at or before byte ``cut`` (mcap library)."""
     with open(path, "rb") as stream:
         summary = make_reader(stream).get_summary()
         topics = {c.id: c.topic for c in summary.channels.values()}
-        counts = {"/imu/data_raw": 0, "/imu/mag": 0}
+        counts = {topic: 0 for topic in topics.values()}
         for index in summary.chunk_indexes:
             if index.chunk_start_offset + index.chunk_length > cut:
                 continue
@@ -333,7 +333,7 @@ def complete_chunk_counts(path, cut):
             for record in breakup_chunk(Chunk.read(ReadDataStream(stream))):
                 if isinstance(record, Message):
                     counts[topics[record.channel_id]] += 1
-    return counts["/imu/data_raw"], counts["/imu/mag"]
+    return counts[imu_topic], counts[mag_topic]
 
 
 def test_truncated_file_yields_every_complete_chunk_and_a_warning(tmp_path):
@@ -344,7 +344,9 @@ def test_truncated_file_yields_every_complete_chunk_and_a_warning(tmp_path):
     with open(full, "rb") as stream:
         chunks = make_reader(stream).get_summary().chunk_indexes
     second_end = chunks[1].chunk_start_offset + chunks[1].chunk_length
-    cuts = [chunks[0].chunk_start_offset + 20, second_end, second_end + 30, len(data) // 2 + 7,
+    mag_index_of_second = chunks[1].message_index_offsets[2]     # its IMU index is complete, its mag index cut
+    cuts = [chunks[0].chunk_start_offset + 20, second_end, second_end + 30, mag_index_of_second + 5,
+            len(data) // 2 + 7,
             chunks[-1].chunk_start_offset + chunks[-1].chunk_length + 3, len(data) - 10]
     for cut in cuts:
         path = tmp_path / f"cut{cut}.mcap"
@@ -366,6 +368,26 @@ def test_truncated_file_yields_every_complete_chunk_and_a_warning(tmp_path):
         np.testing.assert_array_equal(back.acc, rec.acc[:imu_expected])
         np.testing.assert_allclose(back.mag_time, rec.mag_time[:mag_expected], atol=1e-9, rtol=0)
         np.testing.assert_allclose(back.mag, rec.mag[:mag_expected], rtol=1e-14)
+
+
+def test_truncated_foreign_bag_with_channels_inside_chunks(tmp_path):
+    """mcap_ros2's writer puts schemas and channels inside the chunks: a cut file has no summary to list them."""
+    full = tmp_path / "robot.mcap"
+    (t_imu, acc, gyr), (t_mag, mag_t) = write_foreign_bag(full, n=3000, chunk_size=32 * 1024)
+    data = full.read_bytes()
+    cut = len(data) * 2 // 3
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(data[:cut])
+    imu_expected, mag_expected = complete_chunk_counts(full, cut, "/sensors/imu", "/sensors/magnetometer")
+    assert 0 < imu_expected < 3000
+    with pytest.warns(UserWarning, match="truncated MCAP"):
+        fast = imutool.load(path)
+    with pytest.warns(UserWarning, match="truncated MCAP"):
+        general = mcapfmt._read(data[:cut], "cut.mcap", ReadOptions(), general=True)
+    for rec in (fast, general):
+        assert len(rec) == imu_expected and len(rec.mag_time) == mag_expected
+        np.testing.assert_array_equal(rec.gyr, gyr[:imu_expected])
+        np.testing.assert_allclose(rec.mag, mag_t[:mag_expected] * 1e6, rtol=1e-13)
 
 
 def test_recorder_killed_by_sigkill_leaves_a_readable_file(tmp_path):
