@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from io import BytesIO
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
+from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from imutool import __version__
 from imutool.errors import ImutoolError
@@ -78,7 +78,9 @@ class _Container:
 
         self._stream, self._flush_chunks = stream, flush_chunks
         self._builder = RecordBuilder()
-        self._compressor = zstandard.ZstdCompressor()
+        # level 1: as small as level 3 on IMU data, faster; the frame checksum (XXH64) lets readers
+        # verify a chunk far faster than its CRC-32
+        self._compressor = zstandard.ZstdCompressor(level=1, write_checksum=True)
         self._schemas, self._channels = {}, {}
         self._chunk_indexes, self._attachment_indexes, self._metadata_indexes = [], [], []
         self._pending: dict[int, list] = {}
@@ -168,7 +170,9 @@ class _Container:
             merged_times = np.empty(count, dtype=np.uint64)
             for k in range(len(ids)):
                 where = label[:count] == k
-                data[np.repeat(where, sizes[:count])] = raws[k][:taken[k]].ravel()
+                width = raws[k].shape[1]   # rows of ``width`` bytes starting at every byte of ``data``:
+                rows = as_strided(data, shape=(len(data) - width + 1, width), strides=(1, 1), writeable=True)
+                rows[starts[:count][where]] = raws[k][:taken[k]]   # messages never overlap: a row scatter
                 merged_times[where] = times[k][:taken[k]]
             bounds = np.concatenate([[0], np.flatnonzero(np.diff(chunk_of[:count])) + 1, [count]])
             for i0, i1 in zip(bounds[:-1], bounds[1:]):
@@ -488,6 +492,7 @@ class _Chunk:
     data: slice            # where its (compressed) records are
     compression: str
     uncompressed_size: int
+    crc: int               # CRC-32 of the decompressed records (0 = none)
     indexes: dict = field(default_factory=dict)   # channel id -> message record offsets in the chunk
 
 
@@ -527,8 +532,8 @@ def _scan(data: bytes) -> _Scan:
             start = body + 40 + clen
             if start + rlen > end:
                 raise ImutoolError(f"chunk at byte {pos} is malformed (records run past the record)")
-            (usize,) = struct.unpack_from("<Q", data, body + 16)
-            scan.chunks.append(_Chunk(pos, slice(start, start + rlen), compression, usize))
+            usize, crc = struct.unpack_from("<QI", data, body + 16)
+            scan.chunks.append(_Chunk(pos, slice(start, start + rlen), compression, usize, crc))
         elif opcode == _OP_MESSAGE_INDEX and scan.chunks and length >= 6:
             channel_id, rlen = struct.unpack_from("<HI", data, body)
             pairs = np.frombuffer(data, dtype="<u8", count=min(rlen, length - 6) // 8, offset=body + 6)
@@ -559,18 +564,32 @@ def _zstd():
 
 
 def _decompress(data: bytes, chunk: _Chunk) -> bytes:
+    """A chunk's records, verified: by the zstd frame checksum when it has one (ours), else by its CRC-32."""
+    import zlib
     raw = memoryview(data)[chunk.data]
+    verified = False
     try:
         if chunk.compression == "zstd":
-            return _zstd().decompress(raw, max_output_size=chunk.uncompressed_size)
-        if chunk.compression == "lz4":
+            import zstandard
+            verified = zstandard.get_frame_parameters(raw).has_checksum
+            records = _zstd().decompress(raw, max_output_size=chunk.uncompressed_size)
+        elif chunk.compression == "lz4":
             import lz4.frame
-            return lz4.frame.decompress(raw)
-        if chunk.compression == "":
-            return raw.tobytes()
+            records = lz4.frame.decompress(raw)
+        elif chunk.compression == "":
+            records = raw.tobytes()
+        else:
+            raise ImutoolError(f"chunk at byte {chunk.position}: unsupported compression {chunk.compression!r}")
+    except ImutoolError:
+        raise
     except Exception as exc:  # zstandard.ZstdError, RuntimeError from lz4: a damaged chunk
-        raise ImutoolError(f"chunk at byte {chunk.position} cannot be decompressed ({exc})") from None
-    raise ImutoolError(f"chunk at byte {chunk.position}: unsupported compression {chunk.compression!r}")
+        raise ImutoolError(f"chunk at byte {chunk.position} is corrupt ({exc})") from None
+    if len(records) != chunk.uncompressed_size:
+        raise ImutoolError(f"chunk at byte {chunk.position} is corrupt ({len(records)} bytes after "
+                           f"decompression, its header says {chunk.uncompressed_size})")
+    if not verified and chunk.crc and zlib.crc32(records) != chunk.crc:
+        raise ImutoolError(f"chunk at byte {chunk.position} is corrupt (CRC mismatch)")
+    return records
 
 
 def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> None:
@@ -651,9 +670,16 @@ class _Samples:
         return self.arrays[name][:self.filled]
 
 
-#: (field, source field, scale) decoded by the fast path for each kind of channel
-_VECTOR_FIELDS = {"imu": (("acc", "linear_acceleration", 1.0), ("gyr", "angular_velocity", 1.0)),
-                  "mag": (("mag", "magnetic_field", UT_PER_TESLA),)}
+#: The record header plus the first 16 payload bytes: CDR encapsulation, header.stamp, frame_id length.
+_MESSAGE_PREFIX = np.dtype({
+    "names": list(_MESSAGE_HEADER.names) + ["cdr_kind", "sec", "nanosec", "frame_len"],
+    "formats": [_MESSAGE_HEADER.fields[n][0] for n in _MESSAGE_HEADER.names] + ["<u2", "<i4", "<u4", "<u4"],
+    "offsets": [_MESSAGE_HEADER.fields[n][1] for n in _MESSAGE_HEADER.names] + [31, 35, 39, 43],
+    "itemsize": 47})
+
+#: Per kind of channel: the CDR fields, and the vectors wanted (name, source field, scale to imutool units).
+_KINDS = {"imu": (cdr.imu_fields, (("gyr", "angular_velocity", 1.0), ("acc", "linear_acceleration", 1.0))),
+          "mag": (cdr.magnetic_field_fields, (("mag", "magnetic_field", UT_PER_TESLA),))}
 
 
 def _gather(records: np.ndarray, positions: np.ndarray, size: int) -> np.ndarray:
@@ -664,40 +690,35 @@ def _gather(records: np.ndarray, positions: np.ndarray, size: int) -> np.ndarray
 def _decode_fast(records: np.ndarray, offsets: np.ndarray, channel_id: int, out: _Samples) -> None:
     """Decode the messages of ``channel_id`` whose records start at ``offsets`` in the uint8 ``records``.
 
-    Only the fields wanted are gathered; anything unexpected (different lengths, big-endian CDR, frame_id
-    of varying length) raises _NotFast.
+    Two gathers per call: the record header + stamp, and the span holding the wanted vectors. Anything
+    unexpected (different lengths, big-endian CDR, frame_id of varying length) raises _NotFast.
     """
-    head_size = _MESSAGE_HEADER.itemsize
-    if offsets.min() < 0 or offsets.max() + head_size > len(records):
+    if offsets.min() < 0 or offsets.max() + _MESSAGE_PREFIX.itemsize > len(records):
         raise _NotFast("message index points outside the chunk")
-    head = _gather(records, offsets, head_size).view(_MESSAGE_HEADER)[:, 0]
-    length = head["length"]
+    head = _gather(records, offsets, _MESSAGE_PREFIX.itemsize).view(_MESSAGE_PREFIX)[:, 0]
+    length, frame_len = head["length"], head["frame_len"]
     if (head["opcode"] != _OP_MESSAGE).any() or (head["channel_id"] != channel_id).any():
         raise _NotFast("message index does not point at this channel's messages")
-    if (length != length[0]).any() or int(length[0]) < 22 + 16:
-        raise _NotFast("messages of different lengths")
-    size = int(length[0]) - 22
-    payload = offsets + head_size
-    if payload.max() + size > len(records):
-        raise _NotFast("message runs past the chunk")
-    if (records[payload] != 0).any() or (records[payload + 1] != 1).any():
+    if (length != length[0]).any() or (frame_len != frame_len[0]).any():
+        raise _NotFast("messages of different lengths or frame_id of varying length")
+    if (head["cdr_kind"] != 0x0100).any():           # bytes 00 01: CDR little-endian
         raise _NotFast("not little-endian CDR")
-    frame_len = _gather(records, payload + 12, 4).view("<u4")[:, 0]
-    if (frame_len != frame_len[0]).any():
-        raise _NotFast("frame_id of varying length")
-    fields = (cdr.imu_fields if out.kind == "imu" else cdr.magnetic_field_fields)(int(frame_len[0]))
-    layout = cdr.layout(fields)
-    if layout.itemsize != size:
+    fields, vectors = _KINDS[out.kind]
+    layout = cdr.layout(fields(int(frame_len[0])))
+    size = int(length[0]) - 22
+    if layout.itemsize != size or offsets.max() + _MESSAGE_HEADER.itemsize + size > len(records):
         raise _NotFast("unexpected message length")
+    payload = offsets + _MESSAGE_HEADER.itemsize
     if not out.frame_id:
         start = layout.fields["frame_id"][1] + int(payload[0])
         out.frame_id = records[start:start + int(frame_len[0]) - 1].tobytes().decode(errors="replace")
-    stamp = _gather(records, payload + layout.fields["sec"][1], 8)
-    values = {"time": cdr.seconds(stamp[:, :4].copy().view("<i4")[:, 0], stamp[:, 4:].copy().view("<u4")[:, 0]),
-              "log_time": head["log_time"]}
-    for name, source, scale in _VECTOR_FIELDS[out.kind]:
-        vectors = _gather(records, payload + layout.fields[source][1], 24).view("<f8")
-        values[name] = vectors * scale if scale != 1.0 else vectors
+    first = min(layout.fields[source][1] for _, source, _ in vectors)
+    span = max(layout.fields[source][1] for _, source, _ in vectors) + 24 - first
+    block = _gather(records, payload + first, span).view("<f8")
+    values = {"time": cdr.seconds(head["sec"], head["nanosec"]), "log_time": head["log_time"]}
+    for name, source, scale in vectors:
+        column = (layout.fields[source][1] - first) // 8
+        values[name] = block[:, column:column + 3] * scale if scale != 1.0 else block[:, column:column + 3]
     out.put(**values)
 
 
@@ -729,9 +750,6 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
             if size > len(buffer):
                 buffer = np.empty(size, dtype=np.uint8)
         records = chunk.__dict__.pop("records", None) or _decompress(data, chunk)
-        if len(records) != size:
-            raise ImutoolError(f"chunk at byte {chunk.position}: {len(records)} bytes after decompression, "
-                               f"its header says {size}")
         buffer[used:used + size] = np.frombuffer(records, dtype=np.uint8)
         for cid in wanted:
             if cid in chunk.indexes:

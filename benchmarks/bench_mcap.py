@@ -1,0 +1,124 @@
+"""MCAP write/read throughput: imutool's bulk numpy paths next to the mcap library's per-message ones.
+
+    python benchmarks/bench_mcap.py [--samples 1000000] [--subset 50000]
+
+A recording of N IMU samples at 200 Hz plus magnetometer at 50 Hz (N/4 samples) is written with
+``imutool.formats.mcap.write`` and read back with ``imutool.load`` (wall time, best of --repeat runs).
+The peers, in the same run: the mcap library's reader (``make_reader`` + mcap_ros2 ``DecoderFactory``,
+``iter_decoded_messages``) and mcap_ros2's ``Writer`` (per-message CDR encoder), both measured on the first
+--subset IMU samples (+ their mag samples) and extrapolated linearly to N — they are ~100× slower,
+and per-message cost does not depend on file length.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import numpy as np
+
+
+def recording(n: int):
+    from imutool.recording import Recording
+    rng = np.random.default_rng(0)
+    t = np.arange(n) / 200.0
+    mag_time = np.arange(n // 4) / 50.0 + 0.001
+    return Recording(time=t, acc=rng.normal(0, 3, (n, 3)), gyr=rng.normal(0, 1, (n, 3)),
+                     mag=rng.normal(0, 40, (len(mag_time), 3)), mag_time=mag_time, meta={"device": "bench"})
+
+
+def best(call, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def library_read(path: str) -> int:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    imu = 0
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, channel, _, message in reader.iter_decoded_messages():
+            if channel.topic == "/imu/data_raw":
+                imu += 1
+                message.linear_acceleration.x   # touch the decoded values
+    return imu
+
+
+def library_write(rec, path: str) -> None:
+    from imutool.formats import cdr
+    from mcap_ros2.writer import Writer
+    with open(path, "wb") as stream:
+        writer = Writer(stream, chunk_size=64 * 1024)
+        imu = writer.register_msgdef("sensor_msgs/msg/Imu", cdr.DEFINITIONS["sensor_msgs/msg/Imu"])
+        mag = writer.register_msgdef("sensor_msgs/msg/MagneticField", cdr.DEFINITIONS["sensor_msgs/msg/MagneticField"])
+        events = sorted([(t, 0, i) for i, t in enumerate(rec.time)] + [(t, 1, i) for i, t in enumerate(rec.mag_time)])
+        for t, kind, i in events:
+            ns = int(round(t * 1e9))
+            header = {"stamp": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}, "frame_id": "imu_link"}
+            if kind == 0:
+                a, g = rec.acc[i], rec.gyr[i]
+                writer.write_message("/imu/data_raw", imu, {
+                    "header": header, "orientation_covariance": [-1.0] + [0.0] * 8,
+                    "angular_velocity": {"x": g[0], "y": g[1], "z": g[2]},
+                    "linear_acceleration": {"x": a[0], "y": a[1], "z": a[2]}}, log_time=ns)
+            else:
+                m = rec.mag[i] * 1e-6
+                writer.write_message("/imu/mag", mag, {"header": header,
+                                                       "magnetic_field": {"x": m[0], "y": m[1], "z": m[2]}}, log_time=ns)
+        writer.finish()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--samples", type=int, default=1_000_000)
+    parser.add_argument("--subset", type=int, default=50_000, help="IMU samples for the per-message peers")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+
+    import imutool
+    from imutool.formats import mcap as mcapfmt
+
+    rec = recording(args.samples)
+    subset = rec.slice(None, rec.time[min(args.subset, args.samples) - 1] + 1e-6)
+    with tempfile.TemporaryDirectory() as tmp:
+        path, sub_path, peer_path = (os.path.join(tmp, name) for name in ("big.mcap", "sub.mcap", "peer.mcap"))
+        write_s = best(lambda: mcapfmt.write(rec, path), args.repeat)
+        size = os.path.getsize(path)
+        read_s = best(lambda: imutool.load(path), args.repeat)
+        back = imutool.load(path)
+        assert len(back) == len(rec) and np.array_equal(back.acc, rec.acc), "round trip failed"
+        data = open(path, "rb").read()
+        from imutool.formats import ReadOptions
+        general_sub = subset
+        mcapfmt.write(general_sub, sub_path)
+        sub_data = open(sub_path, "rb").read()
+        general_s = best(lambda: mcapfmt._read(sub_data, "sub", ReadOptions(), general=True), 1)
+        lib_read_s = best(lambda: library_read(sub_path), 1)
+        lib_write_s = best(lambda: library_write(subset, peer_path), 1)
+        del data
+
+    n, k = args.samples, len(subset)
+    print(f"MCAP, {n:,} IMU samples at 200 Hz + {len(rec.mag_time):,} mag samples at 50 Hz "
+          f"({size / 1e6:.1f} MB, zstd chunks of 64 KiB); best of {args.repeat}, wall time")
+    print(f"{'':46s}{'seconds':>10s}{'IMU samples/s':>16s}")
+    rows = [
+        ("imutool read (fast path: chunk walk + numpy)", read_s, n / read_s),
+        ("imutool write (bulk numpy CDR + chunks)", write_s, n / write_s),
+        (f"imutool read, general path (mcap lib)  *", general_s * n / k, k / general_s),
+        (f"mcap make_reader + mcap_ros2 decoder   *", lib_read_s * n / k, k / lib_read_s),
+        (f"mcap_ros2 Writer (per message)         *", lib_write_s * n / k, k / lib_write_s),
+    ]
+    for name, seconds, rate in rows:
+        print(f"{name:46s}{seconds:10.2f}{rate:16,.0f}")
+    print(f"* measured on the first {k:,} IMU samples (+ their mag samples), seconds extrapolated to {n:,}")
+
+
+if __name__ == "__main__":
+    main()
