@@ -252,3 +252,70 @@ def test_bad_requests_are_one_line_errors():
         SensorErrors(mag_soft_iron=[[1, 0.2, 0], [0, 1, 0], [0, 0, 1]])
     with pytest.raises(ImutoolError, match="frame"):
         simulate("static", frame="nwu")
+
+
+# ------------------------------------------------------------------ command line
+
+
+def test_cli_scenario_names_match_the_library():
+    from imutool.cli.simulate import SCENARIO_NAMES
+    assert tuple(SCENARIO_NAMES) == tuple(SCENARIOS)
+
+
+def test_cli_help_has_examples(imutool):
+    proc = imutool("simulate", "--help", check=True)
+    assert b"Examples:" in proc.stdout and b"--truth-calibration" in proc.stdout
+
+
+def test_cli_writes_recording_truth_and_true_calibration(imutool, tmp_path):
+    pytest.importorskip("imutool.formats.csv")
+    import imutool as api
+    from imutool.calibration.model import load_calibration
+
+    out, truth, cal = tmp_path / "six.csv", tmp_path / "truth.csv", tmp_path / "cal.yaml"
+    proc = imutool("simulate", "six-pose", "--duration", 40, "--seed", 1, "--mag-rate", 50,
+                   "--acc-misalignment-deg", "1", "--pose-error-deg", 2, "-o", out, "--truth", truth,
+                   "--truth-calibration", cal, check=True)
+    assert proc.stdout == b""
+    expected = simulate("six-pose", duration=40, seed=1, mag_rate=50, errors=SensorErrors(acc_misalignment_deg=1.0),
+                        pose_error_deg=2.0)
+    rec = api.load(out)
+    assert np.allclose(rec.time, expected.recording.time, atol=1e-9)
+    assert np.allclose(rec.acc, expected.recording.acc, atol=1e-9)
+    assert np.allclose(rec.mag, expected.recording.mag, atol=1e-9)
+    assert np.allclose(rec.mag_time, expected.recording.mag_time, atol=1e-9)
+    ori = api.load_orientation(truth)
+    assert angle_between(ori.quat, expected.truth.quat).max() < 1e-8
+    calibration = load_calibration(cal)
+    assert np.allclose(calibration.accelerometer.matrix, expected.calibration.accelerometer.matrix)
+    assert np.allclose(calibration.gyroscope.offset, expected.calibration.gyroscope.offset)
+    assert np.allclose(calibration.magnetometer.soft_iron, expected.calibration.magnetometer.soft_iron)
+
+
+def test_cli_ideal_plus_one_error_and_json(imutool, tmp_path):
+    pytest.importorskip("imutool.formats.csv")
+    import json
+
+    import imutool as api
+
+    out = tmp_path / "still.csv"
+    proc = imutool("simulate", "static", "--duration", 2, "--ideal", "--gyro-bias", "0.01,0,-0.02", "--mag-rate", 0,
+                   "-o", out, "--json", check=True)
+    summary = json.loads(proc.stdout)
+    assert summary["samples"] == 200 and summary["mag_samples"] == 0
+    rec = api.load(out)
+    assert np.allclose(rec.gyr, [0.01, 0.0, -0.02]) and np.allclose(rec.acc, [0, 0, 9.80665])
+
+
+def test_cli_bad_requests_fail_cleanly(imutool, tmp_path):
+    out = tmp_path / "x.csv"
+    proc = imutool("simulate", "six-pose", "--duration", 5, "-o", out)
+    assert proc.returncode == 1 and "too short" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.stderr.count("\n") == 1 and not out.exists()
+    proc = imutool("simulate", "static", "--poses", 8, "-o", out)
+    assert proc.returncode == 1 and "unknown option 'poses'" in proc.stderr
+    proc = imutool("simulate", "static", "--gyro-bias", "1,2", "-o", out)
+    assert proc.returncode == 2 and "expected 1 or 3 numbers" in proc.stderr
+    proc = imutool("simulate", "static", "--mag-disturbance", "oops", "-o", out)
+    assert proc.returncode == 2 and "START:END" in proc.stderr
+    assert not out.exists()

@@ -1,0 +1,196 @@
+"""`imutool simulate`: a scenario with exact ground truth, written as a recording (+ truth files)."""
+
+from __future__ import annotations
+
+import click
+
+#: kept in step with imutool.simulate.SCENARIOS (a test checks), so --help needs no numpy
+SCENARIO_NAMES = ("static", "six-pose", "mag-dance", "figure8", "random", "walk")
+
+
+class Numbers(click.ParamType):
+    """Comma-separated floats: one number or exactly one of ``counts`` numbers."""
+
+    name = "numbers"
+
+    def __init__(self, *counts):
+        self.counts = counts
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        try:
+            numbers = tuple(float(part) for part in str(value).split(","))
+        except ValueError:
+            self.fail(f"expected numbers separated by commas, got {value!r}", param, ctx)
+        if len(numbers) not in (1, *self.counts):
+            want = " or ".join(str(c) for c in (1, *self.counts))
+            self.fail(f"expected {want} numbers, got {len(numbers)}", param, ctx)
+        return numbers
+
+
+class Disturbance(click.ParamType):
+    name = "start:end:N,E,D"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        try:
+            start, end, vector = str(value).split(":")
+            north, east, down = (float(v) for v in vector.split(","))
+            return float(start), float(end), (north, east, down)
+        except ValueError:
+            self.fail(f"expected START:END:NORTH,EAST,DOWN (s, s, µT), e.g. 10:15:0,20,0; got {value!r}", param, ctx)
+
+
+def _soft_iron(numbers):
+    """1 number: k·I; 3: diagonal; 6: xx,yy,zz,xy,xz,yz; 9: row-major."""
+    import numpy as np
+
+    if len(numbers) == 1:
+        return np.eye(3) * numbers[0]
+    if len(numbers) == 3:
+        return np.diag(numbers)
+    if len(numbers) == 6:
+        xx, yy, zz, xy, xz, yz = numbers
+        return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+    return np.reshape(numbers, (3, 3))
+
+
+#: CLI option name -> (SensorErrors field, parameter type, help)
+ERROR_OPTIONS = {
+    "acc_offset": ("acc_offset", Numbers(3), "Accelerometer offset, m/s² (X,Y,Z or one value)."),
+    "acc_scale": ("acc_scale", Numbers(3), "Accelerometer sensitivity per axis (1 = perfect)."),
+    "acc_misalignment_deg": ("acc_misalignment_deg", Numbers(3),
+                             "Axis misalignment, °: one angle tilts every axis; three = pairs xy,xz,yz."),
+    "acc_noise": ("acc_noise_density", float, "Accelerometer noise density, m/s²/√Hz."),
+    "gyro_bias": ("gyro_bias", Numbers(3), "Gyroscope bias at t=0, rad/s (X,Y,Z or one value)."),
+    "gyro_bias_walk": ("gyro_bias_walk", float, "Gyroscope bias random walk, rad/s/√s."),
+    "gyro_noise": ("gyro_noise_density", float, "Gyroscope noise density, rad/s/√Hz."),
+    "mag_hard_iron": ("mag_hard_iron", Numbers(3), "Magnetometer hard iron, µT."),
+    "mag_soft_iron": ("mag_soft_iron", Numbers(3, 6, 9),
+                      "Soft-iron distortion (raw = S·field + hard iron): k | diagonal | xx,yy,zz,xy,xz,yz | 9."),
+    "mag_noise": ("mag_noise", float, "Magnetometer noise, µT standard deviation."),
+    "mag_outliers": ("mag_outliers", float, "Fraction of magnetometer samples with a 20–60 µT spike."),
+    "field_strength": ("field_strength", float, "Earth field strength, µT."),
+    "inclination": ("field_inclination_deg", float, "Earth field inclination (dip), °."),
+    "declination": ("field_declination_deg", float, "Earth field declination, °."),
+    "gravity": ("gravity", float, "Gravity, m/s²."),
+}
+
+
+def error_options(command):
+    """Add the sensor-error options; the command receives them as ``errors`` (a SensorErrors factory)."""
+    for name, (_, kind, text) in reversed(ERROR_OPTIONS.items()):
+        command = click.option("--" + name.replace("_", "-"), name, type=kind, default=None, help=text)(command)
+    return command
+
+
+def build_errors(ideal: bool, disturbances, values: dict):
+    """SensorErrors from the defaults (or ``ideal``) with the options that were given."""
+    from dataclasses import replace
+
+    from imutool.simulate import SensorErrors
+
+    base = SensorErrors.ideal() if ideal else SensorErrors()
+    changes = {ERROR_OPTIONS[name][0]: value for name, value in values.items() if value is not None}
+    if "mag_soft_iron" in changes:
+        changes["mag_soft_iron"] = _soft_iron(changes["mag_soft_iron"])
+    if disturbances:
+        changes["mag_disturbances"] = tuple(disturbances)
+    return replace(base, **changes)
+
+
+def scenario_options(poses, pose_error_deg, coverage, extra) -> dict:
+    options = {"poses": poses, "pose_error_deg": pose_error_deg, "coverage": coverage}
+    options = {key: value for key, value in options.items() if value is not None}
+    for item in extra:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint="--option")
+        try:
+            options[key.strip().replace("-", "_")] = float(value)
+        except ValueError:
+            options[key.strip().replace("-", "_")] = value.strip()
+    return options
+
+
+EPILOG = """\b
+Examples:
+  imutool simulate six-pose --seed 1 -o six.mcap --truth-calibration truth.yaml
+  imutool simulate six-pose --poses 18 --acc-misalignment-deg 1 --pose-error-deg 2 -o multi.csv
+  imutool simulate mag-dance --coverage partial --mag-outliers 0.05 --mag-rate 50 -o dance.mcap
+  imutool simulate figure8 --duration 30 -o run.mcap --truth truth.csv
+  imutool simulate walk --ideal --frame enu -o - | head
+  imutool simulate static --option face=-x --option heading_deg=30 -o still.csv
+
+\b
+Scenarios (default duration):
+  static      lying still, flat z up (60 s; --option face=+x|…, heading_deg=…)
+  six-pose    the six faces in random order, 3–5 s still each, hand motion between
+              (≈ 35 s; --poses N adds tilted poses, --pose-error-deg, --option hold=S)
+  mag-dance   rotations for magnetometer calibration (60 s; --coverage full|partial)
+  figure8     carried along a figure eight, banking (60 s; --option size=M, period=S)
+  random      smooth random rotation and translation (60 s; --option intensity=K)
+  walk        a walker with turns (60 s; --option speed=, step_rate=, turn_every=, still=)
+
+\b
+Default sensor errors: a consumer MEMS IMU (see docs/simulate.md); --ideal starts from a
+perfect sensor and the error options then add only what they name."""
+
+
+@click.command(epilog=EPILOG)
+@click.argument("scenario", type=click.Choice(SCENARIO_NAMES), metavar="SCENARIO")
+@click.option("-o", "--output", required=True, metavar="OUT", help="Recording: .mcap, .csv, or - (stdout).")
+@click.option("--format", "fmt", type=click.Choice(["csv", "mcap"]), default=None,
+              help="Output format for '-' or an unusual suffix.")
+@click.option("--duration", type=float, default=None, metavar="S", help="Seconds (default: per scenario).")
+@click.option("--rate", type=float, default=100.0, show_default=True, metavar="HZ", help="IMU sample rate.")
+@click.option("--mag-rate", type=float, default=None, metavar="HZ",
+              help="Magnetometer rate (default: the IMU rate; 0: no magnetometer).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--frame", type=click.Choice(["ned", "enu"]), default="ned", show_default=True,
+              help="Earth frame of the truth.")
+@click.option("--poses", type=click.IntRange(min=6), default=None, help="six-pose: number of still poses.")
+@click.option("--pose-error-deg", type=float, default=None, help="six-pose: each pose this many ° off its face.")
+@click.option("--coverage", type=click.Choice(["full", "partial"]), default=None,
+              help="mag-dance: the whole sphere, or yaw with ±20° tilt.")
+@click.option("--option", "extra", multiple=True, metavar="KEY=VALUE", help="Other scenario options.")
+@click.option("--ideal", is_flag=True, help="Start from a perfect sensor (no errors, no noise).")
+@error_options
+@click.option("--mag-disturbance", "disturbances", type=Disturbance(), multiple=True,
+              help="Add N,E,D µT to the earth field from START to END s (repeatable).")
+@click.option("--truth", "truth_path", metavar="FILE", help="Write the true orientation (orientation CSV).")
+@click.option("--truth-calibration", "truth_cal_path", metavar="FILE",
+              help="Write the true calibration (imutool calibration YAML).")
+@click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object on stdout.")
+def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses, pose_error_deg, coverage, extra,
+            ideal, disturbances, truth_path, truth_cal_path, as_json, **error_values):
+    """Simulate SCENARIO with exact ground truth and write the recording to OUT."""
+    from imutool.calibration.model import save_calibration
+    from imutool.errors import ImutoolError
+    from imutool.formats import save, save_orientation
+    from imutool.simulate import simulate
+
+    if as_json and "-" in (output, truth_path, truth_cal_path):
+        raise ImutoolError("--json prints to stdout: write the outputs to files, not '-'")
+    errors = build_errors(ideal, disturbances, error_values)
+    sim = simulate(scenario, duration=duration, rate=rate, mag_rate=mag_rate, seed=seed, errors=errors,
+                   frame=frame, **scenario_options(poses, pose_error_deg, coverage, extra))
+    save(sim.recording, output, **({"format": fmt} if fmt else {}))
+    if truth_path:
+        save_orientation(sim.truth, truth_path)
+    if truth_cal_path:
+        save_calibration(sim.calibration, truth_cal_path, merge=False)
+    if as_json:
+        from imutool.cli.common import print_json
+        print_json(summary(sim, output, truth_path, truth_cal_path))
+
+
+def summary(sim, output, truth_path, truth_cal_path) -> dict:
+    rec = sim.recording
+    return {"scenario": sim.scenario, "seed": sim.seed, "frame": sim.frame, "output": output,
+            "samples": len(rec), "duration": rec.duration, "rate": rec.rate,
+            "mag_samples": len(rec.mag_time) if rec.has_mag else 0, "mag_rate": rec.mag_rate if rec.has_mag else None,
+            "truth": truth_path, "truth_calibration": truth_cal_path,
+            "poses": [{"face": p.face, "start": p.start, "end": p.end, "up": p.up} for p in sim.poses]}
