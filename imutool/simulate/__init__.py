@@ -117,7 +117,8 @@ def simulate(scenario: str, *, duration: float | None = None, rate: float = 100.
     mag = mag_time = mag_true = outlier = disturbed = None
     if mag_rate > 0:
         mag_time = np.arange(max(1, int(round(trajectory.duration * mag_rate)))) / mag_rate
-        mag_quat, _ = trajectory.orientation.evaluate(mag_time)
+        same = len(mag_time) == len(time) and np.array_equal(mag_time, time)
+        mag_quat = quat if same else trajectory.orientation.evaluate(mag_time)[0]
         added, disturbed = sensors.disturbance(mag_time, errors)
         mag_true = rotations.to_scipy(mag_quat).apply(errors.field_ned() + added, inverse=True)
         mag, outlier = sensors.magnetometer(mag_true, errors, rng("mag"))
