@@ -165,15 +165,27 @@ def test_eighteen_poses_with_pose_error():
     assert closest.min() > 30                                            # spread, no repeated poses
 
 
+def sphere_coverage(vectors, bands=10, sectors=10):
+    """Fraction of equal-area cells (Lambert: uniform in z and in longitude) holding a direction."""
+    d = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
+    band = np.minimum(((d[:, 2] + 1) / 2 * bands).astype(int), bands - 1)
+    sector = np.minimum(((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int), sectors - 1)
+    return len(set(zip(band, sector))) / (bands * sectors)
+
+
 def test_mag_dance_coverage_full_and_partial():
-    full = simulate("mag-dance", seed=9, mag_rate=50)
-    directions = full.mag_true / np.linalg.norm(full.mag_true, axis=1, keepdims=True)
-    assert np.all(directions.max(axis=0) > 0.95) and np.all(directions.min(axis=0) < -0.95)
+    for seed in (9, 10):
+        full = simulate("mag-dance", seed=seed, mag_rate=50)
+        assert sphere_coverage(full.mag_true) >= 0.95
+        rotated = Rotation.from_euler("xyz", [30, 50, 70], degrees=True).apply(full.mag_true)
+        assert sphere_coverage(rotated) >= 0.95                         # not an artefact of the cell grid
+    assert sphere_coverage(simulate("mag-dance", duration=20, seed=9).mag_true) < 0.9             # a 20 s dance is a coarser spiral
     partial = simulate("mag-dance", seed=9, coverage="partial")
     z_sensor_up = scipy_rot(partial.truth.quat).apply([0, 0, 1]) @ UP["ned"]
     assert np.degrees(np.arccos(z_sensor_up)).max() <= 20.0 + 1e-9
     yaw = partial.truth.euler_deg()[:, 2]
     assert np.ptp(np.unwrap(np.radians(yaw))) > 2 * np.pi
+    assert sphere_coverage(partial.mag_true) < 0.35
 
 
 def test_deterministic_per_seed_and_motion_independent_of_errors():

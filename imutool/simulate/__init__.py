@@ -11,7 +11,7 @@ body angular velocity ω(t) and the earth-frame linear acceleration a(t). The tr
 and the field m = R(q)ᵀ B (plus any disturbance). The error models of :mod:`.sensors` turn them into
 raw samples. Sensor readings do not depend on ``frame``; only the truth is expressed in it.
 Random streams are separate per part (trajectory, accelerometer, gyroscope, magnetometer), so the same
-seed gives the same motion whatever the error settings.
+seed gives the same motion whatever the error settings (mag-dance also follows the field direction).
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def simulate(scenario: str, *, duration: float | None = None, rate: float = 100.
     def rng(part):
         return np.random.default_rng([int(seed), _STREAMS[part]])
 
-    trajectory = trajectories.build(scenario, rng("trajectory"), duration, **scenario_options)
+    trajectory = trajectories.build(scenario, rng("trajectory"), duration, errors.field_ned(), **scenario_options)
     time = np.arange(max(1, int(round(trajectory.duration * rate)))) / rate
     quat, omega, accel = trajectory.evaluate(time)
     quat = _continuous(quat)

@@ -216,22 +216,35 @@ def _hand_translation(rng, intervals) -> sg.Signal:
 # ------------------------------------------------------------------ magnetometer dance
 
 
-def mag_dance(rng, duration, **options):
-    """Continuous rotation for magnetometer calibration. ``coverage="full"``: yaw, pitch (±83°) and roll
-    sweep so the field direction covers the whole sphere; ``"partial"``: full turns in yaw with at most
-    ±20° of tilt from flat (a vehicle that cannot be turned over)."""
+def mag_dance(rng, duration, field_direction=(0.5, 0.0, 0.866), **options):
+    """Continuous rotation for magnetometer calibration.
+
+    ``coverage="full"``: the device spins (one turn per 3–4 s) about a sensor axis while that axis tilts
+    from pointing along the field to pointing against it over the whole ``duration``, so the field
+    direction in the sensor frame sweeps a spiral over the whole sphere (≥ 95 % of 100 equal-area cells
+    in 60 s). ``"partial"``: full turns in yaw with at most ±20° of tilt from flat
+    (a vehicle that cannot be turned over). ``field_direction``: the earth field in NED (any length).
+    """
     opts = _options("mag-dance", options, {"coverage": "full"})
     coverage = opts["coverage"]
     sign = rng.choice([-1.0, 1.0], size=2)
-    yaw = sg.Sum(sg.Linear(rng.uniform(-np.pi, np.pi), sign[0] * 2 * np.pi / rng.uniform(15, 25)),
-                 sg.Sines([[0.3]], [rng.uniform(0.05, 0.15)], [[rng.uniform(0, 2 * np.pi)]]))
     if coverage == "full":
-        pitch = sg.Sines([[np.radians(83)]], [1 / rng.uniform(10, 16)], [[rng.uniform(0, 2 * np.pi)]])
-        roll = sg.Sum(sg.Linear(rng.uniform(-np.pi, np.pi), sign[1] * 2 * np.pi / rng.uniform(6, 10)),
-                      sg.Sines([[0.4]], [rng.uniform(0.1, 0.3)], [[rng.uniform(0, 2 * np.pi)]]))
-        orientation = sg.Compose(sg.AxisAngle(Z, yaw), sg.AxisAngle((0, 1, 0), pitch),
-                                 sg.AxisAngle((1, 0, 0), roll))
+        field = np.asarray(field_direction, float) / np.linalg.norm(field_direction)
+        spin = sg.Sum(sg.Linear(rng.uniform(-np.pi, np.pi), sign[0] * 2 * np.pi / rng.uniform(3, 4)),
+                      sg.Sines([[0.3]], [rng.uniform(0.1, 0.3)], [[rng.uniform(0, 2 * np.pi)]]))
+        polar = sg.Sum(sg.Constant([np.pi / 2]),
+                       sg.Sines([[-sign[1] * np.radians(88)]], [0.5 / duration], [[np.pi / 2]]),
+                       sg.Sines([[0.1]], [rng.uniform(0.2, 0.4)], [[rng.uniform(0, 2 * np.pi)]]))
+        about_field = sg.Sines([[1.0]], [rng.uniform(0.05, 0.15)], [[rng.uniform(0, 2 * np.pi)]])
+        # R = Rot(field, γ) · Align(z → field) · Ry(−β) · Rz(−α) · P: the field reads Pᵀ Rz(α) Ry(β) ẑ in the
+        # sensor frame, a spiral about the sensor direction Pᵀ ẑ (P random: the hand spins about any axis)
+        orientation = sg.Compose(sg.AxisAngle(field, about_field), sg.Fixed(_align(np.array(Z), field)),
+                                 sg.AxisAngle((0, 1, 0), sg.Scaled(polar, -1.0)),
+                                 sg.AxisAngle(Z, sg.Scaled(spin, -1.0)),
+                                 sg.Fixed(rotations.from_scipy(_random_rotation(rng))))
     elif coverage == "partial":
+        yaw = sg.Sum(sg.Linear(rng.uniform(-np.pi, np.pi), sign[0] * 2 * np.pi / rng.uniform(15, 25)),
+                     sg.Sines([[0.3]], [rng.uniform(0.05, 0.15)], [[rng.uniform(0, 2 * np.pi)]]))
         tilt = np.radians(20) / np.sqrt(2)
         tilts = sg.Sines([[tilt, 0, 0], [0, tilt, 0]], rng.uniform(0.08, 0.2, size=2),
                          rng.uniform(0, 2 * np.pi, size=(2, 3)))
@@ -357,11 +370,14 @@ SCENARIOS = {
 }
 
 
-def build(name: str, rng, duration=None, **options) -> Trajectory:
-    """The trajectory of scenario ``name`` (see :data:`SCENARIOS`)."""
+def build(name: str, rng, duration=None, field_direction=None, **options) -> Trajectory:
+    """The trajectory of scenario ``name`` (see :data:`SCENARIOS`); ``field_direction`` (NED) is used by
+    mag-dance, which spirals the field direction over the sensor's sphere."""
     if name not in SCENARIOS:
         raise ImutoolError(f"simulate: unknown scenario {name!r} (choose from {', '.join(SCENARIOS)})")
     builder, default = SCENARIOS[name]
     if duration is not None and not (np.isfinite(duration) and duration > 0):
         raise ImutoolError(f"simulate: duration must be a positive number of seconds, got {duration!r}")
+    if name == "mag-dance" and field_direction is not None:
+        options["field_direction"] = field_direction
     return builder(rng, default if duration is None else float(duration), **options)
