@@ -249,6 +249,12 @@ def test_mag_outliers_and_disturbances():
     assert np.allclose(field[~sim.mag_disturbed], 50) and not np.allclose(field[sim.mag_disturbed], 50)
 
 
+def test_saturation_clips_raw_samples():
+    sim = simulate("walk", duration=10, errors=SensorErrors(acc_range=12.0, gyro_range=1.0))
+    assert np.abs(sim.recording.acc).max() == 12.0 and np.abs(sim.acc_true).max() > 12.0
+    assert np.abs(sim.recording.gyr).max() == 1.0 and np.abs(sim.gyr_true).max() > 1.0
+
+
 def test_bad_requests_are_one_line_errors():
     with pytest.raises(ImutoolError, match="unknown scenario 'loop'"):
         simulate("loop")

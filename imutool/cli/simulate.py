@@ -76,6 +76,8 @@ ERROR_OPTIONS = {
     "inclination": ("field_inclination_deg", float, "Earth field inclination (dip), °."),
     "declination": ("field_declination_deg", float, "Earth field declination, °."),
     "gravity": ("gravity", float, "Gravity, m/s²."),
+    "acc_range": ("acc_range", float, "Accelerometer full scale, m/s² (samples clip at ±range; default 16 g)."),
+    "gyro_range": ("gyro_range", float, "Gyroscope full scale, rad/s (default 2000 °/s)."),
 }
 
 

@@ -20,7 +20,8 @@ from imutool.errors import ImutoolError
 @dataclass
 class SensorErrors:
     """Sensor errors and the environment. Defaults: a typical consumer MEMS 9-axis IMU (MPU-9250 /
-    ICM-20948 class) in a mid-latitude field. ``SensorErrors.ideal()`` is a perfect sensor."""
+    ICM-20948 class) in a mid-latitude field. ``SensorErrors.ideal()`` is a perfect sensor (no clipping).
+    Raw samples are clipped to ± the ranges (saturation)."""
 
     acc_offset: object = (0.15, -0.10, 0.25)        #: m/s², added to every sample
     acc_scale: object = (1.010, 0.985, 1.020)       #: sensitivity per axis (1 = perfect)
@@ -43,6 +44,11 @@ class SensorErrors:
     #: declination 0 puts magnetic north on the truth's north axis, so magnetic heading = true heading
     field_declination_deg: float = 0.0
     gravity: float = 9.80665                        #: m/s²
+    acc_range: float = 16 * 9.80665                 #: m/s², raw samples clip at ±range (±16 g)
+    gyro_range: float = np.radians(2000.0)          #: rad/s (±2000 °/s)
+    mag_range: float = 4900.0                       #: µT (AK8963)
+
+    _RANGES = ("acc_range", "gyro_range", "mag_range")
 
     def __post_init__(self):
         for name in ("acc_offset", "acc_scale", "gyro_bias", "mag_hard_iron"):
@@ -62,7 +68,10 @@ class SensorErrors:
         self.mag_soft_iron = soft
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, (int, float)) and not np.isfinite(value):
+            if f.name in self._RANGES:
+                if not value > 0:
+                    raise ImutoolError(f"SensorErrors.{f.name} must be > 0 (inf: no clipping), got {value!r}")
+            elif isinstance(value, (int, float)) and not np.isfinite(value):
                 raise ImutoolError(f"SensorErrors.{f.name}: not finite ({value!r})")
         for name in ("acc_noise_density", "gyro_bias_walk", "gyro_noise_density", "mag_noise"):
             if getattr(self, name) < 0:
@@ -81,7 +90,8 @@ class SensorErrors:
         ``changes`` set individual fields, e.g. ``SensorErrors.ideal(mag_noise=0.5)``."""
         perfect = cls(acc_offset=0.0, acc_scale=1.0, acc_misalignment_deg=0.0, acc_noise_density=0.0,
                       gyro_bias=0.0, gyro_bias_walk=0.0, gyro_noise_density=0.0, mag_hard_iron=0.0,
-                      mag_soft_iron=np.eye(3), mag_noise=0.0, mag_outliers=0.0)
+                      mag_soft_iron=np.eye(3), mag_noise=0.0, mag_outliers=0.0, acc_range=np.inf,
+                      gyro_range=np.inf, mag_range=np.inf)
         return replace(perfect, **changes)
 
     @property
@@ -128,7 +138,8 @@ def white(rng, shape, sigma) -> np.ndarray:
 def accelerometer(specific_force, errors: SensorErrors, rate, rng) -> np.ndarray:
     """Raw accelerometer samples (m/s²) from the true specific force in the sensor frame."""
     noise = white(rng, specific_force.shape, errors.acc_noise_density * np.sqrt(rate))
-    return specific_force @ errors.acc_matrix.T + errors.acc_offset + noise
+    raw = specific_force @ errors.acc_matrix.T + errors.acc_offset + noise
+    return np.clip(raw, -errors.acc_range, errors.acc_range)
 
 
 def gyroscope(omega, time, errors: SensorErrors, rate, rng):
@@ -136,7 +147,8 @@ def gyroscope(omega, time, errors: SensorErrors, rate, rng):
     steps = np.sqrt(np.diff(time, prepend=time[:1]))[:, None]
     walk = np.cumsum(white(rng, omega.shape, errors.gyro_bias_walk) * steps, axis=0)
     bias = errors.gyro_bias + walk
-    return omega + bias + white(rng, omega.shape, errors.gyro_noise_density * np.sqrt(rate)), bias
+    raw = omega + bias + white(rng, omega.shape, errors.gyro_noise_density * np.sqrt(rate))
+    return np.clip(raw, -errors.gyro_range, errors.gyro_range), bias
 
 
 def disturbance(time, errors: SensorErrors):
@@ -162,4 +174,4 @@ def magnetometer(field_sensor, errors: SensorErrors, rng):
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
         raw[hit] += direction * rng.uniform(20.0, 60.0, size=(count, 1))
         outlier[hit] = True
-    return raw, outlier
+    return np.clip(raw, -errors.mag_range, errors.mag_range), outlier
