@@ -50,6 +50,7 @@ def atomic_output(path, mode: str = "wb"):
     directory = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".imutool-", suffix=".part", dir=directory)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a new file should get the usual mode
         with os.fdopen(fd, mode) as stream:
             yield stream
         os.replace(tmp, path)
@@ -65,3 +66,9 @@ def open_input(path, mode: str = "rb"):
         raw = sys.stdin.buffer if "b" in mode else sys.stdin
         return contextlib.nullcontext(raw)
     return open(path, mode)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

@@ -295,6 +295,10 @@ def test_cli_writes_recording_truth_and_true_calibration(imutool, tmp_path):
                    "--acc-misalignment-deg", "1", "--pose-error-deg", 2, "-o", out, "--truth", truth,
                    "--truth-calibration", cal, check=True)
     assert proc.stdout == b""
+    import os
+    umask = os.umask(0)
+    os.umask(umask)
+    assert all(os.stat(p).st_mode & 0o777 == 0o666 & ~umask for p in (out, truth, cal))   # not mkstemp's 0600
     expected = simulate("six-pose", duration=40, seed=1, mag_rate=50, errors=SensorErrors(acc_misalignment_deg=1.0),
                         pose_error_deg=2.0)
     rec = api.load(out)
