@@ -14,7 +14,8 @@
  *                 disturbance never reaches the inclination.
  *   rejection     accelerometer: | |a| - g | > acc_norm_tol or Mahalanobis z' S^-1 z > acc_gate;
  *                 magnetometer: | |m| - |m|_ref | > mag_norm_tol |m|_ref, |dip - dip_ref| > mag_dip_tol or
- *                 z^2 / s > mag_gate.  After acc_recovery / mag_recovery seconds without an accepted update
+ *                 z^2 / s > mag_gate (the reference is (re)learned while the tilt variance exceeds mag_dip_tol^2).
+ *                 After acc_recovery / mag_recovery seconds without an accepted update
  *                 the filter trusts the measurement again (the magnetometer also adopts the new field as its
  *                 reference) until a measurement passes the checks on its own.
  *   gaps          dt > max_gap: no propagation over the gap, orientation covariance re-initialised and the
@@ -30,7 +31,7 @@ typedef struct {
     double gyr_var, bias_var, acc_var, mag_var;      /* rad^2/s, (rad/s)^2/s, rad^2, rad^2 */
     double gravity, acc_norm_tol, acc_gate, acc_recovery;
     double mag_norm_tol, mag_dip_tol, mag_gate, mag_recovery;
-    double max_gap, init_tilt_var, init_heading_var, init_bias_var;
+    double max_gap, init_tilt_var, init_heading_var, init_bias_var, acc_tau, acc_shock;
 } Params;
 
 enum { F_ACC = 1, F_MAG = 2, F_ACC_REJECT = 4, F_MAG_REJECT = 8, F_RECOVERY = 16, F_GAP = 32 };
@@ -39,7 +40,8 @@ typedef struct {
     double q[4], b[3], P[6][6];
     double t, t_acc_ok, t_mag_ok;     /* running time and the last time each sensor passed its checks */
     double mag_norm, mag_dip;         /* magnetic reference (|m| in the input unit, dip in rad) */
-    int have_ref;
+    double acc_lp[3];                 /* low-passed earth-frame specific force (m/s^2) */
+    int have_ref, have_lp;
 } Filter;
 
 static void quat_normalize(double q[4])
@@ -97,6 +99,9 @@ static void inject(Filter *f, const double dx[6])
     memcpy(f->q, q, sizeof q);
     quat_normalize(f->q);
     for (int i = 0; i < 3; i++) f->b[i] += dx[3 + i];
+    /* the low-passed specific force was rotated into the earth frame with the old orientation */
+    double *v = f->acc_lp, c[3] = {dx[1] * v[2] - dx[2] * v[1], dx[2] * v[0] - dx[0] * v[2], dx[0] * v[1] - dx[1] * v[0]};
+    for (int i = 0; i < 3; i++) v[i] += c[i];
 }
 
 static void reset_orientation_cov(Filter *f, const Params *p)
@@ -146,22 +151,32 @@ static void propagate(Filter *f, const Params *p, const double gyr[3], double dt
 }
 
 /* returns the F_* flags of this accelerometer sample */
-static int update_acc(Filter *f, const Params *p, const double acc[3])
+static int update_acc(Filter *f, const Params *p, const double acc[3], double dt)
 {
-    double norm = sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
-    if (!(norm > 0.0) || !isfinite(norm)) return 0;
     double R[3][3], a[3], z[2];
+    double raw = sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
+    if (fabs(raw - p->gravity) > p->acc_shock) return F_ACC_REJECT;  /* a shock: not even low-passed */
     quat_to_dcm(f->q, R);
     rotate(R, acc, a);
     /* z = (-a_e,y, a_e,x) / g: linear in the linear acceleration, so zero-mean when it averages out
      * (normalising by |a|, or taking the exact angle, would bias the tilt during strong motion) */
     z[0] = -a[1] / p->gravity;
     z[1] = a[0] / p->gravity;
+    /* the checks look at the specific force low-passed in the earth frame over acc_tau: motion that averages
+     * out passes, sustained linear acceleration does not; choosing samples by their own size would bias */
+    const double *c = a;
+    if (p->acc_tau > 0.0) {
+        double alpha = f->have_lp ? fmin(1.0, dt / p->acc_tau) : 1.0;
+        for (int i = 0; i < 3; i++) f->acc_lp[i] += alpha * (a[i] - f->acc_lp[i]);
+        f->have_lp = 1;
+        c = f->acc_lp;
+    }
+    double norm = sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), zc[2] = {-c[1] / p->gravity, c[0] / p->gravity};
     double (*P)[6] = f->P;
     double s00 = P[0][0] + p->acc_var, s01 = P[0][1], s11 = P[1][1] + p->acc_var;
     double det = s00 * s11 - s01 * s01;
     double i00 = s11 / det, i01 = -s01 / det, i11 = s00 / det;
-    double d2 = z[0] * (i00 * z[0] + i01 * z[1]) + z[1] * (i01 * z[0] + i11 * z[1]);
+    double d2 = zc[0] * (i00 * zc[0] + i01 * zc[1]) + zc[1] * (i01 * zc[0] + i11 * zc[1]);
     int flags = 0;
     if (fabs(norm - p->gravity) <= p->acc_norm_tol && d2 <= p->acc_gate) {
         f->t_acc_ok = f->t;
@@ -198,13 +213,14 @@ static int update_mag(Filter *f, const Params *p, const double mag[3])
     double h = sqrt(m[0] * m[0] + m[1] * m[1]);
     if (h < 1e-6 * norm) return 0;  /* field vertical: no heading information */
     double dip = atan2(m[2], h);
-    if (!f->have_ref) {
+    double (*P)[6] = f->P;
+    if (!f->have_ref || P[0][0] + P[1][1] > p->mag_dip_tol * p->mag_dip_tol) {
+        /* (re)learn the reference while the inclination is too uncertain to check the dip against it */
         f->mag_norm = norm;
         f->mag_dip = dip;
         f->have_ref = 1;
     }
     double z = atan2(-m[1], m[0]);
-    double (*P)[6] = f->P;
     double s = P[2][2] + p->mag_var;
     int flags = 0;
     if (fabs(norm - f->mag_norm) <= p->mag_norm_tol * f->mag_norm && fabs(dip - f->mag_dip) <= p->mag_dip_tol
@@ -262,14 +278,14 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
     static char *keywords[] = {"gyr", "acc", "mag", "mag_new", "dt", "q0", "quat_out", "bias_out", "flags_out",
                                "gyr_var", "bias_var", "acc_var", "mag_var", "gravity", "acc_norm_tol", "acc_gate",
                                "acc_recovery", "mag_norm_tol", "mag_dip_tol", "mag_gate", "mag_recovery",
-                               "max_gap", "init_tilt_var", "init_heading_var", "init_bias_var", NULL};
+                               "max_gap", "init_tilt_var", "init_heading_var", "init_bias_var", "acc_tau", "acc_shock", NULL};
     PyObject *o_gyr, *o_acc, *o_mag, *o_new, *o_dt, *o_q0, *o_quat, *o_bias, *o_flags;
     Params p;
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOO$dddddddddddddddd", keywords, &o_gyr, &o_acc,
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOO$dddddddddddddddddd", keywords, &o_gyr, &o_acc,
             &o_mag, &o_new, &o_dt, &o_q0, &o_quat, &o_bias, &o_flags, &p.gyr_var, &p.bias_var, &p.acc_var,
             &p.mag_var, &p.gravity, &p.acc_norm_tol, &p.acc_gate, &p.acc_recovery, &p.mag_norm_tol,
             &p.mag_dip_tol, &p.mag_gate, &p.mag_recovery, &p.max_gap, &p.init_tilt_var, &p.init_heading_var,
-            &p.init_bias_var))
+            &p.init_bias_var, &p.acc_tau, &p.acc_shock))
         return NULL;
     Py_buffer b_gyr;
     if (PyObject_GetBuffer(o_gyr, &b_gyr, PyBUF_C_CONTIGUOUS) < 0) return NULL;
@@ -320,7 +336,7 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
                 f.t += step;
             }
             const double *a = acc + 3 * k;
-            if (isfinite(a[0]) && isfinite(a[1]) && isfinite(a[2])) fl |= update_acc(&f, &p, a);
+            if (isfinite(a[0]) && isfinite(a[1]) && isfinite(a[2])) fl |= update_acc(&f, &p, a, step);
             if (mag_new[k]) {
                 const double *m = mag + 3 * k;
                 if (isfinite(m[0]) && isfinite(m[1]) && isfinite(m[2])) fl |= update_mag(&f, &p, m);

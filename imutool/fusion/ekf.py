@@ -24,17 +24,21 @@ PARAMS = {
     "gyr_noise": Param(0.2, "gyroscope noise density incl. unmodelled errors, deg/s/√Hz", 1e-4, 100.0),
     "bias_walk": Param(0.002, "gyro-bias random walk, deg/s/√s", 0.0, 10.0),
     "bias_init": Param(0.5, "1σ of the initial gyro bias (estimate starts at 0), deg/s", 0.0, 100.0),
-    "acc_noise": Param(0.5, "1σ accelerometer disagreement with gravity (noise + typical linear acc), m/s²",
+    "acc_noise": Param(5.0, "1σ accelerometer disagreement with gravity (noise + typical linear acc), m/s²",
                        1e-4, 100.0),
-    "acc_norm_tol": Param(1.0, "reject the accelerometer when | |a| − gravity | exceeds this, m/s²", 0.0, 100.0),
+    "acc_tau": Param(3.0, "time constant of the earth-frame low pass on the accelerometer (0: none), s",
+                     0.0, 100.0),
+    "acc_shock": Param(1e9, "skip a single accelerometer sample when | |a| − gravity | exceeds this (default off), m/s²",
+                       0.0, 1e9),
+    "acc_norm_tol": Param(3.0, "reject the accelerometer when | |a| − gravity | exceeds this, m/s²", 0.0, 100.0),
     "acc_gate": Param(9.21, "reject the accelerometer when its Mahalanobis distance² exceeds this (χ², 2 dof)",
                       0.0, 1e9),
-    "acc_recovery": Param(5.0, "after this long without an accepted accelerometer update, accept it again, s",
+    "acc_recovery": Param(10.0, "after this long without an accepted accelerometer update, accept it again, s",
                           0.0, 1e9),
-    "mag_noise": Param(5.0, "1σ heading noise of one magnetometer sample, deg", 1e-3, 180.0),
-    "mag_norm_tol": Param(0.1, "reject the magnetometer when |m| departs from the reference by this fraction",
+    "mag_noise": Param(40.0, "1σ heading noise of one magnetometer sample, deg", 1e-3, 180.0),
+    "mag_norm_tol": Param(0.05, "reject the magnetometer when |m| departs from the reference by this fraction",
                           0.0, 10.0),
-    "mag_dip_tol": Param(5.0, "reject the magnetometer when the dip angle departs from the reference, deg",
+    "mag_dip_tol": Param(2.0, "reject the magnetometer when the dip angle departs from the reference, deg",
                          0.0, 180.0),
     "mag_gate": Param(9.0, "reject the magnetometer when its heading innovation² / variance exceeds this",
                       0.0, 1e9),
@@ -114,7 +118,7 @@ def ekf(gyr, acc, mag=None, dt=None, *, mag_new=None, q0=None, frame: str = "ned
              acc_recovery=p["acc_recovery"], mag_norm_tol=p["mag_norm_tol"], mag_dip_tol=rad(p["mag_dip_tol"]),
              mag_gate=p["mag_gate"], mag_recovery=p["mag_recovery"], max_gap=p["max_gap"],
              init_tilt_var=rad(p["init_tilt"]) ** 2, init_heading_var=rad(init_heading) ** 2,
-             init_bias_var=rad(p["bias_init"]) ** 2)
+             init_bias_var=rad(p["bias_init"]) ** 2, acc_tau=p["acc_tau"], acc_shock=p["acc_shock"])
     if frame != "ned":
         quat = rotations.change_frame(quat, "ned", frame)
     extra = [x for x, wanted in ((bias, return_bias), (flags, return_flags)) if wanted]
