@@ -170,6 +170,24 @@ def test_shocks_are_skipped_when_asked():
     assert e_q < 1.0
 
 
+def test_agrees_with_ahrs_ekf_and_beats_it_with_a_gyro_bias():
+    """Oracle: ahrs.filters.EKF on identical input (its accelerometer points down: -acc; its magnetic reference
+    is given as our 60° dip, not Munich's). It is a different EKF — quaternion state without bias, full
+    normalised vectors as measurements — so the outputs agree to within its accuracy, not bit for bit."""
+    ahrs = pytest.importorskip("ahrs")
+    time, gyr, acc, mag, truth = trajectory(duration=30.0)
+    for bias, agree in ((np.zeros(3), 1.0), (np.radians([0.8, -0.5, 0.3]), None)):
+        ref = ahrs.filters.EKF(gyr=gyr + bias, acc=-acc, mag=mag, frequency=RATE, frame="NED",
+                               magnetic_ref=np.degrees(DIP), q0=truth[0]).Q
+        ours = ekf(gyr + bias, acc, mag, dt=1 / RATE, q0=truth[0])
+        e_ref, e_ours = errors(ref, truth, 10.0)["total"], errors(ours, truth, 10.0)["total"]
+        if agree:
+            assert e_ref < 1.0 and e_ours < 1.0
+            assert errors(ours, ref)["total"] < agree
+        else:  # a 1°/s bias: our bias states absorb it, ahrs's filter cannot
+            assert e_ours < 0.6 * e_ref
+
+
 def test_enu_output_matches_independently_built_enu_truth():
     time, gyr, acc, mag, truth = trajectory()
     ned_to_enu = Rotation.from_matrix([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
