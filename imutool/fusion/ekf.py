@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from imutool import rotations
 from imutool.errors import ImutoolError
+from imutool.fusion import arrays
 from imutool.fusion.base import Algorithm, Param
 
 PARAMS = {
@@ -56,84 +56,61 @@ PARAMS = {
 _DEFAULTS = {key: param.default for key, param in PARAMS.items()}
 
 
-def ekf(gyr, acc, mag=None, dt=None, *, mag_new=None, q0=None, frame: str = "ned", return_bias: bool = False,
-        return_flags: bool = False, **params):
+def ekf(gyr, acc, mag=None, dt=None, *, time=None, mag_new=None, q0=None, frame: str = "ned",
+        return_bias: bool = False, return_flags: bool = False, **params):
     """Run the filter over whole arrays; returns (N, 4) body→earth [w, x, y, z] in ``frame``.
 
     gyr (N, 3) rad/s, acc (N, 3) m/s² (specific force), mag (N, 3) any unit or None (6D), one row per IMU
     sample (zero-order hold); ``mag_new`` (N,) bool marks the rows holding a new magnetometer sample
-    (default: every finite row), so a sample is used once. ``dt``: s, scalar or (N,) per sample (dt[k] is the
-    step from sample k−1 to k). ``q0``: initial orientation in ``frame`` (default: TRIAD of the first sample).
-    ``params``: see ``PARAMS`` (degrees and SI units). ``return_bias`` adds the (N, 3) gyro-bias estimate in
-    rad/s; ``return_flags`` adds (N,) uint8 flags (1 acc used, 2 mag used, 4 acc rejected, 8 mag rejected,
-    16 recovery, 32 gap).
+    (default: every finite row), so that a sample is used once. Either ``dt`` (s, scalar or (N,); dt[k] is the
+    step from sample k−1 to k) or ``time`` (N,) s. ``q0``: initial orientation in ``frame`` (default: TRIAD of
+    the first usable sample; rows before it are NaN). ``params``: see ``PARAMS`` (degrees and SI units).
+    ``return_bias`` adds the (N, 3) gyro-bias estimate in rad/s; ``return_flags`` adds (N,) uint8 flags
+    (1 acc used, 2 mag used, 4 acc rejected, 8 mag rejected, 16 recovery, 32 gap).
     """
     from imutool.fusion import _ekf
-    from imutool.fusion.ecompass import triad
 
     unknown = sorted(set(params) - set(PARAMS))
     if unknown:
         raise ImutoolError(f"ekf: unknown parameter {unknown[0]!r} (parameters: {', '.join(sorted(PARAMS))})")
     p = {**_DEFAULTS, **params}
-    gyr = np.ascontiguousarray(gyr, dtype=np.float64)
-    acc = np.ascontiguousarray(acc, dtype=np.float64)
+    gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt=dt, time=time)
     n = len(gyr)
-    if gyr.shape != (n, 3) or acc.shape != (n, 3):
-        raise ImutoolError(f"ekf: gyr and acc must be (N, 3), got {gyr.shape} and {acc.shape}")
-    if dt is None:
-        raise ImutoolError("ekf: dt (s, scalar or per sample) is required")
-    dt = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=np.float64), (n,)))
     if mag is None:
         mag = np.full((n, 3), np.nan)
-        mag_new = np.zeros(n, np.uint8)
+        mag_new = np.zeros(n, bool)
     else:
-        mag = np.ascontiguousarray(mag, dtype=np.float64)
-        if mag.shape != (n, 3):
-            raise ImutoolError(f"ekf: mag must be (N, 3) like gyr, got {mag.shape}")
         finite = np.all(np.isfinite(mag), axis=1)
-        mag_new = finite if mag_new is None else np.asarray(mag_new, bool) & finite
-        mag_new = np.ascontiguousarray(mag_new, dtype=np.uint8)
-    start = _first_valid(acc)
-    heading_known = bool(mag_new[:start + 1].any()) if n else False
-    if q0 is None:
-        if n == 0:
-            q0 = np.array([1.0, 0.0, 0.0, 0.0])
-        else:
-            held = mag[start] if heading_known and np.all(np.isfinite(mag[start])) else None
-            q0 = triad(acc[start], held, "ned")[0]
-            if not np.all(np.isfinite(q0)):
-                q0 = np.array([1.0, 0.0, 0.0, 0.0])
-        init_heading = p["init_heading"] if heading_known else 180.0
-    else:
-        q0 = rotations.change_frame(np.asarray(q0, float).reshape(4), frame, "ned")
-        init_heading = p["init_heading"]
-    quat = np.empty((n, 4))
-    bias = np.empty((n, 3)) if return_bias else None
-    flags = np.empty(n, np.uint8) if return_flags else None
-    rad = np.radians
-    _ekf.run(gyr, acc, mag, mag_new, dt, np.ascontiguousarray(q0, dtype=np.float64), quat, bias, flags,
-             gyr_var=rad(p["gyr_noise"]) ** 2, bias_var=rad(p["bias_walk"]) ** 2,
-             acc_var=(p["acc_noise"] / p["gravity"]) ** 2, mag_var=rad(p["mag_noise"]) ** 2,
-             gravity=p["gravity"], acc_norm_tol=p["acc_norm_tol"], acc_gate=p["acc_gate"],
-             acc_recovery=p["acc_recovery"], mag_norm_tol=p["mag_norm_tol"], mag_dip_tol=rad(p["mag_dip_tol"]),
-             mag_gate=p["mag_gate"], mag_recovery=p["mag_recovery"], max_gap=p["max_gap"],
-             init_tilt_var=rad(p["init_tilt"]) ** 2, init_heading_var=rad(init_heading) ** 2,
-             init_bias_var=rad(p["bias_init"]) ** 2, acc_tau=p["acc_tau"], acc_shock=p["acc_shock"])
-    if frame != "ned":
-        quat = rotations.change_frame(quat, "ned", frame)
+        mag_new = finite if mag_new is None else np.asarray(mag_new, bool).reshape(n) & finite
+    given = q0 is not None
+    q0, start = arrays.start_quaternion(q0, acc, mag if mag_new.any() else None, frame, "ned")
+    heading_known = given or bool(mag_new[start:].any())
+    quat = np.full((n, 4), np.nan)
+    bias = np.full((n, 3), np.nan) if return_bias else None
+    flags = np.zeros(n, np.uint8) if return_flags else None
+    if start < n:
+        steps = dt[start:].copy()
+        steps[0] = 0.0  # the filter starts at sample ``start`` from q0
+        rad = np.radians
+        _ekf.run(gyr[start:], acc[start:], mag[start:], np.ascontiguousarray(mag_new[start:], np.uint8), steps,
+                 q0, quat[start:], None if bias is None else bias[start:], None if flags is None else flags[start:],
+                 gyr_var=rad(p["gyr_noise"]) ** 2, bias_var=rad(p["bias_walk"]) ** 2,
+                 acc_var=(p["acc_noise"] / p["gravity"]) ** 2, mag_var=rad(p["mag_noise"]) ** 2,
+                 gravity=p["gravity"], acc_norm_tol=p["acc_norm_tol"], acc_gate=p["acc_gate"],
+                 acc_recovery=p["acc_recovery"], mag_norm_tol=p["mag_norm_tol"],
+                 mag_dip_tol=rad(p["mag_dip_tol"]), mag_gate=p["mag_gate"], mag_recovery=p["mag_recovery"],
+                 max_gap=p["max_gap"], init_tilt_var=rad(p["init_tilt"]) ** 2,
+                 init_heading_var=rad(p["init_heading"] if heading_known else 180.0) ** 2,
+                 init_bias_var=rad(p["bias_init"]) ** 2, acc_tau=p["acc_tau"], acc_shock=p["acc_shock"])
+    quat = arrays.to_frame(quat, "ned", frame)
     extra = [x for x, wanted in ((bias, return_bias), (flags, return_flags)) if wanted]
     return (quat, *extra) if extra else quat
 
 
-def _first_valid(acc: np.ndarray) -> int:
-    good = np.flatnonzero(np.all(np.isfinite(acc), axis=1) & (np.linalg.norm(acc, axis=1) > 0))
-    return int(good[0]) if good.size else 0
-
-
 def recording_inputs(recording) -> tuple:
-    """(gyr, acc, mag held, mag_new, dt) of a Recording: dt[0] = 0, mag_new marks each new mag sample once."""
+    """(gyr, acc, mag held, mag_new, dt) of a Recording; mag_new marks the IMU row where each mag sample is new."""
     time = recording.time
-    dt = np.diff(time, prepend=time[:1]) if len(time) else np.empty(0)
+    dt = arrays.timesteps(time)
     if not recording.has_mag:
         return recording.gyr, recording.acc, None, None, dt
     index = np.searchsorted(recording.mag_time, time, side="right") - 1
