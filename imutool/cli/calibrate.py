@@ -1,0 +1,264 @@
+"""``imutool calibrate accel|mag|gyro``: calibrate from a recording or live from a device (--port)."""
+
+from __future__ import annotations
+
+import functools
+
+import click
+
+from imutool.cli.common import input_options
+
+
+def _source_options(command):
+    """INPUT or --port (+ --baud, --protocol), -o, --json."""
+    options = [
+        click.argument("input", required=False, metavar="[INPUT]"),
+        click.option("--port", "-p", metavar="PORT", help="Calibrate live from this serial device instead."),
+        click.option("--baud", type=int, default=115200, show_default=True, help="Serial baud rate (--port)."),
+        click.option("--protocol", default="auto", show_default=True, help="Wire protocol (--port)."),
+        click.option("-o", "--output", metavar="CAL.yaml", type=click.Path(dir_okay=False),
+                     help="Calibration file to write (other sections in it are kept). Default: YAML on stdout."),
+        click.option("--force", is_flag=True, help="Write the calibration even when the verdict is poor."),
+        click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object on stdout."),
+    ]
+
+    @functools.wraps(command)
+    def wrapper(*args, input, port, **kwargs):
+        if (input is None) == (port is None):
+            raise click.UsageError("give either a recording INPUT or --port (not both)")
+        return command(*args, input=input, port=port, **kwargs)
+
+    for option in reversed(options):
+        wrapper = option(wrapper)
+    return input_options(wrapper)
+
+
+@click.group(name="calibrate")
+def command():
+    """Calibrate accelerometer, magnetometer or gyroscope into a calibration YAML.
+
+    \b
+    Examples:
+      imutool calibrate mag sample_data/mag-dance.mcap -o cal.yaml --plot mag.png
+      imutool calibrate accel sample_data/six-pose.mcap -o cal.yaml --method multi-pose
+      imutool calibrate gyro still.csv -o cal.yaml
+      imutool calibrate mag --port /dev/ttyACM0 -o cal.yaml
+    """
+
+
+@command.command("mag")
+@_source_options
+@click.option("--field-strength", type=float, metavar="µT",
+              help="Local field strength (µT): scale the soft iron to it. Default: the fitted field.")
+@click.option("--model", type=click.Choice(["auto", "full", "diagonal", "hard-iron"]), default="auto",
+              show_default=True, help="Soft-iron model; auto picks what the coverage supports.")
+@click.option("--plot", metavar="OUT.png", type=click.Path(dir_okay=False),
+              help="Write a PNG of raw vs corrected samples (needs the 'plot' extra).")
+def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot):
+    """Fit magnetometer hard iron and soft iron (ellipsoid fit with outlier rejection).
+
+    \b
+    Examples:
+      imutool calibrate mag rec.mcap -o cal.yaml
+      imutool calibrate mag rec.csv --field-strength 48.5 --plot mag.png --json
+    """
+    from imutool.calibration import mag as magcal
+    from imutool.calibration.model import Calibration
+    from imutool.errors import ImutoolError
+
+    if field_strength is not None:
+        magcal._check_given_field(field_strength)
+    if input is not None:
+        recording = _load(input, read_options)
+        if not recording.has_mag:
+            raise ImutoolError(f"{input}: the recording has no magnetometer samples")
+        raw, time = recording.mag, recording.mag_time
+    else:
+        raw, time = _live_mag(port, baud, protocol, read_options)
+    fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model)
+    cal = fit.calibration
+    if plot:
+        from imutool.calibration.plot import plot_mag
+        plot_mag(raw, cal, fit.inliers, plot)
+    _finish("magnetometer", Calibration(magnetometer=cal), fit.verdict, output, force, as_json, _mag_rows(cal))
+
+
+@command.command("accel")
+@_source_options
+@click.option("--method", type=click.Choice(["six-pose", "multi-pose"]), default="six-pose", show_default=True,
+              help="six-pose: per-axis offset and scale; multi-pose: full 3×3 matrix from ≥ 9 poses.")
+@click.option("--gravity", type=float, default=9.80665, show_default=True, help="Local gravity, m/s².")
+@click.option("--hold", type=float, default=1.5, show_default=True, help="Seconds a pose must be held still.")
+def accel(input, port, baud, protocol, output, force, as_json, read_options, method, gravity, hold):
+    """Fit accelerometer offset and scale (six-pose) or offset + 3×3 matrix (multi-pose).
+
+    From a recording the still poses and faces are found automatically. Live, the guide shows which
+    faces are still needed and captures each one when the device has been still for --hold seconds.
+
+    \b
+    Examples:
+      imutool calibrate accel six-pose.mcap -o cal.yaml
+      imutool calibrate accel --port /dev/ttyUSB0 --method multi-pose -o cal.yaml
+    """
+    from imutool.calibration import accel as accelcal
+    from imutool.calibration.model import Calibration
+
+    if input is not None:
+        recording = _load(input, read_options)
+        fit = accelcal.calibrate(recording, method=method, gravity=gravity, min_duration=min(hold, 1.0))
+    else:
+        fit = _live_accel(port, baud, protocol, read_options, method, gravity, hold)
+    cal = fit.calibration
+    rows = [("method", cal.method), ("offset m/s²", _vec(cal.offset)), ("matrix", _mat(cal.matrix)),
+            ("poses", str(cal.quality["poses"])), ("residual rms m/s²", f"{cal.quality['residual_rms']:.4f}")]
+    _finish("accelerometer", Calibration(accelerometer=cal), fit.verdict, output, force, as_json, rows)
+
+
+@command.command("gyro")
+@_source_options
+@click.option("--duration", type=float, default=5.0, show_default=True,
+              help="Live: seconds of stillness to average.")
+def gyro(input, port, baud, protocol, output, force, as_json, read_options, duration):
+    """Gyroscope bias and noise from a still period (refused when the device moved).
+
+    \b
+    Examples:
+      imutool calibrate gyro still.mcap -o cal.yaml
+      imutool calibrate gyro --port /dev/ttyACM0 --duration 10 -o cal.yaml
+    """
+    from imutool.calibration import gyro as gyrocal
+    from imutool.calibration.model import Calibration
+
+    if input is not None:
+        fit = gyrocal.calibrate(_load(input, read_options))
+    else:
+        fit = _live_gyro(port, baud, protocol, read_options, duration)
+    cal = fit.calibration
+    rows = [("offset rad/s", _vec(cal.offset, 6)), ("noise std rad/s", _vec(cal.quality["noise_std"], 6)),
+            ("still period", f"{cal.quality['t0']:.1f}–{cal.quality['t1']:.1f} s ({cal.quality['samples']} samples)")]
+    _finish("gyroscope", Calibration(gyroscope=cal), fit.verdict, output, force, as_json, rows)
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+
+def _load(path, read_options):
+    from imutool.formats import load
+    return load(path, read_options)
+
+
+def _check_verdict(sensor, verdict, force):
+    from imutool.errors import ImutoolError
+    if not verdict.accepted and not force:
+        raise ImutoolError(f"{sensor} calibration rejected: {verdict.summary()} (--force writes it anyway)")
+
+
+def _finish(sensor, calibration, verdict, output, force, as_json, rows):
+    """Refuse a poor fit (unless --force), write/print the calibration, render the summary on stderr."""
+    from imutool.calibration.model import save_calibration
+    from imutool.cli.common import console, print_json
+
+    _check_verdict(sensor, verdict, force)
+    section = calibration.to_dict()[sensor]
+    if output:
+        save_calibration(calibration, output)
+    elif not as_json:
+        click.echo(calibration.to_yaml(), nl=False)
+    if as_json:
+        print_json({"sensor": sensor, **section, "output": output})
+    out = console()
+    if out.is_terminal:
+        from rich.table import Table
+        table = Table(title=f"{sensor} calibration", show_header=False)
+        for name, value in rows:
+            table.add_row(name, value)
+        table.add_row("verdict", f"{verdict.level}: {verdict.summary()}")
+        out.print(table)
+    elif verdict.level != "good":
+        click.echo(f"imutool: {sensor} {verdict.level}: {verdict.summary()}", err=True)
+
+
+def _mag_rows(cal):
+    q = cal.quality
+    return [("model", q["model"]), ("hard iron µT", _vec(cal.hard_iron)), ("soft iron", _mat(cal.soft_iron)),
+            ("field µT", f"{cal.field_strength:.2f} (fitted {q['fitted_field']:.2f})"),
+            ("residual rms", f"{q['residual_rms_percent']:.2f} % of the field"),
+            ("coverage", f"{q['coverage_percent']:.0f} % of the sphere"),
+            ("outliers", f"{q['outliers']} of {q['samples']}"),
+            ("direction uncertainty", f"±{q['direction_std_deg']:.3f}°")]
+
+
+def _vec(values, digits=4):
+    return "[" + ", ".join(f"{v:.{digits}f}" for v in values) + "]"
+
+
+def _mat(matrix):
+    return "\n".join(_vec(row) for row in matrix)
+
+
+# ------------------------------------------------------------------------------------------------- live
+
+def _open_stream(port, baud, protocol, read_options):
+    try:
+        from imutool.devices import stream
+    except ImportError:
+        from imutool.errors import ImutoolError
+        raise ImutoolError("--port needs the devices module, which this build does not have") from None
+    return stream(port, baud=baud, protocol=protocol, acc_unit=read_options.acc_unit,
+                  gyr_unit=read_options.gyr_unit, mag_unit=None if read_options.mag_unit == "uT" else
+                  read_options.mag_unit)
+
+
+def _run_live(guide, port, baud, protocol, read_options):
+    """Feed device batches to ``guide`` until it is done or Ctrl-C; render its status on stderr."""
+    from rich.live import Live
+
+    from imutool.cli.common import console
+
+    out = console()
+    with _open_stream(port, baud, protocol, read_options) as source, \
+            Live(guide.render(), console=out, refresh_per_second=8, transient=False) as live:
+        try:
+            for batch in source:
+                guide.feed(batch)
+                live.update(guide.render())
+                if guide.done:
+                    break
+        except KeyboardInterrupt:
+            pass
+    return guide
+
+
+def _live_mag(port, baud, protocol, read_options):
+    from imutool.calibration.live import MagGuide
+    guide = _run_live(_Rendered(MagGuide()), port, baud, protocol, read_options)
+    return guide.inner.samples()
+
+
+def _live_accel(port, baud, protocol, read_options, method, gravity, hold):
+    from imutool.calibration.live import AccelGuide
+    guide = _run_live(_Rendered(AccelGuide(method=method, hold=hold)), port, baud, protocol, read_options)
+    return guide.inner.result(gravity)
+
+
+def _live_gyro(port, baud, protocol, read_options, duration):
+    from imutool.calibration.live import GyroGuide
+    guide = _run_live(_Rendered(GyroGuide(duration=duration)), port, baud, protocol, read_options)
+    return guide.inner.result()
+
+
+class _Rendered:
+    """A live guide plus its rich rendering (the guide itself holds no printing)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    @property
+    def done(self):
+        return self.inner.done
+
+    def feed(self, batch):
+        self.inner.feed(batch)
+
+    def render(self):
+        from rich.text import Text
+        return Text("\n".join(self.inner.status_lines()))
