@@ -1,0 +1,195 @@
+"""Export a calibration in the conventions of the tools people already use.
+
+imutool:     mag = soft_iron @ (raw − hard_iron) [µT]; acc = matrix @ (raw − offset) [m/s²]; gyr = raw − offset
+ArduPilot:   mag = M (raw + COMPASS_OFS) with OFS in mGauss → COMPASS_OFS = −hard_iron·10, COMPASS_DIA = diag,
+             COMPASS_ODI = (xy, xz, yz); INS_ACCOFFS (m/s², subtracted), INS_ACCSCAL (diagonal), INS_GYROFFS (rad/s)
+PX4:         CAL_MAG0_xOFF (gauss, subtracted) = +hard_iron/100, CAL_MAG0_xSCALE = diag, CAL_MAG0_xODIAG =
+             (xy, xz, yz); CAL_ACC0_xOFF (m/s²), CAL_ACC0_xSCALE, CAL_GYRO0_xOFF (rad/s)
+imu_calib:   acc = SM · raw − bias → SM = matrix (row-major 9), bias = SM · offset
+C header:    const float arrays with the imutool equations
+MotionCal:   68-byte packet 0x75 0x54, 16 float32 LE (accel_zerog[3] m/s², gyro_zerorate[3] rad/s,
+             mag_hardiron[3] µT, mag_field µT, softiron xx yy zz xy xz yz), CRC-16 (poly 0xA001 reflected,
+             init 0xFFFF) little-endian over the first 66 bytes
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+from imutool.calibration.model import Calibration
+from imutool.errors import ImutoolError
+
+TARGETS = ("ardupilot", "px4", "imu_calib", "c-header", "motioncal")
+MOTIONCAL_HEADER = b"\x75\x54"
+UT_PER_GAUSS = 100.0
+
+
+def export(calibration: Calibration, target: str) -> bytes:
+    """The calibration as ``target`` expects it (text targets are UTF-8 bytes)."""
+    if target not in TARGETS:
+        raise ImutoolError(f"unknown export target {target!r} (choose from {', '.join(TARGETS)})")
+    function = {"ardupilot": ardupilot, "px4": px4, "imu_calib": imu_calib, "c-header": c_header,
+                "motioncal": motioncal_packet}[target]
+    result = function(calibration)
+    return result if isinstance(result, bytes) else result.encode()
+
+
+def _off_diagonal(matrix) -> list[float]:
+    """(xy, xz, yz) of a symmetric matrix (averaged with its transpose)."""
+    m = (np.asarray(matrix) + np.asarray(matrix).T) / 2
+    return [m[0, 1], m[0, 2], m[1, 2]]
+
+
+def _note_asymmetric(lines, matrix, what, comment):
+    if not np.allclose(matrix, np.asarray(matrix).T, atol=1e-9):
+        lines.append(f"{comment} note: {what} is not symmetric; exported its symmetric part")
+
+
+def _require(calibration, *names):
+    if not any(getattr(calibration, n) is not None for n in names):
+        raise ImutoolError("the calibration has no accelerometer, gyroscope or magnetometer section")
+
+
+def ardupilot(cal: Calibration) -> str:
+    """ArduPilot ``.parm`` lines ``NAME,VALUE`` (Mission Planner / MAVProxy param files)."""
+    _require(cal, "accelerometer", "gyroscope", "magnetometer")
+    lines = ["# imutool calibration for ArduPilot (load with Mission Planner or MAVProxy 'param load')"]
+    params = []
+    if cal.magnetometer:
+        m = cal.magnetometer
+        ofs = -np.asarray(m.hard_iron) * 10.0       # µT → mGauss, added by ArduPilot
+        params += [(f"COMPASS_OFS_{a}", v) for a, v in zip("XYZ", ofs)]
+        params += [(f"COMPASS_DIA_{a}", v) for a, v in zip("XYZ", np.diag(m.soft_iron))]
+        params += [(f"COMPASS_ODI_{a}", v) for a, v in zip("XYZ", _off_diagonal(m.soft_iron))]
+        _note_asymmetric(lines, m.soft_iron, "soft iron", "#")
+    if cal.accelerometer:
+        a = cal.accelerometer
+        params += [(f"INS_ACCOFFS_{x}", v) for x, v in zip("XYZ", a.offset)]
+        params += [(f"INS_ACCSCAL_{x}", v) for x, v in zip("XYZ", np.diag(a.matrix))]
+        if np.abs(a.matrix - np.diag(np.diag(a.matrix))).max() > 1e-9:
+            lines.append("# note: ArduPilot has no accelerometer cross-axis terms; only the diagonal is exported")
+    if cal.gyroscope:
+        params += [(f"INS_GYROFFS_{x}", v) for x, v in zip("XYZ", cal.gyroscope.offset)]
+    lines += [f"{name},{value:.7g}" for name, value in params]
+    return "\n".join(lines) + "\n"
+
+
+def px4(cal: Calibration) -> str:
+    """PX4 ``param set NAME VALUE`` lines (for the MAVLink console / nsh)."""
+    _require(cal, "accelerometer", "gyroscope", "magnetometer")
+    lines = ["# imutool calibration for PX4 (paste into the MAVLink console)"]
+    params = []
+    if cal.magnetometer:
+        m = cal.magnetometer
+        params += [(f"CAL_MAG0_{a}OFF", v / UT_PER_GAUSS) for a, v in zip("XYZ", m.hard_iron)]
+        params += [(f"CAL_MAG0_{a}SCALE", v) for a, v in zip("XYZ", np.diag(m.soft_iron))]
+        params += [(f"CAL_MAG0_{a}ODIAG", v) for a, v in zip("XYZ", _off_diagonal(m.soft_iron))]
+        _note_asymmetric(lines, m.soft_iron, "soft iron", "#")
+    if cal.accelerometer:
+        a = cal.accelerometer
+        params += [(f"CAL_ACC0_{x}OFF", v) for x, v in zip("XYZ", a.offset)]
+        params += [(f"CAL_ACC0_{x}SCALE", v) for x, v in zip("XYZ", np.diag(a.matrix))]
+        if np.abs(a.matrix - np.diag(np.diag(a.matrix))).max() > 1e-9:
+            lines.append("# note: PX4 has no accelerometer cross-axis terms; only the diagonal is exported")
+    if cal.gyroscope:
+        params += [(f"CAL_GYRO0_{x}OFF", v) for x, v in zip("XYZ", cal.gyroscope.offset)]
+    lines += [f"param set {name} {value:.7g}" for name, value in params]
+    return "\n".join(lines) + "\n"
+
+
+def imu_calib(cal: Calibration) -> str:
+    """The ROS imu_calib YAML (accelerometer only): a = SM · raw − bias."""
+    import yaml
+
+    if cal.accelerometer is None:
+        raise ImutoolError("imu_calib needs an accelerometer section (it calibrates only the accelerometer)")
+    a = cal.accelerometer
+    sm = np.asarray(a.matrix, float)
+    doc = {"SM": sm.reshape(-1).tolist(), "bias": (sm @ a.offset).tolist()}
+    return "# imutool calibration for imu_calib: a = SM * raw - bias\n" + yaml.safe_dump(doc, default_flow_style=None)
+
+
+def c_header(cal: Calibration) -> str:
+    """A C99 header with the calibration as ``static const float`` arrays and the equations."""
+    _require(cal, "accelerometer", "gyroscope", "magnetometer")
+    out = ["/* imutool calibration (generated) */", "#ifndef IMUTOOL_CALIBRATION_H",
+           "#define IMUTOOL_CALIBRATION_H", ""]
+
+    def lit(value):
+        text = f"{value:.9g}"
+        return text + ("f" if any(c in text for c in ".en") else ".0f")
+
+    def vec(name, values, unit):
+        body = ", ".join(lit(v) for v in values)
+        out.append(f"static const float {name}[3] = {{{body}}};  /* {unit} */")
+
+    def mat(name, matrix):
+        rows = ", ".join("{" + ", ".join(lit(v) for v in row) + "}" for row in np.asarray(matrix))
+        out.append(f"static const float {name}[3][3] = {{{rows}}};")
+
+    if cal.accelerometer:
+        out.append("/* acc = ACC_MATRIX * (raw - ACC_OFFSET), m/s^2 */")
+        vec("IMUTOOL_ACC_OFFSET", cal.accelerometer.offset, "m/s^2")
+        mat("IMUTOOL_ACC_MATRIX", cal.accelerometer.matrix)
+    if cal.gyroscope:
+        out.append("/* gyr = raw - GYR_OFFSET, rad/s */")
+        vec("IMUTOOL_GYR_OFFSET", cal.gyroscope.offset, "rad/s")
+    if cal.magnetometer:
+        out.append("/* mag = MAG_SOFT_IRON * (raw - MAG_HARD_IRON), uT */")
+        vec("IMUTOOL_MAG_HARD_IRON", cal.magnetometer.hard_iron, "uT")
+        mat("IMUTOOL_MAG_SOFT_IRON", cal.magnetometer.soft_iron)
+        out.append(f"static const float IMUTOOL_MAG_FIELD = {lit(cal.magnetometer.field_strength)};  /* uT */")
+    out += ["", "#endif /* IMUTOOL_CALIBRATION_H */", ""]
+    return "\n".join(out)
+
+
+def crc16(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16 with the reflected polynomial 0xA001 (CRC-16/MODBUS when started at 0xFFFF)."""
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
+    return crc
+
+
+def motioncal_packet(cal: Calibration) -> bytes:
+    """MotionCal's 68-byte calibration packet; missing sections are sent as zero offsets / identity."""
+    _require(cal, "accelerometer", "gyroscope", "magnetometer")
+    zerog = cal.accelerometer.offset if cal.accelerometer else np.zeros(3)
+    zerorate = cal.gyroscope.offset if cal.gyroscope else np.zeros(3)
+    if cal.magnetometer:
+        m = cal.magnetometer
+        hard, field = m.hard_iron, m.field_strength
+        soft = (np.asarray(m.soft_iron) + np.asarray(m.soft_iron).T) / 2
+    else:
+        hard, field, soft = np.zeros(3), 50.0, np.eye(3)
+    values = [*zerog, *zerorate, *hard, field, soft[0, 0], soft[1, 1], soft[2, 2], soft[0, 1], soft[0, 2],
+              soft[1, 2]]
+    body = MOTIONCAL_HEADER + struct.pack("<16f", *values)
+    return body + struct.pack("<H", crc16(body))
+
+
+def parse_motioncal_packet(packet: bytes) -> dict:
+    """Decode a MotionCal packet (checks the header and the CRC) into its named fields."""
+    if len(packet) != 68 or packet[:2] != MOTIONCAL_HEADER:
+        raise ImutoolError("not a MotionCal calibration packet (68 bytes starting 0x75 0x54)")
+    if crc16(packet) != 0:
+        raise ImutoolError("MotionCal packet: CRC mismatch")
+    v = struct.unpack("<16f", packet[2:66])
+    soft = np.array([[v[10], v[13], v[14]], [v[13], v[11], v[15]], [v[14], v[15], v[12]]])
+    return {"accel_zerog": v[0:3], "gyro_zerorate": v[3:6], "mag_hardiron": v[6:9], "mag_field": v[9],
+            "mag_softiron": soft}
+
+
+def write_to_port(packet: bytes, port: str, baud: int = 115200) -> None:
+    """Send ``packet`` to a serial device (MotionCal's 'send calibration')."""
+    import serial
+
+    try:
+        with serial.Serial(port, baud, timeout=1, write_timeout=2) as device:
+            device.write(packet)
+            device.flush()
+    except (serial.SerialException, OSError) as exc:
+        raise ImutoolError(f"{port}: cannot send the calibration ({exc})") from None

@@ -1,0 +1,45 @@
+"""``imutool export CAL.yaml --to TARGET``: a calibration in another tool's conventions."""
+
+from __future__ import annotations
+
+import click
+
+TARGETS = ("ardupilot", "px4", "imu_calib", "c-header", "motioncal")
+
+
+@click.command(name="export")
+@click.argument("calibration", metavar="CAL.yaml", type=click.Path(dir_okay=False))
+@click.option("--to", "target", type=click.Choice(TARGETS), required=True, help="Target tool.")
+@click.option("-o", "--output", metavar="FILE", type=click.Path(dir_okay=False), default="-",
+              show_default=True, help="Output file ('-' = stdout).")
+@click.option("--port", "-p", metavar="PORT", help="motioncal: send the packet to this serial device.")
+@click.option("--baud", type=int, default=115200, show_default=True, help="Baud rate for --port.")
+def command(calibration, target, output, port, baud):
+    """Export a calibration to ArduPilot, PX4, imu_calib, a C header or MotionCal.
+
+    \b
+    Examples:
+      imutool export cal.yaml --to ardupilot -o compass.parm
+      imutool export cal.yaml --to px4
+      imutool export cal.yaml --to c-header -o calibration.h
+      imutool export cal.yaml --to motioncal -o cal.bin
+      imutool export cal.yaml --to motioncal --port /dev/ttyACM0
+    """
+    import sys
+
+    from imutool.calibration import export as exporter
+    from imutool.calibration.model import load_calibration
+    from imutool.errors import ImutoolError
+    from imutool.fileio import atomic_output
+
+    if port and target != "motioncal":
+        raise click.UsageError("--port is only for --to motioncal")
+    data = exporter.export(load_calibration(calibration), target)
+    if port:
+        exporter.write_to_port(data, port, baud)
+        click.echo(f"imutool: sent the {len(data)}-byte MotionCal calibration packet to {port}", err=True)
+        return
+    if target == "motioncal" and output == "-" and sys.stdout.isatty():
+        raise ImutoolError("the MotionCal packet is binary: give -o FILE or --port, or redirect stdout")
+    with atomic_output(output, "wb") as stream:
+        stream.write(data)

@@ -1,0 +1,135 @@
+"""Exports checked against each target's own model equation (FIELD-NOTES), a C compiler and a pty."""
+
+import os
+import shutil
+import struct
+import subprocess
+import tty
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import run_imutool
+from imutool.calibration import export
+from imutool.calibration.model import (AccelCalibration, Calibration, GyroCalibration, MagCalibration,
+                                       save_calibration)
+
+SOFT = np.array([[1.05, 0.04, -0.03], [0.04, 0.95, 0.02], [-0.03, 0.02, 1.0]])
+CAL = Calibration(
+    accelerometer=AccelCalibration(np.array([0.12, -0.08, 0.25]), np.diag([1.02, 0.985, 1.01]), "six-pose"),
+    gyroscope=GyroCalibration(np.array([0.011, -0.023, 0.004])),
+    magnetometer=MagCalibration(np.array([20.0, -30.0, 10.0]), SOFT, 48.5))
+RAW_MAG = np.array([[35.0, -12.0, 40.0], [-5.0, 22.0, -31.0]])
+RAW_ACC = np.array([[0.3, -9.6, 0.4], [9.9, 0.1, -0.2]])
+
+
+def params(text, pattern):
+    rows = [line.split(",") if "," in line else line.split()[-2:] for line in text.splitlines()
+            if line and not line.startswith("#")]
+    return {name: float(value) for name, value in rows if name.startswith(pattern)}
+
+
+def test_crc16_check_value():
+    assert export.crc16(b"123456789") == 0x4B37      # the published CRC-16/MODBUS check value
+
+
+def test_ardupilot_offsets_are_added_in_milligauss():
+    p = params(export.ardupilot(CAL), "")
+    ofs = np.array([p[f"COMPASS_OFS_{a}"] for a in "XYZ"]) / 10.0   # mGauss → µT
+    dia = [p[f"COMPASS_DIA_{a}"] for a in "XYZ"]
+    xy, xz, yz = (p[f"COMPASS_ODI_{a}"] for a in "XYZ")
+    m = np.array([[dia[0], xy, xz], [xy, dia[1], yz], [xz, yz, dia[2]]])
+    assert np.allclose((RAW_MAG + ofs) @ m.T, CAL.magnetometer.apply(RAW_MAG), atol=1e-4)
+    acc = (RAW_ACC - [p[f"INS_ACCOFFS_{a}"] for a in "XYZ"]) * [p[f"INS_ACCSCAL_{a}"] for a in "XYZ"]
+    assert np.allclose(acc, CAL.accelerometer.apply(RAW_ACC), atol=1e-5)
+    assert p["INS_GYROFFS_Y"] == pytest.approx(-0.023)
+
+
+def test_px4_offsets_are_subtracted_in_gauss():
+    p = params(export.px4(CAL), "CAL_")
+    off = np.array([p[f"CAL_MAG0_{a}OFF"] for a in "XYZ"]) * 100.0   # gauss → µT
+    d = [p[f"CAL_MAG0_{a}SCALE"] for a in "XYZ"]
+    xy, xz, yz = (p[f"CAL_MAG0_{a}ODIAG"] for a in "XYZ")
+    m = np.array([[d[0], xy, xz], [xy, d[1], yz], [xz, yz, d[2]]])
+    assert np.allclose((RAW_MAG - off) @ m.T, CAL.magnetometer.apply(RAW_MAG), atol=1e-4)
+    assert p["CAL_GYRO0_XOFF"] == pytest.approx(0.011)
+
+
+def test_imu_calib_model():
+    doc = yaml.safe_load(export.imu_calib(CAL))
+    sm, bias = np.array(doc["SM"]).reshape(3, 3), np.array(doc["bias"])
+    assert np.allclose(RAW_ACC @ sm.T - bias, CAL.accelerometer.apply(RAW_ACC))
+
+
+def test_motioncal_packet_layout_and_crc():
+    packet = export.motioncal_packet(CAL)
+    assert len(packet) == 68 and packet[:2] == b"\x75\x54"
+    assert export.crc16(packet) == 0          # CRC appended little-endian: the whole packet checks to 0
+    v = struct.unpack("<16f", packet[2:66])
+    assert np.allclose(v[6:9], [20, -30, 10]) and v[9] == pytest.approx(48.5)
+    assert np.allclose(v[10:16], [1.05, 0.95, 1.0, 0.04, -0.03, 0.02], atol=1e-7)
+    assert np.allclose(v[0:3], CAL.accelerometer.offset, atol=1e-7)
+    assert np.allclose(export.parse_motioncal_packet(packet)["mag_softiron"], SOFT, atol=1e-7)
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_c_header_compiles_and_applies(tmp_path):
+    (tmp_path / "cal.h").write_text(export.c_header(CAL))
+    (tmp_path / "main.c").write_text("""
+#include <stdio.h>
+#include "cal.h"
+int main(void) {
+    float raw[3] = {35.0f, -12.0f, 40.0f}, out[3];
+    for (int i = 0; i < 3; i++) {
+        out[i] = 0;
+        for (int j = 0; j < 3; j++) out[i] += IMUTOOL_MAG_SOFT_IRON[i][j] * (raw[j] - IMUTOOL_MAG_HARD_IRON[j]);
+    }
+    printf("%.5f %.5f %.5f %.3f\\n", out[0], out[1], out[2], IMUTOOL_MAG_FIELD);
+    return 0;
+}
+""")
+    subprocess.run(["cc", "-std=c99", "-Wall", "-Werror", "-o", str(tmp_path / "t"), str(tmp_path / "main.c")],
+                   check=True)
+    values = np.array(subprocess.run([str(tmp_path / "t")], capture_output=True, text=True).stdout.split(), float)
+    assert np.allclose(values[:3], CAL.magnetometer.apply(RAW_MAG[:1])[0], atol=1e-4) and values[3] == 48.5
+
+
+def test_cli_export_file_and_stdout(tmp_path):
+    path = tmp_path / "cal.yaml"
+    save_calibration(CAL, path)
+    out = tmp_path / "cal.bin"
+    run_imutool("export", path, "--to", "motioncal", "-o", out, check=True)
+    assert out.read_bytes() == export.motioncal_packet(CAL)
+    proc = run_imutool("export", path, "--to", "ardupilot", check=True)
+    assert b"COMPASS_OFS_X,-200" in proc.stdout
+
+
+def test_cli_export_to_a_serial_port():
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    try:
+        import tempfile
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "cal.yaml")
+            save_calibration(CAL, path)
+            proc = run_imutool("export", path, "--to", "motioncal", "--port", os.ttyname(slave), check=True)
+        data = b""
+        while len(data) < 68:
+            data += os.read(master, 68 - len(data))
+        assert data == export.motioncal_packet(CAL) and "68-byte" in proc.stderr
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_cli_export_refuses_a_future_version(tmp_path):
+    path = tmp_path / "cal.yaml"
+    doc = CAL.to_dict()
+    doc["version"] = 7
+    path.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "out.parm"
+    proc = run_imutool("export", path, "--to", "px4", "-o", out)
+    assert proc.returncode == 1 and not out.exists()
+    assert proc.stderr.count("\n") == 1 and "version 7 is from a newer imutool" in proc.stderr
