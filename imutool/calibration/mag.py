@@ -28,7 +28,7 @@ from imutool.errors import ImutoolError
 MODELS = ("full", "diagonal", "hard-iron")
 MIN_SAMPLES = 50
 #: Standard error (degrees) of the corrected field direction over the covered samples, per verdict.
-DIRECTION_STD = {"good": 0.1, "fair": 0.5}
+DIRECTION_STD = {"good": 0.1, "fair": 0.2}
 OUTLIER_SIGMAS = 4.0
 EARTH_FIELD = (15.0, 95.0)   # µT, what a compass can expect (ArduPilot's accepted range)
 FIELD_LIMITS = (1.0, 1000.0)  # µT, beyond this the units are wrong
