@@ -174,6 +174,8 @@ class DeviceStream:
             if self._stop:
                 yield self._batch(pending + self._drain())
                 return
+            if self.parser is None and chunks:
+                self._give_up_detecting(chunks, now)
             if now - last_good > self._timeout:
                 yield self._batch(pending + self._flush())
                 raise DeviceError("no data", self._silence_message())
@@ -190,13 +192,17 @@ class DeviceStream:
             return isinstance(exc, OSError)
 
     def _detect(self, chunks) -> None:
-        from imutool.devices.detect import describe, detect
+        from imutool.devices.detect import detect
         data = b"".join(chunk for _, chunk in chunks)
         protocol, why = detect(data)
         if protocol:
             self.protocol, self.protocol_reason = protocol, f"auto: {why}"
             self.parser = make_parser(protocol, **self._options)
-        elif chunks[-1][0] - chunks[0][0] > self._detect_seconds or len(data) > DETECT_LIMIT:
+
+    def _give_up_detecting(self, chunks, now) -> None:
+        from imutool.devices.detect import describe
+        data = b"".join(chunk for _, chunk in chunks)
+        if now - chunks[0][0] > self._detect_seconds or len(data) > DETECT_LIMIT:
             raise DeviceError("undetectable", f"{self.name}: cannot detect the protocol from "
                               f"{describe(data)}; choose one with --protocol")
 

@@ -1,0 +1,127 @@
+"""devices.stream on a real pty with pyserial: batches, timing, errors, and what closing does."""
+
+import io
+import os
+import select
+import time
+
+import numpy as np
+import pytest
+import serial
+
+from devices_support import motion_recording
+from imutool.devices import DeviceError, list_ports, stream
+from imutool.devices.fake import FakeDevice
+from imutool.errors import ImutoolError
+
+
+def test_batches_come_every_tenth_of_a_second_even_without_data():
+    device = FakeDevice(motion_recording(100), "csv", rate=50, count=0, then="silent", banner=False).start()
+    try:
+        with stream(device.path, timeout=1.0) as source:
+            start, sizes = time.monotonic(), []
+            with pytest.raises(DeviceError, match="no data for 1 s") as error:
+                for batch in source:
+                    sizes.append(len(batch))
+            assert error.value.reason == "no data"
+            assert 8 <= len(sizes) <= 13 and not any(sizes)
+            assert 0.95 < time.monotonic() - start < 1.5
+    finally:
+        device.stop()
+
+
+def test_host_time_is_monotonic_and_follows_the_device_rate():
+    rec = motion_recording(100, rate=100)
+    device = FakeDevice(rec, "csv", rate=100).start()
+    try:
+        with stream(device.path) as source:
+            batches = []
+            with pytest.raises(DeviceError, match="device lost"):
+                for batch in source:
+                    batches.append(batch)
+            assert source.meta()["time_source"] == "host monotonic"
+    finally:
+        device.stop()
+    t = np.concatenate([b.time for b in batches])
+    assert len(t) == 100 and np.all(np.diff(t) > 0)
+    assert (t[-1] - t[0]) == pytest.approx(99 / 100, abs=0.1)
+    assert all(b.meta["protocol"] == "csv" for b in batches)
+
+
+def test_device_timestamps_are_used_when_present():
+    rec = motion_recording(60, rate=100)
+    device = FakeDevice(rec, "csv", rate=200, layout=10).start()
+    try:
+        with stream(device.path) as source:
+            batches = []
+            with pytest.raises(DeviceError):
+                for batch in source:
+                    batches.append(batch)
+    finally:
+        device.stop()
+    t = np.concatenate([b.time for b in batches])
+    assert np.abs(t - rec.time[device.sent]).max() < 1e-6
+
+
+def test_closing_the_stream_closes_the_port():
+    device = FakeDevice(motion_recording(1000), "csv", rate=100).start()
+    try:
+        source = stream(device.path)
+        next(source)
+        source.close()
+        poller = select.poll()
+        poller.register(device.master, select.POLLHUP)
+        assert poller.poll(1000)          # no reader any more
+        assert serial.Serial(device.path, exclusive=True).close() is None   # free again
+    finally:
+        device.stop()
+
+
+def test_request_stop_ends_after_a_last_batch_with_everything_received():
+    device = FakeDevice(motion_recording(1000), "witmotion", rate=200).start()
+    try:
+        with stream(device.path) as source:
+            total = 0
+            for i, batch in enumerate(source):
+                total += len(batch)
+                if i == 5:
+                    source.request_stop()
+            assert total == source.samples > 50
+    finally:
+        device.stop()
+
+
+def test_missing_and_busy_ports_are_clear_errors(tmp_path):
+    with pytest.raises(ImutoolError, match="/dev/ttyNOPE: no such serial port"):
+        stream("/dev/ttyNOPE")
+    device = FakeDevice(motion_recording(10), "csv")
+    try:
+        holder = serial.Serial(device.path, exclusive=True)
+        with pytest.raises(ImutoolError, match="port is busy"):
+            stream(device.path)
+        holder.close()
+    finally:
+        device.unplug()
+    assert isinstance(list_ports(), list)
+
+
+def test_undetectable_protocol_and_wrong_baud():
+    device = FakeDevice(motion_recording(10), "csv", count=0, then="silent", banner=bytes(range(128, 255)) * 40)
+    device.start()
+    try:
+        with stream(device.path, detect_seconds=0.3) as source:
+            with pytest.raises(DeviceError, match="cannot detect the protocol.*wrong --baud") as error:
+                list(source)
+            assert error.value.reason == "undetectable"
+    finally:
+        device.stop()
+
+
+def test_a_file_of_captured_bytes_replays():
+    rec = motion_recording(50)
+    device = FakeDevice(rec, "witmotion")
+    data = b"".join(device.encode(i)[0] for i in range(50))
+    device.unplug()
+    batches = list(stream(io.BytesIO(data), protocol="witmotion"))
+    assert sum(len(b) for b in batches) == 50
+    np.testing.assert_allclose(np.concatenate([b.acc for b in batches]), rec.acc, atol=0.003)
