@@ -103,7 +103,7 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
     if result.reason == "output closed":
         from imutool.cli.common import _silence_stdout
         _silence_stdout()
-    err.print(_summary(result), highlight=False, soft_wrap=True)
+    err.print(_summary(result), markup=False, highlight=False, soft_wrap=True)
     if as_json:
         print_json(result.as_dict())
     if not result.clean:

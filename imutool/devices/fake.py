@@ -75,6 +75,7 @@ class FakeDevice:
         self._thread = None
         self.master, slave = os.openpty()
         tty.setraw(slave)              # no echo, no CR->LF: the bytes arrive exactly as written
+        os.set_blocking(self.master, False)
         self.path = os.ttyname(slave)
         os.close(slave)                # the reader opens it by path; POLLHUP on the master until then
 
@@ -100,6 +101,10 @@ class FakeDevice:
             except OSError:
                 pass
             self.master = None
+
+    def send(self, data: bytes) -> None:
+        """Send raw bytes now (e.g. what a device at another baud rate looks like)."""
+        self._write(data)
 
     def wait(self, timeout: float | None = None) -> bool:
         """Wait until the device has sent everything (True) or ``timeout`` passed (False)."""
@@ -151,9 +156,16 @@ class FakeDevice:
         return False
 
     def _write(self, data: bytes) -> None:
+        """Write all of ``data``, waiting while the reader's buffer is full (a pty never drops bytes)."""
         view = memoryview(data)
         while view:
-            written = os.write(self.master, view)
+            if self._stop.is_set():
+                raise OSError("stopped")
+            try:
+                written = os.write(self.master, view)
+            except BlockingIOError:
+                select.select([], [self.master], [], 0.05)
+                continue
             view = view[written:]
         self.bytes_sent += len(data)
 
