@@ -248,3 +248,18 @@ def _packet(kind: int, values) -> bytes:
     ints = [int(max(-32768, min(32767, round(v)))) for v in values]
     body = bytes([witmotion.HEADER, kind]) + struct.pack("<4h", *ints)
     return body + bytes([witmotion.checksum(body)])
+
+
+def serve(recording, protocol: str = "csv", rate: float | None = None, announce=print, **options) -> None:
+    """Serve ``recording`` on a new pty until Ctrl-C (repeating it), announcing the pty path first.
+
+    For ``imutool simulate SCENARIO --serve-pty``: ``announce(path)`` prints it on stdout.
+    """
+    device = FakeDevice(recording, protocol, rate, loop=True, **options)
+    announce(device.path)
+    try:
+        device.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        device.stop()
