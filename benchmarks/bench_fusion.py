@@ -54,7 +54,12 @@ def ours(rec):
 
     dt = arrays.timesteps(rec.time)
     mag = rec.mag_held()
+    from imutool.fusion import _kernels
+
+    out, q0, state = np.empty((len(rec), 4)), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
     rows = {
+        "madgwick 9D, C loop alone": lambda: _kernels.madgwick(rec.gyr, rec.acc, mag, dt, q0, out, 0.1, False,
+                                                               0.0, state),
         "madgwick 9D (paper)": lambda: fusion.madgwick(rec.gyr, rec.acc, mag, dt=dt, frame="nwu"),
         "madgwick 9D (xio)": lambda: fusion.madgwick(rec.gyr, rec.acc, mag, dt=dt, variant="xio", frame="nwu"),
         "madgwick 6D": lambda: fusion.madgwick(rec.gyr, rec.acc, None, dt=dt, frame="nwu"),

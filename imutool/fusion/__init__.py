@@ -66,9 +66,9 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
     meta = {
         "algorithm": algo.name, "params": values, "frame": frame, "mag": recording.has_mag,
         "restarts": recording.time[starts[1:-1]].tolist(), "max_gap": max_gap,
-        "nan_gyr": int(np.isnan(recording.gyr).any(axis=1).sum()),
-        "nan_acc": int(np.isnan(recording.acc).any(axis=1).sum()),
-        "unknown": int(np.isnan(quat).any(axis=1).sum()),
+        "nan_gyr": arrays.nan_rows(recording.gyr),
+        "nan_acc": arrays.nan_rows(recording.acc),
+        "unknown": arrays.nan_rows(quat),
         "source": dict(recording.meta),
     }
     return Orientation(recording.time, quat, frame, meta)

@@ -326,7 +326,36 @@ static PyObject *py_ecompass(PyObject *self, PyObject *args) {
     return PyLong_FromSsize_t(held);
 }
 
+PyDoc_STRVAR(left_multiply_doc,
+"left_multiply(p, quat, out) -> None\n\nout[i] = p ⊗ quat[i] (Hamilton) for a constant p (4,): an earth-frame change.");
+
+static PyObject *py_left_multiply(PyObject *self, PyObject *args) {
+    PyObject *p, *quat, *out;
+    if (!PyArg_ParseTuple(args, "OOO", &p, &quat, &out)) return NULL;
+    Buf P = {0}, Q = {0}, O = {0};
+    if (get_array(p, &P, 4, 0, 0, "p") < 0) return NULL;
+    if (get_array(quat, &Q, -1, 4, 0, "quat") < 0) { release(&P); return NULL; }
+    Py_ssize_t n = Q.view.shape[0];
+    if (get_array(out, &O, n, 4, 1, "out") < 0) { release(&P); release(&Q); return NULL; }
+    const double *a = P.view.buf, *q = Q.view.buf;
+    double *o = O.view.buf;
+    double w = a[0], x = a[1], y = a[2], z = a[3];
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double *b = q + 4 * i;
+        double r0 = w * b[0] - x * b[1] - y * b[2] - z * b[3];
+        double r1 = w * b[1] + x * b[0] + y * b[3] - z * b[2];
+        double r2 = w * b[2] - x * b[3] + y * b[0] + z * b[1];
+        double r3 = w * b[3] + x * b[2] - y * b[1] + z * b[0];
+        o[4 * i] = r0; o[4 * i + 1] = r1; o[4 * i + 2] = r2; o[4 * i + 3] = r3;
+    }
+    Py_END_ALLOW_THREADS
+    release(&P); release(&Q); release(&O);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"left_multiply", py_left_multiply, METH_VARARGS, left_multiply_doc},
     {"madgwick", py_madgwick, METH_VARARGS, madgwick_doc},
     {"mahony", py_mahony, METH_VARARGS, mahony_doc},
     {"ecompass", py_ecompass, METH_VARARGS, ecompass_doc},

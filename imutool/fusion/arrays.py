@@ -115,6 +115,11 @@ def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
     return out
 
 
+def nan_rows(values) -> int:
+    """Number of rows of ``values`` (N, k) holding a NaN."""
+    return int(np.isnan(values).any(axis=1).sum()) if np.isnan(values).any() else 0
+
+
 def held_mag(recording):
     """(N, 3) magnetometer in force at each IMU sample (zero-order hold), None without magnetometer."""
     if not recording.has_mag:
@@ -135,5 +140,15 @@ def state(name: str, value) -> np.ndarray:
 
 
 def to_frame(quat, native: str, frame: str) -> np.ndarray:
-    """Kernel output in its ``native`` earth frame re-expressed in ``frame`` (no copy when equal)."""
-    return quat if native == frame.lower() else rotations.change_frame(quat, native, frame)
+    """Kernel output in its ``native`` earth frame re-expressed in ``frame`` (no copy when equal).
+
+    The same as ``rotations.change_frame`` (p ⊗ q for a constant p), compiled."""
+    from imutool.fusion import _kernels
+
+    if native == frame.lower():
+        return quat
+    p = rotations.change_frame([1.0, 0.0, 0.0, 0.0], native, frame)
+    quat = np.ascontiguousarray(quat, dtype=np.float64)
+    out = np.empty_like(quat)
+    _kernels.left_multiply(p, quat, out)
+    return out
