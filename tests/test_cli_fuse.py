@@ -162,3 +162,14 @@ def test_evaluate_reports_the_broad_metric(data, tmp_path):
     assert part["samples"] == 1000 and part["from"] == pytest.approx(10.0)
     human = run_imutool("evaluate", tmp_path / "est.csv", "--truth", root / "truth.csv", check=True)
     assert human.stdout == b"" and "inclination" in human.stderr
+
+
+def test_stdin_and_mcap_inputs_give_the_same_orientation(data, tmp_path):
+    pytest.importorskip("imutool.formats.mcap")
+    root, rec, _ = data
+    imutool.save(rec, tmp_path / "run.mcap")
+    from_file = run_imutool("fuse", root / "run.csv", "-a", "madgwick", check=True).stdout
+    from_stdin = run_imutool("fuse", "-", "-a", "madgwick", input=(root / "run.csv").read_bytes(), check=True).stdout
+    from_mcap = run_imutool("fuse", tmp_path / "run.mcap", "-a", "madgwick", check=True).stdout
+    assert from_stdin == from_file
+    assert np.max(np.abs(read_csv(from_mcap) - read_csv(from_file))) < 1e-6

@@ -310,6 +310,20 @@ def test_bad_input_is_a_one_line_error(call, message):
     assert "\n" not in str(info.value)
 
 
+def test_registry_lists_every_module_present_and_skips_missing_ones(monkeypatch):
+    from imutool.fusion import registry
+
+    assert {"madgwick", "mahony", "vqf", "ecompass"} <= set(registry.algorithms())
+    assert registry.get().name == registry.DEFAULT == "vqf"
+    monkeypatch.setattr(registry, "MODULES", ("madgwick", "not_built_yet"))
+    registry.algorithms.cache_clear()
+    try:
+        assert list(registry.algorithms()) == ["madgwick"]
+    finally:
+        monkeypatch.undo()
+        registry.algorithms.cache_clear()
+
+
 def test_duplicate_timestamp_is_an_error_naming_the_sample():
     rec, _ = simulate(n=50)
     time = rec.time.copy()
