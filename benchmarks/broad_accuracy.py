@@ -27,7 +27,7 @@ G = 9.80665
 
 def candidates(with_ahrs: bool) -> dict:
     """{label: estimate(recording) -> (N, 4) ENU quaternions}."""
-    rows = {f"imutool {name}" + (" (default)" if name == registry.DEFAULT else ""):
+    rows = {f"imutool {name}" + (" (default)" if name == registry.default() else ""):
             (lambda rec, name=name: fuse(rec, name, frame="enu").quat) for name in registry.algorithms()}
     rows["imutool madgwick β=0.12 xio (published setting)"] = \
         lambda rec: fuse(rec, "madgwick", frame="enu", beta=0.12, variant="xio").quat

@@ -39,11 +39,20 @@ def test_paper_variant_differs_from_the_published_code(trials):
     assert abs(paper - 5.195) > 0.03
 
 
-def test_vqf_result_and_default_algorithm(trials):
-    assert registry.DEFAULT == "vqf"
-    total = mean_total(trials, lambda rec: fuse(rec, frame="enu").quat)
+def test_vqf_reproduces_its_published_number(trials):
+    total = mean_total(trials, lambda rec: fuse(rec, "vqf", frame="enu").quat)
     assert total == pytest.approx(2.397, abs=0.005)
-    assert total <= 2.40
+
+
+def test_default_algorithm_is_the_most_accurate_on_broad(trials):
+    """Every registered causal algorithm with its default parameters; the default must have the lowest
+    mean total error, and meet the 2.40° target."""
+    totals = {name: mean_total(trials, lambda rec, name=name: fuse(rec, name, frame="enu").quat)
+              for name in registry.algorithms()}
+    best = min(totals, key=totals.get)
+    assert registry.default() == best, totals
+    assert mean_total(trials, lambda rec: fuse(rec, frame="enu").quat) == totals[best] <= 2.40
+    assert list(registry.BY_ACCURACY) == sorted(registry.BY_ACCURACY, key=lambda n: totals.get(n, np.inf))
 
 
 def test_published_mahony_result_is_close(trials):

@@ -208,7 +208,7 @@ def _listing(table) -> str:
 
     lines = []
     for name, algo in table.items():
-        default = "  (default)" if name == registry.DEFAULT else ""
+        default = "  (default)" if name == registry.default() else ""
         lines.append(f"{name}{default}  [{algo.frame.upper()} native{', needs mag' if algo.needs_mag else ''}]")
         lines.append(f"    {algo.doc}")
         for key, param in algo.params.items():

@@ -9,8 +9,9 @@ from functools import lru_cache
 from imutool.errors import ImutoolError
 
 MODULES = ("madgwick", "mahony", "ekf", "vqf", "ecompass")
-#: lowest mean total error on the 16 shared BROAD trials (benchmarks/broad_accuracy.py, docs/fusion.md)
-DEFAULT = "vqf"
+#: causal algorithms by mean total error on the 16 shared BROAD trials, best first (default parameters;
+#: benchmarks/broad_accuracy.py, docs/fusion.md). The default is the first one present in this checkout.
+BY_ACCURACY = ("ekf", "vqf", "madgwick", "mahony", "ecompass")
 
 
 @lru_cache(maxsize=None)
@@ -30,10 +31,16 @@ def algorithms() -> dict:
     return found
 
 
+def default() -> str:
+    """Name of the default algorithm: the most accurate on BROAD among those available."""
+    table = algorithms()
+    return next((name for name in BY_ACCURACY if name in table), next(iter(table)))
+
+
 def get(name: str | None = None):
     """The Algorithm called ``name`` (None → the default); an unknown name is an ImutoolError."""
     table = algorithms()
-    name = name or (DEFAULT if DEFAULT in table else next(iter(table)))
+    name = name or default()
     try:
         return table[name.lower()]
     except KeyError:
