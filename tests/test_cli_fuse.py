@@ -120,6 +120,8 @@ def test_list_names_every_algorithm():
     (["-a", "ecompass", "--no-mag"], "needs a magnetometer"),
     (["-c", "{bad_cal}"], "cal.yaml: accelerometer.matrix must have shape (3, 3)"),
     (["{sixd}", "-a", "ecompass"], "no magnetometer samples"),
+    (["{sixd}", "--mag"], "no magnetometer samples, so it cannot run 9D"),
+    (["{inf}"], "inf.csv"),
     (["{dup}"], "dup.csv: time does not advance (duplicate timestamp) at sample 2"),
     (["{nofile}"], "nothing.csv"),
     (["{run}", "{run}"], "need an output directory"),
@@ -132,7 +134,11 @@ def test_bad_input_is_one_line_and_exit_1(data, tmp_path, args, message):
     time = rec.time[:50].copy()
     time[2] = time[1]
     imutool.save(imutool.Recording(time, rec.acc[:50], rec.gyr[:50]), tmp_path / "dup.csv")
-    names = {"bad_cal": tmp_path / "cal.yaml", "sixd": tmp_path / "sixd.csv", "dup": tmp_path / "dup.csv",
+    text = (tmp_path / "sixd.csv").read_text().splitlines()
+    fields = text[5].split(",")
+    fields[2] = "inf"
+    (tmp_path / "inf.csv").write_text("\n".join(text[:5] + [",".join(fields)] + text[6:]) + "\n")
+    names = {"inf": tmp_path / "inf.csv", "bad_cal": tmp_path / "cal.yaml", "sixd": tmp_path / "sixd.csv", "dup": tmp_path / "dup.csv",
              "nofile": tmp_path / "nothing.csv", "run": root / "run.csv"}
     args = [str(a).format(**names) for a in args]
     if not any(a.endswith(".csv") for a in args):

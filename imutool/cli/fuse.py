@@ -29,7 +29,9 @@ def _params(values) -> dict:
 @click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE", help="Algorithm parameter (repeatable).")
 @click.option("--frame", type=click.Choice(["ned", "enu"]), default="ned", show_default=True,
               help="Earth frame of the output orientation.")
-@click.option("--no-mag", is_flag=True, help="Ignore the magnetometer (6D: heading is relative).")
+@click.option("--mag/--no-mag", "use_mag", default=None,
+              help="--mag: require the magnetometer (9D; an error without one); --no-mag: ignore it (6D, heading "
+                   "relative). Default: use it when the recording has one.")
 @click.option("--max-gap", type=float, default=0.5, show_default=True, metavar="S",
               help="A gap longer than this re-initialises the filter.")
 @click.option("-o", "--output", default="-", show_default=True, metavar="OUT",
@@ -39,7 +41,7 @@ def _params(values) -> dict:
 @click.option("-j", "--jobs", type=click.IntRange(1), help="Inputs processed in parallel (default: CPU count).")
 @click.option("--list", "list_only", is_flag=True, help="List the algorithms and their parameters, then exit.")
 @input_options
-def command(inputs, calibration, algorithm, params, frame, no_mag, max_gap, output, out_format, jobs, list_only,
+def command(inputs, calibration, algorithm, params, frame, use_mag, max_gap, output, out_format, jobs, list_only,
             read_options):
     """Fuse recordings into orientation (time,qw,qx,qy,qz,roll,pitch,yaw).
 
@@ -62,7 +64,7 @@ def command(inputs, calibration, algorithm, params, frame, no_mag, max_gap, outp
     if max_gap <= 0:
         raise click.BadParameter("must be positive seconds", param_hint="--max-gap")
     algo = registry.get(algorithm)
-    options = {"algorithm": algo.name, "frame": frame, "mag": False if no_mag else None, "max_gap": max_gap,
+    options = {"algorithm": algo.name, "frame": frame, "mag": use_mag, "max_gap": max_gap,
                **algo.resolve(_params(params))}
     if calibration:
         from imutool.calibration.model import load_calibration

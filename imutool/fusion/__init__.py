@@ -84,5 +84,5 @@ def _choose_mag(recording: Recording, algo, mag) -> Recording:
                          recording.meta)
     if not recording.has_mag and (mag or algo.needs_mag):
         raise ImutoolError(f"{algo.name}: the recording has no magnetometer samples, so it cannot run 9D "
-                           f"(use --no-mag / mag=False for 6D)")
+                           f"(use --no-mag or mag=False for 6D)")
     return recording
