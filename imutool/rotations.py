@@ -8,7 +8,9 @@ vectors into the earth frame: v_earth = q ⊗ v_sensor ⊗ q*. Euler angles are 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+# scipy is imported on first use: it takes ~0.25 s, and the quaternion products and frame changes below
+# (all that `imutool fuse` needs) do not use it.
 
 from imutool.errors import ImutoolError
 
@@ -25,13 +27,15 @@ _FRAME_CHANGE = {
 FRAMES = ("ned", "enu", "nwu")
 
 
-def to_scipy(quat) -> Rotation:
+def to_scipy(quat) -> "Rotation":
     """scipy Rotation from [w, x, y, z] quaternion(s)."""
+    from scipy.spatial.transform import Rotation
+
     quat = np.asarray(quat, dtype=float)
     return Rotation.from_quat(quat[..., [1, 2, 3, 0]])
 
 
-def from_scipy(rotation: Rotation) -> np.ndarray:
+def from_scipy(rotation: "Rotation") -> np.ndarray:
     """[w, x, y, z] quaternion(s) of a scipy Rotation."""
     return np.ascontiguousarray(rotation.as_quat()[..., [3, 0, 1, 2]])
 
@@ -70,6 +74,7 @@ def euler_deg(quat) -> np.ndarray:
 def from_euler_deg(roll, pitch, yaw) -> np.ndarray:
     """[w, x, y, z] from roll, pitch, yaw in degrees (yaw-pitch-roll, intrinsic Z-Y-X)."""
     angles = np.stack(np.broadcast_arrays(yaw, pitch, roll), axis=-1)
+    from scipy.spatial.transform import Rotation
     return from_scipy(Rotation.from_euler("ZYX", angles, degrees=True))
 
 

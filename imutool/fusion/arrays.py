@@ -77,14 +77,23 @@ def first_valid(vectors, start: int = 0) -> int:
 
 
 def initial_quaternion(acc, mag=None, frame: str = "ned", start: int = 0) -> np.ndarray:
-    """TRIAD orientation (4,) at sample ``start`` in earth ``frame``.
+    """TRIAD orientation (4,) at sample ``start`` in earth ``frame`` (the construction of
+    :func:`imutool.fusion.ecompass.triad`, compiled).
 
-    The heading comes from the first finite magnetometer sample at or after ``start``; without one, yaw = 0.
+    The heading comes from the first finite magnetometer sample at or after ``start``; without one, the
+    sensor x axis (y if x is near vertical) projected on the horizontal plane is taken as north (yaw = 0).
     """
-    from imutool.fusion.ecompass import triad
+    from imutool.fusion import _kernels
 
+    a = np.ascontiguousarray(acc[start:start + 1], dtype=np.float64)
     row = -1 if mag is None else first_valid(mag, start)
-    return triad(acc[start], mag[row] if row >= 0 else None, frame=frame)[0]
+    if row >= 0:
+        m = np.ascontiguousarray(mag[row:row + 1], dtype=np.float64)
+    else:
+        m = np.array([[1.0, 0.0, 0.0]]) if abs(a[0, 0]) < 0.9 * np.linalg.norm(a[0]) else np.array([[0.0, 1.0, 0.0]])
+    q = np.empty((1, 4))
+    _kernels.ecompass(a, m, q, 0.0, np.inf)
+    return to_frame(q, "ned", frame)[0]
 
 
 def start_quaternion(q0, acc, mag, frame: str, native: str) -> tuple[np.ndarray, int]:
