@@ -37,11 +37,15 @@ def timesteps(time) -> np.ndarray:
 
 
 def step_array(dt, n: int) -> np.ndarray:
-    """dt given as a scalar or (N,) array of seconds → (N,) positive float64."""
-    steps = np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=np.float64), (n,)))
-    bad = np.flatnonzero(~(np.isfinite(steps) & (steps > 0)))
-    if bad.size:
-        raise ImutoolError(f"dt must be positive and finite, got {steps[bad[0]]!r} at sample {bad[0]}")
+    """dt given as a scalar or (N,) array of seconds → (N,) float64, positive from sample 1 on (dt[0] is
+    not used: the filters start at sample 0 from their initial orientation)."""
+    steps = np.array(np.broadcast_to(np.asarray(dt, dtype=np.float64), (n,)))
+    if n > 1:
+        bad = np.flatnonzero(~(np.isfinite(steps[1:]) & (steps[1:] > 0)))
+        if bad.size:
+            raise ImutoolError(f"dt must be positive and finite, got {steps[bad[0] + 1]!r} at sample {bad[0] + 1}")
+    if n:
+        steps[0] = steps[1] if n > 1 else 0.01
     return steps
 
 
@@ -62,13 +66,13 @@ def prepare(gyr, acc, mag=None, dt=None, time=None):
     return gyr, acc, mag, steps
 
 
-def first_valid(vectors, start: int = 0) -> int:
+def first_valid(rows, start: int = 0) -> int:
     """Index of the first row at or after ``start`` with a finite, non-zero vector (−1 if none).
 
     Looks at growing blocks, so a valid first sample costs nothing on a long recording."""
     size = 256
-    while start < len(vectors):
-        block = vectors[start:start + size]
+    while start < len(rows):
+        block = rows[start:start + size]
         ok = np.isfinite(block).all(axis=1) & (np.abs(block).sum(axis=1) > 0)
         if ok.any():
             return start + int(np.argmax(ok))

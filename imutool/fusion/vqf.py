@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from imutool.errors import ImutoolError
 from imutool.fusion import arrays
 from imutool.fusion.base import Algorithm, Param
 
@@ -26,7 +27,9 @@ def vqf(gyr, acc, mag=None, dt: float = 0.01, frame: str = "ned", offline: bool 
     gyr = _zeros_for_nan(arrays.vectors("gyr", gyr))
     acc = _zeros_for_nan(arrays.vectors("acc", acc, len(gyr)))
     mag = None if mag is None else _zeros_for_nan(arrays.vectors("mag", mag, len(gyr)))
-    dt = float(arrays.step_array(dt, 1)[0])
+    dt = float(dt)
+    if not (np.isfinite(dt) and dt > 0):
+        raise ImutoolError(f"vqf: dt must be a positive number of seconds, got {dt!r}")
     if len(gyr) == 0:
         return np.empty((0, 4))
     if offline:
