@@ -1,9 +1,10 @@
 """Accuracy on the 16 shared BROAD trials: every imutool algorithm (default parameters, one set for all
 trials) and the peers, mean of the per-trial RMSEs (BROAD metric, movement samples, ENU).
 
-    python benchmarks/broad_accuracy.py [--ahrs]      # --ahrs adds the pure-Python ahrs filters (minutes)
+    python benchmarks/broad_accuracy.py [--ahrs] [--write-docs]
 
-The table printed is the one in docs/fusion.md.
+--ahrs adds the pure-Python ahrs filters (minutes); --write-docs puts the table into docs/fusion.md
+(between its broad-table markers), which is where the README's table comes from.
 """
 
 from __future__ import annotations
@@ -29,12 +30,12 @@ def candidates(with_ahrs: bool) -> dict:
     """{label: estimate(recording) -> (N, 4) ENU quaternions}."""
     rows = {f"imutool {name}" + (" (default)" if name == registry.default() else ""):
             (lambda rec, name=name: fuse(rec, name, frame="enu").quat) for name in registry.algorithms()}
-    rows["imutool madgwick β=0.12 xio (published setting)"] = \
+    rows["imutool madgwick β=0.12 xio (the published setting; README: 5.195)"] = \
         lambda rec: fuse(rec, "madgwick", frame="enu", beta=0.12, variant="xio").quat
     rows["imutool madgwick β=0.12 paper"] = lambda rec: fuse(rec, "madgwick", frame="enu", beta=0.12).quat
     rows["imutool mahony Ki=0 (no bias estimation)"] = lambda rec: fuse(rec, "mahony", frame="enu", ki=0.0).quat
     rows["imutool vqf offline=true (acausal)"] = lambda rec: fuse(rec, "vqf", frame="enu", offline=True).quat
-    rows["peer vqf.VQF (C++), defaults"] = _vqf
+    rows["peer vqf.VQF (C++), defaults (README: 2.397)"] = _vqf
     rows["peer imufusion 1.3.3, defaults (gain 0.5, rejection on)"] = _imufusion
     if with_ahrs:
         rows["peer ahrs Madgwick β=0.12 (NWU)"] = _ahrs_madgwick
@@ -83,6 +84,7 @@ def _ahrs_mahony(rec):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ahrs", action="store_true", help="include the (slow) pure-Python ahrs filters")
+    parser.add_argument("--write-docs", action="store_true", help="replace the table in docs/fusion.md")
     args = parser.parse_args(argv)
     trials = [load_trial(path) for path in broad_trials()]
     if not trials:
@@ -93,12 +95,22 @@ def main(argv=None):
         errors = [metrics.rmse_deg(estimate(rec), truth.quat, move) for rec, truth, move in trials]
         mean = {k: float(np.mean([e[k] for e in errors])) for k in ("total", "heading", "inclination")}
         results[label] = (mean, time.perf_counter() - t0)
-    print(f"{len(trials)} BROAD trials, mean of per-trial RMSE (deg), movement samples, ENU\n")
-    print("| algorithm | total | heading | inclination | time (s) |")
-    print("|---|---:|---:|---:|---:|")
+    lines = [f"{len(trials)} BROAD trials, mean of per-trial RMSE (deg), movement samples, ENU", "",
+             "| algorithm | total | heading | inclination | time (s) |", "|---|---:|---:|---:|---:|"]
     for label, (mean, seconds) in sorted(results.items(), key=lambda item: item[1][0]["total"]):
-        print(f"| {label} | {mean['total']:.3f} | {mean['heading']:.3f} | {mean['inclination']:.3f} | "
-              f"{seconds:.1f} |")
+        lines.append(f"| {label} | {mean['total']:.3f} | {mean['heading']:.3f} | {mean['inclination']:.3f} | "
+                     f"{seconds:.1f} |")
+    print("\n".join(lines))
+    if args.write_docs:
+        write_docs("\n".join(lines[2:]))
+
+
+def write_docs(table: str, path=Path(__file__).resolve().parents[1] / "docs" / "fusion.md"):
+    start, end = "<!-- broad-table:start -->", "<!-- broad-table:end -->"
+    text = path.read_text()
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(f"{head}{start}\n{table}\n{end}{tail}")
 
 
 if __name__ == "__main__":

@@ -31,7 +31,8 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
          mag: bool | None = None, max_gap: float = MAX_GAP, **params) -> Orientation:
     """Orientation (body→earth in ``frame``, "ned" or "enu") of every IMU sample of ``recording``.
 
-    ``algorithm``: a registry name (None → the most accurate on BROAD, ``registry.default()``); ``params`` its parameters.
+    ``algorithm``: a registry name (None → the most accurate on BROAD, ``registry.default()``);
+    ``params``: its parameters (``imutool fuse --list``).
     ``calibration``: a Calibration or a YAML path, applied first (``recording`` itself is not modified).
     ``mag``: None uses the magnetometer when the recording has one; True requires it; False runs 6D.
     A gap longer than ``max_gap`` s re-initialises the filter; the restart times are in ``meta["restarts"]``.
