@@ -81,6 +81,18 @@ def test_several_inputs_in_parallel_each_to_its_own_file(data, tmp_path):
     assert metrics.rmse_deg(six.quat, truth)["inclination"] < 1.0
 
 
+def test_restart_gap_and_algorithm_params_do_not_collide(data, tmp_path):
+    """ekf has its own max_gap parameter; fuse's gap limit is --restart-gap."""
+    root, rec, _ = data
+    keep = np.r_[0:1000, 1300:4000]
+    imutool.save(imutool.Recording(rec.time[keep], rec.acc[keep], rec.gyr[keep], rec.mag[keep], rec.time[keep]),
+                 tmp_path / "gap.csv")
+    assert "re-initialised at t = 13.000 s" in run_imutool("fuse", tmp_path / "gap.csv", "-o", tmp_path / "a.csv",
+                                                         check=True).stderr
+    quiet = run_imutool("fuse", tmp_path / "gap.csv", "--restart-gap", "5", "-o", tmp_path / "b.csv", check=True)
+    assert quiet.stderr == ""
+
+
 def test_calibration_is_applied(data, tmp_path):
     root, rec, truth = data
     offset = np.array([0.04, -0.03, 0.02])

@@ -239,10 +239,10 @@ def test_gap_reinitialises_and_is_reported():
     keep = np.r_[0:1000, 1300:2000]  # 3 s missing, during which the sensor kept turning
     time = rec.time[keep].copy()
     gap = Recording(time, rec.acc[keep], rec.gyr[keep], rec.mag[keep], time.copy())
-    ori = fuse(gap, "madgwick", max_gap=0.5)
+    ori = fuse(gap, "madgwick", restart_gap=0.5)
     assert ori.meta["restarts"] == [pytest.approx(13.0)]
     assert angle_deg(ori.quat[1000], truth[1300]) < 1e-6  # fresh TRIAD start at the first sample after
-    no_restart = fuse(gap, "madgwick", max_gap=10)
+    no_restart = fuse(gap, "madgwick", restart_gap=10)
     assert no_restart.meta["restarts"] == [] and angle_deg(no_restart.quat[1000], truth[1300]) > 5
 
 
@@ -299,7 +299,7 @@ def test_mag_false_runs_6d_and_missing_mag_is_an_error():
     (lambda r: fuse(r, "ecompass", min_g=1.2, max_g=1.1), "min_g"),
     (lambda r: madgwick(r.gyr, r.acc, dt=0.0), "dt must be positive"),
     (lambda r: madgwick(r.gyr, r.acc, dt=np.r_[0.0, -0.01, np.full(len(r) - 2, 0.01)]), "at sample 1"),
-    (lambda r: fuse(r, "vqf", max_gap=0), "max_gap must be positive"),
+    (lambda r: fuse(r, "vqf", restart_gap=0), "restart_gap must be positive"),
     (lambda r: madgwick(r.gyr[:, :2], r.acc, dt=0.01), r"gyr: expected shape \(N, 3\)"),
     (lambda r: madgwick(np.where(np.arange(len(r))[:, None] == 7, np.inf, r.gyr), r.acc, dt=0.01),
      "infinite value at sample 7"),

@@ -32,7 +32,7 @@ def _params(values) -> dict:
 @click.option("--mag/--no-mag", "use_mag", default=None,
               help="--mag: require the magnetometer (9D; an error without one); --no-mag: ignore it (6D, heading "
                    "relative). Default: use it when the recording has one.")
-@click.option("--max-gap", type=float, default=0.5, show_default=True, metavar="S",
+@click.option("--restart-gap", type=float, default=0.5, show_default=True, metavar="S",
               help="A gap longer than this re-initialises the filter.")
 @click.option("-o", "--output", default="-", show_default=True, metavar="OUT",
               help="Output file (.csv or .mcap), '-' for stdout, or a directory DIR/ (one file per input).")
@@ -41,7 +41,7 @@ def _params(values) -> dict:
 @click.option("-j", "--jobs", type=click.IntRange(1), help="Inputs processed in parallel (default: CPU count).")
 @click.option("--list", "list_only", is_flag=True, help="List the algorithms and their parameters, then exit.")
 @input_options
-def command(inputs, calibration, algorithm, params, frame, use_mag, max_gap, output, out_format, jobs, list_only,
+def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap, output, out_format, jobs, list_only,
             read_options):
     """Fuse recordings into orientation (time,qw,qx,qy,qz,roll,pitch,yaw).
 
@@ -61,11 +61,12 @@ def command(inputs, calibration, algorithm, params, frame, use_mag, max_gap, out
         return
     if not inputs:
         raise click.UsageError("give at least one INPUT (or --list)")
-    if max_gap <= 0:
-        raise click.BadParameter("must be positive seconds", param_hint="--max-gap")
+    if restart_gap <= 0:
+        raise click.BadParameter("must be positive seconds", param_hint="--restart-gap")
     algo = registry.get(algorithm)
-    options = {"algorithm": algo.name, "frame": frame, "mag": use_mag, "max_gap": max_gap,
-               **algo.resolve(_params(params))}
+    # fuse()'s own options; the algorithm's parameters go in options["params"]
+    options = {"algorithm": algo.name, "frame": frame, "mag": use_mag, "restart_gap": restart_gap,
+               "params": algo.resolve(_params(params))}
     if calibration:
         from imutool.calibration.model import load_calibration
         load_calibration(calibration)  # validate once, before any work
@@ -138,7 +139,8 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
         recording = formats.load(source, read_options)
         stage("fusing", len(recording) >= LONG_SAMPLES)
         try:
-            ori = fuse(recording, calibration=calibration, **options)
+            kwargs = {key: value for key, value in options.items() if key != "params"}
+            ori = fuse(recording, calibration=calibration, **kwargs, **options["params"])
         except ImutoolError as exc:
             raise ImutoolError(f"{source}: {exc}") from None
         stage("writing", len(recording) >= LONG_SAMPLES)
@@ -153,7 +155,7 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     if ori.meta["restarts"]:
         times = ", ".join(f"{t:.3f}" for t in ori.meta["restarts"][:5])
         more = " …" if len(ori.meta["restarts"]) > 5 else ""
-        notes.append(f"{len(ori.meta['restarts'])} gap(s) longer than {options['max_gap']} s: "
+        notes.append(f"{len(ori.meta['restarts'])} gap(s) longer than {options['restart_gap']} s: "
                      f"re-initialised at t = {times}{more} s")
     if ori.meta["unknown"]:
         notes.append(f"{ori.meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")

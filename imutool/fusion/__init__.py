@@ -21,21 +21,22 @@ from imutool.fusion.registry import algorithms
 from imutool.orientation import Orientation
 from imutool.recording import Recording
 
-__all__ = ["fuse", "algorithms", "madgwick", "mahony", "ecompass", "triad", "MAX_GAP"]
+__all__ = ["fuse", "algorithms", "madgwick", "mahony", "ecompass", "triad", "RESTART_GAP"]
 
-#: seconds without a sample after which a filter re-initialises from the accelerometer (+ magnetometer)
-MAX_GAP = 0.5
+#: seconds without a sample after which the filter restarts from the accelerometer (+ magnetometer);
+#: not called max_gap because an algorithm may have a parameter of that name (ekf does)
+RESTART_GAP = 0.5
 
 
 def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned", calibration=None,
-         mag: bool | None = None, max_gap: float = MAX_GAP, **params) -> Orientation:
+         mag: bool | None = None, restart_gap: float = RESTART_GAP, **params) -> Orientation:
     """Orientation (body→earth in ``frame``, "ned" or "enu") of every IMU sample of ``recording``.
 
     ``algorithm``: a registry name (None → the most accurate on BROAD, ``registry.default()``);
     ``params``: its parameters (``imutool fuse --list``).
     ``calibration``: a Calibration or a YAML path, applied first (``recording`` itself is not modified).
     ``mag``: None uses the magnetometer when the recording has one; True requires it; False runs 6D.
-    A gap longer than ``max_gap`` s re-initialises the filter; the restart times are in ``meta["restarts"]``.
+    A gap longer than ``restart_gap`` s re-initialises the filter; the restart times are in ``meta["restarts"]``.
     NaN samples: NaN gyro holds the orientation, NaN acc/mag skips that correction; rows before the first
     usable accelerometer sample are NaN (``meta["unknown"]`` counts them).
     """
@@ -44,8 +45,8 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
     frame = frame.lower()
     if frame not in rotations.FRAMES:
         raise ImutoolError(f"unknown earth frame {frame!r} (choose from ned, enu)")
-    if not max_gap > 0:
-        raise ImutoolError(f"max_gap must be positive seconds, got {max_gap!r}")
+    if not restart_gap > 0:
+        raise ImutoolError(f"restart_gap must be positive seconds, got {restart_gap!r}")
     if len(recording) == 0:
         raise ImutoolError("recording has no IMU samples")
     if calibration is not None:
@@ -55,7 +56,7 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
         recording = calibration.apply(recording)
     recording = _choose_mag(recording, algo, mag)
     dt = arrays.timesteps(recording.time)
-    starts = np.concatenate([[0], np.flatnonzero(dt[1:] > max_gap) + 1, [len(recording)]])
+    starts = np.concatenate([[0], np.flatnonzero(dt[1:] > restart_gap) + 1, [len(recording)]])
     if len(starts) == 2:
         quat = algo.run(recording, values)
     else:
@@ -66,7 +67,7 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
     quat = arrays.to_frame(quat, algo.frame, frame)
     meta = {
         "algorithm": algo.name, "params": values, "frame": frame, "mag": recording.has_mag,
-        "restarts": recording.time[starts[1:-1]].tolist(), "max_gap": max_gap,
+        "restarts": recording.time[starts[1:-1]].tolist(), "restart_gap": restart_gap,
         "nan_gyr": arrays.nan_rows(recording.gyr),
         "nan_acc": arrays.nan_rows(recording.acc),
         "unknown": arrays.nan_rows(quat),
