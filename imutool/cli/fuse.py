@@ -129,9 +129,8 @@ class _Stages:
 def _fuse_one(source, dest, out_format, calibration, read_options, options, stage=None) -> list[str]:
     """Read, fuse and write one input; returns notes for the user (gaps, 6D, unknown rows)."""
     from imutool import formats
-    from imutool.fusion import fuse
-
     from imutool.errors import ImutoolError
+    from imutool.fusion import fuse
 
     stage = stage or (lambda *a, **k: None)
     try:
@@ -139,13 +138,12 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
         recording = formats.load(source, read_options)
         stage("fusing", len(recording) >= LONG_SAMPLES)
         try:
-            kwargs = {key: value for key, value in options.items() if key != "params"}
-            ori = fuse(recording, calibration=calibration, **kwargs, **options["params"])
+            own = {key: value for key, value in options.items() if key != "params"}
+            ori = fuse(recording, calibration=calibration, **own, **options["params"])
         except ImutoolError as exc:
             raise ImutoolError(f"{source}: {exc}") from None
         stage("writing", len(recording) >= LONG_SAMPLES)
-        kwargs = {"format": out_format} if out_format else {}
-        formats.save_orientation(ori, dest, **kwargs)
+        formats.save_orientation(ori, dest, **({"format": out_format} if out_format else {}))
     finally:
         if hasattr(stage, "done"):
             stage.done()
