@@ -51,15 +51,6 @@ static long double half_gap(double ax, long double r) {
     return h;
 }
 
-/* Does m * 10^-k certainly round to ax? (r carries a 2^-64 relative error: stay clear of ties.) */
-static int reads_back(uint64_t m, int k, double ax) {
-    if (k < -27 || k > 27) return 0;
-    long double r = k >= 0 ? (long double)m / P10[k] : (long double)m * P10[-k];
-    long double gap = half_gap(ax, r);
-    return fabsl(r - (long double)ax) < gap - gap / 32;
-}
-
-
 /* Parse [s, end) as a number; return 0 on success. */
 static int parse_number(const char *s, const char *end, double *value) {
     const char *p = s;
@@ -242,39 +233,46 @@ static char *put_uint(char *o, uint64_t v) {
     return o + n;
 }
 
-/* Decimal exponent e with 10^e <= ax < 10^(e+1), for 1e-11 <= ax < 1e27 (else -1000). */
-static int decimal_exponent(double ax) {
+static long double NP10[28]; /* 10^-i, rounded: only for estimates and half gaps */
+
+/* The shortest of 15/16/17 significant digits of ax > 0 that reads back to ax: ax ~ m * 10^(e - P + 1).
+ * scaled = ax * 10^k (k = 16 - e) is known to 2^-64 relative, i.e. to 0.006 units of the 17th digit, so a
+ * candidate c (in those units) reads back iff |c - scaled| is below half the gap to the neighbouring
+ * double, with a 1/32 margin that covers that error (no divisions needed). */
+static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
     int e2;
     frexp(ax, &e2);
     int e = (int)floor((e2 - 1) * 0.30102999566398120);
-    if (e < -11 || e > 27) return -1000;
-    long double la = ax;
-    long double p = e >= 0 ? P10[e] : 1.0L / P10[-e];
-    if (la < p) e--;
-    else if (e + 1 >= 0 ? la >= P10[e + 1] : la >= 1.0L / P10[-(e + 1)]) e++;
-    return e;
-}
-
-
-/* The shortest of 15/16/17 significant digits of |x| reading back to x: x = m * 10^(e - P + 1). */
-static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
-    int e = decimal_exponent(ax);
-    if (e == -1000) return -1;
-    int k = 16 - e;
-    if (k > 27 || k < -27) return -1;
-    uint64_t m17 = (uint64_t)llrintl(k >= 0 ? (long double)ax * P10[k] : (long double)ax / P10[-k]);
-    if (m17 >= (uint64_t)P10[17]) { m17 = (m17 + 5) / 10; e++; k--; } /* rounded up to 10^17 */
-    uint64_t m15 = (m17 + 50) / 100;
-    if (reads_back(m15, k - 2, ax)) {
-        *m_out = m15; *P_out = 15; *e_out = m15 >= (uint64_t)P10[15] ? e + 1 : e;
-        if (m15 >= (uint64_t)P10[15]) *m_out = m15 / 10;
-        return 0;
+    long double scaled = 0;
+    uint64_t m17 = 0;
+    int k = 0, settled = 0;
+    for (int attempt = 0; attempt < 3 && !settled; attempt++) {
+        k = 16 - e;
+        if (k > 27 || k < -27) return -1;
+        scaled = k >= 0 ? (long double)ax * P10[k] : (long double)ax * NP10[-k];
+        if (scaled >= P10[17] - 0.5L) e++;
+        else if (scaled < P10[16] - 0.5L) e--;
+        else settled = 1;
     }
-    uint64_t m16 = (m17 + 5) / 10;
-    if (reads_back(m16, k - 1, ax)) {
-        *m_out = m16; *P_out = 16; *e_out = m16 >= (uint64_t)P10[16] ? e + 1 : e;
-        if (m16 >= (uint64_t)P10[16]) *m_out = m16 / 10;
-        return 0;
+    if (!settled) return -1;
+    if (k < 0) scaled = (long double)ax / P10[-k]; /* exact scaling for big values */
+    m17 = (uint64_t)llrintl(scaled);
+    long double gap_up = half_gap(ax, 2.0L * ax) * (k >= 0 ? P10[k] : NP10[-k]);
+    long double gap_down = half_gap(ax, 0.0L) * (k >= 0 ? P10[k] : NP10[-k]);
+    gap_up -= gap_up / 32;
+    gap_down -= gap_down / 32;
+    uint64_t candidates[2] = {(m17 + 50) / 100, (m17 + 5) / 10};
+    for (int i = 0; i < 2; i++) {
+        long double c = (long double)candidates[i] * (i == 0 ? 100.0L : 10.0L);
+        long double d = c - scaled;
+        if (d >= 0 ? d < gap_up : -d < gap_down) {
+            uint64_t m = candidates[i];
+            int P = 15 + i;
+            *e_out = e;
+            if (m >= (uint64_t)P10[P]) { m /= 10; *e_out = e + 1; } /* rounded up to 10^P */
+            *m_out = m; *P_out = P;
+            return 0;
+        }
     }
     *m_out = m17; *P_out = 17; *e_out = e;
     return 0;
@@ -429,6 +427,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_csvformat",
 PyMODINIT_FUNC PyInit__csvformat(void) {
     P10[0] = 1.0L;
     for (int i = 1; i < 28; i++) P10[i] = P10[i - 1] * 10.0L;
+    for (int i = 0; i < 28; i++) NP10[i] = 1.0L / P10[i];
     POW10D[0] = 1.0;
     for (int i = 1; i < 23; i++) POW10D[i] = POW10D[i - 1] * 10.0;
     for (int i = 0; i < 100; i++) { DIGIT_PAIRS[2 * i] = (char)('0' + i / 10); DIGIT_PAIRS[2 * i + 1] = (char)('0' + i % 10); }

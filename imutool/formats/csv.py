@@ -333,48 +333,65 @@ def read_orientation(source) -> Orientation:
 
 # --------------------------------------------------------------------------- writing
 
-def _write_table(stream, header: str, table: np.ndarray, specs) -> None:
+def _write_blocks(stream, header: str, blocks, specs) -> None:
     stream.write(header.encode() + b"\n")
+    for block in blocks:
+        stream.write(_csvformat.format_rows(block, block.shape[1], specs))
+
+
+def _table_blocks(table: np.ndarray):
     table = np.ascontiguousarray(table, dtype=np.float64)
     for start in range(0, len(table), WRITE_BLOCK):
-        stream.write(_csvformat.format_rows(table[start:start + WRITE_BLOCK], table.shape[1], specs))
+        yield table[start:start + WRITE_BLOCK]
 
 
-def _merged_table(recording: Recording) -> tuple[list[str], np.ndarray]:
-    """The recording as CSV rows: IMU rows (with the mag sample of the same time) and mag-only rows."""
+def _columns(recording: Recording) -> list[str]:
     names = list(NAMES[:7])
-    has_mag = recording.mag is not None
-    has_temp = recording.temperature is not None
-    if has_mag:
+    if recording.mag is not None:
         names += ["mx", "my", "mz"]
-    if has_temp:
+    if recording.temperature is not None:
         names.append("temperature")
-    n = len(recording.time)
-    imu = np.full((n, len(names)), _EMPTY)
-    imu[:, 0], imu[:, 1:4], imu[:, 4:7] = recording.time, recording.acc, recording.gyr
-    if has_temp:
-        imu[:, -1] = recording.temperature
-    if not has_mag or not len(recording.mag_time):
-        return names, imu
-    mag_time, mag = recording.mag_time, recording.mag
-    j = np.searchsorted(mag_time, recording.time, side="left")
+    return names
+
+
+def _recording_blocks(recording: Recording, width: int):
+    """The recording as blocks of CSV rows: IMU rows (carrying the mag sample of the same time, if any)
+    and, for magnetometer samples at other times, mag-only rows after the IMU rows of equal or earlier time."""
+    n, time = len(recording.time), recording.time
+    mag_time = recording.mag_time if recording.mag is not None else np.empty(0)
+    mag = recording.mag if recording.mag is not None else np.empty((0, 3))
+    j = np.searchsorted(mag_time, time, side="left")
     match = j < len(mag_time)
-    match[match] = mag_time[j[match]] == recording.time[match]
+    match[match] = mag_time[j[match]] == time[match]
     rows = np.flatnonzero(match)
     mags, first = np.unique(j[rows], return_index=True)   # one mag sample per IMU row, the first at that time
     rows = rows[first]
-    imu[rows, 7:10] = mag[mags]
     alone = np.ones(len(mag_time), dtype=bool)
     alone[mags] = False
-    extra = np.full((int(alone.sum()), len(names)), _EMPTY)
-    extra[:, 0], extra[:, 7:10] = mag_time[alone], mag[alone]
-    table = np.concatenate([imu, extra])
-    order = np.argsort(table[:, 0], kind="stable")   # equal times: IMU rows first
-    return names, table[order]
-
-
-def _specs(count: int) -> list[int]:
-    return [SHORTEST] * count
+    extra = np.flatnonzero(alone)
+    is_extra = np.zeros(n + len(extra), dtype=bool)
+    is_extra[np.searchsorted(time, mag_time[extra], side="right") + np.arange(len(extra))] = True
+    imu_before = np.concatenate([[0], np.cumsum(~is_extra)])   # IMU rows before each output row
+    mag_row = np.full(n, -1)
+    mag_row[rows] = mags
+    for start in range(0, len(is_extra), WRITE_BLOCK):
+        stop = min(start + WRITE_BLOCK, len(is_extra))
+        i0, i1 = imu_before[start], imu_before[stop]
+        block = np.full((stop - start, width), _EMPTY)
+        imu = block if i1 - i0 == stop - start else block[~is_extra[start:stop]]
+        imu[:, 0], imu[:, 1:4], imu[:, 4:7] = time[i0:i1], recording.acc[i0:i1], recording.gyr[i0:i1]
+        if recording.temperature is not None:
+            imu[:, -1] = recording.temperature[i0:i1]
+        if len(mag_time):
+            held = mag_row[i0:i1]
+            present = held >= 0
+            imu[present, 7:10] = mag[held[present]]
+        if imu is not block:
+            block[~is_extra[start:stop]] = imu
+            alone_rows = extra[(start - i0):(stop - i1)]  # extras before this block: start - i0
+            block[is_extra[start:stop], 0] = mag_time[alone_rows]
+            block[is_extra[start:stop], 7:10] = mag[alone_rows]
+        yield block
 
 
 def write(recording: Recording, dest) -> None:
@@ -383,9 +400,10 @@ def write(recording: Recording, dest) -> None:
     Numbers are written with the shortest decimal that reads back to the same double (≤ 17 digits);
     a NaN value of an IMU sample is written ``nan`` (an empty field means "no value on this row").
     """
-    names, table = _merged_table(recording)
+    names = _columns(recording)
     with atomic_output(dest, "wb") as stream:
-        _write_table(stream, ",".join(names), table, _specs(len(names)))
+        _write_blocks(stream, ",".join(names), _recording_blocks(recording, len(names)),
+                      [SHORTEST] * len(names))
 
 
 def write_orientation(orientation: Orientation, dest) -> None:
@@ -396,7 +414,7 @@ def write_orientation(orientation: Orientation, dest) -> None:
     table[:, 5:8] = _euler_deg(orientation.quat)
     with atomic_output(dest, "wb") as stream:
         stream.write(f"# frame: {orientation.frame}\n".encode())
-        _write_table(stream, ",".join(ORIENTATION_NAMES), table, [SHORTEST, 9, 9, 9, 9, 6, 6, 6])
+        _write_blocks(stream, ",".join(ORIENTATION_NAMES), _table_blocks(table), [SHORTEST, 9, 9, 9, 9, 6, 6, 6])
 
 
 def _euler_deg(quat: np.ndarray) -> np.ndarray:
@@ -458,7 +476,7 @@ class RecordingWriter:
 
     def _emit(self, table) -> None:
         if len(table):
-            self._stream.write(_csvformat.format_rows(table, table.shape[1], _specs(table.shape[1])))
+            self._stream.write(_csvformat.format_rows(table, table.shape[1], [SHORTEST] * table.shape[1]))
             self._stream.flush()
 
     def close(self) -> None:
