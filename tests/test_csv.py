@@ -171,8 +171,8 @@ def test_skip_bad_rows_counts_and_warns(tmp_path):
     ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n1,1,2,3,4,5,6,1,,3\n", "line 2: magnetometer columns"),
     ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.2,1,2,3,4,5,6\n0.1,1,2,3,4,5,6\n",
      "line 4: time goes backwards (0.2 -> 0.1, line 3)"),
-    ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n0,1,2,3,4,5,6,1,2,3\n0.2,,,,,,,1,2,3\n0.1,,,,,,,1,2,3\n",
-     "line 4: magnetometer time goes backwards"),
+    ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n0,1,2,3,4,5,6,nan,2,3\n0.2,,,,,,,1,2,3\nnan,,,,,,,1,2,3\n",
+     "line 4: magnetometer time is not finite"),
     ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,inf\n", "infinite value"),
 ])
 def test_garbage_gives_one_clear_error(tmp_path, text, message):
@@ -242,14 +242,36 @@ def test_streaming_writer_is_readable_before_close_and_merges_mag(tmp_path):
     writer.add_imu([0.0, 0.01], [[0, 0, 9.8]] * 2, [[0.1, 0.2, 0.3]] * 2, mag=[[1, 2, 3], [np.nan] * 3])
     writer.add_mag([0.015], [[4, 5, 6]])
     writer.add_imu([0.02], [[0, 0, 9.7]], [[0.0, 0.0, 0.0]])
-    # the recorder is killed here: no close(); what was added must already be in the file
+    # the recorder is killed here: no close(); all but the last batch (held for its mag) is in the file
     rec = read(path)
-    assert rec.time.tolist() == [0.0, 0.01, 0.02]
+    assert rec.time.tolist() == [0.0, 0.01]
     assert rec.mag_time.tolist() == [0.0, 0.015]
     assert rec.mag.tolist() == [[1, 2, 3], [4, 5, 6]]
     writer.close()
     writer.close()
+    assert read(path).time.tolist() == [0.0, 0.01, 0.02]
     assert (writer.samples, writer.mag_samples) == (3, 2)
+
+
+def test_streaming_writer_orders_a_batch_with_its_mag_only_samples(tmp_path):
+    path = tmp_path / "live.csv"
+    with csvformat.RecordingWriter(str(path)) as writer:   # the recorder's pattern: IMU batch, then mag
+        writer.add_imu([0.0, 0.01, 0.02], [[0, 0, 9.8]] * 3, [[0, 0, 0]] * 3, mag=[[np.nan] * 3, [1, 1, 1],
+                                                                                    [np.nan] * 3])
+        writer.add_mag([0.005, 0.02], [[2, 2, 2], [3, 3, 3]])
+        writer.add_imu([0.03], [[0, 0, 9.8]], [[0, 0, 0]])
+    assert [line.split(",")[0] for line in path.read_text().splitlines()[1:]] == [
+        "0", "0.005", "0.01", "0.02", "0.02", "0.03"]
+    rec = read(path)
+    assert rec.mag_time.tolist() == [0.005, 0.01, 0.02] and rec.mag[:, 0].tolist() == [2, 1, 3]
+
+
+def test_reader_sorts_magnetometer_rows_written_late(tmp_path):
+    text = ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n0,1,2,3,4,5,6,,,\n0.01,1,2,3,4,5,6,7,7,7\n"
+            "0.02,1,2,3,4,5,6,,,\n0.005,,,,,,,5,5,5\n0.015,,,,,,,8,8,8\n")
+    rec = read(write_text(tmp_path, text))
+    assert rec.time.tolist() == [0.0, 0.01, 0.02]
+    assert rec.mag_time.tolist() == [0.005, 0.01, 0.015] and rec.mag[:, 0].tolist() == [5, 7, 8]
 
 
 def test_orientation_round_trip_and_angles_match_scipy(tmp_path):

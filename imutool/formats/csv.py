@@ -2,7 +2,9 @@
 
 Recording CSV: header ``time,ax,ay,az,gx,gy,gz[,mx,my,mz][,temperature]`` in s, m/s², rad/s, µT, °C.
 A magnetometer sample sits on the row of the IMU sample with the same timestamp; a magnetometer sample
-at another time has a row of its own with the IMU columns empty. Foreign files are read through
+at another time has a row of its own with the IMU columns empty. IMU rows must be in time order (else
+an error naming the line); magnetometer samples are sorted by time on reading, because a streaming
+writer may put a batch's mag-only rows after that batch's IMU rows. Foreign files are read through
 ``ReadOptions.columns`` (imutool name -> header name) and unit options; the delimiter (``,`` ``;`` tab
 or blanks) is sniffed from the header. Blank lines and ``#`` comment lines are ignored.
 
@@ -213,11 +215,13 @@ def _check_rows(values, lines, found, name, skip):
 
 
 class _Monotonic:
-    """Checks, chunk by chunk, that a time column never goes backwards (naming file and line)."""
+    """Checks, chunk by chunk, that a time column never goes backwards (naming file and line);
+    with ``strict=False`` it only notes that it did (``self.sorted`` False)."""
 
-    def __init__(self, name: str, what: str = ""):
-        self.name, self.what = name, what
+    def __init__(self, name: str, what: str = "", strict: bool = True):
+        self.name, self.what, self.strict = name, what, strict
         self.last_time, self.last_line = None, None
+        self.sorted = True
 
     def check(self, time: np.ndarray, lines: np.ndarray) -> None:
         if not len(time):
@@ -225,6 +229,11 @@ class _Monotonic:
         bad = np.flatnonzero(~np.isfinite(time))
         if bad.size:
             raise ImutoolError(f"{self.name} line {lines[bad[0]]}: {self.what}time is not finite")
+        if not self.strict:
+            if (self.last_time is not None and time[0] < self.last_time) or (np.diff(time) < 0).any():
+                self.sorted = False
+            self.last_time = max(time.max(), self.last_time if self.last_time is not None else -np.inf)
+            return
         if self.last_time is not None:
             time, lines = np.concatenate([[self.last_time], time]), np.concatenate([[self.last_line], lines])
         back = np.flatnonzero(np.diff(time) < 0)
@@ -248,7 +257,7 @@ def read(source, options=None) -> Recording:
     name, skip = _name(source), options.skip_bad_rows
     scale = {key: units.factor(key, getattr(options, f"{key}_unit")) for key in ("time", "acc", "gyr", "mag")}
     parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
-    imu_order, mag_order = _Monotonic(name), _Monotonic(name, "magnetometer ")
+    imu_order, mag_order = _Monotonic(name), _Monotonic(name, "magnetometer ", strict=False)
     skipped = 0
     with open_input(source) as stream:
         table = _Table(stream, name, NAMES, options.columns, optional=NAMES[7:])
@@ -285,6 +294,9 @@ def read(source, options=None) -> Recording:
         if skipped:
             warnings.warn(f"{name}: skipped {skipped} bad row(s)", SkippedRowsWarning, stacklevel=2)
     has_mag = "mx" in found
+    if not mag_order.sorted:   # mag-only rows written after later IMU rows: put the samples in time order
+        order = np.argsort(joined["mag_time"], kind="stable")
+        joined["mag_time"], joined["mag"] = joined["mag_time"][order], joined["mag"][order]
     try:
         return Recording(_scaled(joined["time"], scale["time"]), _scaled(joined["acc"], scale["acc"]),
                          _scaled(joined["gyr"], scale["gyr"]),
@@ -394,11 +406,12 @@ def _recording_blocks(recording: Recording, width: int):
         yield block
 
 
-def write(recording: Recording, dest) -> None:
+def write(recording: Recording, dest, calibration=None) -> None:
     """Write ``recording`` as a recording CSV to ``dest`` ('-' = stdout); atomic for files.
 
     Numbers are written with the shortest decimal that reads back to the same double (≤ 17 digits);
     a NaN value of an IMU sample is written ``nan`` (an empty field means "no value on this row").
+    ``recording.meta`` and ``calibration`` have no place in a CSV and are not written (use MCAP).
     """
     names = _columns(recording)
     with atomic_output(dest, "wb") as stream:
@@ -432,10 +445,12 @@ def _euler_deg(quat: np.ndarray) -> np.ndarray:
 class RecordingWriter:
     """Streaming recording CSV for live recording.
 
-    A file path is written in place (no temp file): every ``add_*`` call writes and flushes its rows,
-    so a recorder that is killed leaves a valid CSV with every sample added so far (at worst a partial
-    last line, which ``--skip-bad-rows`` drops). ``dest='-'`` writes to stdout. Magnetometer samples
-    given with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own.
+    A file path is written in place (no temp file, so a killed recorder leaves a readable CSV).
+    The rows of each ``add_imu`` call are held until the next call, so that the ``add_mag`` samples
+    of the same batch can be merged in time order, and are then written and flushed: a killed
+    recorder loses at most its last batch (at worst a partial last line, which ``--skip-bad-rows``
+    drops). ``dest='-'`` writes to stdout. Magnetometer samples given with ``add_imu`` share the IMU
+    row; those from ``add_mag`` get rows of their own.
     """
 
     def __init__(self, dest, meta: dict | None = None, temperature: bool = False):
@@ -447,6 +462,7 @@ class RecordingWriter:
             self._stream, self._owned = sys.stdout.buffer, False
         else:
             self._stream, self._owned = open(dest, "wb"), True
+        self._pending = None
         self._stream.write(",".join(self.names).encode() + b"\n")
         self._stream.flush()
         self.samples = self.mag_samples = 0
@@ -464,7 +480,8 @@ class RecordingWriter:
         if self.temperature and temperature is not None:
             table[:, 10] = temperature
         self.samples += len(time)
-        self._emit(table)
+        self._emit(self._pending)
+        self._pending = table
 
     def add_mag(self, time, mag) -> None:
         """Magnetometer samples at their own times: (k,) s and (k,3) µT."""
@@ -472,18 +489,24 @@ class RecordingWriter:
         table = np.full((len(time), len(self.names)), _EMPTY)
         table[:, 0], table[:, 7:10] = time, mag
         self.mag_samples += len(time)
+        if self._pending is not None:
+            table = np.concatenate([self._pending, table])
+            table = table[np.argsort(table[:, 0], kind="stable")]  # equal times: the IMU row first
+            self._pending = None
         self._emit(table)
 
     def _emit(self, table) -> None:
-        if len(table):
+        if table is not None and len(table):
             self._stream.write(_csvformat.format_rows(table, table.shape[1], [SHORTEST] * table.shape[1]))
             self._stream.flush()
 
     def close(self) -> None:
+        """Write what is held and close the file (not stdout). Safe to call twice."""
         if self._stream is None:
             return
         try:
-            self._stream.flush()
+            pending, self._pending = self._pending, None
+            self._emit(pending)
         finally:
             if self._owned:
                 self._stream.close()
