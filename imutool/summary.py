@@ -150,10 +150,20 @@ def format_summary(summary: dict, name: str = "") -> str:
 def _rate_text(rate, jitter, summary=None) -> str:
     if rate is None:
         return "n/a (fewer than two distinct timestamps)"
-    text = f"{rate:.6g} Hz median, jitter {jitter * 1e3:.3g} ms"
+    text = f"{rate:.6g} Hz median, jitter {_seconds(jitter)}"
     if summary is not None:
-        text += f" (steps {summary['step_min'] * 1e3:.4g} to {summary['step_max'] * 1e3:.4g} ms)"
+        text += f" (steps {_seconds(summary['step_min'])} to {_seconds(summary['step_max'])})"
     return text
+
+
+def _seconds(value: float) -> str:
+    """A short duration: 3 significant digits in s, ms or µs; below 1 ns it is 0."""
+    if value < 1e-9:
+        return "0 s"
+    for scale, unit in ((1.0, "s"), (1e-3, "ms"), (1e-6, "µs")):
+        if value >= scale:
+            return f"{value / scale:.3g} {unit}"
+    return f"{value / 1e-9:.3g} ns"
 
 
 def _gap_text(gaps: dict) -> str:

@@ -71,6 +71,18 @@ def test_info_text_from_stdin():
     assert "<stdin>" in text and proc.stderr == ""
 
 
+def test_info_reads_a_multi_chunk_stdin_with_a_bad_row_near_the_end():
+    rows = 120_000   # 4.8 MB: more than one 4 MiB chunk
+    body = "".join(f"{i / 1000!r},0.25,-0.5,9.75,0.001,0.002,0.003\n" for i in range(rows))
+    text = "time,ax,ay,az,gx,gy,gz\n" + body
+    info = json.loads(run_imutool("info", "-", "--json", input=text.encode(), check=True).stdout)
+    assert info["samples"] == rows and info["rate"] == pytest.approx(1000.0)
+    assert info["ranges"]["az"] == {"min": 9.75, "max": 9.75, "mean": 9.75}
+    proc = run_imutool("info", "-", input=(text + "120.0,1,2,3,4,5,six\n").encode())
+    assert proc.returncode == 1
+    assert proc.stderr == f"imutool: error: <stdin> line {rows + 2}: column 'gz': 'six' is not a number\n"
+
+
 def test_info_foreign_csv_with_units_from_stdin():
     text = "t_ms;AccX;AccY;AccZ;GyrX;GyrY;GyrZ\n0;0;0;1;90;0;0\n5;0;0;-1;-90;0;0\n10;0;0.5;1;0;0;0\n"
     proc = run_imutool("info", "-", "--json", "--columns",

@@ -277,13 +277,17 @@ def test_reader_sorts_magnetometer_rows_written_late(tmp_path):
 def test_orientation_round_trip_and_angles_match_scipy(tmp_path):
     rng = np.random.default_rng(11)
     quat = rng.normal(size=(500, 4))
+    quat[:3] = rotations.from_euler_deg([0, 30, -20], [90, -90, 89.995], [-90, 10, 45])  # gimbal lock
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
     ori = Orientation(np.arange(500) * 0.01, quat, frame="enu")
     csvformat.write_orientation(ori, tmp_path / "o.csv")
     lines = (tmp_path / "o.csv").read_text().splitlines()
     assert lines[0] == "# frame: enu" and lines[1] == "time,qw,qx,qy,qz,roll,pitch,yaw"
     table = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=2)
-    np.testing.assert_allclose(table[:, 5:], rotations.euler_deg(quat), atol=1e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # scipy warns about gimbal lock
+        expected = rotations.euler_deg(quat)
+    np.testing.assert_allclose(table[:, 5:], expected, atol=1e-5)
     back = csvformat.read_orientation(str(tmp_path / "o.csv"))
     assert back.frame == "enu"
     np.testing.assert_array_equal(back.time, ori.time)

@@ -431,15 +431,24 @@ def write_orientation(orientation: Orientation, dest) -> None:
 
 
 def _euler_deg(quat: np.ndarray) -> np.ndarray:
-    """[roll, pitch, yaw] degrees (intrinsic Z-Y-X), the closed form of ``Orientation.euler_deg()``:
-    the same angles (to 1e-10 degrees away from pitch = ±90°), three times faster than scipy."""
+    """[roll, pitch, yaw] degrees (intrinsic Z-Y-X) equal to ``Orientation.euler_deg()``: the closed form
+    (three times faster than scipy), and scipy's own answer within 0.01° of gimbal lock (pitch = ±90°),
+    where roll and yaw are not unique and scipy's choice (roll 0) is the one to match."""
     quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
     w, x, y, z = quat.T
     angles = np.empty((len(quat), 3))
+    sin_pitch = np.clip(2 * (w * y - z * x), -1.0, 1.0)
     angles[:, 0] = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    angles[:, 1] = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    angles[:, 1] = np.arcsin(sin_pitch)
     angles[:, 2] = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.degrees(angles, out=angles)
+    np.degrees(angles, out=angles)
+    locked = np.flatnonzero(np.abs(sin_pitch) > np.cos(np.radians(0.01)))
+    if locked.size:
+        from imutool import rotations
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # scipy's "gimbal lock detected": expected here
+            angles[locked] = rotations.euler_deg(quat[locked])
+    return angles
 
 
 class RecordingWriter:
