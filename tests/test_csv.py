@@ -147,6 +147,17 @@ def test_bad_row_in_a_later_chunk_has_the_right_line_number(tmp_path, monkeypatc
     assert len(rec) == 100 and rec.time[-1] == 0.99
 
 
+def test_incomplete_last_line_of_a_killed_writer_is_dropped_with_a_warning(tmp_path):
+    text = "time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.01,1,2,3,4,5,6\n0.02,1,2,3,4"
+    with pytest.warns(csvformat.TruncatedLineWarning, match="line 4: dropped an incomplete last line"):
+        rec = read(write_text(tmp_path, text))
+    assert rec.time.tolist() == [0.0, 0.01]
+    # a complete last row without newline is kept; an incomplete row that is not last is an error
+    assert read(write_text(tmp_path, text + ",5,6")).time.tolist() == [0.0, 0.01, 0.02]
+    with pytest.raises(ImutoolError, match="line 4: row has 5 field"):
+        read(write_text(tmp_path, text + "\n"))
+
+
 def test_skip_bad_rows_counts_and_warns(tmp_path):
     text = ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,abc,5,6\n0.2,1,2,3\n,1,2,3,4,5,6\n"
             "0.3,7,8,9,10,11,12\n")

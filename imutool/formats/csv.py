@@ -46,6 +46,10 @@ class SkippedRowsWarning(UserWarning):
     """Rows that did not parse were skipped (``skip_bad_rows``); the count is in ``meta['skipped_rows']``."""
 
 
+class TruncatedLineWarning(UserWarning):
+    """The file ended inside a row (no final newline, too few fields): that row was dropped."""
+
+
 # --------------------------------------------------------------------------- reading
 
 def _name(source) -> str:
@@ -89,13 +93,18 @@ class _Lines:
         return line
 
     def chunks(self):
-        """Yield (bytes of complete lines, the number of its first line, its count of newlines)."""
+        """Yield (bytes of complete lines, the number of its first line, its count of newlines, False);
+        a last line without newline comes on its own, flagged True."""
         while True:
             more = self.stream.read(CHUNK)
             data = self.carry + more
             if not more:
-                if data:
-                    yield data, self.line, data.count(b"\n")
+                cut = data.rfind(b"\n") + 1
+                if cut:
+                    yield data[:cut], self.line, data.count(b"\n", 0, cut), False
+                    self.line += data.count(b"\n", 0, cut)
+                if data[cut:].strip():
+                    yield data[cut:], self.line, 0, True
                 return
             cut = data.rfind(b"\n")
             if cut < 0:
@@ -103,7 +112,7 @@ class _Lines:
                 continue
             block, self.carry = data[:cut + 1], data[cut + 1:]
             newlines = block.count(b"\n")
-            yield block, self.line, newlines
+            yield block, self.line, newlines, False
             self.line += newlines
 
 
@@ -184,13 +193,25 @@ class _Table:
 
     def blocks(self, skip: bool):
         """Yield (values (k, len(wanted)) with EMPTY for empty fields, 1-based line numbers (k,), skipped)."""
-        for data, first, newlines in self.reader.chunks():
-            values, lines, skipped = _parse_block(data, first, newlines + 1, self.colmap, len(self.wanted), self.delimiter,
-                                                  skip, self.name, self.fields)
+        for data, first, newlines, unterminated in self.reader.chunks():
+            if unterminated and self._cut_off(data, first):
+                continue
+            values, lines, skipped = _parse_block(data, first, newlines + 1, self.colmap, len(self.wanted),
+                                                  self.delimiter, skip, self.name, self.fields)
             self.rows += len(values) + skipped
             yield values, lines, skipped
         if not self.rows:
             raise ImutoolError(f"{self.name}: no data rows after the header (line {self.header_line})")
+
+    def _cut_off(self, line: bytes, number: int) -> bool:
+        """True (and a warning) when the unterminated last line has too few fields: a writer killed mid-row."""
+        out, lines = np.empty((1, len(self.wanted))), np.empty(1, dtype=np.int64)
+        _, _, bad = _csvformat.parse(line, out, lines, self.colmap, len(self.wanted), ord(self.delimiter), False)
+        if bad is None or bad[3] != 1:
+            return False
+        warnings.warn(f"{self.name} line {number}: dropped an incomplete last line ({bad[1]} of {len(self.fields)}"
+                      f" fields; was the writer killed?)", TruncatedLineWarning, stacklevel=4)
+        return True
 
 
 def _is_empty(values) -> np.ndarray:
@@ -457,8 +478,8 @@ class RecordingWriter:
     A file path is written in place (no temp file, so a killed recorder leaves a readable CSV).
     The rows of each ``add_imu`` call are held until the next call, so that the ``add_mag`` samples
     of the same batch can be merged in time order, and are then written and flushed: a killed
-    recorder loses at most its last batch (at worst a partial last line, which ``--skip-bad-rows``
-    drops). ``dest='-'`` writes to stdout. Magnetometer samples given with ``add_imu`` share the IMU
+    recorder loses at most its last batch (at worst a partial last line, which the reader drops
+    with a :class:`TruncatedLineWarning`). ``dest='-'`` writes to stdout. Magnetometer samples given with ``add_imu`` share the IMU
     row; those from ``add_mag`` get rows of their own.
     """
 
