@@ -15,8 +15,6 @@ Orientation CSV: optional first line ``# frame: ned`` (or ``enu``/``nwu``; absen
 from __future__ import annotations
 
 import csv as _pycsv
-import io
-import os
 import warnings
 
 import numpy as np
@@ -31,14 +29,13 @@ from imutool.recording import Recording
 #: The native recording columns, in file order, and their position in the parsed block.
 NAMES = ("time", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "temperature")
 _T, _ACC, _GYR, _MAG, _TEMP = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10
-_REQUIRED = NAMES[:7]
 ORIENTATION_NAMES = ("time", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw")
 
 CHUNK = 1 << 22            # bytes read per step
 WRITE_BLOCK = 1 << 16      # rows formatted per step
 SHORTEST = -1              # format spec: shortest repr that reads back to the same double
-_EMPTY = np.float64(np.frombuffer(np.uint64(0x7FF8DEAD00000000).tobytes(), np.float64)[0])
-_EMPTY_BITS = np.uint64(0x7FF8DEAD00000000)
+_EMPTY_BITS = np.uint64(0x7FF8DEAD00000000)  # the NaN the C parser puts in an empty field
+_EMPTY = np.array(_EMPTY_BITS).view(np.float64)[()]
 _DELIMITERS = (",", ";", "\t")
 
 
@@ -275,57 +272,63 @@ def read(source, options=None) -> Recording:
     """
     from imutool.formats import ReadOptions
     options = options or ReadOptions()
-    name, skip = _name(source), options.skip_bad_rows
+    name = _name(source)
     scale = {key: units.factor(key, getattr(options, f"{key}_unit")) for key in ("time", "acc", "gyr", "mag")}
-    parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
-    imu_order, mag_order = _Monotonic(name), _Monotonic(name, "magnetometer ", strict=False)
-    skipped = 0
     with open_input(source) as stream:
         table = _Table(stream, name, NAMES, options.columns, optional=NAMES[7:])
-        found = table.found
-        for values, lines, n in table.blocks(skip):
-            keep = _check_rows(values, lines, found, name, skip)
-            if not keep.all():
-                n += int((~keep).sum())
-                values, lines = values[keep], lines[keep]
-            skipped += n
-            empty = _is_empty(values)
-            imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
-            values[empty] = np.nan
-            block = values[imu]
-            imu_order.check(block[:, _T], lines[imu])
-            for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
-                parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
-            if "mx" in found:
-                has_mag = ~empty[:, _MAG].all(axis=1)
-                block = values[has_mag]
-                mag_order.check(block[:, _T], lines[has_mag])
-                parts["mag_time"].append(np.ascontiguousarray(block[:, _T]))
-                parts["mag"].append(np.ascontiguousarray(block[:, _MAG]))
-    joined = {key: _join(pieces, 3 if key in ("acc", "gyr", "mag") else None) for key, pieces in parts.items()}
-    if not len(joined["time"]) and not len(joined["mag_time"]):
+        data, skipped = _collect(table, options.skip_bad_rows)
+    if not len(data["time"]) and not len(data["mag_time"]):
         raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
     meta = {"source": name, "format": "csv",
             "raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
                           "mag": options.mag_unit}}
     if options.columns:
         meta["columns"] = dict(options.columns)
-    if skip:
+    if options.skip_bad_rows:
         meta["skipped_rows"] = skipped
         if skipped:
             warnings.warn(f"{name}: skipped {skipped} bad row(s)", SkippedRowsWarning, stacklevel=2)
-    has_mag = "mx" in found
-    if not mag_order.sorted:   # mag-only rows written after later IMU rows: put the samples in time order
-        order = np.argsort(joined["mag_time"], kind="stable")
-        joined["mag_time"], joined["mag"] = joined["mag_time"][order], joined["mag"][order]
+    has_mag = "mx" in table.found
     try:
-        return Recording(_scaled(joined["time"], scale["time"]), _scaled(joined["acc"], scale["acc"]),
-                         _scaled(joined["gyr"], scale["gyr"]),
-                         _scaled(joined["mag"], scale["mag"]) if has_mag else None,
-                         _scaled(joined["mag_time"], scale["time"]) if has_mag else None,
-                         joined["temperature"] if "temperature" in found else None, meta)
+        return Recording(_scaled(data["time"], scale["time"]), _scaled(data["acc"], scale["acc"]),
+                         _scaled(data["gyr"], scale["gyr"]),
+                         _scaled(data["mag"], scale["mag"]) if has_mag else None,
+                         _scaled(data["mag_time"], scale["time"]) if has_mag else None,
+                         data["temperature"] if "temperature" in table.found else None, meta)
     except ImutoolError as exc:
         raise ImutoolError(f"{name}: {exc}") from None
+
+
+def _collect(table: "_Table", skip: bool) -> tuple[dict, int]:
+    """All blocks of ``table`` split into IMU samples (rows with an IMU value or a temperature) and
+    magnetometer samples (rows with mx,my,mz), in file units; returns (arrays by name, skipped rows)."""
+    parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
+    imu_order, mag_order = _Monotonic(table.name), _Monotonic(table.name, "magnetometer ", strict=False)
+    skipped = 0
+    for values, lines, n in table.blocks(skip):
+        keep = _check_rows(values, lines, table.found, table.name, skip)
+        if not keep.all():
+            n += int((~keep).sum())
+            values, lines = values[keep], lines[keep]
+        skipped += n
+        empty = _is_empty(values)
+        values[empty] = np.nan
+        imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
+        block = values[imu]
+        imu_order.check(block[:, _T], lines[imu])
+        for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
+            parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
+        if "mx" in table.found:
+            has_mag = ~empty[:, _MAG].all(axis=1)
+            block = values[has_mag]
+            mag_order.check(block[:, _T], lines[has_mag])
+            parts["mag_time"].append(np.ascontiguousarray(block[:, _T]))
+            parts["mag"].append(np.ascontiguousarray(block[:, _MAG]))
+    data = {key: _join(pieces, 3 if key in ("acc", "gyr", "mag") else None) for key, pieces in parts.items()}
+    if not mag_order.sorted:   # mag-only rows written after later IMU rows: put the samples in time order
+        order = np.argsort(data["mag_time"], kind="stable")
+        data["mag_time"], data["mag"] = data["mag_time"][order], data["mag"][order]
+    return data, skipped
 
 
 def _join(pieces, columns):
@@ -479,8 +482,8 @@ class RecordingWriter:
     The rows of each ``add_imu`` call are held until the next call, so that the ``add_mag`` samples
     of the same batch can be merged in time order, and are then written and flushed: a killed
     recorder loses at most its last batch (at worst a partial last line, which the reader drops
-    with a :class:`TruncatedLineWarning`). ``dest='-'`` writes to stdout. Magnetometer samples given with ``add_imu`` share the IMU
-    row; those from ``add_mag`` get rows of their own.
+    with a :class:`TruncatedLineWarning`). ``dest='-'`` writes to stdout. Magnetometer samples given
+    with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own.
     """
 
     def __init__(self, dest, meta: dict | None = None, temperature: bool = False):
