@@ -174,7 +174,8 @@ def test_round_trip(tmp_path):
     np.testing.assert_array_equal(back.acc, rec.acc)
     np.testing.assert_array_equal(back.gyr, rec.gyr)
     np.testing.assert_allclose(back.mag, rec.mag, rtol=1e-14)
-    assert {k: v for k, v in back.meta.items() if k != "mcap"} == rec.meta
+    assert {k: v for k, v in back.meta.items() if k not in ("mcap", "source", "format")} == rec.meta
+    assert back.meta["source"] == str(path) and back.meta["format"] == "mcap"
     assert back.meta["mcap"] == {"imu_topic": "/imu/data_raw", "mag_topic": "/imu/mag", "frame_id": "imu_link"}
 
 

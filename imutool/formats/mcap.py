@@ -44,6 +44,8 @@ UT_PER_TESLA = 1e6
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
 _OP_CHUNK, _OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x06, 0x07, 0x0C, 0x0F
+#: Recording.meta keys that describe the file a recording was read from, not the device: not written.
+_FILE_KEYS = ("source", "format", "mcap", "columns", "skipped_rows")
 _JSON_KEYS = "imutool.json_keys"   # metadata entry listing the keys whose values are JSON (not plain strings)
 _BLOCK = 1 << 15                   # samples per block when writing a whole recording
 
@@ -311,7 +313,7 @@ def _meta_strings(meta: dict) -> dict:
     """Recording.meta as MCAP metadata (string → string): non-string values JSON-encoded and listed."""
     values, json_keys = {}, []
     for key, value in meta.items():
-        if key == "mcap":              # describes the file it was read from, not the device
+        if key in _FILE_KEYS:
             continue
         if isinstance(value, str):
             values[str(key)] = value
@@ -913,6 +915,7 @@ def _recording(scan: _Scan, imu, mag, imu_samples: _Samples, mag_samples: _Sampl
             meta.update(_meta_from_strings(record.metadata))
         else:
             meta.setdefault("mcap_metadata", {})[record.name] = dict(record.metadata)
+    meta.update(source=name, format="mcap")
     meta["mcap"] = {"imu_topic": imu.topic, "frame_id": imu_samples.frame_id}
     if mag is not None:
         meta["mcap"]["mag_topic"] = mag.topic
