@@ -482,3 +482,43 @@ def test_corrupt_chunk_is_an_error_not_a_traceback(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(ImutoolError, match="chunk at byte"):
         imutool.load(path)
+    data = bytearray(path.read_bytes())
+    data[middle:middle + 64] = b"x" * 64
+    compression = first.chunk_start_offset + 9 + 32          # the chunk's compression name, "zstd"
+    assert data[compression:compression + 4] == b"zstd"
+    data[compression:compression + 4] = b"\xff\xfe\xfd\xfc"
+    path.write_bytes(bytes(data))
+    with pytest.raises(ImutoolError, match="unsupported compression"):
+        imutool.load(path)
+    data = bytearray(path.read_bytes())
+    schema_name = data.index(b"sensor_msgs/msg/Imu")
+    data[schema_name - 4:schema_name] = b"\xff\xff\xff\xff"   # the name's length prefix
+    path.write_bytes(bytes(data))
+    with pytest.raises(ImutoolError, match="malformed"):
+        imutool.load(path)
+
+
+def test_damaged_bytes_never_raise_anything_but_imutool_error(tmp_path):
+    """Seeded fuzzing: flipped bytes, overwritten runs and cuts in our file and in a foreign bag."""
+    rng = np.random.default_rng(7)
+    ours, foreign = tmp_path / "ours.mcap", tmp_path / "foreign.mcap"
+    mcapfmt.write(make_recording(n=600), ours)
+    write_foreign_bag(foreign, n=300, chunk_size=8192)
+    for source in (ours, foreign):
+        base = source.read_bytes()
+        for trial in range(60):
+            damaged = bytearray(base)
+            where = int(rng.integers(8, len(base)))
+            if trial % 3 == 0:
+                damaged[where] ^= int(rng.integers(1, 256))
+            elif trial % 3 == 1:
+                damaged[where:where + 50] = rng.integers(0, 256, 50, dtype=np.uint8).tobytes()
+            else:
+                damaged = damaged[:where]
+            for general in (False, True):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    try:
+                        mcapfmt._read(bytes(damaged), "damaged.mcap", ReadOptions(), general=general)
+                    except ImutoolError as error:
+                        assert "\n" not in str(error)

@@ -509,9 +509,14 @@ class _Scan:
     truncated_at: int | None = None
 
 
-def _parse(record_type, data: bytes):
+def _parse(record_type, data: bytes, position: int):
+    """A Schema/Channel/Metadata record parsed by the mcap library (a damaged one is a one-line error)."""
     from mcap.data_stream import ReadDataStream
-    return record_type.read(ReadDataStream(BytesIO(data)))
+    try:
+        return record_type.read(ReadDataStream(BytesIO(data)))
+    except Exception as exc:  # EndOfFile, UnicodeDecodeError, struct.error from damaged bytes
+        raise ImutoolError(f"{record_type.__name__} record at byte {position} is malformed "
+                           f"({type(exc).__name__})") from None
 
 
 def _scan(data: bytes) -> _Scan:
@@ -528,8 +533,10 @@ def _scan(data: bytes) -> _Scan:
             scan.truncated_at = pos
             break
         if opcode == _OP_CHUNK:
-            (clen,) = struct.unpack_from("<I", data, body + 28)
-            compression = data[body + 32:body + 32 + clen].decode()
+            (clen,) = struct.unpack_from("<I", data, body + 28) if length >= 40 else (length,)
+            if body + 40 + clen > end:
+                raise ImutoolError(f"chunk at byte {pos} is malformed (its header runs past the record)")
+            compression = data[body + 32:body + 32 + clen].decode(errors="replace")
             (rlen,) = struct.unpack_from("<Q", data, body + 32 + clen)
             start = body + 40 + clen
             if start + rlen > end:
@@ -541,13 +548,13 @@ def _scan(data: bytes) -> _Scan:
             pairs = np.frombuffer(data, dtype="<u8", count=min(rlen, length - 6) // 8, offset=body + 6)
             scan.chunks[-1].indexes[channel_id] = pairs[1::2].astype(np.int64)
         elif opcode == _OP_SCHEMA:
-            schema = _parse(Schema, data[body:end])
+            schema = _parse(Schema, data[body:end], pos)
             scan.schemas[schema.id] = schema
         elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, data[body:end])
+            channel = _parse(Channel, data[body:end], pos)
             scan.channels[channel.id] = channel
         elif opcode == _OP_METADATA:
-            scan.metadata.append(_parse(Metadata, data[body:end]))
+            scan.metadata.append(_parse(Metadata, data[body:end], pos))
         elif opcode == _OP_MESSAGE:
             scan.loose_messages = True
         elif opcode == _OP_DATA_END:
@@ -606,10 +613,10 @@ def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> None:
         if opcode == _OP_MESSAGE:
             found.setdefault(struct.unpack_from("<H", records, pos + 9)[0], []).append(pos)
         elif opcode == _OP_SCHEMA:
-            schema = _parse(Schema, records[pos + 9:end])
+            schema = _parse(Schema, records[pos + 9:end], chunk.position)
             scan.schemas[schema.id] = schema
         elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, records[pos + 9:end])
+            channel = _parse(Channel, records[pos + 9:end], chunk.position)
             scan.channels[channel.id] = channel
         pos = end
     chunk.indexes = {cid: np.array(offsets, dtype=np.int64) for cid, offsets in found.items()}
@@ -738,9 +745,10 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
 
     def decode_group():
         for cid, parts in offsets.items():
-            if parts:
-                _decode_fast(buffer[:used], np.concatenate(parts), cid, wanted[cid])
-                parts.clear()
+            positions = np.concatenate(parts) if parts else ()
+            if len(positions):
+                _decode_fast(buffer[:used], positions, cid, wanted[cid])
+            parts.clear()
 
     for chunk in scan.chunks:
         if not any(cid in chunk.indexes for cid in wanted):
