@@ -812,7 +812,8 @@ def _read_general(data: bytes, name: str, options) -> tuple:
             decoder = factory.decoder_for("cdr", scan.schemas[channel.schema_id])
             decoded = [decoder(m.data) for m in messages[channel.id]]
         except Exception as exc:  # McapROS2DecodeError, struct.error, ValueError from a damaged message
-            raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {exc})") from None
+            reason = " ".join(str(exc).split())     # one line, whatever the decoder said
+            raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {reason})") from None
         sec = np.array([m.header.stamp.sec for m in decoded], dtype=np.int64)
         sec = np.where(sec >= 2**31, sec - 2**32, sec)   # mcap_ros2 reads the int32 sec as uint32
         nanosec = np.array([m.header.stamp.nanosec for m in decoded], dtype=np.int64)
