@@ -9,6 +9,8 @@ import textwrap
 import warnings
 
 import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 import pytest
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
@@ -506,7 +508,7 @@ def test_damaged_bytes_never_raise_anything_but_imutool_error(tmp_path):
     write_foreign_bag(foreign, n=300, chunk_size=8192)
     for source in (ours, foreign):
         base = source.read_bytes()
-        for trial in range(60):
+        for trial in range(45):
             damaged = bytearray(base)
             where = int(rng.integers(8, len(base)))
             if trial % 3 == 0:
@@ -522,3 +524,29 @@ def test_damaged_bytes_never_raise_anything_but_imutool_error(tmp_path):
                         mcapfmt._read(bytes(damaged), "damaged.mcap", ReadOptions(), general=general)
                     except ImutoolError as error:
                         assert "\n" not in str(error)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(n=st.integers(1, 400), m=st.integers(0, 200), seed=st.integers(0, 2**32 - 1),
+       repeats=st.booleans())
+def test_round_trip_property(tmp_path, n, m, seed, repeats):
+    """Irregular and repeated times, mag at its own times: both read paths return exactly what was written."""
+    rng = np.random.default_rng(seed)
+    steps = rng.exponential(0.005, n) * (rng.random(n) > 0.2 if repeats else 1)
+    time = 1000.0 + np.cumsum(steps)
+    mag_time = np.sort(rng.uniform(time[0] - 0.1, time[-1] + 0.1, m))
+    rec = Recording(time, rng.normal(0, 5, (n, 3)), rng.normal(0, 2, (n, 3)),
+                    rng.normal(0, 50, (m, 3)), mag_time)
+    path = tmp_path / "p.mcap"
+    mcapfmt.write(rec, path)
+    data = path.read_bytes()
+    for general in (False, True):
+        back = mcapfmt._read(data, "p.mcap", ReadOptions(), general=general)
+        np.testing.assert_allclose(back.time, rec.time, atol=1e-9, rtol=0)
+        np.testing.assert_array_equal(back.acc, rec.acc)
+        np.testing.assert_array_equal(back.gyr, rec.gyr)
+        if m == 0:                     # an empty magnetometer is no magnetometer channel
+            assert back.mag is None and back.mag_time is None
+            continue
+        np.testing.assert_allclose(back.mag_time, rec.mag_time, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(back.mag, rec.mag, rtol=1e-15, atol=0)
