@@ -1,6 +1,7 @@
 """MCAP: written as a ROS 2 bag (checked with the mcap library's own reader + mcap_ros2 decoder), ROS 2 bags
 written by mcap_ros2's own writer read back, truncated files, garbage, the streaming writer under SIGKILL."""
 
+import json
 import os
 import signal
 import subprocess
@@ -550,3 +551,20 @@ def test_round_trip_property(tmp_path, n, m, seed, repeats):
             continue
         np.testing.assert_allclose(back.mag_time, rec.mag_time, atol=1e-9, rtol=0)
         np.testing.assert_allclose(back.mag, rec.mag, rtol=1e-15, atol=0)
+
+
+def test_cli_one_line_errors_and_truncation_warning(tmp_path):
+    if run_imutool("info", "--help").returncode != 0:
+        pytest.skip("the info command is not on this branch yet")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"\x89MCAP0\r\n" + b"\x05" * 40)
+    proc = run_imutool("info", bad)
+    assert proc.returncode == 1 and proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    assert "no sensor_msgs/msg/Imu channel" in proc.stderr
+    full = tmp_path / "full.mcap"
+    mcapfmt.write(make_recording(n=2000), full)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(full.read_bytes()[:len(full.read_bytes()) // 2])
+    proc = run_imutool("info", cut, "--json")
+    assert proc.returncode == 0 and "truncated MCAP" in proc.stderr and "Traceback" not in proc.stderr
+    assert 0 < json.loads(proc.stdout)["samples"] < 2000
