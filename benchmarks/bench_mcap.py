@@ -3,7 +3,7 @@
     python benchmarks/bench_mcap.py [--samples 1000000] [--subset 50000]
 
 A recording of N IMU samples at 200 Hz plus magnetometer at 50 Hz (N/4 samples) is written with
-``imutool.formats.mcap.write`` and read back with ``imutool.load`` (wall time, best of --repeat runs).
+``imutool.formats.mcap.write`` and read back with ``imutool.load`` (best of --repeat runs; wall and CPU time).
 The peers, in the same run: the mcap library's reader (``make_reader`` + mcap_ros2 ``DecoderFactory``,
 ``iter_decoded_messages``) and mcap_ros2's ``Writer`` (per-message CDR encoder), both measured on the first
 --subset IMU samples (+ their mag samples) and extrapolated linearly to N — they are ~100× slower,
@@ -29,13 +29,14 @@ def recording(n: int):
                      mag=rng.normal(0, 40, (len(mag_time), 3)), mag_time=mag_time, meta={"device": "bench"})
 
 
-def best(call, repeat: int) -> float:
-    times = []
+def best(call, repeat: int) -> tuple[float, float]:
+    """(wall s, CPU s) of the fastest of ``repeat`` runs (CPU time shows what contention hides)."""
+    runs = []
     for _ in range(repeat):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         call()
-        times.append(time.perf_counter() - start)
-    return min(times)
+        runs.append((time.perf_counter() - wall, time.process_time() - cpu))
+    return min(runs)
 
 
 def library_read(path: str) -> int:
@@ -94,30 +95,28 @@ def main() -> None:
         read_s = best(lambda: imutool.load(path), args.repeat)
         back = imutool.load(path)
         assert len(back) == len(rec) and np.array_equal(back.acc, rec.acc), "round trip failed"
-        data = open(path, "rb").read()
         from imutool.formats import ReadOptions
-        general_sub = subset
-        mcapfmt.write(general_sub, sub_path)
+        mcapfmt.write(subset, sub_path)
         sub_data = open(sub_path, "rb").read()
         general_s = best(lambda: mcapfmt._read(sub_data, "sub", ReadOptions(), general=True), 1)
         lib_read_s = best(lambda: library_read(sub_path), 1)
         lib_write_s = best(lambda: library_write(subset, peer_path), 1)
-        del data
 
     n, k = args.samples, len(subset)
     print(f"MCAP, {n:,} IMU samples at 200 Hz + {len(rec.mag_time):,} mag samples at 50 Hz "
-          f"({size / 1e6:.1f} MB, zstd chunks of 64 KiB); best of {args.repeat}, wall time")
-    print(f"{'':46s}{'seconds':>10s}{'IMU samples/s':>16s}")
+          f"({size / 1e6:.1f} MB, zstd chunks of 64 KiB); best of {args.repeat} runs")
+    print(f"{'':46s}{'wall s':>9s}{'IMU samples/s':>15s}{'CPU s':>9s}{'per CPU s':>12s}")
     rows = [
-        ("imutool read (fast path: chunk walk + numpy)", read_s, n / read_s),
-        ("imutool write (bulk numpy CDR + chunks)", write_s, n / write_s),
-        (f"imutool read, general path (mcap lib)  *", general_s * n / k, k / general_s),
-        (f"mcap make_reader + mcap_ros2 decoder   *", lib_read_s * n / k, k / lib_read_s),
-        (f"mcap_ros2 Writer (per message)         *", lib_write_s * n / k, k / lib_write_s),
+        ("imutool read (fast path: chunk walk + numpy)", read_s, n),
+        ("imutool write (bulk numpy CDR + chunks)", write_s, n),
+        ("imutool read, general path (mcap lib)  *", general_s, k),
+        ("mcap make_reader + mcap_ros2 decoder   *", lib_read_s, k),
+        ("mcap_ros2 Writer (per message)         *", lib_write_s, k),
     ]
-    for name, seconds, rate in rows:
-        print(f"{name:46s}{seconds:10.2f}{rate:16,.0f}")
-    print(f"* measured on the first {k:,} IMU samples (+ their mag samples), seconds extrapolated to {n:,}")
+    for name, (wall, cpu), count in rows:
+        print(f"{name:46s}{wall * n / count:9.2f}{count / wall:15,.0f}{cpu * n / count:9.2f}{count / cpu:12,.0f}")
+    print(f"* measured once on the first {k:,} IMU samples (+ their mag samples), seconds extrapolated to {n:,}")
+    print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
 
 
 if __name__ == "__main__":
