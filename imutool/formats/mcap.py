@@ -44,6 +44,8 @@ UT_PER_TESLA = 1e6
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
 _OP_CHUNK, _OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x06, 0x07, 0x0C, 0x0F
+#: Recording.meta keys that describe the file a recording was read from, not the device: not written.
+_FILE_KEYS = ("source", "format", "mcap", "columns", "skipped_rows")
 _JSON_KEYS = "imutool.json_keys"   # metadata entry listing the keys whose values are JSON (not plain strings)
 _BLOCK = 1 << 15                   # samples per block when writing a whole recording
 
@@ -311,7 +313,7 @@ def _meta_strings(meta: dict) -> dict:
     """Recording.meta as MCAP metadata (string → string): non-string values JSON-encoded and listed."""
     values, json_keys = {}, []
     for key, value in meta.items():
-        if key == "mcap":              # describes the file it was read from, not the device
+        if key in _FILE_KEYS:
             continue
         if isinstance(value, str):
             values[str(key)] = value
@@ -507,9 +509,14 @@ class _Scan:
     truncated_at: int | None = None
 
 
-def _parse(record_type, data: bytes):
+def _parse(record_type, data: bytes, position: int):
+    """A Schema/Channel/Metadata record parsed by the mcap library (a damaged one is a one-line error)."""
     from mcap.data_stream import ReadDataStream
-    return record_type.read(ReadDataStream(BytesIO(data)))
+    try:
+        return record_type.read(ReadDataStream(BytesIO(data)))
+    except Exception as exc:  # EndOfFile, UnicodeDecodeError, struct.error from damaged bytes
+        raise ImutoolError(f"{record_type.__name__} record at byte {position} is malformed "
+                           f"({type(exc).__name__})") from None
 
 
 def _scan(data: bytes) -> _Scan:
@@ -526,8 +533,10 @@ def _scan(data: bytes) -> _Scan:
             scan.truncated_at = pos
             break
         if opcode == _OP_CHUNK:
-            (clen,) = struct.unpack_from("<I", data, body + 28)
-            compression = data[body + 32:body + 32 + clen].decode()
+            (clen,) = struct.unpack_from("<I", data, body + 28) if length >= 40 else (length,)
+            if body + 40 + clen > end:
+                raise ImutoolError(f"chunk at byte {pos} is malformed (its header runs past the record)")
+            compression = data[body + 32:body + 32 + clen].decode(errors="replace")
             (rlen,) = struct.unpack_from("<Q", data, body + 32 + clen)
             start = body + 40 + clen
             if start + rlen > end:
@@ -539,13 +548,13 @@ def _scan(data: bytes) -> _Scan:
             pairs = np.frombuffer(data, dtype="<u8", count=min(rlen, length - 6) // 8, offset=body + 6)
             scan.chunks[-1].indexes[channel_id] = pairs[1::2].astype(np.int64)
         elif opcode == _OP_SCHEMA:
-            schema = _parse(Schema, data[body:end])
+            schema = _parse(Schema, data[body:end], pos)
             scan.schemas[schema.id] = schema
         elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, data[body:end])
+            channel = _parse(Channel, data[body:end], pos)
             scan.channels[channel.id] = channel
         elif opcode == _OP_METADATA:
-            scan.metadata.append(_parse(Metadata, data[body:end]))
+            scan.metadata.append(_parse(Metadata, data[body:end], pos))
         elif opcode == _OP_MESSAGE:
             scan.loose_messages = True
         elif opcode == _OP_DATA_END:
@@ -604,10 +613,10 @@ def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> None:
         if opcode == _OP_MESSAGE:
             found.setdefault(struct.unpack_from("<H", records, pos + 9)[0], []).append(pos)
         elif opcode == _OP_SCHEMA:
-            schema = _parse(Schema, records[pos + 9:end])
+            schema = _parse(Schema, records[pos + 9:end], chunk.position)
             scan.schemas[schema.id] = schema
         elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, records[pos + 9:end])
+            channel = _parse(Channel, records[pos + 9:end], chunk.position)
             scan.channels[channel.id] = channel
         pos = end
     chunk.indexes = {cid: np.array(offsets, dtype=np.int64) for cid, offsets in found.items()}
@@ -736,9 +745,10 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
 
     def decode_group():
         for cid, parts in offsets.items():
-            if parts:
-                _decode_fast(buffer[:used], np.concatenate(parts), cid, wanted[cid])
-                parts.clear()
+            positions = np.concatenate(parts) if parts else ()
+            if len(positions):
+                _decode_fast(buffer[:used], positions, cid, wanted[cid])
+            parts.clear()
 
     for chunk in scan.chunks:
         if not any(cid in chunk.indexes for cid in wanted):
@@ -802,7 +812,8 @@ def _read_general(data: bytes, name: str, options) -> tuple:
             decoder = factory.decoder_for("cdr", scan.schemas[channel.schema_id])
             decoded = [decoder(m.data) for m in messages[channel.id]]
         except Exception as exc:  # McapROS2DecodeError, struct.error, ValueError from a damaged message
-            raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {exc})") from None
+            reason = " ".join(str(exc).split())     # one line, whatever the decoder said
+            raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {reason})") from None
         sec = np.array([m.header.stamp.sec for m in decoded], dtype=np.int64)
         sec = np.where(sec >= 2**31, sec - 2**32, sec)   # mcap_ros2 reads the int32 sec as uint32
         nanosec = np.array([m.header.stamp.nanosec for m in decoded], dtype=np.int64)
@@ -913,6 +924,7 @@ def _recording(scan: _Scan, imu, mag, imu_samples: _Samples, mag_samples: _Sampl
             meta.update(_meta_from_strings(record.metadata))
         else:
             meta.setdefault("mcap_metadata", {})[record.name] = dict(record.metadata)
+    meta.update(source=name, format="mcap")
     meta["mcap"] = {"imu_topic": imu.topic, "frame_id": imu_samples.frame_id}
     if mag is not None:
         meta["mcap"]["mag_topic"] = mag.topic
