@@ -96,11 +96,20 @@ class Ramps(Signal):
         t = np.asarray(t, float)
         x = np.broadcast_to(self.offset, (len(t), self.dim)).copy()
         dx, ddx = np.zeros_like(x), np.zeros_like(x)
+        ends = self.starts + self.durations
+        order = np.argsort(ends, kind="stable")
+        done = np.vstack([np.zeros(self.dim), np.cumsum(self.deltas[order], axis=0)])
+        x += done[np.searchsorted(ends[order], t, side="right")]       # ramps already complete
+        ordered = len(t) < 2 or bool(np.all(np.diff(t) >= 0))
         for start, duration, delta in zip(self.starts, self.durations, self.deltas):
-            m, m1, m2 = min_jerk((t - start) / duration)
-            x += m[:, None] * delta
-            dx += (m1 / duration)[:, None] * delta
-            ddx += (m2 / duration ** 2)[:, None] * delta
+            if ordered:   # only the samples inside this ramp
+                inside = slice(np.searchsorted(t, start, side="right"), np.searchsorted(t, start + duration, side="left"))
+            else:
+                inside = np.flatnonzero((t > start) & (t < start + duration))
+            m, m1, m2 = min_jerk((t[inside] - start) / duration)
+            x[inside] += m[:, None] * delta
+            dx[inside] += (m1 / duration)[:, None] * delta
+            ddx[inside] += (m2 / duration ** 2)[:, None] * delta
         return x, dx, ddx
 
 
