@@ -341,3 +341,32 @@ def test_cli_bad_requests_fail_cleanly(imutool, tmp_path):
     proc = imutool("simulate", "static", "--mag-disturbance", "oops", "-o", out)
     assert proc.returncode == 2 and "START:END" in proc.stderr
     assert not out.exists()
+
+
+# ------------------------------------------------------------------ sample_data
+
+SAMPLE_DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "sample_data"
+
+
+def test_sample_data_is_small_and_what_make_sh_says():
+    """The committed files match the simulator (re-run sample_data/make.sh after changing it)."""
+    import imutool as api
+    from imutool.calibration.model import load_calibration
+
+    files = sorted(p for p in SAMPLE_DATA.iterdir() if p.suffix in (".mcap", ".csv", ".yaml"))
+    assert len(files) == 10 and all(p.stat().st_size < 2_000_000 for p in files)
+    commands = (SAMPLE_DATA / "make.sh").read_text().replace("\\\n    ", "")
+    readme = (SAMPLE_DATA / "README.md").read_text().replace("\\\n    ", "")
+    for line in commands.splitlines():
+        if line.startswith("$IMUTOOL simulate"):
+            assert line.replace("$IMUTOOL", "imutool") in readme
+    six = api.load(SAMPLE_DATA / "six-pose.mcap")
+    expected = simulate("six-pose", seed=1)
+    assert np.allclose(six.acc, expected.recording.acc, atol=1e-9)
+    assert np.allclose(six.mag, expected.recording.mag, atol=1e-6)
+    truth_cal = load_calibration(SAMPLE_DATA / "six-pose-truth.yaml")
+    assert np.allclose(truth_cal.gyroscope.offset, expected.calibration.gyroscope.offset)
+    figure8 = simulate("figure8", seed=4, duration=30)
+    truth = api.load_orientation(SAMPLE_DATA / "figure8-truth.csv")
+    assert angle_between(truth.quat, figure8.truth.quat).max() < 1e-8
+    assert np.allclose(api.load(SAMPLE_DATA / "figure8.csv").gyr, figure8.recording.gyr, atol=1e-12)

@@ -1,0 +1,27 @@
+format: imutool-calibration
+version: 1
+created: '2026-12-14T20:22:45Z'
+sensor:
+  name: simulated six-pose, seed 2
+# accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]
+accelerometer:
+  offset: [0.15, -0.1, 0.25]
+  matrix:
+  - [0.990404458585963, -0.012531397047448666, 0.01231452089143867]
+  - [-0.012531397047448664, 1.0155416275856064, -0.012469817328112046]
+  - [0.01231452089143867, -0.012469817328112046, 0.980694610952767]
+  method: truth
+  quality: {source: 'imutool simulate: the true parameters'}
+# gyroscope: corrected = raw - offset                  [rad/s]
+gyroscope:
+  offset: [0.008081926686058153, -0.0050318377412269895, 0.011961298047735073]
+  quality: {source: 'imutool simulate: the true parameters', offset: mean of the true bias}
+# magnetometer: corrected = soft_iron @ (raw - hard_iron) [uT]
+magnetometer:
+  hard_iron: [12.0, -25.0, 8.0]
+  soft_iron:
+  - [0.9536298578476298, -0.03032193904412768, 0.020084628434373964]
+  - [-0.03032193904412768, 1.0335783787999921, -0.04153423161671509]
+  - [0.020084628434373964, -0.04153423161671509, 0.9921416453795605]
+  field_strength: 50.0
+  quality: {source: 'imutool simulate: the true parameters'}
