@@ -48,6 +48,9 @@ def atomic_output(path, mode: str = "wb"):
         return
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        from imutool.errors import ImutoolError
+        raise ImutoolError(f"{path}: cannot write, directory {directory} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=".imutool-", suffix=".part", dir=directory)
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a new file should get the usual mode

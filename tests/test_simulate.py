@@ -249,6 +249,13 @@ def test_mag_outliers_and_disturbances():
     assert np.allclose(field[~sim.mag_disturbed], 50) and not np.allclose(field[sim.mag_disturbed], 50)
 
 
+@pytest.mark.parametrize("scenario", list(SCENARIOS))
+def test_every_scenario_runs_short(scenario):
+    duration = 30 if scenario == "six-pose" else 0.5
+    sim = simulate(scenario, duration=duration, rate=50, mag_rate=20)
+    assert len(sim.recording) == 50 * duration and len(sim.recording.mag) == 20 * duration
+
+
 def test_saturation_clips_raw_samples():
     sim = simulate("walk", duration=10, errors=SensorErrors(acc_range=12.0, gyro_range=1.0))
     assert np.abs(sim.recording.acc).max() == 12.0 and np.abs(sim.acc_true).max() > 12.0
@@ -334,6 +341,8 @@ def test_cli_bad_requests_fail_cleanly(imutool, tmp_path):
     proc = imutool("simulate", "six-pose", "--duration", 5, "-o", out)
     assert proc.returncode == 1 and "too short" in proc.stderr and "Traceback" not in proc.stderr
     assert proc.stderr.count("\n") == 1 and not out.exists()
+    proc = imutool("simulate", "static", "-o", tmp_path / "missing" / "x.csv")
+    assert proc.returncode == 1 and "directory" in proc.stderr and ".part" not in proc.stderr
     proc = imutool("simulate", "static", "--poses", 8, "-o", out)
     assert proc.returncode == 1 and "unknown option 'poses'" in proc.stderr
     proc = imutool("simulate", "static", "--gyro-bias", "1,2", "-o", out)

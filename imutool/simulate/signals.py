@@ -88,7 +88,8 @@ class Ramps(Signal):
     def __init__(self, starts, durations, deltas, offset=None):
         self.starts = np.asarray(starts, float).reshape(-1)
         self.durations = np.asarray(durations, float).reshape(-1)
-        self.deltas = np.asarray(deltas, float).reshape(len(self.starts), -1)
+        dim = 1 if offset is None else np.size(offset)
+        self.deltas = np.asarray(deltas, float).reshape(len(self.starts), -1 if len(self.starts) else dim)
         self.dim = self.deltas.shape[1]
         self.offset = np.zeros(self.dim) if offset is None else np.asarray(offset, float).reshape(self.dim)
 
