@@ -379,3 +379,16 @@ def test_sample_data_is_small_and_what_make_sh_says():
     truth = api.load_orientation(SAMPLE_DATA / "figure8-truth.csv")
     assert angle_between(truth.quat, figure8.truth.quat).max() < 1e-8
     assert np.allclose(api.load(SAMPLE_DATA / "figure8.csv").gyr, figure8.recording.gyr, atol=1e-12)
+
+
+def test_imutool_simulate_is_callable_however_it_was_imported():
+    import subprocess
+    import sys
+
+    code = ("import imutool.simulate, imutool; from imutool.simulate import SensorErrors; "
+            "print(len(imutool.simulate('static', duration=1).recording), len(imutool.simulate.simulate('static', duration=2).recording))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["100", "200"]
+    out = subprocess.run([sys.executable, "-c", "import imutool; print(len(imutool.simulate('static', duration=1).recording))"],
+                         capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "100"

@@ -16,6 +16,8 @@ seed gives the same motion whatever the error settings (mag-dance also follows t
 
 from __future__ import annotations
 
+import sys
+import types
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -167,3 +169,14 @@ def _continuous(quat) -> np.ndarray:
 def _vector_frame(frame) -> np.ndarray:
     """Matrix taking NED vectors to ``frame`` vectors."""
     return np.eye(3) if frame == "ned" else np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])
+
+
+class _CallableModule(types.ModuleType):
+    """``imutool.simulate`` is both this package and the function exported by ``imutool``: importing the
+    package rebinds the name, so the package itself calls :func:`simulate`."""
+
+    def __call__(self, *args, **kwargs) -> Simulation:
+        return simulate(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
