@@ -148,18 +148,6 @@ class Product(Signal):
         return e * x, de * x + e * dx, dde * x + 2 * de * dx + e * ddx
 
 
-class Stack(Signal):
-    """Scalar signals side by side as the components of one vector signal."""
-
-    def __init__(self, *signals):
-        self.signals = signals
-        self.dim = sum(s.dim for s in signals)
-
-    def evaluate(self, t):
-        parts = [s.evaluate(t) for s in self.signals]
-        return tuple(np.hstack([p[i] for p in parts]) for i in range(3))
-
-
 class Scaled(Signal):
     def __init__(self, signal: Signal, factor):
         self.signal, self.factor = signal, np.asarray(factor, float)
