@@ -256,6 +256,18 @@ def test_every_scenario_runs_short(scenario):
     assert len(sim.recording) == 50 * duration and len(sim.recording.mag) == 20 * duration
 
 
+def test_gaps_lose_samples_but_the_sensor_goes_on():
+    full = simulate("figure8", duration=10, mag_rate=25, seed=15)
+    gapped = simulate("figure8", duration=10, mag_rate=25, seed=15, gaps=[(2.0, 3.5), (7, 7.01)])
+    keep = ~(((full.recording.time >= 2) & (full.recording.time < 3.5)) | (full.recording.time == 7))
+    assert len(gapped.recording) == 1000 - 151 and np.array_equal(gapped.recording.time, full.recording.time[keep])
+    assert np.array_equal(gapped.gyro_bias, full.gyro_bias[keep])        # the random walk went on in the gap
+    assert np.array_equal(gapped.truth.quat, full.truth.quat[keep])
+    assert np.diff(gapped.recording.mag_time).max() == pytest.approx(3.52 - 1.96)
+    with pytest.raises(ImutoolError, match="no IMU samples"):
+        simulate("static", duration=1, gaps=[(0, 2)])
+
+
 def test_saturation_clips_raw_samples():
     sim = simulate("walk", duration=10, errors=SensorErrors(acc_range=12.0, gyro_range=1.0))
     assert np.abs(sim.recording.acc).max() == 12.0 and np.abs(sim.acc_true).max() > 12.0
@@ -329,9 +341,9 @@ def test_cli_ideal_plus_one_error_and_json(imutool, tmp_path):
 
     out = tmp_path / "still.csv"
     proc = imutool("simulate", "static", "--duration", 2, "--ideal", "--gyro-bias", "0.01,0,-0.02", "--mag-rate", 0,
-                   "-o", out, "--json", check=True)
+                   "--gap", "0.5:0.6", "-o", out, "--json", check=True)
     summary = json.loads(proc.stdout)
-    assert summary["samples"] == 200 and summary["mag_samples"] == 0
+    assert summary["samples"] == 190 and summary["mag_samples"] == 0
     rec = api.load(out)
     assert np.allclose(rec.gyr, [0.01, 0.0, -0.02]) and np.allclose(rec.acc, [0, 0, 9.80665])
 
@@ -347,6 +359,8 @@ def test_cli_bad_requests_fail_cleanly(imutool, tmp_path):
     assert proc.returncode == 1 and "unknown option 'poses'" in proc.stderr
     proc = imutool("simulate", "static", "--gyro-bias", "1,2", "-o", out)
     assert proc.returncode == 2 and "expected 1 or 3 numbers" in proc.stderr
+    proc = imutool("simulate", "static", "--gap", "3", "-o", out)
+    assert proc.returncode == 2 and "START:END" in proc.stderr
     proc = imutool("simulate", "static", "--mag-disturbance", "oops", "-o", out)
     assert proc.returncode == 2 and "START:END" in proc.stderr
     assert not out.exists()

@@ -29,6 +29,19 @@ class Numbers(click.ParamType):
         return numbers
 
 
+class Gap(click.ParamType):
+    name = "start:end"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        try:
+            start, end = (float(v) for v in str(value).split(":"))
+            return start, end
+        except ValueError:
+            self.fail(f"expected START:END in seconds, e.g. 12.5:14; got {value!r}", param, ctx)
+
+
 class Disturbance(click.ParamType):
     name = "start:end:N,E,D"
 
@@ -162,12 +175,14 @@ perfect sensor and the error options then add only what they name."""
 @error_options
 @click.option("--mag-disturbance", "disturbances", type=Disturbance(), multiple=True,
               help="Add N,E,D µT to the earth field from START to END s (repeatable).")
+@click.option("--gap", "gaps", type=Gap(), multiple=True,
+              help="Lose the IMU and magnetometer samples from START to END s (repeatable).")
 @click.option("--truth", "truth_path", metavar="FILE", help="Write the true orientation (orientation CSV).")
 @click.option("--truth-calibration", "truth_cal_path", metavar="FILE",
               help="Write the true calibration (imutool calibration YAML).")
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object on stdout.")
 def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses, pose_error_deg, coverage, extra,
-            ideal, disturbances, truth_path, truth_cal_path, as_json, **error_values):
+            ideal, disturbances, gaps, truth_path, truth_cal_path, as_json, **error_values):
     """Simulate SCENARIO with exact ground truth and write the recording to OUT."""
     from imutool.calibration.model import save_calibration
     from imutool.errors import ImutoolError
@@ -178,7 +193,7 @@ def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses,
         raise ImutoolError("--json prints to stdout: write the outputs to files, not '-'")
     errors = build_errors(ideal, disturbances, error_values)
     sim = simulate(scenario, duration=duration, rate=rate, mag_rate=mag_rate, seed=seed, errors=errors,
-                   frame=frame, **scenario_options(poses, pose_error_deg, coverage, extra))
+                   frame=frame, gaps=gaps, **scenario_options(poses, pose_error_deg, coverage, extra))
     save(sim.recording, output, **({"format": fmt} if fmt else {}))
     if truth_path:
         save_orientation(sim.truth, truth_path)

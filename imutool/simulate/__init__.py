@@ -79,19 +79,21 @@ class Simulation:
 
 
 def simulate(scenario: str, *, duration: float | None = None, rate: float = 100.0, mag_rate: float | None = None,
-             seed: int = 0, errors: SensorErrors | None = None, frame: str = "ned", **scenario_options) -> Simulation:
+             seed: int = 0, errors: SensorErrors | None = None, frame: str = "ned", gaps=(),
+             **scenario_options) -> Simulation:
     """Simulate ``scenario`` (one of :data:`SCENARIOS`) and return the recording with its truth.
 
     ``duration`` s (None: the scenario's default; six-pose: from its schedule, ≈ 35 s for six poses),
     IMU ``rate`` Hz, magnetometer ``mag_rate`` Hz (None: the IMU rate, same timestamps; 0: no
     magnetometer), ``seed`` (≥ 0), ``errors`` (default :class:`SensorErrors`()), truth ``frame``
-    ("ned" or "enu"). Scenario options: see :mod:`imutool.simulate.trajectories` (``poses``,
-    ``pose_error_deg``, ``coverage``, …). Samples are at k / rate s, k = 0 … round(duration·rate) − 1.
+    ("ned" or "enu"), ``gaps``: ((start, end) s, …) windows whose samples are lost (a dropped link: the
+    sensor and its bias walk go on, the samples are missing from the recording and from every per-sample
+    truth). Scenario options: see :mod:`imutool.simulate.trajectories` (``poses``, ``pose_error_deg``,
+    ``coverage``, …). Samples are at k / rate s, k = 0 … round(duration·rate) − 1.
     """
-    from imutool.calibration.model import AccelCalibration, Calibration, GyroCalibration, MagCalibration
     from imutool.orientation import Orientation
     from imutool.recording import Recording
-    from imutool.simulate import sensors, trajectories
+    from imutool.simulate import trajectories
 
     errors = SensorErrors() if errors is None else errors
     frame = str(frame).lower()
@@ -103,47 +105,95 @@ def simulate(scenario: str, *, duration: float | None = None, rate: float = 100.
         raise ImutoolError(f"simulate: mag_rate must be >= 0 Hz, got {mag_rate!r}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ImutoolError(f"simulate: seed must be a non-negative integer, got {seed!r}")
+    gaps = _gaps(gaps)
 
     def rng(part):
         return np.random.default_rng([int(seed), _STREAMS[part]])
 
     trajectory = trajectories.build(scenario, rng("trajectory"), duration, errors.field_ned(), **scenario_options)
-    time = np.arange(max(1, int(round(trajectory.duration * rate)))) / rate
-    quat, omega, accel = trajectory.evaluate(time)
-    quat = _continuous(quat)
-    gravity_ned = np.array([0.0, 0.0, errors.gravity])
-    acc_true = rotations.to_scipy(quat).apply(accel - gravity_ned, inverse=True)
-    acc = sensors.accelerometer(acc_true, errors, rate, rng("acc"))
-    gyr, bias = sensors.gyroscope(omega, time, errors, rate, rng("gyro"))
-
-    mag = mag_time = mag_true = outlier = disturbed = None
-    if mag_rate > 0:
-        mag_time = np.arange(max(1, int(round(trajectory.duration * mag_rate)))) / mag_rate
-        same = len(mag_time) == len(time) and np.array_equal(mag_time, time)
-        mag_quat = quat if same else trajectory.orientation.evaluate(mag_time)[0]
-        added, disturbed = sensors.disturbance(mag_time, errors)
-        mag_true = rotations.to_scipy(mag_quat).apply(errors.field_ned() + added, inverse=True)
-        mag, outlier = sensors.magnetometer(mag_true, errors, rng("mag"))
+    imu = _imu(trajectory, errors, rate, rng)
+    mag = _mag(trajectory, errors, mag_rate, rng, imu) if mag_rate > 0 else None
+    imu = {key: value[_kept(imu["time"], gaps)] for key, value in imu.items()}
+    mag = {key: value[_kept(mag["time"], gaps)] for key, value in mag.items()} if mag else {}
+    if not len(imu["time"]):
+        raise ImutoolError("simulate: the gaps leave no IMU samples")
 
     meta = {"device": "imutool simulate", "protocol": "simulated", "scenario": scenario, "seed": str(seed),
             "notes": f"imutool simulate {scenario}: rate {rate:g} Hz, mag rate {mag_rate:g} Hz, seed {seed}"}
-    recording = Recording(time, acc, gyr, mag, mag_time, meta=meta)
-    truth = Orientation(time, rotations.change_frame(quat, "ned", frame), frame,
+    recording = Recording(imu["time"], imu["acc"], imu["gyr"], mag.get("raw"), mag.get("time"), meta=meta)
+    truth = Orientation(imu["time"], rotations.change_frame(imu["quat"], "ned", frame), frame,
                         meta={"scenario": scenario, "seed": seed, "source": "imutool simulate truth"})
+    poses = [Pose(p.start, p.end, p.face, p.up, rotations.change_frame(p.quat, "ned", frame))
+             for p in trajectory.poses]
+    to_frame = _vector_frame(frame)
+    return Simulation(recording, truth, _true_calibration(errors, imu["bias"], scenario, seed), scenario, int(seed),
+                      frame, errors, trajectory, imu["bias"], imu["still"], imu["acc_true"], imu["gyr_true"],
+                      mag.get("true"), mag.get("outlier"), mag.get("disturbed"), poses,
+                      to_frame @ errors.field_ned(), to_frame @ _gravity_ned(errors))
+
+
+def _imu(trajectory, errors, rate, rng) -> dict:
+    """True and raw IMU samples at k / rate (NED truth)."""
+    from imutool.simulate import sensors
+
+    time = np.arange(max(1, int(round(trajectory.duration * rate)))) / rate
+    quat, omega, accel = trajectory.evaluate(time)
+    quat = _continuous(quat)
+    acc_true = rotations.to_scipy(quat).apply(accel - _gravity_ned(errors), inverse=True)
+    gyr, bias = sensors.gyroscope(omega, time, errors, rate, rng("gyro"))
+    return {"time": time, "quat": quat, "acc_true": acc_true, "gyr_true": omega, "bias": bias, "gyr": gyr,
+            "acc": sensors.accelerometer(acc_true, errors, rate, rng("acc")), "still": trajectory.still_mask(time)}
+
+
+def _mag(trajectory, errors, mag_rate, rng, imu) -> dict:
+    """True and raw magnetometer samples at k / mag_rate."""
+    from imutool.simulate import sensors
+
+    time = np.arange(max(1, int(round(trajectory.duration * mag_rate)))) / mag_rate
+    same = len(time) == len(imu["time"]) and np.array_equal(time, imu["time"])
+    quat = imu["quat"] if same else trajectory.orientation.evaluate(time)[0]
+    added, disturbed = sensors.disturbance(time, errors)
+    true = rotations.to_scipy(quat).apply(errors.field_ned() + added, inverse=True)
+    raw, outlier = sensors.magnetometer(true, errors, rng("mag"))
+    return {"time": time, "true": true, "raw": raw, "outlier": outlier, "disturbed": disturbed}
+
+
+def _true_calibration(errors, bias, scenario, seed):
+    """The correction that undoes ``errors`` exactly, in the calibration file's convention."""
+    from imutool.calibration.model import AccelCalibration, Calibration, GyroCalibration, MagCalibration
+
     quality = {"source": "imutool simulate: the true parameters"}
-    calibration = Calibration(
+    return Calibration(
         accelerometer=AccelCalibration(errors.acc_offset.copy(), np.linalg.inv(errors.acc_matrix), "truth",
                                        dict(quality)),
         gyroscope=GyroCalibration(bias.mean(axis=0), dict(quality, offset="mean of the true bias")),
         magnetometer=MagCalibration(errors.mag_hard_iron.copy(), np.linalg.inv(errors.mag_soft_iron),
                                     float(errors.field_strength), dict(quality)),
         sensor={"name": f"simulated {scenario}, seed {seed}"})
-    poses = [Pose(p.start, p.end, p.face, p.up, rotations.change_frame(p.quat, "ned", frame))
-             for p in trajectory.poses]
-    to_frame = _vector_frame(frame)
-    return Simulation(recording, truth, calibration, scenario, int(seed), frame, errors, trajectory, bias,
-                      trajectory.still_mask(time), acc_true, omega, mag_true, outlier, disturbed, poses,
-                      to_frame @ errors.field_ned(), to_frame @ gravity_ned)
+
+
+def _gravity_ned(errors) -> np.ndarray:
+    return np.array([0.0, 0.0, errors.gravity])
+
+
+def _gaps(gaps) -> list:
+    windows = []
+    for item in gaps or ():
+        try:
+            start, end = (float(v) for v in item)
+        except (TypeError, ValueError):
+            raise ImutoolError(f"simulate: a gap is (start, end) in seconds, got {item!r}") from None
+        if not end > start:
+            raise ImutoolError(f"simulate: gap end must be after its start, got {item!r}")
+        windows.append((start, end))
+    return windows
+
+
+def _kept(time, gaps) -> np.ndarray:
+    keep = np.ones(len(time), dtype=bool)
+    for start, end in gaps:
+        keep &= ~((time >= start) & (time < end))
+    return keep
 
 
 def _positive(name, value) -> float:
