@@ -406,3 +406,36 @@ def test_imutool_simulate_is_callable_however_it_was_imported():
     out = subprocess.run([sys.executable, "-c", "import imutool; print(len(imutool.simulate('static', duration=1).recording))"],
                          capture_output=True, text=True, check=True).stdout
     assert out.strip() == "100"
+
+
+def test_any_composition_of_factors_has_the_exact_angular_velocity():
+    """Property: random products of the trajectory factors integrate (RK4 on ω) back to themselves."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from imutool.simulate import signals as sg
+
+    def factor(rng, kind):
+        if kind == 0:
+            return sg.Fixed(rng.normal(size=4))
+        if kind == 1:
+            return sg.AxisAngle(rng.normal(size=3), sg.Sines(rng.uniform(-3, 3, (2, 1)), rng.uniform(0.1, 1, 2),
+                                                             rng.uniform(0, 6, (2, 1))))
+        if kind == 2:
+            return sg.RotationVector(sg.Sum(sg.Linear(rng.normal(size=3), rng.normal(size=3)),
+                                            sg.Sines(rng.uniform(-2, 2, (2, 3)), rng.uniform(0.1, 1, 2),
+                                                     rng.uniform(0, 6, (2, 3)))))
+        quats = rng.normal(size=(3, 4))
+        return sg.Keyframes(quats, [(0.2, 1.0), (1.5, 2.6)])
+
+    @settings(max_examples=12, deadline=None)
+    @given(st.integers(0, 2 ** 31), st.lists(st.integers(0, 3), min_size=1, max_size=4))
+    def check(seed, kinds):
+        rng = np.random.default_rng(seed)
+        composed = sg.Compose(*(factor(rng, k) for k in kinds))
+        t = np.arange(6001) * 0.5e-3
+        quat, omega = composed.evaluate(t)
+        integrated = integrate_rk4(quat[0], omega.tolist(), 0.5e-3)
+        assert angle_between(integrated, quat[::2]).max() < 1e-6
+
+    check()
