@@ -1,6 +1,6 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:22:47Z'
+created: '2026-12-14T20:34:32Z'
 sensor:
   name: simulated mag-dance, seed 3
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]

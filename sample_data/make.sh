@@ -16,6 +16,10 @@ $IMUTOOL simulate six-pose --poses 18 --acc-misalignment-deg 1 --pose-error-deg 
 # magnetometer dance covering the sphere, magnetometer at 50 Hz beside the 100 Hz IMU
 $IMUTOOL simulate mag-dance --seed 3 --mag-rate 50 -o mag-dance.mcap --truth-calibration mag-dance-truth.yaml
 
-# motion run with ground truth: figure eight, 30 s, as MCAP and as CSV (same samples)
-$IMUTOOL simulate figure8 --seed 4 --duration 30 -o figure8.mcap --truth figure8-truth.csv --truth-calibration figure8-truth.yaml
+# lying still for the gyroscope bias (CSV)
+$IMUTOOL simulate static --seed 5 --duration 30 -o static.csv --truth-calibration static-truth.yaml
+
+# motion run with ground truth: figure eight, 30 s, as MCAP and as CSV (same samples); its true
+# calibration is figure8-calibration.yaml (what `imutool fuse -c` takes)
+$IMUTOOL simulate figure8 --seed 4 --duration 30 -o figure8.mcap --truth figure8-truth.csv --truth-calibration figure8-calibration.yaml
 $IMUTOOL simulate figure8 --seed 4 --duration 30 -o figure8.csv

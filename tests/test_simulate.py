@@ -377,7 +377,7 @@ def test_sample_data_is_small_and_what_make_sh_says():
     from imutool.calibration.model import load_calibration
 
     files = sorted(p for p in SAMPLE_DATA.iterdir() if p.suffix in (".mcap", ".csv", ".yaml"))
-    assert len(files) == 10 and all(p.stat().st_size < 2_000_000 for p in files)
+    assert len(files) == 12 and all(p.stat().st_size < 2_000_000 for p in files)
     commands = (SAMPLE_DATA / "make.sh").read_text().replace("\\\n    ", "")
     readme = (SAMPLE_DATA / "README.md").read_text().replace("\\\n    ", "")
     for line in commands.splitlines():

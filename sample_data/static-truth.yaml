@@ -1,8 +1,8 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:22:48Z'
+created: '2026-12-14T20:34:33Z'
 sensor:
-  name: simulated figure8, seed 4
+  name: simulated static, seed 5
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]
 accelerometer:
   offset: [0.15, -0.1, 0.25]
@@ -14,7 +14,7 @@ accelerometer:
   quality: {source: 'imutool simulate: the true parameters'}
 # gyroscope: corrected = raw - offset                  [rad/s]
 gyroscope:
-  offset: [0.007989425762523263, -0.005024236578211567, 0.012012641921532381]
+  offset: [0.007990585971475608, -0.004997712672273356, 0.012008943071825224]
   quality: {source: 'imutool simulate: the true parameters', offset: mean of the true bias}
 # magnetometer: corrected = soft_iron @ (raw - hard_iron) [uT]
 magnetometer:
