@@ -88,7 +88,8 @@ class Ramps(Signal):
     def __init__(self, starts, durations, deltas, offset=None):
         self.starts = np.asarray(starts, float).reshape(-1)
         self.durations = np.asarray(durations, float).reshape(-1)
-        self.deltas = np.asarray(deltas, float).reshape(len(self.starts), -1)
+        dim = 1 if offset is None else np.size(offset)
+        self.deltas = np.asarray(deltas, float).reshape(len(self.starts), -1 if len(self.starts) else dim)
         self.dim = self.deltas.shape[1]
         self.offset = np.zeros(self.dim) if offset is None else np.asarray(offset, float).reshape(self.dim)
 
@@ -96,11 +97,20 @@ class Ramps(Signal):
         t = np.asarray(t, float)
         x = np.broadcast_to(self.offset, (len(t), self.dim)).copy()
         dx, ddx = np.zeros_like(x), np.zeros_like(x)
+        ends = self.starts + self.durations
+        order = np.argsort(ends, kind="stable")
+        done = np.vstack([np.zeros(self.dim), np.cumsum(self.deltas[order], axis=0)])
+        x += done[np.searchsorted(ends[order], t, side="right")]       # ramps already complete
+        ordered = len(t) < 2 or bool(np.all(np.diff(t) >= 0))
         for start, duration, delta in zip(self.starts, self.durations, self.deltas):
-            m, m1, m2 = min_jerk((t - start) / duration)
-            x += m[:, None] * delta
-            dx += (m1 / duration)[:, None] * delta
-            ddx += (m2 / duration ** 2)[:, None] * delta
+            if ordered:   # only the samples inside this ramp
+                inside = slice(np.searchsorted(t, start, side="right"), np.searchsorted(t, start + duration, side="left"))
+            else:
+                inside = np.flatnonzero((t > start) & (t < start + duration))
+            m, m1, m2 = min_jerk((t[inside] - start) / duration)
+            x[inside] += m[:, None] * delta
+            dx[inside] += (m1 / duration)[:, None] * delta
+            ddx[inside] += (m2 / duration ** 2)[:, None] * delta
         return x, dx, ddx
 
 
@@ -136,18 +146,6 @@ class Product(Signal):
         e, de, dde = self.scalar.evaluate(t)
         x, dx, ddx = self.vector.evaluate(t)
         return e * x, de * x + e * dx, dde * x + 2 * de * dx + e * ddx
-
-
-class Stack(Signal):
-    """Scalar signals side by side as the components of one vector signal."""
-
-    def __init__(self, *signals):
-        self.signals = signals
-        self.dim = sum(s.dim for s in signals)
-
-    def evaluate(self, t):
-        parts = [s.evaluate(t) for s in self.signals]
-        return tuple(np.hstack([p[i] for p in parts]) for i in range(3))
 
 
 class Scaled(Signal):
