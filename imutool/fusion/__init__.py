@@ -31,7 +31,7 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
          mag: bool | None = None, max_gap: float = MAX_GAP, **params) -> Orientation:
     """Orientation (body→earth in ``frame``, "ned" or "enu") of every IMU sample of ``recording``.
 
-    ``algorithm``: a registry name (None → the default, see ``registry.DEFAULT``); ``params`` its parameters.
+    ``algorithm``: a registry name (None → the most accurate on BROAD, ``registry.default()``); ``params`` its parameters.
     ``calibration``: a Calibration or a YAML path, applied first (``recording`` itself is not modified).
     ``mag``: None uses the magnetometer when the recording has one; True requires it; False runs 6D.
     A gap longer than ``max_gap`` s re-initialises the filter; the restart times are in ``meta["restarts"]``.
@@ -66,9 +66,9 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
     meta = {
         "algorithm": algo.name, "params": values, "frame": frame, "mag": recording.has_mag,
         "restarts": recording.time[starts[1:-1]].tolist(), "max_gap": max_gap,
-        "nan_gyr": int(np.isnan(recording.gyr).any(axis=1).sum()),
-        "nan_acc": int(np.isnan(recording.acc).any(axis=1).sum()),
-        "unknown": int(np.isnan(quat).any(axis=1).sum()),
+        "nan_gyr": arrays.nan_rows(recording.gyr),
+        "nan_acc": arrays.nan_rows(recording.acc),
+        "unknown": arrays.nan_rows(quat),
         "source": dict(recording.meta),
     }
     return Orientation(recording.time, quat, frame, meta)
@@ -84,5 +84,5 @@ def _choose_mag(recording: Recording, algo, mag) -> Recording:
                          recording.meta)
     if not recording.has_mag and (mag or algo.needs_mag):
         raise ImutoolError(f"{algo.name}: the recording has no magnetometer samples, so it cannot run 9D "
-                           f"(use --no-mag / mag=False for 6D)")
+                           f"(use --no-mag or mag=False for 6D)")
     return recording

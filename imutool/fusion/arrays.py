@@ -77,14 +77,23 @@ def first_valid(vectors, start: int = 0) -> int:
 
 
 def initial_quaternion(acc, mag=None, frame: str = "ned", start: int = 0) -> np.ndarray:
-    """TRIAD orientation (4,) at sample ``start`` in earth ``frame``.
+    """TRIAD orientation (4,) at sample ``start`` in earth ``frame`` (the construction of
+    :func:`imutool.fusion.ecompass.triad`, compiled).
 
-    The heading comes from the first finite magnetometer sample at or after ``start``; without one, yaw = 0.
+    The heading comes from the first finite magnetometer sample at or after ``start``; without one, the
+    sensor x axis (y if x is near vertical) projected on the horizontal plane is taken as north (yaw = 0).
     """
-    from imutool.fusion.ecompass import triad
+    from imutool.fusion import _kernels
 
+    a = np.ascontiguousarray(acc[start:start + 1], dtype=np.float64)
     row = -1 if mag is None else first_valid(mag, start)
-    return triad(acc[start], mag[row] if row >= 0 else None, frame=frame)[0]
+    if row >= 0:
+        m = np.ascontiguousarray(mag[row:row + 1], dtype=np.float64)
+    else:
+        m = np.array([[1.0, 0.0, 0.0]]) if abs(a[0, 0]) < 0.9 * np.linalg.norm(a[0]) else np.array([[0.0, 1.0, 0.0]])
+    q = np.empty((1, 4))
+    _kernels.ecompass(a, m, q, 0.0, np.inf)
+    return to_frame(q, "ned", frame)[0]
 
 
 def start_quaternion(q0, acc, mag, frame: str, native: str) -> tuple[np.ndarray, int]:
@@ -106,12 +115,18 @@ def start_quaternion(q0, acc, mag, frame: str, native: str) -> tuple[np.ndarray,
 def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
     """(N, 4) output of ``kernel``: row ``start`` is ``q0`` (the orientation at that sample), the filter
     updates from the next sample on; rows before ``start`` are NaN (orientation unknown)."""
-    out = np.full((len(gyr), 4), np.nan)
+    out = np.empty((len(gyr), 4))
+    out[:start] = np.nan
     if start < len(gyr):
         out[start] = q0
         s = start + 1
         kernel(gyr[s:], acc[s:], None if mag is None else mag[s:], dt[s:], q0, out[s:], *args)
     return out
+
+
+def nan_rows(values) -> int:
+    """Number of rows of ``values`` (N, k) holding a NaN."""
+    return int(np.isnan(values).any(axis=1).sum()) if np.isnan(values).any() else 0
 
 
 def held_mag(recording):
@@ -123,6 +138,26 @@ def held_mag(recording):
     return recording.mag_held()
 
 
+def state(name: str, value) -> np.ndarray:
+    """A filter's (3,) state vector: zeros, or the caller's float64 array (updated in place)."""
+    if value is None:
+        return np.zeros(3)
+    if not (isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (3,)
+            and value.flags.c_contiguous and value.flags.writeable):
+        raise ValueError(f"{name} must be a writable float64 array of shape (3,)")
+    return value
+
+
 def to_frame(quat, native: str, frame: str) -> np.ndarray:
-    """Kernel output in its ``native`` earth frame re-expressed in ``frame`` (no copy when equal)."""
-    return quat if native == frame.lower() else rotations.change_frame(quat, native, frame)
+    """Kernel output in its ``native`` earth frame re-expressed in ``frame`` (no copy when equal).
+
+    The same as ``rotations.change_frame`` (p ⊗ q for a constant p), compiled."""
+    from imutool.fusion import _kernels
+
+    if native == frame.lower():
+        return quat
+    p = rotations.change_frame([1.0, 0.0, 0.0, 0.0], native, frame)
+    quat = np.ascontiguousarray(quat, dtype=np.float64)
+    out = np.empty_like(quat)
+    _kernels.left_multiply(p, quat, out)
+    return out
