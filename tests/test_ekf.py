@@ -231,6 +231,23 @@ def test_unknown_parameter_is_a_clear_error():
     assert ALGORITHM.resolve({"acc_noise": "3"})["acc_noise"] == 3.0
 
 
+@pytest.mark.parametrize("scenario", ["random", "walk"])
+def test_simulated_mems_imu_with_a_magnet_passing_by(scenario):
+    """imutool.simulate: default MEMS errors, accelerometer and magnetometer calibrated with the true
+    calibration, gyro bias NOT removed, a 25 µT disturbance from 20 s to 35 s."""
+    import dataclasses
+
+    from imutool.simulate import SensorErrors, simulate
+
+    errors = SensorErrors(mag_disturbances=((20.0, 35.0, (0.0, 25.0, 0.0)),))
+    sim = simulate(scenario, seed=1, rate=200.0, errors=errors)
+    recording = dataclasses.replace(sim.calibration, gyroscope=None).apply(sim.recording)
+    gyr, acc, mag, mag_new, dt = ekf_module.recording_inputs(recording)
+    q, bias = ekf(gyr, acc, mag, dt, mag_new=mag_new, return_bias=True)
+    assert metrics.rmse_deg(q, sim.truth.quat)["total"] < 2.5
+    assert np.degrees(np.abs(bias[-1] - sim.gyro_bias[-1])).max() < 0.2
+
+
 @requires_broad
 def test_broad_mean_total_rmse_within_target():
     from imutool.broad import load_trial
