@@ -2,6 +2,7 @@
 
     python benchmarks/bench_ekf.py            # speed on 1 M samples + the BROAD table (if the dataset is there)
     python benchmarks/bench_ekf.py --speed    # speed only
+    python benchmarks/bench_ekf.py --sensitivity   # BROAD mean with each main parameter halved / doubled
 
 Speed: in-process samples/s on a 1 M-sample, 285.7 Hz 9D recording (BROAD trial 07 tiled, or synthetic),
 best of 3 (CPU time of the call). ahrs runs a Python loop, so it is timed on 20 k samples.
@@ -102,7 +103,33 @@ def accuracy():
         print(f"  mean {label:43s} {mean[0]:6.3f} {mean[1]:6.3f} {mean[2]:6.3f}   {theirs[keep].mean():6.3f}")
 
 
+def sensitivity():
+    """Overfitting check: the BROAD mean total RMSE with each main default halved and doubled."""
+    from conftest import broad_trials
+    from imutool.broad import load_trial
+    data = [load_trial(path) for path in broad_trials()]
+    inputs = [(recording_inputs(rec), truth.quat, movement) for rec, truth, movement in data]
+
+    def mean_total(**params):
+        totals = []
+        for (gyr, acc, mag, new, dt), truth, movement in inputs:
+            quat = ekf(gyr, acc, mag, dt, mag_new=new, frame="enu", **params)
+            totals.append(metrics.rmse_deg(quat, truth, movement)["total"])
+        return np.mean(totals)
+
+    print(f"\nBROAD mean total RMSE (deg) with one parameter changed; defaults: {mean_total():.3f}")
+    print(f"  {'parameter':14s} {'default':>8s} {'× 0.5':>8s} {'× 2':>8s}")
+    for key in ("gyr_noise", "bias_walk", "bias_init", "acc_noise", "acc_tau", "acc_norm_tol", "mag_noise",
+                "mag_norm_tol", "mag_dip_tol", "mag_gate", "mag_recovery", "acc_recovery"):
+        value = ALGORITHM.params[key].default
+        print(f"  {key:14s} {value:8g} {mean_total(**{key: value * 0.5}):8.3f} "
+              f"{mean_total(**{key: value * 2}):8.3f}", flush=True)
+
+
 if __name__ == "__main__":
+    if "--sensitivity" in sys.argv:
+        sensitivity()
+        sys.exit()
     speed()
     if "--speed" not in sys.argv:
         accuracy()

@@ -93,8 +93,7 @@ static void symmetrize(double P[6][6])
 /* apply the estimated error dx: q <- Exp(dtheta) (x) q, b <- b + db */
 static void inject(Filter *f, const double dx[6])
 {
-    double e[4], q[4];
-    quat_exp(dx, e);
+    double e[4] = {1.0, 0.5 * dx[0], 0.5 * dx[1], 0.5 * dx[2]}, q[4];  /* small angle; normalised below */
     quat_mul(e, f->q, q);
     memcpy(f->q, q, sizeof q);
     quat_normalize(f->q);

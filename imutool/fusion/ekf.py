@@ -38,7 +38,7 @@ PARAMS = {
     "mag_noise": Param(40.0, "1σ heading noise of one magnetometer sample, deg", 1e-3, 180.0),
     "mag_norm_tol": Param(0.05, "reject the magnetometer when |m| departs from the reference by this fraction",
                           0.0, 10.0),
-    "mag_dip_tol": Param(2.0, "reject the magnetometer when the dip angle departs from the reference, deg",
+    "mag_dip_tol": Param(3.0, "reject the magnetometer when the dip angle departs from the reference, deg",
                          0.0, 180.0),
     "mag_gate": Param(9.0, "reject the magnetometer when its heading innovation² / variance exceeds this",
                       0.0, 1e9),
