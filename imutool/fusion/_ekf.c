@@ -10,9 +10,11 @@
  *   accelerometer the earth-frame specific force a_e = R a should be g (0, 0, -1) (up, NED); to first order
  *                 its horizontal part is the tilt error: z = (-a_e,y, a_e,x) / g, H = [I2 0 | 0]
  *   magnetometer  heading only: the horizontal part of m_e = R m should point north; z = atan2(-m_e,y, m_e,x),
- *                 H = e_3.  The gain's tilt rows are zeroed (decoupled update, Joseph form), so magnetic
- *                 disturbance never reaches the inclination.
- *   rejection     accelerometer: | |a| - g | > acc_norm_tol or Mahalanobis z' S^-1 z > acc_gate;
+ *                 H = e_3.  The gain's tilt rows are zeroed (decoupled update, Joseph form), so a magnetic
+ *                 disturbance never tilts the estimate directly.
+ *   rejection     accelerometer: | |a_lp| - g | > acc_norm_tol or Mahalanobis z_lp' S^-1 z_lp > acc_gate, a_lp
+ *                 being a_e low-passed over acc_tau (rotated with every correction); | |a| - g | > acc_shock
+ *                 skips a single sample;
  *                 magnetometer: | |m| - |m|_ref | > mag_norm_tol |m|_ref, |dip - dip_ref| > mag_dip_tol or
  *                 z^2 / s > mag_gate (the reference is (re)learned while the tilt variance exceeds mag_dip_tol^2).
  *                 After acc_recovery / mag_recovery seconds without an accepted update

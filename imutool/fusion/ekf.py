@@ -3,13 +3,14 @@
 Error state x = [δθ, δb] (6): q_true = Exp(δθ) ⊗ q with δθ in the earth frame (NED), b_true = b + δb
 (Markley 2003, "Attitude error representations for Kalman filtering"; Solà 2017, "Quaternion kinematics for
 the error-state Kalman filter", §7). Propagation with the bias-corrected gyro, F = [[I, −R·dt], [0, I]],
-Q = diag(σ_g²·dt·I, σ_b²·dt·I). Accelerometer update on the gravity direction (the tilt error that rotates
-R·a/|a| onto up), magnetometer update on the heading only (tilt rows of its gain zeroed, so a magnetic
-disturbance never reaches the inclination). Updates that disagree with the model are rejected — accelerometer:
-| |a| − g | too large or Mahalanobis distance too large (linear acceleration); magnetometer: |m| or the dip angle
-away from the reference of the first sample, or the innovation too large (magnetic disturbance) — and after a
-recovery time without an accepted update the filter trusts the sensor again (the magnetometer adopts the new
-field as its reference). The loop is the C extension ``imutool.fusion._ekf``; equations in docs/ekf.md.
+Q = diag(σ_g²·dt·I, σ_b²·dt·I). Gravity update z = (−a_e,y, a_e,x)/g from a_e = R·a (unnormalised, so linear
+acceleration that averages out does not bias the tilt); heading-only magnetometer update with the tilt rows of
+its gain zeroed (a magnetic disturbance never tilts the estimate directly). Updates that disagree with the
+model are rejected — accelerometer: | |ā| − g | or the Mahalanobis distance of ā too large, ā being the
+specific force low-passed in the earth frame (sustained linear acceleration); magnetometer: |m| or the dip
+away from the reference, or the heading innovation too large (magnetic disturbance) — and after a recovery
+time without an accepted update the sensor is trusted again (the magnetometer adopts the new field as its
+reference). The loop is the C extension ``imutool.fusion._ekf``; equations and decisions in docs/ekf.md.
 """
 
 from __future__ import annotations
