@@ -11,7 +11,7 @@ body angular velocity ω(t) and the earth-frame linear acceleration a(t). The tr
 and the field m = R(q)ᵀ B (plus any disturbance). The error models of :mod:`.sensors` turn them into
 raw samples. Sensor readings do not depend on ``frame``; only the truth is expressed in it.
 Random streams are separate per part (trajectory, accelerometer, gyroscope, magnetometer), so the same
-seed gives the same motion whatever the error settings.
+seed gives the same motion whatever the error settings (mag-dance also follows the field direction).
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def simulate(scenario: str, *, duration: float | None = None, rate: float = 100.
     def rng(part):
         return np.random.default_rng([int(seed), _STREAMS[part]])
 
-    trajectory = trajectories.build(scenario, rng("trajectory"), duration, **scenario_options)
+    trajectory = trajectories.build(scenario, rng("trajectory"), duration, errors.field_ned(), **scenario_options)
     time = np.arange(max(1, int(round(trajectory.duration * rate)))) / rate
     quat, omega, accel = trajectory.evaluate(time)
     quat = _continuous(quat)
@@ -117,7 +117,8 @@ def simulate(scenario: str, *, duration: float | None = None, rate: float = 100.
     mag = mag_time = mag_true = outlier = disturbed = None
     if mag_rate > 0:
         mag_time = np.arange(max(1, int(round(trajectory.duration * mag_rate)))) / mag_rate
-        mag_quat, _ = trajectory.orientation.evaluate(mag_time)
+        same = len(mag_time) == len(time) and np.array_equal(mag_time, time)
+        mag_quat = quat if same else trajectory.orientation.evaluate(mag_time)[0]
         added, disturbed = sensors.disturbance(mag_time, errors)
         mag_true = rotations.to_scipy(mag_quat).apply(errors.field_ned() + added, inverse=True)
         mag, outlier = sensors.magnetometer(mag_true, errors, rng("mag"))
