@@ -29,10 +29,13 @@ PARAMS = {
                        1e-4, 100.0),
     "acc_tau": Param(3.0, "time constant of the earth-frame low pass the accelerometer checks use (0: none), s",
                      0.0, 100.0),
-    "acc_shock": Param(1e9, "skip a single accelerometer sample when | |a| − gravity | exceeds this (default off), m/s²",
+    "acc_shock": Param(1e9, "skip a single accelerometer sample when | |a| − gravity | exceeds this "
+                            "(default off), m/s²",
                        0.0, 1e9),
-    "acc_norm_tol": Param(3.0, "reject the accelerometer when | |low-passed a| − gravity | exceeds this, m/s²", 0.0, 100.0),
-    "acc_gate": Param(9.21, "reject the accelerometer when the low-passed tilt's Mahalanobis distance² exceeds this (χ², 2 dof)",
+    "acc_norm_tol": Param(3.0, "reject the accelerometer when | |low-passed a| − gravity | exceeds this, m/s²",
+                          0.0, 100.0),
+    "acc_gate": Param(9.21, "reject the accelerometer when the low-passed tilt's Mahalanobis distance² "
+                            "exceeds this (χ², 2 dof)",
                       0.0, 1e9),
     "acc_recovery": Param(10.0, "after this long without an accepted accelerometer update, accept it again, s",
                           0.0, 1e9),
