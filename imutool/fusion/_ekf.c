@@ -32,7 +32,7 @@
 typedef struct {
     double gyr_var, bias_var, acc_var, mag_var;      /* rad^2/s, (rad/s)^2/s, rad^2, rad^2 */
     double gravity, acc_norm_tol, acc_gate, acc_recovery;
-    double mag_norm_tol, mag_dip_tol, mag_gate, mag_recovery;
+    double mag_norm_tol, mag_dip_tol, mag_gate, mag_recovery, sin_dip_tol;
     double max_gap, init_tilt_var, init_heading_var, init_bias_var, acc_tau, acc_shock;
 } Params;
 
@@ -41,7 +41,7 @@ enum { F_ACC = 1, F_MAG = 2, F_ACC_REJECT = 4, F_MAG_REJECT = 8, F_RECOVERY = 16
 typedef struct {
     double q[4], b[3], P[6][6];
     double t, t_acc_ok, t_mag_ok;     /* running time and the last time each sensor passed its checks */
-    double mag_norm, mag_dip;         /* magnetic reference (|m| in the input unit, dip in rad) */
+    double mag_norm, dip_c, dip_s;    /* magnetic reference: |m| (input unit), cos and sin of the dip */
     double acc_lp[3];                 /* low-passed earth-frame specific force (m/s^2) */
     int have_ref, have_lp;
 } Filter;
@@ -213,23 +213,27 @@ static int update_mag(Filter *f, const Params *p, const double mag[3])
     rotate(R, mag, m);
     double h = sqrt(m[0] * m[0] + m[1] * m[1]);
     if (h < 1e-6 * norm) return 0;  /* field vertical: no heading information */
-    double dip = atan2(m[2], h);
+    double dip_c = h / norm, dip_s = m[2] / norm;
     double (*P)[6] = f->P;
     if (!f->have_ref || P[0][0] + P[1][1] > p->mag_dip_tol * p->mag_dip_tol) {
         /* (re)learn the reference while the inclination is too uncertain to check the dip against it */
         f->mag_norm = norm;
-        f->mag_dip = dip;
+        f->dip_c = dip_c;
+        f->dip_s = dip_s;
         f->have_ref = 1;
     }
     double z = atan2(-m[1], m[0]);
     double s = P[2][2] + p->mag_var;
     int flags = 0;
-    if (fabs(norm - f->mag_norm) <= p->mag_norm_tol * f->mag_norm && fabs(dip - f->mag_dip) <= p->mag_dip_tol
-            && z * z <= p->mag_gate * s) {
+    /* |dip - dip_ref| <= mag_dip_tol from sin and cos of the difference (no inverse trigonometry) */
+    double sin_d = dip_s * f->dip_c - dip_c * f->dip_s, cos_d = dip_c * f->dip_c + dip_s * f->dip_s;
+    int dip_ok = p->sin_dip_tol > 1.0 || (cos_d > 0.0 && fabs(sin_d) <= p->sin_dip_tol);
+    if (fabs(norm - f->mag_norm) <= p->mag_norm_tol * f->mag_norm && dip_ok && z * z <= p->mag_gate * s) {
         f->t_mag_ok = f->t;
     } else if (f->t - f->t_mag_ok >= p->mag_recovery) {
         f->mag_norm = norm;   /* the field has changed for good: adopt it */
-        f->mag_dip = dip;
+        f->dip_c = dip_c;
+        f->dip_s = dip_s;
         flags |= F_RECOVERY;
     } else {
         return F_MAG_REJECT;
@@ -314,6 +318,7 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
         const unsigned char *mag_new = views[3].buf;
         double *quat = views[6].buf, *bias = views[7].buf;
         unsigned char *flags = views[8].buf;
+        p.sin_dip_tol = p.mag_dip_tol >= 1.5707963267948966 ? 2.0 : sin(p.mag_dip_tol);
         Filter f;
         memset(&f, 0, sizeof f);
         memcpy(f.q, views[5].buf, sizeof f.q);
