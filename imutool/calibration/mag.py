@@ -127,18 +127,55 @@ def radial_residuals(points, centre, w) -> np.ndarray:
     return np.linalg.norm(d, axis=1) * (1.0 - 1.0 / np.linalg.norm(d @ w, axis=1))
 
 
+#: For each model, the (row, column) pairs of the symmetric matrix entries its shape parameters set.
+_ENTRIES = {"full": [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)], "diagonal": [(0, 0), (1, 1), (2, 2)]}
+
+
 def _residuals_and_jacobian(theta, points, model):
     centre, w = _unpack(model, theta)
     d = points - centre
     u = d @ w
-    length = np.linalg.norm(d, axis=1)
-    n = np.linalg.norm(u, axis=1)
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    n = np.sqrt(np.einsum("ij,ij->i", u, u))
     residual = length * (1.0 - 1.0 / n)
     jac = np.empty((len(points), len(theta)))
-    jac[:, :3] = -(d / length[:, None]) * (1.0 - 1.0 / n)[:, None] - (length / n ** 3)[:, None] * (u @ w)
-    for k, basis in enumerate(_BASIS[model]):
-        jac[:, 3 + k] = length / n ** 3 * np.einsum("ij,ij->i", u, d @ basis)
+    factor = length / n ** 3
+    jac[:, :3] = -(d / length[:, None]) * (1.0 - 1.0 / n)[:, None] - factor[:, None] * (u @ w)
+    if model == "hard-iron":
+        jac[:, 3] = factor * np.einsum("ij,ij->i", u, d)
+    else:
+        for k, (i, j) in enumerate(_ENTRIES[model]):   # ∂n/∂W_ij · n = u_i d_j + u_j d_i (i ≠ j)
+            jac[:, 3 + k] = factor * (u[:, i] * d[:, j] + (u[:, j] * d[:, i] if i != j else 0.0))
     return residual, jac
+
+
+def polish(points, centre, w, model: str = "full", steps: int = 5):
+    """Gauss–Newton steps with backtracking on outlier-free points (normal equations: fast for 10⁵ points).
+
+    Returns (c, W, J); a step is taken only when it lowers the sum of squared residuals.
+    """
+    theta = _pack(model, centre, w)
+    residual, jac = _residuals_and_jacobian(theta, points, model)
+    cost = residual @ residual
+    for _ in range(steps):
+        step = np.linalg.lstsq(jac.T @ jac, -jac.T @ residual, rcond=1e-12)[0]
+        if not np.all(np.isfinite(step)):
+            break
+        for _ in range(8):
+            trial = theta + step
+            trial_residual, trial_jac = _residuals_and_jacobian(trial, points, model)
+            trial_cost = trial_residual @ trial_residual
+            if np.isfinite(trial_cost) and trial_cost < cost:
+                break
+            step = step / 4
+        else:
+            break
+        improvement = (cost - trial_cost) / cost
+        theta, residual, jac, cost = trial, trial_residual, trial_jac, trial_cost
+        if improvement < 1e-10:
+            break
+    centre, w = _unpack(model, theta)
+    return centre, w, jac
 
 
 def refine(points, centre, w, model: str = "full", f_scale: float | None = None):
@@ -179,25 +216,32 @@ def _start(points, model):
     return centre, w
 
 
-def _robust_fit(points, model, subsample: int = 20000):
+def _robust_fit(points, model, simpler=None, subsample: int = 10000):
     """Fit ``model``; returns (c, W, inlier mask, J at the inliers, residual RMS).
 
-    The robust rounds (Huber fit, MAD rejection, refit) run on at most ``subsample`` evenly spaced points;
-    the final refinement uses every inlier.
+    The start is the algebraic fit, or the solution of a ``simpler`` nested model (c, W) when that fits
+    the points better (so a richer model never ends worse than a simpler one). The robust rounds (Huber
+    fit, MAD rejection, refit) run on at most ``subsample`` evenly spaced points; then every sample is
+    classified by MAD and Gauss–Newton polishes the fit on all inliers.
     """
     part = points[:: -(-len(points) // subsample)]
-    centre, w = _start(part, model)
+    starts = [simpler] if simpler is not None else []
+    try:
+        starts.append(_start(part, model))
+    except ImutoolError:
+        if not starts:
+            raise
+    scores = [np.median(np.abs(radial_residuals(part, c, w))) for c, w in starts]
+    centre, w = starts[int(np.argmin(scores))]
     residuals = radial_residuals(part, centre, w)
     sigma = robust_sigma(residuals)
     for round_ in range(2):
         inliers = _inlier_mask(residuals, sigma)
-        if round_ == 0:
-            centre, w = _start(part[inliers], model)
         centre, w, _ = refine(part[inliers], centre, w, model, f_scale=max(1.5 * sigma, 1e-9))
         residuals = radial_residuals(part, centre, w)
         sigma = robust_sigma(residuals[inliers])
     inliers = _inlier_mask(radial_residuals(points, centre, w), sigma)
-    centre, w, jac = refine(points[inliers], centre, w, model, f_scale=max(1.5 * sigma, 1e-9))
+    centre, w, jac = polish(points[inliers], centre, w, model)
     residuals = radial_residuals(points[inliers], centre, w)
     return centre, w, inliers, jac, float(np.sqrt(np.mean(residuals ** 2)))
 
@@ -214,6 +258,8 @@ def _uncertainty(points, inliers, centre, w, jac, rms, model):
     this is how far the calibrated field direction can be off where the device was actually turned.
     """
     normal = jac.T @ jac
+    if not np.all(np.isfinite(normal)):
+        return float("inf"), float("inf")
     column = np.sqrt(np.diag(normal))
     condition = float(np.linalg.cond(normal / np.outer(column, column)))
     try:
@@ -258,17 +304,26 @@ def calibrate_mag(mag, field_strength: float | None = None, time=None, model: st
     points = (raw - shift) / size
 
     fits = {}
-    for name in MODELS if model == "auto" else (model,):
+
+    def attempt(name, simpler=None):
         try:
-            centre, w, inliers, jac, rms = _robust_fit(points, name)
+            centre, w, inliers, jac, rms = _robust_fit(points, name, simpler)
         except ImutoolError:
             if model != "auto":
                 raise
-            continue
+            return
         direction_std, condition = _uncertainty(points, inliers, centre, w, jac, rms, name)
-        fits[name] = (centre, w, inliers, rms, direction_std, condition)
-        if name == "full" and direction_std <= DIRECTION_STD["good"]:
-            break  # well determined: the simpler models cannot do better
+        if name not in fits or rms < fits[name][3]:
+            fits[name] = (centre, w, inliers, rms, direction_std, condition)
+
+    if model != "auto":
+        attempt(model)
+    else:
+        attempt("full")
+        if "full" not in fits or fits["full"][4] > DIRECTION_STD["good"]:
+            # not well determined: fit the nested models, each started from the simpler one's solution
+            for name, simpler in (("hard-iron", None), ("diagonal", "hard-iron"), ("full", "diagonal")):
+                attempt(name, fits[simpler][:2] if simpler in fits else None)
     if not fits:
         raise ImutoolError("magnetometer: no ellipsoid or sphere fits the samples (rotate the device about "
                            "all three axes)")
@@ -277,12 +332,20 @@ def calibrate_mag(mag, field_strength: float | None = None, time=None, model: st
 
 
 def _choose(fits) -> str:
-    """The full model when it is well determined; else the simplest model that fits as well as it does."""
+    """The full model when it is well determined; else the simplest model that fits as well as it does.
+
+    "As well" is an F-test: the simpler model's residual variance may exceed the full model's by no more
+    than chance allows for its Δp fewer parameters over N inliers (4·Δp/N), plus 0.1 %.
+    """
     if "full" not in fits or fits["full"][4] <= DIRECTION_STD["good"]:
-        return next(iter(fits))
-    best = fits["full"][3]
+        return "full" if "full" in fits else next(iter(fits))
+    full_var, count = fits["full"][3] ** 2, int(fits["full"][2].sum())
     for name in ("hard-iron", "diagonal"):
-        if name in fits and fits[name][3] <= 1.1 * best and fits[name][4] <= DIRECTION_STD["fair"]:
+        if name not in fits:
+            continue
+        extra = 9 - (4 if name == "hard-iron" else 6)
+        if (fits[name][3] ** 2 <= full_var * (1 + 4 * extra / count + 1e-3)
+                and fits[name][4] <= DIRECTION_STD["fair"]):
             return name
     return "full"
 

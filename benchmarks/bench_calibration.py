@@ -1,0 +1,133 @@
+"""Calibration accuracy and speed on `imutool.simulate` data with known truth (issue 4 targets).
+
+    python benchmarks/bench_calibration.py [--seeds 5]
+
+Heading error (degrees): for each orientation of a grid — yaw 0…350° in 10° steps, level and at
+roll/pitch ±30° (±20° for partial coverage) — the exact raw reading is made from the TRUE calibration,
+corrected with the fitted one, levelled with the TRUE roll and pitch and its heading atan2(−m_y, m_x)
+compared with the true yaw (`imutool.calibration.mag.heading_errors_deg`); the maximum |error| over the
+grid is reported, the worst over the seeds. Tilt error (degrees): the angle between the corrected and the
+true specific force over 2000 random orientations (`imutool.calibration.accel.tilt_errors_deg`), RMS and
+max, worst over the seeds.
+
+Baselines from the same run (classic methods, written here from their definitions; no peer library
+offers a magnetometer fit on arrays): a plain Li–Griffiths algebraic ellipsoid fit, a linear sphere fit
+(hard iron only) and the hobby min/max per-axis fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from imutool.calibration import accel, mag
+from imutool.calibration.model import MagCalibration
+from imutool.simulate import SensorErrors, simulate
+
+
+def plain_li_griffiths(raw, field):
+    centre, w = mag.fit_ellipsoid(raw)
+    fitted = np.linalg.det(w) ** (-1 / 3)
+    return MagCalibration(centre, fitted * w, fitted)
+
+
+def sphere_only(raw, field):
+    centre, radius = mag.fit_sphere(raw)
+    return MagCalibration(centre, np.eye(3), radius)
+
+
+def min_max(raw, field):
+    top, bottom = raw.max(axis=0), raw.min(axis=0)
+    centre, half = (top + bottom) / 2, (top - bottom) / 2
+    return MagCalibration(centre, np.diag(half.mean() / half), half.mean())
+
+
+def ours(raw, field):
+    fit = mag.calibrate_mag(raw)
+    return fit.calibration if fit.verdict.accepted else fit
+
+
+METHODS = {"imutool": ours, "plain Li-Griffiths": plain_li_griffiths, "sphere (hard iron)": sphere_only,
+           "min/max": min_max}
+
+
+def mag_case(name, seeds, tilt, **options):
+    errors = options.pop("errors")
+    rows = {m: [] for m in METHODS}
+    for seed in range(seeds):
+        sim = simulate("mag-dance", seed=seed, errors=errors, **options)
+        truth = sim.calibration.magnetometer
+        for method, function in METHODS.items():
+            result = function(sim.recording.mag, truth.field_strength)
+            if not isinstance(result, MagCalibration):
+                rows[method].append(("refused", result.verdict.summary()))
+                continue
+            level = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field, mag.evaluation_rotations(0))).max()
+            tilted = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field,
+                                                   mag.evaluation_rotations(tilt))).max()
+            rows[method].append((np.linalg.norm(result.hard_iron - truth.hard_iron), level, tilted))
+    print(f"\n{name}")
+    print(f"  {'method':22s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}")
+    for method, results in rows.items():
+        refused = [r for r in results if r[0] == "refused"]
+        fitted = np.array([r for r in results if r[0] != "refused"], float)
+        if len(fitted):
+            worst = fitted.max(axis=0)
+            line = f"  {method:22s} {worst[0]:17.3f} {worst[1]:16.3f} {worst[2]:17.3f}"
+        else:
+            line = f"  {method:22s} {'—':>17s} {'—':>16s} {'—':>17s}"
+        if refused:
+            line += f"   refused {len(refused)}/{len(results)}: {refused[0][1]}"
+        print(line)
+
+
+def accel_case(seeds):
+    errors = SensorErrors(acc_misalignment_deg=1.0)
+    rotations = Rotation.random(2000, random_state=0)
+    print("\naccelerometer, 1° misalignment, faces 2° off (tilt error °, worst over seeds)")
+    for method, poses in (("six-pose", 6), ("multi-pose", 18)):
+        rms, worst = [], []
+        for seed in range(seeds):
+            sim = simulate("six-pose", seed=seed, poses=poses, pose_error_deg=2.0, errors=errors, mag_rate=0)
+            fit = accel.calibrate(sim.recording, method=method)
+            err = accel.tilt_errors_deg(fit.calibration, sim.calibration.accelerometer, rotations)
+            rms.append(np.sqrt(np.mean(err ** 2)))
+            worst.append(err.max())
+        print(f"  {method:12s} ({poses:2d} poses)  rms {max(rms):.3f}   max {max(worst):.3f}")
+
+
+def speed_case():
+    sim = simulate("mag-dance", seed=0, duration=100, mag_rate=1000)
+    raw = sim.recording.mag
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        mag.calibrate_mag(raw)
+        times.append(time.perf_counter() - start)
+    start = time.perf_counter()
+    plain_li_griffiths(raw, 50.0)
+    plain = time.perf_counter() - start
+    print(f"\nspeed: {len(raw)} magnetometer samples: imutool full pipeline {min(times):.3f} s (best of 3); "
+          f"plain Li-Griffiths alone {plain:.3f} s")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5)
+    args = parser.parse_args()
+    noise = SensorErrors(mag_noise=0.5)
+    mag_case("magnetometer, full coverage, 0.5 µT noise (targets: hard iron ≤ 0.1 µT, level heading ≤ 0.1°)",
+             args.seeds, 30, errors=noise)
+    mag_case("magnetometer, 5 % outliers of 20–60 µT (target: heading ≤ 0.2°)", args.seeds, 30,
+             errors=SensorErrors(mag_noise=0.5, mag_outliers=0.05))
+    mag_case("magnetometer, partial coverage: yaw + ±20° tilt (target: ±20° heading ≤ 1.5° or a refusal)",
+             args.seeds, 20, errors=noise, coverage="partial")
+    accel_case(args.seeds)
+    speed_case()
+
+
+if __name__ == "__main__":
+    main()
