@@ -102,16 +102,20 @@ def accel_case(seeds):
 def speed_case():
     sim = simulate("mag-dance", seed=0, duration=100, mag_rate=1000)
     raw = sim.recording.mag
-    times = []
+    import os
+
+    cpu, wall = [], []
     for _ in range(3):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         mag.calibrate_mag(raw)
-        times.append(time.perf_counter() - start)
-    start = time.perf_counter()
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    start = time.process_time()
     plain_li_griffiths(raw, 50.0)
-    plain = time.perf_counter() - start
-    print(f"\nspeed: {len(raw)} magnetometer samples: imutool full pipeline {min(times):.3f} s (best of 3); "
-          f"plain Li-Griffiths alone {plain:.3f} s")
+    plain = time.process_time() - start
+    print(f"\nspeed: {len(raw)} magnetometer samples (best of 3; load average {os.getloadavg()[0]:.1f}): "
+          f"imutool full pipeline {min(cpu):.3f} s CPU, {min(wall):.3f} s wall; plain Li-Griffiths alone "
+          f"{plain:.3f} s CPU")
 
 
 def main():

@@ -149,7 +149,7 @@ def _residuals_and_jacobian(theta, points, model):
     return residual, jac
 
 
-def polish(points, centre, w, model: str = "full", steps: int = 5):
+def polish(points, centre, w, model: str = "full", steps: int = 4):
     """Gauss–Newton steps with backtracking on outlier-free points (normal equations: fast for 10⁵ points).
 
     Returns (c, W, J); a step is taken only when it lowers the sum of squared residuals.
@@ -163,7 +163,7 @@ def polish(points, centre, w, model: str = "full", steps: int = 5):
             break
         for _ in range(8):
             trial = theta + step
-            trial_residual, trial_jac = _residuals_and_jacobian(trial, points, model)
+            trial_residual = radial_residuals(points, *_unpack(model, trial))
             trial_cost = trial_residual @ trial_residual
             if np.isfinite(trial_cost) and trial_cost < cost:
                 break
@@ -171,8 +171,9 @@ def polish(points, centre, w, model: str = "full", steps: int = 5):
         else:
             break
         improvement = (cost - trial_cost) / cost
-        theta, residual, jac, cost = trial, trial_residual, trial_jac, trial_cost
-        if improvement < 1e-10:
+        theta, cost = trial, trial_cost
+        residual, jac = _residuals_and_jacobian(theta, points, model)
+        if improvement < 1e-9:
             break
     centre, w = _unpack(model, theta)
     return centre, w, jac
@@ -216,7 +217,7 @@ def _start(points, model):
     return centre, w
 
 
-def _robust_fit(points, model, simpler=None, subsample: int = 10000):
+def _robust_fit(points, model, simpler=None, subsample: int = 5000):
     """Fit ``model``; returns (c, W, inlier mask, J at the inliers, residual RMS).
 
     The start is the algebraic fit, or the solution of a ``simpler`` nested model (c, W) when that fits
