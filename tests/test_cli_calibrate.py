@@ -155,3 +155,39 @@ def test_future_version_file_is_not_overwritten(dance, tmp_path):
     before = out.read_text()
     one_line_error(run_imutool("calibrate", "mag", dance[1], "-o", out), "version 9 is from a newer imutool")
     assert out.read_text() == before
+
+
+# ------------------------------------------------------------------------- live, from a fake device on a pty
+
+def live(recording, layout, *args, rate=1000.0):
+    """Run `imutool calibrate ... --port` against a fake device streaming ``recording`` 10-20x faster."""
+    from imutool.devices.fake import FakeDevice
+
+    with FakeDevice(recording, protocol="csv", layout=layout, rate=rate) as device:
+        return run_imutool("calibrate", *args, "--port", device.path, timeout=90)
+
+
+def test_live_accel_six_pose(tmp_path):
+    sim = simulate("six-pose", seed=8, mag_rate=0)
+    out = tmp_path / "cal.yaml"
+    proc = live(sim.recording, 7, "accel", "-o", out)
+    assert proc.returncode == 0, proc.stderr
+    cal = load_calibration(out).accelerometer
+    assert cal.quality["poses"] == 6
+    assert np.allclose(cal.offset, sim.calibration.accelerometer.offset, atol=0.05)
+
+
+def test_live_gyro(tmp_path):
+    sim = simulate("static", seed=9, duration=8)
+    proc = live(sim.recording, 7, "gyro", "--duration", "3", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert np.allclose(json.loads(proc.stdout)["offset"], sim.calibration.gyroscope.offset, atol=1e-3)
+
+
+def test_live_mag(tmp_path):
+    sim = simulate("mag-dance", seed=10, duration=40)
+    proc = live(sim.recording, 10, "mag", "--coverage", "60", "--json", rate=2000.0)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["quality"]["coverage_percent"] >= 55
+    assert np.linalg.norm(np.array(result["hard_iron"]) - sim.calibration.magnetometer.hard_iron) < 0.5

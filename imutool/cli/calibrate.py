@@ -54,7 +54,9 @@ def command():
               show_default=True, help="Soft-iron model; auto picks what the coverage supports.")
 @click.option("--plot", metavar="OUT.png", type=click.Path(dir_okay=False),
               help="Write a PNG of raw vs corrected samples (needs the 'plot' extra).")
-def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot):
+@click.option("--coverage", "target", type=click.FloatRange(1, 100), default=80.0, show_default=True,
+              help="Live: stop when this percent of the sphere is covered.")
+def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot, target):
     """Fit magnetometer hard iron and soft iron (ellipsoid fit with outlier rejection).
 
     \b
@@ -74,7 +76,7 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
             raise ImutoolError(f"{input}: the recording has no magnetometer samples")
         raw, time = recording.mag, recording.mag_time
     else:
-        raw, time = _live_mag(port, baud, protocol, read_options)
+        raw, time = _live_mag(port, baud, protocol, read_options, target)
     fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model)
     cal = fit.calibration
     if plot:
@@ -228,9 +230,9 @@ def _run_live(guide, port, baud, protocol, read_options):
     return guide
 
 
-def _live_mag(port, baud, protocol, read_options):
+def _live_mag(port, baud, protocol, read_options, target):
     from imutool.calibration.live import MagGuide
-    guide = _run_live(_Rendered(MagGuide()), port, baud, protocol, read_options)
+    guide = _run_live(_Rendered(MagGuide(target=target)), port, baud, protocol, read_options)
     return guide.inner.samples()
 
 
