@@ -173,7 +173,7 @@ class MagGuide:
         self._time.append(batch.mag_time[ok])
         self.count += int(ok.sum())
         self._since += int(ok.sum())
-        if self.count >= 20 and self._since >= 10:
+        if self.count >= 20 and self._since >= max(10, self.count // 20):
             self._since = 0
             self._update()
 
