@@ -62,7 +62,7 @@ def test_mag_guide_fills_coverage():
             first = guide.percent
         if guide.done:
             break
-    assert guide.done and first < 60 and guide.percent >= 80
+    assert guide.done and first < 60 and guide.percent >= 80 and guide.verdict.level == "good"
     assert guide.cells().shape == (6, 12)
     assert guide.status_lines()[0].startswith("coverage")
     assert guide.samples()[0].shape == (guide.count, 3)

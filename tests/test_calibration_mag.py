@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from imutool.calibration import coverage
@@ -173,3 +175,19 @@ def test_equal_area_cells():
     summary = coverage.coverage(upper)
     assert summary["halves"]["-Z"] == 0.0 and summary["halves"]["+Z"] == 100.0 and summary["percent"] == 50.0
     assert "-Z half is empty" in coverage.advice(summary["halves"])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.6, 1.6), st.floats(-80, 80))
+def test_any_exact_ellipsoid_is_recovered(seed, stretch, shift):
+    """Random rotated, stretched ellipsoids (axis ratio up to 1.6) with any centre: fit and refine are exact."""
+    rng = np.random.default_rng(seed)
+    axes = Rotation.random(random_state=seed).as_matrix()
+    w = axes @ np.diag([1.0, stretch, rng.uniform(0.8, 1.2)]) @ axes.T / 40.0
+    centre = np.array([shift, -shift / 2, rng.uniform(-50, 50)])
+    units = Rotation.random(400, random_state=seed + 1).apply([1.0, 0, 0])
+    points = np.linalg.solve(w, units.T).T + centre
+    fit = calibrate_mag(points)
+    assert np.allclose(fit.calibration.hard_iron, centre, atol=1e-6)
+    soft = fit.calibration.soft_iron / fit.calibration.field_strength
+    assert np.allclose(soft, w, atol=1e-8) and fit.model == "full"

@@ -134,7 +134,8 @@ class AccelGuide:
         if self.state == "holding":
             bar = "█" * int(20 * self.progress) + "░" * (20 - int(20 * self.progress))
             lines.append(f"hold still {bar} {self.progress * self.hold:.1f}/{self.hold:.1f} s")
-        lines.append(self.message)
+        else:
+            lines.append(self.message)
         return lines
 
     def result(self, gravity: float = STANDARD_GRAVITY):
@@ -149,10 +150,11 @@ def _angle(a, b) -> float:
 
 
 class MagGuide:
-    """Collects magnetometer samples while the person rotates the device; done at ``target`` % coverage.
+    """Collects magnetometer samples while the person rotates the device.
 
     Coverage is counted on the directions from a sphere fit of the samples so far, in the equal-area
     cells of :mod:`~imutool.calibration.coverage`; ``cells()`` gives the (bands × sectors) filled map.
+    Once ``target`` % is covered the full fit runs now and then; the guide is done when its verdict is good.
     """
 
     def __init__(self, target: float = 80.0, min_samples: int = 300):
@@ -164,6 +166,8 @@ class MagGuide:
         self.halves: dict = {}
         self._filled = np.zeros(cov.CELLS, bool)
         self._since = 0
+        self._fitted_at = 0
+        self.verdict = None
 
     def feed(self, batch) -> None:
         if batch.mag is None or len(batch.mag) == 0:
@@ -188,6 +192,15 @@ class MagGuide:
         self._filled = cov.cell_counts(units) > 0
         summary = cov.coverage(units)
         self.percent, self.halves = summary["percent"], summary["halves"]
+        if self.percent >= self.target and self.count >= self.min_samples and \
+                self.count >= 1.25 * self._fitted_at:
+            self._fitted_at = self.count
+            from imutool.calibration.mag import calibrate_mag
+            from imutool.errors import ImutoolError
+            try:
+                self.verdict = calibrate_mag(raw).verdict
+            except ImutoolError:
+                self.verdict = None
 
     def samples(self):
         """(raw (M, 3) µT, time (M,) s) collected so far."""
@@ -201,7 +214,8 @@ class MagGuide:
 
     @property
     def done(self) -> bool:
-        return self.count >= self.min_samples and self.percent >= self.target
+        return (self.count >= self.min_samples and self.percent >= self.target and self.verdict is not None
+                and self.verdict.level == "good")
 
     def status_lines(self) -> list[str]:
         rows = ["".join("█" if c else "·" for c in band) for band in self.cells()[::-1]]
@@ -209,7 +223,10 @@ class MagGuide:
         lines += [f"  {'+Z' if i == 0 else '-Z' if i == len(rows) - 1 else '  '} {row}" for i, row in
                   enumerate(rows)]
         advice = cov.advice(self.halves) if self.halves else None
-        lines.append(advice or ("rotate slowly about every axis" if not self.done else "coverage reached"))
+        lines.append(advice or ("rotate slowly about every axis" if self.percent < self.target else
+                                "coverage reached"))
+        if self.verdict is not None:
+            lines.append(f"fit: {self.verdict.level}: {self.verdict.summary()}")
         lines.append("Ctrl-C to stop and fit with what there is")
         return lines
 

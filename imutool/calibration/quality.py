@@ -32,7 +32,7 @@ class Verdict:
         return self.level != POOR
 
     def summary(self) -> str:
-        return "; ".join(self.reasons) if self.reasons else "fit is consistent and well covered"
+        return "; ".join(self.reasons) if self.reasons else "no problems found"
 
     def to_dict(self) -> dict:
         return {"verdict": self.level, "reasons": list(self.reasons)}
