@@ -79,6 +79,10 @@ def run(command, device) -> dict:
             "stderr": proc.stderr.read().decode(errors="replace")}
 
 
+def sending_time(device) -> float:
+    return device.sent_at[-1] - device.sent_at[0] if device.sent_at else float("nan")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
@@ -105,6 +109,8 @@ def main() -> None:
             tenth = mem[min(len(mem) - 1, max(0, len(mem) // 10))]
             print(f"  recorder RSS MiB: after 1 s {mem[0] / 1024:.1f}, at 10 % {tenth / 1024:.1f}, "
                   f"at end {mem[-1] / 1024:.1f}, peak {ours['peak_kib'] / 1024:.1f}")
+        print(f"  device needed {sending_time(device):.1f} s to send {args.seconds:.0f} s of data "
+              "(longer = the reader held it back through pty flow control; a real UART would drop bytes)")
         print("  " + ours["stderr"].strip().splitlines()[0])
 
         if not args.no_naive:
@@ -118,6 +124,7 @@ def main() -> None:
             print(f"pyserial readline() loop (peer baseline), same device and run:")
             print(f"  lines received {lines} of {len(device.sent)}, "
                   f"CPU {naive['cpu_percent']:.1f} % of one core over {naive['wall']:.1f} s wall")
+            print(f"  device needed {sending_time(device):.1f} s to send {args.seconds:.0f} s of data")
 
 
 if __name__ == "__main__":

@@ -159,8 +159,14 @@ def test_wrong_baud_garbage_with_explicit_protocol_keeps_what_was_recorded(tmp_p
     assert len(imutool.load(out)) == len(device.sent) == 100
 
 
-def test_list_ports_and_help():
+def test_list_ports_completion_and_help():
     proc = run_imutool("record", "--list-ports", "--json")
-    assert proc.returncode == 0 and "ports" in json.loads(proc.stdout)
+    assert proc.returncode == 0
+    ports = [p["device"] for p in json.loads(proc.stdout)["ports"]]
+    env = dict(os.environ, _IMUTOOL_COMPLETE="bash_complete", COMP_WORDS="imutool record --port /dev/",
+               COMP_CWORD="3")
+    done = subprocess.run(imutool_command(), env=env, capture_output=True, text=True, timeout=30)
+    completed = [line.split(",", 1)[1] for line in done.stdout.splitlines()]
+    assert completed == [p for p in ports if p.startswith("/dev/")]
     proc = run_imutool("record", "--help")
     assert proc.returncode == 0 and b"--protocol [auto|csv|motioncal|witmotion]" in proc.stdout

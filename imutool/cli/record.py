@@ -84,6 +84,7 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
         if not os.path.isdir(folder):
             raise click.BadParameter(f"folder {folder} does not exist", param_hint="--output")
 
+    _preload(output)       # import the writer now, not while the device's bytes pile up in the port
     source = stream(port, baud, protocol, columns=parse_mapping(columns), prefix=prefix, time_unit=time_unit,
                     acc_unit=acc_unit, gyr_unit=gyr_unit, mag_unit=mag_unit, timeout=timeout)
     err = console()
@@ -109,6 +110,15 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
     if not result.clean:
         click.echo(f"imutool: error: {result.message}", err=True)
         sys.exit(1)
+
+
+def _preload(output) -> None:
+    import importlib
+
+    import imutool.recording  # noqa: F401 - numpy and the Recording model, used by every batch
+    from imutool.formats import format_of
+    kind = format_of(output) if output != "-" else "csv"
+    importlib.import_module(f"imutool.formats.{kind}")
 
 
 def _catch_signals(flag: dict) -> dict:
