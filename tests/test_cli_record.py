@@ -138,7 +138,7 @@ def test_silent_device_and_undetectable_protocol(tmp_path):
         proc = run_imutool("record", "--port", device.path, "--timeout", 1, "-o", out)
     assert proc.returncode == 1 and "no data for 1 s" in proc.stderr.splitlines()[-1]
     with FakeDevice(motion_recording(10), "csv", count=0, then="silent", banner=os.urandom(3000)) as device:
-        proc = run_imutool("record", "--port", device.path, "-o", out)
+        proc = run_imutool("record", "--port", device.path, "--timeout", 1, "-o", out)
     assert proc.returncode == 1 and "cannot detect the protocol" in proc.stderr
     assert "--protocol" in proc.stderr.splitlines()[-1]
     assert not out.exists()          # nothing was recorded, so no empty file either
@@ -170,3 +170,52 @@ def test_list_ports_completion_and_help():
     assert completed == [p for p in ports if p.startswith("/dev/")]
     proc = run_imutool("record", "--help")
     assert proc.returncode == 0 and b"--protocol [auto|csv|motioncal|witmotion]" in proc.stdout
+
+
+def test_simulate_serve_pty_feeds_record(tmp_path):
+    """`imutool simulate … --serve-pty` is a WitMotion device; `record` gets the simulated samples back."""
+    scenario = ["simulate", "mag-dance", "--duration", "3", "--rate", "200", "--seed", "4"]
+    truth = tmp_path / "sim.csv"
+    run_imutool(*scenario, "-o", truth, check=True)
+    server = subprocess.Popen(imutool_command() + [*scenario, "--serve-pty", "--protocol", "witmotion", "--serve-rate", "200", "--unplug-after", "300"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        path = server.stdout.readline().decode().strip()
+        assert path.startswith("/dev/")
+        out = tmp_path / "rec.mcap"
+        proc = run_imutool("record", "--port", path, "-o", out)
+        assert server.wait(timeout=10) == 0
+    finally:
+        server.kill()
+    assert proc.returncode == 1 and "device lost" in proc.stderr        # it was unplugged after 300 samples
+    rec, sim = imutool.load(out), imutool.load(truth)
+    assert len(rec) == 300 and rec.meta.get("protocol") == "witmotion"
+    np.testing.assert_allclose(rec.acc, sim.acc[:300], atol=0.5 * 16 * 9.8 / 32768 + 1e-9, rtol=0)
+    np.testing.assert_allclose(rec.gyr, sim.gyr[:300], atol=0.5 * 2000 / 32768 * DEG + 1e-9, rtol=0)
+    np.testing.assert_allclose(rec.mag, sim.mag_held()[:300], atol=0.05 + 1e-9, rtol=0)
+
+
+def test_sigkill_loses_at_most_the_last_64_kib_mcap_chunk(tmp_path):
+    source = motion_recording(8000, rate=1000)
+    out = tmp_path / "killed.mcap"
+    with FakeDevice(source, "csv", rate=1000) as device:
+        proc = start_record("--port", device.path, "-o", out)
+        wait_for_samples(device, 2000)
+        sent_before = sum(t < time.monotonic() - 0.3 for t in device.sent_at)
+        proc.kill()
+        proc.wait(timeout=10)
+    with pytest.warns(UserWarning, match="truncated MCAP"):
+        rec = imutool.load(out)
+    # a sensor_msgs/Imu message alone is > 300 bytes, so one 64 KiB chunk holds < 219 samples
+    assert sent_before - 65536 // 300 <= len(rec) <= len(device.sent)
+    assert_prefix_of_sent(rec, device, source, CSV_TOL)
+
+
+def test_mcap_output_keeps_device_metadata(tmp_path):
+    source = motion_recording(100, rate=200)
+    out = tmp_path / "meta.mcap"
+    with FakeDevice(source, "witmotion", rate=200, count=100) as device:
+        proc = run_imutool("record", "--port", device.path, "-o", out)
+    assert proc.returncode == 1
+    rec = imutool.load(out)
+    assert len(rec) == 100 and rec.meta["protocol"] == "witmotion" and rec.meta["port"] == device.path

@@ -41,7 +41,7 @@ def _complete_ports(ctx, param, incomplete):
 @click.option("--mag-unit", type=click.Choice(unit_names("mag")), default=None,
               help="Magnetometer unit [text: uT; WitMotion: what one count is, default mG].")
 @click.option("--timeout", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
-              metavar="S", help="Give up when no valid sample arrives for S seconds.")
+              metavar="S", help="Give up when no valid sample arrives for S seconds (auto-detection: at most 3 s).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object on stdout.")
 @click.option("--list-ports", is_flag=True, help="List the serial ports of this machine and exit.")
 def command(port, baud, protocol, duration, output, columns, prefix, time_unit, acc_unit, gyr_unit, mag_unit,
@@ -86,7 +86,8 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
 
     _preload(output)       # import the writer now, not while the device's bytes pile up in the port
     source = stream(port, baud, protocol, columns=parse_mapping(columns), prefix=prefix, time_unit=time_unit,
-                    acc_unit=acc_unit, gyr_unit=gyr_unit, mag_unit=mag_unit, timeout=timeout)
+                    acc_unit=acc_unit, gyr_unit=gyr_unit, mag_unit=mag_unit, timeout=timeout,
+                    detect_seconds=min(3.0, timeout))
     err = console()
     stop_flag = {}
     previous = _catch_signals(stop_flag)

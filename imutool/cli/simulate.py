@@ -143,7 +143,7 @@ perfect sensor and the error options then add only what they name."""
 
 @click.command(epilog=EPILOG)
 @click.argument("scenario", type=click.Choice(SCENARIO_NAMES), metavar="SCENARIO")
-@click.option("-o", "--output", required=True, metavar="OUT", help="Recording: .mcap, .csv, or - (stdout).")
+@click.option("-o", "--output", metavar="OUT", help="Recording: .mcap, .csv, or - (stdout).")
 @click.option("--format", "fmt", type=click.Choice(["csv", "mcap"]), default=None,
               help="Output format for '-' or an unusual suffix.")
 @click.option("--duration", type=float, default=None, metavar="S", help="Seconds (default: per scenario).")
@@ -166,8 +166,20 @@ perfect sensor and the error options then add only what they name."""
 @click.option("--truth-calibration", "truth_cal_path", metavar="FILE",
               help="Write the true calibration (imutool calibration YAML).")
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as one JSON object on stdout.")
+@click.option("--serve-pty", is_flag=True,
+              help="Act as a serial IMU: print a pty path on stdout and stream the recording there until Ctrl-C.")
+@click.option("--protocol", type=click.Choice(["csv", "motioncal", "witmotion"]), default="csv", show_default=True,
+              help="--serve-pty: wire protocol, byte for byte as the real devices send it.")
+@click.option("--serve-rate", type=float, default=None, metavar="HZ", help="--serve-pty: samples/s (default --rate).")
+@click.option("--garbage", type=click.FloatRange(0, 1), default=0.0, metavar="P",
+              help="--serve-pty: probability per sample of a burst of junk bytes.")
+@click.option("--corrupt", type=click.FloatRange(0, 1), default=0.0, metavar="P",
+              help="--serve-pty: probability per sample of a damaged line / bad checksum.")
+@click.option("--unplug-after", type=click.IntRange(min=0), default=None, metavar="N",
+              help="--serve-pty: disappear (close the pty) after N samples.")
 def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses, pose_error_deg, coverage, extra,
-            ideal, disturbances, truth_path, truth_cal_path, as_json, **error_values):
+            ideal, disturbances, truth_path, truth_cal_path, as_json, serve_pty, protocol, serve_rate, garbage,
+            corrupt, unplug_after, **error_values):
     """Simulate SCENARIO with exact ground truth and write the recording to OUT."""
     from imutool.calibration.model import save_calibration
     from imutool.errors import ImutoolError
@@ -176,10 +188,13 @@ def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses,
 
     if as_json and "-" in (output, truth_path, truth_cal_path):
         raise ImutoolError("--json prints to stdout: write the outputs to files, not '-'")
+    if not output and not serve_pty:
+        raise click.UsageError("Missing option '-o' / '--output'.")
     errors = build_errors(ideal, disturbances, error_values)
     sim = simulate(scenario, duration=duration, rate=rate, mag_rate=mag_rate, seed=seed, errors=errors,
                    frame=frame, **scenario_options(poses, pose_error_deg, coverage, extra))
-    save(sim.recording, output, **({"format": fmt} if fmt else {}))
+    if output:
+        save(sim.recording, output, **({"format": fmt} if fmt else {}))
     if truth_path:
         save_orientation(sim.truth, truth_path)
     if truth_cal_path:
@@ -187,6 +202,11 @@ def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses,
     if as_json:
         from imutool.cli.common import print_json
         print_json(summary(sim, output, truth_path, truth_cal_path))
+    if serve_pty:
+        from imutool.devices.fake import serve
+        options = {"count": unplug_after, "loop": False} if unplug_after is not None else {}
+        serve(sim.recording, protocol, serve_rate or rate, announce=lambda path: click.echo(path),
+              garbage=garbage, corrupt=corrupt, **options)
 
 
 def summary(sim, output, truth_path, truth_cal_path) -> dict:

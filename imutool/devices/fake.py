@@ -251,11 +251,12 @@ def _packet(kind: int, values) -> bytes:
 
 
 def serve(recording, protocol: str = "csv", rate: float | None = None, announce=print, **options) -> None:
-    """Serve ``recording`` on a new pty until Ctrl-C (repeating it), announcing the pty path first.
+    """Serve ``recording`` on a new pty until Ctrl-C (repeating it unless ``loop=False``), announcing the path.
 
     For ``imutool simulate SCENARIO --serve-pty``: ``announce(path)`` prints it on stdout.
     """
-    device = FakeDevice(recording, protocol, rate, loop=True, **options)
+    options.setdefault("loop", True)
+    device = FakeDevice(recording, protocol, rate, **options)
     announce(device.path)
     try:
         device.run()
