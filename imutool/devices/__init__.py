@@ -177,6 +177,8 @@ class DeviceStream:
             if self.parser is None and chunks:
                 self._give_up_detecting(chunks, now)
             if now - last_good > self._timeout:
+                if self.parser is None and chunks:
+                    self._give_up_detecting(chunks, now, force=True)
                 yield self._batch(pending + self._flush())
                 raise DeviceError("no data", self._silence_message())
             if now >= next_yield:
@@ -199,10 +201,10 @@ class DeviceStream:
             self.protocol, self.protocol_reason = protocol, f"auto: {why}"
             self.parser = make_parser(protocol, **self._options)
 
-    def _give_up_detecting(self, chunks, now) -> None:
+    def _give_up_detecting(self, chunks, now, force: bool = False) -> None:
         from imutool.devices.detect import describe
         data = b"".join(chunk for _, chunk in chunks)
-        if now - chunks[0][0] > self._detect_seconds or len(data) > DETECT_LIMIT:
+        if force or now - chunks[0][0] > self._detect_seconds or len(data) > DETECT_LIMIT:
             raise DeviceError("undetectable", f"{self.name}: cannot detect the protocol from "
                               f"{describe(data)}; choose one with --protocol")
 
