@@ -10,6 +10,7 @@ else host receive time from ``time.monotonic()`` in seconds since the port opene
 
 from __future__ import annotations
 
+import collections
 import datetime
 import time as _time
 
@@ -19,8 +20,10 @@ from imutool.errors import ImutoolError
 
 __all__ = ["stream", "list_ports", "make_parser", "DeviceStream", "DeviceError", "Parser", "Sample"]
 
-#: Host timestamps of the samples in one read are spread over at most this many seconds before it.
+#: Host timestamps of the samples in one read are spread over at most this many seconds before it
+#: (until the device's period is measured over PERIOD_WINDOW seconds of arrivals).
 MAX_SPREAD = 0.25
+PERIOD_WINDOW = 2.0
 DETECT_LIMIT = 256 * 1024
 
 
@@ -86,6 +89,7 @@ class DeviceStream:
         self.time_source = None
         self._last_time = -float("inf")
         self._last_read = 0.0
+        self._arrivals = collections.deque()   # (host time, samples so far) over the last PERIOD_WINDOW s
         self._late = 0          # samples rejected by the stream itself (timestamps)
         self._stop = False
         self._gen = self._run()
@@ -223,14 +227,18 @@ class DeviceStream:
         return self._timed(self.parser.flush(), self.elapsed()) if self.parser else []
 
     def _timed(self, samples: list, now: float) -> list:
-        """Pair each sample with its time (device or host), dropping ones whose time goes backwards."""
+        """Pair each sample with its time (device or host), dropping ones whose time goes backwards.
+
+        Host time: the samples of one read end at the read time ``now`` and are spaced by the device's
+        sample period measured over the last seconds (never before the previous sample), so a read that
+        came late after a scheduling hiccup does not smear its samples over the hiccup.
+        """
         if not samples:
             return []
         if self.time_source is None:
             self.time_source = "device" if samples[0].time is not None else "host monotonic"
-        span = min(now - self._last_read, MAX_SPREAD)
-        self._last_read = now
         n = len(samples)
+        step = self._host_step(now, n) if self.time_source != "device" else 0.0
         out = []
         for k, sample in enumerate(samples):
             if self.time_source == "device":
@@ -239,12 +247,28 @@ class DeviceStream:
                     self._late += 1
                     continue
             else:
-                t = max(now - span * (n - 1 - k) / n, self._last_time)
+                t = now - step * (n - 1 - k)
             self._last_time = t
             out.append((sample, t))
         self.samples += len(out)
         self.mag_samples += sum(s.mag is not None for s, _ in out)
         return out
+
+    def _host_step(self, now: float, n: int) -> float:
+        """Spacing of the host timestamps of ``n`` samples read at ``now`` (s)."""
+        arrivals = self._arrivals
+        arrivals.append((now, self.samples + n))
+        while len(arrivals) > 2 and arrivals[0][0] < now - PERIOD_WINDOW:
+            arrivals.popleft()
+        (t0, c0), (t1, c1) = arrivals[0], arrivals[-1]
+        if c1 - c0 >= 10 and t1 > t0:
+            step = (t1 - t0) / (c1 - c0)                 # the device's period, measured
+        else:
+            step = min(now - self._last_read, MAX_SPREAD) / n
+        self._last_read = now
+        if self._last_time > -float("inf"):
+            step = min(step, (now - self._last_time) / n)   # stay after the previous sample
+        return step
 
     def _batch(self, pending: list):
         return to_recording(pending, self.meta())
