@@ -52,8 +52,8 @@ def record(stream, output, duration: float | None = None, stop=None, on_batch=No
     try:
         for batch in stream:
             if len(batch) and reason != "output closed":
-                writer = writer or open_writer(output, meta=stream.meta())
                 try:
+                    writer = writer or open_writer(output, meta=stream.meta())
                     _write(writer, batch)
                 except OSError as exc:
                     if exc.errno != errno.EPIPE and not isinstance(exc, BrokenPipeError):
