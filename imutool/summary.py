@@ -114,8 +114,7 @@ def format_summary(summary: dict, name: str = "") -> str:
     """The summary as aligned plain text (one ``label  value`` line each, then a table of ranges)."""
     rows = []
     if name:
-        source = summary.get("meta", {}).get("format")
-        rows.append(("file", f"{name}" + (f" ({source})" if source else "")))
+        rows.append(("file", name))
     rows.append(("samples", f"{summary['samples']} IMU, {summary['mag_samples']} magnetometer"))
     start, end = summary["start"], summary["end"]
     span = f" ({start:.6g} s to {end:.6g} s)" if start is not None else ""

@@ -74,7 +74,10 @@ def test_foreign_semicolon_file_with_units(tmp_path):
     np.testing.assert_allclose(rec.mag, [[50.0, -25.0, 40.0]], rtol=1e-15)
     np.testing.assert_allclose(rec.mag_time, [1.0])
     assert rec.meta["raw_units"] == {"time": "ms", "acc": "g", "gyr": "deg/s", "mag": "gauss"}
-    assert rec.meta["columns"]["ax"] == "AccX"
+    assert rec.meta["csv"] == {"delimiter": ";", "header": ["t_ms", "AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ",
+                                                        "MagX", "MagY", "MagZ", "status"],
+                               "columns": {"time": "t_ms", "ax": "AccX", "ay": "AccY", "az": "AccZ", "gx": "GyrX",
+                                           "gy": "GyrY", "gz": "GyrZ", "mx": "MagX", "my": "MagY", "mz": "MagZ"}}
 
 
 @pytest.mark.parametrize("separator", ["\t", " ", "  \t "])

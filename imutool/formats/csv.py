@@ -279,11 +279,11 @@ def read(source, options=None) -> Recording:
         data, skipped = _collect(table, options.skip_bad_rows)
     if not len(data["time"]) and not len(data["mag_time"]):
         raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
-    meta = {"source": name, "format": "csv",
-            "raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
-                          "mag": options.mag_unit}}
+    meta = {"raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
+                          "mag": options.mag_unit},
+            "csv": {"delimiter": table.delimiter, "header": table.fields}}
     if options.columns:
-        meta["columns"] = dict(options.columns)
+        meta["csv"]["columns"] = dict(options.columns)
     if options.skip_bad_rows:
         meta["skipped_rows"] = skipped
         if skipped:
@@ -362,7 +362,7 @@ def read_orientation(source) -> Orientation:
         if key.strip().lower() == "frame":
             frame = value.strip().lower()
     try:
-        return Orientation(_join(times, None), _join(quats, 4), frame, {"source": name})
+        return Orientation(_join(times, None), _join(quats, 4), frame)
     except ImutoolError as exc:
         raise ImutoolError(f"{name}: {exc}") from None
 
