@@ -240,9 +240,10 @@ static long double NP10[28]; /* 10^-i, rounded: only for estimates and half gaps
  * candidate c (in those units) reads back iff |c - scaled| is below half the gap to the neighbouring
  * double, with a 1/32 margin that covers that error (no divisions needed). */
 static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
-    int e2;
-    frexp(ax, &e2);
-    int e = (int)floor((e2 - 1) * 0.30102999566398120);
+    uint64_t bits;
+    memcpy(&bits, &ax, sizeof bits);
+    int e2 = (int)((bits >> 52) & 0x7ff) - 1022;        /* ax = f * 2^e2 with f in [0.5, 1) */
+    int e = ((e2 - 1) * 78913) >> 18;                   /* floor((e2 - 1) * log10(2)) */
     long double scaled = 0;
     uint64_t m17 = 0;
     int k = 0, settled = 0;
@@ -257,10 +258,8 @@ static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
     if (!settled) return -1;
     if (k < 0) scaled = (long double)ax / P10[-k]; /* exact scaling for big values */
     m17 = (uint64_t)llrintl(scaled);
-    long double gap_up = half_gap(ax, 2.0L * ax) * (k >= 0 ? P10[k] : NP10[-k]);
-    long double gap_down = half_gap(ax, 0.0L) * (k >= 0 ? P10[k] : NP10[-k]);
-    gap_up -= gap_up / 32;
-    gap_down -= gap_down / 32;
+    long double gap_up = half_gap(ax, 2.0L * ax) * (k >= 0 ? P10[k] : NP10[-k]) * (31.0L / 32);
+    long double gap_down = (bits & 0xfffffffffffffULL) ? gap_up : gap_up / 2; /* power of two: closer below */
     uint64_t candidates[2] = {(m17 + 50) / 100, (m17 + 5) / 10};
     for (int i = 0; i < 2; i++) {
         long double c = (long double)candidates[i] * (i == 0 ? 100.0L : 10.0L);
