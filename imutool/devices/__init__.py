@@ -92,6 +92,7 @@ class DeviceStream:
         self._arrivals = collections.deque()   # (host time, samples so far) over the last PERIOD_WINDOW s
         self._late = 0          # samples rejected by the stream itself (timestamps)
         self._stop = False
+        self._chunks: list = []     # (host time, bytes) kept while detecting the protocol
         self._gen = self._run()
 
     # -- public -------------------------------------------------------------------------------
@@ -144,45 +145,31 @@ class DeviceStream:
 
     # -- the loop -------------------------------------------------------------------------------
     def _run(self):
-        pending: list = []          # (sample, host time) not yet yielded
-        chunks: list = []           # (host time, bytes) kept while detecting the protocol
+        pending: list = []          # (sample, time) not yet yielded
         next_yield = self._interval
         last_good = 0.0
         while True:
             try:
                 data = read_chunk(self.source)
             except Exception as exc:   # noqa: BLE001 - SerialException, OSError: the device is gone
-                if self._is_port_error(exc):
-                    yield self._batch(pending + self._flush())
-                    raise DeviceError("device lost", f"{self.name}: device lost ({_reason(exc)})") from None
-                raise
+                if not _is_port_error(exc):
+                    raise
+                yield self._batch(pending + self._flush())
+                raise DeviceError("device lost", f"{self.name}: device lost ({_reason(exc)})") from None
             now = self.elapsed()
-            if data:
-                self.bytes += len(data)
-                new = []
-                if self.parser is None:
-                    chunks.append((now, data))
-                    self._detect(chunks)
-                    if self.parser is not None:
-                        for when, chunk in chunks:
-                            new += self._timed(self.parser.feed(chunk), when)
-                        chunks = []
-                else:
-                    new = self._timed(self.parser.feed(data), now)
-                if new:
-                    pending += new
-                    last_good = now
-            elif not self._owned and not hasattr(self.source, "in_waiting"):
-                yield self._batch(pending + self._flush())   # end of a file or BytesIO
+            if not data and not self._owned and not hasattr(self.source, "in_waiting"):
+                yield self._batch(pending + self._flush())   # the end of a file or BytesIO
                 return
+            new = self._receive(data, now)
+            if new:
+                pending += new
+                last_good = now
             if self._stop:
                 yield self._batch(pending + self._drain())
                 return
-            if self.parser is None and chunks:
-                self._give_up_detecting(chunks, now)
             if now - last_good > self._timeout:
-                if self.parser is None and chunks:
-                    self._give_up_detecting(chunks, now, force=True)
+                if self.parser is None and self._chunks:
+                    self._give_up_detecting(now, force=True)
                 yield self._batch(pending + self._flush())
                 raise DeviceError("no data", self._silence_message())
             if now >= next_yield:
@@ -190,12 +177,23 @@ class DeviceStream:
                 pending = []
                 next_yield = now + self._interval
 
-    def _is_port_error(self, exc) -> bool:
-        try:
-            import serial
-            return isinstance(exc, (serial.SerialException, OSError))
-        except ImportError:   # pragma: no cover
-            return isinstance(exc, OSError)
+    def _receive(self, data: bytes, now: float) -> list:
+        """Parse ``data`` read at ``now``; while the protocol is unknown, keep it until detection decides."""
+        self.bytes += len(data)
+        if self.parser is not None:
+            return self._timed(self.parser.feed(data), now) if data else []
+        if data:
+            self._chunks.append((now, data))
+            self._detect(self._chunks)
+        if self.parser is None:
+            if self._chunks:
+                self._give_up_detecting(now)
+            return []
+        new = []
+        for when, chunk in self._chunks:
+            new += self._timed(self.parser.feed(chunk), when)
+        self._chunks = []
+        return new
 
     def _detect(self, chunks) -> None:
         from imutool.devices.detect import detect
@@ -205,10 +203,10 @@ class DeviceStream:
             self.protocol, self.protocol_reason = protocol, f"auto: {why}"
             self.parser = make_parser(protocol, **self._options)
 
-    def _give_up_detecting(self, chunks, now, force: bool = False) -> None:
+    def _give_up_detecting(self, now: float, force: bool = False) -> None:
         from imutool.devices.detect import describe
-        data = b"".join(chunk for _, chunk in chunks)
-        if force or now - chunks[0][0] > self._detect_seconds or len(data) > DETECT_LIMIT:
+        data = b"".join(chunk for _, chunk in self._chunks)
+        if force or now - self._chunks[0][0] > self._detect_seconds or len(data) > DETECT_LIMIT:
             raise DeviceError("undetectable", f"{self.name}: cannot detect the protocol from "
                               f"{describe(data)}; choose one with --protocol")
 
@@ -279,6 +277,11 @@ class DeviceStream:
         rejected = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected().items()))
         return (f"{self.name}: no valid samples for {self._timeout:g} s ({self.bytes} bytes received; "
                 f"skipped: {rejected or 'none'}; wrong --baud or --protocol?)")
+
+
+def _is_port_error(exc) -> bool:
+    import serial
+    return isinstance(exc, (serial.SerialException, OSError))
 
 
 def _reason(exc) -> str:

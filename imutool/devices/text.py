@@ -42,8 +42,7 @@ class TextParser(LineParser):
                                f"(choose from {', '.join(NAMES)})")
         self.prefix = prefix
         self.scale = {"time": units.factor("time", time_unit), "a": units.factor("acc", acc_unit),
-                      "g": units.factor("gyr", gyr_unit), "m": units.factor("mag", mag_unit),
-                      "t": 1.0}
+                      "g": units.factor("gyr", gyr_unit), "m": units.factor("mag", mag_unit)}
         self.raw_units = {"time": time_unit, "acc": acc_unit, "gyr": gyr_unit, "mag": mag_unit}
         self._positions = {name: int(v) - 1 for name, v in self.columns.items() if str(v).isdigit()}
         self._layout = None          # positional layout {name: index}, from a header or the first good line
@@ -98,43 +97,35 @@ class TextParser(LineParser):
             except ValueError:
                 self.rejected["bad number"] += 1
                 return None
-        named = {}
-        wanted = self.columns
-        lowered = {label.lower(): value for label, value in fields.items()}
-        for name in NAMES:
-            label = wanted.get(name)
-            if label is not None:
-                if label in fields:
-                    named[name] = fields[label]
-                continue
-            for key in [name] + [a for a, n in _ALIASES.items() if n == name]:
-                if key in lowered:
-                    named[name] = lowered[key]
-        return self._sample(named)
+        return self._sample(self._match(fields))
 
     def _header_or_banner(self, tokens: list[str]) -> None:
         """A line of names is a header (it defines the layout); any other text is a banner."""
         if len(tokens) >= 6 and all(_IDENT.match(t) for t in tokens):
-            by_label = {t: i for i, t in enumerate(tokens)}
-            lowered = {t.lower(): i for i, t in enumerate(tokens)}
-            layout = {}
-            for name in NAMES:
-                label = self.columns.get(name)
-                if label is not None and not str(label).isdigit():
-                    if label in by_label:
-                        layout[name] = by_label[label]
-                elif name in self._positions:
-                    layout[name] = self._positions[name]
-                else:
-                    for key in [name] + [a for a, n in _ALIASES.items() if n == name]:
-                        if key in lowered:
-                            layout[name] = lowered[key]
+            layout = {**self._match({t: i for i, t in enumerate(tokens)}), **self._positions}
             if all(n in layout for n in NAMES[1:7]):
                 self._layout, self._width = layout, len(tokens)
                 self._first = False
                 self.rejected["header line"] += 1
                 return
         self.rejected["banner or text"] += 1
+
+    def _match(self, available: dict) -> dict:
+        """imutool name -> value of ``available`` (label -> value): by the ``columns`` map where it names a
+        label, else by the imutool name itself in any case (or its alias: t, temp)."""
+        lowered = {label.lower(): value for label, value in available.items()}
+        found = {}
+        for name in NAMES:
+            label = self.columns.get(name)
+            if label is not None:
+                if label in available:
+                    found[name] = available[label]
+                continue
+            for key in (name, *(alias for alias, of in _ALIASES.items() if of == name)):
+                if key in lowered:
+                    found[name] = lowered[key]
+                    break
+        return found
 
     def _sample(self, named: dict) -> Sample | None:
         try:
