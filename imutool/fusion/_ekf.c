@@ -10,9 +10,11 @@
  *   accelerometer the earth-frame specific force a_e = R a should be g (0, 0, -1) (up, NED); to first order
  *                 its horizontal part is the tilt error: z = (-a_e,y, a_e,x) / g, H = [I2 0 | 0]
  *   magnetometer  heading only: the horizontal part of m_e = R m should point north; z = atan2(-m_e,y, m_e,x),
- *                 H = e_3.  The gain's tilt rows are zeroed (decoupled update, Joseph form), so magnetic
- *                 disturbance never reaches the inclination.
- *   rejection     accelerometer: | |a| - g | > acc_norm_tol or Mahalanobis z' S^-1 z > acc_gate;
+ *                 H = e_3.  The gain's tilt rows are zeroed (decoupled update, Joseph form), so a magnetic
+ *                 disturbance never tilts the estimate directly.
+ *   rejection     accelerometer: | |a_lp| - g | > acc_norm_tol or Mahalanobis z_lp' S^-1 z_lp > acc_gate, a_lp
+ *                 being a_e low-passed over acc_tau (rotated with every correction); | |a| - g | > acc_shock
+ *                 skips a single sample;
  *                 magnetometer: | |m| - |m|_ref | > mag_norm_tol |m|_ref, |dip - dip_ref| > mag_dip_tol or
  *                 z^2 / s > mag_gate (the reference is (re)learned while the tilt variance exceeds mag_dip_tol^2).
  *                 After acc_recovery / mag_recovery seconds without an accepted update
@@ -30,7 +32,7 @@
 typedef struct {
     double gyr_var, bias_var, acc_var, mag_var;      /* rad^2/s, (rad/s)^2/s, rad^2, rad^2 */
     double gravity, acc_norm_tol, acc_gate, acc_recovery;
-    double mag_norm_tol, mag_dip_tol, mag_gate, mag_recovery;
+    double mag_norm_tol, mag_dip_tol, mag_gate, mag_recovery, sin_dip_tol;
     double max_gap, init_tilt_var, init_heading_var, init_bias_var, acc_tau, acc_shock;
 } Params;
 
@@ -39,7 +41,7 @@ enum { F_ACC = 1, F_MAG = 2, F_ACC_REJECT = 4, F_MAG_REJECT = 8, F_RECOVERY = 16
 typedef struct {
     double q[4], b[3], P[6][6];
     double t, t_acc_ok, t_mag_ok;     /* running time and the last time each sensor passed its checks */
-    double mag_norm, mag_dip;         /* magnetic reference (|m| in the input unit, dip in rad) */
+    double mag_norm, dip_c, dip_s;    /* magnetic reference: |m| (input unit), cos and sin of the dip */
     double acc_lp[3];                 /* low-passed earth-frame specific force (m/s^2) */
     int have_ref, have_lp;
 } Filter;
@@ -93,8 +95,7 @@ static void symmetrize(double P[6][6])
 /* apply the estimated error dx: q <- Exp(dtheta) (x) q, b <- b + db */
 static void inject(Filter *f, const double dx[6])
 {
-    double e[4], q[4];
-    quat_exp(dx, e);
+    double e[4] = {1.0, 0.5 * dx[0], 0.5 * dx[1], 0.5 * dx[2]}, q[4];  /* small angle; normalised below */
     quat_mul(e, f->q, q);
     memcpy(f->q, q, sizeof q);
     quat_normalize(f->q);
@@ -212,23 +213,27 @@ static int update_mag(Filter *f, const Params *p, const double mag[3])
     rotate(R, mag, m);
     double h = sqrt(m[0] * m[0] + m[1] * m[1]);
     if (h < 1e-6 * norm) return 0;  /* field vertical: no heading information */
-    double dip = atan2(m[2], h);
+    double dip_c = h / norm, dip_s = m[2] / norm;
     double (*P)[6] = f->P;
     if (!f->have_ref || P[0][0] + P[1][1] > p->mag_dip_tol * p->mag_dip_tol) {
         /* (re)learn the reference while the inclination is too uncertain to check the dip against it */
         f->mag_norm = norm;
-        f->mag_dip = dip;
+        f->dip_c = dip_c;
+        f->dip_s = dip_s;
         f->have_ref = 1;
     }
     double z = atan2(-m[1], m[0]);
     double s = P[2][2] + p->mag_var;
     int flags = 0;
-    if (fabs(norm - f->mag_norm) <= p->mag_norm_tol * f->mag_norm && fabs(dip - f->mag_dip) <= p->mag_dip_tol
-            && z * z <= p->mag_gate * s) {
+    /* |dip - dip_ref| <= mag_dip_tol from sin and cos of the difference (no inverse trigonometry) */
+    double sin_d = dip_s * f->dip_c - dip_c * f->dip_s, cos_d = dip_c * f->dip_c + dip_s * f->dip_s;
+    int dip_ok = p->sin_dip_tol > 1.0 || (cos_d > 0.0 && fabs(sin_d) <= p->sin_dip_tol);
+    if (fabs(norm - f->mag_norm) <= p->mag_norm_tol * f->mag_norm && dip_ok && z * z <= p->mag_gate * s) {
         f->t_mag_ok = f->t;
     } else if (f->t - f->t_mag_ok >= p->mag_recovery) {
         f->mag_norm = norm;   /* the field has changed for good: adopt it */
-        f->mag_dip = dip;
+        f->dip_c = dip_c;
+        f->dip_s = dip_s;
         flags |= F_RECOVERY;
     } else {
         return F_MAG_REJECT;
@@ -313,6 +318,7 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
         const unsigned char *mag_new = views[3].buf;
         double *quat = views[6].buf, *bias = views[7].buf;
         unsigned char *flags = views[8].buf;
+        p.sin_dip_tol = p.mag_dip_tol >= 1.5707963267948966 ? 2.0 : sin(p.mag_dip_tol);
         Filter f;
         memset(&f, 0, sizeof f);
         memcpy(f.q, views[5].buf, sizeof f.q);
