@@ -191,3 +191,20 @@ def test_stdin_and_mcap_inputs_give_the_same_orientation(data, tmp_path):
     from_mcap = run_imutool("fuse", tmp_path / "run.mcap", "-a", "madgwick", check=True).stdout
     assert from_stdin == from_file
     assert np.max(np.abs(read_csv(from_mcap) - read_csv(from_file))) < 1e-6
+
+
+def test_against_the_simulators_truth(tmp_path):
+    """`imutool simulate` writes its own truth: an independent check of conventions and of the whole pipe."""
+    from imutool.fusion.evaluation import evaluate
+
+    for scenario, duration in (("static", "5"), ("random", "30")):
+        run_imutool("simulate", scenario, "--duration", duration, "--ideal", "--mag-rate", "25",
+                    "-o", tmp_path / f"{scenario}.mcap", "--truth", tmp_path / f"{scenario}-truth.csv", check=True)
+    cases = [("static", "ecompass", "ned", 0.01), ("static", "madgwick", "enu", 0.01), ("static", "vqf", "ned", 0.01),
+             ("random", "mahony", "enu", 5.0), ("random", "vqf", "ned", 5.0)]
+    for scenario, algorithm, frame, limit in cases:
+        out = tmp_path / f"{scenario}-{algorithm}.csv"
+        run_imutool("fuse", tmp_path / f"{scenario}.mcap", "-a", algorithm, "--frame", frame, "-o", out, check=True)
+        truth = imutool.load_orientation(tmp_path / f"{scenario}-truth.csv")
+        result = evaluate(imutool.load_orientation(out), truth, t0=5 if scenario == "random" else None)
+        assert result["rmse" if scenario == "random" else "max"]["total"] < limit, (scenario, algorithm, result)
