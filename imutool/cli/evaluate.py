@@ -33,14 +33,15 @@ def command(estimate, truth, t0, t1, as_json):
         return
     from rich.table import Table
 
-    table = Table(title=f"{estimate} vs {truth}: {result['samples']} samples, "
-                        f"{result['from']:.3f}–{result['to']:.3f} s")
+    table = Table()
     table.add_column("error (deg)")
     for kind in ("total", "heading", "inclination"):
         table.add_column(kind, justify="right")
     for stat in ("rmse", "mean", "max"):
         table.add_row(stat, *(f"{result[stat][k]:.3f}" for k in ("total", "heading", "inclination")))
     con = console()
+    con.print(f"{estimate} vs {truth}: {result['samples']} samples, {result['from']:.3f}–{result['to']:.3f} s "
+              f"({result['frame'].upper()})", markup=False, highlight=False)
     con.print(table)
     if result["unpaired"]:
         con.print(f"note: {result['unpaired']} estimate samples have no truth sample at the same time",
