@@ -121,12 +121,12 @@ def end_to_end(rec, workdir: Path) -> dict:
     exe = Path(sys.executable).with_name("imutool")
     cmd = [str(exe) if exe.exists() else sys.executable] + ([] if exe.exists() else ["-m", "imutool"])
     results = {}
-    for algorithm in ("madgwick", "vqf"):
+    for algorithm in (None, "madgwick"):
         out = workdir / f"ori-{algorithm}.csv"
-        wall = best_of(lambda: subprocess.run(cmd + ["fuse", str(source), "-a", algorithm, "-o", str(out)],
-                                              check=True), 2)
+        args = cmd + ["fuse", str(source), "-o", str(out)] + (["-a", algorithm] if algorithm else [])
+        wall = best_of(lambda: subprocess.run(args, check=True), 2)
         assert len(formats.load_orientation(out)) == len(rec)
-        results[f"imutool fuse {source.suffix[1:].upper()}→CSV, {algorithm}"] = (
+        results[f"imutool fuse {source.suffix[1:].upper()}→CSV, {algorithm or 'default'}"] = (
             len(rec) / wall, f"{wall:.2f} s wall, {source.stat().st_size / 1e6:.0f} MB in")
     return results
 

@@ -244,6 +244,9 @@ def test_gap_reinitialises_and_is_reported():
     assert angle_deg(ori.quat[1000], truth[1300]) < 1e-6  # fresh TRIAD start at the first sample after
     no_restart = fuse(gap, "madgwick", restart_gap=10)
     assert no_restart.meta["restarts"] == [] and angle_deg(no_restart.quat[1000], truth[1300]) > 5
+    assert fuse(gap, "madgwick").meta["restart_gap"] == 0.5
+    slow = Recording(rec.time[::20], rec.acc[::20], rec.gyr[::20], rec.mag[::20], rec.time[::20])  # 5 Hz
+    assert fuse(slow, "madgwick").meta["restarts"] == [] and fuse(slow).meta["restart_gap"] == pytest.approx(2.0)
 
 
 def test_nan_samples_hold_or_skip_and_never_poison():

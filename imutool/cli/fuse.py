@@ -32,8 +32,8 @@ def _params(values) -> dict:
 @click.option("--mag/--no-mag", "use_mag", default=None,
               help="--mag: require the magnetometer (9D; an error without one); --no-mag: ignore it (6D, heading "
                    "relative). Default: use it when the recording has one.")
-@click.option("--restart-gap", type=float, default=0.5, show_default=True, metavar="S",
-              help="A gap longer than this re-initialises the filter.")
+@click.option("--restart-gap", type=float, metavar="S",
+              help="A gap longer than this re-initialises the filter (default: 0.5 s or 10 sample periods).")
 @click.option("-o", "--output", default="-", show_default=True, metavar="OUT",
               help="Output file (.csv or .mcap), '-' for stdout, or a directory DIR/ (one file per input).")
 @click.option("--format", "out_format", type=click.Choice(["csv", "mcap"]),
@@ -61,7 +61,7 @@ def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap,
         return
     if not inputs:
         raise click.UsageError("give at least one INPUT (or --list)")
-    if restart_gap <= 0:
+    if restart_gap is not None and restart_gap <= 0:
         raise click.BadParameter("must be positive seconds", param_hint="--restart-gap")
     algo = registry.get(algorithm)
     # fuse()'s own options; the algorithm's parameters go in options["params"]
@@ -153,7 +153,7 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     if ori.meta["restarts"]:
         times = ", ".join(f"{t:.3f}" for t in ori.meta["restarts"][:5])
         more = " …" if len(ori.meta["restarts"]) > 5 else ""
-        notes.append(f"{len(ori.meta['restarts'])} gap(s) longer than {options['restart_gap']} s: "
+        notes.append(f"{len(ori.meta['restarts'])} gap(s) longer than {ori.meta['restart_gap']:g} s: "
                      f"re-initialised at t = {times}{more} s")
     if ori.meta["unknown"]:
         notes.append(f"{ori.meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")

@@ -23,20 +23,21 @@ from imutool.recording import Recording
 
 __all__ = ["fuse", "algorithms", "madgwick", "mahony", "ecompass", "triad", "RESTART_GAP"]
 
-#: seconds without a sample after which the filter restarts from the accelerometer (+ magnetometer);
-#: not called max_gap because an algorithm may have a parameter of that name (ekf does)
+#: seconds without a sample after which the filter restarts from the accelerometer (+ magnetometer), or
+#: 10 sample periods for slow recordings; not called max_gap: an algorithm may have a parameter of that name
 RESTART_GAP = 0.5
 
 
 def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned", calibration=None,
-         mag: bool | None = None, restart_gap: float = RESTART_GAP, **params) -> Orientation:
+         mag: bool | None = None, restart_gap: float | None = None, **params) -> Orientation:
     """Orientation (body→earth in ``frame``, "ned" or "enu") of every IMU sample of ``recording``.
 
     ``algorithm``: a registry name (None → the most accurate on BROAD, ``registry.default()``);
     ``params``: its parameters (``imutool fuse --list``).
     ``calibration``: a Calibration or a YAML path, applied first (``recording`` itself is not modified).
     ``mag``: None uses the magnetometer when the recording has one; True requires it; False runs 6D.
-    A gap longer than ``restart_gap`` s re-initialises the filter; the restart times are in ``meta["restarts"]``.
+    A gap longer than ``restart_gap`` s (None: 0.5 s or 10 sample periods, the longer) re-initialises the
+    filter; the restart times are in ``meta["restarts"]``.
     NaN samples: NaN gyro holds the orientation, NaN acc/mag skips that correction; rows before the first
     usable accelerometer sample are NaN (``meta["unknown"]`` counts them).
     """
@@ -45,7 +46,7 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
     frame = frame.lower()
     if frame not in rotations.FRAMES:
         raise ImutoolError(f"unknown earth frame {frame!r} (choose from ned, enu)")
-    if not restart_gap > 0:
+    if restart_gap is not None and not restart_gap > 0:
         raise ImutoolError(f"restart_gap must be positive seconds, got {restart_gap!r}")
     if len(recording) == 0:
         raise ImutoolError("recording has no IMU samples")
@@ -56,6 +57,8 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
         recording = calibration.apply(recording)
     recording = _choose_mag(recording, algo, mag)
     dt = arrays.timesteps(recording.time)
+    if restart_gap is None:
+        restart_gap = max(RESTART_GAP, 10 * float(np.median(dt)))
     starts = np.concatenate([[0], np.flatnonzero(dt[1:] > restart_gap) + 1, [len(recording)]])
     if len(starts) == 2:
         quat = algo.run(recording, values)
