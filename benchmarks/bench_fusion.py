@@ -2,7 +2,7 @@
 
     python benchmarks/bench_fusion.py [--samples 1000000] [--skip-e2e]
 
-In-process samples/s (best of 3, wall clock) on one synthetic 100 Hz recording. The peers: vqf (C++ batch),
+In-process samples/s (best of 5 interleaved rounds, wall clock) on one synthetic 100 Hz recording. The peers: vqf (C++ batch),
 imufusion (C, one Python call per sample) and ahrs (pure Python) — the last two run on a subset and are
 extrapolated (said so in the table). End to end: `imutool fuse` on a MCAP of the same samples → CSV file.
 """
@@ -70,17 +70,23 @@ def ours(rec):
         algo = registry.get("ekf")
         params = algo.resolve({})
         rows["ekf 9D"] = lambda: algo.run(rec, params)
-    rows["fuse() default (vqf)"] = lambda: fusion.fuse(rec)
+    rows[f"fuse() default ({registry.default()})"] = lambda: fusion.fuse(rec)
     rows["fuse() madgwick, NED out"] = lambda: fusion.fuse(rec, "madgwick")
-    return {name: (len(rec) / best_of(fn), "") for name, fn in rows.items()}
+    return rows
 
 
-def peers(rec, subset_imufusion=50_000, subset_ahrs=5_000):
-    import vqf
+def interleaved(rows: dict, n: int, rounds: int = 5) -> dict:
+    """Best time of each row over ``rounds`` round-robin passes (so a load spike hits every row alike)."""
+    best = {name: float("inf") for name in rows}
+    for _ in range(rounds):
+        for name, fn in rows.items():
+            best[name] = min(best[name], best_of(fn, 1))
+    return {name: (n / seconds, "") for name, seconds in best.items()}
 
+
+def slow_peers(rec, subset_imufusion=50_000, subset_ahrs=5_000):
     out = {}
     mag = rec.mag_held()
-    out["vqf 9D (C++ batch)"] = (len(rec) / best_of(lambda: vqf.VQF(0.01).updateBatch(rec.gyr, rec.acc, mag)), "")
     try:
         import imufusion
     except ImportError:
@@ -137,12 +143,17 @@ def main(argv=None):
     parser.add_argument("--skip-e2e", action="store_true")
     args = parser.parse_args(argv)
     rec = recording(args.samples)
-    rows = {**ours(rec), **peers(rec)}
+    import vqf
+
+    mag = rec.mag_held()
+    fast = {**ours(rec), "vqf 9D (C++ batch)": lambda: vqf.VQF(0.01).updateBatch(rec.gyr, rec.acc, mag)}
+    rows = {**interleaved(fast, len(rec)), **slow_peers(rec)}
     if not args.skip_e2e:
         with tempfile.TemporaryDirectory() as tmp:
             rows.update(end_to_end(rec, Path(tmp)))
     vqf_rate = rows["vqf 9D (C++ batch)"][0]
-    print(f"{args.samples} samples at 100 Hz, {os.cpu_count()} CPUs, best of 3 (peers' subsets: 1 run)\n")
+    print(f"{args.samples} samples at 100 Hz, {os.cpu_count()} CPUs, best of 5 interleaved rounds "
+          f"(imufusion/ahrs subsets: 1 run; end to end: best of 2)\n")
     print(f"| {'what':34} | {'M samples/s':>11} | {'× vqf':>6} | note |")
     print(f"|{'-' * 36}|{'-' * 13}|{'-' * 8}|------|")
     for name, (rate, note) in rows.items():

@@ -14,7 +14,7 @@ def vectors(name: str, value, n: int | None = None) -> np.ndarray:
     if array.ndim != 2 or array.shape[1] != 3 or (n is not None and len(array) != n):
         want = f"({n}, 3)" if n is not None else "(N, 3)"
         raise ImutoolError(f"{name}: expected shape {want}, got {array.shape}")
-    if np.isinf(array).any():
+    if not np.isfinite(array.sum()) and np.isinf(array).any():  # the sum is the cheap test (NaN: look closer)
         bad = np.flatnonzero(np.isinf(array).any(axis=1))
         raise ImutoolError(f"{name}: infinite value at sample {bad[0]}")
     return array
@@ -40,7 +40,7 @@ def step_array(dt, n: int) -> np.ndarray:
     """dt given as a scalar or (N,) array of seconds → (N,) float64, positive from sample 1 on (dt[0] is
     not used: the filters start at sample 0 from their initial orientation)."""
     steps = np.array(np.broadcast_to(np.asarray(dt, dtype=np.float64), (n,)))
-    if n > 1:
+    if n > 1 and not (steps[1:].min() > 0 and np.isfinite(steps[1:].sum())):
         bad = np.flatnonzero(~(np.isfinite(steps[1:]) & (steps[1:] > 0)))
         if bad.size:
             raise ImutoolError(f"dt must be positive and finite, got {steps[bad[0] + 1]!r} at sample {bad[0] + 1}")
