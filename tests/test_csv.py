@@ -80,6 +80,26 @@ def test_foreign_semicolon_file_with_units(tmp_path):
                                            "gy": "GyrY", "gz": "GyrZ", "mx": "MagX", "my": "MagY", "mz": "MagZ"}}
 
 
+def test_decimal_comma_with_semicolons(tmp_path):
+    text = "time;ax;ay;az;gx;gy;gz\n0,5;-1,25;0;9,81;1e-3;0,000001;2,5E-2\n"
+    rec = read(write_text(tmp_path, text))
+    assert rec.time.tolist() == [0.5]
+    assert rec.acc.tolist() == [[-1.25, 0.0, 9.81]] and rec.gyr.tolist() == [[1e-3, 1e-6, 2.5e-2]]
+
+
+def test_header_errors_show_garbage_safely(tmp_path):
+    path = write_text(tmp_path, bytes(range(1, 9)) + b"," + b"x" * 100 + b"," * 30 + b"\n", mode="wb")
+    with pytest.raises(ImutoolError) as info:
+        read(path)
+    assert str(info.value).isprintable() and "…" in str(info.value) and len(str(info.value)) < 400
+
+
+def test_a_header_name_mapped_twice_is_an_error(tmp_path):
+    path = write_text(tmp_path, "t,X,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n")
+    with pytest.raises(ImutoolError, match="'X' is mapped to both ax and mx"):
+        read(path, columns={"time": "t", "ax": "X", "mx": "X"})
+
+
 @pytest.mark.parametrize("separator", ["\t", " ", "  \t "])
 def test_tab_and_blank_separated_files(tmp_path, separator):
     rows = ["time ax ay az gx gy gz", " 0 1 2 3 4 5 6 ", "0.5 -1 -2 -3 -4 -5 -6"]

@@ -9,6 +9,7 @@
  *     too few fields, extra non-empty fields) stops parsing unless skip_bad; first_bad is None or
  *     (line_index, field_index, token bytes, reason) with reason 0 = not a number, 1 = too few fields,
  *     2 = too many fields. ``delim`` is the byte code of the separator; 32 (space) means runs of blanks.
+ *     Unless the separator is ',', a decimal comma ("9,81") is read as a decimal point.
  *
  * format_rows(values, ncols, specs, delim) -> bytes
  *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines. specs[j] < 0: the
@@ -51,8 +52,8 @@ static long double half_gap(double ax, long double r) {
     return h;
 }
 
-/* Parse [s, end) as a number; return 0 on success. */
-static int parse_number(const char *s, const char *end, double *value) {
+/* Parse [s, end) as a number; with decimal_comma a ',' may stand for the decimal point. */
+static int parse_number(const char *s, const char *end, double *value, int decimal_comma) {
     const char *p = s;
     int negative = 0;
     if (p < end && (*p == '+' || *p == '-')) {
@@ -66,7 +67,7 @@ static int parse_number(const char *s, const char *end, double *value) {
         if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; } else { exp10++; if (*p != '0') goto slow; }
         p++; any = 1;
     }
-    if (p < end && *p == '.') {
+    if (p < end && (*p == '.' || (decimal_comma && *p == ','))) {
         p++;
         if (digits == 0) while (p < end && *p == '0') { p++; exp10--; any = 1; }
         while (p < end && *p >= '0' && *p <= '9') {
@@ -109,6 +110,9 @@ slow: {
         if (n >= sizeof buffer) return -1;
         memcpy(buffer, s, n);
         buffer[n] = 0;
+        if (decimal_comma)
+            for (size_t i = 0; i < n; i++)
+                if (buffer[i] == ',') buffer[i] = '.';
         char *stop = NULL;
         double d = PyOS_string_to_double(buffer, &stop, NULL);
         if (PyErr_Occurred()) { PyErr_Clear(); return -1; }
@@ -179,7 +183,7 @@ static PyObject *parse(PyObject *self, PyObject *args) {
             }
             if (field < nfields) {
                 Py_ssize_t column = colmap[field];
-                if (column >= 0 && fend > f && parse_number(f, fend, &row[column]) != 0) {
+                if (column >= 0 && fend > f && parse_number(f, fend, &row[column], delim != ',') != 0) {
                     reason = 0; bad_start = f; bad_end = fend; break;
                 }
             } else if (fend > f) {

@@ -146,6 +146,8 @@ def _column_map(fields, wanted, columns, name, line, optional=()):
             if key not in optional:
                 missing.append(key if header_name == key else f"{header_name} (for {key})")
             continue
+        if colmap[index] >= 0:
+            raise ImutoolError(f"--columns: {fields[index]!r} is mapped to both {wanted[colmap[index]]} and {key}")
         colmap[index] = out
         found.add(key)
     for group in (("mx", "my", "mz"),):
@@ -153,8 +155,14 @@ def _column_map(fields, wanted, columns, name, line, optional=()):
             missing += [k for k in group if k not in found]
     if missing:
         raise ImutoolError(f"{name} line {line}: header lacks column(s) {', '.join(missing)} "
-                           f"(found: {', '.join(fields) or 'nothing'})")
+                           f"(found: {_shown(fields)})")
     return colmap, found
+
+
+def _shown(fields: list[str], limit: int = 16) -> str:
+    """Header names for an error message: printable, at most ``limit`` of them."""
+    names = [f if f.isprintable() and len(f) <= 40 else repr(f[:40]) for f in fields[:limit]]
+    return ", ".join(names + (["…"] if len(fields) > limit else [])) or "nothing"
 
 
 def _parse_block(data, first_line, capacity, colmap, nout, delimiter, skip, name, header):
@@ -184,7 +192,7 @@ class _Table:
         self.delimiter, self.fields = _split_header(text)
         if _looks_numeric(self.fields):
             raise ImutoolError(f"{name} line {self.header_line}: no header row (expected {','.join(wanted)}, "
-                               f"found numbers: {text[:60]})")
+                               f"found numbers: {_shown([text[:60]])})")
         self.colmap, self.found = _column_map(self.fields, wanted, columns, name, self.header_line, optional)
         self.rows = 0
 
