@@ -181,6 +181,37 @@ def test_incomplete_last_line_of_a_killed_writer_is_dropped_with_a_warning(tmp_p
         read(write_text(tmp_path, text + "\n"))
 
 
+def test_stdin_is_read_in_chunks_into_arrays_not_python_objects(monkeypatch):
+    """Peak memory stays near twice the parsed arrays (chunks + final join): no per-row Python objects,
+    no whole-text copy. 200 k rows as Python lists of floats alone would take > 55 MB."""
+    import io
+    import sys
+    import tracemalloc
+
+    monkeypatch.setattr(csvformat, "CHUNK", 1 << 16)
+    rows = 200_000
+    body = "".join(f"{i / 1000!r},0.25,-0.5,9.75,0.001,0.002,0.003\n" for i in range(rows))
+    reads = []
+
+    class Stdin(io.BytesIO):
+        def read(self, size=-1):
+            reads.append(size)
+            return super().read(size)
+
+    monkeypatch.setattr(sys, "stdin", type("FakeStdin", (), {"buffer": Stdin(("time,ax,ay,az,gx,gy,gz\n" + body)
+                                                                              .encode())})())
+    tracemalloc.start()
+    try:
+        rec = csvformat.read("-")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    parsed = rec.time.nbytes + rec.acc.nbytes + rec.gyr.nbytes
+    assert len(rec) == rows and rec.time[-1] == (rows - 1) / 1000
+    assert max(reads) == 1 << 16 and len(reads) > 100
+    assert peak < 2.5 * parsed, (peak, parsed)
+
+
 def test_skip_bad_rows_counts_and_warns(tmp_path):
     text = ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,abc,5,6\n0.2,1,2,3\n,1,2,3,4,5,6\n"
             "0.3,7,8,9,10,11,12\n")

@@ -325,7 +325,8 @@ def _collect(table: "_Table", skip: bool) -> tuple[dict, int]:
         block = values[imu]
         imu_order.check(block[:, _T], lines[imu])
         for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
-            parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
+            if key != "temperature" or "temperature" in table.found:
+                parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
         if "mx" in table.found:
             has_mag = ~empty[:, _MAG].all(axis=1)
             block = values[has_mag]
