@@ -6,6 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from imutool import rotations
 from imutool.errors import ImutoolError
@@ -140,6 +142,17 @@ def test_formatter_reads_back_exactly_with_python_float():
     back = np.array([[float(v) for v in line.split(",")] for line in text.splitlines()])
     assert np.array_equal(back, values)
     assert text.split(",")[0] == "0.1" and text.splitlines()[1].startswith("0.07,")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=1, max_size=8))
+def test_any_double_survives_format_then_parse(values):
+    table = np.array(values)[None, :]
+    text = _csvformat.format_rows(table, len(values), [-1] * len(values))
+    assert [float(v) for v in text.decode().strip().split(",")] == values
+    out, lines = np.empty((1, len(values))), np.empty(1, dtype=np.int64)
+    assert _csvformat.parse(text, out, lines, range(len(values)), len(values), ord(","), False)[0] == 1
+    assert out[0].tolist() == values
 
 
 @pytest.mark.parametrize("style", [repr, "{:.15g}".format, "{:.17e}".format, "{:.9f}".format])
