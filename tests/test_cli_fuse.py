@@ -120,6 +120,8 @@ def test_list_names_every_algorithm():
     (["-a", "ecompass", "--no-mag"], "needs a magnetometer"),
     (["-c", "{bad_cal}"], "cal.yaml: accelerometer.matrix must have shape (3, 3)"),
     (["{sixd}", "-a", "ecompass"], "no magnetometer samples"),
+    (["{sixd}", "--mag"], "no magnetometer samples, so it cannot run 9D"),
+    (["{inf}"], "inf.csv"),
     (["{dup}"], "dup.csv: time does not advance (duplicate timestamp) at sample 2"),
     (["{nofile}"], "nothing.csv"),
     (["{run}", "{run}"], "need an output directory"),
@@ -132,7 +134,11 @@ def test_bad_input_is_one_line_and_exit_1(data, tmp_path, args, message):
     time = rec.time[:50].copy()
     time[2] = time[1]
     imutool.save(imutool.Recording(time, rec.acc[:50], rec.gyr[:50]), tmp_path / "dup.csv")
-    names = {"bad_cal": tmp_path / "cal.yaml", "sixd": tmp_path / "sixd.csv", "dup": tmp_path / "dup.csv",
+    text = (tmp_path / "sixd.csv").read_text().splitlines()
+    fields = text[5].split(",")
+    fields[2] = "inf"
+    (tmp_path / "inf.csv").write_text("\n".join(text[:5] + [",".join(fields)] + text[6:]) + "\n")
+    names = {"inf": tmp_path / "inf.csv", "bad_cal": tmp_path / "cal.yaml", "sixd": tmp_path / "sixd.csv", "dup": tmp_path / "dup.csv",
              "nofile": tmp_path / "nothing.csv", "run": root / "run.csv"}
     args = [str(a).format(**names) for a in args]
     if not any(a.endswith(".csv") for a in args):
@@ -162,3 +168,14 @@ def test_evaluate_reports_the_broad_metric(data, tmp_path):
     assert part["samples"] == 1000 and part["from"] == pytest.approx(10.0)
     human = run_imutool("evaluate", tmp_path / "est.csv", "--truth", root / "truth.csv", check=True)
     assert human.stdout == b"" and "inclination" in human.stderr
+
+
+def test_stdin_and_mcap_inputs_give_the_same_orientation(data, tmp_path):
+    pytest.importorskip("imutool.formats.mcap")
+    root, rec, _ = data
+    imutool.save(rec, tmp_path / "run.mcap")
+    from_file = run_imutool("fuse", root / "run.csv", "-a", "madgwick", check=True).stdout
+    from_stdin = run_imutool("fuse", "-", "-a", "madgwick", input=(root / "run.csv").read_bytes(), check=True).stdout
+    from_mcap = run_imutool("fuse", tmp_path / "run.mcap", "-a", "madgwick", check=True).stdout
+    assert from_stdin == from_file
+    assert np.max(np.abs(read_csv(from_mcap) - read_csv(from_file))) < 1e-6

@@ -1,6 +1,7 @@
 """MCAP: written as a ROS 2 bag (checked with the mcap library's own reader + mcap_ros2 decoder), ROS 2 bags
 written by mcap_ros2's own writer read back, truncated files, garbage, the streaming writer under SIGKILL."""
 
+import json
 import os
 import signal
 import subprocess
@@ -9,6 +10,8 @@ import textwrap
 import warnings
 
 import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 import pytest
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
@@ -174,7 +177,8 @@ def test_round_trip(tmp_path):
     np.testing.assert_array_equal(back.acc, rec.acc)
     np.testing.assert_array_equal(back.gyr, rec.gyr)
     np.testing.assert_allclose(back.mag, rec.mag, rtol=1e-14)
-    assert {k: v for k, v in back.meta.items() if k != "mcap"} == rec.meta
+    assert {k: v for k, v in back.meta.items() if k not in ("mcap", "source", "format")} == rec.meta
+    assert back.meta["source"] == str(path) and back.meta["format"] == "mcap"
     assert back.meta["mcap"] == {"imu_topic": "/imu/data_raw", "mag_topic": "/imu/mag", "frame_id": "imu_link"}
 
 
@@ -481,3 +485,86 @@ def test_corrupt_chunk_is_an_error_not_a_traceback(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(ImutoolError, match="chunk at byte"):
         imutool.load(path)
+    data = bytearray(path.read_bytes())
+    data[middle:middle + 64] = b"x" * 64
+    compression = first.chunk_start_offset + 9 + 32          # the chunk's compression name, "zstd"
+    assert data[compression:compression + 4] == b"zstd"
+    data[compression:compression + 4] = b"\xff\xfe\xfd\xfc"
+    path.write_bytes(bytes(data))
+    with pytest.raises(ImutoolError, match="unsupported compression"):
+        imutool.load(path)
+    data = bytearray(path.read_bytes())
+    schema_name = data.index(b"sensor_msgs/msg/Imu")
+    data[schema_name - 4:schema_name] = b"\xff\xff\xff\xff"   # the name's length prefix
+    path.write_bytes(bytes(data))
+    with pytest.raises(ImutoolError, match="malformed"):
+        imutool.load(path)
+
+
+def test_damaged_bytes_never_raise_anything_but_imutool_error(tmp_path):
+    """Seeded fuzzing: flipped bytes, overwritten runs and cuts in our file and in a foreign bag."""
+    rng = np.random.default_rng(7)
+    ours, foreign = tmp_path / "ours.mcap", tmp_path / "foreign.mcap"
+    mcapfmt.write(make_recording(n=600), ours)
+    write_foreign_bag(foreign, n=300, chunk_size=8192)
+    for source in (ours, foreign):
+        base = source.read_bytes()
+        for trial in range(45):
+            damaged = bytearray(base)
+            where = int(rng.integers(8, len(base)))
+            if trial % 3 == 0:
+                damaged[where] ^= int(rng.integers(1, 256))
+            elif trial % 3 == 1:
+                damaged[where:where + 50] = rng.integers(0, 256, 50, dtype=np.uint8).tobytes()
+            else:
+                damaged = damaged[:where]
+            for general in (False, True):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    try:
+                        mcapfmt._read(bytes(damaged), "damaged.mcap", ReadOptions(), general=general)
+                    except ImutoolError as error:
+                        assert "\n" not in str(error)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(n=st.integers(1, 400), m=st.integers(0, 200), seed=st.integers(0, 2**32 - 1),
+       repeats=st.booleans())
+def test_round_trip_property(tmp_path, n, m, seed, repeats):
+    """Irregular and repeated times, mag at its own times: both read paths return exactly what was written."""
+    rng = np.random.default_rng(seed)
+    steps = rng.exponential(0.005, n) * (rng.random(n) > 0.2 if repeats else 1)
+    time = 1000.0 + np.cumsum(steps)
+    mag_time = np.sort(rng.uniform(time[0] - 0.1, time[-1] + 0.1, m))
+    rec = Recording(time, rng.normal(0, 5, (n, 3)), rng.normal(0, 2, (n, 3)),
+                    rng.normal(0, 50, (m, 3)), mag_time)
+    path = tmp_path / "p.mcap"
+    mcapfmt.write(rec, path)
+    data = path.read_bytes()
+    for general in (False, True):
+        back = mcapfmt._read(data, "p.mcap", ReadOptions(), general=general)
+        np.testing.assert_allclose(back.time, rec.time, atol=1e-9, rtol=0)
+        np.testing.assert_array_equal(back.acc, rec.acc)
+        np.testing.assert_array_equal(back.gyr, rec.gyr)
+        if m == 0:                     # an empty magnetometer is no magnetometer channel
+            assert back.mag is None and back.mag_time is None
+            continue
+        np.testing.assert_allclose(back.mag_time, rec.mag_time, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(back.mag, rec.mag, rtol=1e-15, atol=0)
+
+
+def test_cli_one_line_errors_and_truncation_warning(tmp_path):
+    if run_imutool("info", "--help").returncode != 0:
+        pytest.skip("the info command is not on this branch yet")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"\x89MCAP0\r\n" + b"\x05" * 40)
+    proc = run_imutool("info", bad)
+    assert proc.returncode == 1 and proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    assert "no sensor_msgs/msg/Imu channel" in proc.stderr
+    full = tmp_path / "full.mcap"
+    mcapfmt.write(make_recording(n=2000), full)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(full.read_bytes()[:len(full.read_bytes()) // 2])
+    proc = run_imutool("info", cut, "--json")
+    assert proc.returncode == 0 and "truncated MCAP" in proc.stderr and "Traceback" not in proc.stderr
+    assert 0 < json.loads(proc.stdout)["samples"] < 2000

@@ -3,13 +3,14 @@
 Error state x = [δθ, δb] (6): q_true = Exp(δθ) ⊗ q with δθ in the earth frame (NED), b_true = b + δb
 (Markley 2003, "Attitude error representations for Kalman filtering"; Solà 2017, "Quaternion kinematics for
 the error-state Kalman filter", §7). Propagation with the bias-corrected gyro, F = [[I, −R·dt], [0, I]],
-Q = diag(σ_g²·dt·I, σ_b²·dt·I). Accelerometer update on the gravity direction (the tilt error that rotates
-R·a/|a| onto up), magnetometer update on the heading only (tilt rows of its gain zeroed, so a magnetic
-disturbance never reaches the inclination). Updates that disagree with the model are rejected — accelerometer:
-| |a| − g | too large or Mahalanobis distance too large (linear acceleration); magnetometer: |m| or the dip angle
-away from the reference of the first sample, or the innovation too large (magnetic disturbance) — and after a
-recovery time without an accepted update the filter trusts the sensor again (the magnetometer adopts the new
-field as its reference). The loop is the C extension ``imutool.fusion._ekf``; equations in docs/ekf.md.
+Q = diag(σ_g²·dt·I, σ_b²·dt·I). Gravity update z = (−a_e,y, a_e,x)/g from a_e = R·a (unnormalised, so linear
+acceleration that averages out does not bias the tilt); heading-only magnetometer update with the tilt rows of
+its gain zeroed (a magnetic disturbance never tilts the estimate directly). Updates that disagree with the
+model are rejected — accelerometer: | |ā| − g | or the Mahalanobis distance of ā too large, ā being the
+specific force low-passed in the earth frame (sustained linear acceleration); magnetometer: |m| or the dip
+away from the reference, or the heading innovation too large (magnetic disturbance) — and after a recovery
+time without an accepted update the sensor is trusted again (the magnetometer adopts the new field as its
+reference). The loop is the C extension ``imutool.fusion._ekf``; equations and decisions in docs/ekf.md.
 """
 
 from __future__ import annotations
@@ -26,19 +27,22 @@ PARAMS = {
     "bias_init": Param(0.5, "1σ of the initial gyro bias (estimate starts at 0), deg/s", 0.0, 100.0),
     "acc_noise": Param(5.0, "1σ accelerometer disagreement with gravity (noise + typical linear acc), m/s²",
                        1e-4, 100.0),
-    "acc_tau": Param(3.0, "time constant of the earth-frame low pass on the accelerometer (0: none), s",
+    "acc_tau": Param(3.0, "time constant of the earth-frame low pass the accelerometer checks use (0: none), s",
                      0.0, 100.0),
-    "acc_shock": Param(1e9, "skip a single accelerometer sample when | |a| − gravity | exceeds this (default off), m/s²",
+    "acc_shock": Param(1e9, "skip a single accelerometer sample when | |a| − gravity | exceeds this "
+                            "(default off), m/s²",
                        0.0, 1e9),
-    "acc_norm_tol": Param(3.0, "reject the accelerometer when | |a| − gravity | exceeds this, m/s²", 0.0, 100.0),
-    "acc_gate": Param(9.21, "reject the accelerometer when its Mahalanobis distance² exceeds this (χ², 2 dof)",
+    "acc_norm_tol": Param(3.0, "reject the accelerometer when | |low-passed a| − gravity | exceeds this, m/s²",
+                          0.0, 100.0),
+    "acc_gate": Param(9.21, "reject the accelerometer when the low-passed tilt's Mahalanobis distance² "
+                            "exceeds this (χ², 2 dof)",
                       0.0, 1e9),
     "acc_recovery": Param(10.0, "after this long without an accepted accelerometer update, accept it again, s",
                           0.0, 1e9),
     "mag_noise": Param(40.0, "1σ heading noise of one magnetometer sample, deg", 1e-3, 180.0),
     "mag_norm_tol": Param(0.05, "reject the magnetometer when |m| departs from the reference by this fraction",
                           0.0, 10.0),
-    "mag_dip_tol": Param(2.0, "reject the magnetometer when the dip angle departs from the reference, deg",
+    "mag_dip_tol": Param(3.0, "reject the magnetometer when the dip angle departs from the reference, deg",
                          0.0, 180.0),
     "mag_gate": Param(9.0, "reject the magnetometer when its heading innovation² / variance exceeds this",
                       0.0, 1e9),
