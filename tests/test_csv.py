@@ -259,6 +259,13 @@ def test_garbage_gives_one_clear_error(tmp_path, text, message):
     assert "\n" not in str(info.value) and "run.csv" in str(info.value)
 
 
+def test_an_orientation_csv_is_not_a_recording(tmp_path):
+    ori = Orientation([0.0], [[1.0, 0, 0, 0]])
+    csvformat.write_orientation(ori, tmp_path / "o.csv")
+    with pytest.raises(ImutoolError, match="this is an orientation CSV, not a recording$"):
+        read(tmp_path / "o.csv")
+
+
 def test_column_map_errors_name_the_problem(tmp_path):
     path = write_text(tmp_path, "t,AccX,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n")
     expected = "lacks column(s) ax, AccY (for ay) (found: t, AccX, ay, az, gx, gy, gz)"

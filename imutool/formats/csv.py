@@ -154,8 +154,11 @@ def _column_map(fields, wanted, columns, name, line, optional=()):
         if found & set(group) and not set(group) <= found:
             missing += [k for k in group if k not in found]
     if missing:
+        kind = ""
+        if set(ORIENTATION_NAMES[:5]) <= {f.lower() for f in fields} and "qw" not in wanted:
+            kind = "; this is an orientation CSV, not a recording"
         raise ImutoolError(f"{name} line {line}: header lacks column(s) {', '.join(missing)} "
-                           f"(found: {_shown(fields)})")
+                           f"(found: {_shown(fields)}){kind}")
     return colmap, found
 
 
