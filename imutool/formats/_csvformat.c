@@ -238,6 +238,18 @@ static char *put_uint(char *o, uint64_t v) {
 }
 
 static long double NP10[28]; /* 10^-i, rounded: only for estimates and half gaps */
+static uint64_t U10[20];
+
+/* x rounded to the nearest integer (|x| < 2^63), without a libm call or an FPU control-word switch. */
+static inline int64_t round_to_int(long double x) {
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+    int64_t r;
+    __asm__("fistpll %0" : "=m"(r) : "t"(x) : "st");
+    return r;
+#else
+    return llrintl(x);
+#endif
+}
 
 /* The shortest of 15/16/17 significant digits of ax > 0 that reads back to ax: ax ~ m * 10^(e - P + 1).
  * scaled = ax * 10^k (k = 16 - e) is known to 2^-64 relative, i.e. to 0.006 units of the 17th digit, so a
@@ -261,7 +273,7 @@ static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
     }
     if (!settled) return -1;
     if (k < 0) scaled = (long double)ax / P10[-k]; /* exact scaling for big values */
-    m17 = (uint64_t)llrintl(scaled);
+    m17 = (uint64_t)round_to_int(scaled);
     long double gap_up = half_gap(ax, 2.0L * ax) * (k >= 0 ? P10[k] : NP10[-k]) * (31.0L / 32);
     long double gap_down = (bits & 0xfffffffffffffULL) ? gap_up : gap_up / 2; /* power of two: closer below */
     uint64_t candidates[2] = {(m17 + 50) / 100, (m17 + 5) / 10};
@@ -272,7 +284,7 @@ static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
             uint64_t m = candidates[i];
             int P = 15 + i;
             *e_out = e;
-            if (m >= (uint64_t)P10[P]) { m /= 10; *e_out = e + 1; } /* rounded up to 10^P */
+            if (m >= U10[P]) { m /= 10; *e_out = e + 1; } /* rounded up to 10^P */
             *m_out = m; *P_out = P;
             return 0;
         }
@@ -431,6 +443,8 @@ PyMODINIT_FUNC PyInit__csvformat(void) {
     P10[0] = 1.0L;
     for (int i = 1; i < 28; i++) P10[i] = P10[i - 1] * 10.0L;
     for (int i = 0; i < 28; i++) NP10[i] = 1.0L / P10[i];
+    U10[0] = 1;
+    for (int i = 1; i < 20; i++) U10[i] = U10[i - 1] * 10;
     POW10D[0] = 1.0;
     for (int i = 1; i < 23; i++) POW10D[i] = POW10D[i - 1] * 10.0;
     for (int i = 0; i < 100; i++) { DIGIT_PAIRS[2 * i] = (char)('0' + i / 10); DIGIT_PAIRS[2 * i + 1] = (char)('0' + i % 10); }
