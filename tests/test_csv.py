@@ -259,6 +259,14 @@ def test_garbage_gives_one_clear_error(tmp_path, text, message):
     assert "\n" not in str(info.value) and "run.csv" in str(info.value)
 
 
+def test_a_sensor_the_file_lacks_is_mapped_to_dash_and_reads_as_nan(tmp_path):
+    path = write_text(tmp_path, "t,x,y,z\n0,0,0,1\n0.5,0,1,0\n")
+    rec = read(path, columns={"time": "t", "ax": "x", "ay": "y", "az": "z", "gx": "-", "gy": "-", "gz": "-"},
+               acc_unit="g")
+    assert rec.acc.tolist() == [[0, 0, G], [0, G, 0]]
+    assert np.isnan(rec.gyr).all() and rec.gyr.shape == (2, 3)
+
+
 def test_an_orientation_csv_is_not_a_recording(tmp_path):
     ori = Orientation([0.0], [[1.0, 0, 0, 0]])
     csvformat.write_orientation(ori, tmp_path / "o.csv")

@@ -5,7 +5,8 @@ A magnetometer sample sits on the row of the IMU sample with the same timestamp;
 at another time has a row of its own with the IMU columns empty. IMU rows must be in time order (else
 an error naming the line); magnetometer samples are sorted by time on reading, because a streaming
 writer may put a batch's mag-only rows after that batch's IMU rows. Foreign files are read through
-``ReadOptions.columns`` (imutool name -> header name) and unit options; the delimiter (``,`` ``;`` tab
+``ReadOptions.columns`` (imutool name -> header name, or "-" for a sensor the file lacks: NaN) and unit
+options; the delimiter (``,`` ``;`` tab
 or blanks) is sniffed from the header. Blank lines and ``#`` comment lines are ignored.
 
 Orientation CSV: optional first line ``# frame: ned`` (or ``enu``/``nwu``; absent means ned), then
@@ -141,6 +142,8 @@ def _column_map(fields, wanted, columns, name, line, optional=()):
     found, missing = set(), []
     for out, key in enumerate(wanted):
         header_name = columns.get(key, key)
+        if header_name == "-":   # "not in this file": the values stay NaN
+            continue
         index = lookup.get(header_name.lower())
         if index is None:
             if key not in optional:
