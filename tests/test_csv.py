@@ -65,12 +65,12 @@ def test_file_without_mag_and_with_temperature_nan_and_comments(tmp_path):
 def test_foreign_semicolon_file_with_units(tmp_path):
     text = ('"t_ms";"AccX";"AccY";"AccZ";"GyrX";"GyrY";"GyrZ";"MagX";"MagY";"MagZ";"status"\n'
             "1000;0;0;1;180;-90;0;0.5;-0.25;0.4;ok\n"
-            "1010;0.5;-1;2;360;0;45;;;;still ok\n")
+            "1009;0.5;-1;2;360;0;45;;;;still ok\n")
     rec = read(write_text(tmp_path, text, "log.txt"),
                columns={"time": "t_ms", "ax": "AccX", "ay": "AccY", "az": "AccZ", "gx": "GyrX", "gy": "GyrY",
                         "gz": "GyrZ", "mx": "MagX", "my": "MagY", "mz": "MagZ"},
                time_unit="ms", acc_unit="g", gyr_unit="deg/s", mag_unit="gauss")
-    np.testing.assert_allclose(rec.time, [1.0, 1.01], rtol=1e-15)
+    assert rec.time.tolist() == [1.0, 1.009]   # divided by 1000: the nearest doubles (1009 * 0.001 is not)
     np.testing.assert_allclose(rec.acc, [[0, 0, G], [0.5 * G, -G, 2 * G]], rtol=1e-15)
     np.testing.assert_allclose(rec.gyr, [[math.pi, -math.pi / 2, 0], [2 * math.pi, 0, math.pi / 4]], rtol=1e-15)
     np.testing.assert_allclose(rec.mag, [[50.0, -25.0, 40.0]], rtol=1e-15)
@@ -393,3 +393,7 @@ def test_orientation_without_frame_line_is_ned_and_euler_optional(tmp_path):
     assert back.frame == "ned" and back.quat.tolist() == [[1, 0, 0, 0], [0.5, 0.5, 0.5, 0.5]]
     with pytest.raises(ImutoolError, match="lacks column"):
         csvformat.read_orientation(str(write_text(tmp_path, "time,w,x,y,z\n0,1,0,0,0\n")))
+    with pytest.raises(ImutoolError, match="line 3: column 'qy' is empty"):
+        csvformat.read_orientation(str(write_text(tmp_path, "time,qw,qx,qy,qz\n0,1,0,0,0\n1,1,0,,0\n")))
+    with pytest.raises(ImutoolError, match="unknown earth frame 'xyz'"):
+        csvformat.read_orientation(str(write_text(tmp_path, "# frame: xyz\ntime,qw,qx,qy,qz\n0,1,0,0,0\n")))

@@ -353,7 +353,11 @@ def _join(pieces, columns):
 
 
 def _scaled(values: np.ndarray, factor: float) -> np.ndarray:
-    if factor != 1.0:
+    """values × factor in place; 1/10^k factors divide by 10^k, so that 7 ms is exactly the double 0.007."""
+    divisor = round(1.0 / factor)
+    if factor < 1.0 and abs(divisor * factor - 1.0) < 1e-15:
+        values /= divisor
+    elif factor != 1.0:
         values *= factor
     return values
 
@@ -365,9 +369,10 @@ def read_orientation(source) -> Orientation:
     with open_input(source) as stream:
         table = _Table(stream, name, ORIENTATION_NAMES[:5], {})
         for values, lines, _ in table.blocks(False):
-            empty = _is_empty(values).any(axis=1)
-            if empty.any():
-                raise ImutoolError(f"{name} line {lines[np.flatnonzero(empty)[0]]}: empty field")
+            empty = np.argwhere(_is_empty(values))
+            if empty.size:
+                row, column = empty[0]
+                raise ImutoolError(f"{name} line {lines[row]}: column {ORIENTATION_NAMES[column]!r} is empty")
             order.check(values[:, 0], lines)
             times.append(values[:, 0])
             quats.append(values[:, 1:5])
