@@ -503,7 +503,8 @@ class RecordingWriter:
     of the same batch can be merged in time order, and are then written and flushed: a killed
     recorder loses at most its last batch (at worst a partial last line, which the reader drops
     with a :class:`TruncatedLineWarning`). ``dest='-'`` writes to stdout. Magnetometer samples given
-    with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own.
+    with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own. The header always
+    has mx,my,mz; ``meta`` is kept on the object but not written (CSV has no place for it).
     """
 
     def __init__(self, dest, meta: dict | None = None, temperature: bool = False):
