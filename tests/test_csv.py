@@ -110,6 +110,14 @@ def test_tab_and_blank_separated_files(tmp_path, separator):
     assert rec.time.tolist() == [0.0, 0.5]
 
 
+def test_quoted_fields_may_hold_the_delimiter(tmp_path):
+    text = ('time,note,ax,ay,az,gx,gy,gz\n'
+            '0,"still, on the ""table""",1,2,3,4,5,6\n'
+            '1, "moved" ,"7",8,9,10,11,12\n')
+    rec = read(write_text(tmp_path, text))
+    assert rec.acc.tolist() == [[1, 2, 3], [7, 8, 9]] and rec.gyr[1].tolist() == [10, 11, 12]
+
+
 def test_utf8_bom_and_upper_case_header(tmp_path):
     path = write_text(tmp_path, "\ufeffTime,AX,AY,AZ,GX,GY,GZ\n0,1,2,3,4,5,6\n".encode(), mode="wb")
     assert read(path).acc.tolist() == [[1, 2, 3]]

@@ -175,11 +175,18 @@ static PyObject *parse(PyObject *self, PyObject *args) {
                 fend = q;
                 while (q < line_end && (*q == ' ' || *q == '\t')) q++;
             } else {
-                while (q < line_end && *q != delim) q++;
-                fend = q;
-                while (f < fend && is_blank(*f)) f++;
-                while (fend > f && is_blank(fend[-1])) fend--;
-                if (fend - f >= 2 && *f == '"' && fend[-1] == '"') { f++; fend--; }
+                while (f < line_end && is_blank(*f)) f++;
+                if (f < line_end && *f == '"') { /* quoted: a delimiter inside does not split; "" is a quote */
+                    q = ++f;
+                    while (q < line_end && !(*q == '"' && !(q + 1 < line_end && q[1] == '"'))) q += (*q == '"') ? 2 : 1;
+                    fend = q;
+                    while (q < line_end && *q != delim) q++;
+                } else {
+                    q = f;
+                    while (q < line_end && *q != delim) q++;
+                    fend = q;
+                    while (fend > f && is_blank(fend[-1])) fend--;
+                }
             }
             if (field < nfields) {
                 Py_ssize_t column = colmap[field];
