@@ -9,7 +9,8 @@
  *     too few fields, extra non-empty fields) stops parsing unless skip_bad; first_bad is None or
  *     (line_index, field_index, token bytes, reason) with reason 0 = not a number, 1 = too few fields,
  *     2 = too many fields. ``delim`` is the byte code of the separator; 32 (space) means runs of blanks.
- *     Unless the separator is ',', a decimal comma ("9,81") is read as a decimal point.
+ *     Unless the separator is ',', a decimal comma ("9,81") is read as a decimal point. Fields may be
+ *     quoted ("a, b" with "" for a quote); a quoted field does not span lines.
  *
  * format_rows(values, ncols, specs, delim) -> bytes
  *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines. specs[j] < 0: the
