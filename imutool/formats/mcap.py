@@ -463,7 +463,7 @@ def write_orientation(orientation, dest) -> None:
     """Write ``/imu/data`` (sensor_msgs/msg/Imu with orientation) and ``/tf`` (world → imu_link).
 
     ROS uses ENU world frames (REP-103), so an orientation in NED (or NWU) is re-expressed in ENU first;
-    the metadata record says so (``earth_frame: enu``, ``source_frame``). Angular velocity and linear
+    the metadata record says so (``frame`` and ``earth_frame``: enu, ``source_frame``). Angular velocity and linear
     acceleration are marked "no estimate" (covariance[0] = -1).
     """
     enu = orientation.in_frame("enu") if orientation.frame != "enu" else orientation
@@ -473,7 +473,7 @@ def write_orientation(orientation, dest) -> None:
         imu = container.add_channel(ORIENTATION_TOPIC, IMU_TYPE)
         tf = container.add_channel(TF_TOPIC, TF_TYPE)
         container.add_metadata(METADATA_NAME, _meta_strings(
-            {**orientation.meta, "earth_frame": "enu", "source_frame": orientation.frame}))
+            {**orientation.meta, "frame": "enu", "earth_frame": "enu", "source_frame": orientation.frame}))
         for i0 in range(0, len(enu.time), _BLOCK):
             part = slice(i0, i0 + _BLOCK)
             container.add_messages(imu, _imu_records(enu.time[part], None, None, orientation=xyzw[part]), emit=False)
