@@ -219,6 +219,9 @@ def test_write_to_stdout_pipe_and_read_from_stdin(tmp_path):
     script = "import imutool; r = imutool.load('-'); print(len(r), len(r.mag_time), repr(float(r.acc[5, 1])))"
     out = subprocess.run([sys.executable, "-c", script], input=piped, capture_output=True, check=True).stdout
     assert out.decode().split() == ["800", "200", repr(float(rec.acc[5, 1]))]
+    script = "from imutool.formats import mcap; print(len(mcap.read('/dev/stdin')))"   # a path that is a pipe
+    out = subprocess.run([sys.executable, "-c", script], input=piped, capture_output=True, check=True).stdout
+    assert out.split() == [b"800"]
 
 
 def decoded_bytes(data, tmp_path):

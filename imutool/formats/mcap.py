@@ -16,10 +16,13 @@ complete chunk and a warning. Both paths hold the whole file in memory (stdin is
 
 from __future__ import annotations
 
-import functools
 import json
+import mmap
+import os
+import stat
 import struct
 import sys
+import threading
 import warnings
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -565,11 +568,15 @@ def _scan(data: bytes) -> _Scan:
     return scan
 
 
-@functools.lru_cache(maxsize=1)
+_THREAD = threading.local()
+
+
 def _zstd():
-    """One reused zstandard decompression context."""
-    import zstandard
-    return zstandard.ZstdDecompressor()
+    """A reused zstandard decompression context (one per thread: a context is not thread-safe)."""
+    if not hasattr(_THREAD, "zstd"):
+        import zstandard
+        _THREAD.zstd = zstandard.ZstdDecompressor()
+    return _THREAD.zstd
 
 
 def _decompress(data: bytes, chunk: _Chunk) -> bytes:
@@ -833,11 +840,16 @@ def _xyz(vectors) -> np.ndarray:
 
 
 def _read_source(source) -> tuple[bytes, str]:
+    """The whole input: stdin read to its end; a file memory-mapped, so that chunks of topics that are not
+    read (a robot's camera images) are never loaded."""
     if str(source) == "-":
         return sys.stdin.buffer.read(), "<stdin>"
     try:
         with open(source, "rb") as stream:
-            return stream.read(), str(source)
+            info = os.fstat(stream.fileno())
+            if not stat.S_ISREG(info.st_mode) or not info.st_size:     # a FIFO, /dev/stdin, an empty file
+                return stream.read(), str(source)
+            return mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ), str(source)
     except IsADirectoryError:
         raise ImutoolError(f"{source}: is a directory, not a recording") from None
     except OSError as exc:
@@ -862,7 +874,7 @@ def _read(data: bytes, name: str, options, general: bool = False):
     """Read MCAP bytes; ``general`` forces the mcap-library path (tests compare the two paths)."""
     if not data:
         raise ImutoolError("empty file")
-    if not data.startswith(_MAGIC):
+    if data[:len(_MAGIC)] != _MAGIC:
         raise ImutoolError("not an MCAP file (no MCAP magic at the start)")
     scan = _scan(data)
     complete = scan.data_end        # a cut summary loses no samples
