@@ -11,7 +11,7 @@ ROS 2 bags. Time comes from header.stamp (float64 s); log_time is used only when
 The fast path walks the chunks, decompresses them and views the fixed-layout CDR payloads as numpy
 structured arrays; other layouts (frame_id of varying length, big-endian CDR, unchunked files) go through
 the mcap library's StreamReader + mcap_ros2 decoder. A truncated file (recorder killed) yields every
-complete chunk and a warning. Both paths hold the whole file in memory (stdin is read to its end first).
+complete chunk and a warning. Files are memory-mapped; stdin is read to its end first.
 """
 
 from __future__ import annotations
