@@ -191,3 +191,9 @@ def test_live_mag(tmp_path):
     result = json.loads(proc.stdout)
     assert result["quality"]["coverage_percent"] >= 55
     assert np.linalg.norm(np.array(result["hard_iron"]) - sim.calibration.magnetometer.hard_iron) < 0.5
+
+
+def test_gyro_refuses_a_moving_recording(dance, tmp_path):
+    out = tmp_path / "cal.yaml"
+    one_line_error(run_imutool("calibrate", "gyro", dance[1], "-o", out), "the device moved")
+    assert not out.exists()
