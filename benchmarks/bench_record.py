@@ -121,7 +121,7 @@ def main() -> None:
             naive = run([sys.executable, str(script), device.path, str(naive_out)], device)
             device.stop()
             lines = naive_out.read_text().count("\n") - 2      # minus the banner
-            print(f"pyserial readline() loop (peer baseline), same device and run:")
+            print("pyserial readline() loop (peer baseline), same device and run:")
             print(f"  lines received {lines} of {len(device.sent)}, "
                   f"CPU {naive['cpu_percent']:.1f} % of one core over {naive['wall']:.1f} s wall")
             print(f"  device needed {sending_time(device):.1f} s to send {args.seconds:.0f} s of data")

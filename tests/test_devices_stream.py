@@ -1,7 +1,6 @@
 """devices.stream on a real pty with pyserial: batches, timing, errors, and what closing does."""
 
 import io
-import os
 import select
 import time
 

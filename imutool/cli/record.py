@@ -116,8 +116,8 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
 def _preload(output) -> None:
     import importlib
 
-    import imutool.recording  # noqa: F401 - numpy and the Recording model, used by every batch
     from imutool.formats import format_of
+    importlib.import_module("imutool.recording")     # numpy and the Recording model, used by every batch
     kind = format_of(output) if output != "-" else "csv"
     importlib.import_module(f"imutool.formats.{kind}")
 

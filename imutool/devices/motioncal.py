@@ -12,15 +12,15 @@ by ``Uni:`` is a sample of its own. There are no device timestamps.
 
 from __future__ import annotations
 
-import math
 import re
 
+from imutool import units
 from imutool.devices.base import LineParser, Sample
 
 #: The sketch's own gravity constant (its counts are int(a * 8192 / 9.8)).
 SKETCH_G = 9.8
 _INTEGER = re.compile(r"[-+]?\d+$")
-_DEG = math.pi / 180.0
+_DEG = units.factor("gyr", "deg/s")
 RAW_INT_SCALE = (SKETCH_G / 8192.0, _DEG / 16.0, 0.1)
 RAW_FLOAT_SCALE = (1.0, _DEG, 1.0)
 UNI_SCALE = (1.0, 1.0, 1.0)

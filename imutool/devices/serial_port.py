@@ -21,7 +21,7 @@ def open_port(port: str, baud: int = 115200, timeout: float = READ_TIMEOUT):
     """Open ``port`` (exclusively) at ``baud``; raises :class:`ImutoolError` naming the reason it failed."""
     import serial
 
-    if "://" not in port and not os.path.exists(port):
+    if port.startswith("/") and not os.path.exists(port):      # (COM3 and URL ports are pyserial's to judge)
         known = ", ".join(device for device, _ in list_ports()) or "none found"
         raise ImutoolError(f"{port}: no such serial port (ports on this machine: {known})")
     try:

@@ -11,7 +11,6 @@ the unit WitMotion's later manuals give; ``mag_unit`` overrides it.
 from __future__ import annotations
 
 import datetime
-import math
 import struct
 
 from imutool import units
@@ -21,7 +20,7 @@ HEADER = 0x55
 SIZE = 11
 MANUAL_G = 9.8
 ACC_SCALE = 16.0 * MANUAL_G / 32768.0          # m/s² per count
-GYR_SCALE = 2000.0 / 32768.0 * math.pi / 180.0  # rad/s per count
+GYR_SCALE = 2000.0 / 32768.0 * units.factor("gyr", "deg/s")  # rad/s per count
 KNOWN_TYPES = frozenset(range(0x50, 0x5B))
 _INT16X4 = struct.Struct("<4h")
 
