@@ -249,6 +249,25 @@ def test_mag_outliers_and_disturbances():
     assert np.allclose(field[~sim.mag_disturbed], 50) and not np.allclose(field[sim.mag_disturbed], 50)
 
 
+@pytest.mark.parametrize("scenario", list(SCENARIOS))
+def test_every_scenario_runs_short(scenario):
+    duration = 30 if scenario == "six-pose" else 0.5
+    sim = simulate(scenario, duration=duration, rate=50, mag_rate=20)
+    assert len(sim.recording) == 50 * duration and len(sim.recording.mag) == 20 * duration
+
+
+def test_gaps_lose_samples_but_the_sensor_goes_on():
+    full = simulate("figure8", duration=10, mag_rate=25, seed=15)
+    gapped = simulate("figure8", duration=10, mag_rate=25, seed=15, gaps=[(2.0, 3.5), (7, 7.01)])
+    keep = ~(((full.recording.time >= 2) & (full.recording.time < 3.5)) | (full.recording.time == 7))
+    assert len(gapped.recording) == 1000 - 151 and np.array_equal(gapped.recording.time, full.recording.time[keep])
+    assert np.array_equal(gapped.gyro_bias, full.gyro_bias[keep])        # the random walk went on in the gap
+    assert np.array_equal(gapped.truth.quat, full.truth.quat[keep])
+    assert np.diff(gapped.recording.mag_time).max() == pytest.approx(3.52 - 1.96)
+    with pytest.raises(ImutoolError, match="no IMU samples"):
+        simulate("static", duration=1, gaps=[(0, 2)])
+
+
 def test_saturation_clips_raw_samples():
     sim = simulate("walk", duration=10, errors=SensorErrors(acc_range=12.0, gyro_range=1.0))
     assert np.abs(sim.recording.acc).max() == 12.0 and np.abs(sim.acc_true).max() > 12.0
@@ -322,9 +341,9 @@ def test_cli_ideal_plus_one_error_and_json(imutool, tmp_path):
 
     out = tmp_path / "still.csv"
     proc = imutool("simulate", "static", "--duration", 2, "--ideal", "--gyro-bias", "0.01,0,-0.02", "--mag-rate", 0,
-                   "-o", out, "--json", check=True)
+                   "--gap", "0.5:0.6", "-o", out, "--json", check=True)
     summary = json.loads(proc.stdout)
-    assert summary["samples"] == 200 and summary["mag_samples"] == 0
+    assert summary["samples"] == 190 and summary["mag_samples"] == 0
     rec = api.load(out)
     assert np.allclose(rec.gyr, [0.01, 0.0, -0.02]) and np.allclose(rec.acc, [0, 0, 9.80665])
 
@@ -334,10 +353,89 @@ def test_cli_bad_requests_fail_cleanly(imutool, tmp_path):
     proc = imutool("simulate", "six-pose", "--duration", 5, "-o", out)
     assert proc.returncode == 1 and "too short" in proc.stderr and "Traceback" not in proc.stderr
     assert proc.stderr.count("\n") == 1 and not out.exists()
+    proc = imutool("simulate", "static", "-o", tmp_path / "missing" / "x.csv")
+    assert proc.returncode == 1 and "directory" in proc.stderr and ".part" not in proc.stderr
     proc = imutool("simulate", "static", "--poses", 8, "-o", out)
     assert proc.returncode == 1 and "unknown option 'poses'" in proc.stderr
     proc = imutool("simulate", "static", "--gyro-bias", "1,2", "-o", out)
     assert proc.returncode == 2 and "expected 1 or 3 numbers" in proc.stderr
+    proc = imutool("simulate", "static", "--gap", "3", "-o", out)
+    assert proc.returncode == 2 and "START:END" in proc.stderr
     proc = imutool("simulate", "static", "--mag-disturbance", "oops", "-o", out)
     assert proc.returncode == 2 and "START:END" in proc.stderr
     assert not out.exists()
+
+
+# ------------------------------------------------------------------ sample_data
+
+SAMPLE_DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "sample_data"
+
+
+def test_sample_data_is_small_and_what_make_sh_says():
+    """The committed files match the simulator (re-run sample_data/make.sh after changing it)."""
+    import imutool as api
+    from imutool.calibration.model import load_calibration
+
+    files = sorted(p for p in SAMPLE_DATA.iterdir() if p.suffix in (".mcap", ".csv", ".yaml"))
+    assert len(files) == 12 and all(p.stat().st_size < 2_000_000 for p in files)
+    commands = (SAMPLE_DATA / "make.sh").read_text().replace("\\\n    ", "")
+    readme = (SAMPLE_DATA / "README.md").read_text().replace("\\\n    ", "")
+    for line in commands.splitlines():
+        if line.startswith("$IMUTOOL simulate"):
+            assert line.replace("$IMUTOOL", "imutool") in readme
+    six = api.load(SAMPLE_DATA / "six-pose.mcap")
+    expected = simulate("six-pose", seed=1)
+    assert np.allclose(six.acc, expected.recording.acc, atol=1e-9)
+    assert np.allclose(six.mag, expected.recording.mag, atol=1e-6)
+    truth_cal = load_calibration(SAMPLE_DATA / "six-pose-truth.yaml")
+    assert np.allclose(truth_cal.gyroscope.offset, expected.calibration.gyroscope.offset)
+    figure8 = simulate("figure8", seed=4, duration=30)
+    truth = api.load_orientation(SAMPLE_DATA / "figure8-truth.csv")
+    assert angle_between(truth.quat, figure8.truth.quat).max() < 1e-8
+    assert np.allclose(api.load(SAMPLE_DATA / "figure8.csv").gyr, figure8.recording.gyr, atol=1e-12)
+
+
+def test_imutool_simulate_is_callable_however_it_was_imported():
+    import subprocess
+    import sys
+
+    code = ("import imutool.simulate, imutool; from imutool.simulate import SensorErrors; "
+            "print(len(imutool.simulate('static', duration=1).recording), len(imutool.simulate.simulate('static', duration=2).recording))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["100", "200"]
+    out = subprocess.run([sys.executable, "-c", "import imutool; print(len(imutool.simulate('static', duration=1).recording))"],
+                         capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "100"
+
+
+def test_any_composition_of_factors_has_the_exact_angular_velocity():
+    """Property: random products of the trajectory factors integrate (RK4 on ω) back to themselves."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from imutool.simulate import signals as sg
+
+    def factor(rng, kind):
+        if kind == 0:
+            return sg.Fixed(rng.normal(size=4))
+        if kind == 1:
+            return sg.AxisAngle(rng.normal(size=3), sg.Sines(rng.uniform(-3, 3, (2, 1)), rng.uniform(0.1, 1, 2),
+                                                             rng.uniform(0, 6, (2, 1))))
+        if kind == 2:
+            return sg.RotationVector(sg.Sum(sg.Linear(rng.normal(size=3), rng.normal(size=3)),
+                                            sg.Sines(rng.uniform(-2, 2, (2, 3)), rng.uniform(0.1, 1, 2),
+                                                     rng.uniform(0, 6, (2, 3)))))
+        quats = rng.normal(size=(3, 4))
+        return sg.Keyframes(quats, [(0.2, 1.0), (1.5, 2.6)])
+
+    @settings(max_examples=12, deadline=None)
+    @given(st.integers(0, 2 ** 31), st.lists(st.integers(0, 3), min_size=1, max_size=4))
+    def check(seed, kinds):
+        rng = np.random.default_rng(seed)
+        composed = sg.Compose(*(factor(rng, k) for k in kinds))
+        t = np.arange(6001) * 0.5e-3
+        quat, omega = composed.evaluate(t)
+        integrated = integrate_rk4(quat[0], omega.tolist(), 0.5e-3)
+        assert angle_between(integrated, quat[::2]).max() < 1e-6
+
+    check()

@@ -8,6 +8,9 @@ import click
 
 from imutool.cli.common import input_options
 
+LONG_FILE_BYTES = 16 << 20  # progress is shown for inputs this large …
+LONG_SAMPLES = 200_000      # … or this long
+
 
 def _params(values) -> dict:
     params = {}
@@ -26,7 +29,9 @@ def _params(values) -> dict:
 @click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE", help="Algorithm parameter (repeatable).")
 @click.option("--frame", type=click.Choice(["ned", "enu"]), default="ned", show_default=True,
               help="Earth frame of the output orientation.")
-@click.option("--no-mag", is_flag=True, help="Ignore the magnetometer (6D: heading is relative).")
+@click.option("--mag/--no-mag", "use_mag", default=None,
+              help="--mag: require the magnetometer (9D; an error without one); --no-mag: ignore it (6D, heading "
+                   "relative). Default: use it when the recording has one.")
 @click.option("--max-gap", type=float, default=0.5, show_default=True, metavar="S",
               help="A gap longer than this re-initialises the filter.")
 @click.option("-o", "--output", default="-", show_default=True, metavar="OUT",
@@ -36,7 +41,7 @@ def _params(values) -> dict:
 @click.option("-j", "--jobs", type=click.IntRange(1), help="Inputs processed in parallel (default: CPU count).")
 @click.option("--list", "list_only", is_flag=True, help="List the algorithms and their parameters, then exit.")
 @input_options
-def command(inputs, calibration, algorithm, params, frame, no_mag, max_gap, output, out_format, jobs, list_only,
+def command(inputs, calibration, algorithm, params, frame, use_mag, max_gap, output, out_format, jobs, list_only,
             read_options):
     """Fuse recordings into orientation (time,qw,qx,qy,qz,roll,pitch,yaw).
 
@@ -59,7 +64,7 @@ def command(inputs, calibration, algorithm, params, frame, no_mag, max_gap, outp
     if max_gap <= 0:
         raise click.BadParameter("must be positive seconds", param_hint="--max-gap")
     algo = registry.get(algorithm)
-    options = {"algorithm": algo.name, "frame": frame, "mag": False if no_mag else None, "max_gap": max_gap,
+    options = {"algorithm": algo.name, "frame": frame, "mag": use_mag, "max_gap": max_gap,
                **algo.resolve(_params(params))}
     if calibration:
         from imutool.calibration.model import load_calibration
@@ -106,8 +111,8 @@ class _Stages:
     def __init__(self, con, name):
         self.con, self.name, self.status = con, name, None
 
-    def __call__(self, stage, samples=None):
-        if not self.con.is_terminal or (samples is not None and samples < 200_000):
+    def __call__(self, stage, long: bool):
+        if not self.con.is_terminal or not long:
             return
         if self.status is None:
             self.status = self.con.status(f"{self.name}: {stage}")
@@ -129,13 +134,14 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
 
     stage = stage or (lambda *a, **k: None)
     try:
+        stage("reading", os.path.isfile(source) and os.path.getsize(source) > LONG_FILE_BYTES)
         recording = formats.load(source, read_options)
-        stage("fusing", len(recording))
+        stage("fusing", len(recording) >= LONG_SAMPLES)
         try:
             ori = fuse(recording, calibration=calibration, **options)
         except ImutoolError as exc:
             raise ImutoolError(f"{source}: {exc}") from None
-        stage("writing", len(recording))
+        stage("writing", len(recording) >= LONG_SAMPLES)
         kwargs = {"format": out_format} if out_format else {}
         formats.save_orientation(ori, dest, **kwargs)
     finally:
@@ -204,7 +210,7 @@ def _listing(table) -> str:
 
     lines = []
     for name, algo in table.items():
-        default = "  (default)" if name == registry.DEFAULT else ""
+        default = "  (default)" if name == registry.default() else ""
         lines.append(f"{name}{default}  [{algo.frame.upper()} native{', needs mag' if algo.needs_mag else ''}]")
         lines.append(f"    {algo.doc}")
         for key, param in algo.params.items():

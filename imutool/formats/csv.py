@@ -2,7 +2,9 @@
 
 Recording CSV: header ``time,ax,ay,az,gx,gy,gz[,mx,my,mz][,temperature]`` in s, m/s², rad/s, µT, °C.
 A magnetometer sample sits on the row of the IMU sample with the same timestamp; a magnetometer sample
-at another time has a row of its own with the IMU columns empty. Foreign files are read through
+at another time has a row of its own with the IMU columns empty. IMU rows must be in time order (else
+an error naming the line); magnetometer samples are sorted by time on reading, because a streaming
+writer may put a batch's mag-only rows after that batch's IMU rows. Foreign files are read through
 ``ReadOptions.columns`` (imutool name -> header name) and unit options; the delimiter (``,`` ``;`` tab
 or blanks) is sniffed from the header. Blank lines and ``#`` comment lines are ignored.
 
@@ -13,8 +15,6 @@ Orientation CSV: optional first line ``# frame: ned`` (or ``enu``/``nwu``; absen
 from __future__ import annotations
 
 import csv as _pycsv
-import io
-import os
 import warnings
 
 import numpy as np
@@ -29,19 +29,22 @@ from imutool.recording import Recording
 #: The native recording columns, in file order, and their position in the parsed block.
 NAMES = ("time", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "temperature")
 _T, _ACC, _GYR, _MAG, _TEMP = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10
-_REQUIRED = NAMES[:7]
 ORIENTATION_NAMES = ("time", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw")
 
 CHUNK = 1 << 22            # bytes read per step
 WRITE_BLOCK = 1 << 16      # rows formatted per step
 SHORTEST = -1              # format spec: shortest repr that reads back to the same double
-_EMPTY = np.float64(np.frombuffer(np.uint64(0x7FF8DEAD00000000).tobytes(), np.float64)[0])
-_EMPTY_BITS = np.uint64(0x7FF8DEAD00000000)
+_EMPTY_BITS = np.uint64(0x7FF8DEAD00000000)  # the NaN the C parser puts in an empty field
+_EMPTY = np.array(_EMPTY_BITS).view(np.float64)[()]
 _DELIMITERS = (",", ";", "\t")
 
 
 class SkippedRowsWarning(UserWarning):
     """Rows that did not parse were skipped (``skip_bad_rows``); the count is in ``meta['skipped_rows']``."""
+
+
+class TruncatedLineWarning(UserWarning):
+    """The file ended inside a row (no final newline, too few fields): that row was dropped."""
 
 
 # --------------------------------------------------------------------------- reading
@@ -87,13 +90,18 @@ class _Lines:
         return line
 
     def chunks(self):
-        """Yield (bytes of complete lines, the number of its first line, its count of newlines)."""
+        """Yield (bytes of complete lines, the number of its first line, its count of newlines, False);
+        a last line without newline comes on its own, flagged True."""
         while True:
             more = self.stream.read(CHUNK)
             data = self.carry + more
             if not more:
-                if data:
-                    yield data, self.line, data.count(b"\n")
+                cut = data.rfind(b"\n") + 1
+                if cut:
+                    yield data[:cut], self.line, data.count(b"\n", 0, cut), False
+                    self.line += data.count(b"\n", 0, cut)
+                if data[cut:].strip():
+                    yield data[cut:], self.line, 0, True
                 return
             cut = data.rfind(b"\n")
             if cut < 0:
@@ -101,7 +109,7 @@ class _Lines:
                 continue
             block, self.carry = data[:cut + 1], data[cut + 1:]
             newlines = block.count(b"\n")
-            yield block, self.line, newlines
+            yield block, self.line, newlines, False
             self.line += newlines
 
 
@@ -182,13 +190,25 @@ class _Table:
 
     def blocks(self, skip: bool):
         """Yield (values (k, len(wanted)) with EMPTY for empty fields, 1-based line numbers (k,), skipped)."""
-        for data, first, newlines in self.reader.chunks():
-            values, lines, skipped = _parse_block(data, first, newlines + 1, self.colmap, len(self.wanted), self.delimiter,
-                                                  skip, self.name, self.fields)
+        for data, first, newlines, unterminated in self.reader.chunks():
+            if unterminated and self._cut_off(data, first):
+                continue
+            values, lines, skipped = _parse_block(data, first, newlines + 1, self.colmap, len(self.wanted),
+                                                  self.delimiter, skip, self.name, self.fields)
             self.rows += len(values) + skipped
             yield values, lines, skipped
         if not self.rows:
             raise ImutoolError(f"{self.name}: no data rows after the header (line {self.header_line})")
+
+    def _cut_off(self, line: bytes, number: int) -> bool:
+        """True (and a warning) when the unterminated last line has too few fields: a writer killed mid-row."""
+        out, lines = np.empty((1, len(self.wanted))), np.empty(1, dtype=np.int64)
+        _, _, bad = _csvformat.parse(line, out, lines, self.colmap, len(self.wanted), ord(self.delimiter), False)
+        if bad is None or bad[3] != 1:
+            return False
+        warnings.warn(f"{self.name} line {number}: dropped an incomplete last line ({bad[1]} of {len(self.fields)}"
+                      f" fields; was the writer killed?)", TruncatedLineWarning, stacklevel=4)
+        return True
 
 
 def _is_empty(values) -> np.ndarray:
@@ -213,11 +233,13 @@ def _check_rows(values, lines, found, name, skip):
 
 
 class _Monotonic:
-    """Checks, chunk by chunk, that a time column never goes backwards (naming file and line)."""
+    """Checks, chunk by chunk, that a time column never goes backwards (naming file and line);
+    with ``strict=False`` it only notes that it did (``self.sorted`` False)."""
 
-    def __init__(self, name: str, what: str = ""):
-        self.name, self.what = name, what
+    def __init__(self, name: str, what: str = "", strict: bool = True):
+        self.name, self.what, self.strict = name, what, strict
         self.last_time, self.last_line = None, None
+        self.sorted = True
 
     def check(self, time: np.ndarray, lines: np.ndarray) -> None:
         if not len(time):
@@ -225,6 +247,11 @@ class _Monotonic:
         bad = np.flatnonzero(~np.isfinite(time))
         if bad.size:
             raise ImutoolError(f"{self.name} line {lines[bad[0]]}: {self.what}time is not finite")
+        if not self.strict:
+            if (self.last_time is not None and time[0] < self.last_time) or (np.diff(time) < 0).any():
+                self.sorted = False
+            self.last_time = max(time.max(), self.last_time if self.last_time is not None else -np.inf)
+            return
         if self.last_time is not None:
             time, lines = np.concatenate([[self.last_time], time]), np.concatenate([[self.last_line], lines])
         back = np.flatnonzero(np.diff(time) < 0)
@@ -245,54 +272,63 @@ def read(source, options=None) -> Recording:
     """
     from imutool.formats import ReadOptions
     options = options or ReadOptions()
-    name, skip = _name(source), options.skip_bad_rows
+    name = _name(source)
     scale = {key: units.factor(key, getattr(options, f"{key}_unit")) for key in ("time", "acc", "gyr", "mag")}
-    parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
-    imu_order, mag_order = _Monotonic(name), _Monotonic(name, "magnetometer ")
-    skipped = 0
     with open_input(source) as stream:
         table = _Table(stream, name, NAMES, options.columns, optional=NAMES[7:])
-        found = table.found
-        for values, lines, n in table.blocks(skip):
-            keep = _check_rows(values, lines, found, name, skip)
-            if not keep.all():
-                n += int((~keep).sum())
-                values, lines = values[keep], lines[keep]
-            skipped += n
-            empty = _is_empty(values)
-            imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
-            values[empty] = np.nan
-            block = values[imu]
-            imu_order.check(block[:, _T], lines[imu])
-            for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
-                parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
-            if "mx" in found:
-                has_mag = ~empty[:, _MAG].all(axis=1)
-                block = values[has_mag]
-                mag_order.check(block[:, _T], lines[has_mag])
-                parts["mag_time"].append(np.ascontiguousarray(block[:, _T]))
-                parts["mag"].append(np.ascontiguousarray(block[:, _MAG]))
-    joined = {key: _join(pieces, 3 if key in ("acc", "gyr", "mag") else None) for key, pieces in parts.items()}
-    if not len(joined["time"]) and not len(joined["mag_time"]):
+        data, skipped = _collect(table, options.skip_bad_rows)
+    if not len(data["time"]) and not len(data["mag_time"]):
         raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
-    meta = {"source": name, "format": "csv",
-            "raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
-                          "mag": options.mag_unit}}
+    meta = {"raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
+                          "mag": options.mag_unit},
+            "csv": {"delimiter": table.delimiter, "header": table.fields}}
     if options.columns:
-        meta["columns"] = dict(options.columns)
-    if skip:
+        meta["csv"]["columns"] = dict(options.columns)
+    if options.skip_bad_rows:
         meta["skipped_rows"] = skipped
         if skipped:
             warnings.warn(f"{name}: skipped {skipped} bad row(s)", SkippedRowsWarning, stacklevel=2)
-    has_mag = "mx" in found
+    has_mag = "mx" in table.found
     try:
-        return Recording(_scaled(joined["time"], scale["time"]), _scaled(joined["acc"], scale["acc"]),
-                         _scaled(joined["gyr"], scale["gyr"]),
-                         _scaled(joined["mag"], scale["mag"]) if has_mag else None,
-                         _scaled(joined["mag_time"], scale["time"]) if has_mag else None,
-                         joined["temperature"] if "temperature" in found else None, meta)
+        return Recording(_scaled(data["time"], scale["time"]), _scaled(data["acc"], scale["acc"]),
+                         _scaled(data["gyr"], scale["gyr"]),
+                         _scaled(data["mag"], scale["mag"]) if has_mag else None,
+                         _scaled(data["mag_time"], scale["time"]) if has_mag else None,
+                         data["temperature"] if "temperature" in table.found else None, meta)
     except ImutoolError as exc:
         raise ImutoolError(f"{name}: {exc}") from None
+
+
+def _collect(table: "_Table", skip: bool) -> tuple[dict, int]:
+    """All blocks of ``table`` split into IMU samples (rows with an IMU value or a temperature) and
+    magnetometer samples (rows with mx,my,mz), in file units; returns (arrays by name, skipped rows)."""
+    parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
+    imu_order, mag_order = _Monotonic(table.name), _Monotonic(table.name, "magnetometer ", strict=False)
+    skipped = 0
+    for values, lines, n in table.blocks(skip):
+        keep = _check_rows(values, lines, table.found, table.name, skip)
+        if not keep.all():
+            n += int((~keep).sum())
+            values, lines = values[keep], lines[keep]
+        skipped += n
+        empty = _is_empty(values)
+        values[empty] = np.nan
+        imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
+        block = values[imu]
+        imu_order.check(block[:, _T], lines[imu])
+        for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
+            parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
+        if "mx" in table.found:
+            has_mag = ~empty[:, _MAG].all(axis=1)
+            block = values[has_mag]
+            mag_order.check(block[:, _T], lines[has_mag])
+            parts["mag_time"].append(np.ascontiguousarray(block[:, _T]))
+            parts["mag"].append(np.ascontiguousarray(block[:, _MAG]))
+    data = {key: _join(pieces, 3 if key in ("acc", "gyr", "mag") else None) for key, pieces in parts.items()}
+    if not mag_order.sorted:   # mag-only rows written after later IMU rows: put the samples in time order
+        order = np.argsort(data["mag_time"], kind="stable")
+        data["mag_time"], data["mag"] = data["mag_time"][order], data["mag"][order]
+    return data, skipped
 
 
 def _join(pieces, columns):
@@ -326,66 +362,85 @@ def read_orientation(source) -> Orientation:
         if key.strip().lower() == "frame":
             frame = value.strip().lower()
     try:
-        return Orientation(_join(times, None), _join(quats, 4), frame, {"source": name})
+        return Orientation(_join(times, None), _join(quats, 4), frame)
     except ImutoolError as exc:
         raise ImutoolError(f"{name}: {exc}") from None
 
 
 # --------------------------------------------------------------------------- writing
 
-def _write_table(stream, header: str, table: np.ndarray, specs) -> None:
+def _write_blocks(stream, header: str, blocks, specs) -> None:
     stream.write(header.encode() + b"\n")
+    for block in blocks:
+        stream.write(_csvformat.format_rows(block, block.shape[1], specs))
+
+
+def _table_blocks(table: np.ndarray):
     table = np.ascontiguousarray(table, dtype=np.float64)
     for start in range(0, len(table), WRITE_BLOCK):
-        stream.write(_csvformat.format_rows(table[start:start + WRITE_BLOCK], table.shape[1], specs))
+        yield table[start:start + WRITE_BLOCK]
 
 
-def _merged_table(recording: Recording) -> tuple[list[str], np.ndarray]:
-    """The recording as CSV rows: IMU rows (with the mag sample of the same time) and mag-only rows."""
+def _columns(recording: Recording) -> list[str]:
     names = list(NAMES[:7])
-    has_mag = recording.mag is not None
-    has_temp = recording.temperature is not None
-    if has_mag:
+    if recording.mag is not None:
         names += ["mx", "my", "mz"]
-    if has_temp:
+    if recording.temperature is not None:
         names.append("temperature")
-    n = len(recording.time)
-    imu = np.full((n, len(names)), _EMPTY)
-    imu[:, 0], imu[:, 1:4], imu[:, 4:7] = recording.time, recording.acc, recording.gyr
-    if has_temp:
-        imu[:, -1] = recording.temperature
-    if not has_mag or not len(recording.mag_time):
-        return names, imu
-    mag_time, mag = recording.mag_time, recording.mag
-    j = np.searchsorted(mag_time, recording.time, side="left")
+    return names
+
+
+def _recording_blocks(recording: Recording, width: int):
+    """The recording as blocks of CSV rows: IMU rows (carrying the mag sample of the same time, if any)
+    and, for magnetometer samples at other times, mag-only rows after the IMU rows of equal or earlier time."""
+    n, time = len(recording.time), recording.time
+    mag_time = recording.mag_time if recording.mag is not None else np.empty(0)
+    mag = recording.mag if recording.mag is not None else np.empty((0, 3))
+    j = np.searchsorted(mag_time, time, side="left")
     match = j < len(mag_time)
-    match[match] = mag_time[j[match]] == recording.time[match]
+    match[match] = mag_time[j[match]] == time[match]
     rows = np.flatnonzero(match)
     mags, first = np.unique(j[rows], return_index=True)   # one mag sample per IMU row, the first at that time
     rows = rows[first]
-    imu[rows, 7:10] = mag[mags]
     alone = np.ones(len(mag_time), dtype=bool)
     alone[mags] = False
-    extra = np.full((int(alone.sum()), len(names)), _EMPTY)
-    extra[:, 0], extra[:, 7:10] = mag_time[alone], mag[alone]
-    table = np.concatenate([imu, extra])
-    order = np.argsort(table[:, 0], kind="stable")   # equal times: IMU rows first
-    return names, table[order]
+    extra = np.flatnonzero(alone)
+    is_extra = np.zeros(n + len(extra), dtype=bool)
+    is_extra[np.searchsorted(time, mag_time[extra], side="right") + np.arange(len(extra))] = True
+    imu_before = np.concatenate([[0], np.cumsum(~is_extra)])   # IMU rows before each output row
+    mag_row = np.full(n, -1)
+    mag_row[rows] = mags
+    for start in range(0, len(is_extra), WRITE_BLOCK):
+        stop = min(start + WRITE_BLOCK, len(is_extra))
+        i0, i1 = imu_before[start], imu_before[stop]
+        block = np.full((stop - start, width), _EMPTY)
+        imu = block if i1 - i0 == stop - start else block[~is_extra[start:stop]]
+        imu[:, 0], imu[:, 1:4], imu[:, 4:7] = time[i0:i1], recording.acc[i0:i1], recording.gyr[i0:i1]
+        if recording.temperature is not None:
+            imu[:, -1] = recording.temperature[i0:i1]
+        if len(mag_time):
+            held = mag_row[i0:i1]
+            present = held >= 0
+            imu[present, 7:10] = mag[held[present]]
+        if imu is not block:
+            block[~is_extra[start:stop]] = imu
+            alone_rows = extra[(start - i0):(stop - i1)]  # extras before this block: start - i0
+            block[is_extra[start:stop], 0] = mag_time[alone_rows]
+            block[is_extra[start:stop], 7:10] = mag[alone_rows]
+        yield block
 
 
-def _specs(count: int) -> list[int]:
-    return [SHORTEST] * count
-
-
-def write(recording: Recording, dest) -> None:
+def write(recording: Recording, dest, calibration=None) -> None:
     """Write ``recording`` as a recording CSV to ``dest`` ('-' = stdout); atomic for files.
 
     Numbers are written with the shortest decimal that reads back to the same double (≤ 17 digits);
     a NaN value of an IMU sample is written ``nan`` (an empty field means "no value on this row").
+    ``recording.meta`` and ``calibration`` have no place in a CSV and are not written (use MCAP).
     """
-    names, table = _merged_table(recording)
+    names = _columns(recording)
     with atomic_output(dest, "wb") as stream:
-        _write_table(stream, ",".join(names), table, _specs(len(names)))
+        _write_blocks(stream, ",".join(names), _recording_blocks(recording, len(names)),
+                      [SHORTEST] * len(names))
 
 
 def write_orientation(orientation: Orientation, dest) -> None:
@@ -396,28 +451,39 @@ def write_orientation(orientation: Orientation, dest) -> None:
     table[:, 5:8] = _euler_deg(orientation.quat)
     with atomic_output(dest, "wb") as stream:
         stream.write(f"# frame: {orientation.frame}\n".encode())
-        _write_table(stream, ",".join(ORIENTATION_NAMES), table, [SHORTEST, 9, 9, 9, 9, 6, 6, 6])
+        _write_blocks(stream, ",".join(ORIENTATION_NAMES), _table_blocks(table), [SHORTEST, 9, 9, 9, 9, 6, 6, 6])
 
 
 def _euler_deg(quat: np.ndarray) -> np.ndarray:
-    """[roll, pitch, yaw] degrees (intrinsic Z-Y-X), the closed form of ``Orientation.euler_deg()``:
-    the same angles (to 1e-10 degrees away from pitch = ±90°), three times faster than scipy."""
+    """[roll, pitch, yaw] degrees (intrinsic Z-Y-X) equal to ``Orientation.euler_deg()``: the closed form
+    (three times faster than scipy), and scipy's own answer within 0.01° of gimbal lock (pitch = ±90°),
+    where roll and yaw are not unique and scipy's choice (roll 0) is the one to match."""
     quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
     w, x, y, z = quat.T
     angles = np.empty((len(quat), 3))
+    sin_pitch = np.clip(2 * (w * y - z * x), -1.0, 1.0)
     angles[:, 0] = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    angles[:, 1] = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    angles[:, 1] = np.arcsin(sin_pitch)
     angles[:, 2] = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.degrees(angles, out=angles)
+    np.degrees(angles, out=angles)
+    locked = np.flatnonzero(np.abs(sin_pitch) > np.cos(np.radians(0.01)))
+    if locked.size:
+        from imutool import rotations
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # scipy's "gimbal lock detected": expected here
+            angles[locked] = rotations.euler_deg(quat[locked])
+    return angles
 
 
 class RecordingWriter:
     """Streaming recording CSV for live recording.
 
-    A file path is written in place (no temp file): every ``add_*`` call writes and flushes its rows,
-    so a recorder that is killed leaves a valid CSV with every sample added so far (at worst a partial
-    last line, which ``--skip-bad-rows`` drops). ``dest='-'`` writes to stdout. Magnetometer samples
-    given with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own.
+    A file path is written in place (no temp file, so a killed recorder leaves a readable CSV).
+    The rows of each ``add_imu`` call are held until the next call, so that the ``add_mag`` samples
+    of the same batch can be merged in time order, and are then written and flushed: a killed
+    recorder loses at most its last batch (at worst a partial last line, which the reader drops
+    with a :class:`TruncatedLineWarning`). ``dest='-'`` writes to stdout. Magnetometer samples given
+    with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own.
     """
 
     def __init__(self, dest, meta: dict | None = None, temperature: bool = False):
@@ -429,6 +495,7 @@ class RecordingWriter:
             self._stream, self._owned = sys.stdout.buffer, False
         else:
             self._stream, self._owned = open(dest, "wb"), True
+        self._pending = None
         self._stream.write(",".join(self.names).encode() + b"\n")
         self._stream.flush()
         self.samples = self.mag_samples = 0
@@ -446,7 +513,8 @@ class RecordingWriter:
         if self.temperature and temperature is not None:
             table[:, 10] = temperature
         self.samples += len(time)
-        self._emit(table)
+        self._emit(self._pending)
+        self._pending = table
 
     def add_mag(self, time, mag) -> None:
         """Magnetometer samples at their own times: (k,) s and (k,3) µT."""
@@ -454,18 +522,24 @@ class RecordingWriter:
         table = np.full((len(time), len(self.names)), _EMPTY)
         table[:, 0], table[:, 7:10] = time, mag
         self.mag_samples += len(time)
+        if self._pending is not None:
+            table = np.concatenate([self._pending, table])
+            table = table[np.argsort(table[:, 0], kind="stable")]  # equal times: the IMU row first
+            self._pending = None
         self._emit(table)
 
     def _emit(self, table) -> None:
-        if len(table):
-            self._stream.write(_csvformat.format_rows(table, table.shape[1], _specs(table.shape[1])))
+        if table is not None and len(table):
+            self._stream.write(_csvformat.format_rows(table, table.shape[1], [SHORTEST] * table.shape[1]))
             self._stream.flush()
 
     def close(self) -> None:
+        """Write what is held and close the file (not stdout). Safe to call twice."""
         if self._stream is None:
             return
         try:
-            self._stream.flush()
+            pending, self._pending = self._pending, None
+            self._emit(pending)
         finally:
             if self._owned:
                 self._stream.close()
