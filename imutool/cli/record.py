@@ -91,7 +91,8 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
     err = console()
     stop_flag = {}
     previous = _catch_signals(stop_flag)
-    view = LiveView(err, port) if err.is_terminal else None
+    data_on_terminal = output == "-" and sys.stdout.isatty()      # CSV rows would scroll through the view
+    view = LiveView(err, port) if err.is_terminal and not data_on_terminal else None
     try:
         if view:
             view.start()
