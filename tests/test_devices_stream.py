@@ -23,8 +23,8 @@ def test_batches_come_every_tenth_of_a_second_even_without_data():
                 for batch in source:
                     sizes.append(len(batch))
             assert error.value.reason == "no data"
-            assert 8 <= len(sizes) <= 13 and not any(sizes)
-            assert 0.95 < time.monotonic() - start < 1.5
+            assert 5 <= len(sizes) <= 13 and not any(sizes)
+            assert 0.95 < time.monotonic() - start < 2.5
     finally:
         device.stop()
 

@@ -25,6 +25,7 @@ __all__ = ["stream", "list_ports", "make_parser", "DeviceStream", "DeviceError",
 MAX_SPREAD = 0.25
 PERIOD_WINDOW = 2.0
 DETECT_LIMIT = 256 * 1024
+DRAIN_LIMIT, DRAIN_SECONDS = 1 << 20, 0.5
 
 
 class DeviceError(ImutoolError):
@@ -211,12 +212,17 @@ class DeviceStream:
                               f"{describe(data)}; choose one with --protocol")
 
     def _drain(self) -> list:
-        """After a stop request: parse what is already waiting, then what the parser holds back."""
-        out = []
+        """After a stop request: parse what the port already holds (up to DRAIN_LIMIT bytes or
+        DRAIN_SECONDS, for a device that never pauses), then what the parser holds back."""
+        out, total, end = [], 0, _time.monotonic() + DRAIN_SECONDS
         try:
-            waiting = getattr(self.source, "in_waiting", 0)
-            if waiting and self.parser is not None:
-                out = self._timed(self.parser.feed(self.source.read(waiting)), self.elapsed())
+            while self.parser is not None and total < DRAIN_LIMIT and _time.monotonic() < end:
+                waiting = getattr(self.source, "in_waiting", 0)
+                if not waiting:
+                    break
+                data = self.source.read(waiting)
+                total += len(data)
+                out += self._receive(data, self.elapsed())
         except Exception:   # noqa: BLE001 - the device vanished at the same moment: keep what we have
             pass
         return out + self._flush()
