@@ -219,3 +219,16 @@ def test_mcap_output_keeps_device_metadata(tmp_path):
     assert proc.returncode == 1
     rec = imutool.load(out)
     assert len(rec) == 100 and rec.meta["protocol"] == "witmotion" and rec.meta["port"] == device.path
+
+
+def test_a_capture_file_replays_through_record(tmp_path):
+    source = motion_recording(80)
+    device = FakeDevice(source, "motioncal", uni=True)
+    capture = tmp_path / "capture.bin"
+    capture.write_bytes(device.banner + b"".join(device.encode(i)[0] for i in range(80)))
+    device.unplug()
+    out = tmp_path / "replay.csv"
+    proc = run_imutool("record", "--port", capture, "-o", out, "--json")
+    assert proc.returncode == 0 and json.loads(proc.stdout)["reason"] == "end of input"
+    rec = imutool.load(out)
+    assert len(rec) == 80 and np.abs(rec.acc - source.acc).max() <= 0.005 + 1e-9

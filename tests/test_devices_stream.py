@@ -116,11 +116,14 @@ def test_undetectable_protocol_and_wrong_baud():
         device.stop()
 
 
-def test_a_file_of_captured_bytes_replays():
+def test_a_file_of_captured_bytes_replays(tmp_path):
     rec = motion_recording(50)
     device = FakeDevice(rec, "witmotion")
     data = b"".join(device.encode(i)[0] for i in range(50))
     device.unplug()
-    batches = list(stream(io.BytesIO(data), protocol="witmotion"))
-    assert sum(len(b) for b in batches) == 50
-    np.testing.assert_allclose(np.concatenate([b.acc for b in batches]), rec.acc, atol=0.003)
+    capture = tmp_path / "capture.bin"
+    capture.write_bytes(data)
+    for source in (io.BytesIO(data), str(capture)):
+        batches = list(stream(source))
+        assert sum(len(b) for b in batches) == 50 and batches[-1].meta["protocol"] == "witmotion"
+        np.testing.assert_allclose(np.concatenate([b.acc for b in batches]), rec.acc, atol=0.003)

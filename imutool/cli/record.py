@@ -22,7 +22,8 @@ def _complete_ports(ctx, param, incomplete):
 
 @click.command("record")
 @click.option("--port", "-p", metavar="PORT", shell_complete=_complete_ports,
-              help="Serial port, e.g. /dev/ttyUSB0 or COM3 (Tab completes the ports of this machine).")
+              help="Serial port, e.g. /dev/ttyUSB0 or COM3 (Tab completes the ports of this machine), "
+                   "or a file of captured bytes to replay.")
 @click.option("--baud", "-b", type=int, default=115200, show_default=True, help="Baud rate.")
 @click.option("--protocol", type=click.Choice(["auto", "csv", "motioncal", "witmotion"]), default="auto",
               show_default=True, help="Wire protocol; auto decides from the first bytes and says what it chose.")

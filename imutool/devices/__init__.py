@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import datetime
+import os
 import time as _time
 
 from imutool.devices.base import Parser, Sample, to_recording
@@ -56,18 +57,21 @@ def stream(port, baud: int = 115200, protocol: str = "auto", columns: dict | Non
            prefix: str | None = None, time_unit: str = "s", acc_unit: str = "m/s^2", gyr_unit: str = "rad/s",
            mag_unit: str | None = None, timeout: float = 5.0, interval: float = 0.1,
            detect_seconds: float = 3.0) -> "DeviceStream":
-    """Open ``port`` (a path, or any object with ``.read(n)``) and return a :class:`DeviceStream`.
+    """Open ``port`` and return a :class:`DeviceStream`. ``port``: a serial port, a regular file of captured
+    bytes (replayed to its end), or any object with ``.read(n)``.
 
     Iterating yields a small Recording about every ``interval`` s. Raises :class:`DeviceError`
     (an ImutoolError) after yielding what was received, when the device is lost, when no valid sample
     came for ``timeout`` s, or when ``protocol="auto"`` finds nothing it knows in ``detect_seconds``.
-    Closing the stream (or leaving its ``with`` block) closes the port.
+    Closing the stream (or leaving its ``with`` block) closes the port (or file) that it opened.
     """
     options = dict(columns=columns, prefix=prefix, time_unit=time_unit, acc_unit=acc_unit,
                    gyr_unit=gyr_unit, mag_unit=mag_unit)
     if protocol != "auto":
         make_parser(protocol, **options)       # bad options fail before the port is opened
-    if isinstance(port, str):
+    if isinstance(port, str) and os.path.isfile(port):
+        source, name, owned = open(port, "rb"), port, True        # a capture of a device's bytes: replay it
+    elif isinstance(port, str):
         source, name, owned = open_port(port, baud), port, True
     else:
         source, name, owned = port, getattr(port, "name", "<stream>"), False
@@ -158,7 +162,7 @@ class DeviceStream:
                 yield self._batch(pending + self._flush())
                 raise DeviceError("device lost", f"{self.name}: device lost ({_reason(exc)})") from None
             now = self.elapsed()
-            if not data and not self._owned and not hasattr(self.source, "in_waiting"):
+            if not data and not hasattr(self.source, "in_waiting"):
                 yield self._batch(pending + self._flush())   # the end of a file or BytesIO
                 return
             new = self._receive(data, now)

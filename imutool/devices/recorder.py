@@ -7,8 +7,8 @@ from dataclasses import asdict, dataclass, field
 
 from imutool.devices import DeviceError
 
-#: Stop reasons that are a person's (or --duration's) choice: exit code 0.
-CLEAN_STOPS = ("duration", "interrupted", "terminated", "output closed")
+#: Ends that are a person's (or --duration's) choice, or the end of a replayed capture: exit code 0.
+CLEAN_STOPS = ("duration", "interrupted", "terminated", "output closed", "end of input")
 
 
 @dataclass
@@ -70,6 +70,8 @@ def record(stream, output, duration: float | None = None, stop=None, on_batch=No
                     reason, message = why, _STOP_MESSAGES.get(why, why)
                     stopping = True
                     stream.request_stop()
+        if reason is None:      # the source ended by itself: a file of captured bytes was replayed
+            reason, message = "end of input", "the input ended"
     except DeviceError as exc:
         reason, message = exc.reason, str(exc)
     finally:
@@ -78,8 +80,6 @@ def record(stream, output, duration: float | None = None, stop=None, on_batch=No
             writer = open_writer(output, meta=stream.meta())
         if writer is not None:
             _close(writer)
-    if reason is None:          # the source ended by itself (a file of captured bytes)
-        reason, message = "end of input", "the input ended"
     return RecordResult(reason, message, str(output), stream.protocol, stream.samples, stream.mag_samples,
                         stream.rejected(), stream.elapsed(), stream.bytes)
 
