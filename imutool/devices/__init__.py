@@ -95,7 +95,7 @@ class DeviceStream:
         self._last_time = -float("inf")
         self._last_read = 0.0
         self._arrivals = collections.deque()   # (host time, samples so far) over the last PERIOD_WINDOW s
-        self._late = 0          # samples rejected by the stream itself (timestamps)
+        self._skipped = collections.Counter()   # samples rejected by the stream itself (their timestamps)
         self._stop = False
         self._chunks: list = []     # (host time, bytes) kept while detecting the protocol
         self._gen = self._run()
@@ -133,8 +133,7 @@ class DeviceStream:
     def rejected(self) -> dict:
         """Skipped input: reason -> count (banners, garbage bytes, checksum errors, bad lines …)."""
         counts = dict(self.parser.rejected) if self.parser else {}
-        if self._late:
-            counts["time went backwards"] = self._late
+        counts.update(self._skipped)
         return counts
 
     def meta(self) -> dict:
@@ -252,7 +251,7 @@ class DeviceStream:
             if self.time_source == "device":
                 t = sample.time
                 if t is None or t < self._last_time:
-                    self._late += 1
+                    self._skipped["no timestamp" if t is None else "time went backwards"] += 1
                     continue
             else:
                 t = now - step * (n - 1 - k)
