@@ -135,6 +135,8 @@ class FakeDevice:
                 if delay > 0:
                     time.sleep(min(delay, 0.05))
                     continue
+                if delay < -0.5:      # held back (no reader, full buffer): go on from now, no burst
+                    start -= delay
                 self._send(k % n)
                 k += 1
             if not self._stop.is_set():
