@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import datetime
+import os
 import time as _time
 
 from imutool.devices.base import Parser, Sample, to_recording
@@ -25,6 +26,7 @@ __all__ = ["stream", "list_ports", "make_parser", "DeviceStream", "DeviceError",
 MAX_SPREAD = 0.25
 PERIOD_WINDOW = 2.0
 DETECT_LIMIT = 256 * 1024
+DRAIN_LIMIT, DRAIN_SECONDS = 1 << 20, 0.5
 
 
 class DeviceError(ImutoolError):
@@ -55,18 +57,21 @@ def stream(port, baud: int = 115200, protocol: str = "auto", columns: dict | Non
            prefix: str | None = None, time_unit: str = "s", acc_unit: str = "m/s^2", gyr_unit: str = "rad/s",
            mag_unit: str | None = None, timeout: float = 5.0, interval: float = 0.1,
            detect_seconds: float = 3.0) -> "DeviceStream":
-    """Open ``port`` (a path, or any object with ``.read(n)``) and return a :class:`DeviceStream`.
+    """Open ``port`` and return a :class:`DeviceStream`. ``port``: a serial port, a regular file of captured
+    bytes (replayed to its end), or any object with ``.read(n)``.
 
     Iterating yields a small Recording about every ``interval`` s. Raises :class:`DeviceError`
     (an ImutoolError) after yielding what was received, when the device is lost, when no valid sample
     came for ``timeout`` s, or when ``protocol="auto"`` finds nothing it knows in ``detect_seconds``.
-    Closing the stream (or leaving its ``with`` block) closes the port.
+    Closing the stream (or leaving its ``with`` block) closes the port (or file) that it opened.
     """
     options = dict(columns=columns, prefix=prefix, time_unit=time_unit, acc_unit=acc_unit,
                    gyr_unit=gyr_unit, mag_unit=mag_unit)
     if protocol != "auto":
         make_parser(protocol, **options)       # bad options fail before the port is opened
-    if isinstance(port, str):
+    if isinstance(port, str) and os.path.isfile(port):
+        source, name, owned = open(port, "rb"), port, True        # a capture of a device's bytes: replay it
+    elif isinstance(port, str):
         source, name, owned = open_port(port, baud), port, True
     else:
         source, name, owned = port, getattr(port, "name", "<stream>"), False
@@ -90,7 +95,7 @@ class DeviceStream:
         self._last_time = -float("inf")
         self._last_read = 0.0
         self._arrivals = collections.deque()   # (host time, samples so far) over the last PERIOD_WINDOW s
-        self._late = 0          # samples rejected by the stream itself (timestamps)
+        self._skipped = collections.Counter()   # samples rejected by the stream itself (their timestamps)
         self._stop = False
         self._chunks: list = []     # (host time, bytes) kept while detecting the protocol
         self._gen = self._run()
@@ -128,8 +133,7 @@ class DeviceStream:
     def rejected(self) -> dict:
         """Skipped input: reason -> count (banners, garbage bytes, checksum errors, bad lines …)."""
         counts = dict(self.parser.rejected) if self.parser else {}
-        if self._late:
-            counts["time went backwards"] = self._late
+        counts.update(self._skipped)
         return counts
 
     def meta(self) -> dict:
@@ -157,7 +161,7 @@ class DeviceStream:
                 yield self._batch(pending + self._flush())
                 raise DeviceError("device lost", f"{self.name}: device lost ({_reason(exc)})") from None
             now = self.elapsed()
-            if not data and not self._owned and not hasattr(self.source, "in_waiting"):
+            if not data and not hasattr(self.source, "in_waiting"):
                 yield self._batch(pending + self._flush())   # the end of a file or BytesIO
                 return
             new = self._receive(data, now)
@@ -211,12 +215,17 @@ class DeviceStream:
                               f"{describe(data)}; choose one with --protocol")
 
     def _drain(self) -> list:
-        """After a stop request: parse what is already waiting, then what the parser holds back."""
-        out = []
+        """After a stop request: parse what the port already holds (up to DRAIN_LIMIT bytes or
+        DRAIN_SECONDS, for a device that never pauses), then what the parser holds back."""
+        out, total, end = [], 0, _time.monotonic() + DRAIN_SECONDS
         try:
-            waiting = getattr(self.source, "in_waiting", 0)
-            if waiting and self.parser is not None:
-                out = self._timed(self.parser.feed(self.source.read(waiting)), self.elapsed())
+            while self.parser is not None and total < DRAIN_LIMIT and _time.monotonic() < end:
+                waiting = getattr(self.source, "in_waiting", 0)
+                if not waiting:
+                    break
+                data = self.source.read(waiting)
+                total += len(data)
+                out += self._receive(data, self.elapsed())
         except Exception:   # noqa: BLE001 - the device vanished at the same moment: keep what we have
             pass
         return out + self._flush()
@@ -242,7 +251,7 @@ class DeviceStream:
             if self.time_source == "device":
                 t = sample.time
                 if t is None or t < self._last_time:
-                    self._late += 1
+                    self._skipped["no timestamp" if t is None else "time went backwards"] += 1
                     continue
             else:
                 t = now - step * (n - 1 - k)
