@@ -32,6 +32,7 @@ DIRECTION_STD = {"good": 0.1, "fair": 0.2}
 OUTLIER_SIGMAS = 4.0
 EARTH_FIELD = (15.0, 95.0)   # µT, what a compass can expect (ArduPilot's accepted range)
 FIELD_LIMITS = (1.0, 1000.0)  # µT, beyond this the units are wrong
+MIN_SPREAD = 8.0              # µT RMS about the mean: less means the device hardly turned
 
 
 @dataclass
@@ -302,6 +303,12 @@ def calibrate_mag(mag, field_strength: float | None = None, time=None, model: st
     if size <= 1e-9 * max(1.0, float(np.abs(shift).max())):
         raise ImutoolError("magnetometer: every sample is the same: is the sensor connected and was the "
                            "device rotated?")
+    if float(np.median(np.linalg.norm(raw, axis=1))) < FIELD_LIMITS[0]:
+        raise ImutoolError(f"magnetometer: the samples are below {FIELD_LIMITS[0]:g} µT, not a magnetic field in "
+                           f"µT: wrong --mag-unit?")
+    if size < MIN_SPREAD:
+        raise ImutoolError(f"magnetometer: the samples span only {size:.1f} µT (RMS about their mean): the device "
+                           f"hardly turned; rotate it through all orientations (slow figure-eights)")
     points = (raw - shift) / size
 
     fits = {}
@@ -312,6 +319,11 @@ def calibrate_mag(mag, field_strength: float | None = None, time=None, model: st
         except ImutoolError:
             if model != "auto":
                 raise
+            return
+        if not np.all(np.isfinite(w)) or np.linalg.eigvalsh((w + w.T) / 2).min() <= 0:
+            if model != "auto":
+                raise ImutoolError(f"magnetometer: the {name} fit is not an ellipsoid (rotate about all three "
+                                   f"axes)")
             return
         direction_std, condition = _uncertainty(points, inliers, centre, w, jac, rms, name)
         if name not in fits or rms < fits[name][3]:
