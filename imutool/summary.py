@@ -114,8 +114,7 @@ def format_summary(summary: dict, name: str = "") -> str:
     """The summary as aligned plain text (one ``label  value`` line each, then a table of ranges)."""
     rows = []
     if name:
-        source = summary.get("meta", {}).get("format")
-        rows.append(("file", f"{name}" + (f" ({source})" if source else "")))
+        rows.append(("file", name))
     rows.append(("samples", f"{summary['samples']} IMU, {summary['mag_samples']} magnetometer"))
     start, end = summary["start"], summary["end"]
     span = f" ({start:.6g} s to {end:.6g} s)" if start is not None else ""
@@ -150,10 +149,20 @@ def format_summary(summary: dict, name: str = "") -> str:
 def _rate_text(rate, jitter, summary=None) -> str:
     if rate is None:
         return "n/a (fewer than two distinct timestamps)"
-    text = f"{rate:.6g} Hz median, jitter {jitter * 1e3:.3g} ms"
+    text = f"{rate:.6g} Hz median, jitter {_seconds(jitter)}"
     if summary is not None:
-        text += f" (steps {summary['step_min'] * 1e3:.4g} to {summary['step_max'] * 1e3:.4g} ms)"
+        text += f" (steps {_seconds(summary['step_min'])} to {_seconds(summary['step_max'])})"
     return text
+
+
+def _seconds(value: float) -> str:
+    """A short duration: 3 significant digits in s, ms or µs; below 1 ns it is 0."""
+    if value < 1e-9:
+        return "0 s"
+    for scale, unit in ((1.0, "s"), (1e-3, "ms"), (1e-6, "µs")):
+        if value >= scale:
+            return f"{value / scale:.3g} {unit}"
+    return f"{value / 1e-9:.3g} ns"
 
 
 def _gap_text(gaps: dict) -> str:

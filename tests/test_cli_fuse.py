@@ -81,6 +81,18 @@ def test_several_inputs_in_parallel_each_to_its_own_file(data, tmp_path):
     assert metrics.rmse_deg(six.quat, truth)["inclination"] < 1.0
 
 
+def test_restart_gap_and_algorithm_params_do_not_collide(data, tmp_path):
+    """ekf has its own max_gap parameter; fuse's gap limit is --restart-gap."""
+    root, rec, _ = data
+    keep = np.r_[0:1000, 1300:4000]
+    imutool.save(imutool.Recording(rec.time[keep], rec.acc[keep], rec.gyr[keep], rec.mag[keep], rec.time[keep]),
+                 tmp_path / "gap.csv")
+    assert "re-initialised at t = 13.000 s" in run_imutool("fuse", tmp_path / "gap.csv", "-o", tmp_path / "a.csv",
+                                                         check=True).stderr
+    quiet = run_imutool("fuse", tmp_path / "gap.csv", "--restart-gap", "5", "-o", tmp_path / "b.csv", check=True)
+    assert quiet.stderr == ""
+
+
 def test_calibration_is_applied(data, tmp_path):
     root, rec, truth = data
     offset = np.array([0.04, -0.03, 0.02])
@@ -120,6 +132,8 @@ def test_list_names_every_algorithm():
     (["-a", "ecompass", "--no-mag"], "needs a magnetometer"),
     (["-c", "{bad_cal}"], "cal.yaml: accelerometer.matrix must have shape (3, 3)"),
     (["{sixd}", "-a", "ecompass"], "no magnetometer samples"),
+    (["{sixd}", "--mag"], "no magnetometer samples, so it cannot run 9D"),
+    (["{inf}"], "inf.csv"),
     (["{dup}"], "dup.csv: time does not advance (duplicate timestamp) at sample 2"),
     (["{nofile}"], "nothing.csv"),
     (["{run}", "{run}"], "need an output directory"),
@@ -132,7 +146,11 @@ def test_bad_input_is_one_line_and_exit_1(data, tmp_path, args, message):
     time = rec.time[:50].copy()
     time[2] = time[1]
     imutool.save(imutool.Recording(time, rec.acc[:50], rec.gyr[:50]), tmp_path / "dup.csv")
-    names = {"bad_cal": tmp_path / "cal.yaml", "sixd": tmp_path / "sixd.csv", "dup": tmp_path / "dup.csv",
+    text = (tmp_path / "sixd.csv").read_text().splitlines()
+    fields = text[5].split(",")
+    fields[2] = "inf"
+    (tmp_path / "inf.csv").write_text("\n".join(text[:5] + [",".join(fields)] + text[6:]) + "\n")
+    names = {"inf": tmp_path / "inf.csv", "bad_cal": tmp_path / "cal.yaml", "sixd": tmp_path / "sixd.csv", "dup": tmp_path / "dup.csv",
              "nofile": tmp_path / "nothing.csv", "run": root / "run.csv"}
     args = [str(a).format(**names) for a in args]
     if not any(a.endswith(".csv") for a in args):
@@ -162,3 +180,31 @@ def test_evaluate_reports_the_broad_metric(data, tmp_path):
     assert part["samples"] == 1000 and part["from"] == pytest.approx(10.0)
     human = run_imutool("evaluate", tmp_path / "est.csv", "--truth", root / "truth.csv", check=True)
     assert human.stdout == b"" and "inclination" in human.stderr
+
+
+def test_stdin_and_mcap_inputs_give_the_same_orientation(data, tmp_path):
+    pytest.importorskip("imutool.formats.mcap")
+    root, rec, _ = data
+    imutool.save(rec, tmp_path / "run.mcap")
+    from_file = run_imutool("fuse", root / "run.csv", "-a", "madgwick", check=True).stdout
+    from_stdin = run_imutool("fuse", "-", "-a", "madgwick", input=(root / "run.csv").read_bytes(), check=True).stdout
+    from_mcap = run_imutool("fuse", tmp_path / "run.mcap", "-a", "madgwick", check=True).stdout
+    assert from_stdin == from_file
+    assert np.max(np.abs(read_csv(from_mcap) - read_csv(from_file))) < 1e-6
+
+
+def test_against_the_simulators_truth(tmp_path):
+    """`imutool simulate` writes its own truth: an independent check of conventions and of the whole pipe."""
+    from imutool.fusion.evaluation import evaluate
+
+    for scenario, duration in (("static", "5"), ("random", "30")):
+        run_imutool("simulate", scenario, "--duration", duration, "--ideal", "--mag-rate", "25",
+                    "-o", tmp_path / f"{scenario}.mcap", "--truth", tmp_path / f"{scenario}-truth.csv", check=True)
+    cases = [("static", "ecompass", "ned", 0.01), ("static", "madgwick", "enu", 0.01), ("static", "vqf", "ned", 0.01),
+             ("random", "mahony", "enu", 5.0), ("random", "vqf", "ned", 5.0)]
+    for scenario, algorithm, frame, limit in cases:
+        out = tmp_path / f"{scenario}-{algorithm}.csv"
+        run_imutool("fuse", tmp_path / f"{scenario}.mcap", "-a", algorithm, "--frame", frame, "-o", out, check=True)
+        truth = imutool.load_orientation(tmp_path / f"{scenario}-truth.csv")
+        result = evaluate(imutool.load_orientation(out), truth, t0=5 if scenario == "random" else None)
+        assert result["rmse" if scenario == "random" else "max"]["total"] < limit, (scenario, algorithm, result)

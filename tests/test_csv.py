@@ -6,6 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from imutool import rotations
 from imutool.errors import ImutoolError
@@ -74,7 +76,30 @@ def test_foreign_semicolon_file_with_units(tmp_path):
     np.testing.assert_allclose(rec.mag, [[50.0, -25.0, 40.0]], rtol=1e-15)
     np.testing.assert_allclose(rec.mag_time, [1.0])
     assert rec.meta["raw_units"] == {"time": "ms", "acc": "g", "gyr": "deg/s", "mag": "gauss"}
-    assert rec.meta["columns"]["ax"] == "AccX"
+    assert rec.meta["csv"] == {"delimiter": ";", "header": ["t_ms", "AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ",
+                                                        "MagX", "MagY", "MagZ", "status"],
+                               "columns": {"time": "t_ms", "ax": "AccX", "ay": "AccY", "az": "AccZ", "gx": "GyrX",
+                                           "gy": "GyrY", "gz": "GyrZ", "mx": "MagX", "my": "MagY", "mz": "MagZ"}}
+
+
+def test_decimal_comma_with_semicolons(tmp_path):
+    text = "time;ax;ay;az;gx;gy;gz\n0,5;-1,25;0;9,81;1e-3;0,000001;2,5E-2\n"
+    rec = read(write_text(tmp_path, text))
+    assert rec.time.tolist() == [0.5]
+    assert rec.acc.tolist() == [[-1.25, 0.0, 9.81]] and rec.gyr.tolist() == [[1e-3, 1e-6, 2.5e-2]]
+
+
+def test_header_errors_show_garbage_safely(tmp_path):
+    path = write_text(tmp_path, bytes(range(1, 9)) + b"," + b"x" * 100 + b"," * 30 + b"\n", mode="wb")
+    with pytest.raises(ImutoolError) as info:
+        read(path)
+    assert str(info.value).isprintable() and "…" in str(info.value) and len(str(info.value)) < 400
+
+
+def test_a_header_name_mapped_twice_is_an_error(tmp_path):
+    path = write_text(tmp_path, "t,X,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n")
+    with pytest.raises(ImutoolError, match="'X' is mapped to both ax and mx"):
+        read(path, columns={"time": "t", "ax": "X", "mx": "X"})
 
 
 @pytest.mark.parametrize("separator", ["\t", " ", "  \t "])
@@ -119,6 +144,17 @@ def test_formatter_reads_back_exactly_with_python_float():
     assert text.split(",")[0] == "0.1" and text.splitlines()[1].startswith("0.07,")
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=1, max_size=8))
+def test_any_double_survives_format_then_parse(values):
+    table = np.array(values)[None, :]
+    text = _csvformat.format_rows(table, len(values), [-1] * len(values))
+    assert [float(v) for v in text.decode().strip().split(",")] == values
+    out, lines = np.empty((1, len(values))), np.empty(1, dtype=np.int64)
+    assert _csvformat.parse(text, out, lines, range(len(values)), len(values), ord(","), False)[0] == 1
+    assert out[0].tolist() == values
+
+
 @pytest.mark.parametrize("style", [repr, "{:.15g}".format, "{:.17e}".format, "{:.9f}".format])
 def test_parser_reads_other_tools_numbers_like_python_float(style):
     rng = np.random.default_rng(8)
@@ -147,6 +183,48 @@ def test_bad_row_in_a_later_chunk_has_the_right_line_number(tmp_path, monkeypatc
     assert len(rec) == 100 and rec.time[-1] == 0.99
 
 
+def test_incomplete_last_line_of_a_killed_writer_is_dropped_with_a_warning(tmp_path):
+    text = "time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.01,1,2,3,4,5,6\n0.02,1,2,3,4"
+    with pytest.warns(csvformat.TruncatedLineWarning, match="line 4: dropped an incomplete last line"):
+        rec = read(write_text(tmp_path, text))
+    assert rec.time.tolist() == [0.0, 0.01]
+    # a complete last row without newline is kept; an incomplete row that is not last is an error
+    assert read(write_text(tmp_path, text + ",5,6")).time.tolist() == [0.0, 0.01, 0.02]
+    with pytest.raises(ImutoolError, match="line 4: row has 5 field"):
+        read(write_text(tmp_path, text + "\n"))
+
+
+def test_stdin_is_read_in_chunks_into_arrays_not_python_objects(monkeypatch):
+    """Peak memory stays near twice the parsed arrays (chunks + final join): no per-row Python objects,
+    no whole-text copy. 200 k rows as Python lists of floats alone would take > 55 MB."""
+    import io
+    import sys
+    import tracemalloc
+
+    monkeypatch.setattr(csvformat, "CHUNK", 1 << 16)
+    rows = 200_000
+    body = "".join(f"{i / 1000!r},0.25,-0.5,9.75,0.001,0.002,0.003\n" for i in range(rows))
+    reads = []
+
+    class Stdin(io.BytesIO):
+        def read(self, size=-1):
+            reads.append(size)
+            return super().read(size)
+
+    monkeypatch.setattr(sys, "stdin", type("FakeStdin", (), {"buffer": Stdin(("time,ax,ay,az,gx,gy,gz\n" + body)
+                                                                              .encode())})())
+    tracemalloc.start()
+    try:
+        rec = csvformat.read("-")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    parsed = rec.time.nbytes + rec.acc.nbytes + rec.gyr.nbytes
+    assert len(rec) == rows and rec.time[-1] == (rows - 1) / 1000
+    assert max(reads) == 1 << 16 and len(reads) > 100
+    assert peak < 2.5 * parsed, (peak, parsed)
+
+
 def test_skip_bad_rows_counts_and_warns(tmp_path):
     text = ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,abc,5,6\n0.2,1,2,3\n,1,2,3,4,5,6\n"
             "0.3,7,8,9,10,11,12\n")
@@ -171,14 +249,21 @@ def test_skip_bad_rows_counts_and_warns(tmp_path):
     ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n1,1,2,3,4,5,6,1,,3\n", "line 2: magnetometer columns"),
     ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.2,1,2,3,4,5,6\n0.1,1,2,3,4,5,6\n",
      "line 4: time goes backwards (0.2 -> 0.1, line 3)"),
-    ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n0,1,2,3,4,5,6,1,2,3\n0.2,,,,,,,1,2,3\n0.1,,,,,,,1,2,3\n",
-     "line 4: magnetometer time goes backwards"),
+    ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n0,1,2,3,4,5,6,nan,2,3\n0.2,,,,,,,1,2,3\nnan,,,,,,,1,2,3\n",
+     "line 4: magnetometer time is not finite"),
     ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,inf\n", "infinite value"),
 ])
 def test_garbage_gives_one_clear_error(tmp_path, text, message):
     with pytest.raises(ImutoolError, match=re.escape(message)) as info:
         read(write_text(tmp_path, text))
     assert "\n" not in str(info.value) and "run.csv" in str(info.value)
+
+
+def test_an_orientation_csv_is_not_a_recording(tmp_path):
+    ori = Orientation([0.0], [[1.0, 0, 0, 0]])
+    csvformat.write_orientation(ori, tmp_path / "o.csv")
+    with pytest.raises(ImutoolError, match="this is an orientation CSV, not a recording$"):
+        read(tmp_path / "o.csv")
 
 
 def test_column_map_errors_name_the_problem(tmp_path):
@@ -242,26 +327,52 @@ def test_streaming_writer_is_readable_before_close_and_merges_mag(tmp_path):
     writer.add_imu([0.0, 0.01], [[0, 0, 9.8]] * 2, [[0.1, 0.2, 0.3]] * 2, mag=[[1, 2, 3], [np.nan] * 3])
     writer.add_mag([0.015], [[4, 5, 6]])
     writer.add_imu([0.02], [[0, 0, 9.7]], [[0.0, 0.0, 0.0]])
-    # the recorder is killed here: no close(); what was added must already be in the file
+    # the recorder is killed here: no close(); all but the last batch (held for its mag) is in the file
     rec = read(path)
-    assert rec.time.tolist() == [0.0, 0.01, 0.02]
+    assert rec.time.tolist() == [0.0, 0.01]
     assert rec.mag_time.tolist() == [0.0, 0.015]
     assert rec.mag.tolist() == [[1, 2, 3], [4, 5, 6]]
     writer.close()
     writer.close()
+    assert read(path).time.tolist() == [0.0, 0.01, 0.02]
     assert (writer.samples, writer.mag_samples) == (3, 2)
+
+
+def test_streaming_writer_orders_a_batch_with_its_mag_only_samples(tmp_path):
+    path = tmp_path / "live.csv"
+    with csvformat.RecordingWriter(str(path)) as writer:   # the recorder's pattern: IMU batch, then mag
+        writer.add_imu([0.0, 0.01, 0.02], [[0, 0, 9.8]] * 3, [[0, 0, 0]] * 3, mag=[[np.nan] * 3, [1, 1, 1],
+                                                                                    [np.nan] * 3])
+        writer.add_mag([0.005, 0.02], [[2, 2, 2], [3, 3, 3]])
+        writer.add_imu([0.03], [[0, 0, 9.8]], [[0, 0, 0]])
+    assert [line.split(",")[0] for line in path.read_text().splitlines()[1:]] == [
+        "0", "0.005", "0.01", "0.02", "0.02", "0.03"]
+    rec = read(path)
+    assert rec.mag_time.tolist() == [0.005, 0.01, 0.02] and rec.mag[:, 0].tolist() == [2, 1, 3]
+
+
+def test_reader_sorts_magnetometer_rows_written_late(tmp_path):
+    text = ("time,ax,ay,az,gx,gy,gz,mx,my,mz\n0,1,2,3,4,5,6,,,\n0.01,1,2,3,4,5,6,7,7,7\n"
+            "0.02,1,2,3,4,5,6,,,\n0.005,,,,,,,5,5,5\n0.015,,,,,,,8,8,8\n")
+    rec = read(write_text(tmp_path, text))
+    assert rec.time.tolist() == [0.0, 0.01, 0.02]
+    assert rec.mag_time.tolist() == [0.005, 0.01, 0.015] and rec.mag[:, 0].tolist() == [5, 7, 8]
 
 
 def test_orientation_round_trip_and_angles_match_scipy(tmp_path):
     rng = np.random.default_rng(11)
     quat = rng.normal(size=(500, 4))
+    quat[:3] = rotations.from_euler_deg([0, 30, -20], [90, -90, 89.995], [-90, 10, 45])  # gimbal lock
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
     ori = Orientation(np.arange(500) * 0.01, quat, frame="enu")
     csvformat.write_orientation(ori, tmp_path / "o.csv")
     lines = (tmp_path / "o.csv").read_text().splitlines()
     assert lines[0] == "# frame: enu" and lines[1] == "time,qw,qx,qy,qz,roll,pitch,yaw"
     table = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=2)
-    np.testing.assert_allclose(table[:, 5:], rotations.euler_deg(quat), atol=1e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # scipy warns about gimbal lock
+        expected = rotations.euler_deg(quat)
+    np.testing.assert_allclose(table[:, 5:], expected, atol=1e-5)
     back = csvformat.read_orientation(str(tmp_path / "o.csv"))
     assert back.frame == "enu"
     np.testing.assert_array_equal(back.time, ori.time)

@@ -8,6 +8,9 @@ import click
 
 from imutool.cli.common import input_options
 
+LONG_FILE_BYTES = 16 << 20  # progress is shown for inputs this large …
+LONG_SAMPLES = 200_000      # … or this long
+
 
 def _params(values) -> dict:
     params = {}
@@ -26,8 +29,10 @@ def _params(values) -> dict:
 @click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE", help="Algorithm parameter (repeatable).")
 @click.option("--frame", type=click.Choice(["ned", "enu"]), default="ned", show_default=True,
               help="Earth frame of the output orientation.")
-@click.option("--no-mag", is_flag=True, help="Ignore the magnetometer (6D: heading is relative).")
-@click.option("--max-gap", type=float, default=0.5, show_default=True, metavar="S",
+@click.option("--mag/--no-mag", "use_mag", default=None,
+              help="--mag: require the magnetometer (9D; an error without one); --no-mag: ignore it (6D, heading "
+                   "relative). Default: use it when the recording has one.")
+@click.option("--restart-gap", type=float, default=0.5, show_default=True, metavar="S",
               help="A gap longer than this re-initialises the filter.")
 @click.option("-o", "--output", default="-", show_default=True, metavar="OUT",
               help="Output file (.csv or .mcap), '-' for stdout, or a directory DIR/ (one file per input).")
@@ -36,7 +41,7 @@ def _params(values) -> dict:
 @click.option("-j", "--jobs", type=click.IntRange(1), help="Inputs processed in parallel (default: CPU count).")
 @click.option("--list", "list_only", is_flag=True, help="List the algorithms and their parameters, then exit.")
 @input_options
-def command(inputs, calibration, algorithm, params, frame, no_mag, max_gap, output, out_format, jobs, list_only,
+def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap, output, out_format, jobs, list_only,
             read_options):
     """Fuse recordings into orientation (time,qw,qx,qy,qz,roll,pitch,yaw).
 
@@ -56,11 +61,12 @@ def command(inputs, calibration, algorithm, params, frame, no_mag, max_gap, outp
         return
     if not inputs:
         raise click.UsageError("give at least one INPUT (or --list)")
-    if max_gap <= 0:
-        raise click.BadParameter("must be positive seconds", param_hint="--max-gap")
+    if restart_gap <= 0:
+        raise click.BadParameter("must be positive seconds", param_hint="--restart-gap")
     algo = registry.get(algorithm)
-    options = {"algorithm": algo.name, "frame": frame, "mag": False if no_mag else None, "max_gap": max_gap,
-               **algo.resolve(_params(params))}
+    # fuse()'s own options; the algorithm's parameters go in options["params"]
+    options = {"algorithm": algo.name, "frame": frame, "mag": use_mag, "restart_gap": restart_gap,
+               "params": algo.resolve(_params(params))}
     if calibration:
         from imutool.calibration.model import load_calibration
         load_calibration(calibration)  # validate once, before any work
@@ -106,8 +112,8 @@ class _Stages:
     def __init__(self, con, name):
         self.con, self.name, self.status = con, name, None
 
-    def __call__(self, stage, samples=None):
-        if not self.con.is_terminal or (samples is not None and samples < 200_000):
+    def __call__(self, stage, long: bool):
+        if not self.con.is_terminal or not long:
             return
         if self.status is None:
             self.status = self.con.status(f"{self.name}: {stage}")
@@ -123,21 +129,21 @@ class _Stages:
 def _fuse_one(source, dest, out_format, calibration, read_options, options, stage=None) -> list[str]:
     """Read, fuse and write one input; returns notes for the user (gaps, 6D, unknown rows)."""
     from imutool import formats
-    from imutool.fusion import fuse
-
     from imutool.errors import ImutoolError
+    from imutool.fusion import fuse
 
     stage = stage or (lambda *a, **k: None)
     try:
+        stage("reading", os.path.isfile(source) and os.path.getsize(source) > LONG_FILE_BYTES)
         recording = formats.load(source, read_options)
-        stage("fusing", len(recording))
+        stage("fusing", len(recording) >= LONG_SAMPLES)
         try:
-            ori = fuse(recording, calibration=calibration, **options)
+            own = {key: value for key, value in options.items() if key != "params"}
+            ori = fuse(recording, calibration=calibration, **own, **options["params"])
         except ImutoolError as exc:
             raise ImutoolError(f"{source}: {exc}") from None
-        stage("writing", len(recording))
-        kwargs = {"format": out_format} if out_format else {}
-        formats.save_orientation(ori, dest, **kwargs)
+        stage("writing", len(recording) >= LONG_SAMPLES)
+        formats.save_orientation(ori, dest, **({"format": out_format} if out_format else {}))
     finally:
         if hasattr(stage, "done"):
             stage.done()
@@ -147,7 +153,7 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     if ori.meta["restarts"]:
         times = ", ".join(f"{t:.3f}" for t in ori.meta["restarts"][:5])
         more = " …" if len(ori.meta["restarts"]) > 5 else ""
-        notes.append(f"{len(ori.meta['restarts'])} gap(s) longer than {options['max_gap']} s: "
+        notes.append(f"{len(ori.meta['restarts'])} gap(s) longer than {options['restart_gap']} s: "
                      f"re-initialised at t = {times}{more} s")
     if ori.meta["unknown"]:
         notes.append(f"{ori.meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")
@@ -204,7 +210,7 @@ def _listing(table) -> str:
 
     lines = []
     for name, algo in table.items():
-        default = "  (default)" if name == registry.DEFAULT else ""
+        default = "  (default)" if name == registry.default() else ""
         lines.append(f"{name}{default}  [{algo.frame.upper()} native{', needs mag' if algo.needs_mag else ''}]")
         lines.append(f"    {algo.doc}")
         for key, param in algo.params.items():

@@ -22,7 +22,8 @@ def _complete_ports(ctx, param, incomplete):
 
 @click.command("record")
 @click.option("--port", "-p", metavar="PORT", shell_complete=_complete_ports,
-              help="Serial port, e.g. /dev/ttyUSB0 or COM3 (Tab completes the ports of this machine).")
+              help="Serial port, e.g. /dev/ttyUSB0 or COM3 (Tab completes the ports of this machine), "
+                   "or a file of captured bytes to replay.")
 @click.option("--baud", "-b", type=int, default=115200, show_default=True, help="Baud rate.")
 @click.option("--protocol", type=click.Choice(["auto", "csv", "motioncal", "witmotion"]), default="auto",
               show_default=True, help="Wire protocol; auto decides from the first bytes and says what it chose.")
@@ -41,7 +42,7 @@ def _complete_ports(ctx, param, incomplete):
 @click.option("--mag-unit", type=click.Choice(unit_names("mag")), default=None,
               help="Magnetometer unit [text: uT; WitMotion: what one count is, default mG].")
 @click.option("--timeout", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
-              metavar="S", help="Give up when no valid sample arrives for S seconds.")
+              metavar="S", help="Give up when no valid sample arrives for S seconds (auto-detection: at most 3 s).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object on stdout.")
 @click.option("--list-ports", is_flag=True, help="List the serial ports of this machine and exit.")
 def command(port, baud, protocol, duration, output, columns, prefix, time_unit, acc_unit, gyr_unit, mag_unit,
@@ -84,12 +85,15 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
         if not os.path.isdir(folder):
             raise click.BadParameter(f"folder {folder} does not exist", param_hint="--output")
 
+    _preload(output)       # import the writer now, not while the device's bytes pile up in the port
     source = stream(port, baud, protocol, columns=parse_mapping(columns), prefix=prefix, time_unit=time_unit,
-                    acc_unit=acc_unit, gyr_unit=gyr_unit, mag_unit=mag_unit, timeout=timeout)
+                    acc_unit=acc_unit, gyr_unit=gyr_unit, mag_unit=mag_unit, timeout=timeout,
+                    detect_seconds=min(3.0, timeout))
     err = console()
     stop_flag = {}
     previous = _catch_signals(stop_flag)
-    view = LiveView(err, port) if err.is_terminal else None
+    data_on_terminal = output == "-" and sys.stdout.isatty()      # CSV rows would scroll through the view
+    view = LiveView(err, port) if err.is_terminal and not data_on_terminal else None
     try:
         if view:
             view.start()
@@ -109,6 +113,15 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
     if not result.clean:
         click.echo(f"imutool: error: {result.message}", err=True)
         sys.exit(1)
+
+
+def _preload(output) -> None:
+    import importlib
+
+    from imutool.formats import format_of
+    importlib.import_module("imutool.recording")     # numpy and the Recording model, used by every batch
+    kind = format_of(output) if output != "-" else "csv"
+    importlib.import_module(f"imutool.formats.{kind}")
 
 
 def _catch_signals(flag: dict) -> dict:

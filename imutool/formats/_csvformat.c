@@ -9,6 +9,7 @@
  *     too few fields, extra non-empty fields) stops parsing unless skip_bad; first_bad is None or
  *     (line_index, field_index, token bytes, reason) with reason 0 = not a number, 1 = too few fields,
  *     2 = too many fields. ``delim`` is the byte code of the separator; 32 (space) means runs of blanks.
+ *     Unless the separator is ',', a decimal comma ("9,81") is read as a decimal point.
  *
  * format_rows(values, ncols, specs, delim) -> bytes
  *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines. specs[j] < 0: the
@@ -51,17 +52,8 @@ static long double half_gap(double ax, long double r) {
     return h;
 }
 
-/* Does m * 10^-k certainly round to ax? (r carries a 2^-64 relative error: stay clear of ties.) */
-static int reads_back(uint64_t m, int k, double ax) {
-    if (k < -27 || k > 27) return 0;
-    long double r = k >= 0 ? (long double)m / P10[k] : (long double)m * P10[-k];
-    long double gap = half_gap(ax, r);
-    return fabsl(r - (long double)ax) < gap - gap / 32;
-}
-
-
-/* Parse [s, end) as a number; return 0 on success. */
-static int parse_number(const char *s, const char *end, double *value) {
+/* Parse [s, end) as a number; with decimal_comma a ',' may stand for the decimal point. */
+static int parse_number(const char *s, const char *end, double *value, int decimal_comma) {
     const char *p = s;
     int negative = 0;
     if (p < end && (*p == '+' || *p == '-')) {
@@ -75,7 +67,7 @@ static int parse_number(const char *s, const char *end, double *value) {
         if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; } else { exp10++; if (*p != '0') goto slow; }
         p++; any = 1;
     }
-    if (p < end && *p == '.') {
+    if (p < end && (*p == '.' || (decimal_comma && *p == ','))) {
         p++;
         if (digits == 0) while (p < end && *p == '0') { p++; exp10--; any = 1; }
         while (p < end && *p >= '0' && *p <= '9') {
@@ -118,6 +110,9 @@ slow: {
         if (n >= sizeof buffer) return -1;
         memcpy(buffer, s, n);
         buffer[n] = 0;
+        if (decimal_comma)
+            for (size_t i = 0; i < n; i++)
+                if (buffer[i] == ',') buffer[i] = '.';
         char *stop = NULL;
         double d = PyOS_string_to_double(buffer, &stop, NULL);
         if (PyErr_Occurred()) { PyErr_Clear(); return -1; }
@@ -188,7 +183,7 @@ static PyObject *parse(PyObject *self, PyObject *args) {
             }
             if (field < nfields) {
                 Py_ssize_t column = colmap[field];
-                if (column >= 0 && fend > f && parse_number(f, fend, &row[column]) != 0) {
+                if (column >= 0 && fend > f && parse_number(f, fend, &row[column], delim != ',') != 0) {
                     reason = 0; bad_start = f; bad_end = fend; break;
                 }
             } else if (fend > f) {
@@ -242,39 +237,57 @@ static char *put_uint(char *o, uint64_t v) {
     return o + n;
 }
 
-/* Decimal exponent e with 10^e <= ax < 10^(e+1), for 1e-11 <= ax < 1e27 (else -1000). */
-static int decimal_exponent(double ax) {
-    int e2;
-    frexp(ax, &e2);
-    int e = (int)floor((e2 - 1) * 0.30102999566398120);
-    if (e < -11 || e > 27) return -1000;
-    long double la = ax;
-    long double p = e >= 0 ? P10[e] : 1.0L / P10[-e];
-    if (la < p) e--;
-    else if (e + 1 >= 0 ? la >= P10[e + 1] : la >= 1.0L / P10[-(e + 1)]) e++;
-    return e;
+static long double NP10[28]; /* 10^-i, rounded: only for estimates and half gaps */
+static uint64_t U10[20];
+
+/* x rounded to the nearest integer (|x| < 2^63), without a libm call or an FPU control-word switch. */
+static inline int64_t round_to_int(long double x) {
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+    int64_t r;
+    __asm__("fistpll %0" : "=m"(r) : "t"(x) : "st");
+    return r;
+#else
+    return llrintl(x);
+#endif
 }
 
-
-/* The shortest of 15/16/17 significant digits of |x| reading back to x: x = m * 10^(e - P + 1). */
+/* The shortest of 15/16/17 significant digits of ax > 0 that reads back to ax: ax ~ m * 10^(e - P + 1).
+ * scaled = ax * 10^k (k = 16 - e) is known to 2^-64 relative, i.e. to 0.006 units of the 17th digit, so a
+ * candidate c (in those units) reads back iff |c - scaled| is below half the gap to the neighbouring
+ * double, with a 1/32 margin that covers that error (no divisions needed). */
 static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
-    int e = decimal_exponent(ax);
-    if (e == -1000) return -1;
-    int k = 16 - e;
-    if (k > 27 || k < -27) return -1;
-    uint64_t m17 = (uint64_t)llrintl(k >= 0 ? (long double)ax * P10[k] : (long double)ax / P10[-k]);
-    if (m17 >= (uint64_t)P10[17]) { m17 = (m17 + 5) / 10; e++; k--; } /* rounded up to 10^17 */
-    uint64_t m15 = (m17 + 50) / 100;
-    if (reads_back(m15, k - 2, ax)) {
-        *m_out = m15; *P_out = 15; *e_out = m15 >= (uint64_t)P10[15] ? e + 1 : e;
-        if (m15 >= (uint64_t)P10[15]) *m_out = m15 / 10;
-        return 0;
+    uint64_t bits;
+    memcpy(&bits, &ax, sizeof bits);
+    int e2 = (int)((bits >> 52) & 0x7ff) - 1022;        /* ax = f * 2^e2 with f in [0.5, 1) */
+    int e = ((e2 - 1) * 78913) >> 18;                   /* floor((e2 - 1) * log10(2)) */
+    long double scaled = 0;
+    uint64_t m17 = 0;
+    int k = 0, settled = 0;
+    for (int attempt = 0; attempt < 3 && !settled; attempt++) {
+        k = 16 - e;
+        if (k > 27 || k < -27) return -1;
+        scaled = k >= 0 ? (long double)ax * P10[k] : (long double)ax * NP10[-k];
+        if (scaled >= P10[17] - 0.5L) e++;
+        else if (scaled < P10[16] - 0.5L) e--;
+        else settled = 1;
     }
-    uint64_t m16 = (m17 + 5) / 10;
-    if (reads_back(m16, k - 1, ax)) {
-        *m_out = m16; *P_out = 16; *e_out = m16 >= (uint64_t)P10[16] ? e + 1 : e;
-        if (m16 >= (uint64_t)P10[16]) *m_out = m16 / 10;
-        return 0;
+    if (!settled) return -1;
+    if (k < 0) scaled = (long double)ax / P10[-k]; /* exact scaling for big values */
+    m17 = (uint64_t)round_to_int(scaled);
+    long double gap_up = half_gap(ax, 2.0L * ax) * (k >= 0 ? P10[k] : NP10[-k]) * (31.0L / 32);
+    long double gap_down = (bits & 0xfffffffffffffULL) ? gap_up : gap_up / 2; /* power of two: closer below */
+    uint64_t candidates[2] = {(m17 + 50) / 100, (m17 + 5) / 10};
+    for (int i = 0; i < 2; i++) {
+        long double c = (long double)candidates[i] * (i == 0 ? 100.0L : 10.0L);
+        long double d = c - scaled;
+        if (d >= 0 ? d < gap_up : -d < gap_down) {
+            uint64_t m = candidates[i];
+            int P = 15 + i;
+            *e_out = e;
+            if (m >= U10[P]) { m /= 10; *e_out = e + 1; } /* rounded up to 10^P */
+            *m_out = m; *P_out = P;
+            return 0;
+        }
     }
     *m_out = m17; *P_out = 17; *e_out = e;
     return 0;
@@ -429,6 +442,9 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_csvformat",
 PyMODINIT_FUNC PyInit__csvformat(void) {
     P10[0] = 1.0L;
     for (int i = 1; i < 28; i++) P10[i] = P10[i - 1] * 10.0L;
+    for (int i = 0; i < 28; i++) NP10[i] = 1.0L / P10[i];
+    U10[0] = 1;
+    for (int i = 1; i < 20; i++) U10[i] = U10[i - 1] * 10;
     POW10D[0] = 1.0;
     for (int i = 1; i < 23; i++) POW10D[i] = POW10D[i - 1] * 10.0;
     for (int i = 0; i < 100; i++) { DIGIT_PAIRS[2 * i] = (char)('0' + i / 10); DIGIT_PAIRS[2 * i + 1] = (char)('0' + i % 10); }

@@ -11,15 +11,18 @@ ROS 2 bags. Time comes from header.stamp (float64 s); log_time is used only when
 The fast path walks the chunks, decompresses them and views the fixed-layout CDR payloads as numpy
 structured arrays; other layouts (frame_id of varying length, big-endian CDR, unchunked files) go through
 the mcap library's StreamReader + mcap_ros2 decoder. A truncated file (recorder killed) yields every
-complete chunk and a warning. Both paths hold the whole file in memory (stdin is read to its end first).
+complete chunk and a warning. Files are memory-mapped; stdin is read to its end first.
 """
 
 from __future__ import annotations
 
-import functools
 import json
+import mmap
+import os
+import stat
 import struct
 import sys
+import threading
 import warnings
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -44,6 +47,8 @@ UT_PER_TESLA = 1e6
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
 _OP_CHUNK, _OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x06, 0x07, 0x0C, 0x0F
+#: Recording.meta keys that describe the file a recording was read from, not the device: not written.
+_FILE_KEYS = ("source", "format", "mcap", "columns", "skipped_rows")
 _JSON_KEYS = "imutool.json_keys"   # metadata entry listing the keys whose values are JSON (not plain strings)
 _BLOCK = 1 << 15                   # samples per block when writing a whole recording
 
@@ -311,7 +316,7 @@ def _meta_strings(meta: dict) -> dict:
     """Recording.meta as MCAP metadata (string → string): non-string values JSON-encoded and listed."""
     values, json_keys = {}, []
     for key, value in meta.items():
-        if key == "mcap":              # describes the file it was read from, not the device
+        if key in _FILE_KEYS:
             continue
         if isinstance(value, str):
             values[str(key)] = value
@@ -461,7 +466,7 @@ def write_orientation(orientation, dest) -> None:
     """Write ``/imu/data`` (sensor_msgs/msg/Imu with orientation) and ``/tf`` (world → imu_link).
 
     ROS uses ENU world frames (REP-103), so an orientation in NED (or NWU) is re-expressed in ENU first;
-    the metadata record says so (``earth_frame: enu``, ``source_frame``). Angular velocity and linear
+    the metadata record says so (``frame`` and ``earth_frame``: enu, ``source_frame``). Angular velocity and linear
     acceleration are marked "no estimate" (covariance[0] = -1).
     """
     enu = orientation.in_frame("enu") if orientation.frame != "enu" else orientation
@@ -471,7 +476,7 @@ def write_orientation(orientation, dest) -> None:
         imu = container.add_channel(ORIENTATION_TOPIC, IMU_TYPE)
         tf = container.add_channel(TF_TOPIC, TF_TYPE)
         container.add_metadata(METADATA_NAME, _meta_strings(
-            {**orientation.meta, "earth_frame": "enu", "source_frame": orientation.frame}))
+            {**orientation.meta, "frame": "enu", "earth_frame": "enu", "source_frame": orientation.frame}))
         for i0 in range(0, len(enu.time), _BLOCK):
             part = slice(i0, i0 + _BLOCK)
             container.add_messages(imu, _imu_records(enu.time[part], None, None, orientation=xyzw[part]), emit=False)
@@ -507,9 +512,14 @@ class _Scan:
     truncated_at: int | None = None
 
 
-def _parse(record_type, data: bytes):
+def _parse(record_type, data: bytes, position: int):
+    """A Schema/Channel/Metadata record parsed by the mcap library (a damaged one is a one-line error)."""
     from mcap.data_stream import ReadDataStream
-    return record_type.read(ReadDataStream(BytesIO(data)))
+    try:
+        return record_type.read(ReadDataStream(BytesIO(data)))
+    except Exception as exc:  # EndOfFile, UnicodeDecodeError, struct.error from damaged bytes
+        raise ImutoolError(f"{record_type.__name__} record at byte {position} is malformed "
+                           f"({type(exc).__name__})") from None
 
 
 def _scan(data: bytes) -> _Scan:
@@ -526,8 +536,10 @@ def _scan(data: bytes) -> _Scan:
             scan.truncated_at = pos
             break
         if opcode == _OP_CHUNK:
-            (clen,) = struct.unpack_from("<I", data, body + 28)
-            compression = data[body + 32:body + 32 + clen].decode()
+            (clen,) = struct.unpack_from("<I", data, body + 28) if length >= 40 else (length,)
+            if body + 40 + clen > end:
+                raise ImutoolError(f"chunk at byte {pos} is malformed (its header runs past the record)")
+            compression = data[body + 32:body + 32 + clen].decode(errors="replace")
             (rlen,) = struct.unpack_from("<Q", data, body + 32 + clen)
             start = body + 40 + clen
             if start + rlen > end:
@@ -539,13 +551,13 @@ def _scan(data: bytes) -> _Scan:
             pairs = np.frombuffer(data, dtype="<u8", count=min(rlen, length - 6) // 8, offset=body + 6)
             scan.chunks[-1].indexes[channel_id] = pairs[1::2].astype(np.int64)
         elif opcode == _OP_SCHEMA:
-            schema = _parse(Schema, data[body:end])
+            schema = _parse(Schema, data[body:end], pos)
             scan.schemas[schema.id] = schema
         elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, data[body:end])
+            channel = _parse(Channel, data[body:end], pos)
             scan.channels[channel.id] = channel
         elif opcode == _OP_METADATA:
-            scan.metadata.append(_parse(Metadata, data[body:end]))
+            scan.metadata.append(_parse(Metadata, data[body:end], pos))
         elif opcode == _OP_MESSAGE:
             scan.loose_messages = True
         elif opcode == _OP_DATA_END:
@@ -556,11 +568,15 @@ def _scan(data: bytes) -> _Scan:
     return scan
 
 
-@functools.lru_cache(maxsize=1)
+_THREAD = threading.local()
+
+
 def _zstd():
-    """One reused zstandard decompression context."""
-    import zstandard
-    return zstandard.ZstdDecompressor()
+    """A reused zstandard decompression context (one per thread: a context is not thread-safe)."""
+    if not hasattr(_THREAD, "zstd"):
+        import zstandard
+        _THREAD.zstd = zstandard.ZstdDecompressor()
+    return _THREAD.zstd
 
 
 def _decompress(data: bytes, chunk: _Chunk) -> bytes:
@@ -604,10 +620,10 @@ def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> None:
         if opcode == _OP_MESSAGE:
             found.setdefault(struct.unpack_from("<H", records, pos + 9)[0], []).append(pos)
         elif opcode == _OP_SCHEMA:
-            schema = _parse(Schema, records[pos + 9:end])
+            schema = _parse(Schema, records[pos + 9:end], chunk.position)
             scan.schemas[schema.id] = schema
         elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, records[pos + 9:end])
+            channel = _parse(Channel, records[pos + 9:end], chunk.position)
             scan.channels[channel.id] = channel
         pos = end
     chunk.indexes = {cid: np.array(offsets, dtype=np.int64) for cid, offsets in found.items()}
@@ -736,9 +752,10 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
 
     def decode_group():
         for cid, parts in offsets.items():
-            if parts:
-                _decode_fast(buffer[:used], np.concatenate(parts), cid, wanted[cid])
-                parts.clear()
+            positions = np.concatenate(parts) if parts else ()
+            if len(positions):
+                _decode_fast(buffer[:used], positions, cid, wanted[cid])
+            parts.clear()
 
     for chunk in scan.chunks:
         if not any(cid in chunk.indexes for cid in wanted):
@@ -802,7 +819,8 @@ def _read_general(data: bytes, name: str, options) -> tuple:
             decoder = factory.decoder_for("cdr", scan.schemas[channel.schema_id])
             decoded = [decoder(m.data) for m in messages[channel.id]]
         except Exception as exc:  # McapROS2DecodeError, struct.error, ValueError from a damaged message
-            raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {exc})") from None
+            reason = " ".join(str(exc).split())     # one line, whatever the decoder said
+            raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {reason})") from None
         sec = np.array([m.header.stamp.sec for m in decoded], dtype=np.int64)
         sec = np.where(sec >= 2**31, sec - 2**32, sec)   # mcap_ros2 reads the int32 sec as uint32
         nanosec = np.array([m.header.stamp.nanosec for m in decoded], dtype=np.int64)
@@ -822,11 +840,16 @@ def _xyz(vectors) -> np.ndarray:
 
 
 def _read_source(source) -> tuple[bytes, str]:
+    """The whole input: stdin read to its end; a file memory-mapped, so that chunks of topics that are not
+    read (a robot's camera images) are never loaded."""
     if str(source) == "-":
         return sys.stdin.buffer.read(), "<stdin>"
     try:
         with open(source, "rb") as stream:
-            return stream.read(), str(source)
+            info = os.fstat(stream.fileno())
+            if not stat.S_ISREG(info.st_mode) or not info.st_size:     # a FIFO, /dev/stdin, an empty file
+                return stream.read(), str(source)
+            return mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ), str(source)
     except IsADirectoryError:
         raise ImutoolError(f"{source}: is a directory, not a recording") from None
     except OSError as exc:
@@ -851,7 +874,7 @@ def _read(data: bytes, name: str, options, general: bool = False):
     """Read MCAP bytes; ``general`` forces the mcap-library path (tests compare the two paths)."""
     if not data:
         raise ImutoolError("empty file")
-    if not data.startswith(_MAGIC):
+    if data[:len(_MAGIC)] != _MAGIC:
         raise ImutoolError("not an MCAP file (no MCAP magic at the start)")
     scan = _scan(data)
     complete = scan.data_end        # a cut summary loses no samples
@@ -913,6 +936,7 @@ def _recording(scan: _Scan, imu, mag, imu_samples: _Samples, mag_samples: _Sampl
             meta.update(_meta_from_strings(record.metadata))
         else:
             meta.setdefault("mcap_metadata", {})[record.name] = dict(record.metadata)
+    meta.update(source=name, format="mcap")
     meta["mcap"] = {"imu_topic": imu.topic, "frame_id": imu_samples.frame_id}
     if mag is not None:
         meta["mcap"]["mag_topic"] = mag.topic
