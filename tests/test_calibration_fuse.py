@@ -5,7 +5,6 @@ period; the three calibrations are fitted from those recordings, then `imutool.f
 figure-8 recording with and without them. Oracle: the simulator's true orientation.
 """
 
-import numpy as np
 
 from imutool.calibration import accel, gyro, mag
 from imutool.calibration.model import Calibration

@@ -10,7 +10,7 @@ from conftest import run_imutool
 from imutool import save
 from imutool.calibration.model import load_calibration, save_calibration
 from imutool.recording import Recording
-from imutool.simulate import SensorErrors, simulate
+from imutool.simulate import simulate
 from test_calibration_accel import FACES, pose_recording, truth
 
 

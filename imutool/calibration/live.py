@@ -123,7 +123,7 @@ class AccelGuide:
             self.message = "this pose is already done: turn to a new one"
             return
         self.poses.append(pose)
-        self.message = f"captured {face}" if angle <= accelcal.FACE_TOLERANCE else f"captured a tilted pose"
+        self.message = f"captured {face}" if angle <= accelcal.FACE_TOLERANCE else "captured a tilted pose"
 
     def status_lines(self) -> list[str]:
         done = self.faces
