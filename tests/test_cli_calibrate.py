@@ -10,7 +10,7 @@ from conftest import run_imutool
 from imutool import save
 from imutool.calibration.model import load_calibration, save_calibration
 from imutool.recording import Recording
-from imutool.simulate import SensorErrors, simulate
+from imutool.simulate import simulate
 from test_calibration_accel import FACES, pose_recording, truth
 
 
@@ -191,3 +191,9 @@ def test_live_mag(tmp_path):
     result = json.loads(proc.stdout)
     assert result["quality"]["coverage_percent"] >= 55
     assert np.linalg.norm(np.array(result["hard_iron"]) - sim.calibration.magnetometer.hard_iron) < 0.5
+
+
+def test_gyro_refuses_a_moving_recording(dance, tmp_path):
+    out = tmp_path / "cal.yaml"
+    one_line_error(run_imutool("calibrate", "gyro", dance[1], "-o", out), "the device moved")
+    assert not out.exists()

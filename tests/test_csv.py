@@ -6,6 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from imutool import rotations
 from imutool.errors import ImutoolError
@@ -63,12 +65,12 @@ def test_file_without_mag_and_with_temperature_nan_and_comments(tmp_path):
 def test_foreign_semicolon_file_with_units(tmp_path):
     text = ('"t_ms";"AccX";"AccY";"AccZ";"GyrX";"GyrY";"GyrZ";"MagX";"MagY";"MagZ";"status"\n'
             "1000;0;0;1;180;-90;0;0.5;-0.25;0.4;ok\n"
-            "1010;0.5;-1;2;360;0;45;;;;still ok\n")
+            "1009;0.5;-1;2;360;0;45;;;;still ok\n")
     rec = read(write_text(tmp_path, text, "log.txt"),
                columns={"time": "t_ms", "ax": "AccX", "ay": "AccY", "az": "AccZ", "gx": "GyrX", "gy": "GyrY",
                         "gz": "GyrZ", "mx": "MagX", "my": "MagY", "mz": "MagZ"},
                time_unit="ms", acc_unit="g", gyr_unit="deg/s", mag_unit="gauss")
-    np.testing.assert_allclose(rec.time, [1.0, 1.01], rtol=1e-15)
+    assert rec.time.tolist() == [1.0, 1.009]   # divided by 1000: the nearest doubles (1009 * 0.001 is not)
     np.testing.assert_allclose(rec.acc, [[0, 0, G], [0.5 * G, -G, 2 * G]], rtol=1e-15)
     np.testing.assert_allclose(rec.gyr, [[math.pi, -math.pi / 2, 0], [2 * math.pi, 0, math.pi / 4]], rtol=1e-15)
     np.testing.assert_allclose(rec.mag, [[50.0, -25.0, 40.0]], rtol=1e-15)
@@ -80,12 +82,40 @@ def test_foreign_semicolon_file_with_units(tmp_path):
                                            "gy": "GyrY", "gz": "GyrZ", "mx": "MagX", "my": "MagY", "mz": "MagZ"}}
 
 
+def test_decimal_comma_with_semicolons(tmp_path):
+    text = "time;ax;ay;az;gx;gy;gz\n0,5;-1,25;0;9,81;1e-3;0,000001;2,5E-2\n"
+    rec = read(write_text(tmp_path, text))
+    assert rec.time.tolist() == [0.5]
+    assert rec.acc.tolist() == [[-1.25, 0.0, 9.81]] and rec.gyr.tolist() == [[1e-3, 1e-6, 2.5e-2]]
+
+
+def test_header_errors_show_garbage_safely(tmp_path):
+    path = write_text(tmp_path, bytes(range(1, 9)) + b"," + b"x" * 100 + b"," * 30 + b"\n", mode="wb")
+    with pytest.raises(ImutoolError) as info:
+        read(path)
+    assert str(info.value).isprintable() and "…" in str(info.value) and len(str(info.value)) < 400
+
+
+def test_a_header_name_mapped_twice_is_an_error(tmp_path):
+    path = write_text(tmp_path, "t,X,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n")
+    with pytest.raises(ImutoolError, match="'X' is mapped to both ax and mx"):
+        read(path, columns={"time": "t", "ax": "X", "mx": "X"})
+
+
 @pytest.mark.parametrize("separator", ["\t", " ", "  \t "])
 def test_tab_and_blank_separated_files(tmp_path, separator):
     rows = ["time ax ay az gx gy gz", " 0 1 2 3 4 5 6 ", "0.5 -1 -2 -3 -4 -5 -6"]
     rec = read(write_text(tmp_path, "\n".join(r.strip().replace(" ", separator) for r in rows)))
     assert rec.acc.tolist() == [[1, 2, 3], [-1, -2, -3]]
     assert rec.time.tolist() == [0.0, 0.5]
+
+
+def test_quoted_fields_may_hold_the_delimiter(tmp_path):
+    text = ('time,note,ax,ay,az,gx,gy,gz\n'
+            '0,"still, on the ""table""",1,2,3,4,5,6\n'
+            '1, "moved" ,"7",8,9,10,11,12\n')
+    rec = read(write_text(tmp_path, text))
+    assert rec.acc.tolist() == [[1, 2, 3], [7, 8, 9]] and rec.gyr[1].tolist() == [10, 11, 12]
 
 
 def test_utf8_bom_and_upper_case_header(tmp_path):
@@ -120,6 +150,17 @@ def test_formatter_reads_back_exactly_with_python_float():
     back = np.array([[float(v) for v in line.split(",")] for line in text.splitlines()])
     assert np.array_equal(back, values)
     assert text.split(",")[0] == "0.1" and text.splitlines()[1].startswith("0.07,")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=1, max_size=8))
+def test_any_double_survives_format_then_parse(values):
+    table = np.array(values)[None, :]
+    text = _csvformat.format_rows(table, len(values), [-1] * len(values))
+    assert [float(v) for v in text.decode().strip().split(",")] == values
+    out, lines = np.empty((1, len(values))), np.empty(1, dtype=np.int64)
+    assert _csvformat.parse(text, out, lines, range(len(values)), len(values), ord(","), False)[0] == 1
+    assert out[0].tolist() == values
 
 
 @pytest.mark.parametrize("style", [repr, "{:.15g}".format, "{:.17e}".format, "{:.9f}".format])
@@ -161,6 +202,37 @@ def test_incomplete_last_line_of_a_killed_writer_is_dropped_with_a_warning(tmp_p
         read(write_text(tmp_path, text + "\n"))
 
 
+def test_stdin_is_read_in_chunks_into_arrays_not_python_objects(monkeypatch):
+    """Peak memory stays near twice the parsed arrays (chunks + final join): no per-row Python objects,
+    no whole-text copy. 200 k rows as Python lists of floats alone would take > 55 MB."""
+    import io
+    import sys
+    import tracemalloc
+
+    monkeypatch.setattr(csvformat, "CHUNK", 1 << 16)
+    rows = 200_000
+    body = "".join(f"{i / 1000!r},0.25,-0.5,9.75,0.001,0.002,0.003\n" for i in range(rows))
+    reads = []
+
+    class Stdin(io.BytesIO):
+        def read(self, size=-1):
+            reads.append(size)
+            return super().read(size)
+
+    monkeypatch.setattr(sys, "stdin", type("FakeStdin", (), {"buffer": Stdin(("time,ax,ay,az,gx,gy,gz\n" + body)
+                                                                              .encode())})())
+    tracemalloc.start()
+    try:
+        rec = csvformat.read("-")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    parsed = rec.time.nbytes + rec.acc.nbytes + rec.gyr.nbytes
+    assert len(rec) == rows and rec.time[-1] == (rows - 1) / 1000
+    assert max(reads) == 1 << 16 and len(reads) > 100
+    assert peak < 2.5 * parsed, (peak, parsed)
+
+
 def test_skip_bad_rows_counts_and_warns(tmp_path):
     text = ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,abc,5,6\n0.2,1,2,3\n,1,2,3,4,5,6\n"
             "0.3,7,8,9,10,11,12\n")
@@ -193,6 +265,21 @@ def test_garbage_gives_one_clear_error(tmp_path, text, message):
     with pytest.raises(ImutoolError, match=re.escape(message)) as info:
         read(write_text(tmp_path, text))
     assert "\n" not in str(info.value) and "run.csv" in str(info.value)
+
+
+def test_a_sensor_the_file_lacks_is_mapped_to_dash_and_reads_as_nan(tmp_path):
+    path = write_text(tmp_path, "t,x,y,z\n0,0,0,1\n0.5,0,1,0\n")
+    rec = read(path, columns={"time": "t", "ax": "x", "ay": "y", "az": "z", "gx": "-", "gy": "-", "gz": "-"},
+               acc_unit="g")
+    assert rec.acc.tolist() == [[0, 0, G], [0, G, 0]]
+    assert np.isnan(rec.gyr).all() and rec.gyr.shape == (2, 3)
+
+
+def test_an_orientation_csv_is_not_a_recording(tmp_path):
+    ori = Orientation([0.0], [[1.0, 0, 0, 0]])
+    csvformat.write_orientation(ori, tmp_path / "o.csv")
+    with pytest.raises(ImutoolError, match="this is an orientation CSV, not a recording$"):
+        read(tmp_path / "o.csv")
 
 
 def test_column_map_errors_name_the_problem(tmp_path):
@@ -314,3 +401,7 @@ def test_orientation_without_frame_line_is_ned_and_euler_optional(tmp_path):
     assert back.frame == "ned" and back.quat.tolist() == [[1, 0, 0, 0], [0.5, 0.5, 0.5, 0.5]]
     with pytest.raises(ImutoolError, match="lacks column"):
         csvformat.read_orientation(str(write_text(tmp_path, "time,w,x,y,z\n0,1,0,0,0\n")))
+    with pytest.raises(ImutoolError, match="line 3: column 'qy' is empty"):
+        csvformat.read_orientation(str(write_text(tmp_path, "time,qw,qx,qy,qz\n0,1,0,0,0\n1,1,0,,0\n")))
+    with pytest.raises(ImutoolError, match="unknown earth frame 'xyz'"):
+        csvformat.read_orientation(str(write_text(tmp_path, "# frame: xyz\ntime,qw,qx,qy,qz\n0,1,0,0,0\n")))

@@ -22,7 +22,8 @@ def _complete_ports(ctx, param, incomplete):
 
 @click.command("record")
 @click.option("--port", "-p", metavar="PORT", shell_complete=_complete_ports,
-              help="Serial port, e.g. /dev/ttyUSB0 or COM3 (Tab completes the ports of this machine).")
+              help="Serial port, e.g. /dev/ttyUSB0 or COM3 (Tab completes the ports of this machine), "
+                   "or a file of captured bytes to replay.")
 @click.option("--baud", "-b", type=int, default=115200, show_default=True, help="Baud rate.")
 @click.option("--protocol", type=click.Choice(["auto", "csv", "motioncal", "witmotion"]), default="auto",
               show_default=True, help="Wire protocol; auto decides from the first bytes and says what it chose.")
@@ -91,7 +92,8 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
     err = console()
     stop_flag = {}
     previous = _catch_signals(stop_flag)
-    view = LiveView(err, port) if err.is_terminal else None
+    data_on_terminal = output == "-" and sys.stdout.isatty()      # CSV rows would scroll through the view
+    view = LiveView(err, port) if err.is_terminal and not data_on_terminal else None
     try:
         if view:
             view.start()
@@ -116,8 +118,8 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
 def _preload(output) -> None:
     import importlib
 
-    import imutool.recording  # noqa: F401 - numpy and the Recording model, used by every batch
     from imutool.formats import format_of
+    importlib.import_module("imutool.recording")     # numpy and the Recording model, used by every batch
     kind = format_of(output) if output != "-" else "csv"
     importlib.import_module(f"imutool.formats.{kind}")
 

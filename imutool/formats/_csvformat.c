@@ -9,6 +9,8 @@
  *     too few fields, extra non-empty fields) stops parsing unless skip_bad; first_bad is None or
  *     (line_index, field_index, token bytes, reason) with reason 0 = not a number, 1 = too few fields,
  *     2 = too many fields. ``delim`` is the byte code of the separator; 32 (space) means runs of blanks.
+ *     Unless the separator is ',', a decimal comma ("9,81") is read as a decimal point. Fields may be
+ *     quoted ("a, b" with "" for a quote); a quoted field does not span lines.
  *
  * format_rows(values, ncols, specs, delim) -> bytes
  *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines. specs[j] < 0: the
@@ -51,8 +53,8 @@ static long double half_gap(double ax, long double r) {
     return h;
 }
 
-/* Parse [s, end) as a number; return 0 on success. */
-static int parse_number(const char *s, const char *end, double *value) {
+/* Parse [s, end) as a number; with decimal_comma a ',' may stand for the decimal point. */
+static int parse_number(const char *s, const char *end, double *value, int decimal_comma) {
     const char *p = s;
     int negative = 0;
     if (p < end && (*p == '+' || *p == '-')) {
@@ -66,7 +68,7 @@ static int parse_number(const char *s, const char *end, double *value) {
         if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; } else { exp10++; if (*p != '0') goto slow; }
         p++; any = 1;
     }
-    if (p < end && *p == '.') {
+    if (p < end && (*p == '.' || (decimal_comma && *p == ','))) {
         p++;
         if (digits == 0) while (p < end && *p == '0') { p++; exp10--; any = 1; }
         while (p < end && *p >= '0' && *p <= '9') {
@@ -109,6 +111,9 @@ slow: {
         if (n >= sizeof buffer) return -1;
         memcpy(buffer, s, n);
         buffer[n] = 0;
+        if (decimal_comma)
+            for (size_t i = 0; i < n; i++)
+                if (buffer[i] == ',') buffer[i] = '.';
         char *stop = NULL;
         double d = PyOS_string_to_double(buffer, &stop, NULL);
         if (PyErr_Occurred()) { PyErr_Clear(); return -1; }
@@ -171,15 +176,22 @@ static PyObject *parse(PyObject *self, PyObject *args) {
                 fend = q;
                 while (q < line_end && (*q == ' ' || *q == '\t')) q++;
             } else {
-                while (q < line_end && *q != delim) q++;
-                fend = q;
-                while (f < fend && is_blank(*f)) f++;
-                while (fend > f && is_blank(fend[-1])) fend--;
-                if (fend - f >= 2 && *f == '"' && fend[-1] == '"') { f++; fend--; }
+                while (f < line_end && is_blank(*f)) f++;
+                if (f < line_end && *f == '"') { /* quoted: a delimiter inside does not split; "" is a quote */
+                    q = ++f;
+                    while (q < line_end && !(*q == '"' && !(q + 1 < line_end && q[1] == '"'))) q += (*q == '"') ? 2 : 1;
+                    fend = q;
+                    while (q < line_end && *q != delim) q++;
+                } else {
+                    q = f;
+                    while (q < line_end && *q != delim) q++;
+                    fend = q;
+                    while (fend > f && is_blank(fend[-1])) fend--;
+                }
             }
             if (field < nfields) {
                 Py_ssize_t column = colmap[field];
-                if (column >= 0 && fend > f && parse_number(f, fend, &row[column]) != 0) {
+                if (column >= 0 && fend > f && parse_number(f, fend, &row[column], delim != ',') != 0) {
                     reason = 0; bad_start = f; bad_end = fend; break;
                 }
             } else if (fend > f) {
@@ -234,6 +246,18 @@ static char *put_uint(char *o, uint64_t v) {
 }
 
 static long double NP10[28]; /* 10^-i, rounded: only for estimates and half gaps */
+static uint64_t U10[20];
+
+/* x rounded to the nearest integer (|x| < 2^63), without a libm call or an FPU control-word switch. */
+static inline int64_t round_to_int(long double x) {
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+    int64_t r;
+    __asm__("fistpll %0" : "=m"(r) : "t"(x) : "st");
+    return r;
+#else
+    return llrintl(x);
+#endif
+}
 
 /* The shortest of 15/16/17 significant digits of ax > 0 that reads back to ax: ax ~ m * 10^(e - P + 1).
  * scaled = ax * 10^k (k = 16 - e) is known to 2^-64 relative, i.e. to 0.006 units of the 17th digit, so a
@@ -257,7 +281,7 @@ static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
     }
     if (!settled) return -1;
     if (k < 0) scaled = (long double)ax / P10[-k]; /* exact scaling for big values */
-    m17 = (uint64_t)llrintl(scaled);
+    m17 = (uint64_t)round_to_int(scaled);
     long double gap_up = half_gap(ax, 2.0L * ax) * (k >= 0 ? P10[k] : NP10[-k]) * (31.0L / 32);
     long double gap_down = (bits & 0xfffffffffffffULL) ? gap_up : gap_up / 2; /* power of two: closer below */
     uint64_t candidates[2] = {(m17 + 50) / 100, (m17 + 5) / 10};
@@ -268,7 +292,7 @@ static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
             uint64_t m = candidates[i];
             int P = 15 + i;
             *e_out = e;
-            if (m >= (uint64_t)P10[P]) { m /= 10; *e_out = e + 1; } /* rounded up to 10^P */
+            if (m >= U10[P]) { m /= 10; *e_out = e + 1; } /* rounded up to 10^P */
             *m_out = m; *P_out = P;
             return 0;
         }
@@ -427,6 +451,8 @@ PyMODINIT_FUNC PyInit__csvformat(void) {
     P10[0] = 1.0L;
     for (int i = 1; i < 28; i++) P10[i] = P10[i - 1] * 10.0L;
     for (int i = 0; i < 28; i++) NP10[i] = 1.0L / P10[i];
+    U10[0] = 1;
+    for (int i = 1; i < 20; i++) U10[i] = U10[i - 1] * 10;
     POW10D[0] = 1.0;
     for (int i = 1; i < 23; i++) POW10D[i] = POW10D[i - 1] * 10.0;
     for (int i = 0; i < 100; i++) { DIGIT_PAIRS[2 * i] = (char)('0' + i / 10); DIGIT_PAIRS[2 * i + 1] = (char)('0' + i % 10); }

@@ -5,7 +5,8 @@ A magnetometer sample sits on the row of the IMU sample with the same timestamp;
 at another time has a row of its own with the IMU columns empty. IMU rows must be in time order (else
 an error naming the line); magnetometer samples are sorted by time on reading, because a streaming
 writer may put a batch's mag-only rows after that batch's IMU rows. Foreign files are read through
-``ReadOptions.columns`` (imutool name -> header name) and unit options; the delimiter (``,`` ``;`` tab
+``ReadOptions.columns`` (imutool name -> header name, or "-" for a sensor the file lacks: NaN) and unit
+options; the delimiter (``,`` ``;`` tab
 or blanks) is sniffed from the header. Blank lines and ``#`` comment lines are ignored.
 
 Orientation CSV: optional first line ``# frame: ned`` (or ``enu``/``nwu``; absent means ned), then
@@ -141,20 +142,33 @@ def _column_map(fields, wanted, columns, name, line, optional=()):
     found, missing = set(), []
     for out, key in enumerate(wanted):
         header_name = columns.get(key, key)
+        if header_name == "-":   # "not in this file": the values stay NaN
+            continue
         index = lookup.get(header_name.lower())
         if index is None:
             if key not in optional:
                 missing.append(key if header_name == key else f"{header_name} (for {key})")
             continue
+        if colmap[index] >= 0:
+            raise ImutoolError(f"--columns: {fields[index]!r} is mapped to both {wanted[colmap[index]]} and {key}")
         colmap[index] = out
         found.add(key)
     for group in (("mx", "my", "mz"),):
         if found & set(group) and not set(group) <= found:
             missing += [k for k in group if k not in found]
     if missing:
+        kind = ""
+        if set(ORIENTATION_NAMES[:5]) <= {f.lower() for f in fields} and "qw" not in wanted:
+            kind = "; this is an orientation CSV, not a recording"
         raise ImutoolError(f"{name} line {line}: header lacks column(s) {', '.join(missing)} "
-                           f"(found: {', '.join(fields) or 'nothing'})")
+                           f"(found: {_shown(fields)}){kind}")
     return colmap, found
+
+
+def _shown(fields: list[str], limit: int = 16) -> str:
+    """Header names for an error message: printable, at most ``limit`` of them."""
+    names = [f if f.isprintable() and len(f) <= 40 else repr(f[:40]) for f in fields[:limit]]
+    return ", ".join(names + (["…"] if len(fields) > limit else [])) or "nothing"
 
 
 def _parse_block(data, first_line, capacity, colmap, nout, delimiter, skip, name, header):
@@ -184,7 +198,7 @@ class _Table:
         self.delimiter, self.fields = _split_header(text)
         if _looks_numeric(self.fields):
             raise ImutoolError(f"{name} line {self.header_line}: no header row (expected {','.join(wanted)}, "
-                               f"found numbers: {text[:60]})")
+                               f"found numbers: {_shown([text[:60]])})")
         self.colmap, self.found = _column_map(self.fields, wanted, columns, name, self.header_line, optional)
         self.rows = 0
 
@@ -317,7 +331,8 @@ def _collect(table: "_Table", skip: bool) -> tuple[dict, int]:
         block = values[imu]
         imu_order.check(block[:, _T], lines[imu])
         for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
-            parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
+            if key != "temperature" or "temperature" in table.found:
+                parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
         if "mx" in table.found:
             has_mag = ~empty[:, _MAG].all(axis=1)
             block = values[has_mag]
@@ -338,7 +353,11 @@ def _join(pieces, columns):
 
 
 def _scaled(values: np.ndarray, factor: float) -> np.ndarray:
-    if factor != 1.0:
+    """values × factor in place; 1/10^k factors divide by 10^k, so that 7 ms is exactly the double 0.007."""
+    divisor = round(1.0 / factor)
+    if factor < 1.0 and abs(divisor * factor - 1.0) < 1e-15:
+        values /= divisor
+    elif factor != 1.0:
         values *= factor
     return values
 
@@ -350,9 +369,10 @@ def read_orientation(source) -> Orientation:
     with open_input(source) as stream:
         table = _Table(stream, name, ORIENTATION_NAMES[:5], {})
         for values, lines, _ in table.blocks(False):
-            empty = _is_empty(values).any(axis=1)
-            if empty.any():
-                raise ImutoolError(f"{name} line {lines[np.flatnonzero(empty)[0]]}: empty field")
+            empty = np.argwhere(_is_empty(values))
+            if empty.size:
+                row, column = empty[0]
+                raise ImutoolError(f"{name} line {lines[row]}: column {ORIENTATION_NAMES[column]!r} is empty")
             order.check(values[:, 0], lines)
             times.append(values[:, 0])
             quats.append(values[:, 1:5])
@@ -483,7 +503,8 @@ class RecordingWriter:
     of the same batch can be merged in time order, and are then written and flushed: a killed
     recorder loses at most its last batch (at worst a partial last line, which the reader drops
     with a :class:`TruncatedLineWarning`). ``dest='-'`` writes to stdout. Magnetometer samples given
-    with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own.
+    with ``add_imu`` share the IMU row; those from ``add_mag`` get rows of their own. The header always
+    has mx,my,mz; ``meta`` is kept on the object but not written (CSV has no place for it).
     """
 
     def __init__(self, dest, meta: dict | None = None, temperature: bool = False):
