@@ -28,6 +28,10 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#include <float.h>
+
+/* The long double fast paths need x87-style 64-bit mantissas; elsewhere CPython's conversions do it all. */
+#define EXTENDED (LDBL_MANT_DIG >= 64)
 
 static const uint64_t EMPTY_BITS = 0x7ff8dead00000000ULL;
 static long double P10[28];
@@ -95,7 +99,7 @@ static int parse_number(const char *s, const char *end, double *value, int decim
         *value = negative ? -d : d;
         return 0;
     }
-    if (exp10 > 27 || exp10 < -27) goto slow;
+    if (!EXTENDED || exp10 > 27 || exp10 < -27) goto slow;
     {
         long double r = exp10 >= 0 ? (long double)m * P10[exp10] : (long double)m / P10[-exp10];
         double d = (double)r;
@@ -264,6 +268,7 @@ static inline int64_t round_to_int(long double x) {
  * candidate c (in those units) reads back iff |c - scaled| is below half the gap to the neighbouring
  * double, with a 1/32 margin that covers that error (no divisions needed). */
 static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
+    if (!EXTENDED) return -1;
     uint64_t bits;
     memcpy(&bits, &ax, sizeof bits);
     int e2 = (int)((bits >> 52) & 0x7ff) - 1022;        /* ax = f * 2^e2 with f in [0.5, 1) */
