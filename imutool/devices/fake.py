@@ -141,6 +141,7 @@ class FakeDevice:
                 k += 1
             if not self._stop.is_set():
                 if self.then == "unplug":
+                    self._wait_until_read()
                     time.sleep(self.linger)
                     self.unplug()
                 else:
@@ -156,6 +157,27 @@ class FakeDevice:
                 time.sleep(0.05)   # opened: let pyserial finish configuring and flushing the port
                 return True
         return False
+
+    def _wait_until_read(self, timeout: float = 20.0) -> None:
+        """Wait until the reader has taken every byte from the pty: closing the master discards unread
+        input, which on a busy machine would look like a recorder losing samples it was never given."""
+        import fcntl
+        import struct
+        import termios
+
+        try:
+            probe = os.open(self.path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError:
+            return
+        try:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline and not self._stop.is_set():
+                unread = struct.unpack("i", fcntl.ioctl(probe, termios.FIONREAD, b"\0\0\0\0"))[0]
+                if unread == 0:
+                    return
+                time.sleep(0.02)
+        finally:
+            os.close(probe)
 
     def _write(self, data: bytes) -> None:
         """Write all of ``data``, waiting while the reader's buffer is full (a pty never drops bytes)."""
