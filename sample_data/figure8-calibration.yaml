@@ -1,6 +1,6 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:34:35Z'
+created: '2026-12-14T20:56:03Z'
 sensor:
   name: simulated figure8, seed 4
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]

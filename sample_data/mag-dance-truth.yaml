@@ -1,6 +1,6 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:34:32Z'
+created: '2026-12-14T20:56:02Z'
 sensor:
   name: simulated mag-dance, seed 3
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]

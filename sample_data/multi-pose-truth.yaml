@@ -1,6 +1,6 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:34:30Z'
+created: '2026-12-14T20:56:01Z'
 sensor:
   name: simulated six-pose, seed 2
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]

@@ -1,6 +1,6 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:34:28Z'
+created: '2026-12-14T20:56:00Z'
 sensor:
   name: simulated six-pose, seed 1
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]

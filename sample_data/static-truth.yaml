@@ -1,6 +1,6 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:34:33Z'
+created: '2026-12-14T20:56:02Z'
 sensor:
   name: simulated static, seed 5
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]

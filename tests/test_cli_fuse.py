@@ -54,7 +54,7 @@ def test_algorithm_params_and_frame_reach_the_filter(data):
     want = imutool.fusion.madgwick(rec.gyr, rec.acc, rec.mag, time=rec.time, beta=0.05, variant="xio",
                                    frame="enu")
     assert np.max(np.abs(table[:, 1:5] - want)) < 2e-9
-    assert proc.stdout.startswith(b"# frame: enu")
+    assert proc.stdout.startswith(b"time,qw,qx,qy,qz,roll,pitch,yaw\n")  # header first: PlotJuggler, pandas
 
 
 def test_closed_pipe_is_quiet(data):
@@ -64,7 +64,7 @@ def test_closed_pipe_is_quiet(data):
     head = [proc.stdout.readline() for _ in range(3)]
     proc.stdout.close()
     assert proc.wait(timeout=60) == 0
-    assert head[1].startswith(b"time,") and proc.stderr.read() == b""
+    assert head[0].startswith(b"time,") and proc.stderr.read() == b""
 
 
 def test_several_inputs_in_parallel_each_to_its_own_file(data, tmp_path):
@@ -168,17 +168,20 @@ def test_evaluate_reports_the_broad_metric(data, tmp_path):
     # total 2·acos(cos 1° · cos 0.5°); written in ENU to check the frame handling too
     est = rotations.multiply(rotations.from_euler_deg(1.0, 0.0, 2.0), truth)
     imutool.save_orientation(Orientation(rec.time, est, "ned").in_frame("enu"), tmp_path / "est.csv")
-    proc = run_imutool("evaluate", tmp_path / "est.csv", "--truth", root / "truth.csv", "--json", check=True)
+    proc = run_imutool("evaluate", tmp_path / "est.csv", "--frame", "enu", "--truth", root / "truth.csv", "--json",
+                       check=True)
     result = json.loads(proc.stdout)
     assert result["rmse"]["heading"] == pytest.approx(2.0, abs=1e-4)
     assert result["rmse"]["inclination"] == pytest.approx(1.0, abs=1e-4)
     total = 2 * np.degrees(np.arccos(np.cos(np.radians(1.0)) * np.cos(np.radians(0.5))))
     assert result["max"]["total"] == pytest.approx(total, abs=1e-4)
     assert result["samples"] == len(rec)
-    part = json.loads(run_imutool("evaluate", tmp_path / "est.csv", "--truth", root / "truth.csv", "--from", "10",
-                                  "--to", "20", "--json", check=True).stdout)
+    part = json.loads(run_imutool("evaluate", tmp_path / "est.csv", "--frame", "enu", "--truth", root / "truth.csv",
+                                  "--from", "10", "--to", "20", "--json", check=True).stdout)
     assert part["samples"] == 1000 and part["from"] == pytest.approx(10.0)
-    human = run_imutool("evaluate", tmp_path / "est.csv", "--truth", root / "truth.csv", check=True)
+    human = run_imutool("evaluate", tmp_path / "est.csv", "--frame", "enu", "--truth", root / "truth.csv", check=True)
+    wrong = json.loads(run_imutool("evaluate", tmp_path / "est.csv", "--truth", root / "truth.csv", "--json").stdout)
+    assert wrong["rmse"]["inclination"] > 90  # ENU read as NED: the frame option is what makes it right
     assert human.stdout == b"" and "inclination" in human.stderr
 
 
@@ -206,5 +209,7 @@ def test_against_the_simulators_truth(tmp_path):
         out = tmp_path / f"{scenario}-{algorithm}.csv"
         run_imutool("fuse", tmp_path / f"{scenario}.mcap", "-a", algorithm, "--frame", frame, "-o", out, check=True)
         truth = imutool.load_orientation(tmp_path / f"{scenario}-truth.csv")
-        result = evaluate(imutool.load_orientation(out), truth, t0=5 if scenario == "random" else None)
+        estimate = imutool.load_orientation(out)
+        estimate.frame = frame  # an orientation CSV does not name its frame: it is the one fuse was given
+        result = evaluate(estimate, truth, t0=5 if scenario == "random" else None)
         assert result["rmse" if scenario == "random" else "max"]["total"] < limit, (scenario, algorithm, result)

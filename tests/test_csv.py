@@ -383,14 +383,13 @@ def test_orientation_round_trip_and_angles_match_scipy(tmp_path):
     ori = Orientation(np.arange(500) * 0.01, quat, frame="enu")
     csvformat.write_orientation(ori, tmp_path / "o.csv")
     lines = (tmp_path / "o.csv").read_text().splitlines()
-    assert lines[0] == "# frame: enu" and lines[1] == "time,qw,qx,qy,qz,roll,pitch,yaw"
-    table = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=2)
+    assert lines[0] == "time,qw,qx,qy,qz,roll,pitch,yaw"
+    table = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")   # scipy warns about gimbal lock
         expected = rotations.euler_deg(quat)
     np.testing.assert_allclose(table[:, 5:], expected, atol=1e-5)
     back = csvformat.read_orientation(str(tmp_path / "o.csv"))
-    assert back.frame == "enu"
     np.testing.assert_array_equal(back.time, ori.time)
     np.testing.assert_allclose(back.quat, quat, atol=5e-10, rtol=0)
 

@@ -9,8 +9,9 @@ writer may put a batch's mag-only rows after that batch's IMU rows. Foreign file
 options; the delimiter (``,`` ``;`` tab
 or blanks) is sniffed from the header. Blank lines and ``#`` comment lines are ignored.
 
-Orientation CSV: optional first line ``# frame: ned`` (or ``enu``/``nwu``; absent means ned), then
-``time,qw,qx,qy,qz,roll,pitch,yaw``: body→earth quaternion, angles in degrees (yaw-pitch-roll).
+Orientation CSV: ``time,qw,qx,qy,qz,roll,pitch,yaw``: body→earth quaternion, angles in degrees
+(yaw-pitch-roll). The file does not name its earth frame (the header is the first line, so PlotJuggler,
+pandas and spreadsheets read it as is); a ``# frame: enu`` comment line, if present, is honoured on reading.
 """
 
 from __future__ import annotations
@@ -464,13 +465,12 @@ def write(recording: Recording, dest, calibration=None) -> None:
 
 
 def write_orientation(orientation: Orientation, dest) -> None:
-    """Write ``# frame: X`` and ``time,qw,qx,qy,qz,roll,pitch,yaw`` rows (quaternion to 1e-9, angles to
+    """Write the ``time,qw,qx,qy,qz,roll,pitch,yaw`` header and rows (quaternion to 1e-9, angles to
     1e-6 degrees, time exact) to ``dest`` ('-' = stdout); atomic for files."""
     table = np.empty((len(orientation), 8))
     table[:, 0], table[:, 1:5] = orientation.time, orientation.quat
     table[:, 5:8] = _euler_deg(orientation.quat)
     with atomic_output(dest, "wb") as stream:
-        stream.write(f"# frame: {orientation.frame}\n".encode())
         _write_blocks(stream, ",".join(ORIENTATION_NAMES), _table_blocks(table), [SHORTEST, 9, 9, 9, 9, 6, 6, 6])
 
 
