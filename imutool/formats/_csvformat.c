@@ -16,7 +16,7 @@
  *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines. specs[j] < 0: the
  *     shortest of 15/16/17 significant digits that reads back to the same double; specs[j] = d >= 0:
  *     fixed point with d decimals, trailing zeros dropped. The NaN EMPTY is written as an empty field,
- *     any other NaN as "nan".
+ *     any other NaN as "nan". The GIL is released while formatting, so threads can format blocks in parallel.
  *
  * Exactness: the fast paths compute m * 10^k / m / 10^k in x87 long double (64-bit mantissa, 10^k exact
  * for k <= 27) and round once more to double, which agrees with correctly rounded conversion except in
@@ -306,7 +306,8 @@ static int shortest_digits(double ax, uint64_t *m_out, int *P_out, int *e_out) {
     return 0;
 }
 
-static char *put_shortest(char *o, double x) {
+/* ``*unlocked``: the saved thread state while the GIL is released (NULL: held). */
+static char *put_shortest(char *o, double x, PyThreadState **unlocked) {
     if (x == 0.0) { *o++ = '0'; return o; }
     if (!isfinite(x)) {
         if (x < 0) *o++ = '-';
@@ -317,12 +318,13 @@ static char *put_shortest(char *o, double x) {
     uint64_t m;
     int P, e;
     if (shortest_digits(ax, &m, &P, &e) != 0) {
+        if (*unlocked) PyEval_RestoreThread(*unlocked); /* CPython's conversion needs the GIL */
         char *s = PyOS_double_to_string(x, 'r', 0, 0, NULL);
-        if (!s) return NULL;
-        size_t n = strlen(s);
-        memcpy(o, s, n);
+        size_t n = s ? strlen(s) : 0;
+        if (s) memcpy(o, s, n);
         PyMem_Free(s);
-        return o + n;
+        if (*unlocked) *unlocked = PyEval_SaveThread();
+        return s ? o + n : NULL;
     }
     while (m % 10 == 0 && m) m /= 10;
     char digits[24];
@@ -365,9 +367,9 @@ static void put_padded(char *o, uint32_t v, int width) {
 }
 
 /* Fixed point with ``decimals`` (<= 9) decimals, trailing zeros dropped; |x| >= 1e9 falls back. */
-static char *put_fixed(char *o, double x, int decimals) {
+static char *put_fixed(char *o, double x, int decimals, PyThreadState **unlocked) {
     double ax = fabs(x);
-    if (!(ax < 1e9) || decimals > 9 || decimals < 0) return put_shortest(o, x);
+    if (!(ax < 1e9) || decimals > 9 || decimals < 0) return put_shortest(o, x, unlocked);
     uint64_t m = (uint64_t)(ax * POW10D[decimals] + 0.5);
     if (m == 0) { *o++ = '0'; return o; }
     if (x < 0) *o++ = '-';
@@ -419,7 +421,8 @@ static PyObject *format_rows(PyObject *self, PyObject *args) {
     result = PyBytes_FromStringAndSize(NULL, rows * ncols * (MAX_FIELD + 1) + 1);
     if (!result) goto done;
     char *start = PyBytes_AS_STRING(result), *o = start;
-    for (Py_ssize_t i = 0; i < rows; i++) {
+    PyThreadState *unlocked = PyEval_SaveThread(); /* pure C from here; put_shortest's rare fallback relocks */
+    for (Py_ssize_t i = 0; i < rows && o; i++) {
         for (Py_ssize_t j = 0; j < ncols; j++) {
             double x = v[i * ncols + j];
             if (j) *o++ = (char)delim;
@@ -429,11 +432,13 @@ static PyObject *format_rows(PyObject *self, PyObject *args) {
                 if (bits != EMPTY_BITS) { memcpy(o, "nan", 3); o += 3; }
                 continue;
             }
-            o = specs[j] < 0 ? put_shortest(o, x) : put_fixed(o, x, specs[j]);
-            if (!o) { Py_CLEAR(result); goto done; }
+            o = specs[j] < 0 ? put_shortest(o, x, &unlocked) : put_fixed(o, x, specs[j], &unlocked);
+            if (!o) break;
         }
-        *o++ = '\n';
+        if (o) *o++ = '\n';
     }
+    PyEval_RestoreThread(unlocked);
+    if (!o) { Py_CLEAR(result); goto done; }
     _PyBytes_Resize(&result, o - start);
 done:
     Py_XDECREF(seq);

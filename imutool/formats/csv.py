@@ -17,6 +17,7 @@ pandas and spreadsheets read it as is); a ``# frame: enu`` comment line, if pres
 from __future__ import annotations
 
 import csv as _pycsv
+import os
 import warnings
 
 import numpy as np
@@ -35,7 +36,9 @@ ORIENTATION_NAMES = ("time", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw")
 
 CHUNK = 1 << 22            # bytes read per step
 WRITE_BLOCK = 1 << 16      # rows formatted per step
+WRITE_THREADS = min(4, os.cpu_count() or 1)   # threads formatting blocks
 SHORTEST = -1              # format spec: shortest repr that reads back to the same double
+_ORIENTATION_SPECS = [SHORTEST, 9, 9, 9, 9, 6, 6, 6]
 _EMPTY_BITS = np.uint64(0x7FF8DEAD00000000)  # the NaN the C parser puts in an empty field
 _EMPTY = np.array(_EMPTY_BITS).view(np.float64)[()]
 _DELIMITERS = (",", ";", "\t")
@@ -390,16 +393,45 @@ def read_orientation(source) -> Orientation:
 
 # --------------------------------------------------------------------------- writing
 
-def _write_blocks(stream, header: str, blocks, specs) -> None:
+def _write_blocks(stream, header: str, jobs) -> None:
+    """The header, then the bytes of each job (a callable) in order; jobs run in threads, a few ahead of
+    the writes (the C formatter and numpy release the GIL, so blocks are formatted on every core)."""
     stream.write(header.encode() + b"\n")
-    for block in blocks:
-        stream.write(_csvformat.format_rows(block, block.shape[1], specs))
+    for data in _in_order(jobs):
+        stream.write(data)
 
 
-def _table_blocks(table: np.ndarray):
-    table = np.ascontiguousarray(table, dtype=np.float64)
-    for start in range(0, len(table), WRITE_BLOCK):
-        yield table[start:start + WRITE_BLOCK]
+def _in_order(jobs):
+    """job() of each job, computed by up to WRITE_THREADS threads at most 2 per thread ahead, in order."""
+    jobs = iter(jobs)
+    first = next(jobs, None)
+    if first is None:
+        return
+    second = next(jobs, None)
+    if second is None or WRITE_THREADS < 2:
+        yield first()
+        if second is not None:
+            yield second()
+            yield from (job() for job in jobs)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    from itertools import chain
+
+    pool = ThreadPoolExecutor(WRITE_THREADS)
+    try:
+        pending = []
+        for job in chain((first, second), jobs):
+            pending.append(pool.submit(job))
+            if len(pending) > 2 * WRITE_THREADS:
+                yield pending.pop(0).result()
+        for future in pending:
+            yield future.result()
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
+def _formatted(block: np.ndarray, specs):
+    return lambda: _csvformat.format_rows(block, block.shape[1], specs)
 
 
 def _columns(recording: Recording) -> list[str]:
@@ -460,18 +492,29 @@ def write(recording: Recording, dest, calibration=None) -> None:
     """
     names = _columns(recording)
     with atomic_output(dest, "wb") as stream:
-        _write_blocks(stream, ",".join(names), _recording_blocks(recording, len(names)),
-                      [SHORTEST] * len(names))
+        specs = [SHORTEST] * len(names)
+        _write_blocks(stream, ",".join(names),
+                      (_formatted(block, specs) for block in _recording_blocks(recording, len(names))))
 
 
 def write_orientation(orientation: Orientation, dest) -> None:
     """Write the ``time,qw,qx,qy,qz,roll,pitch,yaw`` header and rows (quaternion to 1e-9, angles to
     1e-6 degrees, time exact) to ``dest`` ('-' = stdout); atomic for files."""
-    table = np.empty((len(orientation), 8))
-    table[:, 0], table[:, 1:5] = orientation.time, orientation.quat
-    table[:, 5:8] = _euler_deg(orientation.quat)
+    starts = range(0, len(orientation), WRITE_BLOCK)
     with atomic_output(dest, "wb") as stream:
-        _write_blocks(stream, ",".join(ORIENTATION_NAMES), _table_blocks(table), [SHORTEST, 9, 9, 9, 9, 6, 6, 6])
+        _write_blocks(stream, ",".join(ORIENTATION_NAMES),
+                      (_orientation_rows(orientation, i, i + WRITE_BLOCK) for i in starts))
+
+
+def _orientation_rows(orientation: Orientation, start: int, stop: int):
+    """The job formatting rows start:stop of an orientation CSV (Euler angles computed in the job)."""
+    def job():
+        quat = orientation.quat[start:stop]
+        table = np.empty((len(quat), 8))
+        table[:, 0], table[:, 1:5] = orientation.time[start:stop], quat
+        table[:, 5:8] = _euler_deg(quat)
+        return _csvformat.format_rows(table, 8, _ORIENTATION_SPECS)
+    return job
 
 
 def _euler_deg(quat: np.ndarray) -> np.ndarray:
