@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 
 import click
 
@@ -75,13 +76,13 @@ def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap,
     jobs_list = _outputs(inputs, output, out_format)
     from imutool.cli.common import console
 
-    con = console()
     if len(jobs_list) == 1:
         source, dest = jobs_list[0]
-        notes = _fuse_one(source, dest, out_format, calibration, read_options, options, _Stages(con, source))
-        _print_notes(con, source, notes)
+        notes = _fuse_one(source, dest, out_format, calibration, read_options, options, _Stages(source))
+        if notes:   # rich only when there is something to print (its import is ~20 ms of start-up)
+            _print_notes(console(), source, notes)
         return
-    _run_parallel(con, jobs_list, out_format, calibration, read_options, options, jobs)
+    _run_parallel(console(), jobs_list, out_format, calibration, read_options, options, jobs)
 
 
 def _outputs(inputs, output, out_format) -> list[tuple[str, str]]:
@@ -106,14 +107,24 @@ def _outputs(inputs, output, out_format) -> list[tuple[str, str]]:
     return pairs
 
 
+def _maybe_terminal() -> bool:
+    """Whether rich may take stderr for a terminal (checked without importing rich)."""
+    return sys.stderr.isatty() or os.environ.get("TTY_COMPATIBLE") == "1" or bool(os.environ.get("FORCE_COLOR"))
+
+
 class _Stages:
     """Per-stage progress (reading, fusing, writing) on stderr, only on a terminal and for long files."""
 
-    def __init__(self, con, name):
-        self.con, self.name, self.status = con, name, None
+    def __init__(self, name):
+        self.con, self.name, self.status = None, name, None
 
     def __call__(self, stage, long: bool):
-        if not self.con.is_terminal or not long:
+        if not long or not _maybe_terminal():
+            return
+        if self.con is None:
+            from imutool.cli.common import console
+            self.con = console()
+        if not self.con.is_terminal:
             return
         if self.status is None:
             self.status = self.con.status(f"{self.name}: {stage}")

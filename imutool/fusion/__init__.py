@@ -58,7 +58,7 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
     recording = _choose_mag(recording, algo, mag)
     dt = arrays.timesteps(recording.time)
     if restart_gap is None:
-        restart_gap = max(RESTART_GAP, 10 * float(np.median(dt)))
+        restart_gap = max(RESTART_GAP, 10 * _median(dt))
     starts = np.concatenate([[0], np.flatnonzero(dt[1:] > restart_gap) + 1, [len(recording)]])
     if len(starts) == 2:
         quat = algo.run(recording, values)
@@ -77,6 +77,15 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
         "source": dict(recording.meta),
     }
     return Orientation(recording.time, quat, frame, meta)
+
+
+def _median(values: np.ndarray) -> float:
+    """np.median of NaN-free values, without np.median's NaN check (it imports numpy.ma: 11 ms of start-up)."""
+    k = len(values) // 2
+    if len(values) % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
 
 
 def _choose_mag(recording: Recording, algo, mag) -> Recording:
