@@ -670,17 +670,23 @@ class _Samples:
     """Decoded messages of one channel: stamp (s), log_time (ns), frame_id and the (k, 3) vectors wanted."""
 
     def __init__(self, kind: str, total: int = 0):
-        self.kind, self.filled, self.frame_id = kind, 0, ""
+        self.kind, self.frame_id = kind, ""
         self.vectors = ("acc", "gyr") if kind == "imu" else ("mag",)
+        self.allocate(total)
+
+    def allocate(self, total: int) -> None:
+        """Room for ``total`` messages, none stored yet."""
+        self.filled = 0
         self.arrays = {"time": np.empty(total), "log_time": np.empty(total, dtype=np.uint64)}
         self.arrays.update({name: np.empty((total, 3)) for name in self.vectors})
 
-    def put(self, **values) -> None:
-        """Store the next len(values['time']) messages."""
+    def put(self, at: int | None = None, **values) -> None:
+        """Store len(values['time']) messages at rows ``at``… (None: after those stored so far)."""
         count = len(values["time"])
+        at = self.filled if at is None else at
         for name, value in values.items():
-            self.arrays[name][self.filled:self.filled + count] = value
-        self.filled += count
+            self.arrays[name][at:at + count] = value
+        self.filled = max(self.filled, at + count)
 
     def get(self, name: str) -> np.ndarray:
         return self.arrays[name][:self.filled]
@@ -699,12 +705,22 @@ _KINDS = {"imu": (cdr.imu_fields, (("gyr", "angular_velocity", 1.0), ("acc", "li
 
 
 def _gather(records: np.ndarray, positions: np.ndarray, size: int) -> np.ndarray:
-    """(k, size) bytes of ``records`` starting at each of ``positions`` (one copy, no Python loop)."""
+    """(k, size) bytes of ``records`` starting at each of ``positions``, copied (aligned, contiguous) in one
+    step: a strided copy when the positions are evenly spaced (a channel alone, or channels at the same
+    rate: three times faster), else a gather (no Python loop)."""
+    if len(positions) > 1:
+        step = int(positions[1] - positions[0])
+        if step >= size and int(positions[-1] - positions[0]) == step * (len(positions) - 1) and \
+                (np.diff(positions) == step).all():
+            rows = np.ndarray((len(positions),), dtype=f"V{size}", buffer=records, offset=int(positions[0]),
+                              strides=(step,))
+            return rows.copy().view(np.uint8).reshape(len(positions), size)
     return sliding_window_view(records, size)[positions]
 
 
-def _decode_fast(records: np.ndarray, offsets: np.ndarray, channel_id: int, out: _Samples) -> None:
-    """Decode the messages of ``channel_id`` whose records start at ``offsets`` in the uint8 ``records``.
+def _decode_fast(records: np.ndarray, offsets: np.ndarray, channel_id: int, out: _Samples, at: int) -> str:
+    """Decode the messages of ``channel_id`` whose records start at ``offsets`` in the uint8 ``records``
+    into rows ``at``… of ``out``; returns their frame_id.
 
     Two gathers per call: the record header + stamp, and the span holding the wanted vectors. Anything
     unexpected (different lengths, big-endian CDR, frame_id of varying length) raises _NotFast.
@@ -719,15 +735,14 @@ def _decode_fast(records: np.ndarray, offsets: np.ndarray, channel_id: int, out:
         raise _NotFast("messages of different lengths or frame_id of varying length")
     if (head["cdr_kind"] != 0x0100).any():           # bytes 00 01: CDR little-endian
         raise _NotFast("not little-endian CDR")
-    fields, vectors = _KINDS[out.kind]
-    layout = cdr.layout(fields(int(frame_len[0])))
+    vectors = _KINDS[out.kind][1]
+    layout = _layout(out.kind, int(frame_len[0]))
     size = int(length[0]) - 22
     if layout.itemsize != size or offsets.max() + _MESSAGE_HEADER.itemsize + size > len(records):
         raise _NotFast("unexpected message length")
     payload = offsets + _MESSAGE_HEADER.itemsize
-    if not out.frame_id:
-        start = layout.fields["frame_id"][1] + int(payload[0])
-        out.frame_id = records[start:start + int(frame_len[0]) - 1].tobytes().decode(errors="replace")
+    start = layout.fields["frame_id"][1] + int(payload[0])
+    frame_id = records[start:start + int(frame_len[0]) - 1].tobytes().decode(errors="replace")
     first = min(layout.fields[source][1] for _, source, _ in vectors)
     span = max(layout.fields[source][1] for _, source, _ in vectors) + 24 - first
     block = _gather(records, payload + first, span).view("<f8")
@@ -735,45 +750,89 @@ def _decode_fast(records: np.ndarray, offsets: np.ndarray, channel_id: int, out:
     for name, source, scale in vectors:
         column = (layout.fields[source][1] - first) // 8
         values[name] = block[:, column:column + 3] * scale if scale != 1.0 else block[:, column:column + 3]
-    out.put(**values)
+    out.put(at, **values)
+    return frame_id
+
+
+_LAYOUTS = {}
+
+
+def _layout(kind: str, frame_len: int) -> np.dtype:
+    """The CDR layout of a message of ``kind`` with a frame_id of ``frame_len`` bytes (memoised)."""
+    key = (kind, frame_len)
+    if key not in _LAYOUTS:
+        _LAYOUTS[key] = cdr.layout(_KINDS[kind][0](frame_len))
+    return _LAYOUTS[key]
 
 
 _GROUP_BYTES = 4 << 20   # decompressed bytes decoded together (cache-friendly, amortises the numpy calls)
+READ_THREADS = min(4, os.cpu_count() or 1)   # groups decompressed and decoded in parallel (zstd, numpy: no GIL)
 
 
 def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
-    """Decode the chosen channels: chunks decompressed into one reused buffer, a group at a time."""
-    wanted = {imu.id: _Samples("imu", sum(len(c.indexes.get(imu.id, ())) for c in scan.chunks))}
-    mag_out = _Samples("mag", sum(len(c.indexes.get(mag.id, ())) for c in scan.chunks) if mag else 0)
+    """Decode the chosen channels: groups of chunks decompressed into a per-thread buffer and decoded
+    into their own rows of the result, in READ_THREADS threads."""
+    wanted = {imu.id: _Samples("imu")}
     if mag is not None:
-        wanted[mag.id] = mag_out
-    buffer = np.empty(_GROUP_BYTES, dtype=np.uint8)
-    offsets, used = {cid: [] for cid in wanted}, 0
-
-    def decode_group():
-        for cid, parts in offsets.items():
-            positions = np.concatenate(parts) if parts else ()
-            if len(positions):
-                _decode_fast(buffer[:used], positions, cid, wanted[cid])
-            parts.clear()
-
+        wanted[mag.id] = _Samples("mag")
+    groups, group, used = [], [], 0
     for chunk in scan.chunks:
         if not any(cid in chunk.indexes for cid in wanted):
             continue
-        size = chunk.uncompressed_size
-        if used + size > len(buffer):
-            decode_group()
-            used = 0
-            if size > len(buffer):
-                buffer = np.empty(size, dtype=np.uint8)
-        records = chunk.__dict__.pop("records", None) or _decompress(data, chunk)
-        buffer[used:used + size] = np.frombuffer(records, dtype=np.uint8)
+        if group and used + chunk.uncompressed_size > _GROUP_BYTES:
+            groups.append(group)
+            group, used = [], 0
+        group.append(chunk)
+        used += chunk.uncompressed_size
+    if group:
+        groups.append(group)
+    rows = {cid: 0 for cid in wanted}
+    starts = []               # per group: its first row of each channel
+    for group in groups:
+        starts.append(dict(rows))
         for cid in wanted:
-            if cid in chunk.indexes:
-                offsets[cid].append(chunk.indexes[cid] + used)
-        used += size
-    decode_group()
-    return wanted[imu.id], mag_out
+            rows[cid] += sum(len(chunk.indexes.get(cid, ())) for chunk in group)
+    for cid, samples in wanted.items():
+        samples.allocate(rows[cid])
+
+    def decode(group, at):
+        size = sum(chunk.uncompressed_size for chunk in group)
+        buffer = getattr(_THREAD, "buffer", None)
+        if buffer is None or len(buffer) < size:
+            buffer = _THREAD.buffer = np.empty(max(size, _GROUP_BYTES), dtype=np.uint8)
+        offsets, used = {cid: [] for cid in wanted}, 0
+        for chunk in group:
+            records = chunk.__dict__.pop("records", None) or _decompress(data, chunk)
+            buffer[used:used + chunk.uncompressed_size] = np.frombuffer(records, dtype=np.uint8)
+            for cid in wanted:
+                if cid in chunk.indexes:
+                    offsets[cid].append(chunk.indexes[cid] + used)
+            used += chunk.uncompressed_size
+        return {cid: _decode_fast(buffer[:used], np.concatenate(parts), cid, wanted[cid], at[cid])
+                for cid, parts in offsets.items() if parts and sum(map(len, parts))}
+
+    for frame_ids in _in_threads(decode, zip(groups, starts)):
+        for cid, frame_id in frame_ids.items():
+            wanted[cid].frame_id = wanted[cid].frame_id or frame_id
+    for cid, samples in wanted.items():
+        samples.filled = rows[cid]
+    return wanted[imu.id], wanted[mag.id] if mag is not None else _Samples("mag")
+
+
+def _in_threads(work, items):
+    """work(*item) for each item, in READ_THREADS threads; the results in order (the first error raised)."""
+    items = list(items)
+    if READ_THREADS < 2 or len(items) < 2:
+        yield from (work(*item) for item in items)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    pool = ThreadPoolExecutor(READ_THREADS)
+    try:
+        futures = [pool.submit(work, *item) for item in items]
+        for future in futures:
+            yield future.result()
+    finally:
+        pool.shutdown(cancel_futures=True)
 
 
 def _read_general(data: bytes, name: str, options) -> tuple:
