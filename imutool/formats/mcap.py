@@ -746,7 +746,9 @@ def _decode_fast(records: np.ndarray, offsets: np.ndarray, channel_id: int, out:
     first = min(layout.fields[source][1] for _, source, _ in vectors)
     span = max(layout.fields[source][1] for _, source, _ in vectors) + 24 - first
     block = _gather(records, payload + first, span).view("<f8")
-    values = {"time": cdr.seconds(head["sec"], head["nanosec"]), "log_time": head["log_time"]}
+    values = {"time": cdr.seconds(head["sec"], head["nanosec"])}
+    if not values["time"].any():   # log_time is only used when every stamp is zero (_times): else not stored
+        values["log_time"] = head["log_time"]
     for name, source, scale in vectors:
         column = (layout.fields[source][1] - first) // 8
         values[name] = block[:, column:column + 3] * scale if scale != 1.0 else block[:, column:column + 3]

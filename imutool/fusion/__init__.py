@@ -67,7 +67,7 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
         for a, b in zip(starts[:-1], starts[1:]):
             t1 = recording.time[b] if b < len(recording) else None
             quat[a:b] = algo.run(recording.slice(recording.time[a], t1), values)
-    quat = arrays.to_frame(quat, algo.frame, frame)
+    quat = _to_frame(quat, algo.frame, frame)
     meta = {
         "algorithm": algo.name, "params": values, "frame": frame, "mag": recording.has_mag,
         "restarts": recording.time[starts[1:-1]].tolist(), "restart_gap": restart_gap,
@@ -77,6 +77,17 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
         "source": dict(recording.meta),
     }
     return Orientation(recording.time, quat, frame, meta)
+
+
+def _to_frame(quat: np.ndarray, native: str, frame: str) -> np.ndarray:
+    """``arrays.to_frame``, in place when ``quat`` is a filter's own fresh array (one (N, 4) array less to
+    allocate: fresh memory is a good part of the run time of a 1 M-sample fuse)."""
+    own = quat.dtype == np.float64 and quat.flags.c_contiguous and quat.flags.writeable and quat.flags.owndata
+    if native == frame or not own or quat.ndim != 2 or quat.shape[1] != 4:
+        return arrays.to_frame(quat, native, frame)
+    from imutool.fusion import _kernels
+    _kernels.left_multiply(rotations.change_frame([1.0, 0.0, 0.0, 0.0], native, frame), quat, quat)
+    return quat
 
 
 def _median(values: np.ndarray) -> float:
