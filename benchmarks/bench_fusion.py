@@ -1,10 +1,11 @@
 """Speed of the fusion algorithms next to the peers, measured in the same run.
 
-    python benchmarks/bench_fusion.py [--samples 1000000] [--skip-e2e]
+    python benchmarks/bench_fusion.py [--samples 1000000] [--skip-e2e | --e2e-only]
 
 In-process samples/s (best of 5 interleaved rounds, wall clock) on one synthetic 100 Hz recording. The peers: vqf (C++ batch),
 imufusion (C, one Python call per sample) and ahrs (pure Python) — the last two run on a subset and are
-extrapolated (said so in the table). End to end: `imutool fuse` on a MCAP of the same samples → CSV file.
+extrapolated (said so in the table). End to end: `imutool fuse` on a MCAP of the same samples → CSV file,
+best wall time of 3 runs (with its CPU time, user + system).
 """
 
 from __future__ import annotations
@@ -114,7 +115,20 @@ def slow_peers(rec, subset_imufusion=50_000, subset_ahrs=5_000):
     return out
 
 
-def end_to_end(rec, workdir: Path) -> dict:
+def timed_run(args) -> tuple[float, float]:
+    """(wall s, CPU s: user + system) of one run of the command ``args``."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run(args, check=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+
+
+def end_to_end(rec, workdir: Path, repeat: int = 3) -> dict:
+    """``imutool fuse`` MCAP → CSV in a subprocess (start-up included): best wall time of ``repeat`` runs."""
     import imutool
     from imutool import formats
 
@@ -130,10 +144,10 @@ def end_to_end(rec, workdir: Path) -> dict:
     for algorithm in (None, "madgwick"):
         out = workdir / f"ori-{algorithm}.csv"
         args = cmd + ["fuse", str(source), "-o", str(out)] + (["-a", algorithm] if algorithm else [])
-        wall = best_of(lambda: subprocess.run(args, check=True), 2)
+        wall, cpu = min(timed_run(args) for _ in range(repeat))
         assert len(formats.load_orientation(out)) == len(rec)
         results[f"imutool fuse {source.suffix[1:].upper()}→CSV, {algorithm or 'default'}"] = (
-            len(rec) / wall, f"{wall:.2f} s wall, {source.stat().st_size / 1e6:.0f} MB in")
+            len(rec) / wall, f"{wall:.2f} s wall, {cpu:.2f} s CPU, {source.stat().st_size / 1e6:.0f} MB in")
     return results
 
 
@@ -141,8 +155,17 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=1_000_000)
     parser.add_argument("--skip-e2e", action="store_true")
+    parser.add_argument("--e2e-only", action="store_true", help="only the end-to-end runs of `imutool fuse`")
     args = parser.parse_args(argv)
     rec = recording(args.samples)
+    if args.e2e_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = end_to_end(rec, Path(tmp))
+        print(f"{args.samples} samples at 100 Hz, {os.cpu_count()} CPUs, load average "
+              f"{os.getloadavg()[0]:.2f}, end to end best of 3\n")
+        for name, (rate, note) in rows.items():
+            print(f"| {name:34} | {rate / 1e6:11.2f} | {note} |")
+        return
     import vqf
 
     mag = rec.mag_held()
@@ -153,7 +176,7 @@ def main(argv=None):
             rows.update(end_to_end(rec, Path(tmp)))
     vqf_rate = rows["vqf 9D (C++ batch)"][0]
     print(f"{args.samples} samples at 100 Hz, {os.cpu_count()} CPUs, best of 5 interleaved rounds "
-          f"(imufusion/ahrs subsets: 1 run; end to end: best of 2)\n")
+          f"(imufusion/ahrs subsets: 1 run; end to end: best of 3), load average {os.getloadavg()[0]:.2f}\n")
     print(f"| {'what':34} | {'M samples/s':>11} | {'× vqf':>6} | note |")
     print(f"|{'-' * 36}|{'-' * 13}|{'-' * 8}|------|")
     for name, (rate, note) in rows.items():
