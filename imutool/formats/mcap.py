@@ -549,7 +549,7 @@ def _scan(data: bytes) -> _Scan:
         elif opcode == _OP_MESSAGE_INDEX and scan.chunks and length >= 6:
             channel_id, rlen = struct.unpack_from("<HI", data, body)
             pairs = np.frombuffer(data, dtype="<u8", count=min(rlen, length - 6) // 8, offset=body + 6)
-            scan.chunks[-1].indexes[channel_id] = pairs[1::2].astype(np.int64)
+            scan.chunks[-1].indexes[channel_id] = pairs[1::2]   # a uint64 view: _read_fast converts per group
         elif opcode == _OP_SCHEMA:
             schema = _parse(Schema, data[body:end], pos)
             scan.schemas[schema.id] = schema
@@ -810,7 +810,9 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
                 if cid in chunk.indexes:
                     offsets[cid].append(chunk.indexes[cid] + used)
             used += chunk.uncompressed_size
-        return {cid: _decode_fast(buffer[:used], np.concatenate(parts), cid, wanted[cid], at[cid])
+        # int64 (offsets of 2^63 or more become negative: _decode_fast rejects them)
+        return {cid: _decode_fast(buffer[:used], np.concatenate(parts, dtype=np.int64, casting="unsafe"), cid,
+                                  wanted[cid], at[cid])
                 for cid, parts in offsets.items() if parts and sum(map(len, parts))}
 
     for frame_ids in _in_threads(decode, zip(groups, starts)):
