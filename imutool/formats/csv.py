@@ -35,7 +35,7 @@ _T, _ACC, _GYR, _MAG, _TEMP = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10
 ORIENTATION_NAMES = ("time", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw")
 
 CHUNK = 1 << 22            # bytes read per step
-WRITE_BLOCK = 1 << 16      # rows formatted per step
+WRITE_BLOCK = 1 << 15      # rows formatted per step (a job of a writer thread)
 WRITE_THREADS = min(4, os.cpu_count() or 1)   # threads formatting blocks
 SHORTEST = -1              # format spec: shortest repr that reads back to the same double
 _ORIENTATION_SPECS = [SHORTEST, 9, 9, 9, 9, 6, 6, 6]
