@@ -974,7 +974,7 @@ def _times(samples: _Samples, what: str, name: str) -> tuple[np.ndarray, np.ndar
         warnings.warn(f"{name}: every {what} header.stamp is zero; using the MCAP log_time instead", stacklevel=4)
         time = samples.get("log_time").astype(np.float64) * 1e-9
     order = None
-    if len(time) > 1 and (np.diff(time) < 0).any():
+    if len(time) > 1 and (time[1:] < time[:-1]).any():   # = np.diff(time) < 0, without an (N,) float temporary
         order = np.argsort(time, kind="stable")
         warnings.warn(f"{name}: {what} messages are not in header.stamp order; sorted them by stamp", stacklevel=4)
         time = time[order]

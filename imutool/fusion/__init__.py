@@ -57,9 +57,12 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
         recording = calibration.apply(recording)
     recording = _choose_mag(recording, algo, mag)
     dt = arrays.timesteps(recording.time)
-    if restart_gap is None:
-        restart_gap = max(RESTART_GAP, 10 * _median(dt))
-    starts = np.concatenate([[0], np.flatnonzero(dt[1:] > restart_gap) + 1, [len(recording)]])
+    gaps = np.flatnonzero(dt[1:] > (RESTART_GAP if restart_gap is None else restart_gap)) + 1
+    if restart_gap is None:   # >= RESTART_GAP: its gaps are among those found; dt is ours to partition
+        steps = dt[gaps]
+        restart_gap = max(RESTART_GAP, 10 * _median_in_place(dt))
+        gaps = gaps[steps > restart_gap]
+    starts = np.concatenate([[0], gaps, [len(recording)]])
     if len(starts) == 2:
         quat = algo.run(recording, values)
     else:
@@ -90,13 +93,12 @@ def _to_frame(quat: np.ndarray, native: str, frame: str) -> np.ndarray:
     return quat
 
 
-def _median(values: np.ndarray) -> float:
-    """np.median of NaN-free values, without np.median's NaN check (it imports numpy.ma: 11 ms of start-up)."""
+def _median_in_place(values: np.ndarray) -> float:
+    """np.median of NaN-free ``values``, which are reordered (no copy; and no np.median, whose NaN check
+    imports numpy.ma: 11 ms of start-up)."""
     k = len(values) // 2
-    if len(values) % 2:
-        return float(np.partition(values, k)[k])
-    part = np.partition(values, (k - 1, k))
-    return float((part[k - 1] + part[k]) / 2)
+    values.partition((k - 1, k) if len(values) % 2 == 0 else k)
+    return float((values[k - 1] + values[k]) / 2) if len(values) % 2 == 0 else float(values[k])
 
 
 def _choose_mag(recording: Recording, algo, mag) -> Recording:
