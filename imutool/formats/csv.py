@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv as _pycsv
 import os
+import threading
 import warnings
 
 import numpy as np
@@ -532,10 +533,14 @@ def _euler_deg(quat: np.ndarray) -> np.ndarray:
     locked = np.flatnonzero(np.abs(sin_pitch) > np.cos(np.radians(0.01)))
     if locked.size:
         from imutool import rotations
-        with warnings.catch_warnings():
+        # writer threads: catch_warnings swaps the process-wide filters, so one thread at a time
+        with _WARNINGS_LOCK, warnings.catch_warnings():
             warnings.simplefilter("ignore")   # scipy's "gimbal lock detected": expected here
             angles[locked] = rotations.euler_deg(quat[locked])
     return angles
+
+
+_WARNINGS_LOCK = threading.Lock()
 
 
 class RecordingWriter:
