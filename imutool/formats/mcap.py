@@ -522,6 +522,13 @@ def _parse(record_type, data: bytes, position: int):
                            f"({type(exc).__name__})") from None
 
 
+_RECORD_HEAD = struct.Struct("<BQ").unpack_from          # opcode, record length
+_INDEX_HEAD = struct.Struct("<HI").unpack_from           # message index: channel id, byte length of the pairs
+_CHUNK_HEAD = struct.Struct("<QII").unpack_from          # chunk at +16: uncompressed size, CRC, compression length
+_RECORDS_LENGTH = struct.Struct("<Q").unpack_from
+_U8 = np.dtype("<u8")
+
+
 def _scan(data: bytes) -> _Scan:
     """Walk the top-level records: schemas, channels, metadata, chunks and their message indexes."""
     from mcap.records import Channel, Metadata, Schema
@@ -530,26 +537,25 @@ def _scan(data: bytes) -> _Scan:
         if pos + 9 > size:
             scan.truncated_at = pos
             break
-        opcode, length = struct.unpack_from("<BQ", data, pos)
+        opcode, length = _RECORD_HEAD(data, pos)
         body, end = pos + 9, pos + 9 + length
         if end > size:
             scan.truncated_at = pos
             break
-        if opcode == _OP_CHUNK:
-            (clen,) = struct.unpack_from("<I", data, body + 28) if length >= 40 else (length,)
+        if opcode == _OP_MESSAGE_INDEX and scan.chunks and length >= 6:
+            channel_id, rlen = _INDEX_HEAD(data, body)
+            pairs = np.frombuffer(data, dtype=_U8, count=min(rlen, length - 6) // 8, offset=body + 6)
+            scan.chunks[-1].indexes[channel_id] = pairs[1::2]   # a uint64 view: _read_fast converts per group
+        elif opcode == _OP_CHUNK:
+            usize, crc, clen = _CHUNK_HEAD(data, body + 16) if length >= 40 else (0, 0, length)
             if body + 40 + clen > end:
                 raise ImutoolError(f"chunk at byte {pos} is malformed (its header runs past the record)")
             compression = data[body + 32:body + 32 + clen].decode(errors="replace")
-            (rlen,) = struct.unpack_from("<Q", data, body + 32 + clen)
+            (rlen,) = _RECORDS_LENGTH(data, body + 32 + clen)
             start = body + 40 + clen
             if start + rlen > end:
                 raise ImutoolError(f"chunk at byte {pos} is malformed (records run past the record)")
-            usize, crc = struct.unpack_from("<QI", data, body + 16)
             scan.chunks.append(_Chunk(pos, slice(start, start + rlen), compression, usize, crc))
-        elif opcode == _OP_MESSAGE_INDEX and scan.chunks and length >= 6:
-            channel_id, rlen = struct.unpack_from("<HI", data, body)
-            pairs = np.frombuffer(data, dtype="<u8", count=min(rlen, length - 6) // 8, offset=body + 6)
-            scan.chunks[-1].indexes[channel_id] = pairs[1::2]   # a uint64 view: _read_fast converts per group
         elif opcode == _OP_SCHEMA:
             schema = _parse(Schema, data[body:end], pos)
             scan.schemas[schema.id] = schema
