@@ -114,6 +114,11 @@ class Recording:
         """Median magnetometer sample rate in Hz (NaN without magnetometer)."""
         return median_rate(self.mag_time) if self.has_mag else float("nan")
 
+    @property
+    def mag_shares_time(self) -> bool:
+        """True when every IMU sample has a magnetometer sample with the same timestamp, and no other."""
+        return self.has_mag and len(self.mag_time) == len(self.time) and np.array_equal(self.mag_time, self.time)
+
     def slice(self, t0: float | None = None, t1: float | None = None) -> "Recording":
         """The samples with ``t0 <= time < t1`` (either bound may be None); mag sliced the same way."""
         keep = _window(self.time, t0, t1)
@@ -125,17 +130,27 @@ class Recording:
         return Recording(self.time[keep], self.acc[keep], self.gyr[keep], mag, mag_time, temperature,
                          dict(self.meta))
 
+    def mag_index(self) -> np.ndarray:
+        """(N,) index of the magnetometer sample in force at each IMU time (-1 before the first, or no mag):
+        the latest with ``mag_time <= time``; row i itself when both sensors share their timestamps."""
+        if not self.has_mag:
+            return np.full(len(self.time), -1)
+        if self.mag_shares_time:
+            return np.arange(len(self.time))
+        return np.searchsorted(self.mag_time, self.time, side="right") - 1
+
     def mag_held(self) -> np.ndarray:
         """(N, 3) magnetometer value in force at each IMU time (zero-order hold; NaN before the first).
 
-        Never invents samples: each IMU sample gets the latest mag sample with ``mag_time <= time``.
+        Never invents samples: each IMU sample gets the sample of :meth:`mag_index`.
         """
+        if self.mag_shares_time:
+            return self.mag.copy()
+        index = self.mag_index()
         held = np.full((len(self.time), 3), np.nan)
-        if not self.has_mag:
-            return held
-        index = np.searchsorted(self.mag_time, self.time, side="right") - 1
         ok = index >= 0
-        held[ok] = self.mag[index[ok]]
+        if ok.any():
+            held[ok] = self.mag[index[ok]]
         return held
 
 

@@ -65,3 +65,14 @@ def test_mag_held_is_a_zero_order_hold_that_invents_nothing():
     assert np.isnan(held[:3]).all()
     assert list(held[3:5]) == [1.0, 1.0]
     assert (held[5:] == 2.0).all()
+
+
+def test_shared_timestamps_hold_each_rows_own_sample():
+    mag = np.arange(30.0).reshape(10, 3)
+    rec = make(10, mag=mag, mag_time=np.arange(10) * 0.01)
+    assert rec.mag_shares_time
+    assert rec.mag_index().tolist() == list(range(10))
+    held = rec.mag_held()
+    assert np.array_equal(held, mag) and held is not rec.mag
+    other = make(10, mag=mag[:5], mag_time=np.arange(5) * 0.02)
+    assert not other.mag_shares_time and other.mag_index().tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]

@@ -117,7 +117,9 @@ def recording_inputs(recording) -> tuple:
     dt = arrays.timesteps(time)
     if not recording.has_mag:
         return recording.gyr, recording.acc, None, None, dt
-    index = np.searchsorted(recording.mag_time, time, side="right") - 1
+    if recording.mag_shares_time:
+        return recording.gyr, recording.acc, recording.mag, None, dt   # every row has its own new sample
+    index = recording.mag_index()
     mag_new = (index >= 0) & (index != np.concatenate(([-1], index[:-1])))
     return recording.gyr, recording.acc, recording.mag_held(), mag_new, dt
 
