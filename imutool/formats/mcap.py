@@ -35,6 +35,11 @@ from imutool.errors import ImutoolError
 from imutool.fileio import CountingWriter, atomic_output
 from imutool.formats import cdr
 
+try:
+    from imutool.formats import _mcapfast
+except ImportError:   # not built: the numpy decode
+    _mcapfast = None
+
 CHUNK_SIZE = 64 * 1024
 IMU_TOPIC, MAG_TOPIC = "/imu/data_raw", "/imu/mag"
 ORIENTATION_TOPIC, TF_TOPIC = "/imu/data", "/tf"
@@ -804,6 +809,8 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
         samples.allocate(rows[cid])
 
     def decode(group, at):
+        if _mcapfast is not None:
+            return _decode_group(data, group, wanted, at)
         size = sum(chunk.uncompressed_size for chunk in group)
         buffer = getattr(_THREAD, "buffer", None)
         if buffer is None or len(buffer) < size:
@@ -827,6 +834,46 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
     for cid, samples in wanted.items():
         samples.filled = rows[cid]
     return wanted[imu.id], wanted[mag.id] if mag is not None else _Samples("mag")
+
+
+def _decode_group(data: bytes, group: list, wanted: dict, at: dict) -> dict:
+    """Like _read_fast's numpy decode, in C: each chunk decompressed and its messages written straight into
+    their rows (no group buffer, no temporaries); the layout is fixed by a channel's first message in the
+    group. Returns the frame_id of each channel found."""
+    rows, fixed = dict(at), {}
+    for chunk in group:
+        records = chunk.__dict__.pop("records", None) or _decompress(data, chunk)
+        for cid, samples in wanted.items():
+            offsets = chunk.indexes.get(cid)
+            if offsets is None or not len(offsets):
+                continue
+            if cid not in fixed:
+                fixed[cid] = _fixed_layout(records, int(offsets[0]), samples)
+            frame_id, args = fixed[cid]
+            reason = _mcapfast.decode(records, offsets, cid, *args, samples.arrays["time"],
+                                      samples.arrays["log_time"], tuple(samples.arrays[n] for n in samples.vectors),
+                                      rows[cid])
+            if reason is not None:
+                raise _NotFast(reason)
+            rows[cid] += len(offsets)
+    return {cid: frame_id for cid, (frame_id, _) in fixed.items()}
+
+
+_U32 = struct.Struct("<I").unpack_from
+
+
+def _fixed_layout(records: bytes, offset: int, samples: _Samples) -> tuple:
+    """(frame_id, (payload size, frame_id length, vector offsets, scales)) from the message at ``offset``."""
+    if not 0 <= offset <= len(records) - _MESSAGE_PREFIX.itemsize:
+        raise _NotFast("message index points outside the chunk")
+    (frame_len,) = _U32(records, offset + _MESSAGE_PREFIX.fields["frame_len"][1])
+    layout = _layout(samples.kind, frame_len)
+    start = offset + _MESSAGE_HEADER.itemsize + layout.fields["frame_id"][1]
+    frame_id = records[start:start + frame_len - 1].decode(errors="replace")
+    sources = dict((name, (source, scale)) for name, source, scale in _KINDS[samples.kind][1])
+    vectors = tuple(layout.fields[sources[name][0]][1] for name in samples.vectors)
+    scales = tuple(float(sources[name][1]) for name in samples.vectors)
+    return frame_id, (layout.itemsize, frame_len, vectors, scales)
 
 
 def _in_threads(work, items):
