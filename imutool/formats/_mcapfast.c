@@ -7,7 +7,7 @@
  *     Each message must have a payload of ``size`` bytes, little-endian CDR (bytes 00 01) and a frame_id
  *     of ``frame_len`` bytes (with its NUL). Writes, for message i, into row at + i of the float64
  *     buffer ``time`` the stamp sec + nanosec * 1e-9 (s), of the uint64 buffer ``log_time`` the record's
- *     log_time (ns), and of each (N, 3) float64 buffer outs[j] the 3 float64 at payload offset
+ *     log_time (ns) when that stamp is zero (else the row is left as it is), and of each (N, 3) float64 buffer outs[j] the 3 float64 at payload offset
  *     vectors[j], times scales[j] unless it is 1.0. One pass, the GIL released. Returns None, or the
  *     reason (str) why the messages do not fit: nothing is promised about the rows then (the caller
  *     falls back to the general decoder).
@@ -48,7 +48,8 @@ static const char *decode_loop(const unsigned char *rec, Py_ssize_t len, const c
         int32_t sec;
         memcpy(&sec, p + 4, 4);
         time[i] = (double)sec + (double)u32(p + 8) * 1e-9;
-        log_time[i] = u64(r + 15);
+        if (time[i] == 0.0)   /* log_time is only read when every stamp is zero: untouched pages stay free */
+            log_time[i] = u64(r + 15);
         for (int j = 0; j < nvec; j++) {
             double v[3];
             memcpy(v, p + vec[j], 24);
