@@ -535,7 +535,21 @@ _U8 = np.dtype("<u8")
 
 
 def _scan(data: bytes) -> _Scan:
-    """Walk the top-level records: schemas, channels, metadata, chunks and their message indexes."""
+    """Walk the top-level records: schemas, channels, metadata, chunks and their message indexes.
+
+    The cyclic garbage collector is paused meanwhile: the ~2 objects per chunk it creates hold no cycles,
+    yet trigger collections that traverse every live object (a quarter of the scan's time)."""
+    import gc
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _scan_records(data)
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _scan_records(data: bytes) -> _Scan:
     from mcap.records import Channel, Metadata, Schema
     scan, pos, size = _Scan(), len(_MAGIC), len(data)
     while pos < size:
