@@ -854,23 +854,23 @@ def _decode_group(data: bytes, group: list, wanted: dict, at: dict) -> dict:
     """Like _read_fast's numpy decode, in C: each chunk decompressed and its messages written straight into
     their rows (no group buffer, no temporaries); the layout is fixed by a channel's first message in the
     group. Returns the frame_id of each channel found."""
-    rows, fixed = dict(at), {}
+    rows, fixed, frame_ids = dict(at), {}, {}
+    decode = _mcapfast.decode
     for chunk in group:
         records = chunk.__dict__.pop("records", None) or _decompress(data, chunk)
-        for cid, samples in wanted.items():
-            offsets = chunk.indexes.get(cid)
-            if offsets is None or not len(offsets):
+        for cid, offsets in chunk.indexes.items():
+            if cid not in wanted or not len(offsets):
                 continue
             if cid not in fixed:
-                fixed[cid] = _fixed_layout(records, int(offsets[0]), samples)
-            frame_id, args = fixed[cid]
-            reason = _mcapfast.decode(records, offsets, cid, *args, samples.arrays["time"],
-                                      samples.arrays["log_time"], tuple(samples.arrays[n] for n in samples.vectors),
-                                      rows[cid])
+                samples = wanted[cid]
+                frame_ids[cid], layout = _fixed_layout(records, int(offsets[0]), samples)
+                fixed[cid] = (cid, *layout, samples.arrays["time"], samples.arrays["log_time"],
+                              tuple(samples.arrays[name] for name in samples.vectors))
+            reason = decode(records, offsets, *fixed[cid], rows[cid])
             if reason is not None:
                 raise _NotFast(reason)
             rows[cid] += len(offsets)
-    return {cid: frame_id for cid, (frame_id, _) in fixed.items()}
+    return frame_ids
 
 
 _U32 = struct.Struct("<I").unpack_from
