@@ -552,6 +552,7 @@ def _scan(data: bytes) -> _Scan:
 def _scan_records(data: bytes) -> _Scan:
     from mcap.records import Channel, Metadata, Schema
     scan, pos, size = _Scan(), len(_MAGIC), len(data)
+    view, native = memoryview(data), sys.byteorder == "little"
     while pos < size:
         if pos + 9 > size:
             scan.truncated_at = pos
@@ -563,8 +564,10 @@ def _scan_records(data: bytes) -> _Scan:
             break
         if opcode == _OP_MESSAGE_INDEX and scan.chunks and length >= 6:
             channel_id, rlen = _INDEX_HEAD(data, body)
-            pairs = np.frombuffer(data, dtype=_U8, count=min(rlen, length - 6) // 8, offset=body + 6)
-            scan.chunks[-1].indexes[channel_id] = pairs[1::2]   # a uint64 view: _read_fast converts per group
+            count = min(rlen, length - 6) // 8
+            # a uint64 view of the offsets (a memoryview: 4x cheaper to make than an ndarray)
+            scan.chunks[-1].indexes[channel_id] = view[body + 6:body + 6 + 8 * count].cast("Q")[1::2] \
+                if native else np.frombuffer(data, dtype=_U8, count=count, offset=body + 6)[1::2]
         elif opcode == _OP_CHUNK:
             usize, crc, clen = _CHUNK_HEAD(data, body + 16) if length >= 40 else (0, 0, length)
             if body + 40 + clen > end:
@@ -835,7 +838,7 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
             buffer[used:used + chunk.uncompressed_size] = np.frombuffer(records, dtype=np.uint8)
             for cid in wanted:
                 if cid in chunk.indexes:
-                    offsets[cid].append(chunk.indexes[cid] + used)
+                    offsets[cid].append(np.asarray(chunk.indexes[cid]) + used)
             used += chunk.uncompressed_size
         # int64 (offsets of 2^63 or more become negative: _decode_fast rejects them)
         return {cid: _decode_fast(buffer[:used], np.concatenate(parts, dtype=np.int64, casting="unsafe"), cid,
