@@ -883,7 +883,10 @@ def _fixed_layout(records: bytes, offset: int, samples: _Samples) -> tuple:
     """(frame_id, (payload size, frame_id length, vector offsets, scales)) from the message at ``offset``."""
     if not 0 <= offset <= len(records) - _MESSAGE_PREFIX.itemsize:
         raise _NotFast("message index points outside the chunk")
+    opcode, length = _RECORD_HEAD(records, offset)
     (frame_len,) = _U32(records, offset + _MESSAGE_PREFIX.fields["frame_len"][1])
+    if opcode != _OP_MESSAGE or _MESSAGE_PREFIX.itemsize + frame_len > 9 + length:   # frame_id past the record
+        raise _NotFast("message index does not point at a message with a frame_id inside it")
     layout = _layout(samples.kind, frame_len)
     start = offset + _MESSAGE_HEADER.itemsize + layout.fields["frame_id"][1]
     frame_id = records[start:start + frame_len - 1].decode(errors="replace")
