@@ -283,6 +283,24 @@ def test_fast_and_general_paths_agree(tmp_path):
         assert fast.meta == general.meta
 
 
+def test_compiled_and_numpy_decodes_agree(tmp_path, monkeypatch):
+    """The fast path decodes in C (_mcapfast) when built and with numpy otherwise: both give the same arrays."""
+    if mcapfmt._mcapfast is None:
+        pytest.skip("the _mcapfast extension is not built")
+    for name, maker in (("ours.mcap", lambda p: mcapfmt.write(make_recording(5000, mag_rate=20.0), p)),
+                        ("foreign.mcap", write_foreign_bag)):
+        path = tmp_path / name
+        maker(path)
+        data = path.read_bytes()
+        compiled = mcapfmt._read(data, name, ReadOptions())
+        monkeypatch.setattr(mcapfmt, "_mcapfast", None)
+        numpy_only = mcapfmt._read(data, name, ReadOptions())
+        monkeypatch.undo()
+        for field in ("time", "acc", "gyr", "mag_time", "mag"):
+            np.testing.assert_array_equal(getattr(compiled, field), getattr(numpy_only, field), err_msg=field)
+        assert compiled.meta == numpy_only.meta
+
+
 def test_varying_frame_id_lengths_use_the_general_path(tmp_path):
     path = tmp_path / "frames.mcap"
     (t_imu, acc, gyr), (t_mag, mag_t) = write_foreign_bag(path, frame_ids=["a", "imu_link_long_name"], n=400)
