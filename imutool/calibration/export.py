@@ -54,48 +54,47 @@ def _require(calibration, *names):
 
 def ardupilot(cal: Calibration) -> str:
     """ArduPilot ``.parm`` lines ``NAME,VALUE`` (Mission Planner / MAVProxy param files)."""
-    _require(cal, "accelerometer", "gyroscope", "magnetometer")
-    lines = ["# imutool calibration for ArduPilot (load with Mission Planner or MAVProxy 'param load')"]
-    params = []
-    if cal.magnetometer:
-        m = cal.magnetometer
-        ofs = -np.asarray(m.hard_iron) * 10.0       # µT → mGauss, added by ArduPilot
-        params += [(f"COMPASS_OFS_{a}", v) for a, v in zip("XYZ", ofs)]
-        params += [(f"COMPASS_DIA_{a}", v) for a, v in zip("XYZ", np.diag(m.soft_iron))]
-        params += [(f"COMPASS_ODI_{a}", v) for a, v in zip("XYZ", _off_diagonal(m.soft_iron))]
-        _note_asymmetric(lines, m.soft_iron, "soft iron", "#")
-    if cal.accelerometer:
-        a = cal.accelerometer
-        params += [(f"INS_ACCOFFS_{x}", v) for x, v in zip("XYZ", a.offset)]
-        params += [(f"INS_ACCSCAL_{x}", v) for x, v in zip("XYZ", np.diag(a.matrix))]
-        if np.abs(a.matrix - np.diag(np.diag(a.matrix))).max() > 1e-9:
-            lines.append("# note: ArduPilot has no accelerometer cross-axis terms; only the diagonal is exported")
-    if cal.gyroscope:
-        params += [(f"INS_GYROFFS_{x}", v) for x, v in zip("XYZ", cal.gyroscope.offset)]
-    lines += [f"{name},{value:.7g}" for name, value in params]
-    return "\n".join(lines) + "\n"
+    head = "# imutool calibration for ArduPilot (load with Mission Planner or MAVProxy 'param load')"
+    # COMPASS_OFS is added by ArduPilot and in mGauss: −hard_iron · 10
+    names = {"mag_offset": "COMPASS_OFS_{}", "mag_diag": "COMPASS_DIA_{}", "mag_offdiag": "COMPASS_ODI_{}",
+             "acc_offset": "INS_ACCOFFS_{}", "acc_scale": "INS_ACCSCAL_{}", "gyr_offset": "INS_GYROFFS_{}"}
+    return _parameter_file(cal, "ArduPilot", head, names, -10.0, "{name},{value:.7g}")
 
 
 def px4(cal: Calibration) -> str:
     """PX4 ``param set NAME VALUE`` lines (for the MAVLink console / nsh)."""
+    head = "# imutool calibration for PX4 (paste into the MAVLink console)"
+    # CAL_MAG0_xOFF is subtracted by PX4 and in gauss: +hard_iron / 100
+    names = {"mag_offset": "CAL_MAG0_{}OFF", "mag_diag": "CAL_MAG0_{}SCALE", "mag_offdiag": "CAL_MAG0_{}ODIAG",
+             "acc_offset": "CAL_ACC0_{}OFF", "acc_scale": "CAL_ACC0_{}SCALE", "gyr_offset": "CAL_GYRO0_{}OFF"}
+    return _parameter_file(cal, "PX4", head, names, 1.0 / UT_PER_GAUSS, "param set {name} {value:.7g}")
+
+
+def _parameter_file(cal: Calibration, tool: str, head: str, names: dict, mag_offset_per_ut: float,
+                    line: str) -> str:
+    """Autopilot parameters: per-axis offsets/scales, soft iron as diagonal + (xy, xz, yz); the hard iron
+    multiplied by ``mag_offset_per_ut`` (the target's unit and sign); one ``line`` per parameter."""
     _require(cal, "accelerometer", "gyroscope", "magnetometer")
-    lines = ["# imutool calibration for PX4 (paste into the MAVLink console)"]
-    params = []
+    lines, params = [head], []
+
+    def axes(key, values):
+        params.extend((names[key].format(axis), value) for axis, value in zip("XYZ", values))
+
     if cal.magnetometer:
         m = cal.magnetometer
-        params += [(f"CAL_MAG0_{a}OFF", v / UT_PER_GAUSS) for a, v in zip("XYZ", m.hard_iron)]
-        params += [(f"CAL_MAG0_{a}SCALE", v) for a, v in zip("XYZ", np.diag(m.soft_iron))]
-        params += [(f"CAL_MAG0_{a}ODIAG", v) for a, v in zip("XYZ", _off_diagonal(m.soft_iron))]
+        axes("mag_offset", np.asarray(m.hard_iron) * mag_offset_per_ut)
+        axes("mag_diag", np.diag(m.soft_iron))
+        axes("mag_offdiag", _off_diagonal(m.soft_iron))
         _note_asymmetric(lines, m.soft_iron, "soft iron", "#")
     if cal.accelerometer:
         a = cal.accelerometer
-        params += [(f"CAL_ACC0_{x}OFF", v) for x, v in zip("XYZ", a.offset)]
-        params += [(f"CAL_ACC0_{x}SCALE", v) for x, v in zip("XYZ", np.diag(a.matrix))]
+        axes("acc_offset", a.offset)
+        axes("acc_scale", np.diag(a.matrix))
         if np.abs(a.matrix - np.diag(np.diag(a.matrix))).max() > 1e-9:
-            lines.append("# note: PX4 has no accelerometer cross-axis terms; only the diagonal is exported")
+            lines.append(f"# note: {tool} has no accelerometer cross-axis terms; only the diagonal is exported")
     if cal.gyroscope:
-        params += [(f"CAL_GYRO0_{x}OFF", v) for x, v in zip("XYZ", cal.gyroscope.offset)]
-    lines += [f"param set {name} {value:.7g}" for name, value in params]
+        axes("gyr_offset", cal.gyroscope.offset)
+    lines += [line.format(name=name, value=value) for name, value in params]
     return "\n".join(lines) + "\n"
 
 

@@ -41,30 +41,30 @@ class Segment:
         return self.stop - self.start
 
 
+def _window_sum(values: np.ndarray, width: int) -> np.ndarray:
+    """(N, k) sum over a centred window of ``width`` samples (shorter at the ends), and the window sizes."""
+    n = len(values)
+    half = width // 2
+    lo = np.clip(np.arange(n) - half, 0, n)
+    hi = np.clip(np.arange(n) + half + 1, 0, n)
+    cumulative = np.vstack([np.zeros(values.shape[1]), np.cumsum(values, axis=0)])
+    return cumulative[hi] - cumulative[lo], (hi - lo)[:, None]
+
+
 def moving_std(values: np.ndarray, width: int) -> np.ndarray:
     """(N, k) standard deviation over a centred window of ``width`` samples (shorter at the ends)."""
     values = np.asarray(values, float)
-    n = len(values)
-    half = width // 2
-    lo = np.clip(np.arange(n) - half, 0, n)
-    hi = np.clip(np.arange(n) + half + 1, 0, n)
     centred = values - values.mean(axis=0)
-    s1 = np.vstack([np.zeros(values.shape[1]), np.cumsum(centred, axis=0)])
-    s2 = np.vstack([np.zeros(values.shape[1]), np.cumsum(centred ** 2, axis=0)])
-    count = (hi - lo)[:, None]
-    mean = (s1[hi] - s1[lo]) / count
-    return np.sqrt(np.clip((s2[hi] - s2[lo]) / count - mean ** 2, 0, None))
+    s1, count = _window_sum(centred, width)
+    s2, _ = _window_sum(centred ** 2, width)
+    mean = s1 / count
+    return np.sqrt(np.clip(s2 / count - mean ** 2, 0, None))
 
 
 def moving_mean(values: np.ndarray, width: int) -> np.ndarray:
-    """(N, k) mean over a centred window of ``width`` samples."""
-    values = np.asarray(values, float)
-    n = len(values)
-    half = width // 2
-    lo = np.clip(np.arange(n) - half, 0, n)
-    hi = np.clip(np.arange(n) + half + 1, 0, n)
-    s1 = np.vstack([np.zeros(values.shape[1]), np.cumsum(values, axis=0)])
-    return (s1[hi] - s1[lo]) / (hi - lo)[:, None]
+    """(N, k) mean over a centred window of ``width`` samples (shorter at the ends)."""
+    total, count = _window_sum(np.asarray(values, float), width)
+    return total / count
 
 
 def _threshold(spread: np.ndarray, limits) -> float:
