@@ -589,3 +589,72 @@ def test_cli_one_line_errors_and_truncation_warning(tmp_path):
     proc = run_imutool("info", cut, "--json")
     assert proc.returncode == 0 and "truncated MCAP" in proc.stderr and "Traceback" not in proc.stderr
     assert 0 < json.loads(proc.stdout)["samples"] < 2000
+
+
+# ------------------------------------------------------------------------------------- the compiled scan
+
+
+def scans(data):
+    """(compiled, Python) top-level scans of ``data``, as comparable tuples."""
+    def comparable(result):
+        chunks, entries, compressions, records, loose, data_end, truncated_at, error = result
+        return (np.frombuffer(chunks, mcapfmt._CHUNK_ROW).tolist() if isinstance(chunks, bytearray) else chunks.tolist(),
+                np.frombuffer(entries, mcapfmt._ENTRY_ROW).tolist() if isinstance(entries, bytearray) else
+                entries.tolist(), compressions, [tuple(r) for r in records], loose, data_end, truncated_at, error)
+    return comparable(mcapfmt._mcapfast.scan(data)), comparable(mcapfmt._scan_python(data))
+
+
+def record(opcode, body):
+    return bytes([opcode]) + len(body).to_bytes(8, "little") + body
+
+
+def test_compiled_scan_matches_the_python_scan_on_damaged_files(tmp_path):
+    """Every field of the chunk and message-index tables, the records to parse, the truncation point and
+    the malformed-chunk error, on our file, a foreign bag, and damaged, cut and hand-made variants."""
+    if mcapfmt._mcapfast is None:
+        pytest.skip("the _mcapfast extension is not built")
+    ours, foreign = tmp_path / "ours.mcap", tmp_path / "foreign.mcap"
+    mcapfmt.write(make_recording(n=600), ours)
+    write_foreign_bag(foreign, n=300, chunk_size=8192)
+    chunk_head = (1).to_bytes(8, "little") * 2 + (100).to_bytes(8, "little") + (7).to_bytes(4, "little")
+    magic = b"\x89MCAP0\r\n"
+    hand_made = [
+        magic + record(6, b"\x00" * 39),                                       # chunk shorter than its header
+        magic + record(6, chunk_head + (2**32 - 1).to_bytes(4, "little") + b"\x00" * 20),   # compression too long
+        magic + record(6, chunk_head + b"\x04\x00\x00\x00zstd" + (2**64 - 1).to_bytes(8, "little") + b"ab"),
+        magic + record(6, chunk_head + b"\x00" * 4 + (3).to_bytes(8, "little") + b"abc")   # an uncompressed chunk
+        + record(7, b"\x01\x00" + (2**32 - 1).to_bytes(4, "little") + bytes(40))          # pairs past the record
+        + record(7, b"\x01\x00" + (16).to_bytes(4, "little") + bytes(16))                # replaces the first
+        + record(7, b"\x02\x00") + record(7, b"\x02\x00\x08\x00\x00\x00" + bytes(8)),      # too short; half a pair
+        magic + record(7, b"\x01\x00" + bytes(20)) + record(5, b"") + record(0x0F, b"") + record(2, b"") + b"x" * 30,
+        magic + b"\x06" + (2**64 - 1).to_bytes(8, "little") + b"\x00" * 40,   # a length past the end: truncated
+        magic + b"\x06\x00\x00", magic,
+        magic + record(6, chunk_head + b"\x00" * 12) + record(6, chunk_head + b"\x04\x00\x00\x00zstd" + bytes(8)),  # empty
+    ]
+    rng = np.random.default_rng(11)
+    damaged = list(hand_made)
+    for base in (ours.read_bytes(), foreign.read_bytes()):
+        damaged.append(base)
+        for trial in range(60):
+            copy = bytearray(base)
+            where = int(rng.integers(8, len(base)))
+            if trial % 3 == 0:
+                copy[where] ^= int(rng.integers(1, 256))
+            elif trial % 3 == 1:
+                copy[where:where + 16] = rng.integers(0, 256, 16, dtype=np.uint8).tobytes()
+            else:
+                copy = copy[:where]
+            damaged.append(bytes(copy))
+    errors = set()
+    for data in damaged:
+        compiled, python = scans(data)
+        assert compiled == python
+        errors.add(compiled[-1] and compiled[-1][1])
+    assert errors == {None, 1, 2}          # both kinds of malformed chunk were among the inputs
+    with pytest.raises(ImutoolError, match=r"^chunk at byte 8 is malformed \(its header runs past the record\)$"):
+        mcapfmt._scan(hand_made[0])
+    with pytest.raises(ImutoolError, match=r"^chunk at byte 8 is malformed \(records run past the record\)$"):
+        mcapfmt._scan(hand_made[2])
+    scan = mcapfmt._scan(hand_made[3])
+    assert scan.entries[["channel", "count"]].tolist() == [(1, 1), (2, 0)]   # the replaced index, the half pair
+    assert scan.chunk(0).compression == "" and scan.chunk(0).data == slice(8 + 9 + 40, 8 + 9 + 43)

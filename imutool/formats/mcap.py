@@ -16,6 +16,9 @@ complete chunk and a warning. Files are memory-mapped; stdin is read to its end 
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import gc
 import json
 import mmap
 import os
@@ -503,18 +506,45 @@ class _Chunk:
     compression: str
     uncompressed_size: int
     crc: int               # CRC-32 of the decompressed records (0 = none)
-    indexes: dict = field(default_factory=dict)   # channel id -> message record offsets in the chunk
+
+
+#: One row per Chunk record (native int64, as _mcapfast.scan writes them): where it and its records are,
+#: its uncompressed size, CRC-32, compression (index into _Scan.compressions), 1 when it is a zstd frame
+#: carrying a content checksum (then decompressed and verified in _mcapfast.decode_chunks), and its rows
+#: of _Scan.entries.
+_CHUNK_ROW = np.dtype([("position", "i8"), ("start", "i8"), ("end", "i8"), ("usize", "u8"), ("crc", "i8"),
+                       ("compression", "i8"), ("checksum", "i8"), ("first", "i8"), ("count", "i8")])
+#: One row per message index (one per chunk and channel, a later one replacing an earlier one): its chunk,
+#: channel, where its (time, offset) uint64 pairs are (source 0: the file, 1: _Scan.extra, for walked
+#: chunks), how many; the read fills in the output slot (-1: not read) and first output row.
+_ENTRY_ROW = np.dtype([("chunk", "i8"), ("channel", "i8"), ("source", "i8"), ("at", "i8"), ("count", "i8"),
+                       ("slot", "i8"), ("row", "i8")])
 
 
 @dataclass
 class _Scan:
     schemas: dict = field(default_factory=dict)
     channels: dict = field(default_factory=dict)
-    chunks: list = field(default_factory=list)
     metadata: list = field(default_factory=list)
     loose_messages: bool = False
     data_end: bool = False
     truncated_at: int | None = None
+    chunks: np.ndarray = field(default_factory=lambda: np.zeros(0, _CHUNK_ROW))
+    entries: np.ndarray = field(default_factory=lambda: np.zeros(0, _ENTRY_ROW))
+    compressions: list = field(default_factory=list)
+    extra: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint64))   # pairs of walked chunks
+    walked: dict = field(default_factory=dict)      # chunk number -> its records, until they are decoded
+
+    def chunk(self, k: int) -> _Chunk:
+        row = self.chunks[k]
+        return _Chunk(int(row["position"]), slice(int(row["start"]), int(row["end"])),
+                      self.compressions[row["compression"]], int(row["usize"]), int(row["crc"]))
+
+    def offsets(self, data, e: int) -> np.ndarray:
+        """The message record offsets (uint64) of entry ``e``."""
+        entry = self.entries[e]
+        source = self.extra if entry["source"] else data
+        return np.frombuffer(source, dtype=_U8, count=2 * int(entry["count"]), offset=int(entry["at"]))[1::2]
 
 
 def _parse(record_type, data: bytes, position: int):
@@ -532,68 +562,89 @@ _INDEX_HEAD = struct.Struct("<HI").unpack_from           # message index: channe
 _CHUNK_HEAD = struct.Struct("<QII").unpack_from          # chunk at +16: uncompressed size, CRC, compression length
 _RECORDS_LENGTH = struct.Struct("<Q").unpack_from
 _U8 = np.dtype("<u8")
+_CHUNK_ERRORS = {1: "its header runs past the record", 2: "records run past the record"}
 
 
 def _scan(data: bytes) -> _Scan:
-    """Walk the top-level records: schemas, channels, metadata, chunks and their message indexes.
+    """Walk the top-level records: schemas, channels, metadata, chunks and their message indexes
+    (in C when _mcapfast is built, else _scan_python: the same tables)."""
+    if _mcapfast is not None:
+        chunks, entries, compressions, records, loose, data_end, truncated_at, error = _mcapfast.scan(data)
+        chunks, entries = np.frombuffer(chunks, _CHUNK_ROW), np.frombuffer(entries, _ENTRY_ROW)
+    else:
+        chunks, entries, compressions, records, loose, data_end, truncated_at, error = _scan_python(data)
+    scan = _Scan(loose_messages=loose, data_end=data_end, truncated_at=truncated_at, chunks=chunks, entries=entries,
+                 compressions=compressions)
+    if records:
+        from mcap.records import Channel, Metadata, Schema
+    for opcode, position, body, end in records:     # in file order: the first damaged record is the error
+        if opcode == _OP_SCHEMA:
+            schema = _parse(Schema, data[body:end], position)
+            scan.schemas[schema.id] = schema
+        elif opcode == _OP_CHANNEL:
+            channel = _parse(Channel, data[body:end], position)
+            scan.channels[channel.id] = channel
+        else:
+            scan.metadata.append(_parse(Metadata, data[body:end], position))
+    if error is not None:
+        raise ImutoolError(f"chunk at byte {error[0]} is malformed ({_CHUNK_ERRORS[error[1]]})")
+    return scan
 
-    The cyclic garbage collector is paused meanwhile: the ~2 objects per chunk it creates hold no cycles,
-    yet trigger collections that traverse every live object (a quarter of the scan's time)."""
-    import gc
-    enabled = gc.isenabled()
-    gc.disable()
-    try:
-        return _scan_records(data)
-    finally:
-        if enabled:
-            gc.enable()
 
-
-def _scan_records(data: bytes) -> _Scan:
-    from mcap.records import Channel, Metadata, Schema
-    scan, pos, size = _Scan(), len(_MAGIC), len(data)
-    view, native = memoryview(data), sys.byteorder == "little"
+def _scan_python(data: bytes) -> tuple:
+    """_mcapfast.scan in Python (see its description): the tables as arrays."""
+    chunks, entries, compressions, records = [], [], [], []
+    loose = data_end = False
+    truncated_at = error = None
+    pos, size = len(_MAGIC), len(data)
     while pos < size:
         if pos + 9 > size:
-            scan.truncated_at = pos
+            truncated_at = pos
             break
         opcode, length = _RECORD_HEAD(data, pos)
         body, end = pos + 9, pos + 9 + length
         if end > size:
-            scan.truncated_at = pos
+            truncated_at = pos
             break
-        if opcode == _OP_MESSAGE_INDEX and scan.chunks and length >= 6:
+        if opcode == _OP_MESSAGE_INDEX and chunks and length >= 6:
             channel_id, rlen = _INDEX_HEAD(data, body)
-            count = min(rlen, length - 6) // 8
-            # a uint64 view of the offsets (a memoryview: 4x cheaper to make than an ndarray)
-            scan.chunks[-1].indexes[channel_id] = view[body + 6:body + 6 + 8 * count].cast("Q")[1::2] \
-                if native else np.frombuffer(data, dtype=_U8, count=count, offset=body + 6)[1::2]
+            chunk = chunks[-1]
+            row = [len(chunks) - 1, channel_id, 0, body + 6, min(rlen, length - 6) // 16, -1, 0]
+            for i in range(chunk[7], chunk[7] + chunk[8]):
+                if entries[i][1] == channel_id:      # a later index of a channel replaces the earlier one
+                    entries[i] = row
+                    break
+            else:
+                entries.append(row)
+                chunk[8] += 1
         elif opcode == _OP_CHUNK:
             usize, crc, clen = _CHUNK_HEAD(data, body + 16) if length >= 40 else (0, 0, length)
             if body + 40 + clen > end:
-                raise ImutoolError(f"chunk at byte {pos} is malformed (its header runs past the record)")
+                error = (pos, 1)
+                break
             compression = data[body + 32:body + 32 + clen].decode(errors="replace")
             (rlen,) = _RECORDS_LENGTH(data, body + 32 + clen)
             start = body + 40 + clen
             if start + rlen > end:
-                raise ImutoolError(f"chunk at byte {pos} is malformed (records run past the record)")
-            scan.chunks.append(_Chunk(pos, slice(start, start + rlen), compression, usize, crc))
-        elif opcode == _OP_SCHEMA:
-            schema = _parse(Schema, data[body:end], pos)
-            scan.schemas[schema.id] = schema
-        elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, data[body:end], pos)
-            scan.channels[channel.id] = channel
-        elif opcode == _OP_METADATA:
-            scan.metadata.append(_parse(Metadata, data[body:end], pos))
+                error = (pos, 2)
+                break
+            if compression not in compressions:
+                compressions.append(compression)
+            checksum = compression == "zstd" and rlen >= 5 and data[start:start + 4] == b"\x28\xb5\x2f\xfd" \
+                and bool(data[start + 4] & 0x04)
+            chunks.append([pos, start, start + rlen, usize, crc, compressions.index(compression), int(checksum),
+                           len(entries), 0])
+        elif opcode in (_OP_SCHEMA, _OP_CHANNEL, _OP_METADATA):
+            records.append((opcode, pos, body, end))
         elif opcode == _OP_MESSAGE:
-            scan.loose_messages = True
+            loose = True
         elif opcode == _OP_DATA_END:
-            scan.data_end = True
+            data_end = True
         elif opcode == _OP_FOOTER:
             break
         pos = end
-    return scan
+    return (np.array([tuple(c) for c in chunks], dtype=_CHUNK_ROW), np.array([tuple(e) for e in entries], dtype=_ENTRY_ROW),
+            compressions, records, loose, data_end, truncated_at, error)
 
 
 _THREAD = threading.local()
@@ -636,8 +687,9 @@ def _decompress(data: bytes, chunk: _Chunk) -> bytes:
     return records
 
 
-def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> None:
-    """Find the messages of a chunk without (usable) message indexes; learn its schemas and channels."""
+def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> dict:
+    """The message record offsets by channel of a chunk without (usable) message indexes, found by walking
+    its records; learns its schemas and channels."""
     from mcap.records import Channel, Schema
     pos, size, found = 0, len(records), {}
     while pos + 9 <= size:
@@ -654,7 +706,51 @@ def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> None:
             channel = _parse(Channel, records[pos + 9:end], chunk.position)
             scan.channels[channel.id] = channel
         pos = end
-    chunk.indexes = {cid: np.array(offsets, dtype=np.int64) for cid, offsets in found.items()}
+    return found
+
+
+def _walk_unindexed(data: bytes, scan: _Scan) -> None:
+    """Walk the chunks whose message indexes are missing or name channels not (yet) known, and the last
+    chunk of a cut file (its indexes may be cut short), in file order (a walk may make later chunks'
+    channels known); their entries then point into ``scan.extra`` and their records stay in ``scan.walked``."""
+    chunks, entries = scan.chunks, scan.entries
+    if not len(chunks):
+        return
+    unknown = ~np.isin(entries["channel"], np.fromiter(scan.channels, dtype=np.int64, count=len(scan.channels)))
+    suspects = (chunks["count"] == 0) | (np.bincount(entries["chunk"][unknown], minlength=len(chunks)) > 0)
+    if not scan.data_end:
+        suspects[-1] = True
+    found = {}
+    for k in np.flatnonzero(suspects).tolist():
+        first, count = int(chunks["first"][k]), int(chunks["count"][k])
+        channels = entries["channel"][first:first + count].tolist()
+        known = channels and all(cid in scan.channels for cid in channels)
+        if not known or (not scan.data_end and k == len(chunks) - 1):
+            chunk = scan.chunk(k)
+            scan.walked[k] = _decompress(data, chunk)
+            found[k] = _walk_chunk(scan.walked[k], chunk, scan)
+    if found:
+        _replace_entries(scan, found)
+
+
+def _replace_entries(scan: _Scan, found: dict) -> None:
+    """Make the message offsets found by walking chunks (``found``: chunk -> channel -> offsets) their entries."""
+    rows, pairs, at = [], [], 0
+    for k, offsets in found.items():
+        for cid, positions in offsets.items():
+            rows.append((k, cid, 1, at, len(positions), -1, 0))
+            pairs.append(np.column_stack([np.zeros(len(positions), np.uint64), np.array(positions, np.uint64)]))
+            at += 16 * len(positions)
+    walked = np.fromiter(found, dtype=np.int64, count=len(found))
+    entries = np.concatenate([scan.entries[~np.isin(scan.entries["chunk"], walked)],
+                              np.array(rows, dtype=_ENTRY_ROW)])
+    scan.entries = entries[np.argsort(entries["chunk"], kind="stable")]   # grouped by chunk, in file order
+    scan.extra = np.concatenate(pairs).ravel() if pairs else np.zeros(0, np.uint64)
+    chunks = scan.chunks = scan.chunks.copy()
+    numbers = np.arange(len(chunks))
+    chunks["first"] = np.searchsorted(scan.entries["chunk"], numbers)
+    chunks["count"] = np.searchsorted(scan.entries["chunk"], numbers, side="right") - chunks["first"]
+    chunks["checksum"][walked] = 0      # their records are fetched from scan.walked, not decompressed again
 
 
 def _schema_name(scan: _Scan, channel) -> str:
@@ -691,6 +787,7 @@ def _topic_list(channels, scan: _Scan | None = None) -> str:
 
 
 _IMU_TYPES = (IMU_TYPE, "sensor_msgs/Imu")
+_VECTORS = {"imu": ("acc", "gyr"), "mag": ("mag",)}   # the vectors read from each kind of channel
 _MAG_TYPES = (MAG_TYPE, "sensor_msgs/MagneticField")
 
 
@@ -699,7 +796,7 @@ class _Samples:
 
     def __init__(self, kind: str, total: int = 0):
         self.kind, self.frame_id = kind, ""
-        self.vectors = ("acc", "gyr") if kind == "imu" else ("mag",)
+        self.vectors = _VECTORS[kind]
         self.allocate(total)
 
     def allocate(self, total: int) -> None:
@@ -796,104 +893,99 @@ def _layout(kind: str, frame_len: int) -> np.dtype:
 
 
 _GROUP_BYTES = 4 << 20   # decompressed bytes decoded together (cache-friendly, amortises the numpy calls)
-READ_THREADS = min(4, os.cpu_count() or 1)   # groups decompressed and decoded in parallel (zstd, numpy: no GIL)
+READ_THREADS = min(4, os.cpu_count() or 1)   # groups decompressed and decoded in parallel (zstd, C: no GIL)
 
 
 def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
-    """Decode the chosen channels: groups of chunks decompressed into a per-thread buffer and decoded
-    into their own rows of the result, in READ_THREADS threads."""
-    wanted = {imu.id: _Samples("imu")}
-    if mag is not None:
-        wanted[mag.id] = _Samples("mag")
-    groups, group, used = [], [], 0
-    for chunk in scan.chunks:
-        if not any(cid in chunk.indexes for cid in wanted):
-            continue
-        if group and used + chunk.uncompressed_size > _GROUP_BYTES:
-            groups.append(group)
-            group, used = [], 0
-        group.append(chunk)
-        used += chunk.uncompressed_size
-    if group:
-        groups.append(group)
-    rows = {cid: 0 for cid in wanted}
-    starts = []               # per group: its first row of each channel
-    for group in groups:
-        starts.append(dict(rows))
-        for cid in wanted:
-            rows[cid] += sum(len(chunk.indexes.get(cid, ())) for chunk in group)
-    for cid, samples in wanted.items():
-        samples.allocate(rows[cid])
+    """Decode the chosen channels: groups of chunks decompressed and decoded into their own rows of the
+    result (each channel's messages in file order), in READ_THREADS threads."""
+    wanted = [(imu.id, _Samples("imu"))] + ([(mag.id, _Samples("mag"))] if mag is not None else [])
+    entries = scan.entries
+    entries["slot"] = -1
+    totals = []
+    for slot, (cid, samples) in enumerate(wanted):
+        mine = np.flatnonzero(entries["channel"] == cid)
+        entries["slot"][mine] = slot
+        ends = np.cumsum(entries["count"][mine])
+        entries["row"][mine] = ends - entries["count"][mine]
+        totals.append(int(ends[-1]) if len(ends) else 0)
+        samples.allocate(totals[-1])
+    numbers = np.unique(entries["chunk"][entries["slot"] >= 0])   # the chunks holding a wanted channel
+    groups, start, used = [], 0, 0
+    for i, size in enumerate(scan.chunks["usize"][numbers].tolist()):
+        if i > start and used + size > _GROUP_BYTES:
+            groups.append(numbers[start:i])
+            start, used = i, 0
+        used += size
+    if len(numbers):
+        groups.append(numbers[start:])
 
-    def decode(group, at):
-        if _mcapfast is not None:
-            return _decode_group(data, group, wanted, at)
-        size = sum(chunk.uncompressed_size for chunk in group)
-        buffer = getattr(_THREAD, "buffer", None)
-        if buffer is None or len(buffer) < size:
-            buffer = _THREAD.buffer = np.empty(max(size, _GROUP_BYTES), dtype=np.uint8)
-        offsets, used = {cid: [] for cid in wanted}, 0
-        for chunk in group:
-            records = chunk.__dict__.pop("records", None) or _decompress(data, chunk)
-            buffer[used:used + chunk.uncompressed_size] = np.frombuffer(records, dtype=np.uint8)
-            for cid in wanted:
-                if cid in chunk.indexes:
-                    offsets[cid].append(np.asarray(chunk.indexes[cid]) + used)
-            used += chunk.uncompressed_size
-        # int64 (offsets of 2^63 or more become negative: _decode_fast rejects them)
-        return {cid: _decode_fast(buffer[:used], np.concatenate(parts, dtype=np.int64, casting="unsafe"), cid,
-                                  wanted[cid], at[cid])
-                for cid, parts in offsets.items() if parts and sum(map(len, parts))}
+    def fetch(k: int):
+        records = scan.walked.pop(k, None)
+        return records if records is not None else _decompress(data, scan.chunk(k))
 
-    for frame_ids in _in_threads(decode, zip(groups, starts)):
-        for cid, frame_id in frame_ids.items():
-            wanted[cid].frame_id = wanted[cid].frame_id or frame_id
-    for cid, samples in wanted.items():
-        samples.filled = rows[cid]
-    return wanted[imu.id], wanted[mag.id] if mag is not None else _Samples("mag")
+    decode = _decode_group if _mcapfast is not None else _decode_group_numpy
+    for frame_ids in _in_threads(decode, ((data, scan, group, wanted, fetch) for group in groups)):
+        for (_, samples), frame_id in zip(wanted, frame_ids):
+            samples.frame_id = samples.frame_id or frame_id or ""
+    for (_, samples), total in zip(wanted, totals):
+        samples.filled = total
+    return wanted[0][1], wanted[1][1] if mag is not None else _Samples("mag")
 
 
-def _decode_group(data: bytes, group: list, wanted: dict, at: dict) -> dict:
-    """Like _read_fast's numpy decode, in C: each chunk decompressed and its messages written straight into
-    their rows (no group buffer, no temporaries); the layout is fixed by a channel's first message in the
-    group. Returns the frame_id of each channel found."""
-    rows, fixed, frame_ids = dict(at), {}, {}
-    decode = _mcapfast.decode
-    for chunk in group:
-        records = chunk.__dict__.pop("records", None) or _decompress(data, chunk)
-        for cid, offsets in chunk.indexes.items():
-            if cid not in wanted or not len(offsets):
-                continue
-            if cid not in fixed:
-                samples = wanted[cid]
-                frame_ids[cid], layout = _fixed_layout(records, int(offsets[0]), samples)
-                fixed[cid] = (cid, *layout, samples.arrays["time"], samples.arrays["log_time"],
-                              tuple(samples.arrays[name] for name in samples.vectors))
-            reason = decode(records, offsets, *fixed[cid], rows[cid])
-            if reason is not None:
-                raise _NotFast(reason)
-            rows[cid] += len(offsets)
-    return frame_ids
+def _decode_group(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, fetch) -> list:
+    """Chunks ``numbers`` decompressed and their messages written straight into their rows, in C (one call,
+    the GIL released but while python-zstandard is called); the layout is fixed by a channel's first
+    message in the group. Returns the frame_id of each wanted channel (None where none)."""
+    slots = tuple((cid, _LAYOUT_SPECS[samples.kind], samples.arrays["time"], samples.arrays["log_time"],
+                   tuple(samples.arrays[name] for name in samples.vectors)) for cid, samples in wanted)
+    result = _mcapfast.decode_chunks(data, scan.extra, scan.chunks, scan.entries, numbers, _zstd().decompress,
+                                     fetch, slots)
+    if isinstance(result, tuple):             # (chunk, why its messages do not fit or None: not decompressed)
+        k, reason = result
+        if reason is not None:
+            raise _NotFast(reason)
+        _decompress(data, scan.chunk(k))      # raises the one-line error saying what is wrong with it
+        raise ImutoolError(f"chunk at byte {scan.chunk(k).position} is corrupt")
+    return [frame_id.decode(errors="replace") if frame_id is not None else None for frame_id in result]
 
 
-_U32 = struct.Struct("<I").unpack_from
+def _decode_group_numpy(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, fetch) -> list:
+    """_decode_group with numpy: the group's chunks decompressed into a per-thread buffer, decoded by
+    _decode_fast."""
+    chunks, entries = scan.chunks, scan.entries
+    size = int(chunks["usize"][numbers].sum())
+    buffer = getattr(_THREAD, "buffer", None)
+    if buffer is None or len(buffer) < size:
+        buffer = _THREAD.buffer = np.empty(max(size, _GROUP_BYTES), dtype=np.uint8)
+    offsets, at, used = [[] for _ in wanted], [None] * len(wanted), 0
+    for k in numbers.tolist():
+        records, usize = fetch(k), int(chunks["usize"][k])
+        buffer[used:used + usize] = np.frombuffer(records, dtype=np.uint8)
+        first = int(chunks["first"][k])
+        for e in range(first, first + int(chunks["count"][k])):
+            slot = int(entries["slot"][e])
+            if slot >= 0:
+                offsets[slot].append(scan.offsets(data, e) + used)
+                at[slot] = int(entries["row"][e]) if at[slot] is None else at[slot]
+        used += usize
+    # int64 (offsets of 2^63 or more become negative: _decode_fast rejects them)
+    return [_decode_fast(buffer[:used], np.concatenate(parts, dtype=np.int64, casting="unsafe"), cid, samples, row)
+            if parts and sum(map(len, parts)) else None
+            for parts, row, (cid, samples) in zip(offsets, at, wanted)]
 
 
-def _fixed_layout(records: bytes, offset: int, samples: _Samples) -> tuple:
-    """(frame_id, (payload size, frame_id length, vector offsets, scales)) from the message at ``offset``."""
-    if not 0 <= offset <= len(records) - _MESSAGE_PREFIX.itemsize:
-        raise _NotFast("message index points outside the chunk")
-    opcode, length = _RECORD_HEAD(records, offset)
-    (frame_len,) = _U32(records, offset + _MESSAGE_PREFIX.fields["frame_len"][1])
-    if opcode != _OP_MESSAGE or _MESSAGE_PREFIX.itemsize + frame_len > 9 + length:   # frame_id past the record
-        raise _NotFast("message index does not point at a message with a frame_id inside it")
-    layout = _layout(samples.kind, frame_len)
-    start = offset + _MESSAGE_HEADER.itemsize + layout.fields["frame_id"][1]
-    frame_id = records[start:start + frame_len - 1].decode(errors="replace")
-    sources = dict((name, (source, scale)) for name, source, scale in _KINDS[samples.kind][1])
-    vectors = tuple(layout.fields[sources[name][0]][1] for name in samples.vectors)
-    scales = tuple(float(sources[name][1]) for name in samples.vectors)
-    return frame_id, (layout.itemsize, frame_len, vectors, scales)
+def _layout_spec(kind: str, frame_len: int) -> tuple:
+    """(payload size, frame_id offset, vector offsets, scales) of a message of ``kind`` whose frame_id
+    takes ``frame_len`` bytes, for _mcapfast.decode_chunks."""
+    layout = _layout(kind, frame_len)
+    sources = dict((name, (source, scale)) for name, source, scale in _KINDS[kind][1])
+    return (layout.itemsize, layout.fields["frame_id"][1],
+            tuple(layout.fields[sources[name][0]][1] for name in _VECTORS[kind]),
+            tuple(float(sources[name][1]) for name in _VECTORS[kind]))
+
+
+_LAYOUT_SPECS = {kind: functools.lru_cache(maxsize=None)(functools.partial(_layout_spec, kind)) for kind in _KINDS}
 
 
 def _in_threads(work, items):
@@ -1012,17 +1104,30 @@ def _read(data: bytes, name: str, options, general: bool = False):
         raise ImutoolError("empty file")
     if data[:len(_MAGIC)] != _MAGIC:
         raise ImutoolError("not an MCAP file (no MCAP magic at the start)")
+    with _gc_paused():
+        return _read_records(data, name, options, general)
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """The cyclic garbage collector paused: a read creates no cycles, yet its objects (records, arrays)
+    trigger collections that traverse every live object."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _read_records(data: bytes, name: str, options, general: bool):
     scan = _scan(data)
     complete = scan.data_end        # a cut summary loses no samples
     try:
         if scan.loose_messages or general:
             raise _NotFast("messages outside chunks" if scan.loose_messages else "general path asked for")
-        for i, chunk in enumerate(scan.chunks):
-            known = chunk.indexes and all(cid in scan.channels for cid in chunk.indexes)
-            last_of_cut_file = not complete and i == len(scan.chunks) - 1   # its indexes may be cut short
-            if not known or last_of_cut_file:
-                chunk.records = _decompress(data, chunk)
-                _walk_chunk(chunk.records, chunk, scan)
+        _walk_unindexed(data, scan)
         imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
         mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
         imu_samples, mag_samples = _read_fast(data, scan, imu, mag)
@@ -1036,7 +1141,7 @@ def _read(data: bytes, name: str, options, general: bool = False):
     if truncated:
         warnings.warn(f"{name}: truncated MCAP file ({truncated}; was the recorder killed?): read every complete "
                       f"chunk ({len(imu_samples.get('time'))} IMU samples); the rest of the file is lost",
-                      stacklevel=3)
+                      stacklevel=4)
     return _recording(scan, imu, mag, imu_samples, mag_samples, name)
 
 
@@ -1044,12 +1149,12 @@ def _times(samples: _Samples, what: str, name: str) -> tuple[np.ndarray, np.ndar
     """Sample times from header.stamp (log_time when all stamps are zero), and the order sorting them."""
     time = samples.get("time")
     if len(time) and not time.any():
-        warnings.warn(f"{name}: every {what} header.stamp is zero; using the MCAP log_time instead", stacklevel=4)
+        warnings.warn(f"{name}: every {what} header.stamp is zero; using the MCAP log_time instead", stacklevel=5)
         time = samples.get("log_time").astype(np.float64) * 1e-9
     order = None
     if len(time) > 1 and (time[1:] < time[:-1]).any():   # = np.diff(time) < 0, without an (N,) float temporary
         order = np.argsort(time, kind="stable")
-        warnings.warn(f"{name}: {what} messages are not in header.stamp order; sorted them by stamp", stacklevel=4)
+        warnings.warn(f"{name}: {what} messages are not in header.stamp order; sorted them by stamp", stacklevel=5)
         time = time[order]
     return time, order
 
