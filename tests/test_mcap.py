@@ -658,3 +658,54 @@ def test_compiled_scan_matches_the_python_scan_on_damaged_files(tmp_path):
     scan = mcapfmt._scan(hand_made[3])
     assert scan.entries[["channel", "count"]].tolist() == [(1, 1), (2, 0)]   # the replaced index, the half pair
     assert scan.chunk(0).compression == "" and scan.chunk(0).data == slice(8 + 9 + 40, 8 + 9 + 43)
+
+
+def write_imu_bag(path, stamps, log_times, acc, chunk_size=4096):
+    """/imu IMU messages with the given header stamps (s) and log_times (ns), by mcap_ros2's writer."""
+    with open(path, "wb") as stream:
+        writer = Ros2Writer(stream, chunk_size=chunk_size)
+        schema = writer.register_msgdef("sensor_msgs/msg/Imu", FOREIGN_IMU)
+        for t, log_time, a in zip(stamps, log_times, acc):
+            sec = int(np.floor(t))
+            header = {"stamp": {"sec": sec, "nanosec": int(round((t - sec) * 1e9))}, "frame_id": "imu"}
+            writer.write_message("/imu", schema, {"header": header, "linear_acceleration": dict(zip("xyz", a))},
+                                 log_time=int(log_time))
+        writer.finish()
+
+
+def test_zero_and_out_of_order_stamps_on_every_path(tmp_path, monkeypatch):
+    """Stamps all zero: log_time is the time. Stamps out of order only where one chunk's messages end and
+    the next one's begin (each chunk in order), or inside a chunk: sorted, with a warning, on every path."""
+    n, rng = 300, np.random.default_rng(4)
+    acc, log_times = rng.normal(0, 3, (n, 3)), 10**9 + np.arange(n) * 5_000_000
+    probe = tmp_path / "probe.mcap"
+    write_imu_bag(probe, 100 + np.arange(n) * 0.005, log_times, acc)
+    counts = []                                # messages per chunk (all messages have the same size)
+    with open(probe, "rb") as stream:
+        for index in make_reader(stream).get_summary().chunk_indexes:
+            stream.seek(index.chunk_start_offset + 9)
+            records = breakup_chunk(Chunk.read(ReadDataStream(stream)))
+            counts.append(sum(isinstance(record, Message) for record in records))
+    assert len(counts) > 5 and sum(counts) == n
+    bases = 1000.0 - 10.0 * np.arange(len(counts))                  # each chunk earlier than the one before
+    across = np.concatenate([base + np.arange(count) * 0.005 for base, count in zip(bases, counts)])
+    inside = 100 + np.arange(n) * 0.005
+    inside[[40, 41]] = inside[[41, 40]]
+    cases = {"zero": (np.zeros(n), log_times * 1e-9, "header.stamp is zero"),
+             "across": (across, np.sort(across), "not in header.stamp order"),
+             "inside": (inside, np.sort(inside), "not in header.stamp order")}
+    for name, (stamps, expected_time, warning) in cases.items():
+        path = tmp_path / f"{name}.mcap"
+        write_imu_bag(path, stamps, log_times, acc)
+        data = path.read_bytes()
+        order = np.argsort(stamps, kind="stable") if name != "zero" else np.arange(n)
+        results = []
+        for general, compiled in ((False, True), (True, True), (False, False)):
+            if not compiled:
+                monkeypatch.setattr(mcapfmt, "_mcapfast", None)
+            with pytest.warns(UserWarning, match=warning):
+                results.append(mcapfmt._read(data, name, ReadOptions(), general=general))
+            monkeypatch.undo()
+        for rec in results:
+            np.testing.assert_allclose(rec.time, expected_time, atol=1e-9, rtol=0, err_msg=name)
+            np.testing.assert_array_equal(rec.acc, acc[order], err_msg=name)

@@ -54,7 +54,7 @@ static int little_endian(void) { const uint16_t one = 1; return *(const unsigned
 static const char *decode_loop(const unsigned char *rec, Py_ssize_t len, const char *offs, Py_ssize_t n,
                                Py_ssize_t stride, unsigned channel, uint64_t size, uint32_t frame_len,
                                const Py_ssize_t *vec, const double *scale, int nvec,
-                               double *time, uint64_t *log_time, double **outs) {
+                               double *time, uint64_t *log_time, double **outs, int *stamped, int *unsorted) {
     if ((uint64_t)len < HEADER + size)
         return "message index points outside the chunk";
     const uint64_t last = (uint64_t)len - HEADER - size;   /* largest valid record offset */
@@ -75,6 +75,10 @@ static const char *decode_loop(const unsigned char *rec, Py_ssize_t len, const c
         time[i] = (double)sec + (double)u32(p + 8) * 1e-9;
         if (time[i] == 0.0)   /* log_time is only read when every stamp is zero: untouched pages stay free */
             log_time[i] = u64(r + 15);
+        else
+            *stamped = 1;
+        if (i && time[i] < time[i - 1])
+            *unsorted = 1;
         for (int j = 0; j < nvec; j++) {
             double v[3];
             memcpy(v, p + vec[j], 24);
@@ -88,90 +92,6 @@ static const char *decode_loop(const unsigned char *rec, Py_ssize_t len, const c
     }
     return NULL;
 }
-
-static PyObject *decode(PyObject *self, PyObject *args) {
-    PyObject *records_obj, *offsets_obj, *vectors, *scales, *time_obj, *log_obj, *outs_obj;
-    unsigned int channel;
-    unsigned long long size;
-    unsigned long frame_len;
-    Py_ssize_t at;
-    if (!PyArg_ParseTuple(args, "OOIKkO!O!OOO!n", &records_obj, &offsets_obj, &channel, &size, &frame_len,
-                          &PyTuple_Type, &vectors, &PyTuple_Type, &scales, &time_obj, &log_obj,
-                          &PyTuple_Type, &outs_obj, &at))
-        return NULL;
-    int nvec = (int)PyTuple_GET_SIZE(vectors);
-    if (nvec > MAX_VECTORS || PyTuple_GET_SIZE(scales) != nvec || PyTuple_GET_SIZE(outs_obj) != nvec) {
-        PyErr_SetString(PyExc_ValueError, "vectors, scales and outs must have the same length (at most 4)");
-        return NULL;
-    }
-    if (!little_endian())
-        return PyUnicode_FromString("big-endian host");
-    Py_ssize_t vec[MAX_VECTORS];
-    double scale[MAX_VECTORS];
-    for (int j = 0; j < nvec; j++) {
-        vec[j] = PyLong_AsSsize_t(PyTuple_GET_ITEM(vectors, j));
-        scale[j] = PyFloat_AsDouble(PyTuple_GET_ITEM(scales, j));
-        if (PyErr_Occurred())
-            return NULL;
-        if (vec[j] < 16 || (uint64_t)vec[j] + 24 > size) {
-            PyErr_SetString(PyExc_ValueError, "vector offset outside the payload");
-            return NULL;
-        }
-    }
-    Py_buffer records = {0}, offsets = {0}, time = {0}, log_time = {0}, outs[MAX_VECTORS];
-    int nouts = 0;
-    PyObject *result = NULL;
-    const char *reason = NULL;
-    if (PyObject_GetBuffer(records_obj, &records, PyBUF_SIMPLE) < 0)
-        return NULL;
-    if (PyObject_GetBuffer(offsets_obj, &offsets, PyBUF_STRIDED_RO) < 0)
-        goto done;
-    if (offsets.ndim != 1 || offsets.itemsize != 8) {
-        PyErr_SetString(PyExc_ValueError, "offsets must be a 1-D buffer of 8-byte integers");
-        goto done;
-    }
-    Py_ssize_t n = offsets.shape[0];
-    if (PyObject_GetBuffer(time_obj, &time, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) < 0)
-        goto done;
-    if (PyObject_GetBuffer(log_obj, &log_time, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) < 0)
-        goto done;
-    if (at < 0 || (at + n) * 8 > time.len || (at + n) * 8 > log_time.len) {
-        PyErr_SetString(PyExc_ValueError, "rows outside the output arrays");
-        goto done;
-    }
-    double *out_ptr[MAX_VECTORS];
-    for (; nouts < nvec; nouts++) {
-        if (PyObject_GetBuffer(PyTuple_GET_ITEM(outs_obj, nouts), &outs[nouts],
-                               PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) < 0)
-            goto done;
-        if ((at + n) * 24 > outs[nouts].len) {
-            nouts++;
-            PyErr_SetString(PyExc_ValueError, "rows outside the output arrays");
-            goto done;
-        }
-        out_ptr[nouts] = (double *)outs[nouts].buf + 3 * at;
-    }
-    Py_BEGIN_ALLOW_THREADS
-    reason = decode_loop(records.buf, records.len, offsets.buf, n, offsets.strides[0], channel, size,
-                         (uint32_t)frame_len, vec, scale, nvec, (double *)time.buf + at,
-                         (uint64_t *)log_time.buf + at, out_ptr);
-    Py_END_ALLOW_THREADS
-    if (reason) {
-        result = PyUnicode_FromString(reason);
-    } else {
-        Py_INCREF(Py_None);
-        result = Py_None;
-    }
-done:
-    for (int j = 0; j < nouts; j++)
-        PyBuffer_Release(&outs[j]);
-    if (log_time.obj) PyBuffer_Release(&log_time);
-    if (time.obj) PyBuffer_Release(&time);
-    if (offsets.obj) PyBuffer_Release(&offsets);
-    PyBuffer_Release(&records);
-    return result;
-}
-
 
 /* ------------------------------------------------------------------------------------------------ scan */
 
@@ -349,6 +269,7 @@ typedef struct {
     double scale[MAX_VECTORS];
     Py_ssize_t rows;                  /* rows in the output buffers */
     PyObject *frame_id;               /* bytes of the first message's frame_id, or NULL */
+    int stamped, unsorted;            /* a stamp is not zero; a stamp is smaller than the one before */
 } Slot;
 
 static void release_slots(Slot *slots, Py_ssize_t n) {
@@ -526,7 +447,8 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
                 outs[j] = (double *)slot->outs[j].buf + 3 * at;
             reason = decode_loop(records.buf, records.len, (const char *)source->buf + row[E_AT] + 8, row[E_COUNT],
                                  16, slot->channel, slot->size, slot->frame_len, slot->vec, slot->scale, slot->nouts,
-                                 (double *)slot->time.buf + at, (uint64_t *)slot->log_time.buf + at, outs);
+                                 (double *)slot->time.buf + at, (uint64_t *)slot->log_time.buf + at, outs,
+                                 &slot->stamped, &slot->unsorted);
         }
         Py_END_ALLOW_THREADS
         PyBuffer_Release(&records);
@@ -540,9 +462,13 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
     }
     result = PyList_New(nslots);
     for (Py_ssize_t s = 0; result && s < nslots; s++) {
-        PyObject *frame_id = slots[s].frame_id ? slots[s].frame_id : Py_None;
-        Py_INCREF(frame_id);
-        PyList_SET_ITEM(result, s, frame_id);
+        PyObject *item = Py_BuildValue("(OOO)", slots[s].frame_id ? slots[s].frame_id : Py_None,
+                                       slots[s].stamped ? Py_True : Py_False, slots[s].unsorted ? Py_True : Py_False);
+        if (!item) {
+            Py_CLEAR(result);
+            break;
+        }
+        PyList_SET_ITEM(result, s, item);
     }
 done:
     if (numbers.obj) PyBuffer_Release(&numbers);
@@ -555,7 +481,6 @@ done:
 }
 
 static PyMethodDef methods[] = {
-    {"decode", decode, METH_VARARGS, "Decode fixed-layout CDR messages of one channel into output rows."},
     {"scan", scan, METH_O, "Walk the top-level records of an MCAP file: chunk and message index tables."},
     {"decode_chunks", decode_chunks, METH_VARARGS, "Decompress chunks and decode their messages into output rows."},
     {NULL, NULL, 0, NULL}};

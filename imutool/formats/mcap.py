@@ -796,6 +796,7 @@ class _Samples:
 
     def __init__(self, kind: str, total: int = 0):
         self.kind, self.frame_id = kind, ""
+        self.stamped = self.unsorted = None   # known from the decode: a stamp is not zero / is out of order
         self.vectors = _VECTORS[kind]
         self.allocate(total)
 
@@ -924,19 +925,29 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
         records = scan.walked.pop(k, None)
         return records if records is not None else _decompress(data, scan.chunk(k))
 
-    decode = _decode_group if _mcapfast is not None else _decode_group_numpy
-    for frame_ids in _in_threads(decode, ((data, scan, group, wanted, fetch) for group in groups)):
-        for (_, samples), frame_id in zip(wanted, frame_ids):
-            samples.frame_id = samples.frame_id or frame_id or ""
+    compiled = _mcapfast is not None
     for (_, samples), total in zip(wanted, totals):
         samples.filled = total
+        samples.stamped = samples.unsorted = False if compiled else None
+    decode = _decode_group if compiled else _decode_group_numpy
+    for found in _in_threads(decode, ((data, scan, group, wanted, fetch) for group in groups)):
+        for (_, samples), (frame_id, stamped, unsorted) in zip(wanted, found):
+            samples.frame_id = samples.frame_id or frame_id or ""
+            if compiled:
+                samples.stamped, samples.unsorted = samples.stamped or stamped, samples.unsorted or unsorted
+    if compiled:     # each run of messages is in order: are the runs?
+        for slot, (_, samples) in enumerate(wanted):
+            starts = entries["row"][(entries["slot"] == slot) & (entries["count"] > 0)]
+            starts, time = starts[starts > 0], samples.arrays["time"]
+            samples.unsorted = samples.unsorted or bool((time[starts] < time[starts - 1]).any())
     return wanted[0][1], wanted[1][1] if mag is not None else _Samples("mag")
 
 
 def _decode_group(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, fetch) -> list:
     """Chunks ``numbers`` decompressed and their messages written straight into their rows, in C (one call,
     the GIL released but while python-zstandard is called); the layout is fixed by a channel's first
-    message in the group. Returns the frame_id of each wanted channel (None where none)."""
+    message in the group. Returns, per wanted channel, the frame_id (None where none), whether a stamp is
+    not zero, and whether a stamp is smaller than the one before it in the same message index."""
     slots = tuple((cid, _LAYOUT_SPECS[samples.kind], samples.arrays["time"], samples.arrays["log_time"],
                    tuple(samples.arrays[name] for name in samples.vectors)) for cid, samples in wanted)
     result = _mcapfast.decode_chunks(data, scan.extra, scan.chunks, scan.entries, numbers, _zstd().decompress,
@@ -947,12 +958,13 @@ def _decode_group(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, f
             raise _NotFast(reason)
         _decompress(data, scan.chunk(k))      # raises the one-line error saying what is wrong with it
         raise ImutoolError(f"chunk at byte {scan.chunk(k).position} is corrupt")
-    return [frame_id.decode(errors="replace") if frame_id is not None else None for frame_id in result]
+    return [(frame_id.decode(errors="replace") if frame_id is not None else None, stamped, unsorted)
+            for frame_id, stamped, unsorted in result]
 
 
 def _decode_group_numpy(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, fetch) -> list:
     """_decode_group with numpy: the group's chunks decompressed into a per-thread buffer, decoded by
-    _decode_fast."""
+    _decode_fast (the stamps are not looked at: None)."""
     chunks, entries = scan.chunks, scan.entries
     size = int(chunks["usize"][numbers].sum())
     buffer = getattr(_THREAD, "buffer", None)
@@ -970,8 +982,8 @@ def _decode_group_numpy(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: l
                 at[slot] = int(entries["row"][e]) if at[slot] is None else at[slot]
         used += usize
     # int64 (offsets of 2^63 or more become negative: _decode_fast rejects them)
-    return [_decode_fast(buffer[:used], np.concatenate(parts, dtype=np.int64, casting="unsafe"), cid, samples, row)
-            if parts and sum(map(len, parts)) else None
+    return [(_decode_fast(buffer[:used], np.concatenate(parts, dtype=np.int64, casting="unsafe"), cid, samples, row)
+             if parts and sum(map(len, parts)) else None, None, None)
             for parts, row, (cid, samples) in zip(offsets, at, wanted)]
 
 
@@ -1147,12 +1159,14 @@ def _read_records(data: bytes, name: str, options, general: bool):
 
 def _times(samples: _Samples, what: str, name: str) -> tuple[np.ndarray, np.ndarray]:
     """Sample times from header.stamp (log_time when all stamps are zero), and the order sorting them."""
-    time = samples.get("time")
-    if len(time) and not time.any():
+    time, unsorted = samples.get("time"), samples.unsorted
+    if len(time) and not (time.any() if samples.stamped is None else samples.stamped):
         warnings.warn(f"{name}: every {what} header.stamp is zero; using the MCAP log_time instead", stacklevel=5)
-        time = samples.get("log_time").astype(np.float64) * 1e-9
+        time, unsorted = samples.get("log_time").astype(np.float64) * 1e-9, None
+    if unsorted is None:   # = (np.diff(time) < 0).any(), without an (N,) float temporary
+        unsorted = len(time) > 1 and bool((time[1:] < time[:-1]).any())
     order = None
-    if len(time) > 1 and (time[1:] < time[:-1]).any():   # = np.diff(time) < 0, without an (N,) float temporary
+    if unsorted:
         order = np.argsort(time, kind="stable")
         warnings.warn(f"{name}: {what} messages are not in header.stamp order; sorted them by stamp", stacklevel=5)
         time = time[order]
