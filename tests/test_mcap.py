@@ -709,3 +709,23 @@ def test_zero_and_out_of_order_stamps_on_every_path(tmp_path, monkeypatch):
         for rec in results:
             np.testing.assert_allclose(rec.time, expected_time, atol=1e-9, rtol=0, err_msg=name)
             np.testing.assert_array_equal(rec.acc, acc[order], err_msg=name)
+
+
+def test_read_threads_give_results_in_order_and_the_first_error(monkeypatch):
+    import threading
+    import time as clock
+    monkeypatch.setattr(mcapfmt, "READ_THREADS", 3)
+    seen = set()
+
+    def work(i, fail):
+        seen.add(threading.get_ident())
+        clock.sleep(0.002 * (i % 3))          # finish out of order
+        if i in fail:
+            raise ValueError(f"item {i}")
+        return i * i
+
+    assert mcapfmt._in_threads(work, [(i, ()) for i in range(40)]) == [i * i for i in range(40)]
+    assert len(seen) == 3
+    for fail in ({7}, {5, 30}, {0, 1, 2}, {39}):
+        with pytest.raises(ValueError, match=f"^item {min(fail)}$"):
+            mcapfmt._in_threads(work, [(i, fail) for i in range(40)])

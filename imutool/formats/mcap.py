@@ -1000,20 +1000,41 @@ def _layout_spec(kind: str, frame_len: int) -> tuple:
 _LAYOUT_SPECS = {kind: functools.lru_cache(maxsize=None)(functools.partial(_layout_spec, kind)) for kind in _KINDS}
 
 
-def _in_threads(work, items):
-    """work(*item) for each item, in READ_THREADS threads; the results in order (the first error raised)."""
+def _in_threads(work, items) -> list:
+    """work(*item) for each item, in READ_THREADS threads (this one among them): the results in order, or
+    the first error in that order raised (no item is started after an error). Plain threads taking the
+    next item: concurrent.futures would cost ~5 ms to import."""
     items = list(items)
     if READ_THREADS < 2 or len(items) < 2:
-        yield from (work(*item) for item in items)
-        return
-    from concurrent.futures import ThreadPoolExecutor
-    pool = ThreadPoolExecutor(READ_THREADS)
+        return [work(*item) for item in items]
+    results, failed, lock = [None] * len(items), [], threading.Lock()
+    take = iter(range(len(items)))
+
+    def run():
+        while not failed:
+            with lock:
+                i = next(take, None)
+            if i is None:
+                return
+            try:
+                results[i] = (work(*items[i]), None)
+            except Exception as exc:   # re-raised below, in item order
+                results[i] = (None, exc)
+                failed.append(i)
+
+    threads = [threading.Thread(target=run, daemon=True) for _ in range(min(READ_THREADS, len(items)) - 1)]
+    for thread in threads:
+        thread.start()
     try:
-        futures = [pool.submit(work, *item) for item in items]
-        for future in futures:
-            yield future.result()
+        run()
     finally:
-        pool.shutdown(cancel_futures=True)
+        failed.append(None)    # stop the others (KeyboardInterrupt) and wait for them
+        for thread in threads:
+            thread.join()
+    for result, error in results:   # items are taken in order: one not run comes after one that failed
+        if error is not None:
+            raise error
+    return [result for result, _ in results]
 
 
 def _read_general(data: bytes, name: str, options) -> tuple:
