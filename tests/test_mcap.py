@@ -1,6 +1,7 @@
 """MCAP: written as a ROS 2 bag (checked with the mcap library's own reader + mcap_ros2 decoder), ROS 2 bags
 written by mcap_ros2's own writer read back, truncated files, garbage, the streaming writer under SIGKILL."""
 
+import io
 import json
 import os
 import signal
@@ -729,3 +730,51 @@ def test_read_threads_give_results_in_order_and_the_first_error(monkeypatch):
     for fail in ({7}, {5, 30}, {0, 1, 2}, {39}):
         with pytest.raises(ValueError, match=f"^item {min(fail)}$"):
             mcapfmt._in_threads(work, [(i, fail) for i in range(40)])
+
+
+def test_record_reader_reads_what_the_mcap_library_reads(tmp_path):
+    """Schema, Channel and Metadata records, whole and damaged: the same fields as the mcap library's
+    reader, or the same one-line error."""
+    from mcap.records import Channel, Metadata, Schema
+    ours, foreign = tmp_path / "ours.mcap", tmp_path / "foreign.mcap"
+    mcapfmt.write(make_recording(n=100, meta={"device": "d", "ünïcode": "välue", "n": 3}), ours)
+    write_foreign_bag(foreign, n=100)
+    bodies = []
+    for path in (ours, foreign):
+        data = path.read_bytes()
+        for opcode, _, body, end in mcapfmt._scan_python(data)[3]:
+            bodies.append((opcode, data[body:end]))
+    assert sorted({opcode for opcode, _ in bodies}) == [mcapfmt._OP_SCHEMA, mcapfmt._OP_CHANNEL, mcapfmt._OP_METADATA]
+    rng = np.random.default_rng(2)
+    cases = list(bodies)
+    for opcode, body in bodies:          # a schema cut where its data begins: EndOfFile for the library
+        if opcode == mcapfmt._OP_SCHEMA:
+            cases.append((opcode, body[:len(body) - len(Schema.read(ReadDataStream(io.BytesIO(body))).data)]))
+    for opcode, body in bodies:
+        for trial in range(30):
+            damaged = bytearray(body)
+            where = int(rng.integers(0, len(body)))
+            if trial % 3 == 0:
+                damaged[where] ^= int(rng.integers(1, 256))
+            elif trial % 3 == 1:
+                damaged[where:where + 4] = rng.integers(0, 256, 4, dtype=np.uint8).tobytes()
+            else:
+                damaged = damaged[:where]
+            cases.append((opcode, bytes(damaged)))
+    kinds = {mcapfmt._OP_SCHEMA: Schema, mcapfmt._OP_CHANNEL: Channel, mcapfmt._OP_METADATA: Metadata}
+    outcomes = set()
+    for opcode, body in cases:
+        try:
+            expected = kinds[opcode].read(ReadDataStream(io.BytesIO(body)))
+        except Exception as exc:
+            with pytest.raises(ImutoolError, match=f"^{kinds[opcode].__name__} record at byte 7 is malformed "
+                                                   f"\\({type(exc).__name__}\\)$"):
+                mcapfmt._parse(opcode, body, 7)
+            outcomes.add("error")
+            continue
+        got = mcapfmt._parse(opcode, body, 7)
+        fields = [name for name in type(got)._fields] if hasattr(got, "_fields") else list(vars(expected))
+        assert {name: getattr(got, name) for name in fields} == {name: getattr(expected, name) for name in fields}
+        assert set(fields) == set(vars(expected))
+        outcomes.add("read here" if hasattr(got, "_fields") else "by the library")
+    assert outcomes == {"error", "read here", "by the library"}

@@ -16,6 +16,7 @@ complete chunk and a warning. Files are memory-mapped; stdin is read to its end 
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import gc
@@ -547,14 +548,75 @@ class _Scan:
         return np.frombuffer(source, dtype=_U8, count=2 * int(entry["count"]), offset=int(entry["at"]))[1::2]
 
 
-def _parse(record_type, data: bytes, position: int):
-    """A Schema/Channel/Metadata record parsed by the mcap library (a damaged one is a one-line error)."""
+#: Schema, Channel and Metadata records as read here (the fields of the mcap library's records).
+_SchemaRecord = collections.namedtuple("Schema", "id name encoding data")
+_ChannelRecord = collections.namedtuple("Channel", "id schema_id topic message_encoding metadata")
+_MetadataRecord = collections.namedtuple("Metadata", "name metadata")
+_U16, _U32, _U16_PAIR = (struct.Struct(f).unpack_from for f in ("<H", "<I", "<HH"))
+
+
+def _parse(opcode: int, data: bytes, position: int):
+    """The Schema/Channel/Metadata record ``data`` (its body): read here when it is well-formed, else by
+    the mcap library, which accepts some damage or says what is wrong (a one-line error). Importing the
+    library's records costs ~8 ms; well-formed, both read the same fields."""
+    try:
+        return _READERS[opcode](data)
+    except (struct.error, ValueError):   # UnicodeDecodeError is a ValueError
+        pass
     from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Metadata, Schema
+    record_type = {_OP_SCHEMA: Schema, _OP_CHANNEL: Channel, _OP_METADATA: Metadata}[opcode]
     try:
         return record_type.read(ReadDataStream(BytesIO(data)))
     except Exception as exc:  # EndOfFile, UnicodeDecodeError, struct.error from damaged bytes
         raise ImutoolError(f"{record_type.__name__} record at byte {position} is malformed "
                            f"({type(exc).__name__})") from None
+
+
+def _string(data: bytes, pos: int) -> tuple[str, int]:
+    """The UTF-8 string (uint32 byte length first) at ``pos``, and where it ends; ValueError past the data."""
+    (length,) = _U32(data, pos)
+    end = pos + 4 + length
+    if end > len(data):
+        raise ValueError("string past the record")
+    return data[pos + 4:end].decode(), end
+
+
+def _string_map(data: bytes, pos: int) -> tuple[dict, int]:
+    """The map<string, string> (uint32 byte length first) at ``pos``, and where it ends."""
+    (length,) = _U32(data, pos)
+    pos, end, values = pos + 4, pos + 4 + length, {}
+    if end > len(data):
+        raise ValueError("map past the record")
+    while pos < end:
+        key, pos = _string(data, pos)
+        values[key], pos = _string(data, pos)
+    return values, pos
+
+
+def _read_schema(data: bytes) -> _SchemaRecord:
+    (schema_id,) = _U16(data, 0)
+    name, pos = _string(data, 2)
+    encoding, pos = _string(data, pos)
+    (length,) = _U32(data, pos)
+    if pos + 4 + length > len(data):
+        raise ValueError("schema data past the record")
+    return _SchemaRecord(schema_id, name, encoding, data[pos + 4:pos + 4 + length])
+
+
+def _read_channel(data: bytes) -> _ChannelRecord:
+    channel_id, schema_id = _U16_PAIR(data, 0)
+    topic, pos = _string(data, 4)
+    encoding, pos = _string(data, pos)
+    return _ChannelRecord(channel_id, schema_id, topic, encoding, _string_map(data, pos)[0])
+
+
+def _read_metadata(data: bytes) -> _MetadataRecord:
+    name, pos = _string(data, 0)
+    return _MetadataRecord(name, _string_map(data, pos)[0])
+
+
+_READERS = {_OP_SCHEMA: _read_schema, _OP_CHANNEL: _read_channel, _OP_METADATA: _read_metadata}
 
 
 _RECORD_HEAD = struct.Struct("<BQ").unpack_from          # opcode, record length
@@ -575,17 +637,14 @@ def _scan(data: bytes) -> _Scan:
         chunks, entries, compressions, records, loose, data_end, truncated_at, error = _scan_python(data)
     scan = _Scan(loose_messages=loose, data_end=data_end, truncated_at=truncated_at, chunks=chunks, entries=entries,
                  compressions=compressions)
-    if records:
-        from mcap.records import Channel, Metadata, Schema
     for opcode, position, body, end in records:     # in file order: the first damaged record is the error
+        record = _parse(opcode, data[body:end], position)
         if opcode == _OP_SCHEMA:
-            schema = _parse(Schema, data[body:end], position)
-            scan.schemas[schema.id] = schema
+            scan.schemas[record.id] = record
         elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, data[body:end], position)
-            scan.channels[channel.id] = channel
+            scan.channels[record.id] = record
         else:
-            scan.metadata.append(_parse(Metadata, data[body:end], position))
+            scan.metadata.append(record)
     if error is not None:
         raise ImutoolError(f"chunk at byte {error[0]} is malformed ({_CHUNK_ERRORS[error[1]]})")
     return scan
@@ -690,7 +749,6 @@ def _decompress(data: bytes, chunk: _Chunk) -> bytes:
 def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> dict:
     """The message record offsets by channel of a chunk without (usable) message indexes, found by walking
     its records; learns its schemas and channels."""
-    from mcap.records import Channel, Schema
     pos, size, found = 0, len(records), {}
     while pos + 9 <= size:
         opcode, length = struct.unpack_from("<BQ", records, pos)
@@ -700,10 +758,10 @@ def _walk_chunk(records: bytes, chunk: _Chunk, scan: _Scan) -> dict:
         if opcode == _OP_MESSAGE:
             found.setdefault(struct.unpack_from("<H", records, pos + 9)[0], []).append(pos)
         elif opcode == _OP_SCHEMA:
-            schema = _parse(Schema, records[pos + 9:end], chunk.position)
+            schema = _parse(opcode, records[pos + 9:end], chunk.position)
             scan.schemas[schema.id] = schema
         elif opcode == _OP_CHANNEL:
-            channel = _parse(Channel, records[pos + 9:end], chunk.position)
+            channel = _parse(opcode, records[pos + 9:end], chunk.position)
             scan.channels[channel.id] = channel
         pos = end
     return found
