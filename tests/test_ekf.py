@@ -259,3 +259,25 @@ def test_broad_mean_total_rmse_within_target():
         totals.append(metrics.rmse_deg(quat, truth.quat, movement)["total"])
     assert len(totals) == 16
     assert np.mean(totals) <= 3.0
+
+
+@pytest.mark.parametrize("block", [1, 997, 1 << 16])
+def test_block_by_block_equals_one_run(monkeypatch, block):
+    """Run in blocks (so that writing can follow the filter), the state carried between kernel calls gives
+    the very same numbers as one call: with NaNs, a gap, a slower magnetometer and a late first sample."""
+    time, gyr, acc, mag, truth = trajectory(duration=20.0)
+    acc, mag = acc.copy(), mag.copy()
+    acc[:3] = np.nan          # the filter starts at sample 3
+    acc[1000:1010] = np.nan
+    mag[2000:2100] = np.nan
+    time = time.copy()
+    time[2500:] += 2.0        # a 2 s gap: covariance re-initialised (max_gap 1 s)
+    recording = Recording(time, acc, gyr, mag[::4], time[::4])
+    params = ALGORITHM.resolve({})
+    whole = ALGORITHM.run(recording, params)
+    monkeypatch.setattr(ekf_module, "BLOCK", block)
+    out = np.full((len(time), 4), 7.0)
+    counts = list(ALGORITHM.blocks(recording, params, out))
+    assert counts[0] == 3 and counts[-1] == len(time) and counts == sorted(counts)
+    assert np.array_equal(out, whole, equal_nan=True)
+    assert np.isnan(out[:3]).all() and np.isfinite(out[3:]).all()

@@ -53,12 +53,21 @@ static void quat_normalize(double q[4])
     for (int i = 0; i < 4; i++) q[i] *= s;
 }
 
-/* the unit quaternion of rotation vector v (rad) */
+/* the unit quaternion of rotation vector v (rad): [cos(|v|/2), sin(|v|/2) v/|v|]. Below |v| = 0.05 rad
+ * (2.9 deg per sample: 290 deg/s at 100 Hz) the Taylor series in |v|^2 to the |v|^8 term, whose first
+ * omitted term is < 2e-21, stands in for sqrt, sin and cos: the same value to rounding, four times cheaper */
 static void quat_exp(const double v[3], double e[4])
 {
-    double angle = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
-    double s = angle > 1e-9 ? sin(0.5 * angle) / angle : 0.5 - angle * angle / 48.0;
-    e[0] = cos(0.5 * angle);
+    double a2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2], c, s;
+    if (a2 < 0.0025) {
+        c = 1.0 - a2 / 8.0 * (1.0 - a2 / 48.0 * (1.0 - a2 / 120.0 * (1.0 - a2 / 224.0)));
+        s = 0.5 * (1.0 - a2 / 24.0 * (1.0 - a2 / 80.0 * (1.0 - a2 / 168.0 * (1.0 - a2 / 288.0))));
+    } else {
+        double angle = sqrt(a2);
+        c = cos(0.5 * angle);
+        s = sin(0.5 * angle) / angle;
+    }
+    e[0] = c;
     e[1] = s * v[0];
     e[2] = s * v[1];
     e[3] = s * v[2];
@@ -86,12 +95,6 @@ static void rotate(const double R[3][3], const double v[3], double out[3])
     for (int i = 0; i < 3; i++) out[i] = R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2];
 }
 
-static void symmetrize(double P[6][6])
-{
-    for (int i = 0; i < 6; i++)
-        for (int j = 0; j < i; j++) P[i][j] = P[j][i] = 0.5 * (P[i][j] + P[j][i]);
-}
-
 /* apply the estimated error dx: q <- Exp(dtheta) (x) q, b <- b + db */
 static void inject(Filter *f, const double dx[6])
 {
@@ -113,10 +116,11 @@ static void reset_orientation_cov(Filter *f, const Params *p)
     f->P[2][2] = p->init_heading_var;
 }
 
-static void propagate(Filter *f, const Params *p, const double gyr[3], double dt)
+/* R: filled with R(q) of the propagated orientation (the accelerometer update that follows uses it) */
+static void propagate(Filter *f, const Params *p, const double gyr[3], double dt, double R[3][3])
 {
     double w[3] = {gyr[0] - f->b[0], gyr[1] - f->b[1], gyr[2] - f->b[2]};
-    double v[3] = {w[0] * dt, w[1] * dt, w[2] * dt}, e[4], q[4], R[3][3], G[3][3], GC[3][3];
+    double v[3] = {w[0] * dt, w[1] * dt, w[2] * dt}, e[4], q[4], G[3][3], GC[3][3];
     quat_exp(v, e);
     quat_mul(f->q, e, q);
     memcpy(f->q, q, sizeof q);
@@ -151,13 +155,12 @@ static void propagate(Filter *f, const Params *p, const double gyr[3], double dt
     }
 }
 
-/* returns the F_* flags of this accelerometer sample */
-static int update_acc(Filter *f, const Params *p, const double acc[3], double dt)
+/* returns the F_* flags of this accelerometer sample; R = R(q) of the current orientation */
+static int update_acc(Filter *f, const Params *p, const double acc[3], double dt, const double R[3][3])
 {
-    double R[3][3], a[3], z[2];
+    double a[3], z[2];
     double raw = sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
     if (fabs(raw - p->gravity) > p->acc_shock) return F_ACC_REJECT;  /* a shock: not even low-passed */
-    quat_to_dcm(f->q, R);
     rotate(R, acc, a);
     /* z = (-a_e,y, a_e,x) / g: linear in the linear acceleration, so zero-mean when it averages out
      * (normalising by |a|, or taking the exact angle, would bias the tilt during strong motion) */
@@ -269,41 +272,92 @@ static int get_buffer(PyObject *obj, Py_buffer *view, const char *name, char kin
     return 0;
 }
 
+/* What run() keeps between calls in the caller's ``state`` buffer: a flag, then the filter. */
+typedef struct {
+    double started;
+    Filter f;
+} Saved;
+
+static void start_filter(Filter *f, const Params *p, const double q0[4])
+{
+    memset(f, 0, sizeof *f);
+    memcpy(f->q, q0, sizeof f->q);
+    quat_normalize(f->q);
+    reset_orientation_cov(f, p);
+    for (int i = 3; i < 6; i++) f->P[i][i] = p->init_bias_var;
+    f->t_acc_ok = f->t_mag_ok = 0.0;
+}
+
+/* One sample: propagate over dt (or restart at a gap), then the accelerometer and magnetometer updates. */
+static int step(Filter *f, const Params *p, const double *g, const double *a, const double *m, int mag_new,
+                double dt)
+{
+    int fl = 0, have_R = 0;
+    double R[3][3];
+    if (dt > p->max_gap) {
+        reset_orientation_cov(f, p);
+        f->t += dt;
+        f->t_acc_ok = f->t - p->acc_recovery;
+        f->t_mag_ok = f->t - p->mag_recovery;
+        fl |= F_GAP;
+    } else if (dt > 0.0) {
+        if (isfinite(g[0]) && isfinite(g[1]) && isfinite(g[2])) {
+            propagate(f, p, g, dt, R);
+            have_R = 1;
+        }
+        f->t += dt;
+    }
+    if (isfinite(a[0]) && isfinite(a[1]) && isfinite(a[2])) {
+        if (!have_R) quat_to_dcm(f->q, R);
+        fl |= update_acc(f, p, a, dt, R);
+    }
+    if (mag_new && isfinite(m[0]) && isfinite(m[1]) && isfinite(m[2])) fl |= update_mag(f, p, m);
+    return fl;
+}
+
 PyDoc_STRVAR(run_doc,
-"run(gyr, acc, mag, mag_new, dt, q0, quat_out, bias_out, flags_out, **params) -> None\n\n"
+"run(gyr, acc, mag, mag_new, dt, q0, quat_out, bias_out, flags_out, state, **params) -> None\n\n"
 "gyr, acc, mag: (N, 3) float64 (rad/s, m/s^2, any unit; mag held per IMU sample), mag_new: (N,) uint8\n"
-"(1 where mag holds a new sample; all zero for 6D), dt: (N,) float64 s, q0: (4,) body->NED [w, x, y, z].\n"
-"Writes quat_out (N, 4) body->NED, bias_out (N, 3) rad/s and flags_out (N,) uint8 (None: not written).\n"
+"(1 where mag holds a new sample; None: every row does), dt: (N,) float64 s (dt[k]: the step to sample k;\n"
+"0: none), q0: (4,) body->NED [w, x, y, z]. Writes quat_out (N, 4) body->NED, bias_out (N, 3) rad/s and\n"
+"flags_out (N,) uint8 (None: not written).\n"
+"state: None, or a writable float64 buffer of STATE_SIZE items, zeros at first: the filter continues from\n"
+"the state a previous call left there (q0 is then not used), so that a recording can be run block by block.\n"
 "params (keywords, floats): gyr_var, bias_var, acc_var, mag_var, gravity, acc_norm_tol, acc_gate,\n"
 "acc_recovery, mag_norm_tol, mag_dip_tol, mag_gate, mag_recovery, max_gap, init_tilt_var,\n"
-"init_heading_var, init_bias_var (SI units, rad).");
+"init_heading_var, init_bias_var, acc_tau, acc_shock (SI units, rad).");
+
+#define STATE_SIZE ((Py_ssize_t)((sizeof(Saved) + sizeof(double) - 1) / sizeof(double)))
+#define NBUF 10
 
 static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
 {
     static char *keywords[] = {"gyr", "acc", "mag", "mag_new", "dt", "q0", "quat_out", "bias_out", "flags_out",
-                               "gyr_var", "bias_var", "acc_var", "mag_var", "gravity", "acc_norm_tol", "acc_gate",
-                               "acc_recovery", "mag_norm_tol", "mag_dip_tol", "mag_gate", "mag_recovery",
-                               "max_gap", "init_tilt_var", "init_heading_var", "init_bias_var", "acc_tau", "acc_shock", NULL};
-    PyObject *o_gyr, *o_acc, *o_mag, *o_new, *o_dt, *o_q0, *o_quat, *o_bias, *o_flags;
+                               "state", "gyr_var", "bias_var", "acc_var", "mag_var", "gravity", "acc_norm_tol",
+                               "acc_gate", "acc_recovery", "mag_norm_tol", "mag_dip_tol", "mag_gate",
+                               "mag_recovery", "max_gap", "init_tilt_var", "init_heading_var", "init_bias_var",
+                               "acc_tau", "acc_shock", NULL};
+    PyObject *objs[NBUF];
     Params p;
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOO$dddddddddddddddddd", keywords, &o_gyr, &o_acc,
-            &o_mag, &o_new, &o_dt, &o_q0, &o_quat, &o_bias, &o_flags, &p.gyr_var, &p.bias_var, &p.acc_var,
-            &p.mag_var, &p.gravity, &p.acc_norm_tol, &p.acc_gate, &p.acc_recovery, &p.mag_norm_tol,
-            &p.mag_dip_tol, &p.mag_gate, &p.mag_recovery, &p.max_gap, &p.init_tilt_var, &p.init_heading_var,
-            &p.init_bias_var, &p.acc_tau, &p.acc_shock))
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOOO$dddddddddddddddddd", keywords, &objs[0],
+            &objs[1], &objs[2], &objs[3], &objs[4], &objs[5], &objs[6], &objs[7], &objs[8], &objs[9],
+            &p.gyr_var, &p.bias_var, &p.acc_var, &p.mag_var, &p.gravity, &p.acc_norm_tol, &p.acc_gate,
+            &p.acc_recovery, &p.mag_norm_tol, &p.mag_dip_tol, &p.mag_gate, &p.mag_recovery, &p.max_gap,
+            &p.init_tilt_var, &p.init_heading_var, &p.init_bias_var, &p.acc_tau, &p.acc_shock))
         return NULL;
     Py_buffer b_gyr;
-    if (PyObject_GetBuffer(o_gyr, &b_gyr, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (PyObject_GetBuffer(objs[0], &b_gyr, PyBUF_C_CONTIGUOUS) < 0) return NULL;
     Py_ssize_t n = b_gyr.len / (3 * (Py_ssize_t)sizeof(double));
     PyBuffer_Release(&b_gyr);
-    Py_buffer views[9];
-    PyObject *objs[9] = {o_gyr, o_acc, o_mag, o_new, o_dt, o_q0, o_quat, o_bias, o_flags};
-    const char *names[9] = {"gyr", "acc", "mag", "mag_new", "dt", "q0", "quat_out", "bias_out", "flags_out"};
-    const char kinds[9] = {'d', 'd', 'd', 'B', 'd', 'd', 'd', 'd', 'B'};
-    const Py_ssize_t counts[9] = {3 * n, 3 * n, 3 * n, n, n, 4, 4 * n, 3 * n, n};
+    Py_buffer views[NBUF];
+    const char *names[NBUF] = {"gyr", "acc", "mag", "mag_new", "dt", "q0", "quat_out", "bias_out", "flags_out",
+                               "state"};
+    const char kinds[NBUF] = {'d', 'd', 'd', 'B', 'd', 'd', 'd', 'd', 'B', 'd'};
+    const Py_ssize_t counts[NBUF] = {3 * n, 3 * n, 3 * n, n, n, 4, 4 * n, 3 * n, n, STATE_SIZE};
+    const int optional[NBUF] = {0, 0, 0, 1, 0, 0, 0, 1, 1, 1};
     int used = 0, error = 0;
-    for (; used < 9; used++) {
-        if (objs[used] == Py_None && used >= 7) {
+    for (; used < NBUF; used++) {
+        if (objs[used] == Py_None && optional[used]) {
             views[used].buf = NULL;
             views[used].obj = NULL;
             continue;
@@ -318,38 +372,22 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
         const unsigned char *mag_new = views[3].buf;
         double *quat = views[6].buf, *bias = views[7].buf;
         unsigned char *flags = views[8].buf;
+        Saved *saved = views[9].buf, local;
+        if (!saved) {
+            saved = &local;
+            saved->started = 0.0;
+        }
         p.sin_dip_tol = p.mag_dip_tol >= 1.5707963267948966 ? 2.0 : sin(p.mag_dip_tol);
-        Filter f;
-        memset(&f, 0, sizeof f);
-        memcpy(f.q, views[5].buf, sizeof f.q);
-        quat_normalize(f.q);
-        reset_orientation_cov(&f, &p);
-        for (int i = 3; i < 6; i++) f.P[i][i] = p.init_bias_var;
-        f.t_acc_ok = f.t_mag_ok = 0.0;
+        Filter *f = &saved->f;
+        if (saved->started == 0.0) {
+            start_filter(f, &p, views[5].buf);
+            saved->started = 1.0;
+        }
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t k = 0; k < n; k++) {
-            int fl = 0;
-            double step = dt[k];
-            if (step > p.max_gap) {
-                reset_orientation_cov(&f, &p);
-                f.t += step;
-                f.t_acc_ok = f.t - p.acc_recovery;
-                f.t_mag_ok = f.t - p.mag_recovery;
-                fl |= F_GAP;
-            } else if (step > 0.0) {
-                const double *g = gyr + 3 * k;
-                if (isfinite(g[0]) && isfinite(g[1]) && isfinite(g[2])) propagate(&f, &p, g, step);
-                f.t += step;
-            }
-            const double *a = acc + 3 * k;
-            if (isfinite(a[0]) && isfinite(a[1]) && isfinite(a[2])) fl |= update_acc(&f, &p, a, step);
-            if (mag_new[k]) {
-                const double *m = mag + 3 * k;
-                if (isfinite(m[0]) && isfinite(m[1]) && isfinite(m[2])) fl |= update_mag(&f, &p, m);
-            }
-            if (!(k & 63)) symmetrize(f.P);
-            memcpy(quat + 4 * k, f.q, sizeof f.q);
-            if (bias) memcpy(bias + 3 * k, f.b, sizeof f.b);
+            int fl = step(f, &p, gyr + 3 * k, acc + 3 * k, mag + 3 * k, mag_new ? mag_new[k] : 1, dt[k]);
+            memcpy(quat + 4 * k, f->q, sizeof f->q);
+            if (bias) memcpy(bias + 3 * k, f->b, sizeof f->b);
             if (flags) flags[k] = (unsigned char)fl;
         }
         Py_END_ALLOW_THREADS
@@ -368,4 +406,12 @@ static PyMethodDef methods[] = {
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ekf",
     "Error-state EKF (orientation + gyro bias) over whole arrays; see imutool.fusion.ekf.", -1, methods};
 
-PyMODINIT_FUNC PyInit__ekf(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__ekf(void)
+{
+    PyObject *m = PyModule_Create(&module);
+    if (m && PyModule_AddIntConstant(m, "STATE_SIZE", (long)STATE_SIZE) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

@@ -23,11 +23,14 @@ class Algorithm:
     """A fusion algorithm. ``run(recording, params) -> (N, 4)`` body→earth [w, x, y, z] in earth frame ``frame``.
 
     ``recording`` is already calibrated; without magnetometer (``recording.mag is None``) the algorithm runs 6D
-    (or raises ImutoolError when it needs a magnetometer, ``needs_mag``).
+    (or raises ImutoolError when it needs a magnetometer, ``needs_mag``). ``blocks(recording, params, out)``,
+    when the algorithm has it, computes the same into ``out`` (N, 4) a block of samples at a time, yielding
+    the number of rows done so far, so that writing the output can overlap the filtering.
     """
     name: str
     doc: str
     run: Callable
+    blocks: Callable | None = None
     frame: str = "ned"
     params: dict = field(default_factory=dict)
     needs_mag: bool = False

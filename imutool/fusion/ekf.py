@@ -59,6 +59,9 @@ PARAMS = {
 
 _DEFAULTS = {key: param.default for key, param in PARAMS.items()}
 
+#: samples per kernel call when a recording is fused block by block (``blocks``): ~15 ms of work each
+BLOCK = 1 << 16
+
 
 def ekf(gyr, acc, mag=None, dt=None, *, time=None, mag_new=None, q0=None, frame: str = "ned",
         return_bias: bool = False, return_flags: bool = False, **params):
@@ -66,53 +69,87 @@ def ekf(gyr, acc, mag=None, dt=None, *, time=None, mag_new=None, q0=None, frame:
 
     gyr (N, 3) rad/s, acc (N, 3) m/s² (specific force), mag (N, 3) any unit or None (6D), one row per IMU
     sample (zero-order hold); ``mag_new`` (N,) bool marks the rows holding a new magnetometer sample
-    (default: every finite row), so that a sample is used once. Either ``dt`` (s, scalar or (N,); dt[k] is the
-    step from sample k−1 to k) or ``time`` (N,) s. ``q0``: initial orientation in ``frame`` (default: TRIAD of
-    the first usable sample; rows before it are NaN). ``params``: see ``PARAMS`` (degrees and SI units).
-    ``return_bias`` adds the (N, 3) gyro-bias estimate in rad/s; ``return_flags`` adds (N,) uint8 flags
-    (1 acc used, 2 mag used, 4 acc rejected, 8 mag rejected, 16 recovery, 32 gap).
+    (default: every row), so that a sample is used once; NaN rows are skipped. Either ``dt`` (s, scalar or
+    (N,); dt[k] is the step from sample k−1 to k) or ``time`` (N,) s. ``q0``: initial orientation in ``frame``
+    (default: TRIAD of the first usable sample; rows before it are NaN). ``params``: see ``PARAMS`` (degrees
+    and SI units). ``return_bias`` adds the (N, 3) gyro-bias estimate in rad/s; ``return_flags`` adds (N,)
+    uint8 flags (1 acc used, 2 mag used, 4 acc rejected, 8 mag rejected, 16 recovery, 32 gap).
     """
-    from imutool.fusion import _ekf
-
     unknown = sorted(set(params) - set(PARAMS))
     if unknown:
         raise ImutoolError(f"ekf: unknown parameter {unknown[0]!r} (parameters: {', '.join(sorted(PARAMS))})")
-    p = {**_DEFAULTS, **params}
     gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt=dt, time=time)
     n = len(gyr)
-    if mag is None:
-        mag = np.full((n, 3), np.nan)
-        mag_new = np.zeros(n, bool)
-    else:
-        finite = np.all(np.isfinite(mag), axis=1)
-        mag_new = finite if mag_new is None else np.asarray(mag_new, bool).reshape(n) & finite
-    given = q0 is not None
-    q0, start = arrays.start_quaternion(q0, acc, mag if mag_new.any() else None, frame, "ned")
-    heading_known = given or bool(mag_new[start:].any())
-    quat = np.full((n, 4), np.nan)
-    bias = np.full((n, 3), np.nan) if return_bias else None
+    quat = np.empty((n, 4))
+    bias = np.empty((n, 3)) if return_bias else None
     flags = np.zeros(n, np.uint8) if return_flags else None
-    if start < n:
-        steps = dt[start:].copy()
-        steps[0] = 0.0  # the filter starts at sample ``start`` from q0
-        rad = np.radians
-        _ekf.run(gyr[start:], acc[start:], mag[start:], np.ascontiguousarray(mag_new[start:], np.uint8), steps,
-                 q0, quat[start:], None if bias is None else bias[start:], None if flags is None else flags[start:],
-                 gyr_var=rad(p["gyr_noise"]) ** 2, bias_var=rad(p["bias_walk"]) ** 2,
-                 acc_var=(p["acc_noise"] / p["gravity"]) ** 2, mag_var=rad(p["mag_noise"]) ** 2,
-                 gravity=p["gravity"], acc_norm_tol=p["acc_norm_tol"], acc_gate=p["acc_gate"],
-                 acc_recovery=p["acc_recovery"], mag_norm_tol=p["mag_norm_tol"],
-                 mag_dip_tol=rad(p["mag_dip_tol"]), mag_gate=p["mag_gate"], mag_recovery=p["mag_recovery"],
-                 max_gap=p["max_gap"], init_tilt_var=rad(p["init_tilt"]) ** 2,
-                 init_heading_var=rad(p["init_heading"] if heading_known else 180.0) ** 2,
-                 init_bias_var=rad(p["bias_init"]) ** 2, acc_tau=p["acc_tau"], acc_shock=p["acc_shock"])
+    for _ in _blocks(gyr, acc, mag, mag_new, dt, q0, frame, {**_DEFAULTS, **params}, quat, bias, flags, max(n, 1)):
+        pass
     quat = arrays.to_frame(quat, "ned", frame)
     extra = [x for x, wanted in ((bias, return_bias), (flags, return_flags)) if wanted]
     return (quat, *extra) if extra else quat
 
 
+def _blocks(gyr, acc, mag, mag_new, dt, q0, frame, p, quat, bias, flags, block):
+    """Fill quat (N, 4) body→NED (and bias, flags when not None) ``block`` samples per kernel call, yielding
+    the number of rows done after each call. Inputs as checked by ``arrays.prepare``."""
+    from imutool.fusion import _ekf
+
+    n = len(gyr)
+    if mag_new is not None:
+        mag_new = np.ascontiguousarray(mag_new, dtype=bool).reshape(n).view(np.uint8)
+    if mag is None:   # 6D: no row holds a magnetometer sample (gyr stands in for the unread mag buffer)
+        mag, mag_new = gyr, np.zeros(n, np.uint8)
+    given = q0 is not None
+    seen = _new_mag_rows(mag, mag_new)
+    q0, start = arrays.start_quaternion(q0, acc, mag if len(seen) else None, frame, "ned")
+    heading_known = given or bool(len(seen) and seen[-1] >= start)
+    for out in (quat, bias):
+        if out is not None:
+            out[:start] = np.nan
+    if start:
+        yield start
+    if start == n:
+        return
+    rad = np.radians
+    settings = dict(
+        gyr_var=rad(p["gyr_noise"]) ** 2, bias_var=rad(p["bias_walk"]) ** 2,
+        acc_var=(p["acc_noise"] / p["gravity"]) ** 2, mag_var=rad(p["mag_noise"]) ** 2,
+        gravity=p["gravity"], acc_norm_tol=p["acc_norm_tol"], acc_gate=p["acc_gate"],
+        acc_recovery=p["acc_recovery"], mag_norm_tol=p["mag_norm_tol"], mag_dip_tol=rad(p["mag_dip_tol"]),
+        mag_gate=p["mag_gate"], mag_recovery=p["mag_recovery"], max_gap=p["max_gap"],
+        init_tilt_var=rad(p["init_tilt"]) ** 2,
+        init_heading_var=rad(p["init_heading"] if heading_known else 180.0) ** 2,
+        init_bias_var=rad(p["bias_init"]) ** 2, acc_tau=p["acc_tau"], acc_shock=p["acc_shock"])
+    state = np.zeros(_ekf.STATE_SIZE)
+    for a in range(start, n, block):
+        b = min(a + block, n)
+        steps = dt[a:b]
+        if a == start:   # the filter starts at sample ``start`` from q0: no step into it
+            steps = steps.copy()
+            steps[0] = 0.0
+        _ekf.run(gyr[a:b], acc[a:b], mag[a:b], None if mag_new is None else mag_new[a:b], steps, q0, quat[a:b],
+                 None if bias is None else bias[a:b], None if flags is None else flags[a:b], state, **settings)
+        yield b
+
+
+def _new_mag_rows(mag, mag_new) -> np.ndarray:
+    """Index of the first and the last row holding a new usable (finite, non-zero) magnetometer sample; empty
+    when there is none. ``mag_new`` None: every row is new."""
+    if mag_new is None:
+        first = arrays.first_valid(mag)
+        if first < 0:
+            return np.array([], int)
+        last = len(mag) - 1 - arrays.first_valid(mag[::-1])
+        return np.array([first, last])
+    rows = np.flatnonzero(mag_new)
+    usable = rows[np.isfinite(mag[rows]).all(axis=1) & (np.abs(mag[rows]).sum(axis=1) > 0)]
+    return usable[[0, -1]] if len(usable) else usable
+
+
 def recording_inputs(recording) -> tuple:
-    """(gyr, acc, mag held, mag_new, dt) of a Recording; mag_new marks the IMU row where each mag sample is new."""
+    """(gyr, acc, mag held, mag_new, dt) of a Recording; mag_new marks the IMU row where each mag sample is new
+    (None: every row)."""
     time = recording.time
     dt = arrays.timesteps(time)
     if not recording.has_mag:
@@ -130,10 +167,19 @@ def run(recording, params: dict) -> np.ndarray:
     return ekf(gyr, acc, mag, dt, mag_new=mag_new, frame="ned", **params)
 
 
+def blocks(recording, params: dict, out: np.ndarray):
+    """Algorithm.blocks: fill ``out`` (N, 4) with the body→NED quaternions of ``run``, ``BLOCK`` samples at a
+    time, yielding the number of rows done after each block."""
+    gyr, acc, mag, mag_new, dt = recording_inputs(recording)
+    gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt=dt)
+    yield from _blocks(gyr, acc, mag, mag_new, dt, None, "ned", {**_DEFAULTS, **params}, out, None, None, BLOCK)
+
+
 ALGORITHM = Algorithm(
     name="ekf",
     doc="error-state Kalman filter: quaternion + gyro bias, gravity and heading updates with disturbance rejection",
     run=run,
+    blocks=blocks,
     frame="ned",
     params=PARAMS,
 )
