@@ -132,6 +132,10 @@ class _Stages:
         else:
             self.status.update(f"{self.name}: {stage}")
 
+    def progress(self, done: int, total: int):
+        if self.status is not None:
+            self.status.update(f"{self.name}: fusing and writing, {100 * done // max(total, 1)} %")
+
     def done(self):
         if self.status is not None:
             self.status.stop()
@@ -141,20 +145,22 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     """Read, fuse and write one input; returns notes for the user (gaps, 6D, unknown rows)."""
     from imutool import formats
     from imutool.errors import ImutoolError
-    from imutool.fusion import fuse
+    from imutool.fusion import start
 
     stage = stage or (lambda *a, **k: None)
     try:
         stage("reading", os.path.isfile(source) and os.path.getsize(source) > LONG_FILE_BYTES)
         recording = formats.load(source, read_options)
-        stage("fusing", len(recording) >= LONG_SAMPLES)
+        stage("fusing and writing", len(recording) >= LONG_SAMPLES)
         try:
             own = {key: value for key, value in options.items() if key != "params"}
-            ori = fuse(recording, calibration=calibration, **own, **options["params"])
+            run = start(recording, calibration=calibration, **own, **options["params"])
         except ImutoolError as exc:
             raise ImutoolError(f"{source}: {exc}") from None
-        stage("writing", len(recording) >= LONG_SAMPLES)
-        formats.save_orientation(ori, dest, **({"format": out_format} if out_format else {}))
+        ori = run.orientation
+        # the filter runs in a thread while the rows it has finished are written
+        formats.save_orientation(ori, dest, ready=_followed(run.in_background(), source, stage, len(ori)),
+                                 **({"format": out_format} if out_format else {}))
     finally:
         if hasattr(stage, "done"):
             stage.done()
@@ -169,6 +175,18 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     if ori.meta["unknown"]:
         notes.append(f"{ori.meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")
     return notes
+
+
+def _followed(counts, source, stage, total):
+    """``counts`` (rows fused) shown as progress, with the input's name put before a fusion error."""
+    from imutool.errors import ImutoolError
+    try:
+        for done in counts:
+            if hasattr(stage, "progress"):
+                stage.progress(done, total)
+            yield done
+    except ImutoolError as exc:
+        raise ImutoolError(f"{source}: {exc}") from None
 
 
 def _worker(source, dest, out_format, calibration, read_options, options):

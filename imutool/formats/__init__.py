@@ -79,9 +79,17 @@ def open_writer(path, meta: dict | None = None, format: str | None = None):
     return _module(kind).RecordingWriter(path, meta=meta)
 
 
-def save_orientation(orientation, path, **kwargs) -> None:
-    """Write an orientation series: orientation CSV (DESIGN §4) or MCAP (/imu/data + /tf)."""
+def save_orientation(orientation, path, ready=None, **kwargs) -> None:
+    """Write an orientation series: orientation CSV (DESIGN §4) or MCAP (/imu/data + /tf).
+
+    ``ready``: while ``orientation`` is still being computed, an iterator of the number of its leading rows
+    that are final (``fusion.Run``): CSV is written as the rows come, MCAP once they are all there."""
     kind = kwargs.pop("format", None) or (format_of(path) if str(path) != "-" else "csv")
+    if kind == "csv":
+        _module(kind).write_orientation(orientation, path, ready=ready, **kwargs)
+        return
+    for _ in ready or ():
+        pass
     _module(kind).write_orientation(orientation, path, **kwargs)
 
 

@@ -423,8 +423,8 @@ def _in_order(jobs):
         pending = []
         for job in chain((first, second), jobs):
             pending.append(pool.submit(job))
-            if len(pending) > 2 * WRITE_THREADS:
-                yield pending.pop(0).result()
+            while pending and (len(pending) > 2 * WRITE_THREADS or pending[0].done()):
+                yield pending.pop(0).result()   # written as soon as done: the next job may wait for its rows
         for future in pending:
             yield future.result()
     finally:
@@ -498,13 +498,31 @@ def write(recording: Recording, dest, calibration=None) -> None:
                       (_formatted(block, specs) for block in _recording_blocks(recording, len(names))))
 
 
-def write_orientation(orientation: Orientation, dest) -> None:
+def write_orientation(orientation: Orientation, dest, ready=None) -> None:
     """Write the ``time,qw,qx,qy,qz,roll,pitch,yaw`` header and rows (quaternion to 1e-9, angles to
-    1e-6 degrees, time exact) to ``dest`` ('-' = stdout); atomic for files."""
-    starts = range(0, len(orientation), WRITE_BLOCK)
+    1e-6 degrees, time exact) to ``dest`` ('-' = stdout); atomic for files.
+
+    ``ready``: while ``orientation`` is still being computed, an iterator of the number of its leading rows
+    that are final (``fusion.Run``); each block is written as soon as its rows are (None: all rows are)."""
+    blocks = _final_blocks(len(orientation), ready)
     with atomic_output(dest, "wb") as stream:
         _write_blocks(stream, ",".join(ORIENTATION_NAMES),
-                      (_orientation_rows(orientation, i, i + WRITE_BLOCK) for i in starts))
+                      (_orientation_rows(orientation, a, b) for a, b in blocks))
+
+
+def _final_blocks(n: int, ready=None):
+    """(start, stop) of the WRITE_BLOCK-row blocks of n rows, each once ``ready`` (an iterator of final row
+    counts, None: all final) has reached its stop; ``ready`` is run to its end."""
+    done, ready = (n, iter(())) if ready is None else (0, iter(ready))
+    for start in range(0, n, WRITE_BLOCK):
+        stop = min(start + WRITE_BLOCK, n)
+        while done < stop:
+            done = next(ready, None)
+            if done is None:
+                raise RuntimeError(f"orientation rows ended at {start} of {n}")
+        yield start, stop
+    for _ in ready:
+        pass
 
 
 def _orientation_rows(orientation: Orientation, start: int, stop: int):

@@ -21,7 +21,7 @@ from imutool.fusion.registry import algorithms
 from imutool.orientation import Orientation
 from imutool.recording import Recording
 
-__all__ = ["fuse", "algorithms", "madgwick", "mahony", "ecompass", "triad", "RESTART_GAP"]
+__all__ = ["fuse", "start", "Run", "algorithms", "madgwick", "mahony", "ecompass", "triad", "RESTART_GAP"]
 
 #: seconds without a sample after which the filter restarts from the accelerometer (+ magnetometer), or
 #: 10 sample periods for slow recordings; not called max_gap: an algorithm may have a parameter of that name
@@ -41,6 +41,15 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
     NaN samples: NaN gyro holds the orientation, NaN acc/mag skips that correction; rows before the first
     usable accelerometer sample are NaN (``meta["unknown"]`` counts them).
     """
+    run = start(recording, algorithm, frame, calibration, mag, restart_gap, **params)
+    for _ in run:
+        pass
+    return run.orientation
+
+
+def start(recording: Recording, algorithm: str | None = None, frame: str = "ned", calibration=None,
+          mag: bool | None = None, restart_gap: float | None = None, **params) -> "Run":
+    """A :func:`fuse` checked and set up but not run: iterating the :class:`Run` fuses it block by block."""
     algo = registry.get(algorithm)
     values = algo.resolve(params)
     frame = frame.lower()
@@ -55,42 +64,83 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
             from imutool.calibration.model import load_calibration
             calibration = load_calibration(calibration)
         recording = calibration.apply(recording)
-    recording = _choose_mag(recording, algo, mag)
-    dt = arrays.timesteps(recording.time)
-    gaps = np.flatnonzero(dt[1:] > (RESTART_GAP if restart_gap is None else restart_gap)) + 1
-    if restart_gap is None:   # >= RESTART_GAP: its gaps are among those found; dt is ours to partition
-        steps = dt[gaps]
-        restart_gap = max(RESTART_GAP, 10 * _median_in_place(dt))
-        gaps = gaps[steps > restart_gap]
-    starts = np.concatenate([[0], gaps, [len(recording)]])
-    if len(starts) == 2:
-        quat = algo.run(recording, values)
-    else:
-        quat = np.empty((len(recording), 4))
-        for a, b in zip(starts[:-1], starts[1:]):
-            t1 = recording.time[b] if b < len(recording) else None
-            quat[a:b] = algo.run(recording.slice(recording.time[a], t1), values)
-    quat = _to_frame(quat, algo.frame, frame)
-    meta = {
-        "algorithm": algo.name, "params": values, "frame": frame, "mag": recording.has_mag,
-        "restarts": recording.time[starts[1:-1]].tolist(), "restart_gap": restart_gap,
-        "nan_gyr": arrays.nan_rows(recording.gyr),
-        "nan_acc": arrays.nan_rows(recording.acc),
-        "unknown": arrays.nan_rows(quat),
-        "source": dict(recording.meta),
-    }
-    return Orientation(recording.time, quat, frame, meta)
+    return Run(_choose_mag(recording, algo, mag), algo, values, frame, restart_gap)
 
 
-def _to_frame(quat: np.ndarray, native: str, frame: str) -> np.ndarray:
-    """``arrays.to_frame``, in place when ``quat`` is a filter's own fresh array (one (N, 4) array less to
-    allocate: fresh memory is a good part of the run time of a 1 M-sample fuse)."""
-    own = quat.dtype == np.float64 and quat.flags.c_contiguous and quat.flags.writeable and quat.flags.owndata
-    if native == frame or not own or quat.ndim != 2 or quat.shape[1] != 4:
-        return arrays.to_frame(quat, native, frame)
-    from imutool.fusion import _kernels
-    _kernels.left_multiply(rotations.change_frame([1.0, 0.0, 0.0, 0.0], native, frame), quat, quat)
-    return quat
+class Run:
+    """One fusion of a recording. ``orientation`` holds the output from the start (rows not yet fused are
+    undefined); iterating fuses it, yielding the number of leading rows that are final (in the output frame),
+    so that a writer can follow the filter; ``meta`` is complete when the iteration ends."""
+
+    def __init__(self, recording: Recording, algo, values: dict, frame: str, restart_gap: float | None):
+        self.recording, self.algo, self.values = recording, algo, values
+        dt = arrays.timesteps(recording.time)
+        gaps = np.flatnonzero(dt[1:] > (RESTART_GAP if restart_gap is None else restart_gap)) + 1
+        if restart_gap is None:   # >= RESTART_GAP: its gaps are among those found; dt is ours to partition
+            steps = dt[gaps]
+            restart_gap = max(RESTART_GAP, 10 * _median_in_place(dt))
+            gaps = gaps[steps > restart_gap]
+        self.starts = np.concatenate([[0], gaps, [len(recording)]]).astype(int)
+        meta = {"algorithm": algo.name, "params": values, "frame": frame, "mag": recording.has_mag,
+                "restarts": recording.time[self.starts[1:-1]].tolist(), "restart_gap": restart_gap,
+                "source": dict(recording.meta)}
+        self.orientation = Orientation(recording.time, np.empty((len(recording), 4)), frame, meta)
+
+    def __iter__(self):
+        rec, quat = self.recording, self.orientation.quat
+        done = 0
+        for a, b in zip(self.starts[:-1], self.starts[1:]):
+            segment = rec if b - a == len(rec) else rec.slice(rec.time[a], rec.time[b] if b < len(rec) else None)
+            for stop in self._segment_rows(segment, quat[a:b]):
+                _to_frame(quat[done:a + stop], self.algo.frame, self.orientation.frame)
+                done = a + stop
+                yield done
+        self.orientation.meta.update(nan_gyr=arrays.nan_rows(rec.gyr), nan_acc=arrays.nan_rows(rec.acc),
+                                     unknown=arrays.nan_rows(quat))
+
+    def in_background(self):
+        """Iterate this run in a thread of its own (the filters release the GIL), yielding its counts here as
+        they come; its error is raised here. Leaving the loop early stops the thread after its block."""
+        import queue
+        import threading
+
+        counts, stop = queue.SimpleQueue(), threading.Event()
+
+        def work():
+            try:
+                for done in self:
+                    counts.put(done)
+                    if stop.is_set():
+                        return
+                counts.put(None)
+            except BaseException as exc:   # handed to the consumer, raised there
+                counts.put(exc)
+
+        thread = threading.Thread(target=work, name="imutool-fuse", daemon=True)
+        thread.start()
+        try:
+            while (item := counts.get()) is not None:
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            stop.set()
+
+    def _segment_rows(self, segment: Recording, out: np.ndarray):
+        """The algorithm's rows of ``segment`` in ``out`` (native frame), block by block when it can."""
+        if self.algo.blocks is not None:
+            yield from self.algo.blocks(segment, self.values, out)
+        else:
+            out[:] = self.algo.run(segment, self.values)
+            yield len(out)
+
+
+def _to_frame(quat: np.ndarray, native: str, frame: str) -> None:
+    """Re-express the rows ``quat`` (a C-contiguous block of a fresh (N, 4) array) from the ``native`` earth
+    frame in ``frame``, in place (compiled p ⊗ q, as ``arrays.to_frame``)."""
+    if native != frame and len(quat):
+        from imutool.fusion import _kernels
+        _kernels.left_multiply(rotations.change_frame([1.0, 0.0, 0.0, 0.0], native, frame), quat, quat)
 
 
 def _median_in_place(values: np.ndarray) -> float:

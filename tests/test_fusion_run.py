@@ -1,0 +1,57 @@
+"""`fusion.Run`: fusing block by block while a writer follows (what `imutool fuse` does), against one-shot fuse()."""
+
+import dataclasses
+import time
+
+import pytest
+
+from imutool import formats, fusion
+from imutool.errors import ImutoolError
+from imutool.fusion import ekf as ekf_module
+from test_fusion import simulate
+
+
+@pytest.fixture
+def small_blocks(monkeypatch):
+    from imutool.formats import csv
+    monkeypatch.setattr(ekf_module, "BLOCK", 1500)   # many filter blocks, writer blocks across them
+    monkeypatch.setattr(csv, "WRITE_BLOCK", 4000)
+
+
+def test_writing_follows_the_filter_and_gives_the_same_file(tmp_path, small_blocks):
+    def slow(recording, params, out):   # a writer that did not wait for its rows would find them unfilled
+        for done in ekf_module.blocks(recording, params, out):
+            time.sleep(0.002)
+            yield done
+
+    rec, _ = simulate(n=20000, noise=0.002)
+    formats.save_orientation(fusion.fuse(rec, "ekf", frame="enu"), tmp_path / "whole.csv")
+    run = fusion.start(rec, "ekf", frame="enu")
+    run.algo = dataclasses.replace(run.algo, blocks=slow)
+    counts = run.in_background()
+    formats.save_orientation(run.orientation, tmp_path / "followed.csv", ready=counts)
+    assert (tmp_path / "followed.csv").read_bytes() == (tmp_path / "whole.csv").read_bytes()
+    assert run.orientation.meta["unknown"] == 0 and run.orientation.meta["nan_gyr"] == 0
+
+
+def test_counts_cover_every_segment_after_a_restart(small_blocks):
+    rec, _ = simulate(n=6000, noise=0.002)
+    rec.time[4000:] += 3.0     # a gap: the filter restarts at sample 4000
+    counts = list(fusion.start(rec, "ekf"))
+    assert counts == sorted(counts) and counts[-1] == len(rec) and 4000 in counts
+    assert fusion.fuse(rec, "ekf").meta["restarts"] == [rec.time[4000]]
+
+
+def test_an_error_during_the_run_leaves_no_file(tmp_path, small_blocks):
+    def failing(recording, params, out):
+        for done in ekf_module.blocks(recording, params, out):
+            if done > 5000:
+                raise ImutoolError("sample 5000 is bad")
+            yield done
+
+    rec, _ = simulate(n=20000, noise=0.002)
+    run = fusion.start(rec, "ekf")
+    run.algo = dataclasses.replace(run.algo, blocks=failing)
+    with pytest.raises(ImutoolError, match="sample 5000 is bad"):
+        formats.save_orientation(run.orientation, tmp_path / "failed.csv", ready=run.in_background())
+    assert list(tmp_path.iterdir()) == []
