@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
-import click
+# Set before numpy loads OpenBLAS: the command line's matrices are small (a 10-column least squares at
+# most), and OpenBLAS's idle worker threads busy-wait after start-up, ~0.1 s of a core per run that the
+# readers, filters and writers need on a small machine. A user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import click  # noqa: E402
 
 #: name -> (module defining ``command``, one-line help shown by ``imutool --help`` without importing it)
 COMMANDS = {
