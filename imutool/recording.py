@@ -27,17 +27,19 @@ def _as_array(name: str, value, columns: int | None) -> np.ndarray:
 
 
 def _check_time(name: str, time: np.ndarray) -> None:
-    bad = np.flatnonzero(~np.isfinite(time))
-    if bad.size:
-        raise ImutoolError(f"Recording.{name}: non-finite timestamp at sample {bad[0]}")
-    back = np.flatnonzero(np.diff(time) < 0)
-    if back.size:
-        i = back[0] + 1
+    if not np.isfinite(time.sum()):   # the cheap test (no (N,) temporary); on failure, look closer
+        bad = np.flatnonzero(~np.isfinite(time))
+        if bad.size:
+            raise ImutoolError(f"Recording.{name}: non-finite timestamp at sample {bad[0]}")
+    if len(time) > 1 and (time[1:] < time[:-1]).any():
+        i = np.flatnonzero(time[1:] < time[:-1])[0] + 1
         raise ImutoolError(
             f"Recording.{name}: time goes backwards at sample {i} ({time[i - 1]:.9g} s -> {time[i]:.9g} s)")
 
 
 def _check_values(name: str, values: np.ndarray) -> None:
+    if np.isfinite(values.sum()):     # no inf (and no NaN): the cheap test, a sum without a temporary
+        return
     bad = np.argwhere(np.isinf(values))
     if bad.size:
         raise ImutoolError(f"Recording.{name}: infinite value at sample {bad[0][0]} (use NaN for a missing sample)")

@@ -170,8 +170,7 @@ def run(recording, params: dict) -> np.ndarray:
 def blocks(recording, params: dict, out: np.ndarray):
     """Algorithm.blocks: fill ``out`` (N, 4) with the body→NED quaternions of ``run``, ``BLOCK`` samples at a
     time, yielding the number of rows done after each block."""
-    gyr, acc, mag, mag_new, dt = recording_inputs(recording)
-    gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt=dt)
+    gyr, acc, mag, mag_new, dt = recording_inputs(recording)   # a Recording's arrays are checked already
     yield from _blocks(gyr, acc, mag, mag_new, dt, None, "ned", {**_DEFAULTS, **params}, out, None, None, BLOCK)
 
 
