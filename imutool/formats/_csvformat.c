@@ -12,8 +12,10 @@
  *     Unless the separator is ',', a decimal comma ("9,81") is read as a decimal point. Fields may be
  *     quoted ("a, b" with "" for a quote); a quoted field does not span lines.
  *
- * format_rows(values, ncols, specs, delim) -> bytes
- *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines. specs[j] < 0: the
+ * format_rows(values, ncols, specs, delim, out=None) -> bytes, or with ``out`` the number of bytes written
+ *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines, into a new bytes object
+ *     or into the writable buffer ``out`` of at least rows * ncols * (MAX_FIELD + 1) + 1 bytes (reusing a
+ *     buffer spares the page faults of fresh memory, which cost as much as the formatting). specs[j] < 0: the
  *     shortest of 15/16/17 significant digits that reads back to the same double; specs[j] = d >= 0:
  *     fixed point with d decimals, trailing zeros dropped. The NaN EMPTY is written as an empty field,
  *     any other NaN as "nan". The GIL is released while formatting, so threads can format blocks in parallel.
@@ -400,8 +402,10 @@ static PyObject *format_rows(PyObject *self, PyObject *args) {
     Py_ssize_t ncols;
     PyObject *specs_obj;
     int delim = ',';
-    if (!PyArg_ParseTuple(args, "y*nO|i", &values, &ncols, &specs_obj, &delim)) return NULL;
+    PyObject *out_obj = Py_None;
+    if (!PyArg_ParseTuple(args, "y*nO|iO", &values, &ncols, &specs_obj, &delim, &out_obj)) return NULL;
     PyObject *result = NULL;
+    Py_buffer out = {0};
     int *specs = NULL;
     PyObject *seq = PySequence_Fast(specs_obj, "specs must be a sequence");
     if (!seq) goto done;
@@ -418,9 +422,21 @@ static PyObject *format_rows(PyObject *self, PyObject *args) {
     Py_ssize_t count = values.len / (Py_ssize_t)sizeof(double);
     Py_ssize_t rows = count / ncols;
     const double *v = (const double *)values.buf;
-    result = PyBytes_FromStringAndSize(NULL, rows * ncols * (MAX_FIELD + 1) + 1);
-    if (!result) goto done;
-    char *start = PyBytes_AS_STRING(result), *o = start;
+    Py_ssize_t size = rows * ncols * (MAX_FIELD + 1) + 1;
+    char *start;
+    if (out_obj != Py_None) {
+        if (PyObject_GetBuffer(out_obj, &out, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) < 0) goto done;
+        if (out.len < size) {
+            PyErr_Format(PyExc_ValueError, "out: %zd bytes, need %zd", out.len, size);
+            goto done;
+        }
+        start = out.buf;
+    } else {
+        result = PyBytes_FromStringAndSize(NULL, size);
+        if (!result) goto done;
+        start = PyBytes_AS_STRING(result);
+    }
+    char *o = start;
     PyThreadState *unlocked = PyEval_SaveThread(); /* pure C from here; put_shortest's rare fallback relocks */
     for (Py_ssize_t i = 0; i < rows && o; i++) {
         for (Py_ssize_t j = 0; j < ncols; j++) {
@@ -439,8 +455,12 @@ static PyObject *format_rows(PyObject *self, PyObject *args) {
     }
     PyEval_RestoreThread(unlocked);
     if (!o) { Py_CLEAR(result); goto done; }
-    _PyBytes_Resize(&result, o - start);
+    if (out.obj)
+        result = PyLong_FromSsize_t(o - start);
+    else
+        _PyBytes_Resize(&result, o - start);
 done:
+    if (out.obj) PyBuffer_Release(&out);
     Py_XDECREF(seq);
     PyMem_Free(specs);
     PyBuffer_Release(&values);
@@ -466,5 +486,10 @@ PyMODINIT_FUNC PyInit__csvformat(void) {
     POW10D[0] = 1.0;
     for (int i = 1; i < 23; i++) POW10D[i] = POW10D[i - 1] * 10.0;
     for (int i = 0; i < 100; i++) { DIGIT_PAIRS[2 * i] = (char)('0' + i / 10); DIGIT_PAIRS[2 * i + 1] = (char)('0' + i % 10); }
-    return PyModule_Create(&module);
+    PyObject *m = PyModule_Create(&module);
+    if (m && PyModule_AddIntConstant(m, "MAX_FIELD", MAX_FIELD) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
 }

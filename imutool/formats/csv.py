@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import csv as _pycsv
 import os
+import queue
 import threading
 import warnings
+from functools import partial
 
 import numpy as np
 
@@ -395,11 +397,38 @@ def read_orientation(source) -> Orientation:
 # --------------------------------------------------------------------------- writing
 
 def _write_blocks(stream, header: str, jobs) -> None:
-    """The header, then the bytes of each job (a callable) in order; jobs run in threads, a few ahead of
-    the writes (the C formatter and numpy release the GIL, so blocks are formatted on every core)."""
+    """The header, then the text of each job in order: ``job(buffers)`` formats its block with
+    ``buffers.format``. Jobs run in threads, a few ahead of the writes (the C formatter and numpy release
+    the GIL, so blocks are formatted on every core)."""
     stream.write(header.encode() + b"\n")
-    for data in _in_order(jobs):
-        stream.write(data)
+    buffers = _Buffers()
+    for text in _in_order(partial(job, buffers) for job in jobs):
+        stream.write(text)
+        buffers.release(text)
+
+
+class _Buffers:
+    """Output buffers reused from block to block: formatting into memory already touched, instead of a
+    fresh bytes object per block, spares the page faults (~100 MB of them per 1 M orientation rows)."""
+
+    def __init__(self):
+        self._free = queue.SimpleQueue()
+
+    def format(self, table: np.ndarray, specs) -> memoryview:
+        """The CSV lines of ``table`` (rows, columns) in a free buffer; ``release`` it once written."""
+        need = table.size * (_csvformat.MAX_FIELD + 1) + 1
+        try:
+            buffer = self._free.get_nowait()
+        except queue.Empty:
+            buffer = bytearray(need)
+        if len(buffer) < need:
+            buffer = bytearray(need)
+        return memoryview(buffer)[:_csvformat.format_rows(table, table.shape[1], specs, ord(","), buffer)]
+
+    def release(self, text: memoryview) -> None:
+        buffer = text.obj
+        text.release()
+        self._free.put(buffer)
 
 
 def _in_order(jobs):
@@ -432,7 +461,7 @@ def _in_order(jobs):
 
 
 def _formatted(block: np.ndarray, specs):
-    return lambda: _csvformat.format_rows(block, block.shape[1], specs)
+    return lambda buffers: buffers.format(block, specs)
 
 
 def _columns(recording: Recording) -> list[str]:
@@ -527,12 +556,12 @@ def _final_blocks(n: int, ready=None):
 
 def _orientation_rows(orientation: Orientation, start: int, stop: int):
     """The job formatting rows start:stop of an orientation CSV (Euler angles computed in the job)."""
-    def job():
+    def job(buffers):
         quat = orientation.quat[start:stop]
         table = np.empty((len(quat), 8))
         table[:, 0], table[:, 1:5] = orientation.time[start:stop], quat
         table[:, 5:8] = _euler_deg(quat)
-        return _csvformat.format_rows(table, 8, _ORIENTATION_SPECS)
+        return buffers.format(table, _ORIENTATION_SPECS)
     return job
 
 
