@@ -115,10 +115,14 @@ def slow_peers(rec, subset_imufusion=50_000, subset_ahrs=5_000):
     return out
 
 
-def timed_run(args) -> tuple[float, float]:
-    """(wall s, CPU s: user + system) of one run of the command ``args``."""
+def timed_run(args, remove: Path | None = None) -> tuple[float, float]:
+    """(wall s, CPU s: user + system) of one run of the command ``args``; ``remove`` (the output of the
+    previous run) is deleted first, so that every run writes a new file (replacing a 100 MB file costs
+    the kernel ~40 ms of freeing its pages, which only the second and later runs would pay)."""
     import resource
 
+    if remove is not None and remove.exists():
+        remove.unlink()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(args, check=True)
@@ -144,7 +148,7 @@ def end_to_end(rec, workdir: Path, repeat: int = 3) -> dict:
     for algorithm in (None, "madgwick"):
         out = workdir / f"ori-{algorithm}.csv"
         args = cmd + ["fuse", str(source), "-o", str(out)] + (["-a", algorithm] if algorithm else [])
-        wall, cpu = min(timed_run(args) for _ in range(repeat))
+        wall, cpu = min(timed_run(args, remove=out) for _ in range(repeat))
         assert len(formats.load_orientation(out)) == len(rec)
         results[f"imutool fuse {source.suffix[1:].upper()}→CSV, {algorithm or 'default'}"] = (
             len(rec) / wall, f"{wall:.2f} s wall, {cpu:.2f} s CPU, {source.stat().st_size / 1e6:.0f} MB in")
