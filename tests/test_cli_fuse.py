@@ -213,3 +213,26 @@ def test_against_the_simulators_truth(tmp_path):
         estimate.frame = frame  # an orientation CSV does not name its frame: it is the one fuse was given
         result = evaluate(estimate, truth, t0=5 if scenario == "random" else None)
         assert result["rmse" if scenario == "random" else "max"]["total"] < limit, (scenario, algorithm, result)
+
+
+def test_long_file_shows_progress_on_a_terminal_only(tmp_path):
+    """A long recording shows a bar of the rows fused and written on a terminal's stderr; piped, stderr
+    stays empty (the file is the same either way)."""
+    import os
+
+    from imutool.recording import Recording
+    n = 250_000      # > LONG_SAMPLES
+    time = np.arange(n) * 0.01
+    rec = Recording(time, np.tile([0.0, 0.0, -G], (n, 1)), np.zeros((n, 3)), np.tile([20.0, 0.0, 45.0], (n, 1)),
+                    time)
+    imutool.save(rec, tmp_path / "long.mcap")
+    env = dict(os.environ, TTY_COMPATIBLE="1", COLUMNS="100")
+    shown = subprocess.run(imutool_command() + ["fuse", str(tmp_path / "long.mcap"), "-o", str(tmp_path / "a.csv")],
+                           capture_output=True, env=env, timeout=120)
+    assert shown.returncode == 0
+    stderr = shown.stderr.decode(errors="replace")
+    assert "long.mcap: fusing and writing" in stderr and "100%" in stderr
+    quiet = run_imutool("fuse", tmp_path / "long.mcap", "-o", tmp_path / "b.csv", check=True)
+    assert quiet.stderr == ""
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+    assert len(imutool.load_orientation(tmp_path / "a.csv")) == n

@@ -113,10 +113,11 @@ def _maybe_terminal() -> bool:
 
 
 class _Stages:
-    """Per-stage progress (reading, fusing, writing) on stderr, only on a terminal and for long files."""
+    """Progress on stderr, only on a terminal and for long files: reading (a pulsing bar), then fusing and
+    writing (a bar of the rows done)."""
 
     def __init__(self, name):
-        self.con, self.name, self.status = None, name, None
+        self.con, self.name, self.bar, self.task = None, name, None, None
 
     def __call__(self, stage, long: bool):
         if not long or not _maybe_terminal():
@@ -126,19 +127,22 @@ class _Stages:
             self.con = console()
         if not self.con.is_terminal:
             return
-        if self.status is None:
-            self.status = self.con.status(f"{self.name}: {stage}")
-            self.status.start()
+        if self.bar is None:
+            from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+            self.bar = Progress(TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(),
+                                TimeElapsedColumn(), console=self.con, transient=True)
+            self.bar.start()
+            self.task = self.bar.add_task(f"{self.name}: {stage}", total=None)
         else:
-            self.status.update(f"{self.name}: {stage}")
+            self.bar.update(self.task, description=f"{self.name}: {stage}")
 
     def progress(self, done: int, total: int):
-        if self.status is not None:
-            self.status.update(f"{self.name}: fusing and writing, {100 * done // max(total, 1)} %")
+        if self.bar is not None:
+            self.bar.update(self.task, completed=done, total=total)
 
     def done(self):
-        if self.status is not None:
-            self.status.stop()
+        if self.bar is not None:
+            self.bar.stop()
 
 
 def _fuse_one(source, dest, out_format, calibration, read_options, options, stage=None) -> list[str]:
