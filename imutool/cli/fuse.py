@@ -113,10 +113,11 @@ def _maybe_terminal() -> bool:
 
 
 class _Stages:
-    """Per-stage progress (reading, fusing, writing) on stderr, only on a terminal and for long files."""
+    """Progress on stderr, only on a terminal and for long files: reading (a pulsing bar), then fusing and
+    writing (a bar of the rows done)."""
 
     def __init__(self, name):
-        self.con, self.name, self.status = None, name, None
+        self.con, self.name, self.bar, self.task = None, name, None, None
 
     def __call__(self, stage, long: bool):
         if not long or not _maybe_terminal():
@@ -126,35 +127,44 @@ class _Stages:
             self.con = console()
         if not self.con.is_terminal:
             return
-        if self.status is None:
-            self.status = self.con.status(f"{self.name}: {stage}")
-            self.status.start()
+        if self.bar is None:
+            from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+            self.bar = Progress(TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(),
+                                TimeElapsedColumn(), console=self.con, transient=True)
+            self.bar.start()
+            self.task = self.bar.add_task(f"{self.name}: {stage}", total=None)
         else:
-            self.status.update(f"{self.name}: {stage}")
+            self.bar.update(self.task, description=f"{self.name}: {stage}")
+
+    def progress(self, done: int, total: int):
+        if self.bar is not None:
+            self.bar.update(self.task, completed=done, total=total)
 
     def done(self):
-        if self.status is not None:
-            self.status.stop()
+        if self.bar is not None:
+            self.bar.stop()
 
 
 def _fuse_one(source, dest, out_format, calibration, read_options, options, stage=None) -> list[str]:
     """Read, fuse and write one input; returns notes for the user (gaps, 6D, unknown rows)."""
     from imutool import formats
     from imutool.errors import ImutoolError
-    from imutool.fusion import fuse
+    from imutool.fusion import start
 
     stage = stage or (lambda *a, **k: None)
     try:
         stage("reading", os.path.isfile(source) and os.path.getsize(source) > LONG_FILE_BYTES)
         recording = formats.load(source, read_options)
-        stage("fusing", len(recording) >= LONG_SAMPLES)
+        stage("fusing and writing", len(recording) >= LONG_SAMPLES)
         try:
             own = {key: value for key, value in options.items() if key != "params"}
-            ori = fuse(recording, calibration=calibration, **own, **options["params"])
+            run = start(recording, calibration=calibration, **own, **options["params"])
         except ImutoolError as exc:
             raise ImutoolError(f"{source}: {exc}") from None
-        stage("writing", len(recording) >= LONG_SAMPLES)
-        formats.save_orientation(ori, dest, **({"format": out_format} if out_format else {}))
+        ori = run.orientation
+        # the filter runs in a thread while the rows it has finished are written
+        formats.save_orientation(ori, dest, ready=_followed(run.in_background(), source, stage, len(ori)),
+                                 **({"format": out_format} if out_format else {}))
     finally:
         if hasattr(stage, "done"):
             stage.done()
@@ -169,6 +179,18 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     if ori.meta["unknown"]:
         notes.append(f"{ori.meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")
     return notes
+
+
+def _followed(counts, source, stage, total):
+    """``counts`` (rows fused) shown as progress, with the input's name put before a fusion error."""
+    from imutool.errors import ImutoolError
+    try:
+        for done in counts:
+            if hasattr(stage, "progress"):
+                stage.progress(done, total)
+            yield done
+    except ImutoolError as exc:
+        raise ImutoolError(f"{source}: {exc}") from None
 
 
 def _worker(source, dest, out_format, calibration, read_options, options):

@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import csv as _pycsv
 import os
+import queue
 import threading
 import warnings
+from functools import partial
 
 import numpy as np
 
@@ -395,11 +397,38 @@ def read_orientation(source) -> Orientation:
 # --------------------------------------------------------------------------- writing
 
 def _write_blocks(stream, header: str, jobs) -> None:
-    """The header, then the bytes of each job (a callable) in order; jobs run in threads, a few ahead of
-    the writes (the C formatter and numpy release the GIL, so blocks are formatted on every core)."""
+    """The header, then the text of each job in order: ``job(buffers)`` formats its block with
+    ``buffers.format``. Jobs run in threads, a few ahead of the writes (the C formatter and numpy release
+    the GIL, so blocks are formatted on every core)."""
     stream.write(header.encode() + b"\n")
-    for data in _in_order(jobs):
-        stream.write(data)
+    buffers = _Buffers()
+    for text in _in_order(partial(job, buffers) for job in jobs):
+        stream.write(text)
+        buffers.release(text)
+
+
+class _Buffers:
+    """Output buffers reused from block to block: formatting into memory already touched, instead of a
+    fresh bytes object per block, spares the page faults (~100 MB of them per 1 M orientation rows)."""
+
+    def __init__(self):
+        self._free = queue.SimpleQueue()
+
+    def format(self, table: np.ndarray, specs) -> memoryview:
+        """The CSV lines of ``table`` (rows, columns) in a free buffer; ``release`` it once written."""
+        need = table.size * (_csvformat.MAX_FIELD + 1) + 1
+        try:
+            buffer = self._free.get_nowait()
+        except queue.Empty:
+            buffer = bytearray(need)
+        if len(buffer) < need:
+            buffer = bytearray(need)
+        return memoryview(buffer)[:_csvformat.format_rows(table, table.shape[1], specs, ord(","), buffer)]
+
+    def release(self, text: memoryview) -> None:
+        buffer = text.obj
+        text.release()
+        self._free.put(buffer)
 
 
 def _in_order(jobs):
@@ -423,8 +452,8 @@ def _in_order(jobs):
         pending = []
         for job in chain((first, second), jobs):
             pending.append(pool.submit(job))
-            if len(pending) > 2 * WRITE_THREADS:
-                yield pending.pop(0).result()
+            while pending and (len(pending) > 2 * WRITE_THREADS or pending[0].done()):
+                yield pending.pop(0).result()   # written as soon as done: the next job may wait for its rows
         for future in pending:
             yield future.result()
     finally:
@@ -432,7 +461,7 @@ def _in_order(jobs):
 
 
 def _formatted(block: np.ndarray, specs):
-    return lambda: _csvformat.format_rows(block, block.shape[1], specs)
+    return lambda buffers: buffers.format(block, specs)
 
 
 def _columns(recording: Recording) -> list[str]:
@@ -498,23 +527,41 @@ def write(recording: Recording, dest, calibration=None) -> None:
                       (_formatted(block, specs) for block in _recording_blocks(recording, len(names))))
 
 
-def write_orientation(orientation: Orientation, dest) -> None:
+def write_orientation(orientation: Orientation, dest, ready=None) -> None:
     """Write the ``time,qw,qx,qy,qz,roll,pitch,yaw`` header and rows (quaternion to 1e-9, angles to
-    1e-6 degrees, time exact) to ``dest`` ('-' = stdout); atomic for files."""
-    starts = range(0, len(orientation), WRITE_BLOCK)
+    1e-6 degrees, time exact) to ``dest`` ('-' = stdout); atomic for files.
+
+    ``ready``: while ``orientation`` is still being computed, an iterator of the number of its leading rows
+    that are final (``fusion.Run``); each block is written as soon as its rows are (None: all rows are)."""
+    blocks = _final_blocks(len(orientation), ready)
     with atomic_output(dest, "wb") as stream:
         _write_blocks(stream, ",".join(ORIENTATION_NAMES),
-                      (_orientation_rows(orientation, i, i + WRITE_BLOCK) for i in starts))
+                      (_orientation_rows(orientation, a, b) for a, b in blocks))
+
+
+def _final_blocks(n: int, ready=None):
+    """(start, stop) of the WRITE_BLOCK-row blocks of n rows, each once ``ready`` (an iterator of final row
+    counts, None: all final) has reached its stop; ``ready`` is run to its end."""
+    done, ready = (n, iter(())) if ready is None else (0, iter(ready))
+    for start in range(0, n, WRITE_BLOCK):
+        stop = min(start + WRITE_BLOCK, n)
+        while done < stop:
+            done = next(ready, None)
+            if done is None:
+                raise RuntimeError(f"orientation rows ended at {start} of {n}")
+        yield start, stop
+    for _ in ready:
+        pass
 
 
 def _orientation_rows(orientation: Orientation, start: int, stop: int):
     """The job formatting rows start:stop of an orientation CSV (Euler angles computed in the job)."""
-    def job():
+    def job(buffers):
         quat = orientation.quat[start:stop]
         table = np.empty((len(quat), 8))
         table[:, 0], table[:, 1:5] = orientation.time[start:stop], quat
         table[:, 5:8] = _euler_deg(quat)
-        return _csvformat.format_rows(table, 8, _ORIENTATION_SPECS)
+        return buffers.format(table, _ORIENTATION_SPECS)
     return job
 
 
