@@ -3,7 +3,9 @@
     python benchmarks/bench_mcap.py [--samples 1000000] [--subset 50000]
 
 A recording of N IMU samples at 200 Hz plus magnetometer at 50 Hz (N/4 samples) is written with
-``imutool.formats.mcap.write`` and read back with ``imutool.load`` (best of --repeat runs; wall and CPU time).
+``imutool.formats.mcap.write`` and read back with ``imutool.load`` (best of --repeat runs; wall and CPU time),
+also in a fresh process (``python -c "import imutool; imutool.load(...)"``: start-up and imports included,
+as the CLI sees it); the top-level scan alone is timed too.
 The peers, in the same run: the mcap library's reader (``make_reader`` + mcap_ros2 ``DecoderFactory``,
 ``iter_decoded_messages``) and mcap_ros2's ``Writer`` (per-message CDR encoder), both measured on the first
 --subset IMU samples (+ their mag samples) and extrapolated linearly to N — they are ~100× slower,
@@ -14,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -37,6 +41,25 @@ def best(call, repeat: int) -> tuple[float, float]:
         call()
         runs.append((time.perf_counter() - wall, time.process_time() - cpu))
     return min(runs)
+
+
+def fresh_process_read(path: str, repeat: int) -> tuple[float, float]:
+    """(wall s, CPU s) of the fastest ``imutool.load`` in a new Python process (start-up and imports included)."""
+    script = ("import os, time; w, c = time.perf_counter(), time.process_time(); import imutool; "
+              f"imutool.load({path!r}); print(time.perf_counter() - w, time.process_time() - c)")
+    runs = [tuple(map(float, subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                                            check=True).stdout.split())) for _ in range(repeat)]
+    return min(runs)
+
+
+def scan_time(path: str, repeat: int) -> tuple[float, float]:
+    """(wall s, CPU s) of the top-level scan alone (chunk and message-index tables) of the memory-mapped file."""
+    from imutool.formats import mcap as mcapfmt
+
+    def scan():
+        data, _ = mcapfmt._read_source(path)
+        mcapfmt._scan(data)
+    return best(scan, repeat)
 
 
 def library_read(path: str) -> int:
@@ -93,6 +116,8 @@ def main() -> None:
         write_s = best(lambda: mcapfmt.write(rec, path), args.repeat)
         size = os.path.getsize(path)
         read_s = best(lambda: imutool.load(path), args.repeat)
+        fresh_s = fresh_process_read(path, args.repeat)
+        scan_s = scan_time(path, args.repeat)
         back = imutool.load(path)
         assert len(back) == len(rec) and np.array_equal(back.acc, rec.acc), "round trip failed"
         from imutool.formats import ReadOptions
@@ -107,14 +132,16 @@ def main() -> None:
           f"({size / 1e6:.1f} MB, zstd chunks of 64 KiB); best of {args.repeat} runs")
     print(f"{'':46s}{'wall s':>9s}{'IMU samples/s':>15s}{'CPU s':>9s}{'per CPU s':>12s}")
     rows = [
-        ("imutool read (fast path: chunk walk + numpy)", read_s, n),
+        ("imutool read (fast path: C scan + C decode)", read_s, n),
+        ("  same, in a fresh process (start-up incl.)", fresh_s, n),
+        ("  of which the top-level scan (C)", scan_s, n),
         ("imutool write (bulk numpy CDR + chunks)", write_s, n),
         ("imutool read, general path (mcap lib)  *", general_s, k),
         ("mcap make_reader + mcap_ros2 decoder   *", lib_read_s, k),
         ("mcap_ros2 Writer (per message)         *", lib_write_s, k),
     ]
     for name, (wall, cpu), count in rows:
-        print(f"{name:46s}{wall * n / count:9.2f}{count / wall:15,.0f}{cpu * n / count:9.2f}{count / cpu:12,.0f}")
+        print(f"{name:46s}{wall * n / count:9.3f}{count / wall:15,.0f}{cpu * n / count:9.3f}{count / cpu:12,.0f}")
     print(f"* measured once on the first {k:,} IMU samples (+ their mag samples), seconds extrapolated to {n:,}")
     print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
 
