@@ -597,11 +597,13 @@ def test_cli_one_line_errors_and_truncation_warning(tmp_path):
 
 def scans(data):
     """(compiled, Python) top-level scans of ``data``, as comparable tuples."""
+    def rows(table, dtype):
+        return (np.frombuffer(table, dtype) if isinstance(table, bytearray) else table).tolist()
+
     def comparable(result):
         chunks, entries, compressions, records, loose, data_end, truncated_at, error = result
-        return (np.frombuffer(chunks, mcapfmt._CHUNK_ROW).tolist() if isinstance(chunks, bytearray) else chunks.tolist(),
-                np.frombuffer(entries, mcapfmt._ENTRY_ROW).tolist() if isinstance(entries, bytearray) else
-                entries.tolist(), compressions, [tuple(r) for r in records], loose, data_end, truncated_at, error)
+        return (rows(chunks, mcapfmt._CHUNK_ROW), rows(entries, mcapfmt._ENTRY_ROW), compressions,
+                [tuple(r) for r in records], loose, data_end, truncated_at, error)
     return comparable(mcapfmt._mcapfast.scan(data)), comparable(mcapfmt._scan_python(data))
 
 
@@ -630,7 +632,8 @@ def test_compiled_scan_matches_the_python_scan_on_damaged_files(tmp_path):
         magic + record(7, b"\x01\x00" + bytes(20)) + record(5, b"") + record(0x0F, b"") + record(2, b"") + b"x" * 30,
         magic + b"\x06" + (2**64 - 1).to_bytes(8, "little") + b"\x00" * 40,   # a length past the end: truncated
         magic + b"\x06\x00\x00", magic,
-        magic + record(6, chunk_head + b"\x00" * 12) + record(6, chunk_head + b"\x04\x00\x00\x00zstd" + bytes(8)),  # empty
+        magic + record(6, chunk_head + b"\x00" * 12)                         # empty chunks: header and no records
+        + record(6, chunk_head + b"\x04\x00\x00\x00zstd" + bytes(8)),
     ]
     rng = np.random.default_rng(11)
     damaged = list(hand_made)

@@ -1,41 +1,38 @@
 /* The compiled parts of imutool.formats.mcap's fast read (CPython buffer protocol, no numpy C API).
  *
  * scan(data) -> (chunks, entries, compressions, records, loose_messages, data_end, truncated_at, error)
- *     One walk over the top-level records of an MCAP file (``data``: any buffer, starting with the magic),
- *     exactly like mcap._scan_python: ``chunks`` a bytearray of CHUNK_COLUMNS int64 per Chunk record
- *     (position, records start, records end, uncompressed size, CRC, index into ``compressions``, zstd
- *     frame checksum flag, first entry, entry count, 0); ``entries`` a bytearray of ENTRY_COLUMNS int64 per
- *     Message Index record (chunk number, channel id, 0, byte position of its (time, offset) pairs, number of
- *     offsets, -1, 0), a later index of the same channel in the same chunk replacing the earlier one;
- *     ``compressions`` the distinct compression names (str, invalid UTF-8 replaced); ``records`` the
- *     (opcode, position, body start, end) of each Schema, Channel and Metadata record, for the caller to
- *     parse; ``truncated_at`` the position of an incomplete last record or None; ``error`` None or
- *     (position, 1: a chunk header running past its record | 2: chunk records running past it), where
- *     the walk stopped. Every length is checked against the buffer.
+ *     One walk over the top-level records of an MCAP file (``data``: any buffer, starting with the
+ *     magic), exactly as mcap._scan_python walks them. ``chunks``: a bytearray of CHUNK_COLUMNS native
+ *     int64 per Chunk record (see the C_ names below; mcap._CHUNK_ROW), ``checksum`` 1 when its records
+ *     are a zstd frame whose descriptor says it carries a content checksum. ``entries``: ENTRY_COLUMNS
+ *     int64 per Message Index record of the last chunk before it (mcap._ENTRY_ROW: chunk number, channel,
+ *     source 0, position of its (time, offset) uint64 pairs, number of whole pairs, slot -1, row 0); a
+ *     later index of the same channel in the same chunk replaces the earlier one in place, so each chunk's
+ *     entries are rows first..first + count - 1. ``compressions``: the distinct compression names (str,
+ *     invalid UTF-8 replaced). ``records``: (opcode, position, body start, end) of each Schema, Channel
+ *     and Metadata record, for the caller to read. ``truncated_at``: the position of an incomplete last
+ *     record, or None. ``error``: None, or (position, 1) for a chunk whose header runs past its record,
+ *     (position, 2) for one whose records do; the walk stops there. The walk stops at the Footer. Every
+ *     length is checked against the buffer before it is used.
  *
  * decode_chunks(data, extra, chunks, entries, numbers, decompress, fetch, slots) -> list | (k, reason)
- *     Decode the messages of chunks ``numbers`` (int64 buffer of chunk numbers) into their output rows.
+ *     Decode the messages of the chunks ``numbers`` (an int64 buffer of chunk numbers) into their rows.
  *     A chunk whose checksum column is 1 is decompressed by ``decompress(memoryview, uncompressed size)``
- *     (the GIL held; python-zstandard releases it while it works), any other by ``fetch(k)`` (verified
- *     records). For each of its entries with slot >= 0 and at least one offset, the messages at the
- *     offsets (read from ``data``, or from ``extra`` when the entry's source column is 1) are decoded as
- *     by ``decode`` below, the GIL released, from row ``row`` on, with the layout of slots[slot] =
- *     (channel id, layout, time, log_time, outs): layout(frame_len) -> (payload size, frame_id offset,
- *     vectors, scales) is called for the first message of the slot found in this call. Returns the
- *     frame_id (bytes) of each slot's first message (None where none), or (k, None) when chunk k's
- *     records could not be produced or have the wrong length (the caller reports why), or (k, reason)
- *     when its messages do not fit the fast decode.
- *
- * decode(records, offsets, channel_id, size, frame_len, vectors, scales, time, log_time, outs, at) -> None | str
- *     ``records``: the decompressed records of one chunk (any buffer). ``offsets``: a 1-D buffer of 8-byte
- *     integers (may be strided), the start of each Message record of ``channel_id`` in ``records``.
- *     Each message must have a payload of ``size`` bytes, little-endian CDR (bytes 00 01) and a frame_id
- *     of ``frame_len`` bytes (with its NUL). Writes, for message i, into row at + i of the float64
- *     buffer ``time`` the stamp sec + nanosec * 1e-9 (s), of the uint64 buffer ``log_time`` the record's
- *     log_time (ns) when that stamp is zero (else the row is left as it is), and of each (N, 3) float64 buffer outs[j] the 3 float64 at payload offset
- *     vectors[j], times scales[j] unless it is 1.0. One pass, the GIL released. Returns None, or the
- *     reason (str) why the messages do not fit: nothing is promised about the rows then (the caller
- *     falls back to the general decoder).
+ *     with the GIL held (python-zstandard releases it while it decompresses and verifies the checksum),
+ *     any other one by ``fetch(k)``, which returns its verified records. Then every entry of the chunk
+ *     with slot >= 0 and count > 0 is decoded, the GIL released: the offsets are the second uint64 of
+ *     each pair at ``at`` in ``data`` (source 0) or ``extra`` (source 1); message i goes to row row + i
+ *     of slots[slot] = (channel id, layout, time, log_time, outs). The layout of a slot is fixed by its
+ *     first message in the call: layout(frame_len) -> (payload size, frame_id offset, vector offsets,
+ *     scales). Each message must be a Message record of the slot's channel with that payload size and
+ *     frame_id length, little-endian CDR (bytes 00 01). Written: time = sec + nanosec * 1e-9 (s),
+ *     log_time (ns) only where that stamp is zero (the only case it is read: other pages stay untouched),
+ *     outs[j] = the 3 float64 at payload offset vectors[j], times scales[j] unless it is 1.0.
+ *     Returns, per slot, (frame_id bytes of its first message or None, a stamp is not zero, a stamp is
+ *     smaller than the one before it in the same entry); or (k, None) when chunk k's records could not be
+ *     decompressed or have the wrong length (the caller decompresses it again to say why); or (k, reason)
+ *     when its messages do not fit this decode (the caller uses the general reader). Rows are not
+ *     promised anything after a failure.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -367,7 +364,8 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
     for (Py_ssize_t s = 0; s < nslots; s++)
         if (open_slot(&slots[s], PyTuple_GET_ITEM(specs, s)) < 0)
             goto done;
-    if (PyObject_GetBuffer(data_obj, &data, PyBUF_SIMPLE) < 0 || PyObject_GetBuffer(extra_obj, &extra, PyBUF_SIMPLE) < 0 ||
+    if (PyObject_GetBuffer(data_obj, &data, PyBUF_SIMPLE) < 0 ||
+        PyObject_GetBuffer(extra_obj, &extra, PyBUF_SIMPLE) < 0 ||
         PyObject_GetBuffer(chunks_obj, &chunks, PyBUF_SIMPLE) < 0 ||
         PyObject_GetBuffer(entries_obj, &entries, PyBUF_SIMPLE) < 0 ||
         PyObject_GetBuffer(numbers_obj, &numbers, PyBUF_SIMPLE) < 0)

@@ -8,8 +8,9 @@ YAML as the attachment ``calibration.yaml``. header.stamp and the MCAP log_time 
 
 Read: any MCAP with a sensor_msgs/msg/Imu channel (+ optional sensor_msgs/msg/MagneticField), e.g. real
 ROS 2 bags. Time comes from header.stamp (float64 s); log_time is used only when every stamp is zero.
-The fast path walks the chunks, decompresses them and views the fixed-layout CDR payloads as numpy
-structured arrays; other layouts (frame_id of varying length, big-endian CDR, unchunked files) go through
+The fast path scans the top-level records into chunk and message-index tables, then decompresses the
+chunks and decodes the fixed-layout CDR payloads straight into the result, in C (_mcapfast; numpy when it
+is not built); other layouts (frame_id of varying length, big-endian CDR, unchunked files) go through
 the mcap library's StreamReader + mcap_ros2 decoder. A truncated file (recorder killed) yields every
 complete chunk and a warning. Files are memory-mapped; stdin is read to its end first.
 """
@@ -702,7 +703,8 @@ def _scan_python(data: bytes) -> tuple:
         elif opcode == _OP_FOOTER:
             break
         pos = end
-    return (np.array([tuple(c) for c in chunks], dtype=_CHUNK_ROW), np.array([tuple(e) for e in entries], dtype=_ENTRY_ROW),
+    return (np.array([tuple(c) for c in chunks], dtype=_CHUNK_ROW),
+            np.array([tuple(e) for e in entries], dtype=_ENTRY_ROW),
             compressions, records, loose, data_end, truncated_at, error)
 
 
@@ -845,8 +847,8 @@ def _topic_list(channels, scan: _Scan | None = None) -> str:
 
 
 _IMU_TYPES = (IMU_TYPE, "sensor_msgs/Imu")
-_VECTORS = {"imu": ("acc", "gyr"), "mag": ("mag",)}   # the vectors read from each kind of channel
 _MAG_TYPES = (MAG_TYPE, "sensor_msgs/MagneticField")
+_VECTORS = {"imu": ("acc", "gyr"), "mag": ("mag",)}   # the vectors read from each kind of channel
 
 
 class _Samples:
@@ -951,7 +953,7 @@ def _layout(kind: str, frame_len: int) -> np.dtype:
     return _LAYOUTS[key]
 
 
-_GROUP_BYTES = 4 << 20   # decompressed bytes decoded together (cache-friendly, amortises the numpy calls)
+_GROUP_BYTES = 4 << 20   # decompressed bytes per unit of work of a read thread (one C call)
 READ_THREADS = min(4, os.cpu_count() or 1)   # groups decompressed and decoded in parallel (zstd, C: no GIL)
 
 
