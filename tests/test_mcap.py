@@ -781,3 +781,21 @@ def test_record_reader_reads_what_the_mcap_library_reads(tmp_path):
         assert set(fields) == set(vars(expected))
         outcomes.add("read here" if hasattr(got, "_fields") else "by the library")
     assert outcomes == {"error", "read here", "by the library"}
+
+
+def test_chunk_groups_are_the_greedy_runs_of_at_most_the_group_size():
+    def greedy(sizes):                       # the definition, one chunk at a time, in Python integers
+        bounds, used = [0], 0
+        for i, size in enumerate(sizes):
+            if i > bounds[-1] and used + size > mcapfmt._GROUP_BYTES:
+                bounds.append(i)
+                used = 0
+            used += size
+        return bounds + [len(sizes)] if sizes else [0]
+    rng = np.random.default_rng(5)
+    limit = mcapfmt._GROUP_BYTES
+    for trial in range(200):
+        sizes = rng.integers(0, limit // int(rng.choice([1, 3, 60])) + 2, int(rng.integers(0, 300)), dtype=np.uint64)
+        if trial % 4 == 0 and len(sizes):    # garbage sizes: past the group size, up to 2^64 - 1
+            sizes[rng.integers(0, len(sizes), 3)] = np.uint64([limit, limit + 1, 2**63, 2**64 - 1][trial % 16 // 4])
+        assert mcapfmt._group_bounds(sizes) == greedy([int(v) for v in sizes]), trial

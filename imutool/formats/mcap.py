@@ -971,15 +971,10 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
         entries["row"][mine] = ends - entries["count"][mine]
         totals.append(int(ends[-1]) if len(ends) else 0)
         samples.allocate(totals[-1])
-    numbers = np.unique(entries["chunk"][entries["slot"] >= 0])   # the chunks holding a wanted channel
-    groups, start, used = [], 0, 0
-    for i, size in enumerate(scan.chunks["usize"][numbers].tolist()):
-        if i > start and used + size > _GROUP_BYTES:
-            groups.append(numbers[start:i])
-            start, used = i, 0
-        used += size
-    if len(numbers):
-        groups.append(numbers[start:])
+    numbers = entries["chunk"][entries["slot"] >= 0]       # the chunks holding a wanted channel (ascending)
+    numbers = numbers[np.concatenate(([True], numbers[1:] != numbers[:-1]))] if len(numbers) else numbers
+    bounds = _group_bounds(scan.chunks["usize"][numbers])
+    groups = [numbers[i0:i1] for i0, i1 in zip(bounds[:-1], bounds[1:])]
 
     def fetch(k: int):
         records = scan.walked.pop(k, None)
@@ -1001,6 +996,19 @@ def _read_fast(data: bytes, scan: _Scan, imu, mag) -> tuple[_Samples, _Samples]:
             starts, time = starts[starts > 0], samples.arrays["time"]
             samples.unsorted = samples.unsorted or bool((time[starts] < time[starts - 1]).any())
     return wanted[0][1], wanted[1][1] if mag is not None else _Samples("mag")
+
+
+def _group_bounds(sizes: np.ndarray) -> list:
+    """Where consecutive chunks of uncompressed ``sizes`` are cut into groups: each group the longest run
+    of at most _GROUP_BYTES, but at least one chunk (greedy, in order)."""
+    # a size past _GROUP_BYTES makes every sum holding it exceed it all the same: clipped, no sum overflows
+    ends = np.cumsum(np.minimum(sizes, _GROUP_BYTES + 1).astype(np.int64))
+    bounds = [0]
+    while bounds[-1] < len(ends):
+        start = bounds[-1]
+        base = int(ends[start - 1]) if start else 0
+        bounds.append(max(int(np.searchsorted(ends, base + _GROUP_BYTES, side="right")), start + 1))
+    return bounds
 
 
 def _decode_group(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, fetch) -> list:
