@@ -654,6 +654,7 @@ def _scan(data: bytes) -> _Scan:
 def _scan_python(data: bytes) -> tuple:
     """_mcapfast.scan in Python (see its description): the tables as arrays."""
     chunks, entries, compressions, records = [], [], [], []
+    indexes = {}                       # channel -> its entry, for the last chunk
     loose = data_end = False
     truncated_at = error = None
     pos, size = len(_MAGIC), len(data)
@@ -668,15 +669,12 @@ def _scan_python(data: bytes) -> tuple:
             break
         if opcode == _OP_MESSAGE_INDEX and chunks and length >= 6:
             channel_id, rlen = _INDEX_HEAD(data, body)
-            chunk = chunks[-1]
-            row = [len(chunks) - 1, channel_id, 0, body + 6, min(rlen, length - 6) // 16, -1, 0]
-            for i in range(chunk[7], chunk[7] + chunk[8]):
-                if entries[i][1] == channel_id:      # a later index of a channel replaces the earlier one
-                    entries[i] = row
-                    break
+            row = (len(chunks) - 1, channel_id, 0, body + 6, min(rlen, length - 6) // 16, -1, 0)
+            if channel_id in indexes:        # a later index of a channel replaces the earlier one
+                entries[indexes[channel_id]] = row
             else:
+                indexes[channel_id] = len(entries)
                 entries.append(row)
-                chunk[8] += 1
         elif opcode == _OP_CHUNK:
             usize, crc, clen = _CHUNK_HEAD(data, body + 16) if length >= 40 else (0, 0, length)
             if body + 40 + clen > end:
@@ -692,8 +690,8 @@ def _scan_python(data: bytes) -> tuple:
                 compressions.append(compression)
             checksum = compression == "zstd" and rlen >= 5 and data[start:start + 4] == b"\x28\xb5\x2f\xfd" \
                 and bool(data[start + 4] & 0x04)
-            chunks.append([pos, start, start + rlen, usize, crc, compressions.index(compression), int(checksum),
-                           len(entries), 0])
+            chunks.append((pos, start, start + rlen, usize, crc, compressions.index(compression), checksum, 0, 0))
+            indexes = {}
         elif opcode in (_OP_SCHEMA, _OP_CHANNEL, _OP_METADATA):
             records.append((opcode, pos, body, end))
         elif opcode == _OP_MESSAGE:
@@ -703,9 +701,16 @@ def _scan_python(data: bytes) -> tuple:
         elif opcode == _OP_FOOTER:
             break
         pos = end
-    return (np.array([tuple(c) for c in chunks], dtype=_CHUNK_ROW),
-            np.array([tuple(e) for e in entries], dtype=_ENTRY_ROW),
-            compressions, records, loose, data_end, truncated_at, error)
+    chunks, entries = np.array(chunks, dtype=_CHUNK_ROW), np.array(entries, dtype=_ENTRY_ROW)
+    _chunk_entries(chunks, entries)
+    return chunks, entries, compressions, records, loose, data_end, truncated_at, error
+
+
+def _chunk_entries(chunks: np.ndarray, entries: np.ndarray) -> None:
+    """Each chunk's first row and number of rows in ``entries`` (grouped by chunk, in chunk order)."""
+    numbers = np.arange(len(chunks))
+    chunks["first"] = np.searchsorted(entries["chunk"], numbers)
+    chunks["count"] = np.searchsorted(entries["chunk"], numbers, side="right") - chunks["first"]
 
 
 _THREAD = threading.local()
@@ -807,9 +812,7 @@ def _replace_entries(scan: _Scan, found: dict) -> None:
     scan.entries = entries[np.argsort(entries["chunk"], kind="stable")]   # grouped by chunk, in file order
     scan.extra = np.concatenate(pairs).ravel() if pairs else np.zeros(0, np.uint64)
     chunks = scan.chunks = scan.chunks.copy()
-    numbers = np.arange(len(chunks))
-    chunks["first"] = np.searchsorted(scan.entries["chunk"], numbers)
-    chunks["count"] = np.searchsorted(scan.entries["chunk"], numbers, side="right") - chunks["first"]
+    _chunk_entries(chunks, scan.entries)
     chunks["checksum"][walked] = 0      # their records are fetched from scan.walked, not decompressed again
 
 
@@ -1033,21 +1036,24 @@ def _decode_group(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, f
 def _decode_group_numpy(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, fetch) -> list:
     """_decode_group with numpy: the group's chunks decompressed into a per-thread buffer, decoded by
     _decode_fast (the stamps are not looked at: None)."""
-    chunks, entries = scan.chunks, scan.entries
-    size = int(chunks["usize"][numbers].sum())
+    chunks = scan.chunks[numbers]
+    usizes, firsts, counts = (chunks[name].tolist() for name in ("usize", "first", "count"))
+    size = sum(usizes)
     buffer = getattr(_THREAD, "buffer", None)
     if buffer is None or len(buffer) < size:
         buffer = _THREAD.buffer = np.empty(max(size, _GROUP_BYTES), dtype=np.uint8)
+    lo = firsts[0]
+    span = scan.entries[lo:firsts[-1] + counts[-1]]
+    slots, rows, sources, ats, lengths = (span[name].tolist() for name in ("slot", "row", "source", "at", "count"))
     offsets, at, used = [[] for _ in wanted], [None] * len(wanted), 0
-    for k in numbers.tolist():
-        records, usize = fetch(k), int(chunks["usize"][k])
-        buffer[used:used + usize] = np.frombuffer(records, dtype=np.uint8)
-        first = int(chunks["first"][k])
-        for e in range(first, first + int(chunks["count"][k])):
-            slot = int(entries["slot"][e])
+    for k, usize, first, count in zip(numbers.tolist(), usizes, firsts, counts):
+        buffer[used:used + usize] = np.frombuffer(fetch(k), dtype=np.uint8)
+        for e in range(first - lo, first - lo + count):
+            slot = slots[e]
             if slot >= 0:
-                offsets[slot].append(scan.offsets(data, e) + used)
-                at[slot] = int(entries["row"][e]) if at[slot] is None else at[slot]
+                source = scan.extra if sources[e] else data
+                offsets[slot].append(np.frombuffer(source, dtype=_U8, count=2 * lengths[e], offset=ats[e])[1::2] + used)
+                at[slot] = rows[e] if at[slot] is None else at[slot]
         used += usize
     # int64 (offsets of 2^63 or more become negative: _decode_fast rejects them)
     return [(_decode_fast(buffer[:used], np.concatenate(parts, dtype=np.int64, casting="unsafe"), cid, samples, row)
