@@ -1015,10 +1015,11 @@ def _group_bounds(sizes: np.ndarray) -> list:
 
 
 def _decode_group(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: list, fetch) -> list:
-    """Chunks ``numbers`` decompressed and their messages written straight into their rows, in C (one call,
-    the GIL released but while python-zstandard is called); the layout is fixed by a channel's first
-    message in the group. Returns, per wanted channel, the frame_id (None where none), whether a stamp is
-    not zero, and whether a stamp is smaller than the one before it in the same message index."""
+    """Chunks ``numbers`` decompressed and their messages written straight into their rows, in C (one call;
+    the GIL is held only to call python-zstandard or ``fetch`` and to fix a layout); the layout is fixed by a
+    channel's first message in the group. Returns, per wanted channel, the frame_id (None where none),
+    whether a stamp is not zero, and whether a stamp is smaller than the one before it in the same message
+    index."""
     slots = tuple((cid, _LAYOUT_SPECS[samples.kind], samples.arrays["time"], samples.arrays["log_time"],
                    tuple(samples.arrays[name] for name in samples.vectors)) for cid, samples in wanted)
     result = _mcapfast.decode_chunks(data, scan.extra, scan.chunks, scan.entries, numbers, _zstd().decompress,
@@ -1051,8 +1052,9 @@ def _decode_group_numpy(data: bytes, scan: _Scan, numbers: np.ndarray, wanted: l
         for e in range(first - lo, first - lo + count):
             slot = slots[e]
             if slot >= 0:
-                source = scan.extra if sources[e] else data
-                offsets[slot].append(np.frombuffer(source, dtype=_U8, count=2 * lengths[e], offset=ats[e])[1::2] + used)
+                pairs = np.frombuffer(scan.extra if sources[e] else data, dtype=_U8, count=2 * lengths[e],
+                                      offset=ats[e])
+                offsets[slot].append(pairs[1::2] + used)
                 at[slot] = rows[e] if at[slot] is None else at[slot]
         used += usize
     # int64 (offsets of 2^63 or more become negative: _decode_fast rejects them)
