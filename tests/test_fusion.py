@@ -314,6 +314,86 @@ def test_bad_input_is_a_one_line_error(call, message):
     assert "\n" not in str(info.value)
 
 
+def spoiled(rec, **changes):
+    """(gyr, acc, mag, dt) copies of ``rec``'s arrays with ``changes``: name=(sample, value) sets that row."""
+    arrays = {"gyr": rec.gyr.copy(), "acc": rec.acc.copy(), "mag": rec.mag.copy(), "dt": np.full(len(rec), 0.01)}
+    for name, (sample, value) in changes.items():
+        arrays[name.rstrip("_")][sample] = value
+    return arrays["gyr"], arrays["acc"], arrays["mag"], arrays["dt"]
+
+
+@pytest.mark.parametrize("run,uses_mag", [
+    (lambda g, a, m, dt: madgwick(g, a, m, dt=dt), True),
+    (lambda g, a, m, dt: madgwick(g, a, m, dt=dt, variant="xio", frame="nwu"), True),
+    (lambda g, a, m, dt: madgwick(g, a, None, dt=dt), False),
+    (lambda g, a, m, dt: mahony(g, a, m, dt=dt, ki=0.01), True),
+    (lambda g, a, m, dt: mahony(g, a, None, dt=dt), False),
+], ids=["madgwick", "madgwick-xio", "madgwick-6d", "mahony", "mahony-6d"])
+@pytest.mark.parametrize("changes,message", [
+    ({"gyr": (7, np.inf)}, "gyr: infinite value at sample 7"),
+    ({"acc": (13, -np.inf)}, "acc: infinite value at sample 13"),
+    ({"mag": (21, np.inf)}, "mag: infinite value at sample 21"),
+    ({"gyr": (0, np.inf)}, "gyr: infinite value at sample 0"),          # the start sample: not run by the kernel
+    ({"acc": (0, np.inf)}, "acc: infinite value at sample 0"),          # no TRIAD from it: the filter starts at 1
+    ({"gyr": (30, np.nan), "acc": (30, np.inf)}, "acc: infinite value at sample 30"),   # a held sample
+    ({"acc": (30, np.nan), "mag": (30, np.inf)}, "mag: infinite value at sample 30"),   # a gyro-only sample
+    ({"gyr": (40, np.inf), "acc_": (10, np.inf)}, "acc: infinite value at sample 10"),  # the first bad sample
+    ({"dt": (17, 0.0)}, r"dt must be positive and finite, got 0.0 at sample 17"),
+    ({"dt": (17, -0.01)}, r"dt must be positive and finite, got -0.01 at sample 17"),
+    ({"dt": (17, np.nan)}, r"dt must be positive and finite, got nan at sample 17"),
+    ({"dt": (17, np.inf), "gyr": (17, np.nan)}, r"dt must be positive and finite, got inf at sample 17"),
+    ({"dt": (1, 0.0), "acc": (0, np.nan)}, r"got 0.0 at sample 1"),   # before the filter's start
+])
+def test_bad_sample_is_an_error_naming_the_array_and_sample(run, uses_mag, changes, message):
+    rec, _ = simulate(n=60)
+    gyr, acc, mag, dt = spoiled(rec, **changes)
+    if message.startswith("mag") and not uses_mag:   # 6D: the magnetometer is not an input
+        assert np.isfinite(run(gyr, acc, mag, dt)[1:]).all()
+        return
+    with pytest.raises(ImutoolError, match=message) as info:
+        run(gyr, acc, mag, dt)
+    assert "\n" not in str(info.value)
+
+
+def test_first_dt_is_not_used_and_a_scalar_dt_is_every_step():
+    rec, _ = simulate(n=200, noise=0.002)
+    for run in (madgwick, mahony):
+        per_sample = run(rec.gyr, rec.acc, rec.mag, dt=np.r_[np.nan, np.full(len(rec) - 1, 0.01)])
+        assert np.array_equal(per_sample, run(rec.gyr, rec.acc, rec.mag, dt=0.01))
+        assert np.max(angle_deg(per_sample, run(rec.gyr, rec.acc, rec.mag, time=rec.time))) < 1e-9
+    with pytest.raises(ImutoolError, match="dt must be positive and finite, got -0.01 at sample 1"):
+        mahony(rec.gyr, rec.acc, rec.mag, dt=-0.01)
+    with pytest.raises(ImutoolError, match=r"dt: expected a scalar or shape \(200,\), got \(3,\)"):
+        madgwick(rec.gyr, rec.acc, rec.mag, dt=[0.01, 0.01, 0.01])
+
+
+@pytest.mark.parametrize("name,sample", [("acc", 9), ("mag", 9), ("acc", 0), ("mag", 199)])
+def test_ecompass_names_an_infinite_sample(name, sample):
+    rec, _ = simulate(n=200)
+    arrays = {"acc": rec.acc.copy(), "mag": rec.mag.copy()}
+    arrays[name][sample, 1] = -np.inf
+    with pytest.raises(ImutoolError, match=f"{name}: infinite value at sample {sample}"):
+        ecompass(arrays["acc"], arrays["mag"])
+
+
+@pytest.mark.parametrize("algorithm", ["madgwick", "mahony", "ecompass"])
+def test_fuse_command_names_an_infinite_value_in_a_csv(tmp_path, algorithm):
+    from conftest import run_imutool
+
+    rec, _ = simulate(n=50)
+    import imutool
+    imutool.save(rec, tmp_path / "run.csv")
+    lines = (tmp_path / "run.csv").read_text().splitlines()
+    header, row = lines[0].split(","), lines[1 + 12].split(",")
+    row[header.index("ay")] = "inf"
+    lines[1 + 12] = ",".join(row)
+    (tmp_path / "inf.csv").write_text("\n".join(lines) + "\n")
+    proc = run_imutool("fuse", tmp_path / "inf.csv", "-a", algorithm, "-o", tmp_path / "o.csv")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "inf.csv" in proc.stderr and "acc: infinite value at sample 12" in proc.stderr
+    assert not (tmp_path / "o.csv").exists()
+
+
 def test_registry_lists_every_module_present_and_skips_missing_ones(monkeypatch):
     from imutool.fusion import registry
 

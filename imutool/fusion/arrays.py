@@ -8,12 +8,18 @@ from imutool import rotations
 from imutool.errors import ImutoolError
 
 
-def vectors(name: str, value, n: int | None = None) -> np.ndarray:
-    """(N, 3) contiguous float64; NaN allowed (a missing sample), inf is an error."""
+def shaped(name: str, value, n: int | None = None) -> np.ndarray:
+    """(N, 3) contiguous float64 (no copy when ``value`` is one); the values are not looked at."""
     array = np.ascontiguousarray(value, dtype=np.float64)
     if array.ndim != 2 or array.shape[1] != 3 or (n is not None and len(array) != n):
         want = f"({n}, 3)" if n is not None else "(N, 3)"
         raise ImutoolError(f"{name}: expected shape {want}, got {array.shape}")
+    return array
+
+
+def vectors(name: str, value, n: int | None = None) -> np.ndarray:
+    """(N, 3) contiguous float64; NaN allowed (a missing sample), inf is an error."""
+    array = shaped(name, value, n)
     if not np.isfinite(array.sum()) and np.isinf(array).any():  # the sum is the cheap test (NaN: look closer)
         bad = np.flatnonzero(np.isinf(array).any(axis=1))
         raise ImutoolError(f"{name}: infinite value at sample {bad[0]}")
@@ -64,6 +70,60 @@ def prepare(gyr, acc, mag=None, dt=None, time=None):
     else:
         steps = step_array(dt, len(gyr))
     return gyr, acc, mag, steps
+
+
+def samples(gyr, acc, mag=None, dt=None, time=None):
+    """(gyr, acc, mag or None, dt) for a kernel that checks the values itself (see :func:`run_kernel`): only
+    the shapes are checked here, nothing is scanned or copied. ``dt`` comes back as a float (checked here) or
+    an (N,) float64 array; exactly one of ``dt``/``time`` must be given."""
+    gyr = shaped("gyr", gyr)
+    acc = shaped("acc", acc, len(gyr))
+    mag = None if mag is None else shaped("mag", mag, len(gyr))
+    if (dt is None) == (time is None):
+        raise ImutoolError("give either dt (s, scalar or per sample) or time (s, per sample)")
+    if time is not None:
+        time = np.asarray(time, dtype=np.float64)
+        if time.shape != (len(gyr),):
+            raise ImutoolError(f"time: expected shape ({len(gyr)},), got {time.shape}")
+        return gyr, acc, mag, timesteps(time)
+    return gyr, acc, mag, steps(dt, len(gyr))
+
+
+def steps(dt, n: int):
+    """dt (s) as the kernels take it: a float, checked here, or an (N,) float64 array, checked by the kernel
+    (dt[0] is not used: the filters start at sample 0 from their initial orientation)."""
+    value = np.asarray(dt, dtype=np.float64)
+    if value.shape == (n,) and n > 1:
+        return np.ascontiguousarray(value)
+    if value.size != 1 and value.shape != (n,):
+        raise ImutoolError(f"dt: expected a scalar or shape ({n},), got {value.shape}")
+    step = float(value.reshape(-1)[-1]) if value.size else 0.01
+    if n > 1 and not 0 < step < np.inf:
+        raise ImutoolError(f"dt must be positive and finite, got {step!r} at sample 1")
+    return step
+
+
+def bad_sample(gyr, acc, mag, dt, stop: int):
+    """(name, index) of the first bad value in rows < ``stop`` (an infinite gyr/acc/mag value; a dt[k], k ≥ 1,
+    not positive and finite; at one sample in that order), None when there is none: the kernels' own check,
+    for the rows they do not run over."""
+    found = []
+    for rank, (name, rows) in enumerate((("gyr", gyr), ("acc", acc), ("mag", mag))):
+        if rows is not None:
+            bad = np.flatnonzero(np.isinf(rows[:stop]).any(axis=1))
+            found += [(int(bad[0]), rank, name)] if bad.size else []
+    if isinstance(dt, np.ndarray):
+        head = dt[1:stop]
+        bad = np.flatnonzero(~((head > 0) & (head < np.inf)))
+        found += [(int(bad[0]) + 1, 3, "dt")] if bad.size else []
+    return (min(found)[2], min(found)[0]) if found else None
+
+
+def bad_value(name: str, index: int, dt) -> ImutoolError:
+    """The user-facing error for a kernel's (name, index) report."""
+    if name == "dt":
+        return ImutoolError(f"dt must be positive and finite, got {float(dt[index])!r} at sample {index}")
+    return ImutoolError(f"{name}: infinite value at sample {index}")
 
 
 def first_valid(rows, start: int = 0) -> int:
@@ -118,13 +178,24 @@ def start_quaternion(q0, acc, mag, frame: str, native: str) -> tuple[np.ndarray,
 
 def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
     """(N, 4) output of ``kernel``: row ``start`` is ``q0`` (the orientation at that sample), the filter
-    updates from the next sample on; rows before ``start`` are NaN (orientation unknown)."""
-    out = np.empty((len(gyr), 4))
+    updates from the next sample on; rows before ``start`` are NaN (orientation unknown).
+
+    ``dt``: a float or (N,) array (:func:`samples`). The kernel checks the samples it runs over, this function
+    the rows up to ``start``: an infinite value or a bad dt is an ImutoolError naming the array and sample.
+    """
+    n = len(gyr)
+    bad = bad_sample(gyr, acc, mag, dt, start + 1)
+    if bad:
+        raise bad_value(*bad, dt)
+    out = np.empty((n, 4))
     out[:start] = np.nan
-    if start < len(gyr):
+    if start < n:
         out[start] = q0
         s = start + 1
-        kernel(gyr[s:], acc[s:], None if mag is None else mag[s:], dt[s:], q0, out[s:], *args)
+        bad = kernel(gyr[s:], acc[s:], None if mag is None else mag[s:], dt if isinstance(dt, float) else dt[s:],
+                     q0, out[s:], *args)
+        if bad:
+            raise bad_value(bad[0], bad[1] + s, dt)
     return out
 
 
@@ -152,8 +223,9 @@ def state(name: str, value) -> np.ndarray:
     return value
 
 
-def to_frame(quat, native: str, frame: str) -> np.ndarray:
-    """Kernel output in its ``native`` earth frame re-expressed in ``frame`` (no copy when equal).
+def to_frame(quat, native: str, frame: str, in_place: bool = False) -> np.ndarray:
+    """Kernel output in its ``native`` earth frame re-expressed in ``frame`` (no copy when equal; overwritten
+    with ``in_place``, for a kernel's own fresh (N, 4) float64 array).
 
     The same as ``rotations.change_frame`` (p ⊗ q for a constant p), compiled."""
     from imutool.fusion import _kernels
@@ -162,6 +234,6 @@ def to_frame(quat, native: str, frame: str) -> np.ndarray:
         return quat
     p = rotations.change_frame([1.0, 0.0, 0.0, 0.0], native, frame)
     quat = np.ascontiguousarray(quat, dtype=np.float64)
-    out = np.empty_like(quat)
+    out = quat if in_place else np.empty_like(quat)
     _kernels.left_multiply(p, quat, out)
     return out

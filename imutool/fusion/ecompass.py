@@ -49,11 +49,13 @@ def ecompass(acc, mag, min_g: float = 0.9, max_g: float = 1.1, frame: str = "ned
     """
     from imutool.fusion import _kernels, arrays
 
-    acc = arrays.vectors("acc", acc)
-    mag = arrays.vectors("mag", mag, len(acc))
+    acc = arrays.shaped("acc", acc)
+    mag = arrays.shaped("mag", mag, len(acc))
     out = np.empty((len(acc), 4))
-    _kernels.ecompass(acc, mag, out, min_g * STANDARD_GRAVITY, max_g * STANDARD_GRAVITY)
-    return arrays.to_frame(out, "ned", frame)
+    bad = _kernels.ecompass(acc, mag, out, min_g * STANDARD_GRAVITY, max_g * STANDARD_GRAVITY)
+    if bad:
+        raise arrays.bad_value(*bad, None)
+    return arrays.to_frame(out, "ned", frame, in_place=True)
 
 
 def _run(recording, params) -> np.ndarray:

@@ -34,12 +34,12 @@ def madgwick(gyr, acc, mag=None, dt=None, beta: float = 0.1, variant: str = "pap
 
     if variant not in VARIANTS:
         raise ValueError(f"madgwick: variant must be one of {VARIANTS}, got {variant!r}")
-    gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt, time)
+    gyr, acc, mag, dt = arrays.samples(gyr, acc, mag, dt, time)
     q0, start = arrays.start_quaternion(q0, acc, mag, frame, NATIVE)
     state = arrays.state("madgwick: bias", bias)
     out = arrays.run_kernel(_kernels.madgwick, gyr, acc, mag, dt, q0, start, float(beta), variant == "xio",
                             float(zeta), state)
-    return arrays.to_frame(out, NATIVE, frame)
+    return arrays.to_frame(out, NATIVE, frame, in_place=True)
 
 
 def run(recording, params) -> np.ndarray:

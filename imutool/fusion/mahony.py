@@ -26,11 +26,11 @@ def mahony(gyr, acc, mag=None, dt=None, kp: float = 0.5, ki: float = 0.0, q0=Non
     """
     from imutool.fusion import _kernels
 
-    gyr, acc, mag, dt = arrays.prepare(gyr, acc, mag, dt, time)
+    gyr, acc, mag, dt = arrays.samples(gyr, acc, mag, dt, time)
     q0, start = arrays.start_quaternion(q0, acc, mag, frame, NATIVE)
     state = arrays.state("mahony: integral", integral)
     out = arrays.run_kernel(_kernels.mahony, gyr, acc, mag, dt, q0, start, float(kp), float(ki), state)
-    return arrays.to_frame(out, NATIVE, frame)
+    return arrays.to_frame(out, NATIVE, frame, in_place=True)
 
 
 def run(recording, params) -> np.ndarray:
