@@ -60,7 +60,7 @@ def ours(rec):
     out, q0, state = np.empty((len(rec), 4)), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
     rows = {
         "madgwick 9D, C loop alone": lambda: _kernels.madgwick(rec.gyr, rec.acc, mag, dt, q0, out, 0.1, False,
-                                                               0.0, state),
+                                                               0.0, state),   # no checks, no TRIAD, out reused
         "madgwick 9D (paper)": lambda: fusion.madgwick(rec.gyr, rec.acc, mag, dt=dt, frame="nwu"),
         "madgwick 9D (xio)": lambda: fusion.madgwick(rec.gyr, rec.acc, mag, dt=dt, variant="xio", frame="nwu"),
         "madgwick 6D": lambda: fusion.madgwick(rec.gyr, rec.acc, None, dt=dt, frame="nwu"),
@@ -77,11 +77,13 @@ def ours(rec):
 
 
 def interleaved(rows: dict, n: int, rounds: int = 5) -> dict:
-    """Best time of each row over ``rounds`` round-robin passes (so a load spike hits every row alike)."""
+    """Best time of each row over ``rounds`` round-robin passes (so a load spike hits every row alike), passes
+    alternately forward and backward: the first (N, 4) allocation after vqf's many large frees gets fresh,
+    page-faulting memory (~3 ms per 1 M samples), and that should not always be the same row's."""
     best = {name: float("inf") for name in rows}
-    for _ in range(rounds):
-        for name, fn in rows.items():
-            best[name] = min(best[name], best_of(fn, 1))
+    for r in range(rounds):
+        for name in (list(rows) if r % 2 == 0 else list(rows)[::-1]):
+            best[name] = min(best[name], best_of(rows[name], 1))
     return {name: (n / seconds, "") for name, seconds in best.items()}
 
 
