@@ -4,7 +4,8 @@
  * (specific force: at rest it points up), magnetometer any unit. Every row of the output is the orientation
  * after the update with that row's sample, integrated over dt[i] seconds.
  * NaN handling (per sample): NaN gyro → the orientation is held; NaN or zero acc → gyro only (no
- * correction); NaN or zero mag → 6D correction for that sample.
+ * correction); NaN or zero mag → 6D correction for that sample. An infinite value, or a dt that is not
+ * positive and finite, stops the loop: the kernel returns (array name, index) and the caller raises.
  *
  * madgwick: Madgwick 2010 report, gradient-descent step; earth frame NWU (gravity reference +z, field in the
  *           x-z plane). xio=1 reproduces the x-io C code, whose _2bx/_2bz variables hold bx/bz.
