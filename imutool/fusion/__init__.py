@@ -87,16 +87,16 @@ class Run:
         self.orientation = Orientation(recording.time, np.empty((len(recording), 4)), frame, meta)
 
     def __iter__(self):
-        rec, quat = self.recording, self.orientation.quat
+        rec, ori = self.recording, self.orientation
         done = 0
         for a, b in zip(self.starts[:-1], self.starts[1:]):
             segment = rec if b - a == len(rec) else rec.slice(rec.time[a], rec.time[b] if b < len(rec) else None)
-            for stop in self._segment_rows(segment, quat[a:b]):
-                _to_frame(quat[done:a + stop], self.algo.frame, self.orientation.frame)
+            for stop in self._segment_rows(segment, a, b):
+                _to_frame(ori.quat[done:a + stop], self.algo.frame, ori.frame)
                 done = a + stop
                 yield done
-        self.orientation.meta.update(nan_gyr=arrays.nan_rows(rec.gyr), nan_acc=arrays.nan_rows(rec.acc),
-                                     unknown=arrays.nan_rows(quat))
+        ori.meta.update(nan_gyr=arrays.nan_rows(rec.gyr), nan_acc=arrays.nan_rows(rec.acc),
+                        unknown=arrays.nan_rows(ori.quat))
 
     def in_background(self):
         """Iterate this run in a thread of its own (the filters release the GIL), yielding its counts here as
@@ -126,13 +126,19 @@ class Run:
         finally:
             stop.set()
 
-    def _segment_rows(self, segment: Recording, out: np.ndarray):
-        """The algorithm's rows of ``segment`` in ``out`` (native frame), block by block when it can."""
+    def _segment_rows(self, segment: Recording, a: int, b: int):
+        """The algorithm's rows of ``segment`` as rows a:b of the output (native frame), block by block when
+        it can; an algorithm without blocks over the whole recording hands over its own array (no copy)."""
         if self.algo.blocks is not None:
-            yield from self.algo.blocks(segment, self.values, out)
+            yield from self.algo.blocks(segment, self.values, self.orientation.quat[a:b])
+            return
+        quat = self.algo.run(segment, self.values)
+        own = quat.dtype == np.float64 and quat.flags.c_contiguous and quat.flags.writeable and quat.flags.owndata
+        if b - a == len(self.orientation) and own and quat.shape == (b - a, 4):
+            self.orientation.quat = quat
         else:
-            out[:] = self.algo.run(segment, self.values)
-            yield len(out)
+            self.orientation.quat[a:b] = quat
+        yield b - a
 
 
 def _to_frame(quat: np.ndarray, native: str, frame: str) -> None:
