@@ -33,13 +33,17 @@ def timesteps(time) -> np.ndarray:
     Time that does not advance (duplicate timestamp) or goes back is an error naming the sample.
     """
     time = np.asarray(time, dtype=np.float64)
-    steps = np.diff(time)
-    if not (steps > 0).all():
+    dt = np.empty(len(time))
+    steps = dt[1:]
+    np.subtract(time[1:], time[:-1], out=steps)   # one (N,) array, no temporaries
+    if len(steps) and not steps.min() > 0:
         bad = np.flatnonzero(~(steps > 0))
         i = bad[0] + 1
         what = "does not advance (duplicate timestamp)" if steps[bad[0]] == 0 else "goes backwards"
         raise ImutoolError(f"time {what} at sample {i} ({time[i - 1]:.9g} s -> {time[i]:.9g} s)")
-    return np.concatenate([steps[:1] if steps.size else [0.01], steps])
+    if len(dt):
+        dt[0] = steps[0] if len(steps) else 0.01
+    return dt
 
 
 def step_array(dt, n: int) -> np.ndarray:
@@ -201,7 +205,9 @@ def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
 
 def nan_rows(values) -> int:
     """Number of rows of ``values`` (N, k) holding a NaN."""
-    return int(np.isnan(values).any(axis=1).sum()) if np.isnan(values).any() else 0
+    if np.isfinite(values.sum()):     # the cheap test (inf is excluded before): no NaN at all
+        return 0
+    return int(np.isnan(values).any(axis=1).sum())
 
 
 def held_mag(recording):
