@@ -64,7 +64,10 @@ def atomic_output(path, mode: str = "wb"):
 
 
 def open_input(path, mode: str = "rb"):
-    """Open ``path`` for reading; ``"-"`` is stdin (not closed by the caller's ``with``)."""
+    """Open ``path`` for reading; ``"-"`` is stdin, and an open stream is itself (neither closed by the
+    caller's ``with``)."""
+    if hasattr(path, "read"):
+        return contextlib.nullcontext(path)
     if str(path) == "-":
         raw = sys.stdin.buffer if "b" in mode else sys.stdin
         return contextlib.nullcontext(raw)

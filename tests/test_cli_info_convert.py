@@ -194,3 +194,29 @@ def test_convert_refuses_unknown_output_suffix_before_reading(tmp_path):
 def test_missing_input_file(tmp_path):
     proc = run_imutool("info", tmp_path / "nope.csv")
     assert proc.returncode == 1 and proc.stderr.strip().endswith("nope.csv: no such file")
+
+
+@pytest.mark.parametrize("name", ["six-pose.mcap", "static.csv"])
+def test_a_named_pipe_reads_like_the_file(tmp_path, name):
+    """`imutool info <(cat x.mcap)`: a named pipe is peeked for its format, not read twice (what is read from
+    a pipe is gone), and gives the same summary as the file itself."""
+    import os
+    import threading
+    from pathlib import Path
+
+    source = Path(__file__).resolve().parents[1] / "sample_data" / name
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+
+    def feed():
+        with open(fifo, "wb") as stream:   # blocks until imutool opens the pipe for reading
+            stream.write(source.read_bytes())
+    writer = threading.Thread(target=feed, daemon=True)
+    writer.start()
+    piped = json.loads(run_imutool("info", "--json", fifo, check=True).stdout)
+    writer.join(timeout=30)
+    direct = json.loads(run_imutool("info", "--json", source, check=True).stdout)
+    for summary in (piped, direct):   # everything but the name of the input
+        summary.pop("file", None)
+        summary.get("meta", {}).pop("source", None)
+    assert piped == direct and piped["samples"] > 1000

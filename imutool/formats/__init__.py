@@ -59,12 +59,33 @@ def _module(kind: str):
 
 
 def load(path, options: ReadOptions | None = None, **kwargs):
-    """Read a recording (.mcap or .csv, '-' for stdin) into a :class:`~imutool.Recording`.
+    """Read a recording (.mcap or .csv, '-' for stdin, a named pipe) into a :class:`~imutool.Recording`.
 
     Keyword arguments are :class:`ReadOptions` fields, e.g. ``load("x.csv", acc_unit="g")``.
     """
     options = options or ReadOptions(**kwargs)
+    if _is_pipe(path):
+        # a named pipe or a character device (``<(cat x.mcap)``, /dev/stdin) is opened once and its first
+        # bytes are peeked, not read: what is read from a pipe is gone
+        with open(path, "rb") as stream:
+            head = stream.peek(len(MCAP_MAGIC))[:len(MCAP_MAGIC)]
+            if not head:
+                raise ImutoolError(f"{path}: empty input")
+            kind = "mcap" if head.startswith(MCAP_MAGIC) else format_of(path, head)
+            return _module(kind).read(stream, options)
     return _module(_sniff(path)).read(path, options)
+
+
+def _is_pipe(path) -> bool:
+    """Whether ``path`` (not '-') is something other than a regular file or a directory that exists."""
+    import stat
+    if str(path) == "-":
+        return False
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not stat.S_ISREG(mode) and not stat.S_ISDIR(mode)
 
 
 def save(recording, path, **kwargs) -> None:

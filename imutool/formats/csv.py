@@ -58,6 +58,8 @@ class TruncatedLineWarning(UserWarning):
 # --------------------------------------------------------------------------- reading
 
 def _name(source) -> str:
+    if hasattr(source, "read"):   # an open stream (a named pipe)
+        return str(getattr(source, "name", "<stream>"))
     return "<stdin>" if str(source) == "-" else str(source)
 
 

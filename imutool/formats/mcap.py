@@ -1179,6 +1179,8 @@ def _xyz(vectors) -> np.ndarray:
 def _read_source(source) -> tuple[bytes, str]:
     """The whole input: stdin read to its end; a file memory-mapped, so that chunks of topics that are not
     read (a robot's camera images) are never loaded."""
+    if hasattr(source, "read"):   # an open stream (a named pipe): read to its end
+        return source.read(), str(getattr(source, "name", "<stream>"))
     if str(source) == "-":
         return sys.stdin.buffer.read(), "<stdin>"
     try:
