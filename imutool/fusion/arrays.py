@@ -60,20 +60,13 @@ def step_array(dt, n: int) -> np.ndarray:
 
 
 def prepare(gyr, acc, mag=None, dt=None, time=None):
-    """Checked (gyr, acc, mag or None, dt) for a kernel; exactly one of ``dt``/``time`` must be given."""
-    gyr = vectors("gyr", gyr)
-    acc = vectors("acc", acc, len(gyr))
-    mag = None if mag is None else vectors("mag", mag, len(gyr))
-    if (dt is None) == (time is None):
-        raise ImutoolError("give either dt (s, scalar or per sample) or time (s, per sample)")
-    if time is not None:
-        time = np.asarray(time, dtype=np.float64)
-        if time.shape != (len(gyr),):
-            raise ImutoolError(f"time: expected shape ({len(gyr)},), got {time.shape}")
-        steps = timesteps(time)
-    else:
-        steps = step_array(dt, len(gyr))
-    return gyr, acc, mag, steps
+    """Checked (gyr, acc, mag or None, dt (N,)) for a kernel that does not check its samples itself:
+    :func:`samples`, then the vectors scanned for inf and dt made a checked (N,) array."""
+    gyr, acc, mag, dt = samples(gyr, acc, mag, dt, time)
+    for name, rows in (("gyr", gyr), ("acc", acc), ("mag", mag)):
+        if rows is not None:
+            vectors(name, rows)
+    return gyr, acc, mag, step_array(dt, len(gyr))
 
 
 def samples(gyr, acc, mag=None, dt=None, time=None):
