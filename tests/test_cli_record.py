@@ -12,6 +12,7 @@ import pytest
 import imutool
 from conftest import imutool_command, run_imutool
 from devices_support import motion_recording
+from imutool.recording import Recording
 from imutool.devices.fake import FakeDevice
 
 DEG = np.pi / 180
@@ -232,3 +233,18 @@ def test_a_capture_file_replays_through_record(tmp_path):
     assert proc.returncode == 0 and json.loads(proc.stdout)["reason"] == "end of input"
     rec = imutool.load(out)
     assert len(rec) == 80 and np.abs(rec.acc - source.acc).max() <= 0.005 + 1e-9
+
+
+def test_a_devices_temperature_is_kept_in_csv(tmp_path):
+    """WitMotion sends the temperature with every packet (int16 / 100 °C): a CSV recording keeps it in its
+    temperature column, sample by sample."""
+    base = motion_recording(200, rate=200)
+    temperature = 21.0 + 4.0 * np.sin(np.arange(200) / 30.0)
+    source = Recording(base.time, base.acc, base.gyr, base.mag, base.mag_time, temperature)
+    out = tmp_path / "temp.csv"
+    with FakeDevice(source, "witmotion", rate=200, count=200) as device:
+        proc = run_imutool("record", "--port", device.path, "-o", out)
+    assert proc.returncode == 1 and "device lost" in proc.stderr
+    rec = imutool.load(out)
+    assert len(rec) == len(device.sent) == 200 and rec.temperature is not None
+    np.testing.assert_allclose(rec.temperature, temperature[device.sent], atol=0.005 + 1e-9, rtol=0)

@@ -53,7 +53,8 @@ def record(stream, output, duration: float | None = None, stop=None, on_batch=No
         for batch in stream:
             if len(batch) and reason != "output closed":
                 try:
-                    writer = writer or open_writer(output, meta=stream.meta())
+                    writer = writer or open_writer(output, meta=stream.meta(),
+                                                   temperature=batch.temperature is not None)
                     _write(writer, batch)
                 except OSError as exc:
                     if exc.errno != errno.EPIPE and not isinstance(exc, BrokenPipeError):
@@ -96,7 +97,7 @@ def _write(writer, batch) -> None:
     import numpy as np
 
     if not batch.has_mag:
-        writer.add_imu(batch.time, batch.acc, batch.gyr)
+        writer.add_imu(batch.time, batch.acc, batch.gyr, temperature=batch.temperature)
         return
     index = np.arange(len(batch.mag_time))
     repeat = np.r_[False, batch.mag_time[1:] == batch.mag_time[:-1]]
@@ -105,7 +106,7 @@ def _write(writer, batch) -> None:
     on_row = batch.time[rows] == batch.mag_time
     mag = np.full_like(batch.acc, np.nan)
     mag[rows[on_row]] = batch.mag[on_row]
-    writer.add_imu(batch.time, batch.acc, batch.gyr, mag)
+    writer.add_imu(batch.time, batch.acc, batch.gyr, mag, temperature=batch.temperature)
     if not on_row.all():
         writer.add_mag(batch.mag_time[~on_row], batch.mag[~on_row])
 

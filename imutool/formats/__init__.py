@@ -4,7 +4,8 @@ Each format module provides
 - ``read(source, options: ReadOptions) -> Recording``
 - ``write(recording, dest)`` (atomic: a failed write leaves no file behind)
 - ``RecordingWriter(dest, meta=None)``: a streaming writer for live recording, a context manager with
-  ``add_imu(time (k,), acc (k,3), gyr (k,3), mag=None (k,3; NaN rows = no mag at that time))``,
+  ``add_imu(time (k,), acc (k,3), gyr (k,3), mag=None (k,3; NaN rows = no mag at that time),
+  temperature=None (k,) °C)``,
   ``add_mag(time (k,), mag (k,3))`` for magnetometer samples at their own times, and ``close()``.
   Samples arrive in time order; what was added before a crash is readable afterwards (MCAP: all but
   the last 64 KiB chunk).
@@ -94,9 +95,14 @@ def save(recording, path, **kwargs) -> None:
     _module(kind).write(recording, path, **kwargs)
 
 
-def open_writer(path, meta: dict | None = None, format: str | None = None):
-    """A streaming :class:`RecordingWriter` for ``path`` (format from the suffix; '-' is CSV on stdout)."""
+def open_writer(path, meta: dict | None = None, format: str | None = None, temperature: bool = False):
+    """A streaming :class:`RecordingWriter` for ``path`` (format from the suffix; '-' is CSV on stdout).
+
+    ``temperature``: the samples come with a temperature (°C) to keep: a CSV gets its ``temperature``
+    column; MCAP has no place for it (sensor_msgs/Imu has none) and does not keep it."""
     kind = format or (format_of(path) if str(path) != "-" else "csv")
+    if kind == "csv":
+        return _module(kind).RecordingWriter(path, meta=meta, temperature=temperature)
     return _module(kind).RecordingWriter(path, meta=meta)
 
 

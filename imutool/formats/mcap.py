@@ -429,8 +429,9 @@ class RecordingWriter:
         self._stream.flush()
         self.closed = False
 
-    def add_imu(self, time, acc, gyr, mag=None) -> None:
-        """IMU samples (k,) s, (k,3) m/s², (k,3) rad/s; ``mag`` (k,3) µT with NaN rows where there is none."""
+    def add_imu(self, time, acc, gyr, mag=None, temperature=None) -> None:
+        """IMU samples (k,) s, (k,3) m/s², (k,3) rad/s; ``mag`` (k,3) µT with NaN rows where there is none.
+        ``temperature`` is not kept (sensor_msgs/Imu has no place for it; record to CSV to keep it)."""
         time = np.atleast_1d(np.asarray(time, dtype=np.float64))
         acc, gyr = np.reshape(acc, (-1, 3)), np.reshape(gyr, (-1, 3))
         present = None
