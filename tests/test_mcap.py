@@ -97,6 +97,20 @@ def xyz(vector):
     return [vector.x, vector.y, vector.z]
 
 
+def damage(base: bytes, rng, trial: int, span: int) -> bytearray:
+    """A copy of ``base`` past its magic with, by ``trial`` % 3, one byte flipped, ``span`` random bytes, or
+    the rest cut off."""
+    damaged = bytearray(base)
+    where = int(rng.integers(8, len(base)))
+    if trial % 3 == 0:
+        damaged[where] ^= int(rng.integers(1, 256))
+    elif trial % 3 == 1:
+        damaged[where:where + span] = rng.integers(0, 256, span, dtype=np.uint8).tobytes()
+    else:
+        damaged = damaged[:where]
+    return damaged
+
+
 def write_foreign_bag(path, imu_topic="/sensors/imu", mag_topic="/sensors/magnetometer", frame="base_imu",
                       n=1000, frame_ids=None, extra_imu_topic=None, seed=3, chunk_size=1024 * 1024):
     """A ROS 2 bag written by mcap_ros2's own writer (1 MiB chunks): IMU at 200 Hz, magnetometer at 50 Hz,
@@ -532,14 +546,7 @@ def test_damaged_bytes_never_raise_anything_but_imutool_error(tmp_path):
     for source in (ours, foreign):
         base = source.read_bytes()
         for trial in range(45):
-            damaged = bytearray(base)
-            where = int(rng.integers(8, len(base)))
-            if trial % 3 == 0:
-                damaged[where] ^= int(rng.integers(1, 256))
-            elif trial % 3 == 1:
-                damaged[where:where + 50] = rng.integers(0, 256, 50, dtype=np.uint8).tobytes()
-            else:
-                damaged = damaged[:where]
+            damaged = damage(base, rng, trial, 50)
             for general in (False, True):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -640,15 +647,7 @@ def test_compiled_scan_matches_the_python_scan_on_damaged_files(tmp_path):
     for base in (ours.read_bytes(), foreign.read_bytes()):
         damaged.append(base)
         for trial in range(60):
-            copy = bytearray(base)
-            where = int(rng.integers(8, len(base)))
-            if trial % 3 == 0:
-                copy[where] ^= int(rng.integers(1, 256))
-            elif trial % 3 == 1:
-                copy[where:where + 16] = rng.integers(0, 256, 16, dtype=np.uint8).tobytes()
-            else:
-                copy = copy[:where]
-            damaged.append(bytes(copy))
+            damaged.append(bytes(damage(base, rng, trial, 16)))
     errors = set()
     for data in damaged:
         compiled, python = scans(data)
