@@ -55,3 +55,24 @@ def test_an_error_during_the_run_leaves_no_file(tmp_path, small_blocks):
     with pytest.raises(ImutoolError, match="sample 5000 is bad"):
         formats.save_orientation(run.orientation, tmp_path / "failed.csv", ready=run.in_background())
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("mag", [True, False])
+def test_vqf_block_by_block_is_one_vqf_run(monkeypatch, mag):
+    """vqf's blocks feed one VQF object in pieces: the same as the vqf package's own updateBatch over the whole
+    recording (NaN rows passed as zeros, as the wrapper does), 9D and 6D."""
+    import numpy as np
+    import vqf
+
+    from imutool.fusion import vqf as vqf_module
+    rec, _ = simulate(n=5000, noise=0.002)
+    rec.acc[1200:1210] = np.nan
+    if not mag:
+        rec = dataclasses.replace(rec, mag=None, mag_time=None)
+    monkeypatch.setattr(vqf_module, "BLOCK", 777)
+    ori = fusion.fuse(rec, "vqf", frame="enu")
+    acc = np.where(np.isnan(rec.acc), 0.0, rec.acc)
+    dt = np.median(np.diff(rec.time))    # fuse()'s constant step for vqf
+    direct = vqf.VQF(dt).updateBatch(rec.gyr, acc, rec.mag if mag else None)["quat9D" if mag else "quat6D"]
+    assert np.array_equal(ori.quat, direct)
+    assert len(list(fusion.start(rec, "vqf"))) == -(-len(rec) // 777)

@@ -48,19 +48,51 @@ def _zeros_for_nan(values: np.ndarray) -> np.ndarray:
     return values
 
 
+#: samples per updateBatch call when a recording is fused block by block (``blocks``)
+BLOCK = 1 << 16
+
+
 def run(recording, params) -> np.ndarray:
+    dt, mag, options = _inputs(recording, params)
+    return vqf(recording.gyr, recording.acc, mag, dt, NATIVE, params["offline"], **options)
+
+
+def blocks(recording, params, out: np.ndarray):
+    """Algorithm.blocks: ``run``'s (N, 4) ENU quaternions into ``out``, BLOCK samples per updateBatch call
+    of one VQF object (which keeps its state between calls), yielding the rows done; the acausal offline
+    VQF needs the whole recording at once."""
+    if params["offline"]:
+        out[:] = run(recording, params)
+        yield len(out)
+        return
+    import vqf as _vqf
+
+    dt, mag, options = _inputs(recording, params)
+    gyr = _zeros_for_nan(arrays.vectors("gyr", recording.gyr))
+    acc = _zeros_for_nan(arrays.vectors("acc", recording.acc))
+    mag = None if mag is None else _zeros_for_nan(arrays.vectors("mag", mag))
+    filter_ = _vqf.VQF(dt, **options)
+    for a in range(0, len(gyr), BLOCK):
+        b = min(a + BLOCK, len(gyr))
+        result = filter_.updateBatch(gyr[a:b], acc[a:b], None if mag is None else mag[a:b])
+        out[a:b] = result["quat9D" if mag is not None else "quat6D"]
+        yield b
+
+
+def _inputs(recording, params) -> tuple:
+    """(constant dt s, held magnetometer or None, vqf options) of a Recording."""
     dt = float(np.median(arrays.timesteps(recording.time)))
-    mag = arrays.held_mag(recording)
     options = {"tauAcc": params["tau_acc"], "tauMag": params["tau_mag"],
                "motionBiasEstEnabled": params["motion_bias"], "restBiasEstEnabled": params["rest_bias"],
                "magDistRejectionEnabled": params["mag_rejection"]}
-    return vqf(recording.gyr, recording.acc, mag, dt, NATIVE, params["offline"], **options)
+    return dt, arrays.held_mag(recording), options
 
 
 ALGORITHM = Algorithm(
     name="vqf",
     doc="VQF (Laidig & Seel 2023): bias estimation and magnetic disturbance rejection (vqf package).",
     run=run,
+    blocks=blocks,
     frame=NATIVE,
     params={
         "tau_acc": Param(3.0, "accelerometer low-pass time constant, s", 0.0, 1000.0),
