@@ -76,3 +76,28 @@ def test_vqf_block_by_block_is_one_vqf_run(monkeypatch, mag):
     direct = vqf.VQF(dt).updateBatch(rec.gyr, acc, rec.mag if mag else None)["quat9D" if mag else "quat6D"]
     assert np.array_equal(ori.quat, direct)
     assert len(list(fusion.start(rec, "vqf"))) == -(-len(rec) // 777)
+
+
+@pytest.mark.parametrize("name, params", [("madgwick", {}), ("madgwick", {"variant": "xio", "zeta": 0.01}),
+                                          ("mahony", {"ki": 0.02}), ("madgwick", {"mag": False})])
+def test_madgwick_and_mahony_block_by_block_equal_one_call(monkeypatch, name, params):
+    """The kernels hand their unnormalised quaternion and bias/integral to the next call: block by block gives
+    the rows of one call bit for bit (NaN rows, a late first sample, 9D and 6D)."""
+    import numpy as np
+
+    from imutool.fusion import arrays, registry
+    rec, _ = simulate(n=5000, noise=0.002, bias=(0.01, -0.02, 0.005))
+    rec.acc[:2] = np.nan         # starts at sample 2
+    rec.acc[1200:1210] = np.nan
+    rec.gyr[3000:3003] = np.nan
+    params = dict(params)
+    if not params.pop("mag", True):
+        rec = dataclasses.replace(rec, mag=None, mag_time=None)
+    algo = registry.get(name)
+    values = algo.resolve(params)
+    whole = algo.run(rec, values)
+    monkeypatch.setattr(arrays, "BLOCK", 333)
+    out = np.full((len(rec), 4), 7.0)
+    counts = list(algo.blocks(rec, values, out))
+    assert counts[0] == 3 and counts[-1] == len(rec) and len(counts) == 2 + (len(rec) - 3) // 333
+    assert np.array_equal(out, whole, equal_nan=True)

@@ -238,7 +238,8 @@ static void release_args(FilterArgs *f) {
 }
 
 /* dt: a float (every sample's step) or an (n,) float64 array; state (3,) is required by the filters that keep
- * one (madgwick: gyro bias, mahony: integral). */
+ * one (madgwick: gyro bias, mahony: integral); a state of 7 also receives the unnormalised quaternion of the
+ * last update in state[3:7], which, given as q0 of the next call, continues the filter exactly. */
 static int filter_args(FilterArgs *f, PyObject *gyr, PyObject *acc, PyObject *mag, PyObject *dt, PyObject *q0,
                        PyObject *out, PyObject *state) {
     memset(f, 0, sizeof(*f));
@@ -258,7 +259,11 @@ static int filter_args(FilterArgs *f, PyObject *gyr, PyObject *acc, PyObject *ma
     if (get_array(q0, &f->q0, 4, 0, 0, "q0") < 0) goto fail;
     if (get_array(out, &f->out, f->n, 4, 1, "out") < 0) goto fail;
     f->has_state = state != NULL;
-    if (f->has_state && get_array(state, &f->state, 3, 0, 1, "state") < 0) goto fail;
+    if (f->has_state && get_array(state, &f->state, -1, 0, 1, "state") < 0) goto fail;
+    if (f->has_state && f->state.view.shape[0] != 3 && f->state.view.shape[0] != 7) {
+        PyErr_SetString(PyExc_ValueError, "state: expected float64 of shape (3,) or (7,)");
+        goto fail;
+    }
     return 0;
 fail:
     release_args(f);
@@ -279,7 +284,8 @@ PyDoc_STRVAR(madgwick_doc,
 "madgwick(gyr, acc, mag, dt, q0, out, beta, xio, zeta, bias) -> None | (name, index)\n\n"
 "Madgwick filter (earth frame NWU) over (N,3) float64 arrays; mag may be None (6D). dt s: a float or (N,),\n"
 "q0 (4,) initial [w,x,y,z], out (N,4) receives the orientation after each sample. xio: 1 = x-io code.\n"
-"zeta rad/s^2: gyro-bias drift gain; bias (3,) rad/s, updated in place.\n" BAD_DOC);
+"zeta rad/s^2: gyro-bias drift gain; bias (3,) rad/s, updated in place; a (7,) state also receives the\n"
+"unnormalised quaternion of the last update in [3:7] (q0 of the next call continues exactly).\n" BAD_DOC);
 
 static PyObject *py_madgwick(PyObject *self, PyObject *args) {
     PyObject *gyr, *acc, *mag, *dt, *q0, *out, *state;
@@ -311,6 +317,7 @@ static PyObject *py_madgwick(PyObject *self, PyObject *args) {
         memcpy(O + 4 * i, st.q, sizeof st.q);
     }
     S[0] = bias[0]; S[1] = bias[1]; S[2] = bias[2];
+    if (f.state.view.shape[0] == 7) memcpy(S + 3, st.p, sizeof st.p);
     Py_END_ALLOW_THREADS
     release_args(&f);
     return bad_result(bad, i);
@@ -348,6 +355,7 @@ static PyObject *py_mahony(PyObject *self, PyObject *args) {
         memcpy(O + 4 * i, st.q, sizeof st.q);
     }
     S[0] = integral[0]; S[1] = integral[1]; S[2] = integral[2];
+    if (f.state.view.shape[0] == 7) memcpy(S + 3, st.p, sizeof st.p);
     Py_END_ALLOW_THREADS
     release_args(&f);
     return bad_result(bad, i);

@@ -196,6 +196,36 @@ def run_kernel(kernel, gyr, acc, mag, dt, q0, start: int, *args) -> np.ndarray:
     return out
 
 
+#: samples per kernel call when a recording is fused block by block (``kernel_blocks``)
+BLOCK = 1 << 16
+
+
+def kernel_blocks(kernel, recording, out: np.ndarray, native: str, *args):
+    """Algorithm.blocks of a filter of _kernels (madgwick, mahony) over a Recording: :func:`run_kernel`'s rows
+    in the kernel's ``native`` frame written into ``out``, BLOCK samples per call, yielding the rows done.
+    The kernel's (7,) state carries its (3,) state (zeros at first) and its unnormalised quaternion from one
+    call to the next, so the rows are those of one call, bit for bit. ``args``: the kernel's parameters."""
+    gyr, acc, mag = recording.gyr, recording.acc, held_mag(recording)   # checked by Recording
+    dt = timesteps(recording.time)
+    n = len(gyr)
+    q0, start = start_quaternion(None, acc, mag, native, native)
+    out[:start] = np.nan
+    if start == n:
+        yield n
+        return
+    out[start] = q0
+    state = np.zeros(7)
+    state[3:] = q0
+    yield start + 1
+    for a in range(start + 1, n, BLOCK):
+        b = min(a + BLOCK, n)
+        bad = kernel(gyr[a:b], acc[a:b], None if mag is None else mag[a:b], dt[a:b], state[3:].copy(), out[a:b],
+                     *args, state)
+        if bad:
+            raise bad_value(bad[0], bad[1] + a, dt)
+        yield b
+
+
 def nan_rows(values) -> int:
     """Number of rows of ``values`` (N, k) holding a NaN."""
     if np.isfinite(values.sum()):     # the cheap test (inf is excluded before): no NaN at all

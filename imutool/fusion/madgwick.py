@@ -48,10 +48,18 @@ def run(recording, params) -> np.ndarray:
                     beta=params["beta"], variant=params["variant"], zeta=params["zeta"])
 
 
+def blocks(recording, params, out):
+    """Algorithm.blocks: ``run``'s rows into ``out``, a block at a time (the same numbers)."""
+    from imutool.fusion import _kernels
+    yield from arrays.kernel_blocks(_kernels.madgwick, recording, out, NATIVE, float(params["beta"]),
+                                    params["variant"] == "xio", float(params["zeta"]))
+
+
 ALGORITHM = Algorithm(
     name="madgwick",
     doc="Madgwick gradient-descent filter (2010 report; variant=xio: the x-io C code).",
     run=run,
+    blocks=blocks,
     frame=NATIVE,
     params={
         "beta": Param(0.1, "gain of the gradient step, rad/s", 0.0, 10.0),

@@ -39,10 +39,18 @@ def run(recording, params) -> np.ndarray:
                   kp=params["kp"], ki=params["ki"])
 
 
+def blocks(recording, params, out):
+    """Algorithm.blocks: ``run``'s rows into ``out``, a block at a time (the same numbers)."""
+    from imutool.fusion import _kernels
+    yield from arrays.kernel_blocks(_kernels.mahony, recording, out, NATIVE, float(params["kp"]),
+                                    float(params["ki"]))
+
+
 ALGORITHM = Algorithm(
     name="mahony",
     doc="Mahony explicit complementary filter with proportional and integral gains.",
     run=run,
+    blocks=blocks,
     frame=NATIVE,
     params={
         # the BROAD benchmark's best single setting (Laidig et al. 2021)
