@@ -270,6 +270,13 @@ fail:
     return -1;
 }
 
+/* A filter's (3,) state back into the caller's buffer, and with a (7,) buffer the unnormalised quaternion. */
+static void save_state(FilterArgs *f, const double v[3], const State *st) {
+    double *S = f->state.view.buf;
+    S[0] = v[0]; S[1] = v[1]; S[2] = v[2];
+    if (f->state.view.shape[0] == 7) memcpy(S + 3, st->p, sizeof st->p);
+}
+
 /* The kernels' result: None, or (array name, sample index) of the first bad value. */
 static PyObject *bad_result(int bad, Py_ssize_t index) {
     if (bad == BAD_NONE) Py_RETURN_NONE;
@@ -316,8 +323,7 @@ static PyObject *py_madgwick(PyObject *self, PyObject *args) {
         }
         memcpy(O + 4 * i, st.q, sizeof st.q);
     }
-    S[0] = bias[0]; S[1] = bias[1]; S[2] = bias[2];
-    if (f.state.view.shape[0] == 7) memcpy(S + 3, st.p, sizeof st.p);
+    save_state(&f, bias, &st);
     Py_END_ALLOW_THREADS
     release_args(&f);
     return bad_result(bad, i);
@@ -354,8 +360,7 @@ static PyObject *py_mahony(PyObject *self, PyObject *args) {
         }
         memcpy(O + 4 * i, st.q, sizeof st.q);
     }
-    S[0] = integral[0]; S[1] = integral[1]; S[2] = integral[2];
-    if (f.state.view.shape[0] == 7) memcpy(S + 3, st.p, sizeof st.p);
+    save_state(&f, integral, &st);
     Py_END_ALLOW_THREADS
     release_args(&f);
     return bad_result(bad, i);
