@@ -189,7 +189,7 @@ def save_calibration(calibration: Calibration, path, merge: bool = True) -> Cali
     from imutool.fileio import atomic_output
 
     path = os.fspath(path)
-    if merge and path != "-" and os.path.exists(path):
+    if merge and path != "-" and os.path.isfile(path):   # a regular file (or a link to one), not /dev/null
         calibration = calibration.merged_into(load_calibration(path))
     calibration = replace(calibration, created=_now())
     with atomic_output(path, "w") as stream:
