@@ -121,21 +121,85 @@ class Calibration:
         return "".join(parts)
 
 
-def load_calibration(path) -> Calibration:
-    """Read and validate a calibration YAML; errors name the file and the field."""
-    import yaml
+#: Hostile-input bounds (docs/decisions.md, "Hostile input"): a calibration file is a few KB of ~60 YAML
+#: nodes, 4 levels deep, with short strings and values of order 1 (matrices) to 1000 (offsets).
+MAX_FILE_BYTES = 1_000_000
+MAX_NODES = 10_000          # YAML nodes after alias expansion (an alias bomb expands exponentially)
+MAX_DEPTH = 20              # nested mappings/sequences
+MAX_STRING = 10_000         # characters in one scalar
+MAX_VALUE = 1e6             # |offset|, |matrix element|, field strength, noise values
 
+
+def load_calibration(path) -> Calibration:
+    """Read and validate a calibration YAML; errors name the file and the field.
+
+    Files over :data:`MAX_FILE_BYTES`, deeper than :data:`MAX_DEPTH`, expanding (through aliases) to more
+    than :data:`MAX_NODES` nodes or with a string over :data:`MAX_STRING` characters are refused before
+    they are built, in time linear in the file's size."""
     path = os.fspath(path)
     try:
-        with open(path, "r", encoding="utf-8") as stream:
-            doc = yaml.safe_load(stream)
+        with open(path, "rb") as stream:
+            data = stream.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ImutoolError(f"{path}: no such calibration file") from None
+    except OSError as exc:
+        raise ImutoolError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ImutoolError(f"{path}: larger than {MAX_FILE_BYTES // 1_000_000} MB, not a calibration file")
+    return from_dict(_parse_yaml(data, path), path)
+
+
+def _parse_yaml(data: bytes, source: str):
+    """The YAML document in ``data``, after a streaming check of its size, depth and aliases."""
+    import yaml
+
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    try:
+        text = data.decode("utf-8")
+        _check_events(yaml.parse(text, Loader=loader), source)
+        return yaml.load(text, Loader=loader)
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         where = getattr(exc, "problem_mark", None)
         line = f" (line {where.line + 1})" if where is not None else ""
-        raise ImutoolError(f"{path}: not valid YAML{line}") from None
-    return from_dict(doc, path)
+        raise ImutoolError(f"{source}: not valid YAML{line}") from None
+
+
+def _check_events(events, source: str) -> None:
+    """Refuse deep nesting, long strings and alias expansion beyond the bounds, from the parser's events
+    (no document is built: the cost is linear in the file, whatever its aliases would expand to)."""
+    import yaml
+
+    expanded = {}            # anchor -> node count of its (finished) node
+    open_nodes = []          # [node count so far, anchor] of each unfinished sequence/mapping
+
+    def finish(count, anchor, event):
+        if anchor is not None:
+            expanded[anchor] = count
+        if open_nodes:
+            open_nodes[-1][0] += count
+            if open_nodes[-1][0] > MAX_NODES:
+                raise ImutoolError(f"{source}: more than {MAX_NODES} YAML nodes after expanding aliases "
+                                   f"(line {event.start_mark.line + 1}), not a calibration file")
+
+    for event in events:
+        if isinstance(event, (yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+            open_nodes.append([1, event.anchor])
+            if len(open_nodes) > MAX_DEPTH:
+                raise ImutoolError(f"{source}: nested more than {MAX_DEPTH} levels deep "
+                                   f"(line {event.start_mark.line + 1}), not a calibration file")
+        elif isinstance(event, (yaml.SequenceEndEvent, yaml.MappingEndEvent)):
+            count, anchor = open_nodes.pop()
+            finish(count, anchor, event)
+        elif isinstance(event, yaml.ScalarEvent):
+            if len(event.value) > MAX_STRING:
+                raise ImutoolError(f"{source}: a value longer than {MAX_STRING} characters "
+                                   f"(line {event.start_mark.line + 1})")
+            finish(1, event.anchor, event)
+        elif isinstance(event, yaml.AliasEvent):
+            if event.anchor not in expanded:
+                raise ImutoolError(f"{source}: alias *{event.anchor} (line {event.start_mark.line + 1}) "
+                                   f"refers to no complete node before it")
+            finish(expanded[event.anchor], None, event)
 
 
 def from_dict(doc, source: str = "calibration") -> Calibration:
@@ -143,11 +207,11 @@ def from_dict(doc, source: str = "calibration") -> Calibration:
     if not isinstance(doc, dict):
         raise ImutoolError(f"{source}: not a calibration file (expected a YAML mapping)")
     if doc.get("format") != FORMAT:
-        raise ImutoolError(f"{source}: not an imutool calibration (format: {doc.get('format')!r}, "
+        raise ImutoolError(f"{source}: not an imutool calibration (format: {_short(doc.get('format'))}, "
                            f"expected {FORMAT!r})")
     version = doc.get("version")
     if not isinstance(version, int) or isinstance(version, bool):
-        raise ImutoolError(f"{source}: version must be an integer, got {version!r}")
+        raise ImutoolError(f"{source}: version must be an integer, got {_short(version)}")
     if version > VERSION:
         raise ImutoolError(f"{source}: calibration version {version} is from a newer imutool "
                            f"(this one reads version {VERSION}); upgrade imutool")
@@ -155,30 +219,55 @@ def from_dict(doc, source: str = "calibration") -> Calibration:
         raise ImutoolError(f"{source}: unknown calibration version {version}")
     if not any(name in doc for name in SECTIONS):
         raise ImutoolError(f"{source}: no accelerometer, gyroscope or magnetometer section")
-    cal = Calibration(sensor=dict(doc.get("sensor") or {}), created=_text(doc.get("created")))
+    _check_optional_parts(doc, source)
+    cal = Calibration(sensor=_mapping(doc, "sensor", source), created=_text(doc.get("created")))
     if "accelerometer" in doc:
         sec = _section(doc, "accelerometer", source)
         matrix = _array(sec, "matrix", (3, 3), source, "accelerometer")
         if np.linalg.det(matrix) <= 0:
             raise ImutoolError(f"{source}: accelerometer.matrix is singular or mirrors the axes (det <= 0)")
         cal.accelerometer = AccelCalibration(_array(sec, "offset", (3,), source, "accelerometer"), matrix,
-                                             str(sec.get("method", "six-pose")), dict(sec.get("quality") or {}))
+                                             _string(sec, "method", "six-pose", source, "accelerometer"),
+                                             _mapping(sec, "quality", source, "accelerometer"))
     if "gyroscope" in doc:
         sec = _section(doc, "gyroscope", source)
         cal.gyroscope = GyroCalibration(_array(sec, "offset", (3,), source, "gyroscope"),
-                                        dict(sec.get("quality") or {}))
+                                        _mapping(sec, "quality", source, "gyroscope"))
     if "magnetometer" in doc:
         sec = _section(doc, "magnetometer", source)
         soft = _array(sec, "soft_iron", (3, 3), source, "magnetometer")
         if np.any(np.linalg.eigvalsh((soft + soft.T) / 2) <= 0):
             raise ImutoolError(f"{source}: magnetometer.soft_iron is not positive definite")
-        strength = sec.get("field_strength")
-        if not isinstance(strength, (int, float)) or not np.isfinite(strength) or strength <= 0:
+        strength = _number(sec, "field_strength", source, "magnetometer", "a positive number of µT")
+        if strength <= 0:
             raise ImutoolError(f"{source}: magnetometer.field_strength must be a positive number of µT, "
                                f"got {strength!r}")
         cal.magnetometer = MagCalibration(_array(sec, "hard_iron", (3,), source, "magnetometer"), soft,
-                                          float(strength), dict(sec.get("quality") or {}))
+                                          strength, _mapping(sec, "quality", source, "magnetometer"))
     return cal
+
+
+def _check_optional_parts(doc, source) -> None:
+    """Validate the parts of the schema that are optional: gyroscope.matrix and the noise section."""
+    if isinstance(doc.get("gyroscope"), dict) and doc["gyroscope"].get("matrix") is not None:
+        matrix = _array(doc["gyroscope"], "matrix", (3, 3), source, "gyroscope")
+        if np.linalg.det(matrix) <= 0:
+            raise ImutoolError(f"{source}: gyroscope.matrix is singular or mirrors the axes (det <= 0)")
+    if doc.get("noise") is None:
+        return
+    noise = _section(doc, "noise", source)
+    for sensor in ("gyroscope", "accelerometer"):
+        if noise.get(sensor) is None:
+            continue
+        sec = _section(noise, sensor, source, "noise")
+        for key in ("noise_density", "random_walk", "bias_instability"):
+            if key in sec:
+                if np.any(_array(sec, key, (3,), source, f"noise.{sensor}") < 0):
+                    raise ImutoolError(f"{source}: noise.{sensor}.{key} must not be negative")
+    if noise.get("sample_rate") is not None:
+        if _number(noise, "sample_rate", source, "noise", "a positive number of Hz") <= 0:
+            raise ImutoolError(f"{source}: noise.sample_rate must be a positive number of Hz, "
+                               f"got {noise['sample_rate']!r}")
 
 
 def save_calibration(calibration: Calibration, path, merge: bool = True) -> Calibration:
@@ -197,25 +286,81 @@ def save_calibration(calibration: Calibration, path, merge: bool = True) -> Cali
     return calibration
 
 
-def _section(doc, name, source) -> dict:
+def _section(doc, name, source, parent=None) -> dict:
     sec = doc[name]
     if not isinstance(sec, dict):
-        raise ImutoolError(f"{source}: {name} must be a mapping")
+        raise ImutoolError(f"{source}: {_key(parent, name)} must be a mapping, got {_short(sec)}")
     return sec
 
 
+def _mapping(sec, key, source, name=None) -> dict:
+    """An optional free-form mapping (``sensor``, ``quality``): {} when absent."""
+    value = sec.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ImutoolError(f"{source}: {_key(name, key)} must be a mapping, got {_short(value)}")
+    return dict(value)
+
+
+def _string(sec, key, default, source, name) -> str:
+    value = sec.get(key, default)
+    if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+        raise ImutoolError(f"{source}: {name}.{key} must be text, got {_short(value)}")
+    return str(value)
+
+
+def _number(sec, key, source, name, what) -> float:
+    value = _float(sec.get(key))
+    if value is None or not abs(value) <= MAX_VALUE:
+        raise ImutoolError(f"{source}: {name}.{key} must be {what} (at most {MAX_VALUE:g}), "
+                           f"got {_short(sec.get(key))}")
+    return value
+
+
 def _array(sec, key, shape, source, name) -> np.ndarray:
+    """``sec[key]`` as a float array of ``shape``: nested lists of finite numbers of at most MAX_VALUE."""
     if key not in sec:
         raise ImutoolError(f"{source}: {name}.{key} is missing")
-    try:
-        value = np.array(sec[key], dtype=float)
-    except (TypeError, ValueError):
-        raise ImutoolError(f"{source}: {name}.{key} must be numbers, got {sec[key]!r}") from None
-    if value.shape != shape:
-        raise ImutoolError(f"{source}: {name}.{key} must have shape {shape}, got {value.shape}")
-    if not np.all(np.isfinite(value)):
-        raise ImutoolError(f"{source}: {name}.{key} contains a non-finite value")
-    return value
+    value = sec[key]
+    rows = value if len(shape) == 2 and isinstance(value, list) else [value]
+    width = shape[-1]
+    if (len(shape) == 2 and len(rows) != shape[0]) or not all(
+            isinstance(row, list) and len(row) == width for row in rows):
+        raise ImutoolError(f"{source}: {name}.{key} must have shape {shape}, got {_short(value)}")
+    numbers = [[_float(x) for x in row] for row in rows]
+    if any(x is None for row in numbers for x in row):
+        raise ImutoolError(f"{source}: {name}.{key} must be numbers, got {_short(value)}")
+    bad = [x for row in numbers for x in row if not abs(x) <= MAX_VALUE]   # also NaN
+    if bad:
+        raise ImutoolError(f"{source}: {name}.{key} contains a non-finite value or one beyond "
+                           f"±{MAX_VALUE:g} ({bad[0]!r})")
+    return np.array(numbers if len(shape) == 2 else numbers[0], dtype=float)
+
+
+def _float(x) -> float | None:
+    """A YAML number as a float (inf for an int beyond float range); also text such as '1e-3', which
+    YAML 1.1 reads as a string (no dot); None for anything else."""
+    if isinstance(x, bool):
+        return None
+    if isinstance(x, int):
+        return float(x) if abs(x) < 2 ** 1023 else float("inf")
+    if isinstance(x, (float, str)):
+        try:
+            return float(x)
+        except ValueError:
+            return None
+    return None
+
+
+def _key(parent, key) -> str:
+    return key if parent is None else f"{parent}.{key}"
+
+
+def _short(value, limit: int = 60) -> str:
+    """repr of a YAML value for an error message, cut to ``limit`` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _list(array) -> list:
