@@ -37,12 +37,34 @@ def _check_time(name: str, time: np.ndarray) -> None:
             f"Recording.{name}: time goes backwards at sample {i} ({time[i - 1]:.9g} s -> {time[i]:.9g} s)")
 
 
-def _check_values(name: str, values: np.ndarray) -> None:
-    if np.isfinite(values.sum()):     # no inf (and no NaN): the cheap test, a sum without a temporary
+#: |value| beyond any sensor's range, per quantity in imutool's units (docs/decisions.md, "Hostile input").
+#: Generous on purpose: the check is for corrupt numbers (1e165), not for a wrong unit option.
+#: acc: shock accelerometers reach ±2000 g (≈ 2e4 m/s²); 1e5 m/s² ≈ 10,000 g.
+#: gyr: MEMS gyroscopes reach ±35 rad/s (2000 °/s), a few ±70; 1e4 rad/s still admits a deg/s log read as rad/s.
+#: mag: sensors reach ±1600 µT (16 G); 1e5 µT admits raw QMC5883L/HMC5883L counts (≤ 32768).
+#: temperature: die temperatures are -40…125 °C; 1000 °C.
+VALUE_LIMITS = {"acc": 1e5, "gyr": 1e4, "mag": 1e5, "temperature": 1e3}
+_UNITS = {"acc": "m/s²", "gyr": "rad/s", "mag": "µT", "temperature": "°C"}
+_COLUMNS = {"acc": ("ax", "ay", "az"), "gyr": ("gx", "gy", "gz"), "mag": ("mx", "my", "mz")}
+
+
+def _check_values(name: str, values: np.ndarray, time: np.ndarray) -> None:
+    """No ±inf, and |value| <= VALUE_LIMITS[name] (NaN, a missing sample, passes); the error names the
+    sample, its time and the column."""
+    limit = VALUE_LIMITS[name]
+    if values.size == 0:
         return
-    bad = np.argwhere(np.isinf(values))
-    if bad.size:
-        raise ImutoolError(f"Recording.{name}: infinite value at sample {bad[0][0]} (use NaN for a missing sample)")
+    high, low = np.fmax.reduce(values, axis=None), np.fmin.reduce(values, axis=None)   # NaN ignored
+    if not (high > limit or low < -limit):      # the cheap test, no (N, 3) temporary
+        return
+    bad = np.argwhere(np.abs(values) > limit)[0]
+    row, value = int(bad[0]), float(values[tuple(bad)])
+    column = f" column {_COLUMNS[name][bad[1]]}" if name in _COLUMNS else ""
+    where = f"at sample {row}{column} (t = {time[row]:.9g} s)"
+    if np.isinf(value):
+        raise ImutoolError(f"Recording.{name}: infinite value {where} (use NaN for a missing sample)")
+    raise ImutoolError(f"Recording.{name}: value {value:.6g} {where} is beyond ±{limit:g} {_UNITS[name]}, "
+                       f"the range of any sensor")
 
 
 @dataclass(eq=False)
@@ -70,8 +92,9 @@ class Recording:
         for name in ("acc", "gyr"):
             if len(getattr(self, name)) != n:
                 raise ImutoolError(f"Recording.{name}: {len(getattr(self, name))} samples but time has {n}")
-            _check_values(name, getattr(self, name))
         _check_time("time", self.time)
+        for name in ("acc", "gyr"):
+            _check_values(name, getattr(self, name), self.time)
         if (self.mag is None) != (self.mag_time is None):
             raise ImutoolError("Recording: mag and mag_time must be given together")
         if self.mag is not None:
@@ -81,12 +104,12 @@ class Recording:
                 raise ImutoolError(
                     f"Recording.mag: {len(self.mag)} samples but mag_time has {len(self.mag_time)}")
             _check_time("mag_time", self.mag_time)
-            _check_values("mag", self.mag)
+            _check_values("mag", self.mag, self.mag_time)
         if self.temperature is not None:
             self.temperature = _as_array("temperature", self.temperature, None)
             if len(self.temperature) != n:
                 raise ImutoolError(f"Recording.temperature: {len(self.temperature)} samples but time has {n}")
-            _check_values("temperature", self.temperature)
+            _check_values("temperature", self.temperature, self.time)
         self.meta = dict(self.meta or {})
 
     def __len__(self) -> int:
