@@ -204,7 +204,11 @@ class _Table:
         self.name, self.wanted = name, wanted
         self.reader = _Lines(stream, name)
         self.comments, self.header_line, text = self.reader.header()
-        self.delimiter, self.fields = _split_header(text)
+        try:
+            self.delimiter, self.fields = _split_header(text)
+        except _pycsv.Error:     # a bare CR inside the header line
+            raise ImutoolError(f"{name} line {self.header_line}: a carriage return inside the header line "
+                               f"(old Mac CR line ends?)") from None
         if _looks_numeric(self.fields):
             raise ImutoolError(f"{name} line {self.header_line}: no header row (expected {','.join(wanted)}, "
                                f"found numbers: {_shown([text[:60]])})")
