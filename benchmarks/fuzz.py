@@ -479,8 +479,8 @@ def worker(deep: bool) -> None:
     parsers = {"serial:text": TextParser, "serial:witmotion": WitMotionParser, "serial:motioncal": MotionCalParser}
     answers = os.fdopen(os.dup(1), "w", buffering=1)   # the answers' channel; a library's print goes to stderr
     os.dup2(2, 1)
-    vm = _status("VmSize")
-    resource.setrlimit(resource.RLIMIT_AS, (vm + 1536 * 2 ** 20, resource.RLIM_INFINITY))
+    if "asan" not in os.environ.get("LD_PRELOAD", ""):     # ASan reserves terabytes of address space
+        resource.setrlimit(resource.RLIMIT_AS, (_status("VmSize") + 1536 * 2 ** 20, resource.RLIM_INFINITY))
     for line in sys.stdin:
         job = json.loads(line)
         _reset_peak()
