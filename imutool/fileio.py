@@ -132,6 +132,51 @@ def _write_error(path: str, exc: OSError) -> ImutoolError:
     return ImutoolError(f"{path}: cannot write ({exc.strerror or exc})")
 
 
+class InPlaceWriter:
+    """A binary file written in place (streaming recorders: a killed process leaves what it wrote), whose
+    write errors (disk full, I/O error) are :class:`ImutoolError` naming the file."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+        try:
+            self._raw = open(self.path, "wb")
+        except OSError as exc:
+            raise _write_error(self.path, exc) from None
+
+    def _guarded(self, call, *args):
+        try:
+            return call(*args)
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise _write_error(self.path, exc) from None
+
+    def write(self, data) -> int:
+        return self._guarded(self._raw.write, data)
+
+    def flush(self) -> None:
+        self._guarded(self._raw.flush)
+
+    def close(self) -> None:
+        self._guarded(self._raw.close)
+
+    def tell(self) -> int:
+        return self._raw.tell()
+
+    def seekable(self) -> bool:
+        return False
+
+    def writable(self) -> bool:
+        return True
+
+    def fileno(self) -> int:
+        return self._raw.fileno()
+
+    @property
+    def closed(self) -> bool:
+        return self._raw.closed
+
+
 def open_input(path, mode: str = "rb"):
     """Open ``path`` for reading; ``"-"`` is stdin, and an open stream is itself (neither closed by the
     caller's ``with``)."""

@@ -331,7 +331,7 @@ def test_failed_write_leaves_no_file(tmp_path, monkeypatch):
         raise OSError(28, "No space left on device")
     monkeypatch.setattr(_csvformat, "format_rows", explode)
     (tmp_path / "keep.csv").write_text("old content")
-    with pytest.raises(OSError):
+    with pytest.raises(ImutoolError, match=r"keep.csv: cannot write \(No space left on device\)"):
         csvformat.write(random_recording(200), tmp_path / "keep.csv")
     assert (tmp_path / "keep.csv").read_text() == "old content"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.csv"]

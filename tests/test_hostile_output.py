@@ -207,3 +207,36 @@ def test_disk_full_through_the_cli_is_one_line_naming_the_file(imutool, tmp_path
 def test_output_into_a_missing_directory_is_one_line(imutool, tmp_path):
     proc = imutool("convert", STATIC_CSV, tmp_path / "no" / "such" / "out.csv")
     _one_line_error(proc, "does not exist")
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 64 KiB tmpfs mounted in tmp_path (needs root and mount rights; skips otherwise)."""
+    import subprocess
+    mount = tmp_path / "small"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_disk_full_on_a_real_file_system_keeps_the_old_file(imutool, full_disk):
+    """The temporary file beside the output fills the disk: the error names the output, the old file is
+    untouched and no temporary is left."""
+    out = full_disk / "out.csv"
+    out.write_text("old")
+    for args in (("convert", STATIC_CSV, out), ("fuse", FIGURE8, "-o", out),
+                 ("simulate", "figure8", "-o", out, "--duration", "60")):
+        _one_line_error(imutool(*args), f"{out}: cannot write (No space left on device)")
+        assert out.read_text() == "old"
+        assert sorted(p.name for p in full_disk.iterdir()) == ["out.csv"]
+
+
+def test_disk_full_while_recording_names_the_file(imutool, tmp_path, full_disk):
+    capture = tmp_path / "capture.txt"
+    rows = "".join(f"{i * 0.01:.2f},0.01,-0.02,9.81,0.001,0.002,-0.003,20.5,-3.1,40.2\n" for i in range(20000))
+    capture.write_text("time,ax,ay,az,gx,gy,gz,mx,my,mz\n" + rows)
+    out = full_disk / "rec.csv"
+    _one_line_error(imutool("record", "--port", capture, "-o", out), f"{out}: cannot write (No space left on device)")

@@ -27,7 +27,7 @@ import numpy as np
 
 from imutool import units
 from imutool.errors import ImutoolError
-from imutool.fileio import atomic_output, open_input
+from imutool.fileio import InPlaceWriter, atomic_output, open_input
 from imutool.formats import _csvformat
 from imutool.orientation import Orientation
 from imutool.recording import Recording
@@ -616,7 +616,7 @@ class RecordingWriter:
             import sys
             self._stream, self._owned = sys.stdout.buffer, False
         else:
-            self._stream, self._owned = open(dest, "wb"), True
+            self._stream, self._owned = InPlaceWriter(dest), True
         self._pending = None
         self._stream.write(",".join(self.names).encode() + b"\n")
         self._stream.flush()
