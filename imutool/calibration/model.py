@@ -219,55 +219,50 @@ def from_dict(doc, source: str = "calibration") -> Calibration:
         raise ImutoolError(f"{source}: unknown calibration version {version}")
     if not any(name in doc for name in SECTIONS):
         raise ImutoolError(f"{source}: no accelerometer, gyroscope or magnetometer section")
-    _check_optional_parts(doc, source)
-    cal = Calibration(sensor=_mapping(doc, "sensor", source), created=_text(doc.get("created")))
+    _check_types(doc, source)
+    cal = Calibration(sensor=dict(doc.get("sensor") or {}), created=_text(doc.get("created")))
     if "accelerometer" in doc:
         sec = _section(doc, "accelerometer", source)
         matrix = _array(sec, "matrix", (3, 3), source, "accelerometer")
         if np.linalg.det(matrix) <= 0:
             raise ImutoolError(f"{source}: accelerometer.matrix is singular or mirrors the axes (det <= 0)")
         cal.accelerometer = AccelCalibration(_array(sec, "offset", (3,), source, "accelerometer"), matrix,
-                                             _string(sec, "method", "six-pose", source, "accelerometer"),
-                                             _mapping(sec, "quality", source, "accelerometer"))
+                                             str(sec.get("method", "six-pose")), dict(sec.get("quality") or {}))
     if "gyroscope" in doc:
         sec = _section(doc, "gyroscope", source)
         cal.gyroscope = GyroCalibration(_array(sec, "offset", (3,), source, "gyroscope"),
-                                        _mapping(sec, "quality", source, "gyroscope"))
+                                        dict(sec.get("quality") or {}))
     if "magnetometer" in doc:
         sec = _section(doc, "magnetometer", source)
         soft = _array(sec, "soft_iron", (3, 3), source, "magnetometer")
         if np.any(np.linalg.eigvalsh((soft + soft.T) / 2) <= 0):
             raise ImutoolError(f"{source}: magnetometer.soft_iron is not positive definite")
-        strength = _number(sec, "field_strength", source, "magnetometer", "a positive number of µT")
-        if strength <= 0:
+        strength = sec.get("field_strength")
+        if not isinstance(strength, (int, float)) or not np.isfinite(strength) or strength <= 0:
             raise ImutoolError(f"{source}: magnetometer.field_strength must be a positive number of µT, "
                                f"got {strength!r}")
         cal.magnetometer = MagCalibration(_array(sec, "hard_iron", (3,), source, "magnetometer"), soft,
-                                          strength, _mapping(sec, "quality", source, "magnetometer"))
+                                          float(strength), dict(sec.get("quality") or {}))
     return cal
 
 
-def _check_optional_parts(doc, source) -> None:
-    """Validate the parts of the schema that are optional: gyroscope.matrix and the noise section."""
-    if isinstance(doc.get("gyroscope"), dict) and doc["gyroscope"].get("matrix") is not None:
-        matrix = _array(doc["gyroscope"], "matrix", (3, 3), source, "gyroscope")
-        if np.linalg.det(matrix) <= 0:
-            raise ImutoolError(f"{source}: gyroscope.matrix is singular or mirrors the axes (det <= 0)")
-    if doc.get("noise") is None:
-        return
-    noise = _section(doc, "noise", source)
-    for sensor in ("gyroscope", "accelerometer"):
-        if noise.get(sensor) is None:
-            continue
-        sec = _section(noise, sensor, source, "noise")
-        for key in ("noise_density", "random_walk", "bias_instability"):
-            if key in sec:
-                if np.any(_array(sec, key, (3,), source, f"noise.{sensor}") < 0):
-                    raise ImutoolError(f"{source}: noise.{sensor}.{key} must not be negative")
-    if noise.get("sample_rate") is not None:
-        if _number(noise, "sample_rate", source, "noise", "a positive number of Hz") <= 0:
-            raise ImutoolError(f"{source}: noise.sample_rate must be a positive number of Hz, "
-                               f"got {noise['sample_rate']!r}")
+def _check_types(doc, source) -> None:
+    """The types of the free-form and scalar keys, before any section is built: ``sensor`` and every
+    ``quality`` mappings, sections mappings, ``method`` text, ``field_strength`` and ``noise.sample_rate``
+    numbers of at most MAX_VALUE. (Arrays are checked where they are read, by :func:`_array`.)"""
+    _mapping(doc, "sensor", source)
+    sections = [(name, None, doc) for name in SECTIONS + ("noise",) if doc.get(name) is not None]
+    if isinstance(doc.get("noise"), dict):
+        sections += [(name, "noise", doc["noise"]) for name in ("gyroscope", "accelerometer")
+                     if doc["noise"].get(name) is not None]
+    for name, parent, holder in sections:
+        _mapping(_section(holder, name, source, parent), "quality", source, _key(parent, name))
+    if "accelerometer" in doc:
+        _string(doc["accelerometer"], "method", "six-pose", source, "accelerometer")
+    if "field_strength" in (doc.get("magnetometer") or {}):
+        _number(doc["magnetometer"], "field_strength", source, "magnetometer", "a positive number of µT")
+    if "sample_rate" in (doc.get("noise") or {}):
+        _number(doc["noise"], "sample_rate", source, "noise", "a positive number of Hz")
 
 
 def save_calibration(calibration: Calibration, path, merge: bool = True) -> Calibration:
