@@ -246,6 +246,22 @@ def from_dict(doc, source: str = "calibration") -> Calibration:
     return cal
 
 
+def save_calibration(calibration: Calibration, path, merge: bool = True) -> Calibration:
+    """Write atomically; with ``merge`` keep the sections of an existing file that ``calibration`` lacks.
+
+    Returns what was written. An existing file that does not validate is an error (it is not overwritten).
+    """
+    from imutool.fileio import atomic_output
+
+    path = os.fspath(path)
+    if merge and path != "-" and os.path.isfile(path):   # a regular file (or a link to one), not /dev/null
+        calibration = calibration.merged_into(load_calibration(path))
+    calibration = replace(calibration, created=_now())
+    with atomic_output(path, "w") as stream:
+        stream.write(calibration.to_yaml())
+    return calibration
+
+
 def _check_types(doc, source) -> None:
     """The types of the free-form and scalar keys, before any section is built: ``sensor`` and every
     ``quality`` mappings, sections mappings, ``method`` text, ``field_strength`` and ``noise.sample_rate``
@@ -263,22 +279,6 @@ def _check_types(doc, source) -> None:
         _number(doc["magnetometer"], "field_strength", source, "magnetometer", "a positive number of µT")
     if "sample_rate" in (doc.get("noise") or {}):
         _number(doc["noise"], "sample_rate", source, "noise", "a positive number of Hz")
-
-
-def save_calibration(calibration: Calibration, path, merge: bool = True) -> Calibration:
-    """Write atomically; with ``merge`` keep the sections of an existing file that ``calibration`` lacks.
-
-    Returns what was written. An existing file that does not validate is an error (it is not overwritten).
-    """
-    from imutool.fileio import atomic_output
-
-    path = os.fspath(path)
-    if merge and path != "-" and os.path.isfile(path):   # a regular file (or a link to one), not /dev/null
-        calibration = calibration.merged_into(load_calibration(path))
-    calibration = replace(calibration, created=_now())
-    with atomic_output(path, "w") as stream:
-        stream.write(calibration.to_yaml())
-    return calibration
 
 
 def _section(doc, name, source, parent=None) -> dict:
