@@ -34,7 +34,7 @@ import zlib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "realdata"
+SHARED = Path(os.environ.get("IMUTOOL_REALDATA", ROOT.parent / "shared" / "realdata"))
 TIME_LIMIT = 10.0
 RSS_LIMIT = 500 * 2 ** 20
 
@@ -498,11 +498,16 @@ def worker(deep: bool) -> None:
                 elif job["kind"] == "calibration":
                     load_calibration(job["path"])
                 else:
-                    parser = parsers[job["kind"]]()
                     data = Path(job["path"]).read_bytes()
+                    parser = parsers[job["kind"]]()
                     for k in range(0, len(data), 257):      # fed in odd pieces, as a port delivers them
                         parser.feed(data[k:k + 257])
                     parser.flush()
+                    if hasattr(parser, "feed_block"):      # the array path, where a parser has one
+                        parser = parsers[job["kind"]]()
+                        for k in range(0, len(data), 257):
+                            parser.feed_block(data[k:k + 257])
+                        parser.flush_block()
             except ImutoolError as exc:
                 one_line = "\n" not in str(exc) and str(exc).strip()
                 result = {"outcome": "clean" if one_line else "traceback",

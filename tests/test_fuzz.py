@@ -240,6 +240,11 @@ def test_serial_parsers_never_raise(parser_and_stream, data, piece):
     for sample in samples:
         assert len(sample.acc) == 3 and len(sample.gyr) == 3
         assert sample.mag is None or len(sample.mag) == 3
+    if hasattr(parser, "feed_block"):             # the array path of the same parsers, where there is one
+        parser = make()
+        blocks = [parser.feed_block(noisy[k:k + piece]) for k in range(0, len(noisy), piece)]
+        blocks.append(parser.flush_block())
+        assert sum(len(block) for block in blocks) == len(samples)
 
 
 # --- the command line ---------------------------------------------------------------------------------
