@@ -187,7 +187,8 @@ def mutate_csv(data: bytes, rng: random.Random) -> tuple[bytes, str]:
         lines[i] = lines[i].replace(b",", sep)
         what = f"row {i}: separator {sep!r}"
     else:
-        lines[0] = lines[0].replace(rng.choice(lines[0].split(b",") or [b"x"]), rng.choice([b"", b"time", b"ax", b"x"]), 1)
+        name = rng.choice(lines[0].split(b",") or [b"x"])
+        lines[0] = lines[0].replace(name, rng.choice([b"", b"time", b"ax", b"x"]), 1)
         what = "header name"
     return b"\n".join(lines), "csv: " + what
 
@@ -371,8 +372,9 @@ def mutate_mcap(data: bytes, rng: random.Random) -> tuple[bytes, str]:
                     inner[j] = (iop, body[:at] + struct.pack("<d", value) + body[at + 8:])
                 keep_crc = rng.random() < 0.5
                 records[k] = (6, _chunk_body(start, end, compression, join_records(inner, inner=True), keep_crc))
-                return join_records(records), (f"mcap: chunk {k} inner record {j} "
-                                               f"({OP_NAMES.get(iop, iop)}) {action}, crc {'kept' if keep_crc else '0'}")
+                crc = "kept" if keep_crc else "0"
+                return join_records(records), (f"mcap: chunk {k} inner record {j} ({OP_NAMES.get(iop, iop)}) "
+                                               f"{action}, crc {crc}")
     if op == 7:
         opcode, body = records[i]
         if body:
@@ -654,7 +656,8 @@ def main() -> None:
                 listed.setdefault(outcome, []).append((job, result))
                 if args.save:
                     os.makedirs(args.save, exist_ok=True)
-                    Path(args.save, f"{outcome.replace(' ', '-')}-{job['index']}{job['suffix']}").write_bytes(job["data"])
+                    name = f"{outcome.replace(' ', '-')}-{job['index']}{job['suffix']}"
+                    Path(args.save, name).write_bytes(job["data"])
             if args.only is not None:
                 print(json.dumps(result), job["seed"], job["mutation"])
             if not _submit(w, pending, seeds, args.seed):

@@ -10,6 +10,8 @@ import pytest
 from imutool.calibration.model import load_calibration
 from imutool.errors import ImutoolError
 
+from hostile_support import assert_one_line_error
+
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_data"
 GOOD = (SAMPLES / "figure8-calibration.yaml").read_text()
 
@@ -63,7 +65,7 @@ HOSTILE = {
 
 
 @pytest.mark.parametrize("name", sorted(HOSTILE))
-def test_loader_refuses_with_a_named_one_line_error(tmp_path, name):
+def test_loader_refuses_with_a_namedassert_one_line_error(tmp_path, name):
     text, fragment = HOSTILE[name]
     path = tmp_path / "cal.yaml"
     path.write_text(text)
@@ -109,23 +111,15 @@ def test_good_file_still_loads():
 CLI_CASES = ["alias bomb", "nested 1000 deep", "quality 5", "sensor abc", "soft iron 1e308"]
 
 
-def _one_line_error(proc, *fragments):
-    assert proc.returncode == 1, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("imutool: error: "), proc.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-
-
 @pytest.mark.parametrize("name", CLI_CASES)
 def test_commands_reading_a_calibration_fail_in_one_line(imutool, tmp_path, name):
     text, fragment = HOSTILE[name]
     cal = tmp_path / "cal.yaml"
     cal.write_text(text)
-    _one_line_error(imutool("fuse", SAMPLES / "figure8.mcap", "-c", cal, "-o", tmp_path / "o.csv",
-                            timeout=60), str(cal), fragment)
-    _one_line_error(imutool("export", cal, "--to", "c-header", timeout=60), str(cal), fragment)
-    _one_line_error(imutool("calibrate", "gyro", SAMPLES / "static.csv", "-o", cal, timeout=60),
-                    str(cal), fragment)
+    assert_one_line_error(imutool("fuse", SAMPLES / "figure8.mcap", "-c", cal, "-o", tmp_path / "o.csv",
+                          timeout=60), str(cal), fragment)
+    assert_one_line_error(imutool("export", cal, "--to", "c-header", timeout=60), str(cal), fragment)
+    assert_one_line_error(imutool("calibrate", "gyro", SAMPLES / "static.csv", "-o", cal, timeout=60),
+                          str(cal), fragment)
     assert cal.read_text() == text                     # the file that did not validate is not overwritten
     assert not (tmp_path / "o.csv").exists()

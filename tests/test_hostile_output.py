@@ -15,6 +15,8 @@ import pytest
 from imutool.errors import ImutoolError
 from imutool.fileio import atomic_output
 
+from hostile_support import assert_one_line_error
+
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_data"
 STATIC_CSV = SAMPLES / "static.csv"
 FIGURE8 = SAMPLES / "figure8.mcap"
@@ -143,14 +145,6 @@ def test_directory_as_output_is_one_error(tmp_path):
 
 # --- through the command line -----------------------------------------------------------------------
 
-def _one_line_error(proc, *fragments):
-    assert proc.returncode == 1, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("imutool: error: "), proc.stderr
-    assert "Traceback" not in proc.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-
 
 def test_fuse_onto_a_device_node_keeps_the_node(imutool, tmp_path):
     null = _private_device(tmp_path, "null", 3)
@@ -199,14 +193,14 @@ def test_calibrate_through_a_symlink_merges_the_target(imutool, tmp_path):
 def test_disk_full_through_the_cli_is_one_line_naming_the_file(imutool, tmp_path):
     full = _private_device(tmp_path, "full", 7)
     proc = imutool("convert", STATIC_CSV, full, "--format", "csv")
-    _one_line_error(proc, str(full), "No space left on device")
+    assert_one_line_error(proc, str(full), "No space left on device")
     proc = imutool("fuse", FIGURE8, "-o", full, "--format", "csv")
-    _one_line_error(proc, str(full), "No space left on device")
+    assert_one_line_error(proc, str(full), "No space left on device")
 
 
 def test_output_into_a_missing_directory_is_one_line(imutool, tmp_path):
     proc = imutool("convert", STATIC_CSV, tmp_path / "no" / "such" / "out.csv")
-    _one_line_error(proc, "does not exist")
+    assert_one_line_error(proc, "does not exist")
 
 
 @pytest.fixture
@@ -229,7 +223,7 @@ def test_disk_full_on_a_real_file_system_keeps_the_old_file(imutool, full_disk):
     out.write_text("old")
     for args in (("convert", STATIC_CSV, out), ("fuse", FIGURE8, "-o", out),
                  ("simulate", "figure8", "-o", out, "--duration", "60")):
-        _one_line_error(imutool(*args), f"{out}: cannot write (No space left on device)")
+        assert_one_line_error(imutool(*args), f"{out}: cannot write (No space left on device)")
         assert out.read_text() == "old"
         assert sorted(p.name for p in full_disk.iterdir()) == ["out.csv"]
 
@@ -239,4 +233,5 @@ def test_disk_full_while_recording_names_the_file(imutool, tmp_path, full_disk):
     rows = "".join(f"{i * 0.01:.2f},0.01,-0.02,9.81,0.001,0.002,-0.003,20.5,-3.1,40.2\n" for i in range(20000))
     capture.write_text("time,ax,ay,az,gx,gy,gz,mx,my,mz\n" + rows)
     out = full_disk / "rec.csv"
-    _one_line_error(imutool("record", "--port", capture, "-o", out), f"{out}: cannot write (No space left on device)")
+    assert_one_line_error(imutool("record", "--port", capture, "-o", out),
+                          f"{out}: cannot write (No space left on device)")

@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import imutool
 from imutool.errors import ImutoolError
-from imutool.formats import mcap
+from imutool.formats import load, mcap
 from imutool.recording import Recording
+
+from hostile_support import assert_one_line_error
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_data"
 G = 9.80665
@@ -64,14 +65,6 @@ def test_the_largest_real_ranges_pass():
     assert len(_recording(acc=nan, gyr=nan, mag=nan)) == n    # missing samples are not out of range
 
 
-def _one_line_error(proc, *fragments):
-    assert proc.returncode == 1, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("imutool: error: "), proc.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-
-
 @pytest.mark.parametrize("value", [1e165, 1e100])
 def test_calibrate_mag_with_a_corrupt_csv_value_is_one_line(imutool, tmp_path, value):
     good = tmp_path / "good.csv"
@@ -84,8 +77,8 @@ def test_calibrate_mag_with_a_corrupt_csv_value_is_one_line(imutool, tmp_path, v
     lines[with_mag[10]] = ",".join(fields)
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join(lines) + "\n")
-    _one_line_error(imutool("calibrate", "mag", bad, "-o", tmp_path / "cal.yaml"),
-                    str(bad), "Recording.mag", "sample 10 column my")
+    assert_one_line_error(imutool("calibrate", "mag", bad, "-o", tmp_path / "cal.yaml"),
+                          str(bad), "Recording.mag", "sample 10 column my")
     assert not (tmp_path / "cal.yaml").exists()
 
 
@@ -93,13 +86,10 @@ def test_calibrate_mag_with_a_corrupt_csv_value_is_one_line(imutool, tmp_path, v
 def test_calibrate_mag_with_a_corrupt_mcap_value_is_one_line(imutool, tmp_path, value):
     """The corrupt value is put into a validated Recording's array after construction, so the real MCAP
     writer stores it (as tesla) and the reader meets it."""
-    rec = imutool_load(SAMPLES / "mag-dance.mcap")
+    rec = load(SAMPLES / "mag-dance.mcap")
     rec.mag[10, 1] = value
     bad = tmp_path / "bad.mcap"
     mcap.write(rec, bad)
-    _one_line_error(imutool("calibrate", "mag", bad, "-o", tmp_path / "cal.yaml"),
-                    str(bad), "Recording.mag", "sample 10 column my")
+    assert_one_line_error(imutool("calibrate", "mag", bad, "-o", tmp_path / "cal.yaml"),
+                          str(bad), "Recording.mag", "sample 10 column my")
 
-
-def imutool_load(path):
-    return imutool.load(path)
