@@ -673,7 +673,15 @@ def main() -> None:
     log.close()
     errors = Path(log_path).read_text(errors="replace")
     sanitizer = errors.count("ERROR: AddressSanitizer") + errors.count("runtime error:")
-    print(f"\nworkers' stderr: {log_path} ({len(errors.splitlines())} lines, {sanitizer} sanitizer reports)")
+    for k in range(args.workers):
+        for suffix in {s["suffix"] for s in seeds} | {".bin"}:
+            Path(directory, f"input{k}{suffix}").unlink(missing_ok=True)
+    if errors.strip():
+        print(f"\nworkers' stderr: {log_path} ({len(errors.splitlines())} lines, {sanitizer} sanitizer reports)")
+    else:
+        print("\nworkers' stderr: empty (0 sanitizer reports)")
+        Path(log_path).unlink()
+        os.rmdir(directory)
 
 
 def _submit(w, pending, seeds, seed) -> bool:
