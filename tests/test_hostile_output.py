@@ -7,6 +7,7 @@ touched); they need root and skip otherwise.
 
 import os
 import stat
+import subprocess
 import threading
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 from imutool.errors import ImutoolError
 from imutool.fileio import atomic_output
 
+from conftest import imutool_command
 from hostile_support import assert_one_line_error
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_data"
@@ -163,6 +165,21 @@ def test_convert_into_a_fifo_delivers_the_whole_file(imutool, tmp_path, fifo):
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
 
 
+def test_fd_link_onto_a_redirected_file_writes_through_it(imutool, tmp_path):
+    """-o /proc/self/fd/1 with stdout redirected to a file: the caller's open file gets the bytes (it is
+    not replaced behind the shell's back, which would leave the redirection writing to a deleted inode)."""
+    reference = tmp_path / "reference.csv"
+    imutool("convert", STATIC_CSV, reference, check=True)
+    out = tmp_path / "out.csv"
+    with open(out, "wb") as stdout:
+        inode = os.fstat(stdout.fileno()).st_ino
+        proc = subprocess.run(imutool_command() + ["convert", str(STATIC_CSV), "/proc/self/fd/1", "--format",
+                                                   "csv"], stdout=stdout, stderr=subprocess.PIPE, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+    assert out.read_bytes() == reference.read_bytes()
+    assert os.stat(out).st_ino == inode
+
+
 def test_convert_through_a_symlink(imutool, tmp_path):
     target = tmp_path / "real.mcap"
     target.write_bytes(b"old")
@@ -206,7 +223,6 @@ def test_output_into_a_missing_directory_is_one_line(imutool, tmp_path):
 @pytest.fixture
 def full_disk(tmp_path):
     """A 64 KiB tmpfs mounted in tmp_path (needs root and mount rights; skips otherwise)."""
-    import subprocess
     mount = tmp_path / "small"
     mount.mkdir()
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)],
