@@ -63,8 +63,9 @@ def _check_values(name: str, values: np.ndarray, time: np.ndarray) -> None:
     where = f"at sample {row}{column} (t = {time[row]:.9g} s)"
     if np.isinf(value):
         raise ImutoolError(f"Recording.{name}: infinite value {where} (use NaN for a missing sample)")
+    hint = f" (a corrupt number, or a wrong --{name}-unit?)" if name in _COLUMNS else ""
     raise ImutoolError(f"Recording.{name}: value {value:.6g} {where} is beyond ±{limit:g} {_UNITS[name]}, "
-                       f"the range of any sensor")
+                       f"the range of any sensor{hint}")
 
 
 @dataclass(eq=False)
