@@ -42,18 +42,25 @@ class Gap(click.ParamType):
             self.fail(f"expected START:END in seconds, e.g. 12.5:14; got {value!r}", param, ctx)
 
 
+#: --mag-disturbance words (the rest are START:END:N,E,D windows) and --preset names; kept in step with
+#: imutool.simulate.sensors.PRESETS (a test checks)
+DISTURBANCE_WORDS = ("attached", "indoor")
+PRESET_NAMES = ("uncalibrated-mag", "gyro-drift")
+
+
 class Disturbance(click.ParamType):
-    name = "start:end:N,E,D"
+    name = "attached|indoor|start:end:N,E,D"
 
     def convert(self, value, param, ctx):
-        if isinstance(value, tuple):
+        if isinstance(value, tuple) or value in DISTURBANCE_WORDS:
             return value
         try:
             start, end, vector = str(value).split(":")
             north, east, down = (float(v) for v in vector.split(","))
             return float(start), float(end), (north, east, down)
         except ValueError:
-            self.fail(f"expected START:END:NORTH,EAST,DOWN (s, s, µT), e.g. 10:15:0,20,0; got {value!r}", param, ctx)
+            self.fail(f"expected attached, indoor or START:END:NORTH,EAST,DOWN (s, s, µT), e.g. 10:15:0,20,0; "
+                      f"got {value!r}", param, ctx)
 
 
 def _soft_iron(numbers):
@@ -91,6 +98,16 @@ ERROR_OPTIONS = {
     "gravity": ("gravity", float, "Gravity, m/s²."),
     "acc_range": ("acc_range", float, "Accelerometer full scale, m/s² (samples clip at ±range; default 16 g)."),
     "gyro_range": ("gyro_range", float, "Gyroscope full scale, rad/s (default 2000 °/s)."),
+    "gyro_bias_drift": ("gyro_bias_drift", Numbers(3), "Gyroscope bias change, rad/s per s (linear drift)."),
+    "attached_field": ("mag_attached", Numbers(3),
+                       "--mag-disturbance attached: the magnet's field, µT in the sensor frame (default: "
+                       "20–60 µT drawn from the seed)."),
+    "disturbance_at": ("mag_attached_at", float,
+                       "--mag-disturbance attached: when the magnet is attached, s (default mid-recording)."),
+    "indoor_deg": ("mag_indoor_deg", float,
+                   "--mag-disturbance indoor: largest turn of the field, ° (default: 5–20 drawn from the seed)."),
+    "indoor_wavelength": ("mag_indoor_wavelength", float,
+                          "--mag-disturbance indoor: shortest wavelength of the variation, m (default 2)."),
 }
 
 
@@ -101,18 +118,22 @@ def error_options(command):
     return command
 
 
-def build_errors(ideal: bool, disturbances, values: dict):
-    """SensorErrors from the defaults (or ``ideal``) with the options that were given."""
+def build_errors(ideal: bool, disturbances, values: dict, presets=(), seed: int = 0):
+    """SensorErrors from the defaults (or ``ideal``), then the ``presets`` and the disturbance words
+    (values drawn from ``seed``), then the options that were given."""
     from dataclasses import replace
 
     from imutool.simulate import SensorErrors
 
     base = SensorErrors.ideal() if ideal else SensorErrors()
+    for name in (*presets, *(d for d in disturbances if d in DISTURBANCE_WORDS)):
+        base = base.with_preset(name, seed)
     changes = {ERROR_OPTIONS[name][0]: value for name, value in values.items() if value is not None}
     if "mag_soft_iron" in changes:
         changes["mag_soft_iron"] = _soft_iron(changes["mag_soft_iron"])
-    if disturbances:
-        changes["mag_disturbances"] = tuple(disturbances)
+    windows = tuple(d for d in disturbances if d not in DISTURBANCE_WORDS)
+    if windows:
+        changes["mag_disturbances"] = windows
     return replace(base, **changes)
 
 
@@ -138,6 +159,9 @@ Examples:
   imutool simulate figure8 --duration 30 -o run.mcap --truth truth.csv
   imutool simulate walk --ideal --frame enu -o - | head
   imutool simulate static --option face=-x --option heading_deg=30 -o still.csv
+  imutool simulate walk --mag-disturbance attached --disturbance-at 20 -o magnet.mcap --truth t.csv
+  imutool simulate walk --mag-disturbance indoor --indoor-deg 15 --preset gyro-drift -o indoor.mcap
+  imutool simulate figure8 --preset uncalibrated-mag --seed 3 -o uncal.mcap --json
 
 \b
 Scenarios (default duration):
@@ -174,7 +198,12 @@ perfect sensor and the error options then add only what they name."""
 @click.option("--ideal", is_flag=True, help="Start from a perfect sensor (no errors, no noise).")
 @error_options
 @click.option("--mag-disturbance", "disturbances", type=Disturbance(), multiple=True,
-              help="Add N,E,D µT to the earth field from START to END s (repeatable).")
+              help="attached: a magnet becomes attached to the device (a body-fixed field from --disturbance-at on); "
+                   "indoor: the field's direction varies with position (--indoor-deg); START:END:N,E,D: add "
+                   "N,E,D µT to the earth field from START to END s (repeatable).")
+@click.option("--preset", "presets", type=click.Choice(PRESET_NAMES), multiple=True,
+              help="uncalibrated-mag: hard iron 20–80 µT, soft iron up to 15 %; gyro-drift: bias 0.5–2 °/s "
+                   "drifting 0.3–1 °/s per minute; values drawn from the seed, options override (repeatable).")
 @click.option("--gap", "gaps", type=Gap(), multiple=True,
               help="Lose the IMU and magnetometer samples from START to END s (repeatable).")
 @click.option("--truth", "truth_path", metavar="FILE", help="Write the true orientation (orientation CSV).")
@@ -193,7 +222,7 @@ perfect sensor and the error options then add only what they name."""
 @click.option("--unplug-after", type=click.IntRange(min=0), default=None, metavar="N",
               help="--serve-pty: disappear (close the pty) after N samples.")
 def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses, pose_error_deg, coverage, extra,
-            ideal, disturbances, gaps, truth_path, truth_cal_path, as_json, serve_pty, protocol, serve_rate,
+            ideal, disturbances, presets, gaps, truth_path, truth_cal_path, as_json, serve_pty, protocol, serve_rate,
             garbage, corrupt, unplug_after, **error_values):
     """Simulate SCENARIO with exact ground truth and write the recording to OUT."""
     from imutool.calibration.model import save_calibration
@@ -205,7 +234,7 @@ def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses,
         raise ImutoolError("--json prints to stdout: write the outputs to files, not '-'")
     if not output and not serve_pty:
         raise click.UsageError("Missing option '-o' / '--output'.")
-    errors = build_errors(ideal, disturbances, error_values)
+    errors = build_errors(ideal, disturbances, error_values, presets, seed)
     sim = simulate(scenario, duration=duration, rate=rate, mag_rate=mag_rate, seed=seed, errors=errors,
                    frame=frame, gaps=gaps, **scenario_options(poses, pose_error_deg, coverage, extra))
     if output:
@@ -230,4 +259,14 @@ def summary(sim, output, truth_path, truth_cal_path) -> dict:
             "samples": len(rec), "duration": rec.duration, "rate": rec.rate,
             "mag_samples": len(rec.mag_time) if rec.has_mag else 0, "mag_rate": rec.mag_rate if rec.has_mag else None,
             "truth": truth_path, "truth_calibration": truth_cal_path,
+            "mag_attached": sim.errors.mag_attached.tolist(), "mag_attached_at": _attached_at(sim),
+            "mag_indoor_deg": sim.errors.mag_indoor_deg,
+            "gyro_bias": sim.errors.gyro_bias.tolist(), "gyro_bias_drift": sim.errors.gyro_bias_drift.tolist(),
+            "mag_hard_iron": sim.errors.mag_hard_iron.tolist(),
             "poses": [{"face": p.face, "start": p.start, "end": p.end, "up": p.up} for p in sim.poses]}
+
+
+def _attached_at(sim):
+    if not sim.errors.mag_attached.any():
+        return None
+    return sim.trajectory.duration / 2 if sim.errors.mag_attached_at is None else sim.errors.mag_attached_at

@@ -8,7 +8,7 @@
 Physics: the trajectory gives the orientation q(t) (body→NED) in closed form together with its exact
 body angular velocity ω(t) and the earth-frame linear acceleration a(t). The true sensor readings are
 ω, the specific force f = R(q)ᵀ (a − g) with g = (0, 0, +g) in NED (lying flat, z up, reads +g on z),
-and the field m = R(q)ᵀ B (plus any disturbance). The error models of :mod:`.sensors` turn them into
+and the field m = R(q)ᵀ B(position) (+ disturbances, + an attached magnet's body-fixed field). The error models of :mod:`.sensors` turn them into
 raw samples. Sensor readings do not depend on ``frame``; only the truth is expressed in it.
 Random streams are separate per part (trajectory, accelerometer, gyroscope, magnetometer), so the same
 seed gives the same motion whatever the error settings (mag-dance also follows the field direction).
@@ -29,7 +29,7 @@ from imutool.simulate.trajectories import SCENARIOS, Pose, Trajectory
 
 __all__ = ["simulate", "Simulation", "SensorErrors", "SCENARIOS", "Pose"]
 
-_STREAMS = {"trajectory": 0, "acc": 1, "gyro": 2, "mag": 3}
+_STREAMS = {"trajectory": 0, "acc": 1, "gyro": 2, "mag": 3, "field": 4}
 
 
 @dataclass(eq=False)
@@ -46,6 +46,9 @@ class Simulation:
       (N,3) m/s² specific force, ``gyr_true`` (N,3) rad/s.
     - per mag sample: ``mag_true`` (M,3) µT true sensor-frame field (including disturbances),
       ``mag_outlier`` (M,) bool, ``mag_disturbed`` (M,) bool.
+    - per mag sample: ``mag_world`` (M,3) µT the field around the device in ``frame`` (earth field, indoor
+      variation at its position, ``mag_disturbances``), ``mag_attached`` (M,3) µT sensor frame (the
+      attached magnet): ``mag_true`` = R(q)ᵀ·mag_world + mag_attached.
     - ``poses``: still poses (six-pose, static) with time window, face, sensor-frame up vector and
       orientation (in ``frame``). ``earth_field`` (µT) and ``gravity`` (m/s², pointing down) in ``frame``.
     """
@@ -68,6 +71,8 @@ class Simulation:
     poses: list = field(default_factory=list)
     earth_field: np.ndarray | None = None
     gravity: np.ndarray | None = None
+    mag_world: np.ndarray | None = None
+    mag_attached: np.ndarray | None = None
 
     def truth_at(self, time):
         """The true orientation at any times (s) as an :class:`~imutool.Orientation` in ``frame``."""
@@ -129,7 +134,8 @@ def simulate(scenario: str, *, duration: float | None = None, rate: float = 100.
     return Simulation(recording, truth, _true_calibration(errors, imu["bias"], scenario, seed), scenario, int(seed),
                       frame, errors, trajectory, imu["bias"], imu["still"], imu["acc_true"], imu["gyr_true"],
                       mag.get("true"), mag.get("outlier"), mag.get("disturbed"), poses,
-                      to_frame @ errors.field_ned(), to_frame @ _gravity_ned(errors))
+                      to_frame @ errors.field_ned(), to_frame @ _gravity_ned(errors),
+                      mag["world"] @ to_frame.T if mag else None, mag.get("attached"))
 
 
 def _imu(trajectory, errors, rate, rng) -> dict:
@@ -141,6 +147,8 @@ def _imu(trajectory, errors, rate, rng) -> dict:
     quat = _continuous(quat)
     acc_true = rotations.to_scipy(quat).apply(accel - _gravity_ned(errors), inverse=True)
     gyr, bias = sensors.gyroscope(omega, time, errors, rate, rng("gyro"))
+    drift = sensors.gyro_drift(time, errors)
+    gyr, bias = np.clip(gyr + drift, -errors.gyro_range, errors.gyro_range), bias + drift
     return {"time": time, "quat": quat, "acc_true": acc_true, "gyr_true": omega, "bias": bias, "gyr": gyr,
             "acc": sensors.accelerometer(acc_true, errors, rate, rng("acc")), "still": trajectory.still_mask(time)}
 
@@ -153,9 +161,12 @@ def _mag(trajectory, errors, mag_rate, rng, imu) -> dict:
     same = len(time) == len(imu["time"]) and np.array_equal(time, imu["time"])
     quat = imu["quat"] if same else trajectory.orientation.evaluate(time)[0]
     added, disturbed = sensors.disturbance(time, errors)
-    true = rotations.to_scipy(quat).apply(errors.field_ned() + added, inverse=True)
+    world = sensors.indoor_field(trajectory.positions(time), errors, rng("field")) + added
+    attached = sensors.attached_field(time, errors, trajectory.duration)
+    true = rotations.to_scipy(quat).apply(world, inverse=True) + attached
     raw, outlier = sensors.magnetometer(true, errors, rng("mag"))
-    return {"time": time, "true": true, "raw": raw, "outlier": outlier, "disturbed": disturbed}
+    return {"time": time, "true": true, "raw": raw, "outlier": outlier,
+            "disturbed": disturbed | attached.any(axis=1), "world": world, "attached": attached}
 
 
 def _true_calibration(errors, bias, scenario, seed):

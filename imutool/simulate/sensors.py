@@ -3,8 +3,10 @@
 accelerometer  raw = A @ f + offset + white noise            A symmetric (scale on the diagonal,
                                                              misalignment off it), f specific force
 gyroscope      raw = ω + b(t) + white noise                  b(t) = constant bias + random walk
+                                                             (+ linear drift, gyro_drift)
 magnetometer   raw = S @ m + hard_iron + noise (+ spikes)    S symmetric soft-iron distortion,
-                                                             m the true field in the sensor frame
+                                                             m the true field in the sensor frame:
+                                                             R(q)ᵀ·B(position) + attached magnet
 White noise of density N (unit/√Hz) sampled at f_s Hz has standard deviation N·√f_s per sample.
 """
 
@@ -47,6 +49,14 @@ class SensorErrors:
     acc_range: float = 16 * 9.80665                 #: m/s², raw samples clip at ±range (±16 g)
     gyro_range: float = np.radians(2000.0)          #: rad/s (±2000 °/s)
     mag_range: float = 4900.0                       #: µT (AK8963)
+    # --- slow gyroscope drift and magnetic environments beyond the earth field (see docs/simulate.md)
+    gyro_bias_drift: object = 0.0                   #: rad/s per s, the bias changes linearly with time
+    #: µT in the sensor frame: a magnet attached to the device from ``mag_attached_at`` s on (0: none)
+    mag_attached: object = 0.0
+    mag_attached_at: float | None = None            #: s; None: half the recording's duration
+    #: indoor field: the earth field turned by up to this angle (°), smoothly with position (0: none)
+    mag_indoor_deg: float = 0.0
+    mag_indoor_wavelength: float = 3.0              #: m, shortest wavelength of the indoor variation
 
     _RANGES = ("acc_range", "gyro_range", "mag_range")
 
@@ -81,6 +91,7 @@ class SensorErrors:
         if self.field_strength <= 0 or self.gravity <= 0:
             raise ImutoolError("SensorErrors: field_strength and gravity must be positive")
         self.mag_disturbances = tuple(_disturbance(d) for d in self.mag_disturbances)
+        _check_environment(self)
         if np.linalg.eigvalsh(self.acc_matrix).min() <= 0:
             raise ImutoolError("SensorErrors: accelerometer scale/misalignment is not positive definite")
 
@@ -93,6 +104,11 @@ class SensorErrors:
                       mag_soft_iron=np.eye(3), mag_noise=0.0, mag_outliers=0.0, acc_range=np.inf,
                       gyro_range=np.inf, mag_range=np.inf)
         return replace(perfect, **changes)
+
+    def with_preset(self, name: str, seed: int = 0) -> "SensorErrors":
+        """These errors with preset ``name`` (see :func:`preset_changes`) drawn from ``seed``."""
+        rng = np.random.default_rng([int(seed), 10 + (PRESETS.index(name) if name in PRESETS else 0)])
+        return replace(self, **preset_changes(name, rng))
 
     @property
     def acc_matrix(self) -> np.ndarray:
@@ -129,6 +145,84 @@ def _disturbance(item):
     if not end > start:
         raise ImutoolError(f"SensorErrors.mag_disturbances: end must be after start in {item!r}")
     return start, end, vector
+
+
+def _check_environment(errors):
+    for name in ("gyro_bias_drift", "mag_attached"):
+        setattr(errors, name, _vector(name, getattr(errors, name)))
+    at = errors.mag_attached_at
+    if at is not None and not (isinstance(at, (int, float)) and np.isfinite(at) and at >= 0):
+        raise ImutoolError(f"SensorErrors.mag_attached_at must be >= 0 s (or None: mid-recording), got {at!r}")
+    if not 0 <= errors.mag_indoor_deg <= 90:
+        raise ImutoolError(f"SensorErrors.mag_indoor_deg must be in [0, 90]°, got {errors.mag_indoor_deg!r}")
+    if not errors.mag_indoor_wavelength > 0:
+        raise ImutoolError(f"SensorErrors.mag_indoor_wavelength must be > 0 m, got {errors.mag_indoor_wavelength!r}")
+
+
+#: named sets of errors drawn from a seed (SensorErrors.with_preset)
+PRESETS = ("uncalibrated-mag", "gyro-drift", "attached", "indoor")
+
+
+def preset_changes(name: str, rng) -> dict:
+    """SensorErrors fields of preset ``name`` with values drawn from ``rng``:
+
+    - ``uncalibrated-mag``: hard iron 20–80 µT in a random direction, soft iron with principal gains
+      1 ± up to 15 % about random axes (symmetric positive definite);
+    - ``gyro-drift``: bias 0.5–2 °/s in a random direction that changes by 0.3–1 °/s per minute
+      (linear drift, random direction) plus a random walk of 1e-4 rad/s/√s;
+    - ``attached``: a magnet of 20–60 µT (random direction, sensor frame) attached mid-recording;
+    - ``indoor``: the field's direction turned by up to 5–20° as the device moves (wavelengths 2–6 m).
+    """
+    from scipy.spatial.transform import Rotation
+
+    def direction():
+        v = rng.normal(size=3)
+        return v / np.linalg.norm(v)
+
+    if name == "uncalibrated-mag":
+        axes = Rotation.from_quat(rng.normal(size=4)).as_matrix()
+        soft = axes @ np.diag(1 + rng.uniform(-0.15, 0.15, size=3)) @ axes.T
+        return {"mag_hard_iron": direction() * rng.uniform(20, 80), "mag_soft_iron": (soft + soft.T) / 2}
+    if name == "gyro-drift":
+        return {"gyro_bias": direction() * np.radians(rng.uniform(0.5, 2.0)),
+                "gyro_bias_drift": direction() * np.radians(rng.uniform(0.3, 1.0)) / 60, "gyro_bias_walk": 1e-4}
+    if name == "attached":
+        return {"mag_attached": direction() * rng.uniform(20, 60)}
+    if name == "indoor":
+        return {"mag_indoor_deg": rng.uniform(5, 20), "mag_indoor_wavelength": 2.0}
+    raise ImutoolError(f"simulate: unknown preset {name!r} (choose from {', '.join(PRESETS)})")
+
+
+def gyro_drift(time, errors: SensorErrors) -> np.ndarray:
+    """(N,3) rad/s: the slow linear change of the gyroscope bias since t = 0."""
+    return np.asarray(time, float)[:, None] * errors.gyro_bias_drift
+
+
+def attached_field(time, errors: SensorErrors, duration) -> np.ndarray:
+    """(M,3) µT sensor frame: the attached magnet's field, present from ``mag_attached_at`` (None: duration/2)."""
+    at = duration / 2 if errors.mag_attached_at is None else errors.mag_attached_at
+    return (np.asarray(time, float) >= at)[:, None] * errors.mag_attached
+
+
+def indoor_field(position, errors: SensorErrors, rng) -> np.ndarray:
+    """(M,3) µT in NED: the earth field turned by the rotation vector r(p) at each position p (m, NED).
+
+    r(p) = θ/√3 · Σ_i e_i sin(k_i·p + φ_i): three plane waves along random orthonormal axes e_i, wave
+    vectors k_i of random direction and wavelength λ…2λ (λ = ``mag_indoor_wavelength``), so |r| ≤ θ
+    (``mag_indoor_deg``), the strength stays the earth's and both direction and dip vary smoothly.
+    """
+    from scipy.spatial.transform import Rotation
+
+    earth = errors.field_ned()
+    if errors.mag_indoor_deg == 0:
+        return np.broadcast_to(earth, (len(position), 3)).copy()
+    axes = Rotation.from_quat(rng.normal(size=4)).as_matrix()
+    waves = rng.normal(size=(3, 3))
+    waves *= 2 * np.pi / (np.linalg.norm(waves, axis=1, keepdims=True) * errors.mag_indoor_wavelength
+                          * rng.uniform(1, 2, size=(3, 1)))
+    phase = rng.uniform(0, 2 * np.pi, size=3)
+    rotvec = np.sin(np.asarray(position, float) @ waves.T + phase) @ axes.T
+    return Rotation.from_rotvec(rotvec * np.radians(errors.mag_indoor_deg) / np.sqrt(3)).apply(earth)
 
 
 def white(rng, shape, sigma) -> np.ndarray:

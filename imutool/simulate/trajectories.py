@@ -36,18 +36,25 @@ class Pose:
 
 @dataclass
 class Trajectory:
-    """``orientation`` factor (body→NED), ``acceleration(t)`` (N,3) m/s² in NED, still intervals, poses."""
+    """``orientation`` factor (body→NED), ``acceleration(t)`` (N,3) m/s² in NED, still intervals, poses,
+    ``position(t)`` (N,3) m in NED (None: the device stays at the origin); acceleration is its 2nd derivative."""
     orientation: sg.Factor
     acceleration: object
     duration: float
     still: list = field(default_factory=list)
     poses: list = field(default_factory=list)
+    position: object = None
 
     def evaluate(self, t):
         """(quat (N,4) body→NED, omega (N,3) rad/s body frame, acc (N,3) m/s² NED linear acceleration)."""
         t = np.asarray(t, float)
         quat, omega = self.orientation.evaluate(t)
         return quat, omega, self.acceleration(t)
+
+    def positions(self, t) -> np.ndarray:
+        """(N,3) m in NED at the times ``t`` (s)."""
+        t = np.asarray(t, float)
+        return np.zeros((len(t), 3)) if self.position is None else self.position(t)
 
     def still_mask(self, t) -> np.ndarray:
         """True where the device is exactly still (no rotation, no acceleration)."""
@@ -60,6 +67,10 @@ class Trajectory:
 
 def _from_position(position: sg.Signal):
     return lambda t: position.evaluate(t)[2]
+
+
+def _position_of(position: sg.Signal):
+    return lambda t: position.evaluate(t)[0]
 
 
 def _no_acceleration(t):
@@ -188,7 +199,8 @@ def six_pose(rng, duration, **options):
     position = _hand_translation(rng, move_windows)
     poses = [Pose(start, end, label, _up_in_sensor(q), q)
              for (start, end), (label, _), q in zip(hold_windows, directions, quats)]
-    return Trajectory(orientation, _from_position(position), duration, hold_windows, poses)
+    return Trajectory(orientation, _from_position(position), duration, hold_windows, poses,
+                      position=_position_of(position))
 
 
 def _hand_wobble(rng, intervals, amplitude=0.04) -> sg.Factor:
@@ -253,7 +265,7 @@ def mag_dance(rng, duration, field_direction=(0.5, 0.0, 0.866), **options):
         raise ImutoolError(f"simulate mag-dance: coverage must be 'full' or 'partial', got {coverage!r}")
     position = sg.Sines(rng.uniform(-0.05, 0.05, size=(3, 3)), rng.uniform(0.2, 0.8, size=3),
                         rng.uniform(0, 2 * np.pi, size=(3, 3)))
-    return Trajectory(orientation, _from_position(position), duration)
+    return Trajectory(orientation, _from_position(position), duration, position=_position_of(position))
 
 
 # ------------------------------------------------------------------ figure eight
@@ -288,7 +300,7 @@ def figure8(rng, duration, **options):
     pitch = sg.Sines([[np.radians(rng.uniform(2, 5))]], [2 * f], [[rng.uniform(0, 2 * np.pi)]])
     orientation = sg.Compose(sg.AxisAngle(Z, _PathHeading(position)), sg.AxisAngle((1, 0, 0), bank),
                              sg.AxisAngle((0, 1, 0), pitch), sg.Fixed(FLAT))
-    return Trajectory(orientation, _from_position(position), duration)
+    return Trajectory(orientation, _from_position(position), duration, position=_position_of(position))
 
 
 # ------------------------------------------------------------------ random motion
@@ -307,7 +319,7 @@ def random_motion(rng, duration, **options):
     freq = rng.uniform(0.1, 1.0, size=4)
     acc_amp = k * rng.uniform(-0.8, 0.8, size=(4, 3))
     position = sg.Sines(acc_amp / (2 * np.pi * freq[:, None]) ** 2, freq, rng.uniform(0, 2 * np.pi, size=(4, 3)))
-    return Trajectory(orientation, _from_position(position), duration)
+    return Trajectory(orientation, _from_position(position), duration, position=_position_of(position))
 
 
 def _random_rotation(rng):
@@ -356,7 +368,19 @@ def walk(rng, duration, **options):
         acc[:, 2] = bounce.evaluate(t)[2][:, 0]
         return acc
 
-    return Trajectory(orientation, acceleration, duration, [(0.0, still)])
+    # the path ∫ v·ahead dt has no closed form: trapezoids on a 1 ms grid (error ≪ 1 µm), interpolated
+    grid = np.arange(int(np.ceil(duration * 1000)) + 2) / 1000
+    psi_grid = heading.evaluate(grid)[0][:, 0]
+    velocity = speed.evaluate(grid)[0][:, 0, None] * np.column_stack([np.cos(psi_grid), np.sin(psi_grid)])
+    path = np.concatenate([[[0.0, 0.0]], np.cumsum((velocity[1:] + velocity[:-1]) / 2 * 1e-3, axis=0)])
+
+    def position(t):
+        psi = heading.evaluate(t)[0][:, 0]
+        side = np.column_stack([-np.sin(psi), np.cos(psi)])
+        xy = np.column_stack([np.interp(t, grid, path[:, 0]), np.interp(t, grid, path[:, 1])])
+        return np.column_stack([xy + sway.evaluate(t)[0][:, :1] * side, bounce.evaluate(t)[0][:, 0]])
+
+    return Trajectory(orientation, acceleration, duration, [(0.0, still)], position=position)
 
 
 #: name -> (builder, default duration in s; None = the scenario decides)
