@@ -74,7 +74,7 @@ def interval_rates(time, quat, new_time) -> np.ndarray:
 
 
 def slerp(time, quat, new_time) -> np.ndarray:
-    """Quaternions (w, x, y, z) slerped at ``new_time``; NaN where a neighbouring row is NaN."""
+    """Quaternions (w, x, y, z) slerped at ``new_time`` (inside ``time``); NaN between a row and a NaN row."""
     time, quat, new_time = (np.asarray(v, float) for v in (time, quat, new_time))
     k = np.clip(np.searchsorted(time, new_time, side="right") - 1, 0, len(time) - 2)
     u = np.clip((new_time - time[k]) / (time[k + 1] - time[k]), 0.0, 1.0)[:, None]
@@ -86,6 +86,7 @@ def slerp(time, quat, new_time) -> np.ndarray:
     wa = np.where(small, 1 - u, np.sin((1 - u) * angle) / sin)
     wb = np.where(small, u, np.sin(u * angle) / sin)
     out = wa * a + wb * b
+    out = np.where(u == 0, a, out)            # on a sample: that sample, whatever its neighbour
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
