@@ -129,11 +129,21 @@ def summary_table(all_results: dict) -> str:
     sets = [name for name, (dataset, _) in all_results.items() if dataset.has_truth]
     labels = list(next(iter(all_results.values()))[1])
     worst = {label: max(all_results[s][1][label]["ratio"] for s in sets) for label in labels}
-    lines = ["| algorithm | worst | " + " | ".join(sets) + " |", "|---|---:|" + "---:|" * len(sets)]
+    lines = ["| algorithm | worst | " + " | ".join(map(short_name, sets)) + " |", "|---|---:|" + "---:|" * len(sets)]
     for label in sorted(labels, key=lambda lab: worst[lab]):
         lines.append(f"| {label} | **{worst[label]:.2f}** | "
                      + " | ".join(f"{all_results[s][1][label]['ratio']:.2f}" for s in sets) + " |")
     return "\n".join(lines)
+
+
+SHORT = {"sim-": "", "uncalibrated-mag": "uncal", "calibrated": "cal", "attached": "magnet", "gyro-drift": "drift"}
+
+
+def short_name(name: str) -> str:
+    """Column label of a set: sim-uncalibrated-mag-40 → uncal-40."""
+    for long, short in SHORT.items():
+        name = name.replace(long, short)
+    return name
 
 
 def main(argv=None):
@@ -166,7 +176,10 @@ def main(argv=None):
     if not any(d.has_truth for d, _ in all_results.values()):
         sys.exit("no set with truth was run")
     summary = summary_table(all_results)
-    notes = (f"Ratio of mean total RMSE to the {REFERENCE} (vqf.VQF(Ts).updateBatch, defaults) in the same run; "
+    notes = ("Columns: broad (CV), broad resampled to 100/40 Hz, then simulated condition-rate (cal = calibrated, "
+             "uncal = uncalibrated magnetometer, magnet = attached mid-recording, indoor = field varying with "
+             "position, drift = gyro bias 0.5–2 °/s drifting). "
+             f"Ratio of mean total RMSE to the {REFERENCE} (vqf.VQF(Ts).updateBatch, defaults) in the same run; "
              "BROAD rows of tuned algorithms are leave-one-trial-out cross-validated"
              + (f"; ahrs filters on the first {AHRS_CASES} recordings of each set, ratio on the same ones"
                 if args.ahrs else "; ahrs not run (--ahrs)") + f". {time.perf_counter() - started:.0f} s.")
