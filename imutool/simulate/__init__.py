@@ -8,8 +8,9 @@
 Physics: the trajectory gives the orientation q(t) (body→NED) in closed form together with its exact
 body angular velocity ω(t) and the earth-frame linear acceleration a(t). The true sensor readings are
 ω, the specific force f = R(q)ᵀ (a − g) with g = (0, 0, +g) in NED (lying flat, z up, reads +g on z),
-and the field m = R(q)ᵀ B(position) (+ disturbances, + an attached magnet's body-fixed field). The error models of :mod:`.sensors` turn them into
-raw samples. Sensor readings do not depend on ``frame``; only the truth is expressed in it.
+and the field m = R(q)ᵀ B(position) (+ disturbances) + an attached magnet's body-fixed field. The error
+models of :mod:`.sensors` turn them into raw samples. Sensor readings do not depend on ``frame``; only the
+truth is expressed in it.
 Random streams are separate per part (trajectory, accelerometer, gyroscope, magnetometer), so the same
 seed gives the same motion whatever the error settings (mag-dance also follows the field direction).
 """
