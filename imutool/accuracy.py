@@ -2,8 +2,9 @@
 ``benchmarks/accuracy.py`` is built from and that tuning code can import:
 
     from imutool import accuracy
+    accuracy.score("ekf", "sim-attached-100", mag_noise=30)          # {"total": …, "heading": …, …}
     sets = accuracy.datasets(["broad", "sim-attached-100"])            # name -> DataSet
-    accuracy.evaluate(accuracy.ours("ekf", mag_noise=30), sets["broad"]).mean   # {"total": …, …}
+    accuracy.evaluate(accuracy.ours("ekf", mag_noise=30), sets["broad"]).mean
     accuracy.cross_validate(accuracy.ours, "ekf", {"mag_noise": [20, 40]}, sets["broad"])
 
 Errors are BROAD's (``imutool.metrics``): per case the RMSE (deg) of total, heading and inclination over
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable
 
@@ -99,7 +101,7 @@ def datasets(names, quick: bool = False, log=print) -> dict:
     for name in names:
         if name.startswith("broad"):
             if broad is None:
-                broad = broad_cases()
+                broad = list(broad_cases())
             if not broad:
                 log(f"{name}: skipped, {BROAD_DIR} not found")
                 continue
@@ -118,6 +120,19 @@ def datasets(names, quick: bool = False, log=print) -> dict:
     return out
 
 
+@lru_cache(maxsize=None)
+def dataset(name: str, quick: bool = False) -> DataSet:
+    """The set called ``name``, built once per process (for tuning loops); KeyError when its data is missing."""
+    return datasets([name], quick, log=lambda line: None)[name]
+
+
+def score(algorithm: str, set_name: str, quick: bool = False, **params) -> dict:
+    """Mean {total, heading, inclination} RMSE (deg) of imutool ``algorithm`` with ``params`` on a set —
+    in-sample for whatever is chosen by it: report a chosen value by :func:`cross_validate`."""
+    return evaluate(ours(algorithm, **params), dataset(set_name, quick)).mean
+
+
+@lru_cache(maxsize=None)
 def broad_cases() -> list:
     """The shared BROAD trials as cases (raw, uncalibrated: as the benchmark prescribes; movement mask)."""
     from imutool.broad import load_trial
