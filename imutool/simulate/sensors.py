@@ -56,7 +56,7 @@ class SensorErrors:
     mag_attached_at: float | None = None            #: s; None: half the recording's duration
     #: indoor field: the earth field turned by up to this angle (°), smoothly with position (0: none)
     mag_indoor_deg: float = 0.0
-    mag_indoor_wavelength: float = 3.0              #: m, shortest wavelength of the indoor variation
+    mag_indoor_wavelength: float = 2.0              #: m, shortest wavelength of the indoor variation
 
     _RANGES = ("acc_range", "gyro_range", "mag_range")
 
@@ -171,7 +171,7 @@ def preset_changes(name: str, rng) -> dict:
     - ``gyro-drift``: bias 0.5–2 °/s in a random direction that changes by 0.3–1 °/s per minute
       (linear drift, random direction) plus a random walk of 1e-4 rad/s/√s;
     - ``attached``: a magnet of 20–60 µT (random direction, sensor frame) attached mid-recording;
-    - ``indoor``: the field's direction turned by up to 5–20° as the device moves (wavelengths 2–6 m).
+    - ``indoor``: the field's direction turned by up to 5–20° as the device moves (wavelengths as set).
     """
     from scipy.spatial.transform import Rotation
 
@@ -189,7 +189,7 @@ def preset_changes(name: str, rng) -> dict:
     if name == "attached":
         return {"mag_attached": direction() * rng.uniform(20, 60)}
     if name == "indoor":
-        return {"mag_indoor_deg": rng.uniform(5, 20), "mag_indoor_wavelength": 2.0}
+        return {"mag_indoor_deg": rng.uniform(5, 20)}
     raise ImutoolError(f"simulate: unknown preset {name!r} (choose from {', '.join(PRESETS)})")
 
 
