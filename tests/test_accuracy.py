@@ -160,3 +160,28 @@ def test_without_truth_the_score_is_agreement_with_the_reference():
     assert same.mean["total"] < 1e-5                 # arccos near 1: ~1e-7° of rounding
     other = accuracy.evaluate(accuracy.ours("madgwick"), dataset)
     assert other.mean["total"] > 0.1
+
+
+def load_benchmark():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "accuracy.py"
+    spec = importlib.util.spec_from_file_location("accuracy_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_summary_ranks_by_the_worst_ratio_over_the_sets_with_truth_only():
+    bench = load_benchmark()
+    rec = Recording(np.arange(3) * 0.01, np.tile([0, 0, 9.81], (3, 1)), np.zeros((3, 3)))
+    with_truth = accuracy.DataSet("sim-attached-40", "", [accuracy.Case("a", rec, np.zeros((3, 4)))])
+    other = accuracy.DataSet("broad", "", [accuracy.Case("b", rec, np.zeros((3, 4)))])
+    real = accuracy.DataSet("real", "", [accuracy.Case("r", rec)])
+    ratios = {"sim-attached-40": {"A": 0.5, "B": 0.9}, "broad": {"A": 1.4, "B": 1.0}, "real": {"A": 0.1, "B": 9.0}}
+    table = bench.summary_table({name: (dataset, {label: {"ratio": r} for label, r in ratios[name].items()})
+                                 for name, dataset in (("sim-attached-40", with_truth), ("broad", other),
+                                                       ("real", real))})
+    rows = [line for line in table.splitlines() if line.startswith("| A") or line.startswith("| B")]
+    assert rows[0].startswith("| B | **1.00**") and rows[1].startswith("| A | **1.40**")   # real is ignored
+    assert "magnet-40" in table.splitlines()[0] and "real" not in table.splitlines()[0]
