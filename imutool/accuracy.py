@@ -106,7 +106,8 @@ def datasets(names, quick: bool = False, log=print) -> dict:
                 log(f"{name}: skipped, {BROAD_DIR} not found")
                 continue
             rate = None if name == "broad" else float(name.split("-")[1])
-            out[name] = DataSet(name, _broad_description(rate), broad if rate is None else resampled(broad, rate))
+            out[name] = DataSet(name, _broad_description(len(broad), rate),
+                                broad if rate is None else resampled(broad, rate))
         elif name.startswith("sim-"):
             condition, rate = name[4:].rsplit("-", 1)
             if condition not in CONDITIONS:
@@ -146,19 +147,19 @@ def broad_cases() -> list:
 
 def resampled(cases, rate) -> list:
     """The cases resampled to ``rate`` Hz (:mod:`imutool.resample`; mask: nearest original sample)."""
-    from imutool.resample import new_times, resample, slerp
+    from imutool.resample import resample, slerp
 
     out = []
     for case in cases:
         rec = resample(case.recording, rate)
         time = case.recording.time
         nearest = np.clip(np.round((rec.time - time[0]) * case.recording.rate).astype(int), 0, len(time) - 1)
-        out.append(Case(case.name, rec, slerp(time, case.truth, new_times(time, rate)), case.mask[nearest]))
+        out.append(Case(case.name, rec, slerp(time, case.truth, rec.time), case.mask[nearest]))
     return out
 
 
-def _broad_description(rate) -> str:
-    base = "16 BROAD trials (Laidig et al. 2021), 285.7 Hz, optical truth, movement samples"
+def _broad_description(count, rate) -> str:
+    base = f"{count} BROAD trials (Laidig et al. 2021), 285.7 Hz, optical truth, movement samples"
     return base if rate is None else f"{base}, resampled to {rate:g} Hz (imutool.resample)"
 
 
