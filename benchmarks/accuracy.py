@@ -76,7 +76,7 @@ def run_set(dataset, rows, cv_choices) -> dict:
             result = accuracy.evaluate_chosen(accuracy.ours, name, cv_choices[name], dataset)
             default = accuracy.evaluate(estimate, dataset)
             row.update(mean=result.mean, in_sample=default.mean, per_case=result.errors["total"].tolist(),
-                       validation="settings chosen on the other 15 trials at 285.7 Hz")
+                       validation="settings chosen on the other trials at 285.7 Hz")
         else:
             result = accuracy.evaluate(estimate, dataset, limit)
             row.update(mean=result.mean, per_case=result.errors["total"].tolist(),
