@@ -90,8 +90,8 @@ def summarize(recording: Recording) -> dict:
     mag = timing(recording.mag_time) if recording.has_mag else timing(np.empty(0))
     summary.update(
         mag_samples=mag["samples"], mag_rate=mag["rate"], mag_jitter=mag["jitter"], mag_gaps=mag["gaps"],
-        mag_duration=mag["duration"], channels=channels, missing=missing, ranges=ranges, units=UNITS,
-        meta=_json_safe(recording.meta))
+        mag_duration=mag["duration"], mag_start=mag["start"], mag_end=mag["end"], channels=channels,
+        missing=missing, ranges=ranges, units=UNITS, meta=_json_safe(recording.meta))
     return summary
 
 
@@ -115,19 +115,30 @@ def format_summary(summary: dict, name: str = "") -> str:
     rows = []
     if name:
         rows.append(("file", name))
+    csv = summary.get("meta", {}).get("csv", {})
+    if csv.get("dialect"):
+        rows.append(("dialect", csv["dialect"]))
+    if csv.get("preamble_lines"):
+        shown = " | ".join(line[:40] for line in csv["preamble"][:3])
+        rows.append(("preamble", f"{csv['preamble_lines']} line(s) skipped ({shown})"))
+    if csv.get("time"):
+        rows.append(("time", csv["time"]))
+    counted = csv.get("time", "").startswith("sample numbers")   # no time: "seconds" are sample numbers
     rows.append(("samples", f"{summary['samples']} IMU, {summary['mag_samples']} magnetometer"))
-    start, end = summary["start"], summary["end"]
-    span = f" ({start:.6g} s to {end:.6g} s)" if start is not None else ""
-    rows.append(("duration", f"{summary['duration']:.3f} s{span}"))
-    rows.append(("rate", _rate_text(summary["rate"], summary["jitter"], summary)))
-    rows.append(("gaps", _gap_text(summary["gaps"])))
+    if summary["samples"]:
+        rows.append(("duration", _span(summary["duration"], summary["start"], summary["end"], counted)))
+        rows.append(("rate", _rate_text(summary["rate"], summary["jitter"], summary, counted)))
+        rows.append(("gaps", _gap_text(summary["gaps"])))
     if summary["repeated_times"]:
         rows.append(("repeated", f"{summary['repeated_times']} repeated timestamps"))
     if summary["mag_samples"]:
-        rows.append(("mag rate", _rate_text(summary["mag_rate"], summary["mag_jitter"])))
+        if not summary["samples"]:
+            rows.append(("mag duration", _span(summary["mag_duration"], summary["mag_start"], summary["mag_end"],
+                                               counted)))
+        rows.append(("mag rate", _rate_text(summary["mag_rate"], summary["mag_jitter"], counted=counted)))
         rows.append(("mag gaps", _gap_text(summary["mag_gaps"])))
     rows.append(("channels", ", ".join(summary["channels"]) or "none"))
-    gaps_in = [f"{k} {v}" for k, v in summary["missing"].items() if v]
+    gaps_in = [f"{k} {v}" for k, v in summary["missing"].items() if v and k in summary["channels"]]
     if gaps_in:
         rows.append(("missing", ", ".join(gaps_in) + " samples with NaN"))
     if "skipped_rows" in summary.get("meta", {}):
@@ -138,6 +149,8 @@ def format_summary(summary: dict, name: str = "") -> str:
     lines.append(f"{'axis':<11}  {'min':>12}  {'max':>12}  {'mean':>12}  unit")
     for axis, stats in summary["ranges"].items():
         channel = next((c for c, names in AXES.items() if axis in names), axis)
+        if channel not in summary["channels"]:
+            continue
         if stats is None:
             lines.append(f"{axis:<11}  {'(no values)':>12}")
             continue
@@ -146,7 +159,16 @@ def format_summary(summary: dict, name: str = "") -> str:
     return "\n".join(lines)
 
 
-def _rate_text(rate, jitter, summary=None) -> str:
+def _span(duration, start, end, counted=False) -> str:
+    if counted:
+        return "n/a (no time column; give --rate HZ)"
+    span = f" ({start:.6g} s to {end:.6g} s)" if start is not None else ""
+    return f"{duration:.3f} s{span}"
+
+
+def _rate_text(rate, jitter, summary=None, counted=False) -> str:
+    if counted:
+        return "n/a"
     if rate is None:
         return "n/a (fewer than two distinct timestamps)"
     text = f"{rate:.6g} Hz median, jitter {_seconds(jitter)}"

@@ -71,7 +71,7 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
     if field_strength is not None:
         magcal._check_given_field(field_strength)
     if input is not None:
-        recording = _load(input, read_options)
+        recording = _load(input, read_options, ("mag",), need_time=False)
         if not recording.has_mag:
             raise ImutoolError(f"{input}: the recording has no magnetometer samples")
         raw, time = recording.mag, recording.mag_time
@@ -106,7 +106,7 @@ def accel(input, port, baud, protocol, output, force, as_json, read_options, met
     from imutool.calibration.model import Calibration
 
     if input is not None:
-        recording = _load(input, read_options)
+        recording = _load(input, read_options, ("acc",))
         fit = accelcal.calibrate(recording, method=method, gravity=gravity, min_duration=min(hold, 1.0))
     else:
         fit = _live_accel(port, baud, protocol, read_options, method, gravity, hold)
@@ -132,7 +132,7 @@ def gyro(input, port, baud, protocol, output, force, as_json, read_options, dura
     from imutool.calibration.model import Calibration
 
     if input is not None:
-        fit = gyrocal.calibrate(_load(input, read_options))
+        fit = gyrocal.calibrate(_load(input, read_options, ("acc", "gyr")))
     else:
         fit = _live_gyro(port, baud, protocol, read_options, duration)
     cal = fit.calibration
@@ -143,9 +143,15 @@ def gyro(input, port, baud, protocol, output, force, as_json, read_options, dura
 
 # ----------------------------------------------------------------------------------------------- helpers
 
-def _load(path, read_options):
+def _load(path, read_options, sensors, need_time=True):
+    """The recording, without the samples in which ``sensors`` have NaN (dropped with a warning)."""
+    import dataclasses
+
     from imutool.formats import load
-    return load(path, read_options)
+    from imutool.missing import drop_nan
+    if not need_time:
+        read_options = dataclasses.replace(read_options, require_time=False)
+    return drop_nan(load(path, read_options), sensors, "<stdin>" if path == "-" else str(path))
 
 
 def _check_verdict(sensor, verdict, force):

@@ -90,29 +90,39 @@ def parse_mapping(text: str | None, what: str = "--columns") -> dict:
     return mapping
 
 
-def input_options(command):
-    """Options for reading recordings (CSV column maps and units, MCAP topics); adds ``read_options``."""
+def input_options(command=None, *, require_time: bool = True):
+    """Options for reading recordings (CSV column maps, units, rate, header; MCAP topics); adds
+    ``read_options``. ``@input_options(require_time=False)``: a CSV without time or rate is read anyway
+    (its time is the sample number), for commands that do not need time."""
+    if command is None:
+        return functools.partial(input_options, require_time=require_time)
     from imutool.units import unit_names  # light module, no numpy
 
     options = [
         click.option("--columns", metavar="MAP",
-                     help="Foreign CSV column map, e.g. time=t_ms,ax=AccX,ay=AccY,az=AccZ,gx=GyrX,…"),
-        click.option("--time-unit", type=click.Choice(unit_names("time")), default="s", show_default=True),
+                     help="Foreign CSV column map, e.g. time=t_ms,ax=AccX,ay=AccY,az=AccZ,gx=GyrX,… "
+                          "(with --no-header by position: mx=1,my=2,mz=3). Known dialects need none."),
+        click.option("--time-unit", type=click.Choice(unit_names("time") + ["samples"]), default="s",
+                     show_default=True, help="samples: a sample counter (packet numbers), timed by --rate."),
         click.option("--acc-unit", type=click.Choice(unit_names("acc")), default="m/s^2", show_default=True),
         click.option("--gyr-unit", type=click.Choice(unit_names("gyr")), default="rad/s", show_default=True),
         click.option("--mag-unit", type=click.Choice(unit_names("mag")), default="uT", show_default=True),
+        click.option("--rate", type=click.FloatRange(min=0, min_open=True), metavar="HZ",
+                     help="CSV sample rate, for a file without time column or with time in samples."),
+        click.option("--no-header", is_flag=True, help="The CSV has no header row: --columns by position."),
         click.option("--skip-bad-rows", is_flag=True, help="Skip (and count) CSV rows that do not parse."),
         click.option("--imu-topic", metavar="TOPIC", help="MCAP topic with sensor_msgs/msg/Imu."),
         click.option("--mag-topic", metavar="TOPIC", help="MCAP topic with sensor_msgs/msg/MagneticField."),
     ]
 
     @functools.wraps(command)
-    def wrapper(*args, columns, time_unit, acc_unit, gyr_unit, mag_unit, skip_bad_rows, imu_topic,
-                mag_topic, **kwargs):
+    def wrapper(*args, columns, time_unit, acc_unit, gyr_unit, mag_unit, rate, no_header, skip_bad_rows,
+                imu_topic, mag_topic, **kwargs):
         from imutool.formats import ReadOptions
         kwargs["read_options"] = ReadOptions(
             columns=parse_mapping(columns), time_unit=time_unit, acc_unit=acc_unit, gyr_unit=gyr_unit,
-            mag_unit=mag_unit, skip_bad_rows=skip_bad_rows, imu_topic=imu_topic, mag_topic=mag_topic)
+            mag_unit=mag_unit, skip_bad_rows=skip_bad_rows, imu_topic=imu_topic, mag_topic=mag_topic,
+            rate=rate, no_header=no_header, require_time=require_time)
         return command(*args, **kwargs)
 
     for option in reversed(options):

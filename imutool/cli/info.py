@@ -8,7 +8,7 @@ from imutool.cli.common import input_options, print_json
 @click.command()
 @click.argument("path", metavar="FILE")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
-@input_options
+@input_options(require_time=False)
 def command(path, as_json, read_options):
     """Summarise a recording (.mcap or .csv; '-' reads stdin).
 
@@ -23,6 +23,11 @@ def command(path, as_json, read_options):
       imutool simulate static -o - | imutool info -
       imutool info log.csv --columns time=t_ms,ax=AccX,ay=AccY,az=AccZ,gx=GyrX,gy=GyrY,gz=GyrZ \\
           --time-unit ms --acc-unit g --gyr-unit deg/s
+      imutool info CalInertialAndMag.csv --rate 256     # x-IMU packet numbers
+      imutool info mag.txt --no-header --columns mx=1,my=2,mz=3 --rate 50
+
+    Known CSV dialects (EuRoC, x-io, phyphox, rostopic echo -p, Sensor Logger, units in the header)
+    need no --columns; the summary names the dialect it read.
     """
     from imutool.formats import load
     from imutool.summary import format_summary, summarize

@@ -25,7 +25,8 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 @dataclass
 class ReadOptions:
     """How to read a recording. CSV: ``columns`` maps imutool names (time, ax…mz) to the file's header
-    names; units are those the file is in. MCAP: the topics to read (None = the only/first suitable one)."""
+    names; units are those the file is in (a unit the header states wins over an SI default). MCAP: the
+    topics to read (None = the only/first suitable one)."""
 
     columns: dict = field(default_factory=dict)
     time_unit: str = "s"
@@ -35,6 +36,9 @@ class ReadOptions:
     skip_bad_rows: bool = False
     imu_topic: str | None = None
     mag_topic: str | None = None
+    rate: float | None = None        # CSV without a time column, or time in samples: the sample rate (Hz)
+    no_header: bool = False          # CSV without header: ``columns`` name fields by position ("1", "2", …)
+    require_time: bool = True        # False: a CSV without time and rate is read with sample numbers as time
 
 
 def format_of(path, content: bytes = b"") -> str:

@@ -1,6 +1,6 @@
 /* Fast CSV number parsing and formatting for imutool.formats.csv (CPython buffer protocol, no numpy C API).
  *
- * parse(data, out, lines, colmap, nout, delim, skip_bad) -> (rows, skipped, first_bad)
+ * parse(data, out, lines, colmap, nout, delim, skip_bad, max_line=unbounded) -> (rows, skipped, first_bad)
  *     Parses the complete lines of the bytes object ``data`` into the float64 buffer ``out``
  *     (rows x nout, C order) and the int64 buffer ``lines`` (0-based line index of each row in ``data``).
  *     ``colmap[i]`` is the output column of file field i (-1: field ignored, not parsed). An empty field
@@ -8,7 +8,8 @@
  *     Blank lines and lines starting with '#' are skipped. A bad line (a field that is not a number,
  *     too few fields, extra non-empty fields) stops parsing unless skip_bad; first_bad is None or
  *     (line_index, field_index, token bytes, reason) with reason 0 = not a number, 1 = too few fields,
- *     2 = too many fields. ``delim`` is the byte code of the separator; 32 (space) means runs of blanks.
+ *     2 = too many fields, 4 = an infinite value (1e400 overflows), 3 = a line longer than max_line bytes
+ *     (never skipped; rows is then 0). Numbers of any length are read (CPython's conversion past 19 digits). ``delim`` is the byte code of the separator; 32 (space) means runs of blanks.
  *     Unless the separator is ',', a decimal comma ("9,81") is read as a decimal point. Fields may be
  *     quoted ("a, b" with "" for a quote); a quoted field does not span lines.
  *
@@ -112,9 +113,10 @@ static int parse_number(const char *s, const char *end, double *value, int decim
         return 0;
     }
 slow: {
-        char buffer[128];
+        /* any length (a line is at most max_line bytes): 200 digits are a valid float literal */
+        char small[128], *buffer = small;
         size_t n = (size_t)(end - s);
-        if (n >= sizeof buffer) return -1;
+        if (n >= sizeof small && !(buffer = PyMem_Malloc(n + 1))) { PyErr_Clear(); return -1; }
         memcpy(buffer, s, n);
         buffer[n] = 0;
         if (decimal_comma)
@@ -122,8 +124,10 @@ slow: {
                 if (buffer[i] == ',') buffer[i] = '.';
         char *stop = NULL;
         double d = PyOS_string_to_double(buffer, &stop, NULL);
-        if (PyErr_Occurred()) { PyErr_Clear(); return -1; }
-        if (stop != buffer + n) return -1;
+        int ok = !PyErr_Occurred() && stop == buffer + n;
+        PyErr_Clear();
+        if (buffer != small) PyMem_Free(buffer);
+        if (!ok) return -1;
         *value = d;
         return 0;
     }
@@ -136,7 +140,9 @@ static PyObject *parse(PyObject *self, PyObject *args) {
     PyObject *data, *colmap_obj;
     Py_ssize_t nout;
     int delim, skip_bad;
-    if (!PyArg_ParseTuple(args, "Sw*w*Onip", &data, &out, &lines, &colmap_obj, &nout, &delim, &skip_bad))
+    Py_ssize_t max_line = PY_SSIZE_T_MAX;
+    if (!PyArg_ParseTuple(args, "Sw*w*Onip|n", &data, &out, &lines, &colmap_obj, &nout, &delim, &skip_bad,
+                          &max_line))
         return NULL;
     PyObject *result = NULL, *first_bad = NULL;
     Py_ssize_t *colmap = NULL;
@@ -166,6 +172,13 @@ static PyObject *parse(PyObject *self, PyObject *args) {
         line++;
         const char *q = p, *line_end = eol;
         p = eol + 1;
+        if (line_end - q > max_line) { /* never skipped: the limit protects memory, not a row's content */
+            Py_XDECREF(first_bad);
+            first_bad = Py_BuildValue("(Lny#i)", (long long)line, (Py_ssize_t)0, q, (Py_ssize_t)0, 3);
+            if (!first_bad) goto done;
+            rows = 0;
+            break;
+        }
         while (q < line_end && is_blank(*q)) q++;
         while (line_end > q && is_blank(line_end[-1])) line_end--;
         if (q == line_end || *q == '#') continue;
@@ -197,8 +210,11 @@ static PyObject *parse(PyObject *self, PyObject *args) {
             }
             if (field < nfields) {
                 Py_ssize_t column = colmap[field];
-                if (column >= 0 && fend > f && parse_number(f, fend, &row[column], delim != ',') != 0) {
-                    reason = 0; bad_start = f; bad_end = fend; break;
+                if (column >= 0 && fend > f) {
+                    if (parse_number(f, fend, &row[column], delim != ',') != 0) {
+                        reason = 0; bad_start = f; bad_end = fend; break;
+                    }
+                    if (isinf(row[column])) { reason = 4; bad_start = f; bad_end = fend; break; }
                 }
             } else if (fend > f) {
                 reason = 2; bad_start = f; bad_end = fend; break;

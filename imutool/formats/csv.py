@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv as _pycsv
 import os
+import re
 import queue
 import threading
 import warnings
@@ -29,6 +30,7 @@ from imutool import units
 from imutool.errors import ImutoolError
 from imutool.fileio import atomic_output, open_input
 from imutool.formats import _csvformat
+from imutool.formats.csv_dialects import SAMPLES, TRIPLES, Dialect, preamble_rate, recognise
 from imutool.orientation import Orientation
 from imutool.recording import Recording
 
@@ -38,6 +40,8 @@ _T, _ACC, _GYR, _MAG, _TEMP = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10
 ORIENTATION_NAMES = ("time", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw")
 
 CHUNK = 1 << 22            # bytes read per step
+MAX_LINE = 1 << 16         # longest line accepted (bytes): memory stays within two chunks
+PREAMBLE_MAX = 50          # lines before the header that may be skipped as a preamble
 WRITE_BLOCK = 1 << 15      # rows formatted per step (a job of a writer thread)
 WRITE_THREADS = min(4, os.cpu_count() or 1)   # threads formatting blocks
 SHORTEST = -1              # format spec: shortest repr that reads back to the same double
@@ -64,29 +68,19 @@ def _name(source) -> str:
 
 
 class _Lines:
-    """Complete lines of a binary stream, in chunks, with the 1-based number of each chunk's first line."""
+    """Complete lines of a binary stream, in chunks, with the 1-based number of each chunk's first line.
+
+    No line may be longer than MAX_LINE bytes, so memory stays within two chunks whatever the input."""
 
     def __init__(self, stream, name: str):
         self.stream, self.name = stream, name
         self.carry = b""
         self.line = 1   # number of the next line to be handed out
 
-    def header(self) -> tuple[list[str], int]:
-        """Skip blank and ``#`` lines; return (the comment lines, the header line's number, its text)."""
-        comments = []
-        while True:
-            raw = self._readline()
-            if raw is None:
-                raise ImutoolError(f"{self.name}: empty file (no header row)" if self.line <= 2 and not comments
-                                   else f"{self.name}: no header row")
-            text = raw.decode("utf-8-sig" if self.line == 2 else "utf-8", errors="replace").strip()
-            if text and not text.startswith("#"):
-                return comments, self.line - 1, text
-            if text:
-                comments.append(text)
-
-    def _readline(self) -> bytes | None:
+    def readline(self) -> bytes | None:
+        """The next line without its newline (None at the end)."""
         while b"\n" not in self.carry:
+            self._check_length(self.carry)
             more = self.stream.read(CHUNK)
             if not more:
                 if not self.carry:
@@ -96,8 +90,22 @@ class _Lines:
                 return line
             self.carry += more
         line, self.carry = self.carry.split(b"\n", 1)
+        self._check_length(line)
         self.line += 1
         return line
+
+    def push_back(self, lines: list[bytes]) -> None:
+        """Hand ``lines`` (the last ones read, in order) out again."""
+        if lines:
+            self.carry = b"\n".join(lines) + b"\n" + self.carry
+            self.line -= len(lines)
+
+    def _check_length(self, line: bytes, number: int | None = None) -> None:
+        if len(line) > MAX_LINE:
+            hint = (" (carriage returns inside: a file with old Mac CR line ends? convert it with tr '\\r' '\\n')"
+                    if b"\r" in line[:MAX_LINE] else "")
+            raise ImutoolError(f"{self.name} line {number or self.line}: line longer than {MAX_LINE // 1024} KiB"
+                               f"{hint}")
 
     def chunks(self):
         """Yield (bytes of complete lines, the number of its first line, its count of newlines, False);
@@ -111,14 +119,17 @@ class _Lines:
                     yield data[:cut], self.line, data.count(b"\n", 0, cut), False
                     self.line += data.count(b"\n", 0, cut)
                 if data[cut:].strip():
+                    self._check_length(data[cut:])
                     yield data[cut:], self.line, 0, True
                 return
             cut = data.rfind(b"\n")
             if cut < 0:
+                self._check_length(data)
                 self.carry = data
                 continue
             block, self.carry = data[:cut + 1], data[cut + 1:]
             newlines = block.count(b"\n")
+            self._check_length(self.carry, self.line + newlines)
             yield block, self.line, newlines, False
             self.line += newlines
 
@@ -135,40 +146,120 @@ def _split_header(text: str) -> tuple[str, list[str]]:
 
 def _looks_numeric(fields: list[str]) -> bool:
     try:
-        float(fields[0])
+        float(fields[0].replace(",", ".") if fields else "")
         return True
     except ValueError:
         return False
 
 
-def _column_map(fields, wanted, columns, name, line, optional=()):
-    """colmap[i] = output index of file field i (or -1), from imutool names ``wanted`` and the user map."""
+def _is_data(text: str) -> bool:
+    """Whether a (stripped, non-comment) line is a data row: its first field is a number."""
+    first = re.split(r"[,;\t ]", text, maxsplit=1)[0].strip().strip('"')
+    return _looks_numeric([first])
+
+
+class _Header:
+    """Where a CSV's header is: its line number and text (None: no header), the preamble lines before it
+    (skipped, counted) and the ``#`` comment lines, found by reading up to the first data row.
+
+    The header is the last line before the first data row (a ``#`` line too, when it has as many fields as
+    that row: EuRoC's ``#timestamp [ns],…``); the lines before it are the preamble. Without a data row in the
+    first PREAMBLE_MAX lines, the first line that is not a comment is the header."""
+
+    def __init__(self, reader: _Lines, no_header: bool = False):
+        self.line, self.text, self.preamble, self.comments = None, None, [], []
+        seen, data_text, first_line = [], None, reader.line   # seen: (number, text, raw) of non-blank lines
+        raws = []
+        while len(seen) <= PREAMBLE_MAX:
+            raw = reader.readline()
+            if raw is None:
+                break
+            raws.append(raw)
+            text = raw.decode("utf-8-sig" if reader.line == 2 else "utf-8", errors="replace").strip()
+            if not text:
+                continue
+            if not text.startswith("#") and _is_data(text):
+                data_text = text
+                break
+            seen.append((reader.line - 1, text, len(raws)))
+        if not seen and data_text is None:
+            raise ImutoolError(f"{reader.name}: empty file (no header row)" if reader.line <= first_line + 1
+                               else f"{reader.name}: no header row")
+        self.comments = [text for _, text, _ in seen if text.startswith("#")]
+        lines = [(n, t, k) for n, t, k in seen if not t.startswith("#")]
+        if no_header:
+            chosen = None
+            self.preamble = [t for _, t, _ in lines]
+        elif data_text is None:
+            chosen = lines[0] if lines else None
+        else:
+            chosen = seen[-1] if seen else None
+            if chosen and chosen[1].startswith("#") and not self._fits(chosen[1], data_text):
+                chosen = lines[-1] if lines else None
+        if chosen is not None:
+            self.line, self.text = chosen[0], chosen[1].lstrip("#").strip() if chosen[1].startswith("#") else chosen[1]
+            self.preamble = [t for n, t, _ in lines if n < chosen[0]]
+            self.comments = [t for n, t, _ in seen if t.startswith("#") and n != chosen[0]]
+            reader.push_back(raws[chosen[2]:])
+        else:
+            reader.push_back(raws[-1:] if data_text is not None else [])
+        self.data_text = data_text
+        if self.text is None and not no_header and data_text is not None:
+            raise ImutoolError(f"{reader.name} line {reader.line}: no header row (found numbers: "
+                               f"{_shown([data_text[:60]])}); for a file without header give --no-header and "
+                               f"positional --columns, e.g. mx=1,my=2,mz=3")
+
+    @staticmethod
+    def _fits(comment: str, data: str) -> bool:
+        delimiter, fields = _split_fields(comment.lstrip("#"))
+        return len(fields) > 1 and len(fields) == len(_split_fields(data, delimiter)[1])
+
+
+def _split_fields(text: str, delimiter: str | None = None) -> tuple[str, list[str]]:
+    """(delimiter, fields) of a line: the delimiter sniffed unless given; a bare CR is refused."""
+    if delimiter is None:
+        return _split_header(text)
+    if delimiter == " ":
+        return delimiter, text.split()
+    return delimiter, [f.strip() for f in next(_pycsv.reader([text], delimiter=delimiter))]
+
+
+def _column_map(fields, wanted, columns, name, line, optional=(), groups=()):
+    """colmap[i] = output index of file field i (or -1), from imutool names ``wanted`` and the map ``columns``.
+
+    Names in ``optional`` may be absent; of each group in ``groups`` all or none must be there, and at least
+    one group must be (a recording needs a sensor). A name mapped explicitly must be in the header."""
     unknown = sorted(set(columns) - set(wanted))
     if unknown:
         raise ImutoolError(f"--columns: unknown name(s) {', '.join(unknown)} (choose from {', '.join(wanted)})")
     lookup = {f.lower(): i for i, f in reversed(list(enumerate(fields)))}
     colmap = [-1] * len(fields)
-    found, missing = set(), []
+    found, missing = set(), {}   # missing: imutool name -> how to name it in the error
     for out, key in enumerate(wanted):
         header_name = columns.get(key, key)
         if header_name == "-":   # "not in this file": the values stay NaN
             continue
         index = lookup.get(header_name.lower())
         if index is None:
-            if key not in optional:
-                missing.append(key if header_name == key else f"{header_name} (for {key})")
+            missing[key] = key if header_name == key else f"{header_name} (for {key})"
             continue
         if colmap[index] >= 0:
             raise ImutoolError(f"--columns: {fields[index]!r} is mapped to both {wanted[colmap[index]]} and {key}")
         colmap[index] = out
         found.add(key)
-    for group in (("mx", "my", "mz"),):
-        if found & set(group) and not set(group) <= found:
-            missing += [k for k in group if k not in found]
+    needed = {key for key in missing if key not in optional or key in columns}
+    for group in groups:
+        if found & set(group):
+            needed |= set(group) - found
+    if groups and not any(set(group) <= found for group in groups) and not needed:
+        needed = set(wanted[:7]) - found - {k for k, v in columns.items() if v == "-"}
+    missing = [missing[key] for key in wanted if key in needed]
     if missing:
         kind = ""
         if set(ORIENTATION_NAMES[:5]) <= {f.lower() for f in fields} and "qw" not in wanted:
             kind = "; this is an orientation CSV, not a recording"
+        elif groups and not columns:
+            kind = "; map them with --columns (see docs/csv.md for the dialects read without it)"
         raise ImutoolError(f"{name} line {line}: header lacks column(s) {', '.join(missing)} "
                            f"(found: {_shown(fields)}){kind}")
     return colmap, found
@@ -180,35 +271,62 @@ def _shown(fields: list[str], limit: int = 16) -> str:
     return ", ".join(names + (["…"] if len(fields) > limit else [])) or "nothing"
 
 
+_REASONS = {3: "line longer than {limit} KiB", 4: "column {column!r}: infinite value {token!r} (out of range for a double)"}
+
+
 def _parse_block(data, first_line, capacity, colmap, nout, delimiter, skip, name, header):
     """Parse one chunk of at most ``capacity`` rows; returns (values (k, nout), line numbers (k,), skipped)."""
     values = np.empty((capacity, nout))
     lines = np.empty(capacity, dtype=np.int64)
-    rows, skipped, bad = _csvformat.parse(data, values, lines, colmap, nout, ord(delimiter), skip)
-    if bad is not None and not skip:
+    rows, skipped, bad = _csvformat.parse(data, values, lines, colmap, nout, ord(delimiter), skip, MAX_LINE)
+    if bad is not None and (not skip or bad[3] == 3):
         line, field, token, reason = bad
         where = f"{name} line {first_line + line}"
+        token = token.decode("utf-8", errors="replace")
         if reason == 0:
-            token = token.decode("utf-8", errors="replace")
-            raise ImutoolError(f"{where}: column {header[field]!r}: {token!r} is not a number")
+            raise ImutoolError(f"{where}: column {header[field]!r}: {token[:60]!r} is not a number")
         if reason == 1:
             raise ImutoolError(f"{where}: row has {field} field(s), the header has {len(header)}")
-        raise ImutoolError(f"{where}: row has more fields than the header ({len(header)})")
+        if reason == 2:
+            raise ImutoolError(f"{where}: row has more fields than the header ({len(header)})")
+        raise ImutoolError(f"{where}: " + _REASONS[reason].format(limit=MAX_LINE // 1024, column=header[field],
+                                                                    token=token[:60]))
     return values[:rows], lines[:rows] + first_line, skipped
 
 
 class _Table:
-    """A CSV file being read: its header (delimiter, fields, column map) and its rows, chunk by chunk."""
+    """A CSV file being read: its header (delimiter, fields, column map, dialect) and its rows, chunk by chunk.
 
-    def __init__(self, stream, name, wanted, columns, optional=()):
+    ``dialects``: recognise the header's dialect (csv_dialects) and use its column map and units, with
+    ``columns`` on top; ``no_header``: the file has none, its fields are named by position ("1", "2", …)."""
+
+    def __init__(self, stream, name, wanted, columns, optional=(), groups=(), dialects=False, no_header=False):
         self.name, self.wanted = name, wanted
         self.reader = _Lines(stream, name)
-        self.comments, self.header_line, text = self.reader.header()
-        self.delimiter, self.fields = _split_header(text)
-        if _looks_numeric(self.fields):
-            raise ImutoolError(f"{name} line {self.header_line}: no header row (expected {','.join(wanted)}, "
-                               f"found numbers: {_shown([text[:60]])})")
-        self.colmap, self.found = _column_map(self.fields, wanted, columns, name, self.header_line, optional)
+        header = _Header(self.reader, no_header)
+        self.comments, self.preamble, self.header_line = header.comments, header.preamble, header.line
+        self.dialect = None
+        if header.text is None:
+            self.delimiter, first = _split_fields(header.data_text or "")
+            self.fields = [str(i + 1) for i in range(len(first))]
+            self.header_line = self.reader.line - 1
+            if not columns:
+                raise ImutoolError(f"{name}: --no-header needs positional --columns, e.g. mx=1,my=2,mz=3")
+            self.dialect = Dialect("no header (positional columns)")
+        else:
+            if "\r" in header.text:
+                raise ImutoolError(f"{name} line {header.line}: the header contains a carriage return (CR) inside "
+                                   f"the line: old Mac CR line ends? convert them with tr '\\r' '\\n'")
+            try:
+                self.delimiter, self.fields = _split_header(header.text)
+            except _pycsv.Error as exc:
+                raise ImutoolError(f"{name} line {header.line}: header does not parse ({exc})") from None
+            if dialects:
+                self.dialect = recognise(self.fields, name, strict=not columns)
+        mapping = dict(self.dialect.columns) if self.dialect else {}
+        mapping.update(columns)
+        self.colmap, self.found = _column_map(self.fields, wanted, mapping, name, self.header_line, optional,
+                                              groups)
         self.rows = 0
 
     def blocks(self, skip: bool):
@@ -226,7 +344,8 @@ class _Table:
     def _cut_off(self, line: bytes, number: int) -> bool:
         """True (and a warning) when the unterminated last line has too few fields: a writer killed mid-row."""
         out, lines = np.empty((1, len(self.wanted))), np.empty(1, dtype=np.int64)
-        _, _, bad = _csvformat.parse(line, out, lines, self.colmap, len(self.wanted), ord(self.delimiter), False)
+        _, _, bad = _csvformat.parse(line, out, lines, self.colmap, len(self.wanted), ord(self.delimiter), False,
+                                     MAX_LINE)
         if bad is None or bad[3] != 1:
             return False
         warnings.warn(f"{self.name} line {number}: dropped an incomplete last line ({bad[1]} of {len(self.fields)}"
@@ -289,22 +408,33 @@ def read(source, options=None) -> Recording:
     """Read a recording CSV (path or '-' for stdin) into SI units (see the module docstring).
 
     The file is parsed in chunks of CHUNK bytes, so memory holds the parsed arrays, not the text.
-    With ``options.skip_bad_rows`` rows that do not parse are dropped, counted in
-    ``meta['skipped_rows']`` and reported once through :class:`SkippedRowsWarning`; without it the
-    first bad row is an :class:`ImutoolError` naming the file, line and column.
+    The header's dialect (csv_dialects) gives the column map and units where ``options`` do not; a file
+    without a time column is timed by ``options.rate`` (or a preamble ``Fs,50``), else is an error unless
+    ``options.require_time`` is False (then the time is the sample number). With ``options.skip_bad_rows``
+    rows that do not parse are dropped, counted in ``meta['skipped_rows']`` and reported once through
+    :class:`SkippedRowsWarning`; without it the first bad row is an :class:`ImutoolError` naming the file,
+    line and column.
     """
     from imutool.formats import ReadOptions
     options = options or ReadOptions()
     name = _name(source)
-    scale = {key: units.factor(key, getattr(options, f"{key}_unit")) for key in ("time", "acc", "gyr", "mag")}
     with open_input(source) as stream:
-        table = _Table(stream, name, NAMES, options.columns, optional=NAMES[7:])
-        data, skipped = _collect(table, options.skip_bad_rows)
+        table = _Table(stream, name, NAMES, options.columns, optional=NAMES, groups=tuple(TRIPLES.values()),
+                       dialects=True, no_header=options.no_header)
+        raw_units = _units(options, table.dialect)
+        scale = {key: units.factor(key, raw_units[key]) for key in ("acc", "gyr", "mag")}
+        scale["time"], time_note = _timing(table, options, raw_units["time"])
+        data, skipped = _collect(table, options.skip_bad_rows, index_time="time" not in table.found)
     if not len(data["time"]) and not len(data["mag_time"]):
         raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
-    meta = {"raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
-                          "mag": options.mag_unit},
-            "csv": {"delimiter": table.delimiter, "header": table.fields}}
+    meta = {"raw_units": raw_units, "csv": {"delimiter": table.delimiter, "header": table.fields}}
+    if table.dialect is not None:
+        meta["csv"]["dialect"] = table.dialect.name
+    if table.preamble:
+        meta["csv"]["preamble"] = table.preamble[:10]
+        meta["csv"]["preamble_lines"] = len(table.preamble)
+    if time_note:
+        meta["csv"]["time"] = time_note
     if options.columns:
         meta["csv"]["columns"] = dict(options.columns)
     if options.skip_bad_rows:
@@ -322,13 +452,55 @@ def read(source, options=None) -> Recording:
         raise ImutoolError(f"{name}: {exc}") from None
 
 
-def _collect(table: "_Table", skip: bool) -> tuple[dict, int]:
+#: ``meta['csv']['time']`` of a file read without time and rate: the time is the sample number, not seconds.
+SAMPLE_NUMBERS = "sample numbers (no time column, no rate)"
+
+
+def _units(options, dialect) -> dict:
+    """The unit of each quantity: an option changed from its SI default, else the dialect's, else SI."""
+    defaults = type(options)()
+    chosen = {}
+    for key in ("time", "acc", "gyr", "mag"):
+        given = getattr(options, f"{key}_unit")
+        unchanged = given == getattr(defaults, f"{key}_unit")
+        chosen[key] = dialect.units.get(key, given) if dialect is not None and unchanged else given
+    return chosen
+
+
+def _timing(table: "_Table", options, time_unit: str) -> tuple[float, str | None]:
+    """(factor from the file's time values, or sample numbers, to seconds; a note on where time came from)."""
+    rate, source = options.rate, f"--rate {options.rate:g} Hz" if options.rate else None
+    if rate is None and table.preamble:
+        rate = preamble_rate(table.preamble)
+        source = f"the preamble's rate ({rate:g} Hz)" if rate else None
+    if rate is not None and not (0 < rate < 1e9):
+        raise ImutoolError(f"--rate: {rate:g} Hz is not a sample rate")
+    if "time" in table.found:
+        if time_unit != SAMPLES:
+            return units.factor("time", time_unit), None
+        column = table.fields[table.colmap.index(0)]
+        if rate is None:
+            raise ImutoolError(f"{table.name}: column {column!r} counts samples: give the sample rate with --rate HZ")
+        return 1.0 / rate, f"{column!r} / {source}"
+    if rate is not None:
+        return 1.0 / rate, f"row number / {source}"
+    if options.require_time:
+        raise ImutoolError(f"{table.name} line {table.header_line}: no time column (found: {_shown(table.fields)}): "
+                           f"give the sample rate with --rate HZ, or --columns time=NAME")
+    return 1.0, SAMPLE_NUMBERS
+
+
+def _collect(table: "_Table", skip: bool, index_time: bool = False) -> tuple[dict, int]:
     """All blocks of ``table`` split into IMU samples (rows with an IMU value or a temperature) and
-    magnetometer samples (rows with mx,my,mz), in file units; returns (arrays by name, skipped rows)."""
+    magnetometer samples (rows with mx,my,mz), in file units; returns (arrays by name, skipped rows).
+    ``index_time``: the file has no time column; a row's time is its number among the rows read (from 0)."""
     parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
     imu_order, mag_order = _Monotonic(table.name), _Monotonic(table.name, "magnetometer ", strict=False)
-    skipped = 0
+    skipped = rows = 0
     for values, lines, n in table.blocks(skip):
+        if index_time:
+            values[:, _T] = np.arange(rows, rows + len(values))
+            rows += len(values)
         keep = _check_rows(values, lines, table.found, table.name, skip)
         if not keep.all():
             n += int((~keep).sum())
