@@ -29,8 +29,9 @@ def drop_nan(recording: Recording, sensors=("acc", "gyr"), name: str = "") -> Re
     mag, mag_time = recording.mag, recording.mag_time
     if "mag" in sensors and recording.has_mag:
         bad = np.isnan(mag).any(axis=1)
-        _note(name, "mag", bad, mag_time)
-        mag, mag_time = mag[~bad], mag_time[~bad]
+        if bad.any():
+            _note(name, "mag", bad, mag_time)
+            mag, mag_time = mag[~bad], mag_time[~bad]
     if keep.all() and mag is recording.mag:
         return recording
     temperature = None if recording.temperature is None else recording.temperature[keep]

@@ -405,3 +405,65 @@ def test_orientation_without_frame_line_is_ned_and_euler_optional(tmp_path):
         csvformat.read_orientation(str(write_text(tmp_path, "time,qw,qx,qy,qz\n0,1,0,0,0\n1,1,0,,0\n")))
     with pytest.raises(ImutoolError, match="unknown earth frame 'xyz'"):
         csvformat.read_orientation(str(write_text(tmp_path, "# frame: xyz\ntime,qw,qx,qy,qz\n0,1,0,0,0\n")))
+
+
+# --------------------------------------------------------------------------- limits (issue 10)
+
+MEMORY_PROBE = """
+import resource, sys
+from imutool.errors import ImutoolError
+from imutool.formats import csv as csvformat
+csvformat.read(sys.argv[2])                       # a small file first: imports, arrays, the usual peak
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+try:
+    csvformat.read(sys.argv[1])
+    print("read", end=" ")
+except ImutoolError as exc:
+    print(exc, end=" | ")
+print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)
+"""
+
+
+@pytest.mark.parametrize("where", ["header", "data"])
+def test_one_long_line_is_refused_within_bounded_memory(tmp_path, where):
+    import subprocess
+    import sys
+    small = write_text(tmp_path, NATIVE, name="small.csv")
+    path = tmp_path / "long.csv"
+    with open(path, "wb") as out:   # 64 MiB in one line (it cost ~640 MB before the error)
+        out.write(b"time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n" if where == "data" else b"time,")
+        for _ in range(64):
+            out.write(b"1," * (1 << 19))
+        out.write(b"\n")
+    proc = subprocess.run([sys.executable, "-c", MEMORY_PROBE, str(path), str(small)], capture_output=True,
+                          text=True, timeout=120)
+    message, _, grown_mb = proc.stdout.rpartition(" ")
+    assert f"line {3 if where == 'data' else 1}: line longer than 64 KiB" in message, proc.stdout + proc.stderr
+    assert int(grown_mb) <= 40   # a few 4 MiB chunks, not the line (64 MB)
+
+
+def test_line_length_limit_holds_inside_a_chunk_and_names_the_line(tmp_path):
+    text = "time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1," + "1" * 70000 + ",2,3,4,5,6\n"
+    with pytest.raises(ImutoolError, match="run.csv line 3: line longer than 64 KiB"):
+        read(write_text(tmp_path, text))
+    with pytest.raises(ImutoolError, match="line 3: line longer than 64 KiB"):   # never skipped
+        read(write_text(tmp_path, text), skip_bad_rows=True)
+
+
+def test_a_bare_carriage_return_in_the_header_is_one_line_error(tmp_path):
+    for text in (b"time,ax,ay\raz,gx,gy,gz\n0,1,2,3,4,5,6\n", b"time,ax,ay,az,gx,gy,gz\r0,1,2,3,4,5,6\r"):
+        with pytest.raises(ImutoolError, match=r"line 1: the header contains a carriage return .*tr '\\r' '\\n'"):
+            read(write_text(tmp_path, text, mode="wb"))
+
+
+@pytest.mark.parametrize("token", ["1" + "0" * 199, "0." + "1" * 200, "-" + "9" * 300 + "e-300",
+                                   "0." + "0" * 400 + "1e401"])
+def test_long_numbers_are_read_like_python_float(tmp_path, token):
+    rec = read(write_text(tmp_path, f"time,ax,ay,az,gx,gy,gz\n0,{token},2,3,4,5,6\n"))
+    assert rec.acc[0, 0] == float(token)
+
+
+def test_overflow_to_infinity_names_row_and_column(tmp_path):
+    text = "time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,4," + "9" * 400 + ",6\n"
+    with pytest.raises(ImutoolError, match=r"run.csv line 3: column 'gy': infinite value '9{20}"):
+        read(write_text(tmp_path, text))
