@@ -108,14 +108,16 @@ def test_recording_without_magnetometer(six, tmp_path):
     assert not out.exists()
 
 
-def test_nan_samples(tmp_path):
+def test_nan_samples_are_dropped_with_a_note(tmp_path):
     rec = pose_recording(list(FACES.values()), truth())
     acc = rec.acc.copy()
     acc[250, 0] = np.nan
     path, out = tmp_path / "nan.csv", tmp_path / "cal.yaml"
     save(Recording(rec.time, acc, rec.gyr), path)
-    one_line_error(run_imutool("calibrate", "accel", path, "-o", out), "NaN", "t = 2.500 s")
-    assert not out.exists()
+    proc = run_imutool("calibrate", "accel", path, "-o", out)
+    assert proc.returncode == 0, proc.stderr
+    assert f"dropped 1 of {len(rec.time)} accelerometer samples with NaN (t = 2.5 s to 2.5 s)" in proc.stderr
+    assert out.exists()
 
 
 def test_saturated_magnetometer(dance, tmp_path):
