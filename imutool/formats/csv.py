@@ -4,10 +4,13 @@ Recording CSV: header ``time,ax,ay,az,gx,gy,gz[,mx,my,mz][,temperature]`` in s, 
 A magnetometer sample sits on the row of the IMU sample with the same timestamp; a magnetometer sample
 at another time has a row of its own with the IMU columns empty. IMU rows must be in time order (else
 an error naming the line); magnetometer samples are sorted by time on reading, because a streaming
-writer may put a batch's mag-only rows after that batch's IMU rows. Foreign files are read through
-``ReadOptions.columns`` (imutool name -> header name, or "-" for a sensor the file lacks: NaN) and unit
-options; the delimiter (``,`` ``;`` tab
-or blanks) is sniffed from the header. Blank lines and ``#`` comment lines are ignored.
+writer may put a batch's mag-only rows after that batch's IMU rows. Foreign files in a known dialect
+(EuRoC, x-io, phyphox, rostopic echo -p, Sensor Logger, units in the header: ``csv_dialects``) need no
+options; others are read through ``ReadOptions.columns`` (imutool name -> header name, or "-" for a
+sensor the file lacks: NaN) and unit options. The header is the line before the first data row (preamble
+lines before it are skipped and counted); the delimiter (``,`` ``;`` tab or blanks) is sniffed from it.
+Blank lines and ``#`` comment lines are ignored. Lines are at most MAX_LINE bytes, so a read holds at
+most two CHUNKs of text.
 
 Orientation CSV: ``time,qw,qx,qy,qz,roll,pitch,yaw``: body→earth quaternion, angles in degrees
 (yaw-pitch-roll). The file does not name its earth frame (the header is the first line, so PlotJuggler,
@@ -137,11 +140,7 @@ class _Lines:
 def _split_header(text: str) -> tuple[str, list[str]]:
     counts = {d: text.count(d) for d in _DELIMITERS}
     delimiter = max(counts, key=counts.get) if max(counts.values()) else " "
-    if delimiter == " ":
-        fields = text.split()
-    else:
-        fields = [f.strip() for f in next(_pycsv.reader([text], delimiter=delimiter))]
-    return delimiter, fields
+    return _split_fields(text, delimiter)
 
 
 def _looks_numeric(fields: list[str]) -> bool:
@@ -216,12 +215,15 @@ class _Header:
 
 
 def _split_fields(text: str, delimiter: str | None = None) -> tuple[str, list[str]]:
-    """(delimiter, fields) of a line: the delimiter sniffed unless given; a bare CR is refused."""
+    """(delimiter, fields) of a line, quotes removed; the delimiter is sniffed unless given."""
     if delimiter is None:
         return _split_header(text)
     if delimiter == " ":
         return delimiter, text.split()
-    return delimiter, [f.strip() for f in next(_pycsv.reader([text], delimiter=delimiter))]
+    try:
+        return delimiter, [f.strip() for f in next(_pycsv.reader([text], delimiter=delimiter))]
+    except _pycsv.Error:   # a CR or NUL inside: split plainly (the header check names a CR)
+        return delimiter, [f.strip().strip('"') for f in text.split(delimiter)]
 
 
 def _column_map(fields, wanted, columns, name, line, optional=(), groups=()):
@@ -317,12 +319,12 @@ class _Table:
             if "\r" in header.text:
                 raise ImutoolError(f"{name} line {header.line}: the header contains a carriage return (CR) inside "
                                    f"the line: old Mac CR line ends? convert them with tr '\\r' '\\n'")
-            try:
-                self.delimiter, self.fields = _split_header(header.text)
-            except _pycsv.Error as exc:
-                raise ImutoolError(f"{name} line {header.line}: header does not parse ({exc})") from None
+            self.delimiter, self.fields = _split_header(header.text)
             if dialects:
-                self.dialect = recognise(self.fields, name, strict=not columns)
+                try:
+                    self.dialect = recognise(self.fields, name, strict=not columns)
+                except ImutoolError as exc:
+                    raise ImutoolError(f"{name} line {header.line}: {exc}") from None
         mapping = dict(self.dialect.columns) if self.dialect else {}
         mapping.update(columns)
         self.colmap, self.found = _column_map(self.fields, wanted, mapping, name, self.header_line, optional,

@@ -137,7 +137,7 @@ def units_in_header(fields: list[str]) -> tuple[dict, dict]:
         if key in columns:
             continue
         if found.setdefault(quantity, unit) != unit:
-            raise ImutoolError(f"header: the {quantity} columns state different units "
+            raise ImutoolError(f"the {quantity} columns state different units "
                                f"({found[quantity]} and {unit}, in {name!r})")
         columns[key] = name.strip()
     return columns, found
