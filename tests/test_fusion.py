@@ -390,7 +390,7 @@ def test_fuse_command_names_an_infinite_value_in_a_csv(tmp_path, algorithm):
     (tmp_path / "inf.csv").write_text("\n".join(lines) + "\n")
     proc = run_imutool("fuse", tmp_path / "inf.csv", "-a", algorithm, "-o", tmp_path / "o.csv")
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
-    assert proc.stderr.count("\n") == 1 and "inf.csv" in proc.stderr and "acc: infinite value at sample 12" in proc.stderr
+    assert proc.stderr.count("\n") == 1 and "inf.csv" in proc.stderr and "line 14: column 'ay': infinite value 'inf'" in proc.stderr
     assert not (tmp_path / "o.csv").exists()
 
 
