@@ -261,3 +261,25 @@ def test_accelerometer_only_log_reports_its_duration_and_rate(tmp_path):
     summary = info_json(path)
     assert summary["channels"] == ["acc"] and summary["samples"] == N
     assert summary["rate"] == pytest.approx(200) and summary["duration"] == pytest.approx(TIMES[-1] - TIMES[0])
+
+
+def test_ros2_topic_echo_csv_without_header(tmp_path):
+    """Field order of sensor_msgs/msg/Imu flattened: stamp sec, nanosec, frame_id, orientation (4),
+    orientation_covariance (9), angular_velocity (3), its covariance (9), linear_acceleration (3), its (9)."""
+    sec = 1700000000 + np.arange(N) // 4
+    nanosec = (np.arange(N) % 4) * 250_000_000
+    lines = []
+    for s, ns, g, a in zip(sec.tolist(), nanosec.tolist(), VALUES["gyr"].tolist(), VALUES["acc"].tolist()):
+        fields = [s, ns, "imu_link", 0.0, 0.0, 0.0, 1.0] + [-1.0] + [0.0] * 8 + g + [0.0] * 9 + a + [0.0] * 9
+        lines.append(",".join(map(str, fields)))
+    path = tmp_path / "imu.csv"
+    path.write_text("\n".join(lines) + "\n")
+    rec = read(path)
+    np.testing.assert_array_equal(rec.time, sec + nanosec * 1e-9)
+    np.testing.assert_array_equal(rec.gyr, VALUES["gyr"])
+    np.testing.assert_array_equal(rec.acc, VALUES["acc"])
+    assert rec.meta["csv"]["dialect"] == "ros2 topic echo --csv (sensor_msgs/msg/Imu)"
+    mag = tmp_path / "mag.csv"   # sensor_msgs/msg/MagneticField: sec, nanosec, frame_id, field (3, T), cov (9)
+    mag.write_text("".join(f"{s},{ns},," + ",".join(map(repr, m)) + ",0" * 9 + "\n"
+                           for s, ns, m in zip(sec.tolist(), nanosec.tolist(), (VALUES["mag"] * 1e-6).tolist())))
+    np.testing.assert_allclose(read(mag).mag, VALUES["mag"], rtol=1e-15)

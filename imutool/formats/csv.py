@@ -33,13 +33,17 @@ from imutool import units
 from imutool.errors import ImutoolError
 from imutool.fileio import atomic_output, open_input
 from imutool.formats import _csvformat
-from imutool.formats.csv_dialects import SAMPLES, TRIPLES, Dialect, preamble_rate, recognise
+from imutool.formats.csv_dialects import (SAMPLES, TRIPLES, Dialect, preamble_rate, recognise,
+                                          recognise_headerless)
 from imutool.orientation import Orientation
 from imutool.recording import Recording
 
 #: The native recording columns, in file order, and their position in the parsed block.
 NAMES = ("time", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "temperature")
-_T, _ACC, _GYR, _MAG, _TEMP = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10
+_T, _ACC, _GYR, _MAG, _TEMP, _NS = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10, 11
+#: What a recording CSV's columns may be mapped to: NAMES and ``time_ns``, nanoseconds added to ``time``
+#: (a ROS 2 stamp's sec + nanosec).
+READ_NAMES = NAMES + ("time_ns",)
 ORIENTATION_NAMES = ("time", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw")
 
 CHUNK = 1 << 22            # bytes read per step
@@ -203,10 +207,6 @@ class _Header:
         else:
             reader.push_back(raws[-1:] if data_text is not None else [])
         self.data_text = data_text
-        if self.text is None and not no_header and data_text is not None:
-            raise ImutoolError(f"{reader.name} line {reader.line}: no header row (found numbers: "
-                               f"{_shown([data_text[:60]])}); for a file without header give --no-header and "
-                               f"positional --columns, e.g. mx=1,my=2,mz=3")
 
     @staticmethod
     def _fits(comment: str, data: str) -> bool:
@@ -312,9 +312,14 @@ class _Table:
             self.delimiter, first = _split_fields(header.data_text or "")
             self.fields = [str(i + 1) for i in range(len(first))]
             self.header_line = self.reader.line - 1
-            if not columns:
+            self.dialect = recognise_headerless(first) if dialects and not columns else None
+            if self.dialect is None and not no_header:
+                raise ImutoolError(f"{name} line {self.reader.line}: no header row (found numbers: "
+                                   f"{_shown([header.data_text[:60]])}); for a file without header give "
+                                   f"--no-header and positional --columns, e.g. mx=1,my=2,mz=3")
+            if self.dialect is None and not columns:
                 raise ImutoolError(f"{name}: --no-header needs positional --columns, e.g. mx=1,my=2,mz=3")
-            self.dialect = Dialect("no header (positional columns)")
+            self.dialect = self.dialect or Dialect("no header (positional columns)")
         else:
             if "\r" in header.text:
                 raise ImutoolError(f"{name} line {header.line}: the header contains a carriage return (CR) inside "
@@ -363,7 +368,7 @@ def _check_rows(values, lines, found, name, skip):
     """Rows a reader must refuse: empty time, no values, a partial magnetometer triple. Returns keep mask."""
     empty = _is_empty(values)
     problems = [(empty[:, _T], "column 'time' is empty")]
-    problems.append((empty[:, 1:].all(axis=1), "row has a time but no values"))
+    problems.append((empty[:, 1:_NS].all(axis=1), "row has a time but no values"))
     if "mx" in found:
         partial = empty[:, _MAG].any(axis=1) & ~empty[:, _MAG].all(axis=1)
         problems.append((partial, "magnetometer columns mx,my,mz must be all set or all empty"))
@@ -421,12 +426,13 @@ def read(source, options=None) -> Recording:
     options = options or ReadOptions()
     name = _name(source)
     with open_input(source) as stream:
-        table = _Table(stream, name, NAMES, options.columns, optional=NAMES, groups=tuple(TRIPLES.values()),
-                       dialects=True, no_header=options.no_header)
+        table = _Table(stream, name, READ_NAMES, options.columns, optional=READ_NAMES,
+                       groups=tuple(TRIPLES.values()), dialects=True, no_header=options.no_header)
         raw_units = _units(options, table.dialect)
         scale = {key: units.factor(key, raw_units[key]) for key in ("acc", "gyr", "mag")}
         scale["time"], time_note = _timing(table, options, raw_units["time"])
-        data, skipped = _collect(table, options.skip_bad_rows, index_time="time" not in table.found)
+        data, skipped = _collect(table, options.skip_bad_rows, index_time="time" not in table.found,
+                                 ns_unit=1e-9 / scale["time"])
     if not len(data["time"]) and not len(data["mag_time"]):
         raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
     meta = {"raw_units": raw_units, "csv": {"delimiter": table.delimiter, "header": table.fields}}
@@ -492,10 +498,11 @@ def _timing(table: "_Table", options, time_unit: str) -> tuple[float, str | None
     return 1.0, SAMPLE_NUMBERS
 
 
-def _collect(table: "_Table", skip: bool, index_time: bool = False) -> tuple[dict, int]:
+def _collect(table: "_Table", skip: bool, index_time: bool = False, ns_unit: float = 1e-9) -> tuple[dict, int]:
     """All blocks of ``table`` split into IMU samples (rows with an IMU value or a temperature) and
     magnetometer samples (rows with mx,my,mz), in file units; returns (arrays by name, skipped rows).
-    ``index_time``: the file has no time column; a row's time is its number among the rows read (from 0)."""
+    ``index_time``: the file has no time column; a row's time is its number among the rows read (from 0).
+    A ``time_ns`` column is added to the time, in units of ``ns_unit`` (1 ns in the time column's unit)."""
     parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
     imu_order, mag_order = _Monotonic(table.name), _Monotonic(table.name, "magnetometer ", strict=False)
     skipped = rows = 0
@@ -510,6 +517,8 @@ def _collect(table: "_Table", skip: bool, index_time: bool = False) -> tuple[dic
         skipped += n
         empty = _is_empty(values)
         values[empty] = np.nan
+        if "time_ns" in table.found:
+            values[:, _T] += values[:, _NS] * ns_unit
         imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
         block = values[imu]
         imu_order.check(block[:, _T], lines[imu])

@@ -8,6 +8,8 @@ shows. The dialects, tried in this order:
 imutool                 ``time,ax,ay,az,gx,gy,gz,mx,my,mz`` (any complete triple; SI units)
 rostopic echo -p        ``%time,field.header.stamp,…,field.angular_velocity.x,…,field.linear_acceleration.x``
                         (sensor_msgs/Imu, stamp in ns) or ``field.magnetic_field.x`` (MagneticField, T)
+ros2 topic echo --csv   no header: 40 fields (Imu) or 15 (MagneticField), ``sec,nanosec,frame_id,…``
+                        (:func:`recognise_headerless`)
 Sensor Logger           ``time,seconds_elapsed,z,y,x``: one sensor per file, told by the file name
                         (TotalAcceleration m/s², Gyroscope[Uncalibrated] rad/s, Magnetometer[Uncalibrated]
                         µT; time = seconds_elapsed)
@@ -73,6 +75,30 @@ def recognise(fields: list[str], file_name: str = "", strict: bool = True) -> Di
     if not any(key in columns for axes in TRIPLES.values() for key in axes):
         return None
     return Dialect(_named(present, columns), columns, found_units)
+
+
+#: ``ros2 topic echo --csv`` (no header; every field of the message flattened, arrays element by element):
+#: field count -> (message, imutool name -> 1-based position). Stamp seconds + nanoseconds (time_ns).
+_ROS2_CSV = {
+    40: ("Imu", {"time": "1", "time_ns": "2", **{f"g{a}": str(17 + i) for i, a in enumerate("xyz")},
+                 **{f"a{a}": str(29 + i) for i, a in enumerate("xyz")}}),
+    15: ("MagneticField", {"time": "1", "time_ns": "2", **{f"m{a}": str(4 + i) for i, a in enumerate("xyz")}}),
+}
+
+
+def recognise_headerless(fields: list[str]) -> Dialect | None:
+    """The dialect of a file without header, from its first data row: ``ros2 topic echo --csv`` of
+    sensor_msgs/msg/Imu (40 fields) or MagneticField (15): integer sec and nanosec, then the frame_id."""
+    if len(fields) not in _ROS2_CSV or not all(f.strip().isdigit() for f in fields[:2]):
+        return None
+    try:
+        float(fields[2])
+        return None   # a number where the frame_id (text) should be
+    except ValueError:
+        pass
+    message, columns = _ROS2_CSV[len(fields)]
+    return Dialect(f"ros2 topic echo --csv (sensor_msgs/msg/{message})", columns,
+                   {"time": "s", "acc": "m/s^2", "gyr": "rad/s", "mag": "T"})
 
 
 def _named(present: set, columns: dict) -> str:
