@@ -77,7 +77,8 @@ def test_raw_magnetometer_log_with_preamble_equals_pandas_and_takes_the_preamble
     assert len(rec.time) == 0
     summary = info_json(QMC)
     assert summary["mag_samples"] == len(frame) and summary["samples"] == 0
-    assert summary["mag_rate"] == pytest.approx(50.0) and summary["mag_duration"] == pytest.approx((len(frame) - 1) / 50)
+    assert summary["mag_rate"] == pytest.approx(50.0)
+    assert summary["mag_duration"] == pytest.approx((len(frame) - 1) / 50)
     assert summary["meta"]["csv"]["preamble_lines"] == 2
 
 
@@ -148,7 +149,8 @@ SENSOR_LOGGER = "time,seconds_elapsed,z,y,x\n"
 
 def sensor_logger_file(tmp_path, name, values):
     stamps = 1698000000000000000 + np.arange(N, dtype=np.int64) * 10_000_000
-    body = "".join(f"{s},{t!r},{v[2]!r},{v[1]!r},{v[0]!r}\n" for s, t, v in zip(stamps, TIMES.tolist(), values.tolist()))
+    body = "".join(f"{s},{t!r},{v[2]!r},{v[1]!r},{v[0]!r}\n"
+                   for s, t, v in zip(stamps, TIMES.tolist(), values.tolist()))
     path = tmp_path / name
     path.write_text(SENSOR_LOGGER + body)
     return path
@@ -218,7 +220,8 @@ def test_any_header_with_units_in_brackets(tmp_path):
 
 def test_a_unit_option_given_overrides_the_header(tmp_path):
     path = tmp_path / "log.csv"
-    path.write_text("Time (s),Accelerometer X (g),Accelerometer Y (g),Accelerometer Z (g)\n" + rows(TIMES, VALUES["acc"]))
+    path.write_text("Time (s),Accelerometer X (g),Accelerometer Y (g),Accelerometer Z (g)\n"
+                    + rows(TIMES, VALUES["acc"]))
     np.testing.assert_array_equal(read(path, acc_unit="mg").acc, VALUES["acc"] * (G * 1e-3))
 
 

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import csv as _pycsv
 import os
-import re
 import queue
+import re
 import threading
 import warnings
 from functools import partial
@@ -167,46 +167,41 @@ class _Header:
 
     The header is the last line before the first data row (a ``#`` line too, when it has as many fields as
     that row: EuRoC's ``#timestamp [ns],…``); the lines before it are the preamble. Without a data row in the
-    first PREAMBLE_MAX lines, the first line that is not a comment is the header."""
+    first PREAMBLE_MAX lines, the first line that is not a comment is the header. The lines after the header
+    are handed back to ``reader``."""
 
     def __init__(self, reader: _Lines, no_header: bool = False):
-        self.line, self.text, self.preamble, self.comments = None, None, [], []
-        seen, data_text, first_line = [], None, reader.line   # seen: (number, text, raw) of non-blank lines
-        raws = []
+        first_line = reader.line
+        raws, seen, self.data_text = [], [], None   # seen: (line number, text, lines read) of non-blank lines
         while len(seen) <= PREAMBLE_MAX:
             raw = reader.readline()
             if raw is None:
                 break
             raws.append(raw)
             text = raw.decode("utf-8-sig" if reader.line == 2 else "utf-8", errors="replace").strip()
-            if not text:
-                continue
-            if not text.startswith("#") and _is_data(text):
-                data_text = text
+            if text and not text.startswith("#") and _is_data(text):
+                self.data_text = text
                 break
-            seen.append((reader.line - 1, text, len(raws)))
-        if not seen and data_text is None:
+            if text:
+                seen.append((reader.line - 1, text, len(raws)))
+        if not seen and self.data_text is None:
             raise ImutoolError(f"{reader.name}: empty file (no header row)" if reader.line <= first_line + 1
                                else f"{reader.name}: no header row")
-        self.comments = [text for _, text, _ in seen if text.startswith("#")]
-        lines = [(n, t, k) for n, t, k in seen if not t.startswith("#")]
-        if no_header:
-            chosen = None
-            self.preamble = [t for _, t, _ in lines]
-        elif data_text is None:
-            chosen = lines[0] if lines else None
-        else:
-            chosen = seen[-1] if seen else None
-            if chosen and chosen[1].startswith("#") and not self._fits(chosen[1], data_text):
-                chosen = lines[-1] if lines else None
-        if chosen is not None:
-            self.line, self.text = chosen[0], chosen[1].lstrip("#").strip() if chosen[1].startswith("#") else chosen[1]
-            self.preamble = [t for n, t, _ in lines if n < chosen[0]]
-            self.comments = [t for n, t, _ in seen if t.startswith("#") and n != chosen[0]]
-            reader.push_back(raws[chosen[2]:])
-        else:
-            reader.push_back(raws[-1:] if data_text is not None else [])
-        self.data_text = data_text
+        chosen = None if no_header else self._choose(seen)
+        self.line, self.text = (chosen[0], chosen[1].lstrip("#").strip()) if chosen else (None, None)
+        self.preamble = [t for n, t, _ in seen if not t.startswith("#") and (not chosen or n < chosen[0])]
+        self.comments = [t for n, t, _ in seen if t.startswith("#") and (not chosen or n != chosen[0])]
+        reader.push_back(raws[chosen[2]:] if chosen else raws[-1:] if self.data_text is not None else [])
+
+    def _choose(self, seen):
+        """The header among the non-blank lines ``seen`` before the first data row (None: there is none)."""
+        lines = [line for line in seen if not line[1].startswith("#")]
+        if self.data_text is None:
+            return lines[0] if lines else None
+        last = seen[-1] if seen else None
+        if last and last[1].startswith("#") and not self._fits(last[1], self.data_text):
+            return lines[-1] if lines else None
+        return last
 
     @staticmethod
     def _fits(comment: str, data: str) -> bool:
@@ -273,7 +268,8 @@ def _shown(fields: list[str], limit: int = 16) -> str:
     return ", ".join(names + (["…"] if len(fields) > limit else [])) or "nothing"
 
 
-_REASONS = {3: "line longer than {limit} KiB", 4: "column {column!r}: infinite value {token!r} (out of range for a double)"}
+_REASONS = {3: "line longer than {limit} KiB",
+            4: "column {column!r}: infinite value {token!r} (out of range for a double)"}
 
 
 def _parse_block(data, first_line, capacity, colmap, nout, delimiter, skip, name, header):
