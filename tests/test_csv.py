@@ -467,3 +467,13 @@ def test_overflow_to_infinity_names_row_and_column(tmp_path):
     text = "time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.1,1,2,3,4," + "9" * 400 + ",6\n"
     with pytest.raises(ImutoolError, match=r"run.csv line 3: column 'gy': infinite value '9{20}"):
         read(write_text(tmp_path, text))
+
+
+@pytest.mark.parametrize("text, options, message", [
+    ("# only a comment\n", {}, "no header row"),
+    ("# a comment\n#another\n", {"no_header": True, "columns": {"mx": "1"}}, "no data rows"),
+    ("Fs,50\n", {"no_header": True, "columns": {"mx": "1"}}, "no data rows"),
+])
+def test_files_with_comments_or_preamble_only(tmp_path, text, options, message):
+    with pytest.raises(ImutoolError, match=message):
+        read(write_text(tmp_path, text), **options)

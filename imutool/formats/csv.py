@@ -188,6 +188,8 @@ class _Header:
             raise ImutoolError(f"{reader.name}: empty file (no header row)" if reader.line <= first_line + 1
                                else f"{reader.name}: no header row")
         chosen = None if no_header else self._choose(seen)
+        if chosen is None and self.data_text is None:   # comment lines only, or a preamble without data
+            raise ImutoolError(f"{reader.name}: no data rows" if no_header else f"{reader.name}: no header row")
         self.line, self.text = (chosen[0], chosen[1].lstrip("#").strip()) if chosen else (None, None)
         self.preamble = [t for n, t, _ in seen if not t.startswith("#") and (not chosen or n < chosen[0])]
         self.comments = [t for n, t, _ in seen if t.startswith("#") and (not chosen or n != chosen[0])]
