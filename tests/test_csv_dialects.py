@@ -286,3 +286,17 @@ def test_ros2_topic_echo_csv_without_header(tmp_path):
     mag.write_text("".join(f"{s},{ns},," + ",".join(map(repr, m)) + ",0" * 9 + "\n"
                            for s, ns, m in zip(sec.tolist(), nanosec.tolist(), (VALUES["mag"] * 1e-6).tolist())))
     np.testing.assert_allclose(read(mag).mag, VALUES["mag"], rtol=1e-15)
+
+
+def test_ximu_packet_numbers_that_wrap_at_65536_are_unwrapped(tmp_path, monkeypatch):
+    monkeypatch.setattr(csvformat, "CHUNK", 4096)   # the wrap falls across chunks too
+    n = 3000
+    counter = (65000 + np.arange(n)) % 65536
+    gyr, acc, mag = (np.tile(VALUES[key], (n // N, 1)) for key in ("gyr", "acc", "mag"))
+    path = tmp_path / "CalInertialAndMag.csv"
+    path.write_text(XIMU_HEADER + rows(counter, gyr, acc, mag / 100))
+    rec = read(path, rate=256)
+    np.testing.assert_array_equal(rec.time, (65000 + np.arange(n)) / 256)
+    path.write_text(XIMU_HEADER + rows(np.array([5, 6, 4]), gyr[:3], acc[:3], mag[:3]))
+    with pytest.raises(ImutoolError, match="line 4: time goes backwards"):   # a small step back stays an error
+        read(path, rate=256)

@@ -429,8 +429,8 @@ def read(source, options=None) -> Recording:
         raw_units = _units(options, table.dialect)
         scale = {key: units.factor(key, raw_units[key]) for key in ("acc", "gyr", "mag")}
         scale["time"], time_note = _timing(table, options, raw_units["time"])
-        data, skipped = _collect(table, options.skip_bad_rows, index_time="time" not in table.found,
-                                 ns_unit=1e-9 / scale["time"])
+        clock = _Clock(table.found, raw_units["time"] == SAMPLES, 1e-9 / scale["time"])
+        data, skipped = _collect(table, options.skip_bad_rows, clock)
     if not len(data["time"]) and not len(data["mag_time"]):
         raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
     meta = {"raw_units": raw_units, "csv": {"delimiter": table.delimiter, "header": table.fields}}
@@ -496,18 +496,44 @@ def _timing(table: "_Table", options, time_unit: str) -> tuple[float, str | None
     return 1.0, SAMPLE_NUMBERS
 
 
-def _collect(table: "_Table", skip: bool, index_time: bool = False, ns_unit: float = 1e-9) -> tuple[dict, int]:
+class _Clock:
+    """The time column of each parsed block, in file units: the row number (from 0) for a file without
+    time column; ``time_ns`` (nanoseconds, ``ns_unit`` = 1 ns in the time column's unit) added; a sample
+    counter (``counter``: x-IMU's 16-bit packet number) unwrapped where it falls back past its top."""
+
+    COUNTER_WRAP = 1 << 16
+
+    def __init__(self, found, counter: bool, ns_unit: float):
+        self.index, self.ns, self.counter, self.ns_unit = "time" not in found, "time_ns" in found, counter, ns_unit
+        self.rows, self.wraps, self.last = 0, 0, None
+
+    def fill(self, values) -> None:
+        """Before the row checks: number the rows of a file without time column."""
+        if self.index:
+            values[:, _T] = np.arange(self.rows, self.rows + len(values))
+            self.rows += len(values)
+
+    def correct(self, values) -> None:
+        """After the row checks (NaN for empty fields): nanoseconds added, a counter unwrapped."""
+        time = values[:, _T]
+        if self.ns:
+            time += values[:, _NS] * self.ns_unit
+        if self.counter and len(time):
+            previous = np.concatenate([[time[0] if self.last is None else self.last], time[:-1]])
+            wraps = self.wraps + np.cumsum(time - previous < -self.COUNTER_WRAP / 2)
+            self.last, self.wraps = time[-1], int(wraps[-1])
+            time += wraps * float(self.COUNTER_WRAP)
+
+
+def _collect(table: "_Table", skip: bool, clock: _Clock) -> tuple[dict, int]:
     """All blocks of ``table`` split into IMU samples (rows with an IMU value or a temperature) and
-    magnetometer samples (rows with mx,my,mz), in file units; returns (arrays by name, skipped rows).
-    ``index_time``: the file has no time column; a row's time is its number among the rows read (from 0).
-    A ``time_ns`` column is added to the time, in units of ``ns_unit`` (1 ns in the time column's unit)."""
+    magnetometer samples (rows with mx,my,mz), in file units with the time made by ``clock``; returns
+    (arrays by name, skipped rows)."""
     parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
     imu_order, mag_order = _Monotonic(table.name), _Monotonic(table.name, "magnetometer ", strict=False)
-    skipped = rows = 0
+    skipped = 0
     for values, lines, n in table.blocks(skip):
-        if index_time:
-            values[:, _T] = np.arange(rows, rows + len(values))
-            rows += len(values)
+        clock.fill(values)
         keep = _check_rows(values, lines, table.found, table.name, skip)
         if not keep.all():
             n += int((~keep).sum())
@@ -515,8 +541,7 @@ def _collect(table: "_Table", skip: bool, index_time: bool = False, ns_unit: flo
         skipped += n
         empty = _is_empty(values)
         values[empty] = np.nan
-        if "time_ns" in table.found:
-            values[:, _T] += values[:, _NS] * ns_unit
+        clock.correct(values)
         imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
         block = values[imu]
         imu_order.check(block[:, _T], lines[imu])
