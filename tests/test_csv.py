@@ -459,8 +459,9 @@ def test_a_bare_carriage_return_in_the_header_is_one_line_error(tmp_path):
 @pytest.mark.parametrize("token", ["1" + "0" * 199, "0." + "1" * 200, "-" + "9" * 300 + "e-300",
                                    "0." + "0" * 400 + "1e401"])
 def test_long_numbers_are_read_like_python_float(tmp_path, token):
-    rec = read(write_text(tmp_path, f"time,ax,ay,az,gx,gy,gz\n0,{token},2,3,4,5,6\n"))
-    assert rec.acc[0, 0] == float(token)
+    # in the time column: 1e199 is beyond any accelerometer's range (Recording's value bounds)
+    rec = read(write_text(tmp_path, f"time,ax,ay,az,gx,gy,gz\n{token},1,2,3,4,5,6\n"))
+    assert rec.time[0] == float(token)
 
 
 def test_overflow_to_infinity_names_row_and_column(tmp_path):

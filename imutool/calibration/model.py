@@ -273,12 +273,13 @@ def _check_types(doc, source) -> None:
                      if doc["noise"].get(name) is not None]
     for name, parent, holder in sections:
         _mapping(_section(holder, name, source, parent), "quality", source, _key(parent, name))
-    if "accelerometer" in doc:
-        _string(doc["accelerometer"], "method", "six-pose", source, "accelerometer")
-    if "field_strength" in (doc.get("magnetometer") or {}):
-        _number(doc["magnetometer"], "field_strength", source, "magnetometer", "a positive number of µT")
-    if "sample_rate" in (doc.get("noise") or {}):
-        _number(doc["noise"], "sample_rate", source, "noise", "a positive number of Hz")
+    accelerometer, magnetometer, noise = (doc.get(name) or {} for name in ("accelerometer", "magnetometer", "noise"))
+    if "method" in accelerometer:
+        _string(accelerometer, "method", "six-pose", source, "accelerometer")
+    if "field_strength" in magnetometer:
+        _number(magnetometer, "field_strength", source, "magnetometer", "a positive number of µT")
+    if "sample_rate" in noise:
+        _number(noise, "sample_rate", source, "noise", "a positive number of Hz")
 
 
 def _section(doc, name, source, parent=None) -> dict:
