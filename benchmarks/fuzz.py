@@ -387,7 +387,7 @@ def mutate_mcap(data: bytes, rng: random.Random) -> tuple[bytes, str]:
 
 def statistics_count(data: bytes) -> int | None:
     """Messages on Imu/MagneticField channels by the file's Statistics record (None without one, or when
-    the summary does not name the channels' schemas)."""
+    the top-level Channel/Schema records do not name every counted channel's schema)."""
     records = split_records(data)
     if not records:
         return None
@@ -412,9 +412,9 @@ def statistics_count(data: bytes) -> int | None:
     except struct.error:
         return None
     wanted = ("sensor_msgs/msg/Imu", "sensor_msgs/msg/MagneticField")
-    if not counts:
-        return None
-    return sum(count for cid, count in counts if schemas.get(channels.get(cid)) in wanted)
+    if not counts or any(channels.get(cid) not in schemas for cid, _ in counts):
+        return None       # a counted channel whose (summary) Channel or Schema record is gone: cannot tell
+    return sum(count for cid, count in counts if schemas[channels[cid]] in wanted)
 
 
 def make_input(seeds: list[dict], seed: int, index: int) -> dict:
