@@ -85,18 +85,25 @@ def mag_case(name, seeds, tilt, **options):
 
 
 def accel_case(seeds):
-    errors = SensorErrors(acc_misalignment_deg=1.0)
+    """Tilt error against a truth in the field's convention (triangular misalignment, imu_tk frame)."""
     rotations = Rotation.random(2000, random_state=0)
-    print("\naccelerometer, 1° misalignment, faces 2° off (tilt error °, worst over seeds)")
-    for method, poses in (("six-pose", 6), ("multi-pose", 18)):
-        rms, worst = [], []
-        for seed in range(seeds):
-            sim = simulate("six-pose", seed=seed, poses=poses, pose_error_deg=2.0, errors=errors, mag_rate=0)
-            fit = accel.calibrate(sim.recording, method=method)
-            err = accel.tilt_errors_deg(fit.calibration, sim.calibration.accelerometer, rotations)
-            rms.append(np.sqrt(np.mean(err ** 2)))
-            worst.append(err.max())
-        print(f"  {method:12s} ({poses:2d} poses)  rms {max(rms):.3f}   max {max(worst):.3f}")
+    cases = (("1° symmetric misalignment, faces 2° off", SensorErrors(acc_misalignment_deg=1.0,
+                                                                         acc_misalignment_shape="symmetric"),
+              (("six-pose", 6), ("multi-pose-symmetric", 18), ("multi-pose", 18))),
+             ("1° triangular misalignment, 3 % scale, faces 2° off (target multi-pose: rms ≤ 0.05°, max ≤ 0.1°)",
+              SensorErrors(acc_misalignment_deg=1.0, acc_scale=(1.03, 0.97, 1.03)),
+              (("six-pose", 6), ("multi-pose-symmetric", 18), ("multi-pose", 18))))
+    for title, errors, methods in cases:
+        print(f"\naccelerometer, {title} (tilt error °, worst over seeds)")
+        for method, poses in methods:
+            rms, worst = [], []
+            for seed in range(seeds):
+                sim = simulate("six-pose", seed=seed, poses=poses, pose_error_deg=2.0, errors=errors, mag_rate=0)
+                fit = accel.calibrate(sim.recording, method=method)
+                err = accel.tilt_errors_deg(fit.calibration, sim.calibration.accelerometer, rotations)
+                rms.append(np.sqrt(np.mean(err ** 2)))
+                worst.append(err.max())
+            print(f"  {method:22s} ({poses:2d} poses)  rms {max(rms):.3f}   max {max(worst):.3f}")
 
 
 def speed_case():

@@ -1,18 +1,18 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:56:01Z'
+created: '2026-12-16T15:30:12Z'
 sensor:
   name: simulated six-pose, seed 2
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]
 accelerometer:
   offset: [0.15, -0.1, 0.25]
   matrix:
-  - [0.990404458585963, -0.012531397047448666, 0.01231452089143867]
-  - [-0.012531397047448664, 1.0155416275856064, -0.012469817328112046]
-  - [0.01231452089143867, -0.012469817328112046, 0.980694610952767]
+  - [0.9900990099009901, 0.0, 0.0]
+  - [-0.017282242503185722, 1.0153830741562513, 0.0]
+  - [0.017586584506339247, -0.017726278107060615, 0.9806909075691456]
   method: truth
   quality: {source: 'imutool simulate: the true parameters'}
-# gyroscope: corrected = raw - offset                  [rad/s]
+# gyroscope: corrected = matrix @ (raw - offset)      [rad/s] (no matrix: identity)
 gyroscope:
   offset: [0.008081926686058153, -0.0050318377412269895, 0.011961298047735073]
   quality: {source: 'imutool simulate: the true parameters', offset: mean of the true bias}

@@ -1,18 +1,18 @@
 format: imutool-calibration
 version: 1
-created: '2026-12-14T20:56:02Z'
+created: '2026-12-16T15:30:13Z'
 sensor:
   name: simulated static, seed 5
 # accelerometer: corrected = matrix @ (raw - offset)      [m/s^2]
 accelerometer:
   offset: [0.15, -0.1, 0.25]
   matrix:
-  - [0.9901748832599756, -0.006225471784475373, 0.006117729895454262]
-  - [-0.006225471784475374, 1.0153062254746956, -0.0061948796003976955]
-  - [0.0061177298954542625, -0.0061948796003976955, 0.9804672863652698]
+  - [0.9900990099009901, 0.0, 0.0]
+  - [-0.008640463159167116, 1.0152670846555705, 0.0]
+  - [0.008716199250243951, -0.008860439024161035, 0.9804668246291132]
   method: truth
   quality: {source: 'imutool simulate: the true parameters'}
-# gyroscope: corrected = raw - offset                  [rad/s]
+# gyroscope: corrected = matrix @ (raw - offset)      [rad/s] (no matrix: identity)
 gyroscope:
   offset: [0.007990585971475608, -0.004997712672273356, 0.012008943071825224]
   quality: {source: 'imutool simulate: the true parameters', offset: mean of the true bias}

@@ -8,6 +8,7 @@ from imutool.calibration import accel, gyro, stillness
 from imutool.calibration.model import AccelCalibration
 from imutool.errors import ImutoolError
 from imutool.recording import Recording
+from imutool.simulate import SensorErrors, simulate
 from imutool.units import STANDARD_GRAVITY as G
 
 RATE = 100.0
@@ -16,14 +17,19 @@ OFFSET = np.array([0.12, -0.08, 0.25])
 SCALE = np.diag([1.02, 0.985, 1.01])
 
 
-def misaligned(degrees):
-    """A symmetric misalignment: each pair of axes is ``degrees`` off orthogonal."""
-    s = np.sin(np.radians(degrees)) / 2
-    return np.array([[1, s, -s], [s, 1, s], [-s, s, 1]])
+def misaligned(degrees, shape="triangular"):
+    """Correction for axes ``degrees`` off orthogonal: in the Tedaldi/imu_tk frame (body x = sensor x, body
+    y in the sensor x–y plane: the inverse of the lower-triangular matrix of the sensing axes), or the older
+    symmetric shape."""
+    s = np.sin(np.radians(degrees))
+    if shape == "symmetric":
+        return np.array([[1, s, -s], [s, 1, s], [-s, s, 1]]) / 2 + np.eye(3) / 2
+    axes = np.array([[1, 0, 0], [s, np.sqrt(1 - s * s), 0], [-s, s, np.sqrt(1 - 2 * s * s)]])
+    return np.linalg.inv(axes)
 
 
-def truth(misalignment_deg=0.0):
-    return AccelCalibration(OFFSET, SCALE @ misaligned(misalignment_deg))
+def truth(misalignment_deg=0.0, shape="triangular"):
+    return AccelCalibration(OFFSET, misaligned(misalignment_deg, shape) @ SCALE)
 
 
 def tilt(up, degrees, rng):
@@ -100,22 +106,40 @@ def test_six_pose_exact_on_perfect_faces():
 
 
 def test_six_pose_target_with_misalignment_and_faces_off():
-    cal_true = truth(1.0)
+    # symmetric: each axis ≈ 0.7° off; a triangular 1° skew puts one axis 1.4° off, beyond any diagonal model
+    cal_true = truth(1.0, "symmetric")
     fit = accel.calibrate(pose_recording(random_faces(2.0, 1), cal_true, seed=1))
     assert max_tilt_error(fit.calibration, cal_true) <= 1.0
     assert fit.calibration.method == "six-pose"
 
 
-def test_multi_pose_removes_misalignment():
+def eighteen_poses(cal_true, seed=2):
+    ups = random_faces(2.0, seed) + [tilt(e, 2.0, np.random.default_rng(k)) for k, e in enumerate(extras())]
+    return pose_recording(ups, cal_true, seed=seed)
+
+
+def test_multi_pose_removes_misalignment_in_the_imu_tk_frame():
     cal_true = truth(1.0)
-    ups = random_faces(2.0, 2) + [tilt(e, 2.0, np.random.default_rng(k)) for k, e in enumerate(extras())]
-    rec = pose_recording(ups, cal_true, seed=2)
+    rec = eighteen_poses(cal_true)
     fit = accel.calibrate(rec, method="multi-pose")
     assert fit.calibration.quality["poses"] == 18
+    assert np.all(np.triu(fit.calibration.matrix, 1) == 0)           # lower triangular, as documented
     assert max_tilt_error(fit.calibration, cal_true) <= 0.05
     assert np.allclose(fit.calibration.matrix, cal_true.matrix, atol=2e-3)
     six = accel.calibrate(rec, method="six-pose")
     assert max_tilt_error(six.calibration, cal_true) > 3 * max_tilt_error(fit.calibration, cal_true)
+    # the symmetric shape fits |g| as well but puts the body frame elsewhere: ≈ 1° off this truth
+    symmetric = accel.calibrate(rec, method="multi-pose-symmetric")
+    assert symmetric.calibration.quality["residual_rms"] < 2 * fit.calibration.quality["residual_rms"]
+    assert max_tilt_error(symmetric.calibration, cal_true) > 0.3
+
+
+def test_multi_pose_symmetric_recovers_a_symmetric_matrix():
+    cal_true = truth(1.0, "symmetric")
+    fit = accel.calibrate(eighteen_poses(cal_true, seed=3), method="multi-pose-symmetric")
+    assert fit.calibration.method == "multi-pose-symmetric"
+    assert np.allclose(fit.calibration.matrix, fit.calibration.matrix.T)
+    assert max_tilt_error(fit.calibration, cal_true) <= 0.05
 
 
 def test_only_four_faces_is_refused_naming_the_missing_ones():
@@ -174,3 +198,23 @@ def test_gyro_refuses_a_slow_turn_seen_by_the_magnetometer():
     turning = Recording(rec.time, rec.acc, rec.gyr, mag, rec.time)
     with pytest.raises(ImutoolError, match="turned slowly"):
         gyro.calibrate(turning)
+
+
+def test_simulated_triangular_misalignment_is_the_documented_frame():
+    """Body x = the accelerometer x axis, body y in its x–y plane, each pair of axes θ off orthogonal."""
+    errors = SensorErrors(acc_scale=(1.03, 0.97, 1.02), acc_misalignment_deg=1.0)
+    axes = errors.acc_matrix / np.linalg.norm(errors.acc_matrix, axis=1, keepdims=True)
+    assert np.allclose(axes[0], [1, 0, 0]) and axes[1, 2] == 0
+    assert np.allclose(np.linalg.norm(errors.acc_matrix, axis=1), [1.03, 0.97, 1.02])
+    for i, j in ((0, 1), (0, 2)):
+        assert np.degrees(np.arcsin(abs(axes[i] @ axes[j]))) == pytest.approx(1.0, abs=1e-9)
+    assert np.degrees(np.arcsin(abs(axes[1] @ axes[2]))) == pytest.approx(1.0, abs=0.02)
+
+
+def test_multi_pose_on_the_simulator_meets_the_target():
+    """Issue 12: 1° triangular misalignment, 3 % scale, 18 poses → tilt RMS ≤ 0.05°, max ≤ 0.1°."""
+    errors = SensorErrors(acc_misalignment_deg=1.0, acc_scale=(1.03, 0.97, 1.03))
+    sim = simulate("six-pose", seed=4, poses=18, pose_error_deg=2.0, errors=errors, mag_rate=0)
+    err = accel.tilt_errors_deg(accel.calibrate(sim.recording, method="multi-pose").calibration,
+                                sim.calibration.accelerometer, Rotation.random(2000, random_state=0))
+    assert np.sqrt(np.mean(err ** 2)) <= 0.05 and err.max() <= 0.1

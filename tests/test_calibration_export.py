@@ -133,3 +133,37 @@ def test_cli_export_refuses_a_future_version(tmp_path):
     proc = run_imutool("export", path, "--to", "px4", "-o", out)
     assert proc.returncode == 1 and not out.exists()
     assert proc.stderr.count("\n") == 1 and "version 7 is from a newer imutool" in proc.stderr
+
+
+MISALIGNED = Calibration(
+    accelerometer=AccelCalibration(np.array([0.12, -0.08, 0.25]),
+                                   np.array([[1.02, 0, 0], [-0.017, 0.985, 0], [0.018, -0.017, 1.01]]), "multi-pose"),
+    gyroscope=GyroCalibration(np.array([0.011, -0.023, 0.004]), {},
+                              np.array([[1.01, 0.002, 0], [-0.001, 0.99, 0.003], [0, 0.001, 1.0]])))
+
+
+@pytest.mark.parametrize("target, held, lost", [
+    ("ardupilot", "INS_ACCSCAL_X,1.02", ["accelerometer cross-axis", "gyroscope scale"]),
+    ("px4", "CAL_ACC0_XSCALE 1.02", ["accelerometer cross-axis", "gyroscope scale"]),
+    ("imu_calib", "-0.017", ["gyroscope section is not exported"]),
+    ("motioncal", None, ["accelerometer matrix is dropped", "gyroscope matrix is dropped"]),
+])
+def test_cli_export_warns_about_what_the_target_cannot_hold(tmp_path, target, held, lost):
+    path = tmp_path / "cal.yaml"
+    save_calibration(MISALIGNED, path)
+    out = tmp_path / "out"
+    proc = run_imutool("export", path, "--to", target, "-o", out, check=True)
+    warnings = [line for line in proc.stderr.splitlines() if line.startswith("imutool: warning: ")]
+    assert len(warnings) == len(lost)
+    for text, line in zip(lost, warnings):
+        assert text in line
+    if held:
+        assert held in out.read_text() and all(f"# note: {w[18:]}" in out.read_text() for w in warnings)
+
+
+def test_c_header_applies_the_gyroscope_matrix():
+    text = export.c_header(MISALIGNED)
+    assert "gyr = GYR_MATRIX * (raw - GYR_OFFSET)" in text
+    row = text.split("IMUTOOL_GYR_MATRIX[3][3] = {")[1].split("}")[0]
+    assert np.allclose([float(v.rstrip("f")) for v in row.strip("{").split(",")], [1.01, 0.002, 0])
+    assert export.dropped(MISALIGNED, "c-header") == []

@@ -119,11 +119,12 @@ def test_true_soft_iron_is_symmetric_positive_definite_and_the_yaml_validates(tm
 
 
 def test_misalignment_tilts_each_sensing_axis_by_the_given_angle():
-    matrix = SensorErrors(acc_scale=1.0, acc_misalignment_deg=1.0).acc_matrix
+    matrix = SensorErrors(acc_scale=1.0, acc_misalignment_deg=1.0, acc_misalignment_shape="symmetric").acc_matrix
     for axis in range(3):
         row = matrix[axis] / np.linalg.norm(matrix[axis])
         assert np.degrees(np.arccos(row[axis])) == pytest.approx(1.0, abs=1e-3)
-    pairs = SensorErrors(acc_scale=1.0, acc_misalignment_deg=(0.0, 0.0, 2.0)).acc_matrix
+    pairs = SensorErrors(acc_scale=1.0, acc_misalignment_deg=(0.0, 0.0, 2.0),
+                         acc_misalignment_shape="symmetric").acc_matrix
     assert pairs[1, 2] == pytest.approx(np.sin(np.radians(2.0))) and pairs[0, 1] == 0.0
 
 

@@ -2,9 +2,10 @@
 
 - ``six-pose``: the classic per-axis formulas on the pose *means* of the six faces (DESIGN §5):
   offset = (max + min)/2, scale = 1/(max − offset), matrix = g · diag(scale).
-- ``multi-pose``: least squares of offset + a symmetric 3×3 matrix (scale and axis misalignment) so that
-  |matrix (mean − offset)| = g over ≥ 9 distinct still poses. A rotation of the matrix leaves |·| unchanged,
-  so only its symmetric part is observable: the symmetric matrix keeps the frame closest to the raw axes.
+- ``multi-pose``: least squares of offset + a lower-triangular 3×3 matrix (3 scales, 3 misalignments) so
+  that |matrix (mean − offset)| = g over ≥ 9 distinct still poses: the Tedaldi et al. (2014) / imu_tk
+  convention. A rotation of the matrix leaves |·| unchanged, so only 6 of its 9 entries are observable;
+  the triangular shape fixes the frame: body x = the accelerometer's x axis, body y in its x–y plane.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from imutool.calibration.quality import FAIR, POOR, Verdict, check_samples, chec
 from imutool.errors import ImutoolError
 from imutool.units import STANDARD_GRAVITY
 
-METHODS = ("six-pose", "multi-pose")
+METHODS = ("six-pose", "multi-pose", "multi-pose-symmetric")
 FACE_TOLERANCE = 25.0    # degrees: a pose this close to an axis counts as that face
 DISTINCT_ANGLE = 10.0    # degrees: multi-pose poses closer than this are the same pose
 MIN_POSES = 9
@@ -70,7 +71,9 @@ def calibrate(recording, method: str = "six-pose", gravity: float = STANDARD_GRA
     if not poses:
         raise ImutoolError(f"accelerometer: no still segments found (each pose must be held still for "
                            f"≥ {min_duration:g} s): put the device down on each face in turn")
-    return (six_pose if method == "six-pose" else multi_pose)(poses, gravity)
+    if method == "six-pose":
+        return six_pose(poses, gravity)
+    return multi_pose(poses, gravity, "symmetric" if method == "multi-pose-symmetric" else "triangular")
 
 
 def faces(poses) -> dict:
@@ -107,8 +110,9 @@ def six_pose(poses, gravity: float = STANDARD_GRAVITY) -> AccelFit:
     return _finish(offset, matrix, "six-pose", used, poses, gravity)
 
 
-def multi_pose(poses, gravity: float = STANDARD_GRAVITY) -> AccelFit:
-    """Offset + symmetric 3×3 matrix fitted to |g| over ≥ 9 distinct still poses."""
+def multi_pose(poses, gravity: float = STANDARD_GRAVITY, shape: str = "triangular") -> AccelFit:
+    """Offset + lower-triangular (``shape="symmetric"``: symmetric) 3×3 matrix fitted to |g| over ≥ 9
+    distinct still poses. Triangular: corrected = L (raw − offset), L[0, 1] = L[0, 2] = L[1, 2] = 0."""
     from scipy.optimize import least_squares
 
     _check_gravity(gravity)
@@ -122,17 +126,28 @@ def multi_pose(poses, gravity: float = STANDARD_GRAVITY) -> AccelFit:
                            f"faces{hint}: add tilted poses (edges, corners) held still for 2 s")
     means = np.array([p.mean for p in distinct])
     start = six_pose(distinct, gravity).calibration
+    matrix = _SHAPES[shape]
 
     def residuals(theta):
-        return np.linalg.norm((means - theta[:3]) @ _symmetric(theta[3:]).T, axis=1) - gravity
+        return np.linalg.norm((means - theta[:3]) @ matrix(theta[3:]).T, axis=1) - gravity
 
     theta0 = np.concatenate([start.offset, np.diag(start.matrix), [0, 0, 0]])
     result = least_squares(residuals, theta0, x_scale="jac")
-    return _finish(result.x[:3], _symmetric(result.x[3:]), "multi-pose", distinct, poses, gravity)
+    method = "multi-pose" if shape == "triangular" else "multi-pose-symmetric"
+    return _finish(result.x[:3], matrix(result.x[3:]), method, distinct, poses, gravity)
+
+
+def _triangular(p):
+    """(xx, yy, zz, yx, zx, zy) → the lower-triangular matrix."""
+    return np.array([[p[0], 0.0, 0.0], [p[3], p[1], 0.0], [p[4], p[5], p[2]]])
 
 
 def _symmetric(p):
+    """(xx, yy, zz, xy, xz, yz) → the symmetric matrix."""
     return np.array([[p[0], p[3], p[4]], [p[3], p[1], p[5]], [p[4], p[5], p[2]]])
+
+
+_SHAPES = {"triangular": _triangular, "symmetric": _symmetric}
 
 
 def _distinct(poses):
@@ -164,7 +179,7 @@ def _finish(offset, matrix, method, used, poses, gravity) -> AccelFit:
         "gravity": gravity,
     }
     verdict = Verdict()
-    scale = np.linalg.eigvalsh((matrix + matrix.T) / 2)
+    scale = np.linalg.svd(matrix, compute_uv=False)
     if np.any(scale < 0.8) or np.any(scale > 1.25):
         verdict.add(POOR, f"scale factors {scale.min():.3f}–{scale.max():.3f} are far from 1: is --acc-unit right?")
     if np.abs(offset).max() > 2.0:

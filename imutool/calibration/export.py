@@ -1,11 +1,14 @@
 """Export a calibration in the conventions of the tools people already use.
 
-imutool:     mag = soft_iron @ (raw − hard_iron) [µT]; acc = matrix @ (raw − offset) [m/s²]; gyr = raw − offset
+imutool:     mag = soft_iron @ (raw − hard_iron) [µT]; acc = matrix @ (raw − offset) [m/s²];
+             gyr = matrix @ (raw − offset) [rad/s]
 ArduPilot:   mag = M (raw + COMPASS_OFS) with OFS in mGauss → COMPASS_OFS = −hard_iron·10, COMPASS_DIA = diag,
              COMPASS_ODI = (xy, xz, yz); INS_ACCOFFS (m/s², subtracted), INS_ACCSCAL (diagonal), INS_GYROFFS (rad/s)
 PX4:         CAL_MAG0_xOFF (gauss, subtracted) = +hard_iron/100, CAL_MAG0_xSCALE = diag, CAL_MAG0_xODIAG =
              (xy, xz, yz); CAL_ACC0_xOFF (m/s²), CAL_ACC0_xSCALE, CAL_GYRO0_xOFF (rad/s)
 imu_calib:   acc = SM · raw − bias → SM = matrix (row-major 9), bias = SM · offset
+Kalibr:      imu.yaml: accelerometer_/gyroscope_ noise_density and random_walk (one number: the largest
+             axis), rostopic, update_rate (the noise section's sample rate)
 C header:    const float arrays with the imutool equations
 MotionCal:   68-byte packet 0x75 0x54, 16 float32 LE (accel_zerog[3] m/s², gyro_zerorate[3] rad/s,
              mag_hardiron[3] µT, mag_field µT, softiron xx yy zz xy xz yz), CRC-16 (poly 0xA001 reflected,
@@ -21,30 +24,71 @@ import numpy as np
 from imutool.calibration.model import Calibration
 from imutool.errors import ImutoolError
 
-TARGETS = ("ardupilot", "px4", "imu_calib", "c-header", "motioncal")
+TARGETS = ("ardupilot", "px4", "imu_calib", "c-header", "motioncal", "kalibr")
 MOTIONCAL_HEADER = b"\x75\x54"
 UT_PER_GAUSS = 100.0
 
 
-def export(calibration: Calibration, target: str) -> bytes:
-    """The calibration as ``target`` expects it (text targets are UTF-8 bytes)."""
+def export(calibration: Calibration, target: str, **options) -> bytes:
+    """The calibration as ``target`` expects it (text targets are UTF-8 bytes). ``options``: kalibr
+    ``rostopic``."""
     if target not in TARGETS:
         raise ImutoolError(f"unknown export target {target!r} (choose from {', '.join(TARGETS)})")
     function = {"ardupilot": ardupilot, "px4": px4, "imu_calib": imu_calib, "c-header": c_header,
-                "motioncal": motioncal_packet}[target]
-    result = function(calibration)
+                "motioncal": motioncal_packet, "kalibr": kalibr}[target]
+    result = function(calibration, **options)
     return result if isinstance(result, bytes) else result.encode()
+
+
+def dropped(cal: Calibration, target: str) -> list[str]:
+    """What ``target`` cannot hold of ``cal``, one sentence each (the exporters write the rest)."""
+    notes = []
+    acc, gyr, mag = cal.accelerometer, cal.gyroscope, cal.magnetometer
+    acc_cross = acc is not None and not _is_diagonal(acc.matrix)
+    acc_scale = acc is not None and not np.allclose(acc.matrix, np.eye(3), atol=1e-12)
+    gyr_matrix = gyr is not None and gyr.matrix is not None
+    soft_asymmetric = mag is not None and not np.allclose(mag.soft_iron, np.asarray(mag.soft_iron).T, atol=1e-9)
+    if target in ("ardupilot", "px4"):
+        if acc_cross:
+            notes.append(f"{_TOOL[target]} has no accelerometer cross-axis terms: the misalignment (off-diagonal "
+                         f"matrix entries) is dropped, only the offset and the diagonal scale are exported")
+        if gyr_matrix:
+            notes.append(f"{_TOOL[target]} has no gyroscope scale or misalignment: only the gyroscope offset is "
+                         f"exported")
+    if target in ("ardupilot", "px4", "motioncal") and soft_asymmetric:
+        notes.append("the soft iron is not symmetric: exported its symmetric part")
+    if target == "motioncal":
+        if acc_scale:
+            notes.append("MotionCal holds only an accelerometer offset: the accelerometer matrix is dropped")
+        if gyr_matrix:
+            notes.append("MotionCal holds only a gyroscope offset: the gyroscope matrix is dropped")
+    if target == "imu_calib":
+        left = [name for name in ("gyroscope", "magnetometer") if getattr(cal, name) is not None]
+        if left:
+            notes.append(f"imu_calib calibrates only the accelerometer: the {' and '.join(left)} section"
+                         f"{'s are' if len(left) > 1 else ' is'} not exported")
+    if target != "kalibr" and cal.noise is not None:
+        notes.append(f"{_TOOL[target]} takes no noise parameters: the noise section is not exported")
+    if target == "kalibr":
+        left = [name for name in ("accelerometer", "gyroscope", "magnetometer") if getattr(cal, name) is not None]
+        if left:
+            notes.append(f"Kalibr's imu.yaml holds only the noise model: the {', '.join(left)} calibration "
+                         f"is not exported")
+    return notes
+
+
+_TOOL = {"ardupilot": "ArduPilot", "px4": "PX4", "imu_calib": "imu_calib", "motioncal": "MotionCal",
+         "c-header": "the C header", "kalibr": "Kalibr"}
+
+
+def _is_diagonal(matrix) -> bool:
+    return bool(np.abs(matrix - np.diag(np.diag(matrix))).max() <= 1e-9)
 
 
 def _off_diagonal(matrix) -> list[float]:
     """(xy, xz, yz) of a symmetric matrix (averaged with its transpose)."""
     m = (np.asarray(matrix) + np.asarray(matrix).T) / 2
     return [m[0, 1], m[0, 2], m[1, 2]]
-
-
-def _note_asymmetric(lines, matrix, what, comment):
-    if not np.allclose(matrix, np.asarray(matrix).T, atol=1e-9):
-        lines.append(f"{comment} note: {what} is not symmetric; exported its symmetric part")
 
 
 def _require(calibration, *names):
@@ -58,7 +102,7 @@ def ardupilot(cal: Calibration) -> str:
     # COMPASS_OFS is added by ArduPilot and in mGauss: −hard_iron · 10
     names = {"mag_offset": "COMPASS_OFS_{}", "mag_diag": "COMPASS_DIA_{}", "mag_offdiag": "COMPASS_ODI_{}",
              "acc_offset": "INS_ACCOFFS_{}", "acc_scale": "INS_ACCSCAL_{}", "gyr_offset": "INS_GYROFFS_{}"}
-    return _parameter_file(cal, "ArduPilot", head, names, -10.0, "{name},{value:.7g}")
+    return _parameter_file(cal, "ardupilot", head, names, -10.0, "{name},{value:.7g}")
 
 
 def px4(cal: Calibration) -> str:
@@ -67,15 +111,15 @@ def px4(cal: Calibration) -> str:
     # CAL_MAG0_xOFF is subtracted by PX4 and in gauss: +hard_iron / 100
     names = {"mag_offset": "CAL_MAG0_{}OFF", "mag_diag": "CAL_MAG0_{}SCALE", "mag_offdiag": "CAL_MAG0_{}ODIAG",
              "acc_offset": "CAL_ACC0_{}OFF", "acc_scale": "CAL_ACC0_{}SCALE", "gyr_offset": "CAL_GYRO0_{}OFF"}
-    return _parameter_file(cal, "PX4", head, names, 1.0 / UT_PER_GAUSS, "param set {name} {value:.7g}")
+    return _parameter_file(cal, "px4", head, names, 1.0 / UT_PER_GAUSS, "param set {name} {value:.7g}")
 
 
-def _parameter_file(cal: Calibration, tool: str, head: str, names: dict, mag_offset_per_ut: float,
+def _parameter_file(cal: Calibration, target: str, head: str, names: dict, mag_offset_per_ut: float,
                     line: str) -> str:
     """Autopilot parameters: per-axis offsets/scales, soft iron as diagonal + (xy, xz, yz); the hard iron
     multiplied by ``mag_offset_per_ut`` (the target's unit and sign); one ``line`` per parameter."""
     _require(cal, "accelerometer", "gyroscope", "magnetometer")
-    lines, params = [head], []
+    lines, params = [head] + [f"# note: {note}" for note in dropped(cal, target)], []
 
     def axes(key, values):
         params.extend((names[key].format(axis), value) for axis, value in zip("XYZ", values))
@@ -85,13 +129,10 @@ def _parameter_file(cal: Calibration, tool: str, head: str, names: dict, mag_off
         axes("mag_offset", np.asarray(m.hard_iron) * mag_offset_per_ut)
         axes("mag_diag", np.diag(m.soft_iron))
         axes("mag_offdiag", _off_diagonal(m.soft_iron))
-        _note_asymmetric(lines, m.soft_iron, "soft iron", "#")
     if cal.accelerometer:
         a = cal.accelerometer
         axes("acc_offset", a.offset)
         axes("acc_scale", np.diag(a.matrix))
-        if np.abs(a.matrix - np.diag(np.diag(a.matrix))).max() > 1e-9:
-            lines.append(f"# note: {tool} has no accelerometer cross-axis terms; only the diagonal is exported")
     if cal.gyroscope:
         axes("gyr_offset", cal.gyroscope.offset)
     lines += [line.format(name=name, value=value) for name, value in params]
@@ -107,7 +148,28 @@ def imu_calib(cal: Calibration) -> str:
     a = cal.accelerometer
     sm = np.asarray(a.matrix, float)
     doc = {"SM": sm.reshape(-1).tolist(), "bias": (sm @ a.offset).tolist()}
-    return "# imutool calibration for imu_calib: a = SM * raw - bias\n" + yaml.safe_dump(doc, default_flow_style=None)
+    notes = "".join(f"# note: {note}\n" for note in dropped(cal, "imu_calib"))
+    return ("# imutool calibration for imu_calib: a = SM * raw - bias\n" + notes
+            + yaml.safe_dump(doc, default_flow_style=None))
+
+
+def kalibr(cal: Calibration, rostopic: str = "/imu/data_raw") -> str:
+    """Kalibr's ``imu.yaml`` (continuous-time noise densities and random walks; the largest axis of each)."""
+    noise = cal.noise
+    if noise is None or noise.gyroscope is None or noise.accelerometer is None:
+        raise ImutoolError("kalibr needs the noise section with gyroscope and accelerometer (run "
+                           "'imutool calibrate noise STILL.mcap -o cal.yaml' on a long still recording)")
+    value = {f"{sensor}_{key}": float(np.max(getattr(noise, sensor)[key]))
+             for sensor in ("accelerometer", "gyroscope") for key in ("noise_density", "random_walk")}
+    lines = ["# imutool noise model for Kalibr (Allan deviation; the largest of the three axes)"]
+    lines += [f"# note: {note}" for note in dropped(cal, "kalibr")]
+    lines += [f"accelerometer_noise_density: {value['accelerometer_noise_density']:.6g}  # m/s^2/sqrt(Hz)",
+              f"accelerometer_random_walk: {value['accelerometer_random_walk']:.6g}  # m/s^3/sqrt(Hz)",
+              f"gyroscope_noise_density: {value['gyroscope_noise_density']:.6g}  # rad/s/sqrt(Hz)",
+              f"gyroscope_random_walk: {value['gyroscope_random_walk']:.6g}  # rad/s^2/sqrt(Hz)",
+              f"rostopic: {rostopic}",
+              f"update_rate: {noise.sample_rate:.6g}  # Hz"]
+    return "\n".join(lines) + "\n"
 
 
 def c_header(cal: Calibration) -> str:
@@ -133,8 +195,9 @@ def c_header(cal: Calibration) -> str:
         vec("IMUTOOL_ACC_OFFSET", cal.accelerometer.offset, "m/s^2")
         mat("IMUTOOL_ACC_MATRIX", cal.accelerometer.matrix)
     if cal.gyroscope:
-        out.append("/* gyr = raw - GYR_OFFSET, rad/s */")
+        out.append("/* gyr = GYR_MATRIX * (raw - GYR_OFFSET), rad/s */")
         vec("IMUTOOL_GYR_OFFSET", cal.gyroscope.offset, "rad/s")
+        mat("IMUTOOL_GYR_MATRIX", np.eye(3) if cal.gyroscope.matrix is None else cal.gyroscope.matrix)
     if cal.magnetometer:
         out.append("/* mag = MAG_SOFT_IRON * (raw - MAG_HARD_IRON), uT */")
         vec("IMUTOOL_MAG_HARD_IRON", cal.magnetometer.hard_iron, "uT")

@@ -129,7 +129,7 @@ class AccelGuide:
         done = self.faces
         marks = "  ".join(f"{face} {'✓' if face in done else '·'}" for face in stillness.FACES)
         lines = [f"faces: {marks}"]
-        if self.method == "multi-pose":
+        if self.method != "six-pose":
             lines.append(f"poses: {len(self.poses)}/{self.target} (tilted poses on edges and corners count)")
         if self.state == "holding":
             bar = "█" * int(20 * self.progress) + "░" * (20 - int(20 * self.progress))
@@ -141,7 +141,8 @@ class AccelGuide:
     def result(self, gravity: float = STANDARD_GRAVITY):
         if self.method == "six-pose":
             return accelcal.six_pose(self.poses, gravity)
-        return accelcal.multi_pose(self.poses, gravity)
+        return accelcal.multi_pose(self.poses, gravity,
+                                   "symmetric" if self.method == "multi-pose-symmetric" else "triangular")
 
 
 def _angle(a, b) -> float:

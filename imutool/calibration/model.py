@@ -1,8 +1,9 @@
 """The calibration model and its YAML file (DESIGN §5).
 
 accelerometer: corrected = matrix @ (raw - offset)        [m/s²]
-gyroscope:     corrected = raw - offset                    [rad/s]
+gyroscope:     corrected = matrix @ (raw - offset)        [rad/s]   (matrix optional: identity)
 magnetometer:  corrected = soft_iron @ (raw - hard_iron)   [µT]
+noise:         white-noise densities, random walks, bias instabilities per axis (Allan deviation)
 
 Files are written atomically and merged per section (writing a magnetometer calibration keeps the
 accelerometer section already in the file). Loading validates everything and names what is wrong.
@@ -20,11 +21,13 @@ from imutool.errors import ImutoolError
 
 FORMAT = "imutool-calibration"
 VERSION = 1
-SECTIONS = ("accelerometer", "gyroscope", "magnetometer")
+SECTIONS = ("accelerometer", "gyroscope", "magnetometer", "noise")
 _EQUATIONS = {
     "accelerometer": "corrected = matrix @ (raw - offset)      [m/s^2]",
-    "gyroscope": "corrected = raw - offset                  [rad/s]",
+    "gyroscope": "corrected = matrix @ (raw - offset)      [rad/s] (no matrix: identity)",
     "magnetometer": "corrected = soft_iron @ (raw - hard_iron) [uT]",
+    "noise": "Allan deviation per axis x, y, z: noise_density [unit/sqrt(Hz)], random_walk "
+             "[unit/s/sqrt(Hz)], bias_instability [unit]; unit rad/s (gyroscope), m/s^2 (accelerometer)",
 }
 
 
@@ -42,12 +45,25 @@ class AccelCalibration:
 
 @dataclass
 class GyroCalibration:
-    """corrected = raw - offset, rad/s."""
+    """corrected = matrix @ (raw - offset), rad/s; ``matrix`` None is the identity (a bias only)."""
     offset: np.ndarray
     quality: dict = field(default_factory=dict)
+    matrix: np.ndarray | None = None
 
     def apply(self, gyr: np.ndarray) -> np.ndarray:
-        return np.asarray(gyr, float) - self.offset
+        corrected = np.asarray(gyr, float) - self.offset
+        return corrected if self.matrix is None else corrected @ self.matrix.T
+
+
+@dataclass
+class NoiseCalibration:
+    """Allan-deviation noise parameters per sensor: {"noise_density", "random_walk", "bias_instability"}
+    → (3,) arrays per axis. Gyroscope rad/s/√Hz, rad/s²/√Hz, rad/s; accelerometer m/s²/√Hz, m/s³/√Hz,
+    m/s². ``sample_rate`` Hz of the recording measured; a sensor not measured is None."""
+    gyroscope: dict | None = None
+    accelerometer: dict | None = None
+    sample_rate: float = 0.0
+    quality: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -68,6 +84,7 @@ class Calibration:
     accelerometer: AccelCalibration | None = None
     gyroscope: GyroCalibration | None = None
     magnetometer: MagCalibration | None = None
+    noise: NoiseCalibration | None = None
     sensor: dict = field(default_factory=dict)
     created: str | None = None
 
@@ -100,11 +117,19 @@ class Calibration:
                                     "quality": _plain(a.quality)}
         if self.gyroscope:
             g = self.gyroscope
-            doc["gyroscope"] = {"offset": _list(g.offset), "quality": _plain(g.quality)}
+            doc["gyroscope"] = {"offset": _list(g.offset)}
+            if g.matrix is not None:
+                doc["gyroscope"]["matrix"] = _list(g.matrix)
+            doc["gyroscope"]["quality"] = _plain(g.quality)
         if self.magnetometer:
             m = self.magnetometer
             doc["magnetometer"] = {"hard_iron": _list(m.hard_iron), "soft_iron": _list(m.soft_iron),
                                    "field_strength": float(m.field_strength), "quality": _plain(m.quality)}
+        if self.noise:
+            n = self.noise
+            doc["noise"] = {sensor: {key: _list(value) for key, value in getattr(n, sensor).items()}
+                            for sensor in NOISE_SENSORS if getattr(n, sensor) is not None}
+            doc["noise"].update(sample_rate=float(n.sample_rate), quality=_plain(n.quality))
         return doc
 
     def to_yaml(self) -> str:
@@ -166,7 +191,7 @@ def from_dict(doc, source: str = "calibration") -> Calibration:
     if "gyroscope" in doc:
         sec = _section(doc, "gyroscope", source)
         cal.gyroscope = GyroCalibration(_array(sec, "offset", (3,), source, "gyroscope"),
-                                        dict(sec.get("quality") or {}))
+                                        dict(sec.get("quality") or {}), _gyro_matrix(sec, source))
     if "magnetometer" in doc:
         sec = _section(doc, "magnetometer", source)
         soft = _array(sec, "soft_iron", (3, 3), source, "magnetometer")
@@ -178,7 +203,35 @@ def from_dict(doc, source: str = "calibration") -> Calibration:
                                f"got {strength!r}")
         cal.magnetometer = MagCalibration(_array(sec, "hard_iron", (3,), source, "magnetometer"), soft,
                                           float(strength), dict(sec.get("quality") or {}))
+    if "noise" in doc:
+        cal.noise = _noise(_section(doc, "noise", source), source)
     return cal
+
+
+NOISE_SENSORS = ("gyroscope", "accelerometer")
+NOISE_KEYS = ("noise_density", "random_walk", "bias_instability")
+
+
+def _gyro_matrix(sec, source):
+    if "matrix" not in sec:
+        return None
+    matrix = _array(sec, "matrix", (3, 3), source, "gyroscope")
+    if np.linalg.det(matrix) <= 0:
+        raise ImutoolError(f"{source}: gyroscope.matrix is singular or mirrors the axes (det <= 0)")
+    return matrix
+
+
+def _noise(sec, source) -> NoiseCalibration:
+    parts = {}
+    for sensor in NOISE_SENSORS:
+        if sensor in sec:
+            sub = _section(sec, sensor, source)
+            parts[sensor] = {key: _array(sub, key, (3,), source, f"noise.{sensor}") for key in NOISE_KEYS}
+    rate = sec.get("sample_rate")
+    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not np.isfinite(rate) or rate <= 0:
+        raise ImutoolError(f"{source}: noise.sample_rate must be a positive number of Hz, got {rate!r}")
+    return NoiseCalibration(parts.get("gyroscope"), parts.get("accelerometer"), float(rate),
+                            dict(sec.get("quality") or {}))
 
 
 def save_calibration(calibration: Calibration, path, merge: bool = True) -> Calibration:

@@ -87,8 +87,10 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
 
 @command.command("accel")
 @_source_options
-@click.option("--method", type=click.Choice(["six-pose", "multi-pose"]), default="six-pose", show_default=True,
-              help="six-pose: per-axis offset and scale; multi-pose: full 3×3 matrix from ≥ 9 poses.")
+@click.option("--method", type=click.Choice(["six-pose", "multi-pose", "multi-pose-symmetric"]), default="six-pose",
+              show_default=True, help="six-pose: per-axis offset and scale; multi-pose: offset, scale and "
+              "misalignment (lower-triangular matrix, imu_tk convention) from ≥ 9 poses; multi-pose-symmetric: "
+              "the older symmetric matrix.")
 @click.option("--gravity", type=float, default=9.80665, show_default=True, help="Local gravity, m/s².")
 @click.option("--hold", type=float, default=1.5, show_default=True, help="Seconds a pose must be held still.")
 def accel(input, port, baud, protocol, output, force, as_json, read_options, method, gravity, hold):

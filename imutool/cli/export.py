@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-TARGETS = ("ardupilot", "px4", "imu_calib", "c-header", "motioncal")
+TARGETS = ("ardupilot", "px4", "imu_calib", "c-header", "motioncal", "kalibr")
 
 
 @click.command(name="export")
@@ -14,8 +14,12 @@ TARGETS = ("ardupilot", "px4", "imu_calib", "c-header", "motioncal")
               show_default=True, help="Output file ('-' = stdout).")
 @click.option("--port", "-p", metavar="PORT", help="motioncal: send the packet to this serial device.")
 @click.option("--baud", type=int, default=115200, show_default=True, help="Baud rate for --port.")
-def command(calibration, target, output, port, baud):
-    """Export a calibration to ArduPilot, PX4, imu_calib, a C header or MotionCal.
+@click.option("--rostopic", default="/imu/data_raw", show_default=True, help="kalibr: the IMU topic.")
+def command(calibration, target, output, port, baud, rostopic):
+    """Export a calibration to ArduPilot, PX4, imu_calib, a C header, MotionCal or Kalibr.
+
+    What the target cannot hold (e.g. accelerometer misalignment for ArduPilot and PX4) is named in a
+    warning on stderr and in a comment in the file.
 
     \b
     Examples:
@@ -24,6 +28,7 @@ def command(calibration, target, output, port, baud):
       imutool export cal.yaml --to c-header -o calibration.h
       imutool export cal.yaml --to motioncal -o cal.bin
       imutool export cal.yaml --to motioncal --port /dev/ttyACM0
+      imutool export cal.yaml --to kalibr --rostopic /imu0 -o imu.yaml
     """
     import sys
 
@@ -34,7 +39,10 @@ def command(calibration, target, output, port, baud):
 
     if port and target != "motioncal":
         raise click.UsageError("--port is only for --to motioncal")
-    data = exporter.export(load_calibration(calibration), target)
+    cal = load_calibration(calibration)
+    data = exporter.export(cal, target, **({"rostopic": rostopic} if target == "kalibr" else {}))
+    for note in exporter.dropped(cal, target):
+        click.echo(f"imutool: warning: {note}", err=True)
     if port:
         exporter.write_to_port(data, port, baud)
         click.echo(f"imutool: sent the {len(data)}-byte MotionCal calibration packet to {port}", err=True)

@@ -75,11 +75,20 @@ ERROR_OPTIONS = {
     "acc_offset": ("acc_offset", Numbers(3), "Accelerometer offset, m/s² (X,Y,Z or one value)."),
     "acc_scale": ("acc_scale", Numbers(3), "Accelerometer sensitivity per axis (1 = perfect)."),
     "acc_misalignment_deg": ("acc_misalignment_deg", Numbers(3),
-                             "Axis misalignment, °: one angle tilts every axis; three = pairs xy,xz,yz."),
+                             "Axis misalignment, °: one angle θ (triangular: every pair θ off "
+                             "orthogonal); three = xy,xz,yz."),
+    "acc_misalignment_shape": ("acc_misalignment_shape", click.Choice(["triangular", "symmetric"]),
+                               "triangular (imu_tk: body x = accelerometer x, y in its x–y plane; default) "
+                               "or symmetric."),
     "acc_noise": ("acc_noise_density", float, "Accelerometer noise density, m/s²/√Hz."),
+    "acc_bias_walk": ("acc_bias_walk", float, "Accelerometer offset random walk, m/s²/√s."),
     "gyro_bias": ("gyro_bias", Numbers(3), "Gyroscope bias at t=0, rad/s (X,Y,Z or one value)."),
     "gyro_bias_walk": ("gyro_bias_walk", float, "Gyroscope bias random walk, rad/s/√s."),
     "gyro_noise": ("gyro_noise_density", float, "Gyroscope noise density, rad/s/√Hz."),
+    "gyro_scale": ("gyro_scale", Numbers(3), "Gyroscope sensitivity per axis (1 = perfect)."),
+    "gyro_misalignment_deg": ("gyro_misalignment_deg", Numbers(6),
+                              "Gyroscope axis misalignment, °: one angle tilts every axis; six = "
+                              "xy,xz,yx,yz,zx,zy."),
     "mag_hard_iron": ("mag_hard_iron", Numbers(3), "Magnetometer hard iron, µT."),
     "mag_soft_iron": ("mag_soft_iron", Numbers(3, 6, 9),
                       "Soft-iron distortion (raw = S·field + hard iron): k | diagonal | xx,yy,zz,xy,xz,yz | 9."),

@@ -39,8 +39,9 @@ class Simulation:
     - ``recording``: raw sensor output with errors (:class:`~imutool.Recording`).
     - ``truth``: body→earth orientation in ``frame`` at the IMU times (:class:`~imutool.Orientation`).
     - ``calibration``: the TRUE correction (:class:`~imutool.calibration.model.Calibration`), in the file's
-      convention: accelerometer matrix @ (raw − offset) = true specific force; gyroscope offset = the
-      MEAN of the true bias over the recording (see ``gyro_bias`` for every sample); magnetometer
+      convention: accelerometer matrix @ (raw − offset) = true specific force; gyroscope matrix @ (raw −
+      offset) = true rate, offset = the MEAN of the true bias over the recording (see ``gyro_bias`` for
+      every sample), matrix None for a perfect scale; magnetometer
       soft_iron @ (raw − hard_iron) = true field in the sensor frame, |·| = field_strength.
     - per IMU sample: ``gyro_bias`` (N,3) rad/s, ``still`` (N,) bool (exactly no motion), ``acc_true``
       (N,3) m/s² specific force, ``gyr_true`` (N,3) rad/s.
@@ -166,7 +167,9 @@ def _true_calibration(errors, bias, scenario, seed):
     return Calibration(
         accelerometer=AccelCalibration(errors.acc_offset.copy(), np.linalg.inv(errors.acc_matrix), "truth",
                                        dict(quality)),
-        gyroscope=GyroCalibration(bias.mean(axis=0), dict(quality, offset="mean of the true bias")),
+        gyroscope=GyroCalibration(bias.mean(axis=0), dict(quality, offset="mean of the true bias"),
+                                  None if np.array_equal(errors.gyro_matrix, np.eye(3)) else
+                                  np.linalg.inv(errors.gyro_matrix)),
         magnetometer=MagCalibration(errors.mag_hard_iron.copy(), np.linalg.inv(errors.mag_soft_iron),
                                     float(errors.field_strength), dict(quality)),
         sensor={"name": f"simulated {scenario}, seed {seed}"})

@@ -1,11 +1,17 @@
 """Sensor error models: what a MEMS accelerometer, gyroscope and magnetometer make of the true motion.
 
-accelerometer  raw = A @ f + offset + white noise            A symmetric (scale on the diagonal,
-                                                             misalignment off it), f specific force
-gyroscope      raw = ω + b(t) + white noise                  b(t) = constant bias + random walk
+accelerometer  raw = A @ f + b_a(t) + white noise            A = diag(scale) @ S, the rows of S the sensing
+                                                             axes in the body frame (triangular: body x =
+                                                             accelerometer x, body y in its x–y plane; or
+                                                             the old symmetric shape); f specific force;
+                                                             b_a(t) = offset + random walk
+gyroscope      raw = G @ ω + b(t) + white noise              G = diag(gyro_scale) @ (sensing axes in the
+                                                             body frame); b(t) = constant bias + random walk
 magnetometer   raw = S @ m + hard_iron + noise (+ spikes)    S symmetric soft-iron distortion,
                                                              m the true field in the sensor frame
-White noise of density N (unit/√Hz) sampled at f_s Hz has standard deviation N·√f_s per sample.
+White noise of density N (unit/√Hz) sampled at f_s Hz has standard deviation N·√f_s per sample; a bias
+random walk of density K (unit/s/√Hz = unit/√s) steps by K·√Δt per sample. These are the N and K an Allan
+deviation reads (σ(τ) = N/√τ and K·√(τ/3)).
 """
 
 from __future__ import annotations
@@ -25,13 +31,22 @@ class SensorErrors:
 
     acc_offset: object = (0.15, -0.10, 0.25)        #: m/s², added to every sample
     acc_scale: object = (1.010, 0.985, 1.020)       #: sensitivity per axis (1 = perfect)
-    #: a scalar θ tilts every sensing axis θ degrees off its nominal direction (pairs xy, xz, yz get
-    #: +θ/√2, −θ/√2, +θ/√2); three values give the pairs (xy, xz, yz) directly
+    #: angles (xy, xz, yz) of the sensing axes (see ``acc_misalignment_shape``); a scalar θ gives
+    #: triangular (θ, −θ, θ): every pair of axes θ off orthogonal; symmetric (+θ/√2, −θ/√2, +θ/√2):
+    #: every axis θ off its nominal direction
     acc_misalignment_deg: object = 0.5
+    #: "triangular" (Tedaldi et al. 2014 / imu_tk): x = (1, 0, 0), y = (sin xy, cos xy, 0),
+    #: z = (sin xz, sin yz, ·) in the body frame; "symmetric": A = √s_i √s_j (1, sin θ_ij off the diagonal)
+    acc_misalignment_shape: str = "triangular"
     acc_noise_density: float = 2.5e-3               #: m/s²/√Hz (≈ 250 µg/√Hz)
+    acc_bias_walk: float = 0.0                      #: m/s²/√s (= m/s³/√Hz), offset random walk
     gyro_bias: object = (0.008, -0.005, 0.012)      #: rad/s at t = 0 (≈ 0.46, −0.29, 0.69 °/s)
     gyro_bias_walk: float = 1e-5                    #: rad/s/√s, bias random walk
     gyro_noise_density: float = 1.75e-4             #: rad/s/√Hz (0.01 °/s/√Hz)
+    gyro_scale: object = 1.0                        #: sensitivity per axis (1 = perfect)
+    #: sin of these angles is how much gyro axis i senses body axis j, pairs (xy, xz, yx, yz, zx, zy);
+    #: a scalar θ gives (+, −, +, −, +, −) θ/√2: every axis θ off its nominal direction
+    gyro_misalignment_deg: object = 0.0
     mag_hard_iron: object = (12.0, -25.0, 8.0)      #: µT, added to every sample
     #: symmetric positive definite soft-iron distortion S: raw = S @ true + hard_iron
     mag_soft_iron: object = ((1.05, 0.03, -0.02), (0.03, 0.97, 0.04), (-0.02, 0.04, 1.01))
@@ -51,15 +66,11 @@ class SensorErrors:
     _RANGES = ("acc_range", "gyro_range", "mag_range")
 
     def __post_init__(self):
-        for name in ("acc_offset", "acc_scale", "gyro_bias", "mag_hard_iron"):
+        for name in ("acc_offset", "acc_scale", "gyro_bias", "gyro_scale", "mag_hard_iron"):
             setattr(self, name, _vector(name, getattr(self, name)))
-        angles = np.atleast_1d(np.asarray(self.acc_misalignment_deg, float))
-        if angles.shape == (1,):
-            angles = angles[0] / np.sqrt(2) * np.array([1.0, -1.0, 1.0])
-        if angles.shape != (3,) or not np.all(np.isfinite(angles)):
-            raise ImutoolError(f"SensorErrors.acc_misalignment_deg: expected one angle or three (xy, xz, yz), "
-                               f"got {self.acc_misalignment_deg!r}")
-        self.acc_misalignment_deg = angles
+        if self.acc_misalignment_shape not in ("triangular", "symmetric"):
+            raise ImutoolError(f"SensorErrors.acc_misalignment_shape: 'triangular' or 'symmetric', got "
+                               f"{self.acc_misalignment_shape!r}")
         soft = np.asarray(self.mag_soft_iron, float)
         if soft.shape != (3, 3) or not np.all(np.isfinite(soft)):
             raise ImutoolError(f"SensorErrors.mag_soft_iron: expected a 3x3 matrix, got shape {soft.shape}")
@@ -73,7 +84,7 @@ class SensorErrors:
                     raise ImutoolError(f"SensorErrors.{f.name} must be > 0 (inf: no clipping), got {value!r}")
             elif isinstance(value, (int, float)) and not np.isfinite(value):
                 raise ImutoolError(f"SensorErrors.{f.name}: not finite ({value!r})")
-        for name in ("acc_noise_density", "gyro_bias_walk", "gyro_noise_density", "mag_noise"):
+        for name in ("acc_noise_density", "acc_bias_walk", "gyro_bias_walk", "gyro_noise_density", "mag_noise"):
             if getattr(self, name) < 0:
                 raise ImutoolError(f"SensorErrors.{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0 <= self.mag_outliers <= 1:
@@ -81,8 +92,9 @@ class SensorErrors:
         if self.field_strength <= 0 or self.gravity <= 0:
             raise ImutoolError("SensorErrors: field_strength and gravity must be positive")
         self.mag_disturbances = tuple(_disturbance(d) for d in self.mag_disturbances)
-        if np.linalg.eigvalsh(self.acc_matrix).min() <= 0:
-            raise ImutoolError("SensorErrors: accelerometer scale/misalignment is not positive definite")
+        for name, matrix in (("accelerometer", self.acc_matrix), ("gyroscope", self.gyro_matrix)):
+            if not np.linalg.det(matrix) > 0:
+                raise ImutoolError(f"SensorErrors: {name} scale/misalignment is singular or mirrors the axes")
 
     @classmethod
     def ideal(cls, **changes) -> "SensorErrors":
@@ -96,11 +108,27 @@ class SensorErrors:
 
     @property
     def acc_matrix(self) -> np.ndarray:
-        """The accelerometer's symmetric sensitivity matrix A (raw = A f + offset)."""
+        """The accelerometer's sensitivity matrix A (raw = A f + offset): lower triangular in the
+        triangular shape (row i = scale_i × sensing axis i in the body frame), else symmetric."""
+        triangular = self.acc_misalignment_shape == "triangular"
+        pattern = np.array([1.0, -1.0, 1.0]) * (1.0 if triangular else 1 / np.sqrt(2))
+        angles = _angles("acc_misalignment_deg", self.acc_misalignment_deg, pattern, "three (xy, xz, yz)")
+        xy, xz, yz = np.sin(np.radians(angles))
+        if triangular:
+            axes = np.array([[1.0, 0, 0], [xy, np.sqrt(1 - xy * xy), 0], [xz, yz, np.sqrt(1 - xz * xz - yz * yz)]])
+            return self.acc_scale[:, None] * axes
         s = np.sqrt(self.acc_scale)
-        xy, xz, yz = np.sin(np.radians(self.acc_misalignment_deg))
         shape = np.array([[1.0, xy, xz], [xy, 1.0, yz], [xz, yz, 1.0]])
         return s[:, None] * shape * s[None, :]
+
+    @property
+    def gyro_matrix(self) -> np.ndarray:
+        """The gyroscope's sensitivity matrix G (raw = G ω + bias): row i = scale_i × unit sensing axis i."""
+        angles = _angles("gyro_misalignment_deg", self.gyro_misalignment_deg,
+                         np.array([1.0, -1, 1, -1, 1, -1]) / np.sqrt(2), "six (xy, xz, yx, yz, zx, zy)")
+        xy, xz, yx, yz, zx, zy = np.sin(np.radians(angles))
+        axes = np.array([[1.0, xy, xz], [yx, 1.0, yz], [zx, zy, 1.0]])
+        return self.gyro_scale[:, None] * axes / np.linalg.norm(axes, axis=1, keepdims=True)
 
     def field_ned(self) -> np.ndarray:
         """The earth's magnetic field in NED, µT."""
@@ -116,6 +144,16 @@ def _vector(name, value) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise ImutoolError(f"SensorErrors.{name}: not finite ({value!r})")
     return array
+
+
+def _angles(name, value, pattern, count) -> np.ndarray:
+    """Misalignment angles (degrees): one angle θ → θ·``pattern``, or exactly len(pattern) angles."""
+    angles = np.atleast_1d(np.asarray(value, float))
+    if angles.shape == (1,):
+        angles = angles[0] * pattern
+    if angles.shape != pattern.shape or not np.all(np.isfinite(angles)):
+        raise ImutoolError(f"SensorErrors.{name}: expected one angle or {count}, got {value!r}")
+    return angles
 
 
 def _disturbance(item):
@@ -139,6 +177,8 @@ def accelerometer(specific_force, errors: SensorErrors, rate, rng) -> np.ndarray
     """Raw accelerometer samples (m/s²) from the true specific force in the sensor frame."""
     noise = white(rng, specific_force.shape, errors.acc_noise_density * np.sqrt(rate))
     raw = specific_force @ errors.acc_matrix.T + errors.acc_offset + noise
+    if errors.acc_bias_walk > 0:     # drawn after the noise: without a walk the output is unchanged
+        raw += np.cumsum(white(rng, raw.shape, errors.acc_bias_walk / np.sqrt(rate)), axis=0)
     return np.clip(raw, -errors.acc_range, errors.acc_range)
 
 
@@ -147,7 +187,8 @@ def gyroscope(omega, time, errors: SensorErrors, rate, rng):
     steps = np.sqrt(np.diff(time, prepend=time[:1]))[:, None]
     walk = np.cumsum(white(rng, omega.shape, errors.gyro_bias_walk) * steps, axis=0)
     bias = errors.gyro_bias + walk
-    raw = omega + bias + white(rng, omega.shape, errors.gyro_noise_density * np.sqrt(rate))
+    sensed = omega if np.array_equal(errors.gyro_matrix, np.eye(3)) else omega @ errors.gyro_matrix.T
+    raw = sensed + bias + white(rng, omega.shape, errors.gyro_noise_density * np.sqrt(rate))
     return np.clip(raw, -errors.gyro_range, errors.gyro_range), bias
 
 
