@@ -23,7 +23,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from imutool.calibration import accel, mag
+from imutool.calibration import accel, gyro, imu, mag
 from imutool.calibration.model import MagCalibration
 from imutool.simulate import SensorErrors, simulate
 
@@ -106,6 +106,28 @@ def accel_case(seeds):
             print(f"  {method:22s} ({poses:2d} poses)  rms {max(rms):.3f}   max {max(worst):.3f}")
 
 
+def gyro_case(seeds):
+    """Gyroscope from 20 poses: E = matrix · G_true − I; scale error max |E_ii|, misalignment max |E_ij|."""
+    errors = SensorErrors(acc_misalignment_deg=1.0, acc_scale=(1.03, 0.97, 1.03), gyro_scale=(1.02, 0.98, 1.01),
+                          gyro_misalignment_deg=(0.5, -0.3, 0.4, 0.2, -0.6, 0.3))
+    print("\ngyroscope, 20 poses with hand rotations, 2 % scale, ≤ 0.6° misalignment (targets: scale ≤ 0.1 %, "
+          "misalignment ≤ 0.05°, bias ≤ 0.01 °/s; worst over seeds)")
+    rows = {"imutool rotations": [], "bias only (longest still)": []}
+    for seed in range(seeds):
+        sim = simulate("six-pose", seed=seed, poses=20, errors=errors, mag_rate=0)
+        fits = {"imutool rotations": imu.calibrate(sim.recording).gyro.calibration,
+                "bias only (longest still)": gyro.calibrate(sim.recording, min_duration=1.0).calibration}
+        for name, cal in fits.items():
+            matrix = np.eye(3) if cal.matrix is None else cal.matrix
+            e = matrix @ errors.gyro_matrix - np.eye(3)
+            bias = np.degrees(np.abs(cal.offset - sim.calibration.gyroscope.offset).max())
+            rows[name].append((100 * np.abs(np.diag(e)).max(), np.degrees(np.abs(e - np.diag(np.diag(e))).max()),
+                               bias))
+    for name, values in rows.items():
+        worst = np.max(values, axis=0)
+        print(f"  {name:26s} scale {worst[0]:.4f} %   misalignment {worst[1]:.4f}°   bias {worst[2]:.5f} °/s")
+
+
 def speed_case():
     sim = simulate("mag-dance", seed=0, duration=100, mag_rate=1000)
     raw = sim.recording.mag
@@ -137,6 +159,7 @@ def main():
     mag_case("magnetometer, partial coverage: yaw + ±20° tilt (target: ±20° heading ≤ 1.5° or a refusal)",
              args.seeds, 20, errors=noise, coverage="partial")
     accel_case(args.seeds)
+    gyro_case(args.seeds)
     speed_case()
 
 

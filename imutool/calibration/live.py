@@ -260,12 +260,37 @@ class GyroGuide:
         return [f"keep still {bar} {self.still:.1f}/{self.duration:.1f} s"]
 
     def recording(self):
-        from imutool.recording import Recording
-        time = np.concatenate([b.time for b in self._batches]) if self._batches else np.empty(0)
-        acc = np.vstack([b.acc for b in self._batches]) if self._batches else np.empty((0, 3))
-        gyr = np.vstack([b.gyr for b in self._batches]) if self._batches else np.empty((0, 3))
-        return Recording(time, acc, gyr)
+        return _joined(self._batches)
 
     def result(self):
         from imutool.calibration import gyro
         return gyro.calibrate(self.recording(), min_duration=min(self.duration, gyro.MIN_DURATION))
+
+
+class ImuGuide(AccelGuide):
+    """Guides ≥ ``target`` distinct still poses (all six faces among them) with rotations between them,
+    keeping every sample: the accelerometer and gyroscope are fitted on the whole recording."""
+
+    def __init__(self, hold: float = 1.5, target: int = 20):
+        super().__init__("multi-pose", hold, target)
+        self._batches = []
+
+    def feed(self, batch) -> None:
+        if len(batch):
+            self._batches.append(batch)
+        before = len(self.poses)
+        super().feed(batch)
+        if len(self.poses) > before and not self.done:
+            self.message = f"captured pose {len(self.poses)}: rotate to a new face or tilt, then hold still"
+
+    def recording(self):
+        return _joined(self._batches)
+
+
+def _joined(batches):
+    """One Recording (IMU samples only) of the batches fed so far."""
+    from imutool.recording import Recording
+    if not batches:
+        return Recording(np.empty(0), np.empty((0, 3)), np.empty((0, 3)))
+    return Recording(np.concatenate([b.time for b in batches]), np.vstack([b.acc for b in batches]),
+                     np.vstack([b.gyr for b in batches]))

@@ -35,13 +35,15 @@ def _source_options(command):
 
 @click.group(name="calibrate")
 def command():
-    """Calibrate accelerometer, magnetometer or gyroscope into a calibration YAML.
+    """Calibrate accelerometer, magnetometer, gyroscope (or accelerometer + gyroscope together: imu)
+    into a calibration YAML.
 
     \b
     Examples:
       imutool calibrate mag sample_data/mag-dance.mcap -o cal.yaml --plot mag.png
       imutool calibrate accel sample_data/six-pose.mcap -o cal.yaml --method multi-pose
       imutool calibrate gyro still.csv -o cal.yaml
+      imutool calibrate imu poses.mcap -o cal.yaml
       imutool calibrate mag --port /dev/ttyACM0 -o cal.yaml
     """
 
@@ -143,6 +145,42 @@ def gyro(input, port, baud, protocol, output, force, as_json, read_options, dura
     _finish("gyroscope", Calibration(gyroscope=cal), fit.verdict, output, force, as_json, rows)
 
 
+@command.command("imu")
+@_source_options
+@click.option("--gravity", type=float, default=9.80665, show_default=True, help="Local gravity, m/s².")
+@click.option("--hold", type=float, default=1.5, show_default=True, help="Seconds a pose must be held still.")
+@click.option("--poses", "target", type=click.IntRange(12, 100), default=20, show_default=True,
+              help="Live: still poses to collect.")
+def imu(input, port, baud, protocol, output, force, as_json, read_options, gravity, hold, target):
+    """Accelerometer and gyroscope from one recording of ≥ 12 still poses with hand rotations between them.
+
+    The accelerometer gets offset, scale and misalignment (multi-pose, imu_tk frame); the gyroscope gets
+    its bias from the still poses and its scale and misalignment from the rotations between them
+    (Tedaldi et al. 2014 / imu_tk). Hold each pose still for 2 s, then rotate to a new face or tilt.
+    Live (--port), the guide says when to hold still and when to rotate.
+
+    \b
+    Examples:
+      imutool simulate six-pose --poses 20 --gyro-scale 1.02,0.98,1.01 -o poses.mcap
+      imutool calibrate imu poses.mcap -o cal.yaml
+      imutool calibrate imu --port /dev/ttyACM0 --poses 20 -o cal.yaml
+    """
+    from imutool.calibration import imu as imucal
+    from imutool.calibration.model import Calibration
+
+    if input is not None:
+        recording = _load(input, read_options)
+    else:
+        recording = _live_imu(port, baud, protocol, read_options, hold, target)
+    fit = imucal.calibrate(recording, gravity=gravity, min_duration=min(hold, 1.0))
+    acc, gyr = fit.accel.calibration, fit.gyro.calibration
+    rows = [("accelerometer offset m/s²", _vec(acc.offset)), ("accelerometer matrix", _mat(acc.matrix)),
+            ("gyroscope offset rad/s", _vec(gyr.offset, 6)), ("gyroscope matrix", _mat(gyr.matrix)),
+            ("poses / rotations", f"{gyr.quality['poses']} / {gyr.quality['rotations']}"),
+            ("residuals", f"{acc.quality['residual_rms']:.4f} m/s², {gyr.quality['residual_rms_deg']:.3f}°")]
+    _finish("imu", Calibration(accelerometer=acc, gyroscope=gyr), fit.verdict, output, force, as_json, rows)
+
+
 # ----------------------------------------------------------------------------------------------- helpers
 
 def _load(path, read_options):
@@ -157,18 +195,25 @@ def _check_verdict(sensor, verdict, force):
 
 
 def _finish(sensor, calibration, verdict, output, force, as_json, rows):
-    """Refuse a poor fit (unless --force), write/print the calibration, render the summary on stderr."""
+    """Refuse a poor fit (unless --force), write/print the calibration, render the summary on stderr.
+
+    ``sensor`` names the section; "imu" writes the accelerometer and gyroscope sections (JSON: both)."""
     from imutool.calibration.model import save_calibration
     from imutool.cli.common import console, print_json
 
     _check_verdict(sensor, verdict, force)
-    section = calibration.to_dict()[sensor]
+    doc = calibration.to_dict()
     if output:
         save_calibration(calibration, output)
     elif not as_json:
         click.echo(calibration.to_yaml(), nl=False)
     if as_json:
-        print_json({"sensor": sensor, **section, "output": output})
+        if sensor == "imu":
+            body = {name: doc[name] for name in ("accelerometer", "gyroscope")}
+            body["verdict"], body["reasons"] = verdict.level, list(verdict.reasons)
+        else:
+            body = doc[sensor]
+        print_json({"sensor": sensor, **body, "output": output})
     out = console()
     if out.is_terminal:
         from rich.table import Table
@@ -242,6 +287,12 @@ def _live_accel(port, baud, protocol, read_options, method, gravity, hold):
     from imutool.calibration.live import AccelGuide
     guide = _run_live(_Rendered(AccelGuide(method=method, hold=hold)), port, baud, protocol, read_options)
     return guide.inner.result(gravity)
+
+
+def _live_imu(port, baud, protocol, read_options, hold, target):
+    from imutool.calibration.live import ImuGuide
+    guide = _run_live(_Rendered(ImuGuide(hold=hold, target=target)), port, baud, protocol, read_options)
+    return guide.inner.recording()
 
 
 def _live_gyro(port, baud, protocol, read_options, duration):
