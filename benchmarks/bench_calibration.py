@@ -23,7 +23,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from imutool.calibration import accel, gyro, imu, mag
+from imutool.calibration import accel, gyro, imu, mag, noise
 from imutool.calibration.model import MagCalibration
 from imutool.simulate import SensorErrors, simulate
 
@@ -90,7 +90,8 @@ def accel_case(seeds):
     cases = (("1° symmetric misalignment, faces 2° off", SensorErrors(acc_misalignment_deg=1.0,
                                                                          acc_misalignment_shape="symmetric"),
               (("six-pose", 6), ("multi-pose-symmetric", 18), ("multi-pose", 18))),
-             ("1° triangular misalignment, 3 % scale, faces 2° off (target multi-pose: rms ≤ 0.05°, max ≤ 0.1°)",
+             ("1° triangular misalignment, 3 % scale, faces 2° off "
+              "(target multi-pose: rms ≤ 0.05°, max ≤ 0.1°)",
               SensorErrors(acc_misalignment_deg=1.0, acc_scale=(1.03, 0.97, 1.03)),
               (("six-pose", 6), ("multi-pose-symmetric", 18), ("multi-pose", 18))))
     for title, errors, methods in cases:
@@ -128,6 +129,50 @@ def gyro_case(seeds):
         print(f"  {name:26s} scale {worst[0]:.4f} %   misalignment {worst[1]:.4f}°   bias {worst[2]:.5f} °/s")
 
 
+def noise_case(seeds):
+    """2 h still at 200 Hz: N and K per axis against the simulated densities; the plain estimate it replaces
+    is the white noise from a still period's standard deviation (std/√rate, what `calibrate gyro` reports)."""
+    import os
+
+    cases = (("crossover ≈ 3 s: gyro K 1e-4, accel K 1.5e-3",
+              SensorErrors(gyro_bias_walk=1e-4, acc_bias_walk=1.5e-3)),
+             ("default gyro K 1e-5 (crossover 30 s), accel K 4e-4 (11 s)", SensorErrors(acc_bias_walk=4e-4)))
+    for title, errors in cases:
+        print(f"\nnoise, 2 h still at 200 Hz, {title} (target: N and K within 10 %; worst |error| over seeds and "
+              f"axes)")
+        worst = {key: 0.0 for key in ("gyro N", "gyro K", "acc N", "acc K", "gyro N from std")}
+        seconds = []
+        for seed in range(seeds):
+            sim = simulate("static", duration=7200, rate=200, mag_rate=0, seed=seed, errors=errors)
+            start = time.perf_counter()
+            cal = noise.characterise(sim.recording).calibration
+            seconds.append(time.perf_counter() - start)
+            for key, found, truth in (("gyro N", cal.gyroscope["noise_density"], errors.gyro_noise_density),
+                                      ("gyro K", cal.gyroscope["random_walk"], errors.gyro_bias_walk),
+                                      ("acc N", cal.accelerometer["noise_density"], errors.acc_noise_density),
+                                      ("acc K", cal.accelerometer["random_walk"], errors.acc_bias_walk),
+                                      ("gyro N from std", sim.recording.gyr[:2000].std(axis=0) / np.sqrt(200.0),
+                                       errors.gyro_noise_density)):
+                worst[key] = max(worst[key], float(np.max(np.abs(found / truth - 1))))
+        print("  " + "   ".join(f"{key} {100 * value:.1f} %" for key, value in worst.items()))
+        print(f"  time for 1.44 M samples × 6 axes: {max(seconds):.2f} s (worst; load average "
+              f"{os.getloadavg()[0]:.1f})")
+    try:
+        import allantools
+    except ImportError:
+        return
+    values = sim.recording.gyr[:, 0]
+    factors = noise.averaging_factors(len(values))
+    start = time.perf_counter()
+    ours = noise.allan_deviation(values, 200.0, factors)
+    mine = time.perf_counter() - start
+    start = time.perf_counter()
+    _, theirs, _, _ = allantools.oadev(values, rate=200.0, data_type="freq", taus=factors / 200.0)
+    peer = time.perf_counter() - start
+    print(f"  one axis, {len(factors)} τ: imutool {mine:.2f} s, allantools.oadev {peer:.2f} s; largest relative "
+          f"difference {np.max(np.abs(theirs / ours.adev - 1)):.1e}")
+
+
 def speed_case():
     sim = simulate("mag-dance", seed=0, duration=100, mag_rate=1000)
     raw = sim.recording.mag
@@ -160,6 +205,7 @@ def main():
              args.seeds, 20, errors=noise, coverage="partial")
     accel_case(args.seeds)
     gyro_case(args.seeds)
+    noise_case(args.seeds)
     speed_case()
 
 

@@ -181,6 +181,45 @@ def imu(input, port, baud, protocol, output, force, as_json, read_options, gravi
     _finish("imu", Calibration(accelerometer=acc, gyroscope=gyr), fit.verdict, output, force, as_json, rows)
 
 
+@command.command("noise")
+@click.argument("input", metavar="STILL")
+@click.option("-o", "--output", metavar="CAL.yaml", type=click.Path(dir_okay=False),
+              help="Calibration file to write (other sections in it are kept). Default: YAML on stdout.")
+@click.option("--plot", metavar="OUT.png", type=click.Path(dir_okay=False),
+              help="Write a PNG of the Allan deviation curves (needs the 'plot' extra).")
+@click.option("--per-decade", type=click.IntRange(2, 50), default=10, show_default=True,
+              help="Averaging times per decade of τ.")
+@click.option("--force", is_flag=True, help="Write the result even when the verdict is poor.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object on stdout.")
+@input_options
+def noise(input, output, plot, per_decade, force, as_json, read_options):
+    """Noise densities, random walks and bias instabilities from a long still recording (Allan deviation).
+
+    Record the device lying still, untouched, at a steady temperature: an hour or more shows the
+    random walk (a few minutes give the white noise only). The YAML gets a `noise` section;
+    `imutool export --to kalibr` turns it into Kalibr's imu.yaml.
+
+    \b
+    Examples:
+      imutool calibrate noise still-2h.mcap -o cal.yaml --plot allan.png
+      imutool export cal.yaml --to kalibr -o imu.yaml
+    """
+    from imutool.calibration import noise as noisecal
+    from imutool.calibration.model import Calibration
+
+    fit = noisecal.characterise(_load(input, read_options), per_decade=per_decade)
+    cal = fit.calibration
+    if plot:
+        from imutool.calibration.plot import plot_allan
+        plot_allan(fit.allan, cal, plot)
+    rows = [("sample rate", f"{cal.sample_rate:.6g} Hz"), ("duration", f"{cal.quality['duration']:.0f} s")]
+    for name in ("gyroscope", "accelerometer"):
+        values = getattr(cal, name)
+        if values is not None:
+            rows += [(f"{name} {key.replace('_', ' ')}", _vec(values[key], 7)) for key in values]
+    _finish("noise", Calibration(noise=cal), fit.verdict, output, force, as_json, rows)
+
+
 # ----------------------------------------------------------------------------------------------- helpers
 
 def _load(path, read_options):

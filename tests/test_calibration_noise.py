@@ -1,0 +1,124 @@
+"""Allan deviation against allantools (the peer library) and noise parameters against the simulator's
+stated densities (`SensorErrors`: white-noise density N, bias random walk K)."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import run_imutool
+from imutool import save
+from imutool.calibration import noise
+from imutool.calibration.model import Calibration, NoiseCalibration, load_calibration, save_calibration
+from imutool.simulate import SensorErrors, simulate
+
+#: crossovers near τ = 1 s, so 30 min show both slopes well (the 2 h case is in the benchmark)
+ERRORS = SensorErrors(gyro_noise_density=1.75e-4, gyro_bias_walk=3e-4, acc_noise_density=2.5e-3,
+                      acc_bias_walk=4e-3)
+
+
+@pytest.fixture(scope="module")
+def still(tmp_path_factory):
+    sim = simulate("static", duration=1800, rate=100, mag_rate=0, seed=7, errors=ERRORS)
+    path = tmp_path_factory.mktemp("noise") / "still.mcap"
+    save(sim.recording, path)
+    return sim, path
+
+
+def test_overlapping_allan_deviation_equals_allantools():
+    allantools = pytest.importorskip("allantools")
+    rng = np.random.default_rng(1)
+    n = 30000
+    values = rng.normal(0, 0.02, (n, 3)) + np.cumsum(rng.normal(0, 1e-4, (n, 3)), axis=0) + [0.1, -2.0, 9.8]
+    ours = noise.allan_deviation(values, rate=200.0)
+    for axis in range(3):
+        taus, adev, _, counts = allantools.oadev(values[:, axis], rate=200.0, data_type="freq", taus=ours.tau)
+        assert np.allclose(taus, ours.tau) and np.array_equal(counts, ours.terms)
+        assert np.max(np.abs(adev / ours.adev[:, axis] - 1)) < 1e-9
+    assert np.all(ours.low < ours.adev) and np.all(ours.adev < ours.high)
+    # the interval widens with τ (fewer independent averages)
+    width = np.log(ours.high[:, 0] / ours.low[:, 0])
+    assert width[-1] > 5 * width[0]
+
+
+def test_allan_deviation_of_white_noise_falls_as_one_over_root_tau():
+    """Physics: white noise of density N has σ(τ) = N/√τ; within the 68 % interval at most τ."""
+    rng = np.random.default_rng(2)
+    density, rate = 0.01, 100.0
+    ours = noise.allan_deviation(rng.normal(0, density * np.sqrt(rate), 100000), rate)
+    expected = density / np.sqrt(ours.tau)
+    inside = (ours.low <= expected) & (expected <= ours.high)
+    assert inside.mean() > 0.55
+
+
+def test_noise_parameters_match_the_simulated_densities(still):
+    sim, _ = still
+    fit = noise.characterise(sim.recording)
+    cal = fit.calibration
+    assert cal.sample_rate == pytest.approx(100.0)
+    for found, density, walk in ((cal.gyroscope, ERRORS.gyro_noise_density, ERRORS.gyro_bias_walk),
+                                 (cal.accelerometer, ERRORS.acc_noise_density, ERRORS.acc_bias_walk)):
+        assert np.allclose(found["noise_density"], density, rtol=0.1)
+        assert np.allclose(found["random_walk"], walk, rtol=0.1)
+        # no flicker noise simulated: the flat part is where white noise and walk cross, σ_min ≈ √(2 N K/√3)
+        assert np.allclose(found["bias_instability"] * 0.664, np.sqrt(2 * density * walk / np.sqrt(3)), rtol=0.2)
+    assert fit.verdict.level == "good"
+
+
+def test_a_short_recording_gives_an_upper_bound_for_the_random_walk():
+    sim = simulate("static", duration=120, rate=100, mag_rate=0, seed=3, errors=SensorErrors(gyro_bias_walk=1e-6))
+    fit = noise.characterise(sim.recording)
+    assert fit.verdict.level == "fair" and "is an upper bound" in fit.verdict.summary()
+    assert np.all(fit.calibration.gyroscope["random_walk"] > 1e-6)
+
+
+def test_cli_noise_yaml_plot_and_kalibr_export(still, tmp_path):
+    sim, path = still
+    out, png, imu_yaml = tmp_path / "cal.yaml", tmp_path / "allan.png", tmp_path / "imu.yaml"
+    proc = run_imutool("calibrate", "noise", path, "-o", out, "--plot", png, "--json", check=True)
+    result = json.loads(proc.stdout)
+    assert result["sensor"] == "noise" and result["sample_rate"] == pytest.approx(100.0)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    cal = load_calibration(out)
+    assert np.allclose(cal.noise.gyroscope["noise_density"], ERRORS.gyro_noise_density, rtol=0.1)
+    run_imutool("export", out, "--to", "kalibr", "--rostopic", "/imu0", "-o", imu_yaml, check=True)
+    doc = yaml.safe_load(imu_yaml.read_text())
+    assert doc["rostopic"] == "/imu0" and doc["update_rate"] == pytest.approx(100.0)
+    assert doc["gyroscope_noise_density"] == pytest.approx(ERRORS.gyro_noise_density, rel=0.1)
+    assert doc["gyroscope_random_walk"] == pytest.approx(ERRORS.gyro_bias_walk, rel=0.1)
+    assert doc["accelerometer_noise_density"] == pytest.approx(ERRORS.acc_noise_density, rel=0.1)
+    assert doc["accelerometer_random_walk"] == pytest.approx(ERRORS.acc_bias_walk, rel=0.1)
+
+
+def test_noise_section_round_trip_and_merge(tmp_path):
+    path = tmp_path / "cal.yaml"
+    sim = simulate("static", duration=10, seed=1)
+    save_calibration(Calibration(gyroscope=sim.calibration.gyroscope), path)
+    values = {"noise_density": np.array([1.0, 2, 3]), "random_walk": np.array([4.0, 5, 6]),
+              "bias_instability": np.array([7.0, 8, 9])}
+    save_calibration(Calibration(noise=NoiseCalibration(values, values, 200.0)), path)
+    back = load_calibration(path)
+    assert back.gyroscope is not None and back.noise.sample_rate == 200.0
+    assert np.array_equal(back.noise.accelerometer["bias_instability"], [7, 8, 9])
+    assert "# noise: Allan deviation per axis" in path.read_text()
+
+
+@pytest.mark.parametrize("scenario, options, message", [
+    ("six-pose", ["--duration", "90"], "the device moved"),
+    ("static", ["--duration", "100", "--gap", "40:41"], "not evenly spaced"),
+    ("static", ["--duration", "30"], "at least 60 s of stillness"),
+])
+def test_cli_refuses_what_allan_deviation_cannot_use(tmp_path, scenario, options, message):
+    rec = tmp_path / "rec.csv"
+    run_imutool("simulate", scenario, *options, "--mag-rate", "0", "-o", rec, check=True)
+    proc = run_imutool("calibrate", "noise", rec, "-o", tmp_path / "cal.yaml")
+    assert proc.returncode == 1 and proc.stderr.count("\n") == 1 and message in proc.stderr
+    assert not (tmp_path / "cal.yaml").exists()
+
+
+def test_kalibr_export_needs_the_noise_section(tmp_path):
+    path = tmp_path / "cal.yaml"
+    save_calibration(Calibration(gyroscope=simulate("static", duration=10).calibration.gyroscope), path)
+    proc = run_imutool("export", path, "--to", "kalibr")
+    assert proc.returncode == 1 and "calibrate noise" in proc.stderr
