@@ -16,7 +16,7 @@ import click  # noqa: E402
 #: name -> (module defining ``command``, one-line help shown by ``imutool --help`` without importing it)
 COMMANDS = {
     "record": ("imutool.cli.record", "Record live serial IMU data to MCAP or CSV."),
-    "calibrate": ("imutool.cli.calibrate", "Calibrate accelerometer, magnetometer or gyroscope."),
+    "calibrate": ("imutool.cli.calibrate", "Calibrate accelerometer, gyroscope, magnetometer, noise."),
     "fuse": ("imutool.cli.fuse", "Fuse a recording into orientation (CSV or MCAP)."),
     "simulate": ("imutool.cli.simulate", "Simulate a scenario with exact ground truth."),
     "info": ("imutool.cli.info", "Summarise a recording: rate, duration, gaps, channels."),

@@ -36,7 +36,7 @@ def _source_options(command):
 @click.group(name="calibrate")
 def command():
     """Calibrate accelerometer, magnetometer, gyroscope (or accelerometer + gyroscope together: imu)
-    into a calibration YAML.
+    or the sensor noise into a calibration YAML.
 
     \b
     Examples:
@@ -44,6 +44,7 @@ def command():
       imutool calibrate accel sample_data/six-pose.mcap -o cal.yaml --method multi-pose
       imutool calibrate gyro still.csv -o cal.yaml
       imutool calibrate imu poses.mcap -o cal.yaml
+      imutool calibrate noise still-2h.mcap -o cal.yaml --plot allan.png
       imutool calibrate mag --port /dev/ttyACM0 -o cal.yaml
     """
 
