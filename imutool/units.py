@@ -13,7 +13,8 @@ _FACTORS = {
     "gyr": {"rad/s": 1.0, "deg/s": math.pi / 180.0, "dps": math.pi / 180.0, "°/s": math.pi / 180.0,
             "mrad/s": 1e-3},
     "mag": {"uT": 1.0, "µT": 1.0, "ut": 1.0, "T": 1e6, "tesla": 1e6, "mT": 1e3, "nT": 1e-3,
-            "gauss": 100.0, "G": 100.0, "mG": 0.1, "mgauss": 0.1},
+            "gauss": 100.0, "G": 100.0, "mG": 0.1, "mgauss": 0.1,
+            "counts": 1.0},   # raw sensor counts, kept as read: `calibrate mag` fits them and scales to µT
 }
 
 #: The unit each quantity is stored in inside imutool.

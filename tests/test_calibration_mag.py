@@ -1,5 +1,7 @@
 """Magnetometer calibration on synthetic ellipsoids with known hard and soft iron (closed-form truth)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -9,8 +11,11 @@ from scipy.spatial.transform import Rotation
 from imutool.calibration import coverage
 from imutool.calibration.mag import (calibrate_mag, evaluation_rotations, fit_ellipsoid, fit_sphere,
                                      heading_errors_deg)
-from imutool.calibration.model import MagCalibration
+from conftest import run_imutool
+from imutool.calibration import mag
+from imutool.calibration.model import MagCalibration, load_calibration
 from imutool.errors import ImutoolError
+from imutool.simulate import SensorErrors, simulate
 
 FIELD = 50.0
 DIP = np.radians(60.0)
@@ -191,3 +196,67 @@ def test_any_exact_ellipsoid_is_recovered(seed, stretch, shift):
     assert np.allclose(fit.calibration.hard_iron, centre, atol=1e-6)
     soft = fit.calibration.soft_iron / fit.calibration.field_strength
     assert np.allclose(soft, w, atol=1e-8) and fit.model == "full"
+
+
+# ------------------------------------------------------------------------------ raw counts (issue 12)
+
+TOMI = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "mag" / "tomisuarez2"
+requires_tomi = pytest.mark.skipif(not (TOMI / "noisy_raw_data.csv").exists(), reason="../shared/realdata absent")
+
+
+def tomi_counts():
+    """The QMC5883L log (counts) without its preamble ("Fs,50.00", "Initialization time,60", header)."""
+    return np.loadtxt(TOMI / "noisy_raw_data.csv", delimiter=",", skiprows=3)
+
+
+def test_counts_are_fitted_in_counts_and_scaled_to_the_given_field():
+    """A simulated sensor reading 10.9 counts per µT (HMC5883L gain 1090/G): the counts fit equals the µT fit."""
+    sim = simulate("mag-dance", seed=3, duration=30, errors=SensorErrors(mag_noise=0.5))
+    truth = sim.calibration.magnetometer
+    counts = sim.recording.mag * 10.9
+    fit = mag.calibrate_mag(counts, field_strength=50.0, unit="counts")
+    cal = fit.calibration
+    assert fit.verdict.level == "good" and cal.quality["unit"] == "counts"
+    assert np.allclose(cal.hard_iron, truth.hard_iron * 10.9, atol=0.1 * 10.9)
+    gain = 10.9 * np.linalg.det(sim.errors.mag_soft_iron) ** (1 / 3)     # the soft iron's mean scale too
+    assert cal.quality["counts_per_uT"] == pytest.approx(gain, rel=0.005)
+    norms = np.linalg.norm(cal.apply(counts), axis=1)
+    assert np.sqrt(np.mean((norms - 50.0) ** 2)) < 0.015 * 50.0      # 0.5 µT noise: 1 % of the field
+    with pytest.raises(ImutoolError, match="give --field-strength"):
+        mag.calibrate_mag(counts, unit="counts")
+
+
+@requires_tomi
+def test_real_qmc5883l_counts_match_the_reference_fit(tmp_path):
+    """The log's own reference (Dorveaux LS, unit sphere: u = A m + B): the same centre and the same metric
+    AᵀA up to scale (the reference is not symmetric, so only AᵀA is comparable), loosely."""
+    counts = tomi_counts()
+    reference = np.loadtxt(TOMI / "REFERENCE_paramters_mag.csv")
+    a, b = reference[:9].reshape(3, 3), reference[9:]
+    centre = -np.linalg.solve(a, b)
+    path = tmp_path / "qmc.csv"
+    lines = ["time,ax,ay,az,gx,gy,gz,mx,my,mz"] + [f"{k / 50:.2f},,,,,,,{x:g},{y:g},{z:g}"
+                                                   for k, (x, y, z) in enumerate(counts)]
+    path.write_text("\n".join(lines) + "\n")
+    refused = run_imutool("calibrate", "mag", path, "--field-strength", "50")
+    assert refused.returncode == 1 and "--mag-unit counts" in refused.stderr
+    out = tmp_path / "cal.yaml"
+    proc = run_imutool("calibrate", "mag", path, "--mag-unit", "counts", "--field-strength", "50", "--force",
+                       "-o", out)
+    assert proc.returncode == 0, proc.stderr
+    cal = load_calibration(out).magnetometer          # poor (6 % residuals: the log is noisy), written by --force
+    assert np.linalg.norm(cal.hard_iron - centre) < 0.005 * np.linalg.norm(centre)
+    ours, theirs = cal.soft_iron.T @ cal.soft_iron, a.T @ a
+    assert np.allclose(ours / np.linalg.det(ours) ** (1 / 3), theirs / np.linalg.det(theirs) ** (1 / 3), atol=0.02)
+
+
+def test_force_lets_a_field_in_the_wrong_unit_through_with_a_poor_verdict():
+    """Samples in mG read as µT (10× too large): an error, unless --force (then poor, scaled to the given field)."""
+    sim = simulate("mag-dance", seed=4, duration=30)
+    big = sim.recording.mag * 25.0
+    with pytest.raises(ImutoolError, match="not a magnetic field in µT"):
+        mag.calibrate_mag(big)
+    fit = mag.calibrate_mag(big, field_strength=48.0, force=True)
+    assert fit.verdict.level == "poor" and fit.calibration.field_strength == 48.0
+    norms = np.linalg.norm(fit.calibration.apply(big), axis=1)
+    assert np.sqrt(np.mean((norms - 48.0) ** 2)) < 0.015 * 48.0

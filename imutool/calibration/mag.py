@@ -285,30 +285,24 @@ def _uncertainty(points, inliers, centre, w, jac, rms, model):
 
 # ------------------------------------------------------------------------------------------------- pipeline
 
-def calibrate_mag(mag, field_strength: float | None = None, time=None, model: str = "auto") -> MagFit:
+def calibrate_mag(mag, field_strength: float | None = None, time=None, model: str = "auto", unit: str = "uT",
+                  force: bool = False) -> MagFit:
     """Calibrate from raw magnetometer samples ``mag`` (N, 3) µT at ``time`` (N,) s (optional).
 
     ``field_strength`` (µT) scales the soft iron so |corrected| equals it; by default the fitted field.
     ``model`` is "auto" (best supported by the data), or one of :data:`MODELS` to force it.
+    ``unit="counts"``: ``mag`` is in raw sensor counts; the fit runs in counts and the soft iron maps counts
+    to µT with |corrected| = ``field_strength`` (required); the hard iron stays in counts.
+    ``force``: samples that do not look like a field in µT give a poor verdict instead of an error.
     Raises :class:`ImutoolError` for unusable input; a poor fit comes back with ``verdict.level == "poor"``.
     """
     if model != "auto" and model not in MODELS:
         raise ImutoolError(f"unknown magnetometer model {model!r} (choose from auto, {', '.join(MODELS)})")
-    if field_strength is not None:
-        _check_given_field(field_strength)
-    raw = check_samples(mag, "magnetometer", time, minimum=MIN_SAMPLES)
-    check_saturation(raw, "magnetometer", "µT", time)
-    shift = raw.mean(axis=0)
-    size = float(np.sqrt(np.mean(np.sum((raw - shift) ** 2, axis=1))))
-    if size <= 1e-9 * max(1.0, float(np.abs(shift).max())):
-        raise ImutoolError("magnetometer: every sample is the same: is the sensor connected and was the "
-                           "device rotated?")
-    if float(np.median(np.linalg.norm(raw, axis=1))) < FIELD_LIMITS[0]:
-        raise ImutoolError(f"magnetometer: the samples are below {FIELD_LIMITS[0]:g} µT, not a magnetic field in "
-                           f"µT: wrong --mag-unit?")
-    if size < MIN_SPREAD:
-        raise ImutoolError(f"magnetometer: the samples span only {size:.1f} µT (RMS about their mean): the device "
-                           f"hardly turned; rotate it through all orientations (slow figure-eights)")
+    if unit not in ("uT", "counts"):
+        raise ImutoolError(f"magnetometer unit must be 'uT' or 'counts', got {unit!r}")
+    if unit == "counts":
+        return _in_counts(mag, field_strength, time, model)
+    raw, shift, size = _checked(mag, time, field_strength, force)
     points = (raw - shift) / size
 
     fits = {}
@@ -341,7 +335,50 @@ def calibrate_mag(mag, field_strength: float | None = None, time=None, model: st
         raise ImutoolError("magnetometer: no ellipsoid or sphere fits the samples (rotate the device about "
                            "all three axes)")
     name = _choose(fits) if model == "auto" else model
-    return _result(raw, shift, size, name, fits, field_strength)
+    return _result(raw, shift, size, name, fits, field_strength, force)
+
+
+def _in_counts(mag, field_strength, time, model) -> MagFit:
+    """The fit on counts scaled to µT by ``field_strength`` / (sphere-fit radius), expressed back in counts:
+    corrected = S (k·raw − k·h) = (k S)(raw − h)."""
+    if field_strength is None:
+        raise ImutoolError("magnetometer in counts: give --field-strength (the local field in µT, e.g. from a "
+                           "world magnetic model calculator) to scale the counts")
+    raw = check_samples(mag, "magnetometer", time, minimum=MIN_SAMPLES)
+    _, radius = fit_sphere(raw)
+    if not radius > 0:
+        raise ImutoolError("magnetometer: the samples do not span a sphere (rotate the device about all axes)")
+    per_count = field_strength / radius
+    fit = calibrate_mag(raw * per_count, field_strength, time, model)
+    cal = fit.calibration
+    counts = cal.quality["fitted_field"] / per_count          # the ellipsoid's mean semi-axis, counts
+    cal.quality.update(unit="counts", fitted_field_counts=round(counts, 4),
+                       counts_per_uT=round(counts / field_strength, 6))
+    fit.calibration = MagCalibration(cal.hard_iron / per_count, cal.soft_iron * per_count, cal.field_strength,
+                                     cal.quality)
+    return fit
+
+
+def _checked(mag, time, field_strength, force=False):
+    """(raw, mean, RMS spread about it) after the input checks shared by the fits; ``force`` lets samples
+    that are not a field in µT through (the verdict then says so)."""
+    if field_strength is not None:
+        _check_given_field(field_strength)
+    raw = check_samples(mag, "magnetometer", time, minimum=MIN_SAMPLES)
+    check_saturation(raw, "magnetometer", "µT", time)
+    shift = raw.mean(axis=0)
+    size = float(np.sqrt(np.mean(np.sum((raw - shift) ** 2, axis=1))))
+    if size <= 1e-9 * max(1.0, float(np.abs(shift).max())):
+        raise ImutoolError("magnetometer: every sample is the same: is the sensor connected and was the "
+                           "device rotated?")
+    if float(np.median(np.linalg.norm(raw, axis=1))) < FIELD_LIMITS[0] and not force:
+        raise ImutoolError(f"magnetometer: the samples are below {FIELD_LIMITS[0]:g} µT, not a magnetic field in "
+                           f"µT: wrong --mag-unit? (raw counts: --mag-unit counts --field-strength µT; "
+                           f"--force fits them anyway)")
+    if size < MIN_SPREAD:
+        raise ImutoolError(f"magnetometer: the samples span only {size:.1f} µT (RMS about their mean): the device "
+                           f"hardly turned; rotate it through all orientations (slow figure-eights)")
+    return raw, shift, size
 
 
 def _choose(fits) -> str:
@@ -370,15 +407,16 @@ def _check_given_field(field_strength):
                            f"(Earth's is 25–65 µT; give it in µT)")
 
 
-def _result(raw, shift, size, model, fits, given) -> MagFit:
+def _result(raw, shift, size, model, fits, given, force=False) -> MagFit:
     centre, w, inliers, rms, direction_std, condition = fits[model]
     hard_iron = shift + size * centre
     w_raw = w / size
     fitted = float(np.linalg.det(w_raw)) ** (-1 / 3)
     low, high = FIELD_LIMITS
-    if not low <= fitted <= high:
+    if not low <= fitted <= high and not force:
         raise ImutoolError(f"magnetometer: the fitted field is {fitted:.3g} µT, not a magnetic field in µT: "
-                           f"wrong --mag-unit?")
+                           f"wrong --mag-unit? (raw counts: --mag-unit counts --field-strength µT; --force fits "
+                           f"them anyway)")
     strength = float(given) if given is not None else fitted
     soft_iron = strength * w_raw
     corrected = (raw[inliers] - hard_iron) @ soft_iron.T

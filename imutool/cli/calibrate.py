@@ -62,10 +62,14 @@ def command():
 def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot, target):
     """Fit magnetometer hard iron and soft iron (ellipsoid fit with outlier rejection).
 
+    Raw-count magnetometers (QMC5883L, HMC5883L logs): --mag-unit counts --field-strength µT fits in counts
+    and scales the soft iron so the corrected field is in µT (the hard iron stays in counts).
+
     \b
     Examples:
       imutool calibrate mag rec.mcap -o cal.yaml
       imutool calibrate mag rec.csv --field-strength 48.5 --plot mag.png --json
+      imutool calibrate mag raw.csv --columns mx=x,my=y,mz=z --mag-unit counts --field-strength 48.5
     """
     from imutool.calibration import mag as magcal
     from imutool.calibration.model import Calibration
@@ -80,7 +84,8 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
         raw, time = recording.mag, recording.mag_time
     else:
         raw, time = _live_mag(port, baud, protocol, read_options, target)
-    fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model)
+    unit = "counts" if read_options.mag_unit == "counts" else "uT"
+    fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit, force=force)
     cal = fit.calibration
     if plot:
         from imutool.calibration.plot import plot_mag
