@@ -46,8 +46,11 @@ def test_ardupilot_offsets_are_added_in_milligauss():
     assert p["INS_GYROFFS_Y"] == pytest.approx(-0.023)
 
 
+IDS = {"mag": 396825, "acc": 1310988, "gyro": 1310988}
+
+
 def test_px4_offsets_are_subtracted_in_gauss():
-    p = params(export.px4(CAL), "CAL_")
+    p = params(export.px4(CAL, IDS), "CAL_")
     off = np.array([p[f"CAL_MAG0_{a}OFF"] for a in "XYZ"]) * 100.0   # gauss → µT
     d = [p[f"CAL_MAG0_{a}SCALE"] for a in "XYZ"]
     xy, xz, yz = (p[f"CAL_MAG0_{a}ODIAG"] for a in "XYZ")
@@ -152,7 +155,8 @@ def test_cli_export_warns_about_what_the_target_cannot_hold(tmp_path, target, he
     path = tmp_path / "cal.yaml"
     save_calibration(MISALIGNED, path)
     out = tmp_path / "out"
-    proc = run_imutool("export", path, "--to", target, "-o", out, check=True)
+    ids = ["--device-id", "acc=7", "--device-id", "gyro=8"] if target == "px4" else []
+    proc = run_imutool("export", path, "--to", target, "-o", out, *ids, check=True)
     warnings = [line for line in proc.stderr.splitlines() if line.startswith("imutool: warning: ")]
     assert len(warnings) == len(lost)
     for text, line in zip(lost, warnings):
@@ -167,3 +171,23 @@ def test_c_header_applies_the_gyroscope_matrix():
     row = text.split("IMUTOOL_GYR_MATRIX[3][3] = {")[1].split("}")[0]
     assert np.allclose([float(v.rstrip("f")) for v in row.strip("{").split(",")], [1.01, 0.002, 0])
     assert export.dropped(MISALIGNED, "c-header") == []
+
+
+def test_px4_writes_the_device_ids_and_refuses_without_them(tmp_path):
+    path = tmp_path / "cal.yaml"
+    save_calibration(CAL, path)
+    out = tmp_path / "px4.txt"
+    proc = run_imutool("export", path, "--to", "px4", "-o", out)
+    assert proc.returncode == 1 and proc.stderr.count("\n") == 1 and not out.exists()
+    assert "--device-id" in proc.stderr and "listener sensor_" in proc.stderr and "CAL_" in proc.stderr
+    run_imutool("export", path, "--to", "px4", "-o", out, "--device-id", "mag=396825", "--device-id",
+                "acc=0x140114", "--device-id", "gyro=1310988", check=True)
+    lines = out.read_text().splitlines()
+    assert "param set CAL_MAG0_ID 396825" in lines and "param set CAL_ACC0_ID 1310996" in lines
+    assert "param set CAL_GYRO0_ID 1310988" in lines
+    # the file's sensor.device_ids serve when no --device-id is given (e.g. written from a ULog's metadata)
+    save_calibration(Calibration(magnetometer=CAL.magnetometer, sensor={"device_ids": {"mag": 4242}}), path,
+                     merge=False)
+    assert "param set CAL_MAG0_ID 4242" in run_imutool("export", path, "--to", "px4", check=True).stdout.decode()
+    bad = run_imutool("export", path, "--to", "px4", "--device-id", "compass=1")
+    assert bad.returncode == 2 and "expected mag=ID" in bad.stderr

@@ -5,7 +5,9 @@ imutool:     mag = soft_iron @ (raw − hard_iron) [µT]; acc = matrix @ (raw �
 ArduPilot:   mag = M (raw + COMPASS_OFS) with OFS in mGauss → COMPASS_OFS = −hard_iron·10, COMPASS_DIA = diag,
              COMPASS_ODI = (xy, xz, yz); INS_ACCOFFS (m/s², subtracted), INS_ACCSCAL (diagonal), INS_GYROFFS (rad/s)
 PX4:         CAL_MAG0_xOFF (gauss, subtracted) = +hard_iron/100, CAL_MAG0_xSCALE = diag, CAL_MAG0_xODIAG =
-             (xy, xz, yz); CAL_ACC0_xOFF (m/s²), CAL_ACC0_xSCALE, CAL_GYRO0_xOFF (rad/s)
+             (xy, xz, yz); CAL_ACC0_xOFF (m/s²), CAL_ACC0_xSCALE, CAL_GYRO0_xOFF (rad/s); CAL_MAG0_ID,
+             CAL_ACC0_ID, CAL_GYRO0_ID = the sensors' device ids (PX4 applies a slot only to the sensor whose
+             device id matches it)
 imu_calib:   acc = SM · raw − bias → SM = matrix (row-major 9), bias = SM · offset
 Kalibr:      imu.yaml: accelerometer_/gyroscope_ noise_density and random_walk (one number: the largest
              axis), rostopic, update_rate (the noise section's sample rate)
@@ -31,7 +33,7 @@ UT_PER_GAUSS = 100.0
 
 def export(calibration: Calibration, target: str, **options) -> bytes:
     """The calibration as ``target`` expects it (text targets are UTF-8 bytes). ``options``: kalibr
-    ``rostopic``."""
+    ``rostopic``; px4 ``device_ids``."""
     if target not in TARGETS:
         raise ImutoolError(f"unknown export target {target!r} (choose from {', '.join(TARGETS)})")
     function = {"ardupilot": ardupilot, "px4": px4, "imu_calib": imu_calib, "c-header": c_header,
@@ -105,13 +107,42 @@ def ardupilot(cal: Calibration) -> str:
     return _parameter_file(cal, "ardupilot", head, names, -10.0, "{name},{value:.7g}")
 
 
-def px4(cal: Calibration) -> str:
-    """PX4 ``param set NAME VALUE`` lines (for the MAVLink console / nsh)."""
+PX4_ID_PARAMETERS = {"mag": ("magnetometer", "CAL_MAG0_ID", "sensor_mag"),
+                     "acc": ("accelerometer", "CAL_ACC0_ID", "sensor_accel"),
+                     "gyro": ("gyroscope", "CAL_GYRO0_ID", "sensor_gyro")}
+
+
+def px4_device_ids(cal: Calibration, given: dict | None = None) -> dict:
+    """{"mag"|"acc"|"gyro": device id} for each section of ``cal``: from ``given`` (e.g. ``--device-id``),
+    else the file's ``sensor.device_ids``; an error names how to read a missing one on the vehicle."""
+    known = dict((cal.sensor or {}).get("device_ids") or {})
+    known.update(given or {})
+    ids = {}
+    for key, (section, parameter, topic) in PX4_ID_PARAMETERS.items():
+        if getattr(cal, section) is None:
+            continue
+        value = known.get(key)
+        if value is None:
+            raise ImutoolError(f"px4: no device id for the {section}: PX4 uses a calibration slot only for the "
+                               f"sensor whose device id equals {parameter}; give --device-id {key}=ID (read it on "
+                               f"the vehicle with 'listener {topic}' (device_id) or from the {parameter} parameter)")
+        try:
+            ids[key] = int(value)
+        except (TypeError, ValueError):
+            raise ImutoolError(f"px4: the {section} device id must be an integer, got {value!r}") from None
+    return ids
+
+
+def px4(cal: Calibration, device_ids: dict | None = None) -> str:
+    """PX4 ``param set NAME VALUE`` lines (for the MAVLink console / nsh), with the CAL_*0_ID of each
+    section's sensor (see :func:`px4_device_ids`)."""
+    ids = px4_device_ids(cal, device_ids)
     head = "# imutool calibration for PX4 (paste into the MAVLink console)"
     # CAL_MAG0_xOFF is subtracted by PX4 and in gauss: +hard_iron / 100
     names = {"mag_offset": "CAL_MAG0_{}OFF", "mag_diag": "CAL_MAG0_{}SCALE", "mag_offdiag": "CAL_MAG0_{}ODIAG",
              "acc_offset": "CAL_ACC0_{}OFF", "acc_scale": "CAL_ACC0_{}SCALE", "gyr_offset": "CAL_GYRO0_{}OFF"}
-    return _parameter_file(cal, "px4", head, names, 1.0 / UT_PER_GAUSS, "param set {name} {value:.7g}")
+    text = _parameter_file(cal, "px4", head, names, 1.0 / UT_PER_GAUSS, "param set {name} {value:.7g}")
+    return text + "".join(f"param set {PX4_ID_PARAMETERS[key][1]} {value}\n" for key, value in ids.items())
 
 
 def _parameter_file(cal: Calibration, target: str, head: str, names: dict, mag_offset_per_ut: float,
