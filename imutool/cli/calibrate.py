@@ -69,7 +69,7 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
     Examples:
       imutool calibrate mag rec.mcap -o cal.yaml
       imutool calibrate mag rec.csv --field-strength 48.5 --plot mag.png --json
-      imutool calibrate mag raw.csv --columns mx=x,my=y,mz=z --mag-unit counts --field-strength 48.5
+      imutool calibrate mag qmc5883l.csv --mag-unit counts --field-strength 48.5
     """
     from imutool.calibration import mag as magcal
     from imutool.calibration.model import Calibration
