@@ -3,7 +3,7 @@
     python benchmarks/bench_calibration.py [--seeds 5]
 
 Heading error (degrees): for each orientation of a grid — yaw 0…350° in 10° steps, level and at
-roll/pitch ±30° (±20° for partial coverage) — the exact raw reading is made from the TRUE calibration,
+roll/pitch ±30° (±20° for partial coverage, about the dance's z-up attitude) — the exact raw reading is made from the TRUE calibration,
 corrected with the fitted one, levelled with the TRUE roll and pitch and its heading atan2(−m_y, m_x)
 compared with the true yaw (`imutool.calibration.mag.heading_errors_deg`); the maximum |error| over the
 grid is reported, the worst over the seeds. Tilt error (degrees): the angle between the corrected and the
@@ -50,11 +50,21 @@ def ours(raw, field):
     return fit.calibration if fit.verdict.accepted else fit
 
 
-METHODS = {"imutool": ours, "plain Li-Griffiths": plain_li_griffiths, "sphere (hard iron)": sphere_only,
-           "min/max": min_max}
+def forced(raw, field):
+    """What `--force` writes when the verdict is poor."""
+    return mag.calibrate_mag(raw).calibration
 
 
-def mag_case(name, seeds, tilt, **options):
+METHODS = {"imutool": ours, "imutool --force": forced, "plain Li-Griffiths": plain_li_griffiths,
+           "sphere (hard iron)": sphere_only, "min/max": min_max}
+
+
+#: body z up (the partial dance's attitude): the evaluation grid is turned onto it, so the partial case is
+#: judged where the device was, not on the upside-down hemisphere it never saw
+Z_UP = Rotation.from_rotvec([np.pi, 0.0, 0.0])
+
+
+def mag_case(name, seeds, tilt, upright=False, **options):
     errors = options.pop("errors")
     rows = {m: [] for m in METHODS}
     for seed in range(seeds):
@@ -65,9 +75,11 @@ def mag_case(name, seeds, tilt, **options):
             if not isinstance(result, MagCalibration):
                 rows[method].append(("refused", result.verdict.summary()))
                 continue
-            level = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field, mag.evaluation_rotations(0))).max()
+            turn = Z_UP if upright else Rotation.identity()
+            level = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field,
+                                                  mag.evaluation_rotations(0) * turn)).max()
             tilted = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field,
-                                                   mag.evaluation_rotations(tilt))).max()
+                                                   mag.evaluation_rotations(tilt) * turn)).max()
             rows[method].append((np.linalg.norm(result.hard_iron - truth.hard_iron), level, tilted))
     print(f"\n{name}")
     print(f"  {'method':22s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}")
@@ -144,9 +156,9 @@ def noise_case(seeds):
         seconds = []
         for seed in range(seeds):
             sim = simulate("static", duration=7200, rate=200, mag_rate=0, seed=seed, errors=errors)
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             cal = noise.characterise(sim.recording).calibration
-            seconds.append(time.perf_counter() - start)
+            seconds.append((time.perf_counter() - start, time.process_time() - start_cpu))
             for key, found, truth in (("gyro N", cal.gyroscope["noise_density"], errors.gyro_noise_density),
                                       ("gyro K", cal.gyroscope["random_walk"], errors.gyro_bias_walk),
                                       ("acc N", cal.accelerometer["noise_density"], errors.acc_noise_density),
@@ -155,7 +167,8 @@ def noise_case(seeds):
                                        errors.gyro_noise_density)):
                 worst[key] = max(worst[key], float(np.max(np.abs(found / truth - 1))))
         print("  " + "   ".join(f"{key} {100 * value:.1f} %" for key, value in worst.items()))
-        print(f"  time for 1.44 M samples × 6 axes: {max(seconds):.2f} s (worst; load average "
+        wall, cpu = np.max(seconds, axis=0)
+        print(f"  time for 1.44 M samples × 6 axes: {wall:.2f} s wall, {cpu:.2f} s CPU (worst; load average "
               f"{os.getloadavg()[0]:.1f})")
     try:
         import allantools
@@ -201,8 +214,8 @@ def main():
              args.seeds, 30, errors=noise)
     mag_case("magnetometer, 5 % outliers of 20–60 µT (target: heading ≤ 0.2°)", args.seeds, 30,
              errors=SensorErrors(mag_noise=0.5, mag_outliers=0.05))
-    mag_case("magnetometer, partial coverage: yaw + ±20° tilt (target: ±20° heading ≤ 1.5° or a refusal)",
-             args.seeds, 20, errors=noise, coverage="partial")
+    mag_case("magnetometer, partial coverage: yaw + ±20° tilt, z up as in the dance (target: ±20° heading "
+             "≤ 1.5° or a refusal)", args.seeds, 20, upright=True, errors=noise, coverage="partial")
     accel_case(args.seeds)
     gyro_case(args.seeds)
     noise_case(args.seeds)
