@@ -3,7 +3,7 @@
     python benchmarks/bench_calibration.py [--seeds 5]
 
 Heading error (degrees): for each orientation of a grid — yaw 0…350° in 10° steps, level and at
-roll/pitch ±30° (±20° for partial coverage) — the exact raw reading is made from the TRUE calibration,
+roll/pitch ±30° (±20° for partial coverage, about the dance's z-up attitude) — the exact raw reading is made from the TRUE calibration,
 corrected with the fitted one, levelled with the TRUE roll and pitch and its heading atan2(−m_y, m_x)
 compared with the true yaw (`imutool.calibration.mag.heading_errors_deg`); the maximum |error| over the
 grid is reported, the worst over the seeds. Tilt error (degrees): the angle between the corrected and the
@@ -23,7 +23,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from imutool.calibration import accel, mag
+from imutool.calibration import accel, gyro, imu, mag, noise
 from imutool.calibration.model import MagCalibration
 from imutool.simulate import SensorErrors, simulate
 
@@ -50,11 +50,21 @@ def ours(raw, field):
     return fit.calibration if fit.verdict.accepted else fit
 
 
-METHODS = {"imutool": ours, "plain Li-Griffiths": plain_li_griffiths, "sphere (hard iron)": sphere_only,
-           "min/max": min_max}
+def forced(raw, field):
+    """What `--force` writes when the verdict is poor."""
+    return mag.calibrate_mag(raw).calibration
 
 
-def mag_case(name, seeds, tilt, **options):
+METHODS = {"imutool": ours, "imutool --force": forced, "plain Li-Griffiths": plain_li_griffiths,
+           "sphere (hard iron)": sphere_only, "min/max": min_max}
+
+
+#: body z up (the partial dance's attitude): the evaluation grid is turned onto it, so the partial case is
+#: judged where the device was, not on the upside-down hemisphere it never saw
+Z_UP = Rotation.from_rotvec([np.pi, 0.0, 0.0])
+
+
+def mag_case(name, seeds, tilt, upright=False, **options):
     errors = options.pop("errors")
     rows = {m: [] for m in METHODS}
     for seed in range(seeds):
@@ -65,9 +75,11 @@ def mag_case(name, seeds, tilt, **options):
             if not isinstance(result, MagCalibration):
                 rows[method].append(("refused", result.verdict.summary()))
                 continue
-            level = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field, mag.evaluation_rotations(0))).max()
+            turn = Z_UP if upright else Rotation.identity()
+            level = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field,
+                                                  mag.evaluation_rotations(0) * turn)).max()
             tilted = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field,
-                                                   mag.evaluation_rotations(tilt))).max()
+                                                   mag.evaluation_rotations(tilt) * turn)).max()
             rows[method].append((np.linalg.norm(result.hard_iron - truth.hard_iron), level, tilted))
     print(f"\n{name}")
     print(f"  {'method':22s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}")
@@ -85,18 +97,93 @@ def mag_case(name, seeds, tilt, **options):
 
 
 def accel_case(seeds):
-    errors = SensorErrors(acc_misalignment_deg=1.0)
+    """Tilt error against a truth in the field's convention (triangular misalignment, imu_tk frame)."""
     rotations = Rotation.random(2000, random_state=0)
-    print("\naccelerometer, 1° misalignment, faces 2° off (tilt error °, worst over seeds)")
-    for method, poses in (("six-pose", 6), ("multi-pose", 18)):
-        rms, worst = [], []
+    cases = (("1° symmetric misalignment, faces 2° off", SensorErrors(acc_misalignment_deg=1.0,
+                                                                         acc_misalignment_shape="symmetric"),
+              (("six-pose", 6), ("multi-pose-symmetric", 18), ("multi-pose", 18))),
+             ("1° triangular misalignment, 3 % scale, faces 2° off "
+              "(target multi-pose: rms ≤ 0.05°, max ≤ 0.1°)",
+              SensorErrors(acc_misalignment_deg=1.0, acc_scale=(1.03, 0.97, 1.03)),
+              (("six-pose", 6), ("multi-pose-symmetric", 18), ("multi-pose", 18))))
+    for title, errors, methods in cases:
+        print(f"\naccelerometer, {title} (tilt error °, worst over seeds)")
+        for method, poses in methods:
+            rms, worst = [], []
+            for seed in range(seeds):
+                sim = simulate("six-pose", seed=seed, poses=poses, pose_error_deg=2.0, errors=errors, mag_rate=0)
+                fit = accel.calibrate(sim.recording, method=method)
+                err = accel.tilt_errors_deg(fit.calibration, sim.calibration.accelerometer, rotations)
+                rms.append(np.sqrt(np.mean(err ** 2)))
+                worst.append(err.max())
+            print(f"  {method:22s} ({poses:2d} poses)  rms {max(rms):.3f}   max {max(worst):.3f}")
+
+
+def gyro_case(seeds):
+    """Gyroscope from 20 poses: E = matrix · G_true − I; scale error max |E_ii|, misalignment max |E_ij|."""
+    errors = SensorErrors(acc_misalignment_deg=1.0, acc_scale=(1.03, 0.97, 1.03), gyro_scale=(1.02, 0.98, 1.01),
+                          gyro_misalignment_deg=(0.5, -0.3, 0.4, 0.2, -0.6, 0.3))
+    print("\ngyroscope, 20 poses with hand rotations, 2 % scale, ≤ 0.6° misalignment (targets: scale ≤ 0.1 %, "
+          "misalignment ≤ 0.05°, bias ≤ 0.01 °/s; worst over seeds)")
+    rows = {"imutool rotations": [], "bias only (longest still)": []}
+    for seed in range(seeds):
+        sim = simulate("six-pose", seed=seed, poses=20, errors=errors, mag_rate=0)
+        fits = {"imutool rotations": imu.calibrate(sim.recording).gyro.calibration,
+                "bias only (longest still)": gyro.calibrate(sim.recording, min_duration=1.0).calibration}
+        for name, cal in fits.items():
+            matrix = np.eye(3) if cal.matrix is None else cal.matrix
+            e = matrix @ errors.gyro_matrix - np.eye(3)
+            bias = np.degrees(np.abs(cal.offset - sim.calibration.gyroscope.offset).max())
+            rows[name].append((100 * np.abs(np.diag(e)).max(), np.degrees(np.abs(e - np.diag(np.diag(e))).max()),
+                               bias))
+    for name, values in rows.items():
+        worst = np.max(values, axis=0)
+        print(f"  {name:26s} scale {worst[0]:.4f} %   misalignment {worst[1]:.4f}°   bias {worst[2]:.5f} °/s")
+
+
+def noise_case(seeds):
+    """2 h still at 200 Hz: N and K per axis against the simulated densities; the plain estimate it replaces
+    is the white noise from a still period's standard deviation (std/√rate, what `calibrate gyro` reports)."""
+    import os
+
+    cases = (("crossover ≈ 3 s: gyro K 1e-4, accel K 1.5e-3",
+              SensorErrors(gyro_bias_walk=1e-4, acc_bias_walk=1.5e-3)),
+             ("default gyro K 1e-5 (crossover 30 s), accel K 4e-4 (11 s)", SensorErrors(acc_bias_walk=4e-4)))
+    for title, errors in cases:
+        print(f"\nnoise, 2 h still at 200 Hz, {title} (target: N and K within 10 %; worst |error| over seeds and "
+              f"axes)")
+        worst = {key: 0.0 for key in ("gyro N", "gyro K", "acc N", "acc K", "gyro N from std")}
+        seconds = []
         for seed in range(seeds):
-            sim = simulate("six-pose", seed=seed, poses=poses, pose_error_deg=2.0, errors=errors, mag_rate=0)
-            fit = accel.calibrate(sim.recording, method=method)
-            err = accel.tilt_errors_deg(fit.calibration, sim.calibration.accelerometer, rotations)
-            rms.append(np.sqrt(np.mean(err ** 2)))
-            worst.append(err.max())
-        print(f"  {method:12s} ({poses:2d} poses)  rms {max(rms):.3f}   max {max(worst):.3f}")
+            sim = simulate("static", duration=7200, rate=200, mag_rate=0, seed=seed, errors=errors)
+            start, start_cpu = time.perf_counter(), time.process_time()
+            cal = noise.characterise(sim.recording).calibration
+            seconds.append((time.perf_counter() - start, time.process_time() - start_cpu))
+            for key, found, truth in (("gyro N", cal.gyroscope["noise_density"], errors.gyro_noise_density),
+                                      ("gyro K", cal.gyroscope["random_walk"], errors.gyro_bias_walk),
+                                      ("acc N", cal.accelerometer["noise_density"], errors.acc_noise_density),
+                                      ("acc K", cal.accelerometer["random_walk"], errors.acc_bias_walk),
+                                      ("gyro N from std", sim.recording.gyr[:2000].std(axis=0) / np.sqrt(200.0),
+                                       errors.gyro_noise_density)):
+                worst[key] = max(worst[key], float(np.max(np.abs(found / truth - 1))))
+        print("  " + "   ".join(f"{key} {100 * value:.1f} %" for key, value in worst.items()))
+        wall, cpu = np.max(seconds, axis=0)
+        print(f"  time for 1.44 M samples × 6 axes: {wall:.2f} s wall, {cpu:.2f} s CPU (worst; load average "
+              f"{os.getloadavg()[0]:.1f})")
+    try:
+        import allantools
+    except ImportError:
+        return
+    values = sim.recording.gyr[:, 0]
+    factors = noise.averaging_factors(len(values))
+    start = time.perf_counter()
+    ours = noise.allan_deviation(values, 200.0, factors)
+    mine = time.perf_counter() - start
+    start = time.perf_counter()
+    _, theirs, _, _ = allantools.oadev(values, rate=200.0, data_type="freq", taus=factors / 200.0)
+    peer = time.perf_counter() - start
+    print(f"  one axis, {len(factors)} τ: imutool {mine:.2f} s, allantools.oadev {peer:.2f} s; largest relative "
+          f"difference {np.max(np.abs(theirs / ours.adev - 1)):.1e}")
 
 
 def speed_case():
@@ -127,9 +214,11 @@ def main():
              args.seeds, 30, errors=noise)
     mag_case("magnetometer, 5 % outliers of 20–60 µT (target: heading ≤ 0.2°)", args.seeds, 30,
              errors=SensorErrors(mag_noise=0.5, mag_outliers=0.05))
-    mag_case("magnetometer, partial coverage: yaw + ±20° tilt (target: ±20° heading ≤ 1.5° or a refusal)",
-             args.seeds, 20, errors=noise, coverage="partial")
+    mag_case("magnetometer, partial coverage: yaw + ±20° tilt, z up as in the dance (target: ±20° heading "
+             "≤ 1.5° or a refusal)", args.seeds, 20, upright=True, errors=noise, coverage="partial")
     accel_case(args.seeds)
+    gyro_case(args.seeds)
+    noise_case(args.seeds)
     speed_case()
 
 
