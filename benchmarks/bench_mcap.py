@@ -54,11 +54,11 @@ def fresh_process_read(path: str, repeat: int) -> tuple[float, float]:
 
 def scan_time(path: str, repeat: int) -> tuple[float, float]:
     """(wall s, CPU s) of the top-level scan alone (chunk and message-index tables) of the memory-mapped file."""
-    from imutool.formats import mcap as mcapfmt
+    from imutool.formats.mcap import reader as mcapreader, scan as mcapscan
 
     def scan():
-        data, _ = mcapfmt._read_source(path)
-        mcapfmt._scan(data)
+        data, _ = mcapreader.read_source(path)
+        mcapscan.scan_file(data)
     return best(scan, repeat)
 
 
@@ -108,6 +108,7 @@ def main() -> None:
 
     import imutool
     from imutool.formats import mcap as mcapfmt
+    from imutool.formats.mcap import reader as mcapreader
 
     rec = recording(args.samples)
     subset = rec.slice(None, rec.time[min(args.subset, args.samples) - 1] + 1e-6)
@@ -123,7 +124,7 @@ def main() -> None:
         from imutool.formats import ReadOptions
         mcapfmt.write(subset, sub_path)
         sub_data = open(sub_path, "rb").read()
-        general_s = best(lambda: mcapfmt._read(sub_data, "sub", ReadOptions(), general=True), 1)
+        general_s = best(lambda: mcapreader.read_bytes(sub_data, "sub", ReadOptions(), general=True), 1)
         lib_read_s = best(lambda: library_read(sub_path), 1)
         lib_write_s = best(lambda: library_write(subset, peer_path), 1)
 

@@ -26,6 +26,10 @@ import imutool
 from imutool.errors import ImutoolError
 from imutool.formats import ReadOptions
 from imutool.formats import mcap as mcapfmt
+from imutool.formats.mcap import fast as mcapfast
+from imutool.formats.mcap import reader as mcapreader
+from imutool.formats.mcap import scan as mcapscan
+from imutool.formats.mcap import wire as mcapwire
 from imutool.orientation import Orientation
 from imutool.recording import Recording
 
@@ -285,14 +289,20 @@ def test_reads_a_ros2_bag_written_by_mcap_ros2(tmp_path):
                                 "frame_id": "base_imu"}
 
 
+def without_extension(monkeypatch):
+    """Make the reader use its numpy/Python fallbacks instead of the _mcapfast extension."""
+    monkeypatch.setattr(mcapscan, "_mcapfast", None)
+    monkeypatch.setattr(mcapfast, "_mcapfast", None)
+
+
 def test_fast_and_general_paths_agree(tmp_path):
     for name, maker in (("ours.mcap", lambda p: mcapfmt.write(make_recording(), p)),
                         ("foreign.mcap", write_foreign_bag)):
         path = tmp_path / name
         maker(path)
         data = path.read_bytes()
-        fast = mcapfmt._read(data, name, ReadOptions())
-        general = mcapfmt._read(data, name, ReadOptions(), general=True)
+        fast = mcapreader.read_bytes(data, name, ReadOptions())
+        general = mcapreader.read_bytes(data, name, ReadOptions(), general=True)
         for field in ("time", "acc", "gyr", "mag_time", "mag"):
             np.testing.assert_array_equal(getattr(fast, field), getattr(general, field), err_msg=field)
         assert fast.meta == general.meta
@@ -300,16 +310,16 @@ def test_fast_and_general_paths_agree(tmp_path):
 
 def test_compiled_and_numpy_decodes_agree(tmp_path, monkeypatch):
     """The fast path decodes in C (_mcapfast) when built and with numpy otherwise: both give the same arrays."""
-    if mcapfmt._mcapfast is None:
+    if mcapscan._mcapfast is None:
         pytest.skip("the _mcapfast extension is not built")
     for name, maker in (("ours.mcap", lambda p: mcapfmt.write(make_recording(5000, mag_rate=20.0), p)),
                         ("foreign.mcap", write_foreign_bag)):
         path = tmp_path / name
         maker(path)
         data = path.read_bytes()
-        compiled = mcapfmt._read(data, name, ReadOptions())
-        monkeypatch.setattr(mcapfmt, "_mcapfast", None)
-        numpy_only = mcapfmt._read(data, name, ReadOptions())
+        compiled = mcapreader.read_bytes(data, name, ReadOptions())
+        without_extension(monkeypatch)
+        numpy_only = mcapreader.read_bytes(data, name, ReadOptions())
         monkeypatch.undo()
         for field in ("time", "acc", "gyr", "mag_time", "mag"):
             np.testing.assert_array_equal(getattr(compiled, field), getattr(numpy_only, field), err_msg=field)
@@ -320,10 +330,10 @@ def test_varying_frame_id_lengths_use_the_general_path(tmp_path):
     path = tmp_path / "frames.mcap"
     (t_imu, acc, gyr), (t_mag, mag_t) = write_foreign_bag(path, frame_ids=["a", "imu_link_long_name"], n=400)
     data = path.read_bytes()
-    scan = mcapfmt._scan(data)
+    scan = mcapscan.scan_file(data)
     imu = next(c for c in scan.channels.values() if c.topic == "/sensors/imu")
-    with pytest.raises(mcapfmt._NotFast):
-        mcapfmt._read_fast(data, scan, imu, None)
+    with pytest.raises(mcapfast.NotFast):
+        mcapfast.read_fast(data, scan, imu, None)
     rec = imutool.load(path)
     np.testing.assert_array_equal(rec.acc, acc)
     np.testing.assert_allclose(rec.mag, mag_t * 1e6, rtol=1e-13)
@@ -423,7 +433,7 @@ def test_truncated_foreign_bag_with_channels_inside_chunks(tmp_path):
     with pytest.warns(UserWarning, match="truncated MCAP"):
         fast = imutool.load(path)
     with pytest.warns(UserWarning, match="truncated MCAP"):
-        general = mcapfmt._read(data[:cut], "cut.mcap", ReadOptions(), general=True)
+        general = mcapreader.read_bytes(data[:cut], "cut.mcap", ReadOptions(), general=True)
     for rec in (fast, general):
         assert len(rec) == imu_expected and len(rec.mag_time) == mag_expected
         np.testing.assert_array_equal(rec.gyr, gyr[:imu_expected])
@@ -551,7 +561,7 @@ def test_damaged_bytes_never_raise_anything_but_imutool_error(tmp_path):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     try:
-                        mcapfmt._read(bytes(damaged), "damaged.mcap", ReadOptions(), general=general)
+                        mcapreader.read_bytes(bytes(damaged), "damaged.mcap", ReadOptions(), general=general)
                     except ImutoolError as error:
                         assert "\n" not in str(error)
 
@@ -571,7 +581,7 @@ def test_round_trip_property(tmp_path, n, m, seed, repeats):
     mcapfmt.write(rec, path)
     data = path.read_bytes()
     for general in (False, True):
-        back = mcapfmt._read(data, "p.mcap", ReadOptions(), general=general)
+        back = mcapreader.read_bytes(data, "p.mcap", ReadOptions(), general=general)
         np.testing.assert_allclose(back.time, rec.time, atol=1e-9, rtol=0)
         np.testing.assert_array_equal(back.acc, rec.acc)
         np.testing.assert_array_equal(back.gyr, rec.gyr)
@@ -609,9 +619,9 @@ def scans(data):
 
     def comparable(result):
         chunks, entries, compressions, records, loose, data_end, truncated_at, error = result
-        return (rows(chunks, mcapfmt._CHUNK_ROW), rows(entries, mcapfmt._ENTRY_ROW), compressions,
+        return (rows(chunks, mcapscan.CHUNK_ROW), rows(entries, mcapscan.ENTRY_ROW), compressions,
                 [tuple(r) for r in records], loose, data_end, truncated_at, error)
-    return comparable(mcapfmt._mcapfast.scan(data)), comparable(mcapfmt._scan_python(data))
+    return comparable(mcapscan._mcapfast.scan(data)), comparable(mcapscan.scan_python(data))
 
 
 def record(opcode, body):
@@ -621,7 +631,7 @@ def record(opcode, body):
 def test_compiled_scan_matches_the_python_scan_on_damaged_files(tmp_path):
     """Every field of the chunk and message-index tables, the records to parse, the truncation point and
     the malformed-chunk error, on our file, a foreign bag, and damaged, cut and hand-made variants."""
-    if mcapfmt._mcapfast is None:
+    if mcapscan._mcapfast is None:
         pytest.skip("the _mcapfast extension is not built")
     ours, foreign = tmp_path / "ours.mcap", tmp_path / "foreign.mcap"
     mcapfmt.write(make_recording(n=600), ours)
@@ -655,10 +665,10 @@ def test_compiled_scan_matches_the_python_scan_on_damaged_files(tmp_path):
         errors.add(compiled[-1] and compiled[-1][1])
     assert errors == {None, 1, 2}          # both kinds of malformed chunk were among the inputs
     with pytest.raises(ImutoolError, match=r"^chunk at byte 8 is malformed \(its header runs past the record\)$"):
-        mcapfmt._scan(hand_made[0])
+        mcapscan.scan_file(hand_made[0])
     with pytest.raises(ImutoolError, match=r"^chunk at byte 8 is malformed \(records run past the record\)$"):
-        mcapfmt._scan(hand_made[2])
-    scan = mcapfmt._scan(hand_made[3])
+        mcapscan.scan_file(hand_made[2])
+    scan = mcapscan.scan_file(hand_made[3])
     assert scan.entries[["channel", "count"]].tolist() == [(1, 1), (2, 0)]   # the replaced index, the half pair
     assert scan.chunk(0).compression == "" and scan.chunk(0).data == slice(8 + 9 + 40, 8 + 9 + 43)
 
@@ -705,9 +715,9 @@ def test_zero_and_out_of_order_stamps_on_every_path(tmp_path, monkeypatch):
         results = []
         for general, compiled in ((False, True), (True, True), (False, False)):
             if not compiled:
-                monkeypatch.setattr(mcapfmt, "_mcapfast", None)
+                without_extension(monkeypatch)
             with pytest.warns(UserWarning, match=warning):
-                results.append(mcapfmt._read(data, name, ReadOptions(), general=general))
+                results.append(mcapreader.read_bytes(data, name, ReadOptions(), general=general))
             monkeypatch.undo()
         for rec in results:
             np.testing.assert_allclose(rec.time, expected_time, atol=1e-9, rtol=0, err_msg=name)
@@ -717,7 +727,7 @@ def test_zero_and_out_of_order_stamps_on_every_path(tmp_path, monkeypatch):
 def test_read_threads_give_results_in_order_and_the_first_error(monkeypatch):
     import threading
     import time as clock
-    monkeypatch.setattr(mcapfmt, "READ_THREADS", 3)
+    monkeypatch.setattr(mcapfast, "READ_THREADS", 3)
     seen = set()
 
     def work(i, fail):
@@ -727,11 +737,11 @@ def test_read_threads_give_results_in_order_and_the_first_error(monkeypatch):
             raise ValueError(f"item {i}")
         return i * i
 
-    assert mcapfmt._in_threads(work, [(i, ()) for i in range(40)]) == [i * i for i in range(40)]
+    assert mcapfast.in_threads(work, [(i, ()) for i in range(40)]) == [i * i for i in range(40)]
     assert len(seen) == 3
     for fail in ({7}, {5, 30}, {0, 1, 2}, {39}):
         with pytest.raises(ValueError, match=f"^item {min(fail)}$"):
-            mcapfmt._in_threads(work, [(i, fail) for i in range(40)])
+            mcapfast.in_threads(work, [(i, fail) for i in range(40)])
 
 
 def test_record_reader_reads_what_the_mcap_library_reads(tmp_path):
@@ -744,13 +754,13 @@ def test_record_reader_reads_what_the_mcap_library_reads(tmp_path):
     bodies = []
     for path in (ours, foreign):
         data = path.read_bytes()
-        for opcode, _, body, end in mcapfmt._scan_python(data)[3]:
+        for opcode, _, body, end in mcapscan.scan_python(data)[3]:
             bodies.append((opcode, data[body:end]))
-    assert sorted({opcode for opcode, _ in bodies}) == [mcapfmt._OP_SCHEMA, mcapfmt._OP_CHANNEL, mcapfmt._OP_METADATA]
+    assert sorted({opcode for opcode, _ in bodies}) == [mcapwire.OP_SCHEMA, mcapwire.OP_CHANNEL, mcapwire.OP_METADATA]
     rng = np.random.default_rng(2)
     cases = list(bodies)
     for opcode, body in bodies:          # a schema cut where its data begins: EndOfFile for the library
-        if opcode == mcapfmt._OP_SCHEMA:
+        if opcode == mcapwire.OP_SCHEMA:
             cases.append((opcode, body[:len(body) - len(Schema.read(ReadDataStream(io.BytesIO(body))).data)]))
     for opcode, body in bodies:
         for trial in range(30):
@@ -763,7 +773,7 @@ def test_record_reader_reads_what_the_mcap_library_reads(tmp_path):
             else:
                 damaged = damaged[:where]
             cases.append((opcode, bytes(damaged)))
-    kinds = {mcapfmt._OP_SCHEMA: Schema, mcapfmt._OP_CHANNEL: Channel, mcapfmt._OP_METADATA: Metadata}
+    kinds = {mcapwire.OP_SCHEMA: Schema, mcapwire.OP_CHANNEL: Channel, mcapwire.OP_METADATA: Metadata}
     outcomes = set()
     for opcode, body in cases:
         try:
@@ -771,10 +781,10 @@ def test_record_reader_reads_what_the_mcap_library_reads(tmp_path):
         except Exception as exc:
             with pytest.raises(ImutoolError, match=f"^{kinds[opcode].__name__} record at byte 7 is malformed "
                                                    f"\\({type(exc).__name__}\\)$"):
-                mcapfmt._parse(opcode, body, 7)
+                mcapwire.parse_record(opcode, body, 7)
             outcomes.add("error")
             continue
-        got = mcapfmt._parse(opcode, body, 7)
+        got = mcapwire.parse_record(opcode, body, 7)
         fields = [name for name in type(got)._fields] if hasattr(got, "_fields") else list(vars(expected))
         assert {name: getattr(got, name) for name in fields} == {name: getattr(expected, name) for name in fields}
         assert set(fields) == set(vars(expected))
@@ -786,15 +796,15 @@ def test_chunk_groups_are_the_greedy_runs_of_at_most_the_group_size():
     def greedy(sizes):                       # the definition, one chunk at a time, in Python integers
         bounds, used = [0], 0
         for i, size in enumerate(sizes):
-            if i > bounds[-1] and used + size > mcapfmt._GROUP_BYTES:
+            if i > bounds[-1] and used + size > mcapfast.GROUP_BYTES:
                 bounds.append(i)
                 used = 0
             used += size
         return bounds + [len(sizes)] if sizes else [0]
     rng = np.random.default_rng(5)
-    limit = mcapfmt._GROUP_BYTES
+    limit = mcapfast.GROUP_BYTES
     for trial in range(200):
         sizes = rng.integers(0, limit // int(rng.choice([1, 3, 60])) + 2, int(rng.integers(0, 300)), dtype=np.uint64)
         if trial % 4 == 0 and len(sizes):    # garbage sizes: past the group size, up to 2^64 - 1
             sizes[rng.integers(0, len(sizes), 3)] = np.uint64([limit, limit + 1, 2**63, 2**64 - 1][trial % 16 // 4])
-        assert mcapfmt._group_bounds(sizes) == greedy([int(v) for v in sizes]), trial
+        assert mcapfast.group_bounds(sizes) == greedy([int(v) for v in sizes]), trial

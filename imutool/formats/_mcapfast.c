@@ -2,10 +2,10 @@
  *
  * scan(data) -> (chunks, entries, compressions, records, loose_messages, data_end, truncated_at, error)
  *     One walk over the top-level records of an MCAP file (``data``: any buffer, starting with the
- *     magic), exactly as mcap._scan_python walks them. ``chunks``: a bytearray of CHUNK_COLUMNS native
- *     int64 per Chunk record (see the C_ names below; mcap._CHUNK_ROW), ``checksum`` 1 when its records
+ *     magic), exactly as mcap.scan.scan_python walks them. ``chunks``: a bytearray of CHUNK_COLUMNS native
+ *     int64 per Chunk record (see the C_ names below; mcap.scan.CHUNK_ROW), ``checksum`` 1 when its records
  *     are a zstd frame whose descriptor says it carries a content checksum. ``entries``: ENTRY_COLUMNS
- *     int64 per Message Index record of the last chunk before it (mcap._ENTRY_ROW: chunk number, channel,
+ *     int64 per Message Index record of the last chunk before it (mcap.scan.ENTRY_ROW: chunk number, channel,
  *     source 0, position of its (time, offset) uint64 pairs, number of whole pairs, slot -1, row 0); a
  *     later index of the same channel in the same chunk replaces the earlier one in place, so each chunk's
  *     entries are rows first..first + count - 1. ``compressions``: the distinct compression names (str,
@@ -303,7 +303,7 @@ static int open_slot(Slot *slot, PyObject *spec) {
 }
 
 /* The layout of ``slot`` from the first message, at ``off`` in ``rec``: NULL, or why it does not fit
- * (as mcap._fixed_layout says it); -1 in *failed on a Python error. */
+ * (the fast path then uses the general reader); -1 in *failed on a Python error. */
 static const char *fix_layout(Slot *slot, const unsigned char *rec, uint64_t len, uint64_t off, int *failed) {
     if (len < 47 || off > len - 47)
         return "message index points outside the chunk";

@@ -1,0 +1,239 @@
+"""Reading MCAP into a Recording: the channels chosen, the fast path tried, the mcap library's reader
+for what it does not decode, the samples put in time order."""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import mmap
+import os
+import stat
+import sys
+import warnings
+from io import BytesIO
+
+import numpy as np
+
+from imutool.errors import ImutoolError
+from imutool.formats import cdr
+from imutool.formats.mcap.fast import NotFast, Samples, read_fast
+from imutool.formats.mcap.scan import Scan, scan_file, walk_unindexed
+from imutool.formats.mcap.wire import IMU_TYPE, MAG_TYPE, MAGIC, METADATA_NAME, UT_PER_TESLA, meta_from_strings
+
+def schema_name(scan: Scan, channel) -> str:
+    schema = scan.schemas.get(channel.schema_id)
+    return schema.name if schema is not None else ""
+
+
+def _channels_of(scan: Scan, types: tuple) -> list:
+    return [c for c in scan.channels.values()
+            if c.message_encoding == "cdr" and schema_name(scan, c) in types]
+
+
+def _pick(scan: Scan, types: tuple, topic: str | None, what: str, option: str, required: bool):
+    """The channel of ``types`` to read: ``topic`` if given, else the only one (error when ambiguous)."""
+    candidates = _channels_of(scan, types)
+    if topic is not None:
+        for channel in candidates:
+            if channel.topic == topic:
+                return channel
+        raise ImutoolError(f"no {types[0]} topic {topic!r} (available: {_topic_list(candidates)}; "
+                           f"all topics: {_topic_list(scan.channels.values(), scan)})")
+    if len(candidates) == 1:
+        return candidates[0]
+    if len(candidates) > 1:
+        raise ImutoolError(f"several {what} topics ({_topic_list(candidates)}): choose one with {option}")
+    if required:
+        raise ImutoolError(f"no {types[0]} channel (topics: {_topic_list(scan.channels.values(), scan)})")
+    return None
+
+
+def _topic_list(channels, scan: Scan | None = None) -> str:
+    names = [f"{c.topic} [{schema_name(scan, c)}]" if scan else c.topic for c in channels]
+    return ", ".join(sorted(names)) or "none"
+
+
+_IMU_TYPES = (IMU_TYPE, "sensor_msgs/Imu")
+_MAG_TYPES = (MAG_TYPE, "sensor_msgs/MagneticField")
+def _read_general(data: bytes, name: str, options) -> tuple:
+    """The mcap library's StreamReader + mcap_ros2's decoder: any layout, any chunking, one message at a time."""
+    from mcap.records import Channel, DataEnd, Message, Metadata, Schema
+    from mcap.stream_reader import CRCValidationError, StreamReader
+    from mcap_ros2.decoder import DecoderFactory
+
+    scan, factory, messages, truncated = Scan(), DecoderFactory(), {}, None
+    cut = scan_file(data).truncated_at
+    if cut is not None:          # end the stream at the last complete record: the library then stops cleanly
+        data, truncated = data[:cut], f"the last record, at byte {cut}, is incomplete"
+    try:
+        for record in StreamReader(BytesIO(data), validate_crcs=True, record_size_limit=None).records:
+            if isinstance(record, Schema):
+                scan.schemas[record.id] = record
+            elif isinstance(record, Channel):
+                scan.channels[record.id] = record
+            elif isinstance(record, Metadata):
+                scan.metadata.append(record)
+            elif isinstance(record, DataEnd):
+                scan.data_end = True
+            elif isinstance(record, Message):
+                channel = scan.channels.get(record.channel_id)
+                if channel is not None and schema_name(scan, channel) in _IMU_TYPES + _MAG_TYPES:
+                    messages.setdefault(record.channel_id, []).append(record)
+    except CRCValidationError as exc:
+        raise ImutoolError(f"the file is corrupt ({exc})") from None
+    except Exception as exc:  # EndOfFile (no footer), struct.error, zstd errors… where a file was cut
+        truncated = truncated or f"no footer ({type(exc).__name__})"
+    if scan.data_end:
+        truncated = None
+    imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
+    mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
+    results = []
+    for channel, kind in ((imu, "imu"), (mag, "mag")):
+        count = len(messages.get(channel.id, ())) if channel is not None else 0
+        out = Samples(kind, count)
+        results.append(out)
+        if not count:
+            continue
+        try:
+            decoder = factory.decoder_for("cdr", scan.schemas[channel.schema_id])
+            decoded = [decoder(m.data) for m in messages[channel.id]]
+        except Exception as exc:  # McapROS2DecodeError, struct.error, ValueError from a damaged message
+            reason = " ".join(str(exc).split())     # one line, whatever the decoder said
+            raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {reason})") from None
+        sec = np.array([m.header.stamp.sec for m in decoded], dtype=np.int64)
+        sec = np.where(sec >= 2**31, sec - 2**32, sec)   # mcap_ros2 reads the int32 sec as uint32
+        nanosec = np.array([m.header.stamp.nanosec for m in decoded], dtype=np.int64)
+        log_time = np.array([m.log_time for m in messages[channel.id]], dtype=np.uint64)
+        if kind == "imu":
+            vectors = {"acc": _xyz([m.linear_acceleration for m in decoded]),
+                       "gyr": _xyz([m.angular_velocity for m in decoded])}
+        else:
+            vectors = {"mag": _xyz([m.magnetic_field for m in decoded]) * UT_PER_TESLA}
+        out.frame_id = decoded[0].header.frame_id
+        out.put(time=cdr.seconds(sec, nanosec), log_time=log_time, **vectors)
+    return scan, imu, mag, results[0], results[1], truncated
+
+
+def _xyz(vectors) -> np.ndarray:
+    return np.array([(v.x, v.y, v.z) for v in vectors], dtype=np.float64).reshape(-1, 3)
+
+
+def read_source(source) -> tuple[bytes, str]:
+    """The whole input: stdin read to its end; a file memory-mapped, so that chunks of topics that are not
+    read (a robot's camera images) are never loaded."""
+    if hasattr(source, "read"):   # an open stream (a named pipe): read to its end
+        return source.read(), str(getattr(source, "name", "<stream>"))
+    if str(source) == "-":
+        return sys.stdin.buffer.read(), "<stdin>"
+    try:
+        with open(source, "rb") as stream:
+            info = os.fstat(stream.fileno())
+            if not stat.S_ISREG(info.st_mode) or not info.st_size:     # a FIFO, /dev/stdin, an empty file
+                return stream.read(), str(source)
+            return mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ), str(source)
+    except IsADirectoryError:
+        raise ImutoolError(f"{source}: is a directory, not a recording") from None
+    except OSError as exc:
+        raise ImutoolError(f"{source}: cannot read ({exc.strerror})") from None
+
+
+def read(source, options=None):
+    """Read an MCAP file ('-' = stdin) into a :class:`~imutool.Recording` (SI units, mag in µT).
+
+    ``options.imu_topic`` / ``options.mag_topic`` pick the channels when there are several.
+    """
+    from imutool.formats import ReadOptions
+    options = options or ReadOptions()
+    data, name = read_source(source)
+    try:
+        return read_bytes(data, name, options)
+    except ImutoolError as exc:
+        raise ImutoolError(f"{name}: {exc}") from None
+
+
+def read_bytes(data: bytes, name: str, options, general: bool = False):
+    """Read MCAP bytes; ``general`` forces the mcap-library path (tests compare the two paths)."""
+    if not data:
+        raise ImutoolError("empty file")
+    if data[:len(MAGIC)] != MAGIC:
+        raise ImutoolError("not an MCAP file (no MCAP magic at the start)")
+    with _gc_paused():
+        return _read_records(data, name, options, general)
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """The cyclic garbage collector paused: a read creates no cycles, yet its objects (records, arrays)
+    trigger collections that traverse every live object."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _read_records(data: bytes, name: str, options, general: bool):
+    scan = scan_file(data)
+    complete = scan.data_end        # a cut summary loses no samples
+    try:
+        if scan.loose_messages or general:
+            raise NotFast("messages outside chunks" if scan.loose_messages else "general path asked for")
+        walk_unindexed(data, scan)
+        imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
+        mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
+        imu_samples, mag_samples = read_fast(data, scan, imu, mag)
+        truncated = None if complete else (
+            f"the last record, at byte {scan.truncated_at}, is incomplete" if scan.truncated_at is not None
+            else "no data end / footer")
+    except NotFast:
+        scan, imu, mag, imu_samples, mag_samples, truncated = _read_general(data, name, options)
+    if truncated and not len(imu_samples.get("time")):
+        raise ImutoolError(f"truncated MCAP file ({truncated}) without a single complete chunk of IMU samples")
+    if truncated:
+        warnings.warn(f"{name}: truncated MCAP file ({truncated}; was the recorder killed?): read every complete "
+                      f"chunk ({len(imu_samples.get('time'))} IMU samples); the rest of the file is lost",
+                      stacklevel=4)
+    return _recording(scan, imu, mag, imu_samples, mag_samples, name)
+
+
+def _times(samples: Samples, what: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Sample times from header.stamp (log_time when all stamps are zero), and the order sorting them."""
+    time, unsorted = samples.get("time"), samples.unsorted
+    if len(time) and not (time.any() if samples.stamped is None else samples.stamped):
+        warnings.warn(f"{name}: every {what} header.stamp is zero; using the MCAP log_time instead", stacklevel=5)
+        time, unsorted = samples.get("log_time").astype(np.float64) * 1e-9, None
+    if unsorted is None:   # = (np.diff(time) < 0).any(), without an (N,) float temporary
+        unsorted = len(time) > 1 and bool((time[1:] < time[:-1]).any())
+    order = None
+    if unsorted:
+        order = np.argsort(time, kind="stable")
+        warnings.warn(f"{name}: {what} messages are not in header.stamp order; sorted them by stamp", stacklevel=5)
+        time = time[order]
+    return time, order
+
+
+def _recording(scan: Scan, imu, mag, imu_samples: Samples, mag_samples: Samples, name: str):
+    from imutool.recording import Recording
+    time, order = _times(imu_samples, "IMU", name)
+    acc, gyr = imu_samples.get("acc"), imu_samples.get("gyr")
+    if order is not None:
+        acc, gyr = acc[order], gyr[order]
+    mag_time = mag_values = None
+    if mag is not None:
+        mag_time, order = _times(mag_samples, "magnetometer", name)
+        mag_values = mag_samples.get("mag")
+        if order is not None:
+            mag_values = mag_values[order]
+    meta = {}
+    for record in scan.metadata:
+        if record.name == METADATA_NAME:
+            meta.update(meta_from_strings(record.metadata))
+        else:
+            meta.setdefault("mcap_metadata", {})[record.name] = dict(record.metadata)
+    meta.update(source=name, format="mcap")
+    meta["mcap"] = {"imu_topic": imu.topic, "frame_id": imu_samples.frame_id}
+    if mag is not None:
+        meta["mcap"]["mag_topic"] = mag.topic
+    return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, meta=meta)
