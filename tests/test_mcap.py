@@ -520,19 +520,13 @@ def test_bag_without_imu_lists_its_topics(tmp_path):
         imutool.load(path)
 
 
-def test_corrupt_chunk_is_an_error_not_a_traceback(tmp_path):
+def test_unknown_compression_and_malformed_schema_are_errors_not_tracebacks(tmp_path):
+    """(Corrupt chunks are skipped with a warning: test_mcap_integrity.py.)"""
     path = tmp_path / "rec.mcap"
     mcapfmt.write(make_recording(n=500), path)
     data = bytearray(path.read_bytes())
     with open(path, "rb") as stream:
         first = make_reader(stream).get_summary().chunk_indexes[0]
-    middle = first.chunk_start_offset + first.chunk_length // 2
-    data[middle:middle + 64] = bytes(64)
-    path.write_bytes(bytes(data))
-    with pytest.raises(ImutoolError, match="chunk at byte"):
-        imutool.load(path)
-    data = bytearray(path.read_bytes())
-    data[middle:middle + 64] = b"x" * 64
     compression = first.chunk_start_offset + 9 + 32          # the chunk's compression name, "zstd"
     assert data[compression:compression + 4] == b"zstd"
     data[compression:compression + 4] = b"\xff\xfe\xfd\xfc"

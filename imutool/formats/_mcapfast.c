@@ -10,12 +10,13 @@
  *     later index of the same channel in the same chunk replaces the earlier one in place, so each chunk's
  *     entries are rows first..first + count - 1. ``compressions``: the distinct compression names (str,
  *     invalid UTF-8 replaced). ``records``: (opcode, position, body start, end) of each Schema, Channel
- *     and Metadata record, for the caller to read. ``truncated_at``: the position of an incomplete last
+ *     and Metadata record, for the caller to read. ``data_end``: the position of the DataEnd record, or
+ *     None. ``truncated_at``: the position of an incomplete last
  *     record, or None. ``error``: None, or (position, 1) for a chunk whose header runs past its record,
  *     (position, 2) for one whose records do; the walk stops there. The walk stops at the Footer. Every
  *     length is checked against the buffer before it is used.
  *
- * decode_chunks(data, extra, chunks, entries, numbers, decompress, fetch, slots) -> list | (k, reason)
+ * decode_chunks(data, extra, chunks, entries, numbers, decompress, fetch, slots) -> list | (k, what, reason)
  *     Decode the messages of the chunks ``numbers`` (an int64 buffer of chunk numbers) into their rows.
  *     A chunk whose checksum column is 1 is decompressed by ``decompress(memoryview, uncompressed size)``
  *     with the GIL held (python-zstandard releases it while it decompresses and verifies the checksum),
@@ -29,10 +30,13 @@
  *     log_time (ns) only where that stamp is zero (the only case it is read: other pages stay untouched),
  *     outs[j] = the 3 float64 at payload offset vectors[j], times scales[j] unless it is 1.0.
  *     Returns, per slot, (frame_id bytes of its first message or None, a stamp is not zero, a stamp is
- *     smaller than the one before it in the same entry); or (k, None) when chunk k's records could not be
- *     decompressed or have the wrong length (the caller decompresses it again to say why); or (k, reason)
- *     when its messages do not fit this decode (the caller uses the general reader). Rows are not
- *     promised anything after a failure.
+ *     smaller than the one before it in the same entry). Before decoding a chunk, its records are walked
+ *     one by one: the messages of each slot's channel must be exactly those its index lists, in order.
+ *     On a failure, (k, what, reason) for chunk k: what 0 when its records could not be decompressed or
+ *     have the wrong length (the caller decompresses it again to say why), 1 when its messages do not
+ *     fit this decode (reason: why; the caller uses the general reader), 2 when its records and its
+ *     message indexes disagree (the caller reads the records). Rows are not promised anything after a
+ *     failure.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -152,7 +156,9 @@ static PyObject *scan(PyObject *self, PyObject *arg) {
     PyObject *truncated = Py_None, *error = Py_None;
     Py_INCREF(truncated);
     Py_INCREF(error);
-    int loose = 0, data_end = 0;
+    int loose = 0;
+    PyObject *data_end = Py_None;
+    Py_INCREF(data_end);
     if (!names || !raw || !records)
         goto done;
     uint64_t pos = 8;   /* after the magic */
@@ -227,18 +233,20 @@ static PyObject *scan(PyObject *self, PyObject *arg) {
         } else if (opcode == 0x05) {
             loose = 1;
         } else if (opcode == 0x0F) {
-            data_end = 1;
+            Py_SETREF(data_end, PyLong_FromUnsignedLongLong(pos));
+            if (!data_end)
+                goto done;
         } else if (opcode == 0x02) {
             break;
         }
         pos = end;
     }
-    if (!truncated || !error)
+    if (!truncated || !error || !data_end)
         goto done;
     PyObject *chunk_table = table_bytes(&chunks), *entry_table = table_bytes(&entries);
     if (chunk_table && entry_table)
         result = Py_BuildValue("(OOOOOOOO)", chunk_table, entry_table, names, records, loose ? Py_True : Py_False,
-                               data_end ? Py_True : Py_False, truncated, error);
+                               data_end, truncated, error);
     Py_XDECREF(chunk_table);
     Py_XDECREF(entry_table);
 done:
@@ -249,11 +257,45 @@ done:
     Py_XDECREF(records);
     Py_XDECREF(truncated);
     Py_XDECREF(error);
+    Py_XDECREF(data_end);
     PyBuffer_Release(&buffer);
     return result;
 }
 
 /* ------------------------------------------------------------------------------------- decode_chunks */
+
+typedef struct { const unsigned char *offs; int64_t n, next; } Listed;   /* a slot's index in one chunk */
+
+/* Whether the chunk's records, walked one by one, hold exactly the messages its indexes list for each
+ * slot's channel, in the same order (``listed[s]``: the slot's (time, offset) pairs, n of them; n = 0
+ * where the chunk has no index for it). Any record running past the chunk's end is a disagreement. */
+static int index_agrees(const unsigned char *rec, uint64_t len, const unsigned *channels, Listed *listed,
+                        Py_ssize_t nslots) {
+    uint64_t pos = 0;
+    while (pos < len) {
+        if (len - pos < 9)
+            return 0;
+        const uint64_t length = u64(rec + pos + 1);
+        if (length > len - pos - 9)
+            return 0;
+        if (rec[pos] == 0x05 && length >= 2) {
+            const unsigned channel = u16(rec + pos + 9);
+            for (Py_ssize_t s = 0; s < nslots; s++) {
+                if (channels[s] != channel)
+                    continue;
+                Listed *l = &listed[s];
+                if (l->next >= l->n || u64(l->offs + 16 * l->next + 8) != pos)
+                    return 0;
+                l->next++;
+            }
+        }
+        pos += 9 + length;
+    }
+    for (Py_ssize_t s = 0; s < nslots; s++)
+        if (listed[s].next != listed[s].n)
+            return 0;
+    return 1;
+}
 
 typedef struct {
     unsigned channel;
@@ -359,11 +401,19 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
     PyObject *result = NULL;
     const Py_ssize_t nslots = PyTuple_GET_SIZE(specs);
     Slot *slots = PyMem_Calloc(nslots ? (size_t)nslots : 1, sizeof(Slot));
-    if (!slots)
+    Listed *listed = PyMem_Calloc(nslots ? (size_t)nslots : 1, sizeof(Listed));
+    unsigned *channels = PyMem_Calloc(nslots ? (size_t)nslots : 1, sizeof(unsigned));
+    if (!slots || !listed || !channels) {
+        PyMem_Free(slots);
+        PyMem_Free(listed);
+        PyMem_Free(channels);
         return PyErr_NoMemory();
-    for (Py_ssize_t s = 0; s < nslots; s++)
+    }
+    for (Py_ssize_t s = 0; s < nslots; s++) {
         if (open_slot(&slots[s], PyTuple_GET_ITEM(specs, s)) < 0)
             goto done;
+        channels[s] = slots[s].channel;
+    }
     if (PyObject_GetBuffer(data_obj, &data, PyBUF_SIMPLE) < 0 ||
         PyObject_GetBuffer(extra_obj, &extra, PyBUF_SIMPLE) < 0 ||
         PyObject_GetBuffer(chunks_obj, &chunks, PyBUF_SIMPLE) < 0 ||
@@ -398,7 +448,7 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
                 if (!PyErr_ExceptionMatches(PyExc_Exception))
                     goto done;
                 PyErr_Clear();                       /* the caller decompresses it again to say why */
-                result = Py_BuildValue("(LO)", (long long)k, Py_None);
+                result = Py_BuildValue("(LiO)", (long long)k, 0, Py_None);
                 goto done;
             }
         } else if (!(records_obj = PyObject_CallFunction(fetch, "L", (long long)k))) {
@@ -410,11 +460,13 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
             goto done;
         }
         const char *reason = NULL;
-        int failed = 0;
+        int failed = 0, agrees = 1;
         if (chunk[C_CHECKSUM] == 1 && (uint64_t)records.len != (uint64_t)chunk[C_USIZE]) {
-            result = Py_BuildValue("(LO)", (long long)k, Py_None);
+            result = Py_BuildValue("(LiO)", (long long)k, 0, Py_None);
             failed = 1;
         }
+        for (Py_ssize_t s = 0; s < nslots; s++)
+            listed[s].offs = NULL, listed[s].n = listed[s].next = 0;
         /* first the layouts this chunk fixes (the GIL held), then every message (the GIL released) */
         for (int64_t e = chunk[C_FIRST]; !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
             const int64_t *row = entry + e * ENTRY_COLUMNS;
@@ -428,12 +480,16 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
                 failed = 1;
                 break;
             }
+            listed[row[E_SLOT]].offs = (const unsigned char *)source->buf + row[E_AT];
+            listed[row[E_SLOT]].n = row[E_COUNT];
             if (!slot->fixed)
                 reason = fix_layout(slot, records.buf, (uint64_t)records.len,
                                     u64((const unsigned char *)source->buf + row[E_AT] + 8), &failed);
         }
         Py_BEGIN_ALLOW_THREADS
-        for (int64_t e = chunk[C_FIRST]; !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
+        if (!failed && !reason)
+            agrees = index_agrees(records.buf, (uint64_t)records.len, channels, listed, nslots);
+        for (int64_t e = chunk[C_FIRST]; agrees && !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
             const int64_t *row = entry + e * ENTRY_COLUMNS;
             if (row[E_SLOT] < 0 || row[E_COUNT] <= 0)
                 continue;
@@ -453,8 +509,9 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
         Py_DECREF(records_obj);
         if (failed)
             goto done;          /* a Python error, or result set */
-        if (reason) {
-            result = Py_BuildValue("(Ls)", (long long)k, reason);
+        if (reason || !agrees) {
+            result = reason ? Py_BuildValue("(Lis)", (long long)k, 1, reason)
+                            : Py_BuildValue("(LiO)", (long long)k, 2, Py_None);
             goto done;
         }
     }
@@ -475,6 +532,8 @@ done:
     if (extra.obj) PyBuffer_Release(&extra);
     if (data.obj) PyBuffer_Release(&data);
     release_slots(slots, nslots);
+    PyMem_Free(listed);
+    PyMem_Free(channels);
     return result;
 }
 

@@ -15,12 +15,12 @@ the mcap library's StreamReader + mcap_ros2 decoder. A truncated file (recorder 
 complete chunk and a warning. Files are memory-mapped; stdin is read to its end first.
 """
 
-from imutool.formats.mcap.reader import read
+from imutool.formats.mcap.reader import UnsupportedEncoding, read
 from imutool.formats.mcap.wire import (
     CALIBRATION_ATTACHMENT, CHUNK_SIZE, FRAME_ID, IMU_TOPIC, IMU_TYPE, MAG_TOPIC, MAG_TYPE, METADATA_NAME,
     ORIENTATION_TOPIC, TF_TOPIC, TF_TYPE, UT_PER_TESLA, WORLD_FRAME)
 from imutool.formats.mcap.writer import RecordingWriter, write, write_orientation
 
-__all__ = ["read", "write", "write_orientation", "RecordingWriter", "CALIBRATION_ATTACHMENT", "CHUNK_SIZE",
+__all__ = ["read", "write", "write_orientation", "RecordingWriter", "UnsupportedEncoding", "CALIBRATION_ATTACHMENT", "CHUNK_SIZE",
            "FRAME_ID", "IMU_TOPIC", "IMU_TYPE", "MAG_TOPIC", "MAG_TYPE", "METADATA_NAME", "ORIENTATION_TOPIC",
            "TF_TOPIC", "TF_TYPE", "UT_PER_TESLA", "WORLD_FRAME"]

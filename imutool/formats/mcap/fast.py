@@ -10,9 +10,8 @@ import threading
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from imutool.errors import ImutoolError
 from imutool.formats import cdr
-from imutool.formats.mcap.scan import U8, Scan, decompress, zstd_context
+from imutool.formats.mcap.scan import U8, CorruptChunk, Scan, decompress, walk_records, zstd_context
 from imutool.formats.mcap.wire import MESSAGE_HEADER, OP_MESSAGE, UT_PER_TESLA
 
 try:
@@ -22,8 +21,14 @@ except ImportError:   # not built: the numpy decode
 
 _THREAD = threading.local()   # a per-thread decompression buffer of the numpy decode
 
+
 class NotFast(Exception):
     """A layout the fast path does not decode: use the general path."""
+
+
+class Damaged(Exception):
+    """Chunk ``args[0]`` cannot be read as its message indexes say: it is corrupt (fails to decompress or
+    its checksum), or its records and its indexes disagree. The reader then reads every chunk's records."""
 
 
 _VECTORS = {"imu": ("acc", "gyr"), "mag": ("mag",)}   # the vectors read from each kind of channel
@@ -156,7 +161,12 @@ def read_fast(data: bytes, scan: Scan, imu, mag) -> tuple[Samples, Samples]:
 
     def fetch(k: int):
         records = scan.walked.pop(k, None)
-        return records if records is not None else decompress(data, scan.chunk(k))
+        if records is not None:
+            return records
+        try:
+            return decompress(data, scan.chunk(k))
+        except CorruptChunk:
+            raise Damaged(k) from None
 
     compiled = _mcapfast is not None
     for (_, samples), total in zip(wanted, totals):
@@ -199,19 +209,19 @@ def _decode_group(data: bytes, scan: Scan, numbers: np.ndarray, wanted: list, fe
                    tuple(samples.arrays[name] for name in samples.vectors)) for cid, samples in wanted)
     result = _mcapfast.decode_chunks(data, scan.extra, scan.chunks, scan.entries, numbers, zstd_context().decompress,
                                      fetch, slots)
-    if isinstance(result, tuple):             # (chunk, why its messages do not fit or None: not decompressed)
-        k, reason = result
-        if reason is not None:
+    if isinstance(result, tuple):             # (chunk, what failed, why)
+        k, what, reason = result
+        if what == 1:
             raise NotFast(reason)
-        decompress(data, scan.chunk(k))      # raises the one-line error saying what is wrong with it
-        raise ImutoolError(f"chunk at byte {scan.chunk(k).position} is corrupt")
+        raise Damaged(k)                      # corrupt (0), or its records and indexes disagree (2)
     return [(frame_id.decode(errors="replace") if frame_id is not None else None, stamped, unsorted)
             for frame_id, stamped, unsorted in result]
 
 
 def _decode_group_numpy(data: bytes, scan: Scan, numbers: np.ndarray, wanted: list, fetch) -> list:
-    """_decode_group with numpy: the group's chunks decompressed into a per-thread buffer, decoded by
-    _decode_fast (the stamps are not looked at: None)."""
+    """_decode_group with numpy: the group's chunks decompressed into a per-thread buffer, their records
+    walked (in Python) and checked against the indexes, decoded by _decode_fast (the stamps are not looked
+    at: None)."""
     chunks = scan.chunks[numbers]
     usizes, firsts, counts = (chunks[name].tolist() for name in ("usize", "first", "count"))
     size = sum(usizes)
@@ -223,14 +233,20 @@ def _decode_group_numpy(data: bytes, scan: Scan, numbers: np.ndarray, wanted: li
     slots, rows, sources, ats, lengths = (span[name].tolist() for name in ("slot", "row", "source", "at", "count"))
     offsets, at, used = [[] for _ in wanted], [None] * len(wanted), 0
     for k, usize, first, count in zip(numbers.tolist(), usizes, firsts, counts):
-        buffer[used:used + usize] = np.frombuffer(fetch(k), dtype=np.uint8)
+        records = fetch(k)
+        buffer[used:used + usize] = np.frombuffer(records, dtype=np.uint8)
+        listed = {}
         for e in range(first - lo, first - lo + count):
             slot = slots[e]
             if slot >= 0:
                 pairs = np.frombuffer(scan.extra if sources[e] else data, dtype=U8, count=2 * lengths[e],
                                       offset=ats[e])
+                listed[wanted[slot][0]] = pairs[1::2]
                 offsets[slot].append(pairs[1::2] + used)
                 at[slot] = rows[e] if at[slot] is None else at[slot]
+        held = walk_records(records)[0]
+        if any(held.get(cid, []) != listed.get(cid, np.zeros(0, U8)).tolist() for cid, _ in wanted):
+            raise Damaged(k)
         used += usize
     # int64 (offsets of 2^63 or more become negative: _decode_fast rejects them)
     return [(_decode_fast(buffer[:used], np.concatenate(parts, dtype=np.int64, casting="unsafe"), cid, samples, row)

@@ -10,42 +10,81 @@ import os
 import stat
 import sys
 import warnings
-from io import BytesIO
+from io import BytesIO, StringIO
 
 import numpy as np
 
 from imutool.errors import ImutoolError
 from imutool.formats import cdr
-from imutool.formats.mcap.fast import NotFast, Samples, read_fast
-from imutool.formats.mcap.scan import Scan, scan_file, walk_unindexed
+from imutool.formats.mcap import integrity
+from imutool.formats.mcap.fast import Damaged, NotFast, Samples, read_fast
+from imutool.formats.mcap.scan import Scan, audit, scan_file, walk_unindexed
 from imutool.formats.mcap.wire import IMU_TYPE, MAG_TYPE, MAGIC, METADATA_NAME, UT_PER_TESLA, meta_from_strings
+
+
+class UnsupportedEncoding(ImutoolError):
+    """The IMU (or magnetometer) channels to read carry messages in another encoding than CDR (ROS 2),
+    e.g. ``ros1`` from ``mcap convert`` of a ROS 1 bag: another reader must decode them. ``topics``:
+    those channels' topics; ``encodings``: their message encodings."""
+
+    def __init__(self, message: str, topics: list, encodings: list):
+        super().__init__(message)
+        self.topics, self.encodings = topics, encodings
+
 
 def schema_name(scan: Scan, channel) -> str:
     schema = scan.schemas.get(channel.schema_id)
     return schema.name if schema is not None else ""
 
 
-def _channels_of(scan: Scan, types: tuple) -> list:
+def _channels_of(scan: Scan, types: tuple, encoded: bool = True) -> list:
+    """The channels of a schema in ``types``: those with CDR messages, or (``encoded`` False) the others."""
     return [c for c in scan.channels.values()
-            if c.message_encoding == "cdr" and schema_name(scan, c) in types]
+            if (c.message_encoding == "cdr") == encoded and schema_name(scan, c) in types]
 
 
 def _pick(scan: Scan, types: tuple, topic: str | None, what: str, option: str, required: bool):
-    """The channel of ``types`` to read: ``topic`` if given, else the only one (error when ambiguous)."""
-    candidates = _channels_of(scan, types)
+    """The channel of ``types`` to read: ``topic`` if given, else the only one (error when ambiguous);
+    UnsupportedEncoding when the channel to read has no CDR messages."""
+    candidates, foreign = _channels_of(scan, types), _channels_of(scan, types, encoded=False)
+    if topic is not None:
+        foreign = [c for c in foreign if c.topic == topic]
+    if foreign and (topic is not None or not candidates):
+        raise UnsupportedEncoding(
+            f"{_topic_list(foreign, scan)}: {'/'.join(sorted({c.message_encoding for c in foreign}))} messages; "
+            "imutool reads MCAP messages encoded as cdr (ROS 2)",
+            [c.topic for c in foreign], [c.message_encoding for c in foreign])
     if topic is not None:
         for channel in candidates:
             if channel.topic == topic:
-                return channel
+                return _with_header(scan, channel)
         raise ImutoolError(f"no {types[0]} topic {topic!r} (available: {_topic_list(candidates)}; "
                            f"all topics: {_topic_list(scan.channels.values(), scan)})")
     if len(candidates) == 1:
-        return candidates[0]
+        return _with_header(scan, candidates[0])
     if len(candidates) > 1:
         raise ImutoolError(f"several {what} topics ({_topic_list(candidates)}): choose one with {option}")
     if required:
         raise ImutoolError(f"no {types[0]} channel (topics: {_topic_list(scan.channels.values(), scan)})")
     return None
+
+
+_HEADER_TYPES = ("std_msgs/Header", "std_msgs/msg/Header", "Header")
+
+
+def _with_header(scan: Scan, channel):
+    """``channel``, after checking that its ros2msg schema begins with a std_msgs/Header (an error naming
+    the topic otherwise: imutool reads header.stamp and the layout after it)."""
+    schema = scan.schemas.get(channel.schema_id)
+    if schema is None or schema.encoding != "ros2msg" or not schema.data:
+        return channel
+    text = bytes(schema.data).decode(errors="replace")
+    fields = (line.split("#", 1)[0].split() for line in text.splitlines())
+    first = next((f for f in fields if f), None)
+    if first is None or first[0] in _HEADER_TYPES or first[1:2] == ["header"]:
+        return channel
+    raise ImutoolError(f"{channel.topic}: its {schema.name} schema (Schema record {schema.id}) has no header; its "
+                       f"first field is {' '.join(first)!r}")
 
 
 def _topic_list(channels, scan: Scan | None = None) -> str:
@@ -55,13 +94,14 @@ def _topic_list(channels, scan: Scan | None = None) -> str:
 
 _IMU_TYPES = (IMU_TYPE, "sensor_msgs/Imu")
 _MAG_TYPES = (MAG_TYPE, "sensor_msgs/MagneticField")
-def _read_general(data: bytes, name: str, options) -> tuple:
-    """The mcap library's StreamReader + mcap_ros2's decoder: any layout, any chunking, one message at a time."""
+def _read_general(data: bytes, name: str, options, summary) -> tuple:
+    """The mcap library's StreamReader + mcap_ros2's decoder: any layout, any chunking, one message at a time;
+    the chunk and data section CRCs checked (a chunk's is an error, the data section's a warning)."""
     from mcap.records import Channel, DataEnd, Message, Metadata, Schema
     from mcap.stream_reader import CRCValidationError, StreamReader
     from mcap_ros2.decoder import DecoderFactory
 
-    scan, factory, messages, truncated = Scan(), DecoderFactory(), {}, None
+    scan, factory, messages, truncated, notes = Scan(), DecoderFactory(), {}, None, []
     cut = scan_file(data).truncated_at
     if cut is not None:          # end the stream at the last complete record: the library then stops cleanly
         data, truncated = data[:cut], f"the last record, at byte {cut}, is incomplete"
@@ -74,13 +114,17 @@ def _read_general(data: bytes, name: str, options) -> tuple:
             elif isinstance(record, Metadata):
                 scan.metadata.append(record)
             elif isinstance(record, DataEnd):
-                scan.data_end = True
+                scan.data_end = len(data)
             elif isinstance(record, Message):
                 channel = scan.channels.get(record.channel_id)
                 if channel is not None and schema_name(scan, channel) in _IMU_TYPES + _MAG_TYPES:
                     messages.setdefault(record.channel_id, []).append(record)
     except CRCValidationError as exc:
-        raise ImutoolError(f"the file is corrupt ({exc})") from None
+        if not isinstance(exc.record, DataEnd):
+            raise ImutoolError(f"the file is corrupt ({exc})") from None
+        scan.data_end = len(data)    # the last record of the data section: every message was read
+        notes.append(f"the data section fails its CRC (DataEnd says {exc.expected:08x}, the bytes give "
+                     f"{exc.actual:08x}): the file is damaged")
     except Exception as exc:  # EndOfFile (no footer), struct.error, zstd errors… where a file was cut
         truncated = truncated or f"no footer ({type(exc).__name__})"
     if scan.data_end:
@@ -94,24 +138,39 @@ def _read_general(data: bytes, name: str, options) -> tuple:
         results.append(out)
         if not count:
             continue
+        schema = scan.schemas[channel.schema_id]
         try:
-            decoder = factory.decoder_for("cdr", scan.schemas[channel.schema_id])
+            with contextlib.redirect_stdout(StringIO()):    # mcap_ros2 prints parse errors to stdout
+                decoder = factory.decoder_for("cdr", schema)
+        except Exception as exc:  # InvalidFieldDefinition, NameError, UnicodeDecodeError… from a damaged schema
+            reason = " ".join(str(exc).split())
+            raise ImutoolError(f"Schema record {schema.id} ({schema.name}) of {channel.topic} cannot be parsed "
+                               f"({type(exc).__name__}: {reason})") from None
+        try:
             decoded = [decoder(m.data) for m in messages[channel.id]]
         except Exception as exc:  # McapROS2DecodeError, struct.error, ValueError from a damaged message
             reason = " ".join(str(exc).split())     # one line, whatever the decoder said
             raise ImutoolError(f"cannot decode the {channel.topic} messages ({type(exc).__name__}: {reason})") from None
-        sec = np.array([m.header.stamp.sec for m in decoded], dtype=np.int64)
+        try:
+            sec = np.array([m.header.stamp.sec for m in decoded], dtype=np.int64)
+            nanosec = np.array([m.header.stamp.nanosec for m in decoded], dtype=np.int64)
+            if kind == "imu":
+                vectors = {"acc": _xyz([m.linear_acceleration for m in decoded]),
+                           "gyr": _xyz([m.angular_velocity for m in decoded])}
+            else:
+                vectors = {"mag": _xyz([m.magnetic_field for m in decoded]) * UT_PER_TESLA}
+            out.frame_id = decoded[0].header.frame_id
+        except AttributeError as exc:   # a schema of that name, without the fields it should have
+            raise ImutoolError(f"{channel.topic}: its {schema_name(scan, channel)} schema has no "
+                               f"{exc.name!r} field") from None
         sec = np.where(sec >= 2**31, sec - 2**32, sec)   # mcap_ros2 reads the int32 sec as uint32
-        nanosec = np.array([m.header.stamp.nanosec for m in decoded], dtype=np.int64)
         log_time = np.array([m.log_time for m in messages[channel.id]], dtype=np.uint64)
-        if kind == "imu":
-            vectors = {"acc": _xyz([m.linear_acceleration for m in decoded]),
-                       "gyr": _xyz([m.angular_velocity for m in decoded])}
-        else:
-            vectors = {"mag": _xyz([m.magnetic_field for m in decoded]) * UT_PER_TESLA}
-        out.frame_id = decoded[0].header.frame_id
         out.put(time=cdr.seconds(sec, nanosec), log_time=log_time, **vectors)
-    return scan, imu, mag, results[0], results[1], truncated
+    if summary is not None:
+        channels = [c for c in (imu, mag) if c is not None]
+        notes += integrity.summary_notes(summary, channels, {c.id: len(messages.get(c.id, ())) for c in channels},
+                                         {}, None)
+    return scan, imu, mag, results[0], results[1], truncated, notes
 
 
 def _xyz(vectors) -> np.ndarray:
@@ -176,19 +235,22 @@ def _gc_paused():
 
 def _read_records(data: bytes, name: str, options, general: bool):
     scan = scan_file(data)
-    complete = scan.data_end        # a cut summary loses no samples
+    complete = scan.data_end is not None        # a cut summary loses no samples
+    summary = integrity.read_summary(data)
     try:
         if scan.loose_messages or general:
             raise NotFast("messages outside chunks" if scan.loose_messages else "general path asked for")
         walk_unindexed(data, scan)
         imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
         mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
-        imu_samples, mag_samples = read_fast(data, scan, imu, mag)
+        imu_samples, mag_samples, notes = _read_checked(data, scan, summary, imu, mag)
         truncated = None if complete else (
             f"the last record, at byte {scan.truncated_at}, is incomplete" if scan.truncated_at is not None
             else "no data end / footer")
     except NotFast:
-        scan, imu, mag, imu_samples, mag_samples, truncated = _read_general(data, name, options)
+        scan, imu, mag, imu_samples, mag_samples, truncated, notes = _read_general(data, name, options, summary)
+    for note in notes:
+        warnings.warn(f"{name}: {note}", stacklevel=4)
     if truncated and not len(imu_samples.get("time")):
         raise ImutoolError(f"truncated MCAP file ({truncated}) without a single complete chunk of IMU samples")
     if truncated:
@@ -196,6 +258,36 @@ def _read_records(data: bytes, name: str, options, general: bool):
                       f"chunk ({len(imu_samples.get('time'))} IMU samples); the rest of the file is lost",
                       stacklevel=4)
     return _recording(scan, imu, mag, imu_samples, mag_samples, name)
+
+
+def _read_checked(data: bytes, scan: Scan, summary, imu, mag) -> tuple[Samples, Samples, list]:
+    """The fast read, checked: when a chunk is corrupt, its records disagree with its message indexes, or
+    the Statistics count other numbers than were read, every chunk's records are read as the truth and
+    read again; returns the samples and the warnings (integrity.check)."""
+    channels = [c for c in (imu, mag) if c is not None]
+
+    def counted(samples):
+        return {c.id: len(s.get("time")) for c, s in zip(channels, samples)}
+
+    found = None
+    try:
+        samples = read_fast(data, scan, imu, mag)
+        said = (summary.channel_counts or {}) if summary is not None and not summary.problem else {}
+        if any(said.get(cid, count) != count for cid, count in counted(samples).items()):
+            raise Damaged(None)
+    except Damaged:
+        found = audit(data, scan)
+        try:
+            samples = read_fast(data, scan, imu, mag)
+        except Damaged:   # not expected: the indexes are the records now, the corrupt chunks left out
+            raise ImutoolError("the chunks cannot be read consistently (damaged file)") from None
+        if found.corrupt and not len(samples[0].get("time")):
+            raise ImutoolError(f"{found.corrupt[0][0]}, and no chunk with IMU samples is intact")
+    wanted = np.isin(scan.entries["channel"], [c.id for c in channels])
+    read = np.unique(scan.entries["chunk"][wanted])
+    notes = integrity.check(data, scan, summary, channels, counted(samples), found,
+                            int(scan.chunks["usize"][read].sum()))
+    return samples[0], samples[1], notes
 
 
 def _times(samples: Samples, what: str, name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -3,6 +3,7 @@ and metadata; chunks decompressed and verified; chunks without usable indexes wa
 
 from __future__ import annotations
 
+import collections
 import struct
 import threading
 from dataclasses import dataclass, field
@@ -17,6 +18,11 @@ try:
     from imutool.formats import _mcapfast
 except ImportError:   # not built: the Python scan
     _mcapfast = None
+
+class CorruptChunk(ImutoolError):
+    """A chunk whose records fail to decompress, have another length than its header says, or fail their
+    checksum."""
+
 
 @dataclass
 class Chunk:
@@ -46,7 +52,7 @@ class Scan:
     channels: dict = field(default_factory=dict)
     metadata: list = field(default_factory=list)
     loose_messages: bool = False
-    data_end: bool = False
+    data_end: int | None = None     # position of the DataEnd record
     truncated_at: int | None = None
     chunks: np.ndarray = field(default_factory=lambda: np.zeros(0, CHUNK_ROW))
     entries: np.ndarray = field(default_factory=lambda: np.zeros(0, ENTRY_ROW))
@@ -70,6 +76,7 @@ _RECORD_HEAD = struct.Struct("<BQ").unpack_from          # opcode, record length
 _INDEX_HEAD = struct.Struct("<HI").unpack_from           # message index: channel id, byte length of the pairs
 _CHUNK_HEAD = struct.Struct("<QII").unpack_from          # chunk at +16: uncompressed size, CRC, compression length
 _RECORDS_LENGTH = struct.Struct("<Q").unpack_from
+_U16 = struct.Struct("<H").unpack_from
 U8 = np.dtype("<u8")
 _CHUNK_ERRORS = {1: "its header runs past the record", 2: "records run past the record"}
 
@@ -101,8 +108,8 @@ def scan_python(data: bytes) -> tuple:
     """_mcapfast.scan in Python (see its description): the tables as arrays."""
     chunks, entries, compressions, records = [], [], [], []
     indexes = {}                       # channel -> its entry, for the last chunk
-    loose = data_end = False
-    truncated_at = error = None
+    loose = False
+    data_end = truncated_at = error = None
     pos, size = len(MAGIC), len(data)
     while pos < size:
         if pos + 9 > size:
@@ -143,7 +150,7 @@ def scan_python(data: bytes) -> tuple:
         elif opcode == OP_MESSAGE:
             loose = True
         elif opcode == OP_DATA_END:
-            data_end = True
+            data_end = pos
         elif opcode == OP_FOOTER:
             break
         pos = end
@@ -171,7 +178,8 @@ def zstd_context():
 
 
 def decompress(data: bytes, chunk: Chunk) -> bytes:
-    """A chunk's records, verified: by the zstd frame checksum when it has one (ours), else by its CRC-32."""
+    """A chunk's records, verified: by the zstd frame checksum when it has one (ours: it covers the same
+    bytes, and verifying it costs nothing extra), else by its CRC-32 (when not 0)."""
     import zlib
     raw = memoryview(data)[chunk.data]
     verified = False
@@ -190,33 +198,43 @@ def decompress(data: bytes, chunk: Chunk) -> bytes:
     except ImutoolError:
         raise
     except Exception as exc:  # zstandard.ZstdError, RuntimeError from lz4: a damaged chunk
-        raise ImutoolError(f"chunk at byte {chunk.position} is corrupt ({exc})") from None
+        raise CorruptChunk(f"chunk at byte {chunk.position} is corrupt ({exc})") from None
     if len(records) != chunk.uncompressed_size:
-        raise ImutoolError(f"chunk at byte {chunk.position} is corrupt ({len(records)} bytes after "
+        raise CorruptChunk(f"chunk at byte {chunk.position} is corrupt ({len(records)} bytes after "
                            f"decompression, its header says {chunk.uncompressed_size})")
     if not verified and chunk.crc and zlib.crc32(records) != chunk.crc:
-        raise ImutoolError(f"chunk at byte {chunk.position} is corrupt (CRC mismatch)")
+        raise CorruptChunk(f"chunk at byte {chunk.position} is corrupt (CRC mismatch)")
     return records
+
+
+def walk_records(records: bytes) -> tuple[dict, list, int | None]:
+    """Walk a chunk's records (as _mcapfast.decode_chunks checks them): the offsets of its Message records
+    by channel, its Schema and Channel records as (opcode, body start, end), and the offset of a record
+    that runs past the chunk's end (None: every record is whole); the walk stops there."""
+    pos, size, found, definitions = 0, len(records), {}, []
+    while pos < size:
+        if size - pos < 9:
+            return found, definitions, pos
+        opcode, length = _RECORD_HEAD(records, pos)
+        if length > size - pos - 9:
+            return found, definitions, pos
+        if opcode == OP_MESSAGE and length >= 2:
+            found.setdefault(_U16(records, pos + 9)[0], []).append(pos)
+        elif opcode in (OP_SCHEMA, OP_CHANNEL):
+            definitions.append((opcode, pos + 9, pos + 9 + length))
+        pos += 9 + length
+    return found, definitions, None
 
 
 def _walk_chunk(records: bytes, chunk: Chunk, scan: Scan) -> dict:
     """The message record offsets by channel of a chunk without (usable) message indexes, found by walking
     its records; learns its schemas and channels."""
-    pos, size, found = 0, len(records), {}
-    while pos + 9 <= size:
-        opcode, length = struct.unpack_from("<BQ", records, pos)
-        end = pos + 9 + length
-        if end > size:
-            raise ImutoolError(f"chunk at byte {chunk.position} is malformed (a record runs past its end)")
-        if opcode == OP_MESSAGE:
-            found.setdefault(struct.unpack_from("<H", records, pos + 9)[0], []).append(pos)
-        elif opcode == OP_SCHEMA:
-            schema = parse_record(opcode, records[pos + 9:end], chunk.position)
-            scan.schemas[schema.id] = schema
-        elif opcode == OP_CHANNEL:
-            channel = parse_record(opcode, records[pos + 9:end], chunk.position)
-            scan.channels[channel.id] = channel
-        pos = end
+    found, definitions, broken = walk_records(records)
+    if broken is not None:
+        raise ImutoolError(f"chunk at byte {chunk.position} is malformed (a record runs past its end)")
+    for opcode, body, end in definitions:
+        record = parse_record(opcode, records[body:end], chunk.position)
+        (scan.schemas if opcode == OP_SCHEMA else scan.channels)[record.id] = record
     return found
 
 
@@ -242,6 +260,56 @@ def walk_unindexed(data: bytes, scan: Scan) -> None:
             found[k] = _walk_chunk(scan.walked[k], chunk, scan)
     if found:
         _replace_entries(scan, found)
+
+
+@dataclass
+class Audit:
+    """Every chunk's records against its message indexes, per channel id: messages the indexes list and
+    the records hold (in the chunks that could be read), records no index lists, index entries that are
+    not a record of their channel (or list one twice); the chunks skipped as corrupt (what is wrong,
+    messages their indexes list) and those whose records stop at a broken one (position, its offset)."""
+    listed: collections.Counter = field(default_factory=collections.Counter)
+    held: collections.Counter = field(default_factory=collections.Counter)
+    not_listed: collections.Counter = field(default_factory=collections.Counter)
+    misplaced: collections.Counter = field(default_factory=collections.Counter)
+    corrupt: list = field(default_factory=list)
+    broken: list = field(default_factory=list)
+
+
+def audit(data: bytes, scan: Scan) -> Audit:
+    """Read every chunk's records as the truth: the entries become the messages the records hold, a
+    chunk that fails to decompress or its checksum is dropped (no entries); returns what disagreed."""
+    result, found = Audit(), {}
+    for k in range(len(scan.chunks)):
+        first, count = int(scan.chunks["first"][k]), int(scan.chunks["count"][k])
+        listed = {int(scan.entries["channel"][e]): scan.offsets(data, e) for e in range(first, first + count)}
+        chunk = scan.chunk(k)
+        records = scan.walked.get(k)
+        if records is None:
+            try:
+                records = decompress(data, chunk)
+            except CorruptChunk as exc:
+                result.corrupt.append((str(exc), collections.Counter(
+                    {cid: len(offsets) for cid, offsets in listed.items()})))
+                found[k] = {}
+                continue
+        held, definitions, broken = walk_records(records)
+        for opcode, body, end in definitions:
+            record = parse_record(opcode, records[body:end], chunk.position)
+            (scan.schemas if opcode == OP_SCHEMA else scan.channels)[record.id] = record
+        if broken is not None:
+            result.broken.append((chunk.position, broken))
+        for cid in set(listed) | set(held):
+            offsets, positions = listed.get(cid, np.zeros(0, U8)), np.array(held.get(cid, []), dtype=U8)
+            matched = int(np.isin(np.unique(offsets), positions).sum())
+            result.listed[cid] += len(offsets)
+            result.held[cid] += len(positions)
+            result.not_listed[cid] += len(positions) - matched
+            result.misplaced[cid] += len(offsets) - matched
+        found[k] = held
+    if found:
+        _replace_entries(scan, found)
+    return result
 
 
 def _replace_entries(scan: Scan, found: dict) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import struct
 import sys
+import zlib
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
@@ -41,14 +42,20 @@ class _Container:
         self._pending_bytes = 0
         self._counts: dict[int, int] = {}
         self._time_range = None
-        stream.write(MAGIC)
+        self._crc = 0                  # CRC-32 of the data section written so far (magic included)
+        self._put(MAGIC)
         self._write(Header(profile="ros2", library=f"imutool/{__version__}"))
+
+    def _put(self, data: bytes) -> None:
+        """Write bytes of the data section."""
+        self._crc = zlib.crc32(data, self._crc)
+        self._stream.write(data)
 
     def _write(self, record) -> tuple[int, int]:
         record.write(self._builder)
         data = self._builder.end()
         offset = self._stream.tell()
-        self._stream.write(data)
+        self._put(data)
         return offset, len(data)
 
     def add_schema(self, name: str) -> int:
@@ -137,8 +144,6 @@ class _Container:
         self._pending_bytes = sum(parts[0][1].nbytes for parts in self._pending.values())
 
     def _write_chunk(self, data: np.ndarray, times, offsets, label, ids) -> None:
-        import zlib
-
         from mcap.records import ChunkIndex
         raw = data.tobytes()
         compressed = self._compressor.compress(raw)
@@ -146,8 +151,8 @@ class _Container:
         content = struct.pack("<QQQI", start, end, len(raw), zlib.crc32(raw)) + struct.pack("<I", 4) + b"zstd"
         content += struct.pack("<Q", len(compressed))
         chunk_offset = self._stream.tell()
-        self._stream.write(struct.pack("<BQ", OP_CHUNK, len(content) + len(compressed)) + content)
-        self._stream.write(compressed)
+        self._put(struct.pack("<BQ", OP_CHUNK, len(content) + len(compressed)) + content)
+        self._put(compressed)
         index_start = self._stream.tell()
         index_offsets, parts = {}, []
         for k in np.unique(label):
@@ -155,7 +160,7 @@ class _Container:
             pairs = np.column_stack([times[where], offsets[where].astype(np.uint64)]).astype("<u8").tobytes()
             index_offsets[ids[k]] = index_start + sum(map(len, parts))
             parts.append(struct.pack("<BQHI", OP_MESSAGE_INDEX, 6 + len(pairs), ids[k], len(pairs)) + pairs)
-        self._stream.write(b"".join(parts))
+        self._put(b"".join(parts))
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset,
             chunk_length=9 + len(content) + len(compressed), message_index_offsets=index_offsets,
@@ -171,12 +176,10 @@ class _Container:
 
     def finish(self) -> None:
         """Write the queued messages, data end, summary (schemas, channels, statistics, indexes), footer."""
-        import zlib
-
         from mcap.data_stream import RecordBuilder
         from mcap.records import DataEnd, Statistics, SummaryOffset
         self._emit(final=True)
-        self._write(DataEnd(data_section_crc=0))
+        self._write(DataEnd(data_section_crc=self._crc))
         summary_start = self._stream.tell()
         builder, offsets = RecordBuilder(), []
         start, end = self._time_range or (0, 0)

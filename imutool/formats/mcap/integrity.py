@@ -1,0 +1,143 @@
+"""What an MCAP file says about itself, against what its records hold: the Statistics message counts and
+the chunk index of the summary, the data section CRC (DataEnd) and the summary CRC (Footer). Each
+disagreement becomes one warning with the numbers; the records are the truth (docs/mcap.md, "Damaged
+files")."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass
+
+from imutool.formats.mcap.scan import Audit, Scan
+from imutool.formats.mcap.wire import MAGIC, OP_FOOTER
+
+_OP_CHUNK_INDEX, _OP_STATISTICS = 0x08, 0x0B
+_FOOTER = struct.Struct("<BQQQI")          # opcode, length 20, summary start, summary offset start, CRC
+_RECORD_HEAD = struct.Struct("<BQ").unpack_from
+_COUNT = struct.Struct("<HQ").unpack_from  # an entry of Statistics.channel_message_counts
+_U32, _U64 = struct.Struct("<I").unpack_from, struct.Struct("<Q").unpack_from
+
+
+@dataclass
+class Summary:
+    """The summary's Statistics (per channel id; None without a Statistics record) and the chunk index
+    (the byte position of each Chunk record it lists; None without one); ``problem`` when the summary
+    could not be trusted (then nothing else is set)."""
+    channel_counts: dict | None = None
+    chunk_positions: list | None = None
+    problem: str | None = None
+
+
+def read_summary(data) -> Summary | None:
+    """The summary section named by the Footer; None when the file has no Footer or no summary."""
+    size = len(data)
+    at = size - len(MAGIC) - _FOOTER.size
+    if at < len(MAGIC) or data[size - len(MAGIC):] != MAGIC or data[at] != OP_FOOTER:
+        return None
+    _, length, start, _, crc = _FOOTER.unpack_from(data, at)
+    if length != 20 or start == 0:
+        return None
+    if not len(MAGIC) <= start <= at:
+        return Summary(problem=f"the Footer points at byte {start}, outside the file")
+    if crc and zlib.crc32(memoryview(data)[start:at + _FOOTER.size - 4]) != crc:
+        return Summary(problem="the summary section fails its CRC")
+    summary = Summary()
+    try:
+        _read_summary_records(data, start, at, summary)
+    except (struct.error, ValueError) as exc:
+        return Summary(problem=f"the summary section is malformed ({exc})")
+    return summary
+
+
+def _read_summary_records(data, pos: int, end: int, summary: Summary) -> None:
+    while pos < end:
+        opcode, length = _RECORD_HEAD(data, pos)
+        body = pos + 9
+        if length > end - body:
+            raise ValueError(f"a record at byte {pos} runs past the summary")
+        if opcode == _OP_STATISTICS:
+            counts, (map_length,) = {}, _U32(data, body + 42)
+            if 46 + map_length > length:
+                raise ValueError("Statistics channel counts run past the record")
+            for entry in range(body + 46, body + 46 + map_length - 9, 10):
+                channel, count = _COUNT(data, entry)
+                counts[channel] = count
+            summary.channel_counts = counts
+        elif opcode == _OP_CHUNK_INDEX:
+            summary.chunk_positions = summary.chunk_positions or []
+            summary.chunk_positions.append(_U64(data, body + 16)[0])
+        pos = body + length
+
+
+def check(data, scan: Scan, summary: Summary | None, channels: list, counts: dict, audit: Audit | None,
+          chunk_bytes: int) -> list[str]:
+    """The warnings (without the file name) about ``data``, read into ``counts`` (channel id -> messages
+    read) of ``channels`` (the channels read); ``audit`` when every chunk's records were read;
+    ``chunk_bytes``: the decompressed bytes of the chunks read (the data section CRC is checked when the
+    data section is not larger: then the CRC, ~2 GB/s, costs less than the decompression and decode)."""
+    notes = []
+    skipped = {}
+    if audit is not None:
+        for problem, listed in audit.corrupt:
+            lost = ", ".join(f"{listed[c.id]} {c.topic}" for c in channels if listed[c.id])
+            notes.append(f"{problem}: skipped it" + (f" and the messages its index lists ({lost})" if lost else ""))
+            for c in channels:
+                skipped[c.id] = skipped.get(c.id, 0) + listed[c.id]
+        for position, offset in audit.broken:
+            notes.append(f"chunk at byte {position} is malformed (a record at offset {offset} runs past its end): "
+                         "read the records before it")
+        for c in channels:
+            if audit.not_listed[c.id] or audit.misplaced[c.id]:
+                notes.append(f"the message indexes of {c.topic} disagree with the chunk records: they list "
+                             f"{audit.listed[c.id]} messages, the records hold {audit.held[c.id]} "
+                             f"({audit.not_listed[c.id]} not listed, {audit.misplaced[c.id]} listed twice or not a "
+                             f"{c.topic} message); read the records")
+    crc_note = _data_section_crc(data, scan, chunk_bytes)
+    if crc_note:
+        notes.insert(0, crc_note + ("" if notes else "; every chunk read passed its own checksum"))
+    if summary is not None:
+        notes += summary_notes(summary, channels, counts, skipped, scan)
+    return notes
+
+
+def summary_notes(summary: Summary, channels: list, counts: dict, skipped: dict, scan: Scan | None) -> list[str]:
+    """The warnings where the summary's counts disagree with what was read (``skipped``: messages known to
+    be lost in corrupt chunks, already said)."""
+    if summary.problem:
+        return [f"{summary.problem}: its message counts and chunk index were not checked"]
+    notes = []
+    for c in channels:
+        said = (summary.channel_counts or {}).get(c.id)
+        held = counts[c.id]
+        if said is not None and said != held + skipped.get(c.id, 0):
+            more = f"{said - held} missing" if said > held else f"{held - said} more than it counts"
+            notes.append(f"the Statistics record counts {said} {c.topic} messages, the chunk records hold {held} "
+                         f"({more})")
+    if scan is not None and summary.chunk_positions is not None:
+        listed, held = len(summary.chunk_positions), len(scan.chunks)
+        stray = len(set(summary.chunk_positions) - set(scan.chunks["position"].tolist()))
+        if listed > held:
+            notes.append(f"the chunk index lists {listed} chunks, the data section holds {held} "
+                         f"({listed - held} missing)")
+        elif listed < held:
+            notes.append(f"the chunk index lists {listed} of the {held} chunks in the data section (read all {held})")
+        elif stray:
+            notes.append(f"{stray} of the chunk index's {listed} entries point where no chunk starts "
+                         f"(read the {held} chunks the data section holds)")
+    return notes
+
+
+def _data_section_crc(data, scan: Scan, chunk_bytes: int) -> str | None:
+    """A warning when the DataEnd record's CRC (of every byte before it, as the MCAP spec says) does not
+    match; None when it matches, is 0 (not written), or is not checked (too costly: see :func:`check`)."""
+    at = scan.data_end
+    if at is None or len(data) < at + 13 or _U64(data, at + 1)[0] < 4:
+        return None
+    (expected,) = _U32(data, at + 9)
+    if not expected or chunk_bytes < at:
+        return None
+    actual = zlib.crc32(memoryview(data)[:at])
+    if actual == expected:
+        return None
+    return f"the data section fails its CRC (DataEnd says {expected:08x}, the bytes give {actual:08x}): the file is damaged"
