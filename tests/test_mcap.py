@@ -272,6 +272,27 @@ def test_write_orientation_for_foxglove(tmp_path):
     assert metadata[0].metadata["earth_frame"] == "enu" and metadata[0].metadata["source_frame"] == "ned"
 
 
+def test_fuse_to_mcap_carries_the_input_imu_data_as_rep145_says(tmp_path):
+    """`imutool fuse in.mcap -o out.mcap`: /imu/data is the input's /imu/data_raw with a quaternion (REP-145),
+    decoded by mcap_ros2 on both sides; the quaternion is the CSV output's, rotated NED -> ENU by scipy."""
+    source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    mcapfmt.write(make_recording(n=600), source)
+    run_imutool("fuse", source, "-o", out, check=True)
+    csv = np.loadtxt(io.BytesIO(run_imutool("fuse", source, check=True).stdout), delimiter=",", skiprows=1)
+    raw, fused = decoded(source)[0]["/imu/data_raw"], decoded(out)[0]["/imu/data"]
+    assert len(raw) == len(fused) == len(csv) == 600
+    enu = Rotation.from_matrix([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]]) * Rotation.from_quat(csv[:, [2, 3, 4, 1]])
+    for (_, _, _, before), (_, _, _, after), expected in zip(raw, fused, enu):
+        assert stamp_s(after) == stamp_s(before) and after.header.frame_id == before.header.frame_id
+        assert xyz(after.angular_velocity) == xyz(before.angular_velocity)
+        assert xyz(after.linear_acceleration) == xyz(before.linear_acceleration)
+        assert list(after.angular_velocity_covariance) == list(before.angular_velocity_covariance)
+        assert list(after.linear_acceleration_covariance) == list(before.linear_acceleration_covariance)
+        assert before.orientation_covariance[0] == -1 and list(after.orientation_covariance) == [0.0] * 9
+        q = after.orientation
+        assert Rotation.from_quat([q.x, q.y, q.z, q.w]).approx_equal(expected, atol=1e-6)
+
+
 # ------------------------------------------------------------------------------------- foreign bags
 
 

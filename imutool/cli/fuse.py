@@ -164,7 +164,7 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
         ori = run.orientation
         # the filter runs in a thread while the rows it has finished are written
         formats.save_orientation(ori, dest, ready=_followed(run.in_background(), source, stage, len(ori)),
-                                 **({"format": out_format} if out_format else {}))
+                                 recording=recording, **({"format": out_format} if out_format else {}))
     finally:
         if hasattr(stage, "done"):
             stage.done()

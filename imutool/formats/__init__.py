@@ -107,17 +107,19 @@ def open_writer(path, meta: dict | None = None, format: str | None = None, tempe
 
 
 def save_orientation(orientation, path, ready=None, **kwargs) -> None:
-    """Write an orientation series: orientation CSV (DESIGN §4) or MCAP (/imu/data + /tf).
+    """Write an orientation series: orientation CSV (DESIGN §4) or MCAP (/imu/data + /tf; ``recording=``
+    the IMU samples it was fused from, for /imu/data's angular velocity and linear acceleration).
 
     ``ready``: while ``orientation`` is still being computed, an iterator of the number of its leading rows
     that are final (``fusion.Run``): CSV is written as the rows come, MCAP once they are all there."""
     kind = kwargs.pop("format", None) or (format_of(path) if str(path) != "-" else "csv")
+    recording = kwargs.pop("recording", None)     # MCAP's /imu/data carries its acc and gyr (REP-145)
     if kind == "csv":
         _module(kind).write_orientation(orientation, path, ready=ready, **kwargs)
         return
     for _ in ready or ():
         pass
-    _module(kind).write_orientation(orientation, path, **kwargs)
+    _module(kind).write_orientation(orientation, path, recording=recording, **kwargs)
 
 
 def load_orientation(path):

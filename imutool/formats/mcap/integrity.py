@@ -6,6 +6,7 @@ files")."""
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
 from dataclasses import dataclass
 
@@ -23,14 +24,17 @@ _U32, _U64 = struct.Struct("<I").unpack_from, struct.Struct("<Q").unpack_from
 class Summary:
     """The summary's Statistics (per channel id; None without a Statistics record) and the chunk index
     (the byte position of each Chunk record it lists; None without one); ``problem`` when the summary
-    could not be trusted (then nothing else is set)."""
+    could not be trusted (then nothing else is set); ``moved`` when it is not where the Footer says."""
     channel_counts: dict | None = None
     chunk_positions: list | None = None
     problem: str | None = None
+    moved: str | None = None
 
 
-def read_summary(data) -> Summary | None:
-    """The summary section named by the Footer; None when the file has no Footer or no summary."""
+def read_summary(data, data_end: int | None) -> Summary | None:
+    """The summary section named by the Footer, or, when that is not where the data section ends (bytes
+    were cut out of or added to the file), the one right after the DataEnd record at ``data_end``; None
+    when the file has no Footer or no summary."""
     size = len(data)
     at = size - len(MAGIC) - _FOOTER.size
     if at < len(MAGIC) or data[size - len(MAGIC):] != MAGIC or data[at] != OP_FOOTER:
@@ -38,11 +42,16 @@ def read_summary(data) -> Summary | None:
     _, length, start, _, crc = _FOOTER.unpack_from(data, at)
     if length != 20 or start == 0:
         return None
+    summary = Summary()
+    after = data_end + 9 + _U64(data, data_end + 1)[0] if data_end is not None else start
+    if start != after and len(MAGIC) <= after <= at:
+        summary.moved = (f"the Footer says the summary begins at byte {start}, it begins at byte {after} (after "
+                         f"the DataEnd record): {abs(start - after)} bytes were {'cut out' if start > after else 'added'}")
+        start = after
     if not len(MAGIC) <= start <= at:
         return Summary(problem=f"the Footer points at byte {start}, outside the file")
     if crc and zlib.crc32(memoryview(data)[start:at + _FOOTER.size - 4]) != crc:
         return Summary(problem="the summary section fails its CRC")
-    summary = Summary()
     try:
         _read_summary_records(data, start, at, summary)
     except (struct.error, ValueError) as exc:
@@ -70,12 +79,10 @@ def _read_summary_records(data, pos: int, end: int, summary: Summary) -> None:
         pos = body + length
 
 
-def check(data, scan: Scan, summary: Summary | None, channels: list, counts: dict, audit: Audit | None,
-          chunk_bytes: int) -> list[str]:
-    """The warnings (without the file name) about ``data``, read into ``counts`` (channel id -> messages
-    read) of ``channels`` (the channels read); ``audit`` when every chunk's records were read;
-    ``chunk_bytes``: the decompressed bytes of the chunks read (the data section CRC is checked when the
-    data section is not larger: then the CRC, ~2 GB/s, costs less than the decompression and decode)."""
+def check(scan: Scan, summary: Summary | None, channels: list, counts: dict, audit: Audit | None,
+          crc: DataSectionCrc) -> list[str]:
+    """The warnings (without the file name) about a file read into ``counts`` (channel id -> messages
+    read) of ``channels`` (the channels read); ``audit`` when every chunk's records were read."""
     notes = []
     skipped = {}
     if audit is not None:
@@ -93,7 +100,7 @@ def check(data, scan: Scan, summary: Summary | None, channels: list, counts: dic
                              f"{audit.listed[c.id]} messages, the records hold {audit.held[c.id]} "
                              f"({audit.not_listed[c.id]} not listed, {audit.misplaced[c.id]} listed twice or not a "
                              f"{c.topic} message); read the records")
-    crc_note = _data_section_crc(data, scan, chunk_bytes)
+    crc_note = crc.note()
     if crc_note:
         notes.insert(0, crc_note + ("" if notes else "; every chunk read passed its own checksum"))
     if summary is not None:
@@ -106,7 +113,7 @@ def summary_notes(summary: Summary, channels: list, counts: dict, skipped: dict,
     be lost in corrupt chunks, already said)."""
     if summary.problem:
         return [f"{summary.problem}: its message counts and chunk index were not checked"]
-    notes = []
+    notes = [summary.moved] if summary.moved else []
     for c in channels:
         said = (summary.channel_counts or {}).get(c.id)
         held = counts[c.id]
@@ -128,16 +135,31 @@ def summary_notes(summary: Summary, channels: list, counts: dict, skipped: dict,
     return notes
 
 
-def _data_section_crc(data, scan: Scan, chunk_bytes: int) -> str | None:
-    """A warning when the DataEnd record's CRC (of every byte before it, as the MCAP spec says) does not
-    match; None when it matches, is 0 (not written), or is not checked (too costly: see :func:`check`)."""
-    at = scan.data_end
-    if at is None or len(data) < at + 13 or _U64(data, at + 1)[0] < 4:
-        return None
-    (expected,) = _U32(data, at + 9)
-    if not expected or chunk_bytes < at:
-        return None
-    actual = zlib.crc32(memoryview(data)[:at])
-    if actual == expected:
-        return None
-    return f"the data section fails its CRC (DataEnd says {expected:08x}, the bytes give {actual:08x}): the file is damaged"
+class DataSectionCrc:
+    """The check of the DataEnd record's CRC (of every byte before it, as the MCAP spec says), computed
+    in a thread of its own while the chunks are decoded (zlib releases the GIL). Not computed when the
+    CRC is 0 (not written) or costly: when the data section is larger than ``chunk_bytes``, the
+    decompressed bytes of the chunks to read (a bag of camera images read for its IMU)."""
+
+    def __init__(self, data, scan: Scan, chunk_bytes: int):
+        self.expected = self.actual = None
+        at = scan.data_end
+        if at is None or len(data) < at + 13 or _U64(data, at + 1)[0] < 4 or chunk_bytes < at:
+            return
+        self.expected = _U32(data, at + 9)[0] or None
+        if self.expected is not None:
+            self._thread = threading.Thread(target=self._compute, args=(memoryview(data)[:at],), daemon=True)
+            self._thread.start()
+
+    def _compute(self, section) -> None:
+        self.actual = zlib.crc32(section)
+
+    def note(self) -> str | None:
+        """The warning when the CRC does not match (None: it matches or was not checked)."""
+        if self.expected is None:
+            return None
+        self._thread.join()
+        if self.actual == self.expected:
+            return None
+        return (f"the data section fails its CRC (DataEnd says {self.expected:08x}, the bytes give "
+                f"{self.actual:08x}): the file is damaged")

@@ -206,8 +206,9 @@ def read(source, options=None):
     data, name = read_source(source)
     try:
         return read_bytes(data, name, options)
-    except ImutoolError as exc:
-        raise ImutoolError(f"{name}: {exc}") from None
+    except ImutoolError as exc:      # the same error (UnsupportedEncoding keeps its class), named
+        exc.args = (f"{name}: {exc}",)
+        raise exc from None
 
 
 def read_bytes(data: bytes, name: str, options, general: bool = False):
@@ -236,7 +237,7 @@ def _gc_paused():
 def _read_records(data: bytes, name: str, options, general: bool):
     scan = scan_file(data)
     complete = scan.data_end is not None        # a cut summary loses no samples
-    summary = integrity.read_summary(data)
+    summary = integrity.read_summary(data, scan.data_end)
     try:
         if scan.loose_messages or general:
             raise NotFast("messages outside chunks" if scan.loose_messages else "general path asked for")
@@ -269,6 +270,8 @@ def _read_checked(data: bytes, scan: Scan, summary, imu, mag) -> tuple[Samples, 
     def counted(samples):
         return {c.id: len(s.get("time")) for c, s in zip(channels, samples)}
 
+    wanted = np.isin(scan.entries["channel"], [c.id for c in channels])
+    crc = integrity.DataSectionCrc(data, scan, int(scan.chunks["usize"][np.unique(scan.entries["chunk"][wanted])].sum()))
     found = None
     try:
         samples = read_fast(data, scan, imu, mag)
@@ -283,11 +286,7 @@ def _read_checked(data: bytes, scan: Scan, summary, imu, mag) -> tuple[Samples, 
             raise ImutoolError("the chunks cannot be read consistently (damaged file)") from None
         if found.corrupt and not len(samples[0].get("time")):
             raise ImutoolError(f"{found.corrupt[0][0]}, and no chunk with IMU samples is intact")
-    wanted = np.isin(scan.entries["channel"], [c.id for c in channels])
-    read = np.unique(scan.entries["chunk"][wanted])
-    notes = integrity.check(data, scan, summary, channels, counted(samples), found,
-                            int(scan.chunks["usize"][read].sum()))
-    return samples[0], samples[1], notes
+    return samples[0], samples[1], integrity.check(scan, summary, channels, counted(samples), found, crc)
 
 
 def _times(samples: Samples, what: str, name: str) -> tuple[np.ndarray, np.ndarray]:

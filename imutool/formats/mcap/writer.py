@@ -378,13 +378,18 @@ class RecordingWriter:
         self.close()
 
 
-def write_orientation(orientation, dest) -> None:
+def write_orientation(orientation, dest, recording=None) -> None:
     """Write ``/imu/data`` (sensor_msgs/msg/Imu with orientation) and ``/tf`` (world → imu_link).
 
     ROS uses ENU world frames (REP-103), so an orientation in NED (or NWU) is re-expressed in ENU first;
-    the metadata record says so (``frame`` and ``earth_frame``: enu, ``source_frame``). Angular velocity and linear
-    acceleration are marked "no estimate" (covariance[0] = -1).
+    the metadata record says so (``frame`` and ``earth_frame``: enu, ``source_frame``). ``recording``: the
+    IMU samples the orientation was fused from (the same times): /imu/data then carries their angular
+    velocity (rad/s) and linear acceleration (m/s², sensor frame), as REP-145 describes it (imu/data_raw
+    with a quaternion), covariances unknown (0) as in imutool's /imu/data_raw; without it they are marked
+    "no estimate" (covariance[0] = -1).
     """
+    if recording is not None and not np.array_equal(recording.time, orientation.time):
+        raise ImutoolError("MCAP: the recording's IMU samples are not at the orientation's times")
     enu = orientation.in_frame("enu") if orientation.frame != "enu" else orientation
     xyzw = enu.quat[:, [1, 2, 3, 0]]
     with atomic_output(dest, "wb") as stream:
@@ -395,7 +400,7 @@ def write_orientation(orientation, dest) -> None:
             {**orientation.meta, "frame": "enu", "earth_frame": "enu", "source_frame": orientation.frame}))
         for i0 in range(0, len(enu.time), _BLOCK):
             part = slice(i0, i0 + _BLOCK)
-            container.add_messages(imu, _imu_records(enu.time[part], None, None, orientation=xyzw[part]), emit=False)
+            acc, gyr = (recording.acc[part], recording.gyr[part]) if recording is not None else (None, None)
+            container.add_messages(imu, _imu_records(enu.time[part], acc, gyr, orientation=xyzw[part]), emit=False)
             container.add_messages(tf, _tf_records(enu.time[part], xyzw[part]))
         container.finish()
-
