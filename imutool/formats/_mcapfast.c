@@ -467,8 +467,9 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
         }
         for (Py_ssize_t s = 0; s < nslots; s++)
             listed[s].offs = NULL, listed[s].n = listed[s].next = 0;
-        /* first the layouts this chunk fixes (the GIL held), then every message (the GIL released) */
-        for (int64_t e = chunk[C_FIRST]; !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
+        /* the entries checked; the records walked against the indexes (the GIL released); the layouts this
+         * chunk fixes (the GIL held); then every message (the GIL released) */
+        for (int64_t e = chunk[C_FIRST]; !failed && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
             const int64_t *row = entry + e * ENTRY_COLUMNS;
             if (row[E_SLOT] < 0 || row[E_COUNT] <= 0)
                 continue;
@@ -482,13 +483,22 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
             }
             listed[row[E_SLOT]].offs = (const unsigned char *)source->buf + row[E_AT];
             listed[row[E_SLOT]].n = row[E_COUNT];
-            if (!slot->fixed)
-                reason = fix_layout(slot, records.buf, (uint64_t)records.len,
-                                    u64((const unsigned char *)source->buf + row[E_AT] + 8), &failed);
+        }
+        if (!failed) {
+            Py_BEGIN_ALLOW_THREADS
+            agrees = index_agrees(records.buf, (uint64_t)records.len, channels, listed, nslots);
+            Py_END_ALLOW_THREADS
+        }
+        for (int64_t e = chunk[C_FIRST]; agrees && !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
+            const int64_t *row = entry + e * ENTRY_COLUMNS;
+            if (row[E_SLOT] < 0 || row[E_COUNT] <= 0 || slots[row[E_SLOT]].fixed)
+                continue;
+            Slot *slot = &slots[row[E_SLOT]];
+            const Py_buffer *source = row[E_SOURCE] == 1 ? &extra : &data;
+            reason = fix_layout(slot, records.buf, (uint64_t)records.len,
+                                u64((const unsigned char *)source->buf + row[E_AT] + 8), &failed);
         }
         Py_BEGIN_ALLOW_THREADS
-        if (!failed && !reason)
-            agrees = index_agrees(records.buf, (uint64_t)records.len, channels, listed, nslots);
         for (int64_t e = chunk[C_FIRST]; agrees && !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
             const int64_t *row = entry + e * ENTRY_COLUMNS;
             if (row[E_SLOT] < 0 || row[E_COUNT] <= 0)

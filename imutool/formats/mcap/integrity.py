@@ -154,12 +154,15 @@ class DataSectionCrc:
     def _compute(self, section) -> None:
         self.actual = zlib.crc32(section)
 
+    def wait(self) -> None:
+        """Wait for the CRC (the caller must, before the data goes away)."""
+        if self.expected is not None:
+            self._thread.join()
+
     def note(self) -> str | None:
         """The warning when the CRC does not match (None: it matches or was not checked)."""
-        if self.expected is None:
-            return None
-        self._thread.join()
-        if self.actual == self.expected:
+        self.wait()
+        if self.expected is None or self.actual == self.expected:
             return None
         return (f"the data section fails its CRC (DataEnd says {self.expected:08x}, the bytes give "
                 f"{self.actual:08x}): the file is damaged")

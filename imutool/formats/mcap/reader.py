@@ -272,21 +272,31 @@ def _read_checked(data: bytes, scan: Scan, summary, imu, mag) -> tuple[Samples, 
 
     wanted = np.isin(scan.entries["channel"], [c.id for c in channels])
     crc = integrity.DataSectionCrc(data, scan, int(scan.chunks["usize"][np.unique(scan.entries["chunk"][wanted])].sum()))
-    found = None
+    try:
+        samples, found = _read_audited(data, scan, summary, imu, mag, counted)
+    finally:
+        crc.wait()      # also on an error: the thread reads ``data`` (a memory-mapped file)
+    return samples[0], samples[1], integrity.check(scan, summary, channels, counted(samples), found, crc)
+
+
+def _read_audited(data: bytes, scan: Scan, summary, imu, mag, counted) -> tuple:
+    """read_fast, then (on a Damaged chunk, or other counts than the Statistics say) scan.audit and
+    read_fast again: the samples and the audit (None when there was none)."""
     try:
         samples = read_fast(data, scan, imu, mag)
         said = (summary.channel_counts or {}) if summary is not None and not summary.problem else {}
-        if any(said.get(cid, count) != count for cid, count in counted(samples).items()):
-            raise Damaged(None)
+        if all(said.get(cid, count) == count for cid, count in counted(samples).items()):
+            return samples, None
     except Damaged:
-        found = audit(data, scan)
-        try:
-            samples = read_fast(data, scan, imu, mag)
-        except Damaged:   # not expected: the indexes are the records now, the corrupt chunks left out
-            raise ImutoolError("the chunks cannot be read consistently (damaged file)") from None
-        if found.corrupt and not len(samples[0].get("time")):
-            raise ImutoolError(f"{found.corrupt[0][0]}, and no chunk with IMU samples is intact")
-    return samples[0], samples[1], integrity.check(scan, summary, channels, counted(samples), found, crc)
+        pass
+    found = audit(data, scan)
+    try:
+        samples = read_fast(data, scan, imu, mag)
+    except Damaged:   # not expected: the indexes are the records now, the corrupt chunks left out
+        raise ImutoolError("the chunks cannot be read consistently (damaged file)") from None
+    if found.corrupt and not len(samples[0].get("time")):
+        raise ImutoolError(f"{found.corrupt[0][0]}, and no chunk with IMU samples is intact")
+    return samples, found
 
 
 def _times(samples: Samples, what: str, name: str) -> tuple[np.ndarray, np.ndarray]:
