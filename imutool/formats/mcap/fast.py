@@ -223,8 +223,9 @@ def _decode_group_numpy(data: bytes, scan: Scan, numbers: np.ndarray, wanted: li
     walked (in Python) and checked against the indexes, decoded by _decode_fast (the stamps are not looked
     at: None)."""
     chunks = scan.chunks[numbers]
-    usizes, firsts, counts = (chunks[name].tolist() for name in ("usize", "first", "count"))
-    size = sum(usizes)
+    firsts, counts = (chunks[name].tolist() for name in ("first", "count"))
+    fetched = [fetch(k) for k in numbers.tolist()]      # verified: their lengths are their headers' sizes
+    size = sum(map(len, fetched))
     buffer = getattr(_THREAD, "buffer", None)
     if buffer is None or len(buffer) < size:
         buffer = _THREAD.buffer = np.empty(max(size, GROUP_BYTES), dtype=np.uint8)
@@ -232,8 +233,8 @@ def _decode_group_numpy(data: bytes, scan: Scan, numbers: np.ndarray, wanted: li
     span = scan.entries[lo:firsts[-1] + counts[-1]]
     slots, rows, sources, ats, lengths = (span[name].tolist() for name in ("slot", "row", "source", "at", "count"))
     offsets, at, used = [[] for _ in wanted], [None] * len(wanted), 0
-    for k, usize, first, count in zip(numbers.tolist(), usizes, firsts, counts):
-        records = fetch(k)
+    for k, records, first, count in zip(numbers.tolist(), fetched, firsts, counts):
+        usize = len(records)
         buffer[used:used + usize] = np.frombuffer(records, dtype=np.uint8)
         listed = {}
         for e in range(first - lo, first - lo + count):
