@@ -131,6 +131,9 @@ def test_a_removed_chunk_is_warned_with_the_statistics_count(tmp_path, decode):
     assert f"damaged.mcap: the Statistics record counts {N} /imu/data_raw messages, the chunk records hold " \
            f"{N - len(lost_imu)} ({len(lost_imu)} missing)" in notes
     assert f"damaged.mcap: the chunk index lists {count} chunks, the data section holds {count - 1} (1 missing)" in notes
+    removed = index.chunk_length + index.message_index_length
+    assert any(re.fullmatch(rf"damaged\.mcap: the Footer says the summary begins at byte \d+, it begins at byte \d+ "
+                            rf"\(after the DataEnd record\): {removed} bytes were cut out", note) for note in notes), notes
     lost_mag = len(lost) - len(lost_imu)
     assert f"damaged.mcap: the Statistics record counts {len(rec.mag_time)} /imu/mag messages, the chunk records " \
            f"hold {len(rec.mag_time) - lost_mag} ({lost_mag} missing)" in notes
@@ -201,6 +204,28 @@ def test_the_data_section_crc_is_what_the_mcap_library_checks(tmp_path):
                                             r"the bytes give [0-9a-f]{8}\): the file is damaged; every chunk read "
                                             r"passed its own checksum", notes[0]), notes
     assert back.meta["device"] == "Test-board"
+
+
+def test_a_chunk_the_chunk_index_does_not_list_is_read(tmp_path):
+    """One ChunkIndex record taken out of the summary (the Footer's summary CRC made right again)."""
+    rec, data, summary = written(tmp_path)
+    footer = len(data) - 8 - 29
+    start = struct.unpack_from("<Q", data, footer + 9)[0]
+    pos, spans = start, []
+    while pos < footer:                         # the summary's records: (opcode, start, end)
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        spans.append((opcode, pos, pos + 9 + length))
+        pos += 9 + length
+    _, cut_from, cut_to = [s for s in spans if s[0] == 0x08][1]
+    damaged = bytearray(data[:cut_from] + data[cut_to:])
+    footer -= cut_to - cut_from
+    struct.pack_into("<Q", damaged, footer + 17, struct.unpack_from("<Q", damaged, footer + 17)[0] - (cut_to - cut_from))
+    struct.pack_into("<I", damaged, footer + 25, zlib.crc32(damaged[start:footer + 25]))
+    back, notes = read(bytes(damaged))
+    assert_same_samples(back, rec)
+    count = len(summary.chunk_indexes)
+    assert notes == [f"damaged.mcap: the chunk index lists {count - 1} of the {count} chunks in the data section "
+                     f"(read all {count})"]
 
 
 def test_damaged_statistics_are_not_trusted(tmp_path):

@@ -11,8 +11,8 @@
  *     entries are rows first..first + count - 1. ``compressions``: the distinct compression names (str,
  *     invalid UTF-8 replaced). ``records``: (opcode, position, body start, end) of each Schema, Channel
  *     and Metadata record, for the caller to read. ``data_end``: the position of the DataEnd record, or
- *     None. ``truncated_at``: the position of an incomplete last
- *     record, or None. ``error``: None, or (position, 1) for a chunk whose header runs past its record,
+ *     None. ``truncated_at``: the position of an incomplete last record, or None. ``error``: None, or
+ *     (position, 1) for a chunk whose header runs past its record,
  *     (position, 2) for one whose records do; the walk stops there. The walk stops at the Footer. Every
  *     length is checked against the buffer before it is used.
  *
