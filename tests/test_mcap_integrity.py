@@ -315,3 +315,34 @@ def test_ros1_encoded_imu_channels_raise_unsupported_encoding(tmp_path):
     assert raised.value.topics == ["/imu/data"] and raised.value.encodings == ["ros1"]
     assert str(raised.value) == (f"{path}: /imu/data [sensor_msgs/Imu]: ros1 messages; imutool reads MCAP messages "
                                  "encoded as cdr (ROS 2)")
+
+
+def test_a_record_running_past_its_chunk_keeps_the_records_before_it(tmp_path, decode):
+    """An uncompressed chunk (mcap_ros2's writer, no CRC) in which one Message record's length is made too
+    long: the messages before it are read, the loss is warned."""
+    from mcap.writer import CompressionType
+    path = tmp_path / "plain.mcap"
+    with open(path, "wb") as stream:
+        writer = Ros2Writer(stream, chunk_size=4096, compression=CompressionType.NONE, enable_crcs=False)
+        schema = writer.register_msgdef("sensor_msgs/msg/Imu", FOREIGN_IMU)
+        for i in range(300):
+            header = {"stamp": {"sec": 100, "nanosec": i * 5_000_000}, "frame_id": "imu"}
+            writer.write_message("/imu", schema, {"header": header, "linear_acceleration": {"x": float(i)}},
+                                 log_time=i * 5_000_000)
+        writer.finish()
+    data = bytearray(path.read_bytes())
+    index = make_reader(io.BytesIO(bytes(data))).get_summary().chunk_indexes[1]
+    in_chunk = chunk_messages(bytes(data), index)
+    records_at = index.chunk_start_offset + 9 + 40 + 0     # uncompressed: compression name ""
+    at, pairs = index_record(bytes(data), make_reader(io.BytesIO(bytes(data))).get_summary(), 1, "/imu")
+    broken = int(pairs[5, 1])                               # the 6th message of the chunk
+    struct.pack_into("<Q", data, records_at + broken + 1, 2**40)
+    back, notes = read(bytes(data))
+    before = [t for t, _ in in_chunk][:5]
+    expected = [i for i in range(300) if i * 5_000_000 not in {t for t, _ in in_chunk} or i * 5_000_000 in before]
+    np.testing.assert_array_equal(back.acc[:, 0], expected)
+    assert f"damaged.mcap: chunk at byte {index.chunk_start_offset} is malformed (a record at offset {broken} runs " \
+           "past its end): read the records before it" in notes
+    assert f"damaged.mcap: the message indexes of /imu disagree with the chunk records: they list 300 messages, " \
+           f"the records hold {300 - len(in_chunk) + 5} (0 not listed, {len(in_chunk) - 5} listed twice or not a " \
+           "/imu message); read the records" in notes

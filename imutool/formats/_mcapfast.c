@@ -268,16 +268,17 @@ typedef struct { const unsigned char *offs; int64_t n, next; } Listed;   /* a sl
 
 /* Whether the chunk's records, walked one by one, hold exactly the messages its indexes list for each
  * slot's channel, in the same order (``listed[s]``: the slot's (time, offset) pairs, n of them; n = 0
- * where the chunk has no index for it). Any record running past the chunk's end is a disagreement. */
+ * where the chunk has no index for it). The walk stops at a record that runs past the chunk's end (as
+ * mcap.scan.walk_records does). */
 static int index_agrees(const unsigned char *rec, uint64_t len, const unsigned *channels, Listed *listed,
                         Py_ssize_t nslots) {
     uint64_t pos = 0;
     while (pos < len) {
         if (len - pos < 9)
-            return 0;
+            break;
         const uint64_t length = u64(rec + pos + 1);
         if (length > len - pos - 9)
-            return 0;
+            break;
         if (rec[pos] == 0x05 && length >= 2) {
             const unsigned channel = u16(rec + pos + 9);
             for (Py_ssize_t s = 0; s < nslots; s++) {
