@@ -5,7 +5,8 @@
 A recording of N IMU samples at 200 Hz plus magnetometer at 50 Hz (N/4 samples) is written with
 ``imutool.formats.mcap.write`` and read back with ``imutool.load`` (best of --repeat runs; wall and CPU time),
 also in a fresh process (``python -c "import imutool; imutool.load(...)"``: start-up and imports included,
-as the CLI sees it); the top-level scan alone is timed too.
+as the CLI sees it); the top-level scan alone is timed too, and the read of a copy with one damaged message
+index entry (every chunk's records walked in Python, then decoded again: the cost of recovering).
 The peers, in the same run: the mcap library's reader (``make_reader`` + mcap_ros2 ``DecoderFactory``,
 ``iter_decoded_messages``) and mcap_ros2's ``Writer`` (per-message CDR encoder), both measured on the first
 --subset IMU samples (+ their mag samples) and extrapolated linearly to N — they are ~100× slower,
@@ -62,6 +63,27 @@ def scan_time(path: str, repeat: int) -> tuple[float, float]:
     return best(scan, repeat)
 
 
+def damaged_copy(path: str, dest: str) -> None:
+    """``path`` with its first IMU message index's second offset overwritten by its first (same length):
+    the read then walks every chunk's records (the audit) and warns."""
+    from mcap.reader import make_reader
+    data = bytearray(open(path, "rb").read())
+    summary = make_reader(open(path, "rb")).get_summary()
+    imu = next(c.id for c in summary.channels.values() if c.topic == "/imu/data_raw")
+    pairs = summary.chunk_indexes[0].message_index_offsets[imu] + 15
+    data[pairs + 16:pairs + 32] = data[pairs:pairs + 16]
+    with open(dest, "wb") as stream:
+        stream.write(data)
+
+
+def damaged_read(path: str, repeat: int) -> tuple[float, float]:
+    import warnings
+    import imutool
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return best(lambda: imutool.load(path), repeat)
+
+
 def library_read(path: str) -> int:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -113,7 +135,8 @@ def main() -> None:
     rec = recording(args.samples)
     subset = rec.slice(None, rec.time[min(args.subset, args.samples) - 1] + 1e-6)
     with tempfile.TemporaryDirectory() as tmp:
-        path, sub_path, peer_path = (os.path.join(tmp, name) for name in ("big.mcap", "sub.mcap", "peer.mcap"))
+        path, sub_path, peer_path, damaged_path = (os.path.join(tmp, name) for name in (
+            "big.mcap", "sub.mcap", "peer.mcap", "damaged.mcap"))
         write_s = best(lambda: mcapfmt.write(rec, path), args.repeat)
         size = os.path.getsize(path)
         read_s = best(lambda: imutool.load(path), args.repeat)
@@ -121,6 +144,8 @@ def main() -> None:
         scan_s = scan_time(path, args.repeat)
         back = imutool.load(path)
         assert len(back) == len(rec) and np.array_equal(back.acc, rec.acc), "round trip failed"
+        damaged_copy(path, damaged_path)
+        damaged_s = damaged_read(damaged_path, args.repeat)
         from imutool.formats import ReadOptions
         mcapfmt.write(subset, sub_path)
         sub_data = open(sub_path, "rb").read()
@@ -136,6 +161,7 @@ def main() -> None:
         ("imutool read (fast path: C scan + C decode)", read_s, n),
         ("  same, in a fresh process (start-up incl.)", fresh_s, n),
         ("  of which the top-level scan (C)", scan_s, n),
+        ("  one index entry damaged (audit + re-read)", damaged_s, n),
         ("imutool write (bulk numpy CDR + chunks)", write_s, n),
         ("imutool read, general path (mcap lib)  *", general_s, k),
         ("mcap make_reader + mcap_ros2 decoder   *", lib_read_s, k),
