@@ -346,3 +346,19 @@ def test_a_record_running_past_its_chunk_keeps_the_records_before_it(tmp_path, d
     assert f"damaged.mcap: the message indexes of /imu disagree with the chunk records: they list 300 messages, " \
            f"the records hold {300 - len(in_chunk) + 5} (0 not listed, {len(in_chunk) - 5} listed twice or not a " \
            "/imu message); read the records" in notes
+
+
+def test_a_cut_file_whose_last_chunk_is_corrupt_keeps_the_chunks_before(tmp_path, decode):
+    """A recorder killed in the middle of a chunk's message indexes (the chunk is then walked, not indexed),
+    and that chunk damaged too: the chunks before it are read, both are warned."""
+    rec, data, summary = written(tmp_path)
+    last = summary.chunk_indexes[-1]
+    lost = {t for t, c in chunk_messages(data, last) if c == channel_id(summary, "/imu/data_raw")}
+    damaged = bytearray(data[:last.chunk_start_offset + last.chunk_length + 20])   # cut inside its indexes
+    damaged[last.chunk_start_offset + last.chunk_length // 2] ^= 0x55
+    back, notes = read(bytes(damaged))
+    keep = ~np.isin(np.round(rec.time * 1e9).astype(np.int64), list(lost))
+    assert_same_samples(back, rec, keep)
+    assert any(re.fullmatch(rf"damaged\.mcap: chunk at byte {last.chunk_start_offset} is corrupt \(.+\): skipped it",
+                            note) for note in notes), notes
+    assert any(note.startswith("damaged.mcap: truncated MCAP file") for note in notes), notes

@@ -283,10 +283,11 @@ def _read_audited(data: bytes, scan: Scan, summary, imu, mag, counted) -> tuple:
     """read_fast, then (on a Damaged chunk, or other counts than the Statistics say) scan.audit and
     read_fast again: the samples and the audit (None when there was none)."""
     try:
-        samples = read_fast(data, scan, imu, mag)
-        said = (summary.channel_counts or {}) if summary is not None and not summary.problem else {}
-        if all(said.get(cid, count) == count for cid, count in counted(samples).items()):
-            return samples, None
+        if not scan.damaged:
+            samples = read_fast(data, scan, imu, mag)
+            said = (summary.channel_counts or {}) if summary is not None and not summary.problem else {}
+            if all(said.get(cid, count) == count for cid, count in counted(samples).items()):
+                return samples, None
     except Damaged:
         pass
     found = audit(data, scan)

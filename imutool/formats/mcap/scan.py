@@ -59,6 +59,7 @@ class Scan:
     compressions: list = field(default_factory=list)
     extra: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint64))   # pairs of walked chunks
     walked: dict = field(default_factory=dict)      # chunk number -> its records, until they are decoded
+    damaged: bool = False                           # a chunk walked without indexes is corrupt
 
     def chunk(self, k: int) -> Chunk:
         row = self.chunks[k]
@@ -256,7 +257,11 @@ def walk_unindexed(data: bytes, scan: Scan) -> None:
         known = channels and all(cid in scan.channels for cid in channels)
         if not known or (not scan.data_end and k == len(chunks) - 1):
             chunk = scan.chunk(k)
-            scan.walked[k] = decompress(data, chunk)
+            try:
+                scan.walked[k] = decompress(data, chunk)
+            except CorruptChunk:     # the reader then audits the file, which says what is lost
+                scan.damaged = True
+                continue
             found[k] = _walk_chunk(scan.walked[k], chunk, scan)
     if found:
         _replace_entries(scan, found)
