@@ -362,3 +362,30 @@ def test_a_cut_file_whose_last_chunk_is_corrupt_keeps_the_chunks_before(tmp_path
     assert any(re.fullmatch(rf"damaged\.mcap: chunk at byte {last.chunk_start_offset} is corrupt \(.+\): skipped it",
                             note) for note in notes), notes
     assert any(note.startswith("damaged.mcap: truncated MCAP file") for note in notes), notes
+
+
+def test_compiled_and_python_chunk_walks_agree():
+    """_mcapfast.walk and walk_records_python on hand-made chunk records, whole and cut or damaged."""
+    from imutool.formats.mcap import scan as mcapscan
+    if mcapscan._mcapfast is None:
+        pytest.skip("the _mcapfast extension is not built")
+
+    def record(opcode, body):
+        return bytes([opcode]) + len(body).to_bytes(8, "little") + body
+
+    pieces = [record(0x03, b"\x01\x00schema"), record(0x05, b"\x02\x00" + bytes(30)), record(0x04, b"\x02\x00x"),
+              record(0x05, b"\x07\x00" + bytes(5)), record(0x05, b"\x02\x00"), record(0x05, b"\x09"),
+              record(0x01, b"header")]
+    at = np.cumsum([0] + [len(piece) for piece in pieces])    # where each record starts
+    whole = b"".join(pieces)
+    rng = np.random.default_rng(2)
+    cases = [whole, b"", whole[:-3], whole + b"\x05\x00", whole[:20] + b"\xff" * 8 + whole[28:]]
+    for _ in range(200):
+        damaged = bytearray(whole)
+        damaged[int(rng.integers(len(whole)))] = int(rng.integers(256))
+        cases.append(bytes(damaged[:int(rng.integers(len(whole) + 1))]))
+    for records in cases:
+        compiled = mcapscan.walk_records(records)
+        assert compiled == mcapscan.walk_records_python(records)
+    assert mcapscan.walk_records(whole) == ({2: [at[1], at[4]], 7: [at[3]]},       # a 1-byte message has no channel
+                                            [(0x03, at[0] + 9, at[1]), (0x04, at[2] + 9, at[3])], None)

@@ -16,6 +16,12 @@
  *     (position, 2) for one whose records do; the walk stops there. The walk stops at the Footer. Every
  *     length is checked against the buffer before it is used.
  *
+ * walk(records) -> (messages, definitions, broken)
+ *     Walk the records of a decompressed chunk, as mcap.scan.walk_records does: ``messages`` a bytearray of
+ *     (offset, channel id) native int64 pairs of its Message records, ``definitions`` (opcode, body start,
+ *     end) of its Schema and Channel records, ``broken`` the offset of a record that runs past the end (the
+ *     walk stops there) or None.
+ *
  * decode_chunks(data, extra, chunks, entries, numbers, decompress, fetch, slots) -> list | (k, what, reason)
  *     Decode the messages of the chunks ``numbers`` (an int64 buffer of chunk numbers) into their rows.
  *     A chunk whose checksum column is 1 is decompressed by ``decompress(memoryview, uncompressed size)``
@@ -258,6 +264,57 @@ done:
     Py_XDECREF(truncated);
     Py_XDECREF(error);
     Py_XDECREF(data_end);
+    PyBuffer_Release(&buffer);
+    return result;
+}
+
+/* ------------------------------------------------------------------------------------------------ walk */
+
+static PyObject *walk(PyObject *self, PyObject *arg) {
+    Py_buffer buffer;
+    if (PyObject_GetBuffer(arg, &buffer, PyBUF_SIMPLE) < 0)
+        return NULL;
+    const unsigned char *d = buffer.buf;
+    const uint64_t size = (uint64_t)buffer.len;
+    Table messages = {0};
+    PyObject *definitions = PyList_New(0), *broken = Py_None, *result = NULL;
+    Py_INCREF(broken);
+    if (!definitions)
+        goto done;
+    uint64_t pos = 0;
+    while (pos < size) {
+        const uint64_t length = size - pos >= 9 ? le64(d + pos + 1) : 0;
+        if (size - pos < 9 || length > size - pos - 9) {
+            Py_SETREF(broken, PyLong_FromUnsignedLongLong(pos));
+            if (!broken)
+                goto done;
+            break;
+        }
+        const unsigned opcode = d[pos];
+        if (opcode == 0x05 && length >= 2) {
+            if (table_row(&messages, 2) < 0)
+                goto done;
+            messages.v[messages.n - 2] = (int64_t)pos;
+            messages.v[messages.n - 1] = le16(d + pos + 9);
+        } else if (opcode == 0x03 || opcode == 0x04) {
+            PyObject *item = Py_BuildValue("(IKK)", opcode, (unsigned long long)(pos + 9),
+                                           (unsigned long long)(pos + 9 + length));
+            if (!item || PyList_Append(definitions, item) < 0) {
+                Py_XDECREF(item);
+                goto done;
+            }
+            Py_DECREF(item);
+        }
+        pos += 9 + length;
+    }
+    PyObject *table = table_bytes(&messages);
+    if (table)
+        result = Py_BuildValue("(OOO)", table, definitions, broken);
+    Py_XDECREF(table);
+done:
+    PyMem_Free(messages.v);
+    Py_XDECREF(definitions);
+    Py_XDECREF(broken);
     PyBuffer_Release(&buffer);
     return result;
 }
@@ -551,6 +608,7 @@ done:
 static PyMethodDef methods[] = {
     {"scan", scan, METH_O, "Walk the top-level records of an MCAP file: chunk and message index tables."},
     {"decode_chunks", decode_chunks, METH_VARARGS, "Decompress chunks and decode their messages into output rows."},
+    {"walk", walk, METH_O, "Walk a chunk's records: its messages (offset, channel), Schema/Channel records."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_mcapfast", NULL, -1, methods};

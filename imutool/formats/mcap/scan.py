@@ -210,8 +210,21 @@ def decompress(data: bytes, chunk: Chunk) -> bytes:
 
 def walk_records(records: bytes) -> tuple[dict, list, int | None]:
     """Walk a chunk's records (as _mcapfast.decode_chunks checks them): the offsets of its Message records
-    by channel, its Schema and Channel records as (opcode, body start, end), and the offset of a record
-    that runs past the chunk's end (None: every record is whole); the walk stops there."""
+    by channel (lists, in record order), its Schema and Channel records as (opcode, body start, end), and
+    the offset of a record that runs past the chunk's end (None: every record is whole); the walk stops
+    there. In C (_mcapfast.walk) when it is built, else walk_records_python."""
+    if _mcapfast is None:
+        return walk_records_python(records)
+    messages, definitions, broken = _mcapfast.walk(records)
+    table = np.frombuffer(messages, np.int64).reshape(-1, 2)
+    order = np.argsort(table[:, 1], kind="stable")
+    channels, starts = np.unique(table[order, 1], return_index=True)
+    groups = np.split(table[order, 0], starts[1:]) if len(table) else []
+    return {int(c): group.tolist() for c, group in zip(channels, groups)}, list(definitions), broken
+
+
+def walk_records_python(records: bytes) -> tuple[dict, list, int | None]:
+    """walk_records in Python."""
     pos, size, found, definitions = 0, len(records), {}, []
     while pos < size:
         if size - pos < 9:
@@ -305,8 +318,9 @@ def audit(data: bytes, scan: Scan) -> Audit:
         if broken is not None:
             result.broken.append((chunk.position, broken))
         for cid in set(listed) | set(held):
-            offsets, positions = listed.get(cid, np.zeros(0, U8)), np.array(held.get(cid, []), dtype=U8)
-            matched = int(np.isin(np.unique(offsets), positions).sum())
+            offsets, positions = listed[cid].tolist() if cid in listed else [], held.get(cid, [])
+            # distinct listed offsets that are records of the channel (all, in the same order, when intact)
+            matched = len(offsets) if offsets == positions else len(set(offsets) & set(positions))
             result.listed[cid] += len(offsets)
             result.held[cid] += len(positions)
             result.not_listed[cid] += len(positions) - matched
