@@ -246,10 +246,15 @@ def _walk_chunk(records: bytes, chunk: Chunk, scan: Scan) -> dict:
     found, definitions, broken = walk_records(records)
     if broken is not None:
         raise ImutoolError(f"chunk at byte {chunk.position} is malformed (a record runs past its end)")
+    _learn(records, definitions, chunk, scan)
+    return found
+
+
+def _learn(records: bytes, definitions: list, chunk: Chunk, scan: Scan) -> None:
+    """Add the Schema and Channel records found in a chunk (walk_records' ``definitions``) to ``scan``."""
     for opcode, body, end in definitions:
         record = parse_record(opcode, records[body:end], chunk.position)
         (scan.schemas if opcode == OP_SCHEMA else scan.channels)[record.id] = record
-    return found
 
 
 def walk_unindexed(data: bytes, scan: Scan) -> None:
@@ -312,9 +317,7 @@ def audit(data: bytes, scan: Scan) -> Audit:
                 found[k] = {}
                 continue
         held, definitions, broken = walk_records(records)
-        for opcode, body, end in definitions:
-            record = parse_record(opcode, records[body:end], chunk.position)
-            (scan.schemas if opcode == OP_SCHEMA else scan.channels)[record.id] = record
+        _learn(records, definitions, chunk, scan)
         if broken is not None:
             result.broken.append((chunk.position, broken))
         for cid in set(listed) | set(held):
