@@ -4,10 +4,13 @@ Recording CSV: header ``time,ax,ay,az,gx,gy,gz[,mx,my,mz][,temperature]`` in s, 
 A magnetometer sample sits on the row of the IMU sample with the same timestamp; a magnetometer sample
 at another time has a row of its own with the IMU columns empty. IMU rows must be in time order (else
 an error naming the line); magnetometer samples are sorted by time on reading, because a streaming
-writer may put a batch's mag-only rows after that batch's IMU rows. Foreign files are read through
-``ReadOptions.columns`` (imutool name -> header name, or "-" for a sensor the file lacks: NaN) and unit
-options; the delimiter (``,`` ``;`` tab
-or blanks) is sniffed from the header. Blank lines and ``#`` comment lines are ignored.
+writer may put a batch's mag-only rows after that batch's IMU rows. Foreign files in a known dialect
+(EuRoC, x-io, phyphox, rostopic echo -p, Sensor Logger, units in the header: ``csv_dialects``) need no
+options; others are read through ``ReadOptions.columns`` (imutool name -> header name, or "-" for a
+sensor the file lacks: NaN) and unit options. The header is the line before the first data row (preamble
+lines before it are skipped and counted); the delimiter (``,`` ``;`` tab or blanks) is sniffed from it.
+Blank lines and ``#`` comment lines are ignored. Lines are at most MAX_LINE bytes, so a read holds at
+most two CHUNKs of text.
 
 Orientation CSV: ``time,qw,qx,qy,qz,roll,pitch,yaw``: body→earth quaternion, angles in degrees
 (yaw-pitch-roll). The file does not name its earth frame (the header is the first line, so PlotJuggler,
@@ -19,6 +22,7 @@ from __future__ import annotations
 import csv as _pycsv
 import os
 import queue
+import re
 import threading
 import warnings
 from functools import partial
@@ -29,15 +33,22 @@ from imutool import units
 from imutool.errors import ImutoolError
 from imutool.fileio import atomic_output, open_input
 from imutool.formats import _csvformat
+from imutool.formats.csv_dialects import (SAMPLES, TRIPLES, Dialect, preamble_rate, recognise,
+                                          recognise_headerless)
 from imutool.orientation import Orientation
 from imutool.recording import Recording
 
 #: The native recording columns, in file order, and their position in the parsed block.
 NAMES = ("time", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "temperature")
-_T, _ACC, _GYR, _MAG, _TEMP = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10
+_T, _ACC, _GYR, _MAG, _TEMP, _NS = 0, slice(1, 4), slice(4, 7), slice(7, 10), 10, 11
+#: What a recording CSV's columns may be mapped to: NAMES and ``time_ns``, nanoseconds added to ``time``
+#: (a ROS 2 stamp's sec + nanosec).
+READ_NAMES = NAMES + ("time_ns",)
 ORIENTATION_NAMES = ("time", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw")
 
 CHUNK = 1 << 22            # bytes read per step
+MAX_LINE = 1 << 16         # longest line accepted (bytes): memory stays within two chunks
+PREAMBLE_MAX = 50          # lines before the header that may be skipped as a preamble
 WRITE_BLOCK = 1 << 15      # rows formatted per step (a job of a writer thread)
 WRITE_THREADS = min(4, os.cpu_count() or 1)   # threads formatting blocks
 SHORTEST = -1              # format spec: shortest repr that reads back to the same double
@@ -64,29 +75,19 @@ def _name(source) -> str:
 
 
 class _Lines:
-    """Complete lines of a binary stream, in chunks, with the 1-based number of each chunk's first line."""
+    """Complete lines of a binary stream, in chunks, with the 1-based number of each chunk's first line.
+
+    No line may be longer than MAX_LINE bytes, so memory stays within two chunks whatever the input."""
 
     def __init__(self, stream, name: str):
         self.stream, self.name = stream, name
         self.carry = b""
         self.line = 1   # number of the next line to be handed out
 
-    def header(self) -> tuple[list[str], int]:
-        """Skip blank and ``#`` lines; return (the comment lines, the header line's number, its text)."""
-        comments = []
-        while True:
-            raw = self._readline()
-            if raw is None:
-                raise ImutoolError(f"{self.name}: empty file (no header row)" if self.line <= 2 and not comments
-                                   else f"{self.name}: no header row")
-            text = raw.decode("utf-8-sig" if self.line == 2 else "utf-8", errors="replace").strip()
-            if text and not text.startswith("#"):
-                return comments, self.line - 1, text
-            if text:
-                comments.append(text)
-
-    def _readline(self) -> bytes | None:
+    def readline(self) -> bytes | None:
+        """The next line without its newline (None at the end)."""
         while b"\n" not in self.carry:
+            self._check_length(self.carry)
             more = self.stream.read(CHUNK)
             if not more:
                 if not self.carry:
@@ -96,8 +97,22 @@ class _Lines:
                 return line
             self.carry += more
         line, self.carry = self.carry.split(b"\n", 1)
+        self._check_length(line)
         self.line += 1
         return line
+
+    def push_back(self, lines: list[bytes]) -> None:
+        """Hand ``lines`` (the last ones read, in order) out again."""
+        if lines:
+            self.carry = b"\n".join(lines) + b"\n" + self.carry
+            self.line -= len(lines)
+
+    def _check_length(self, line: bytes, number: int | None = None) -> None:
+        if len(line) > MAX_LINE:
+            hint = (" (carriage returns inside: a file with old Mac CR line ends? convert it with tr '\\r' '\\n')"
+                    if b"\r" in line[:MAX_LINE] else "")
+            raise ImutoolError(f"{self.name} line {number or self.line}: line longer than {MAX_LINE // 1024} KiB"
+                               f"{hint}")
 
     def chunks(self):
         """Yield (bytes of complete lines, the number of its first line, its count of newlines, False);
@@ -111,14 +126,17 @@ class _Lines:
                     yield data[:cut], self.line, data.count(b"\n", 0, cut), False
                     self.line += data.count(b"\n", 0, cut)
                 if data[cut:].strip():
+                    self._check_length(data[cut:])
                     yield data[cut:], self.line, 0, True
                 return
             cut = data.rfind(b"\n")
             if cut < 0:
+                self._check_length(data)
                 self.carry = data
                 continue
             block, self.carry = data[:cut + 1], data[cut + 1:]
             newlines = block.count(b"\n")
+            self._check_length(self.carry, self.line + newlines)
             yield block, self.line, newlines, False
             self.line += newlines
 
@@ -126,49 +144,121 @@ class _Lines:
 def _split_header(text: str) -> tuple[str, list[str]]:
     counts = {d: text.count(d) for d in _DELIMITERS}
     delimiter = max(counts, key=counts.get) if max(counts.values()) else " "
-    if delimiter == " ":
-        fields = text.split()
-    else:
-        fields = [f.strip() for f in next(_pycsv.reader([text], delimiter=delimiter))]
-    return delimiter, fields
+    return _split_fields(text, delimiter)
 
 
 def _looks_numeric(fields: list[str]) -> bool:
     try:
-        float(fields[0])
+        float(fields[0].replace(",", ".") if fields else "")
         return True
     except ValueError:
         return False
 
 
-def _column_map(fields, wanted, columns, name, line, optional=()):
-    """colmap[i] = output index of file field i (or -1), from imutool names ``wanted`` and the user map."""
+def _is_data(text: str) -> bool:
+    """Whether a (stripped, non-comment) line is a data row: its first field is a number."""
+    first = re.split(r"[,;\t ]", text, maxsplit=1)[0].strip().strip('"')
+    return _looks_numeric([first])
+
+
+class _Header:
+    """Where a CSV's header is: its line number and text (None: no header), the preamble lines before it
+    (skipped, counted) and the ``#`` comment lines, found by reading up to the first data row.
+
+    The header is the last line before the first data row (a ``#`` line too, when it has as many fields as
+    that row: EuRoC's ``#timestamp [ns],…``); the lines before it are the preamble. Without a data row in the
+    first PREAMBLE_MAX lines, the first line that is not a comment is the header. The lines after the header
+    are handed back to ``reader``."""
+
+    def __init__(self, reader: _Lines, no_header: bool = False):
+        first_line = reader.line
+        raws, seen, self.data_text = [], [], None   # seen: (line number, text, lines read) of non-blank lines
+        while len(seen) <= PREAMBLE_MAX:
+            raw = reader.readline()
+            if raw is None:
+                break
+            raws.append(raw)
+            text = raw.decode("utf-8-sig" if reader.line == 2 else "utf-8", errors="replace").strip()
+            if text and not text.startswith("#") and _is_data(text):
+                self.data_text = text
+                break
+            if text:
+                seen.append((reader.line - 1, text, len(raws)))
+        if not seen and self.data_text is None:
+            raise ImutoolError(f"{reader.name}: empty file (no header row)" if reader.line <= first_line + 1
+                               else f"{reader.name}: no header row")
+        chosen = None if no_header else self._choose(seen)
+        if chosen is None and self.data_text is None:   # comment lines only, or a preamble without data
+            raise ImutoolError(f"{reader.name}: no data rows" if no_header else f"{reader.name}: no header row")
+        self.line, self.text = (chosen[0], chosen[1].lstrip("#").strip()) if chosen else (None, None)
+        self.preamble = [t for n, t, _ in seen if not t.startswith("#") and (not chosen or n < chosen[0])]
+        self.comments = [t for n, t, _ in seen if t.startswith("#") and (not chosen or n != chosen[0])]
+        reader.push_back(raws[chosen[2]:] if chosen else raws[-1:] if self.data_text is not None else [])
+
+    def _choose(self, seen):
+        """The header among the non-blank lines ``seen`` before the first data row (None: there is none)."""
+        lines = [line for line in seen if not line[1].startswith("#")]
+        if self.data_text is None:
+            return lines[0] if lines else None
+        last = seen[-1] if seen else None
+        if last and last[1].startswith("#") and not self._fits(last[1], self.data_text):
+            return lines[-1] if lines else None
+        return last
+
+    @staticmethod
+    def _fits(comment: str, data: str) -> bool:
+        delimiter, fields = _split_fields(comment.lstrip("#"))
+        return len(fields) > 1 and len(fields) == len(_split_fields(data, delimiter)[1])
+
+
+def _split_fields(text: str, delimiter: str | None = None) -> tuple[str, list[str]]:
+    """(delimiter, fields) of a line, quotes removed; the delimiter is sniffed unless given."""
+    if delimiter is None:
+        return _split_header(text)
+    if delimiter == " ":
+        return delimiter, text.split()
+    try:
+        return delimiter, [f.strip() for f in next(_pycsv.reader([text], delimiter=delimiter))]
+    except _pycsv.Error:   # a CR or NUL inside: split plainly (the header check names a CR)
+        return delimiter, [f.strip().strip('"') for f in text.split(delimiter)]
+
+
+def _column_map(fields, wanted, columns, name, line, optional=(), groups=()):
+    """colmap[i] = output index of file field i (or -1), from imutool names ``wanted`` and the map ``columns``.
+
+    Names in ``optional`` may be absent; of each group in ``groups`` all or none must be there, and at least
+    one group must be (a recording needs a sensor). A name mapped explicitly must be in the header."""
     unknown = sorted(set(columns) - set(wanted))
     if unknown:
         raise ImutoolError(f"--columns: unknown name(s) {', '.join(unknown)} (choose from {', '.join(wanted)})")
     lookup = {f.lower(): i for i, f in reversed(list(enumerate(fields)))}
     colmap = [-1] * len(fields)
-    found, missing = set(), []
+    found, missing = set(), {}   # missing: imutool name -> how to name it in the error
     for out, key in enumerate(wanted):
         header_name = columns.get(key, key)
         if header_name == "-":   # "not in this file": the values stay NaN
             continue
         index = lookup.get(header_name.lower())
         if index is None:
-            if key not in optional:
-                missing.append(key if header_name == key else f"{header_name} (for {key})")
+            missing[key] = key if header_name == key else f"{header_name} (for {key})"
             continue
         if colmap[index] >= 0:
             raise ImutoolError(f"--columns: {fields[index]!r} is mapped to both {wanted[colmap[index]]} and {key}")
         colmap[index] = out
         found.add(key)
-    for group in (("mx", "my", "mz"),):
-        if found & set(group) and not set(group) <= found:
-            missing += [k for k in group if k not in found]
+    needed = {key for key in missing if key not in optional or key in columns}
+    for group in groups:
+        if found & set(group):
+            needed |= set(group) - found
+    if groups and not any(set(group) <= found for group in groups) and not needed:
+        needed = set(wanted[:7]) - found - {k for k, v in columns.items() if v == "-"}
+    missing = [missing[key] for key in wanted if key in needed]
     if missing:
         kind = ""
         if set(ORIENTATION_NAMES[:5]) <= {f.lower() for f in fields} and "qw" not in wanted:
             kind = "; this is an orientation CSV, not a recording"
+        elif groups and not columns:
+            kind = "; map them with --columns (see docs/csv.md for the dialects read without it)"
         raise ImutoolError(f"{name} line {line}: header lacks column(s) {', '.join(missing)} "
                            f"(found: {_shown(fields)}){kind}")
     return colmap, found
@@ -180,35 +270,68 @@ def _shown(fields: list[str], limit: int = 16) -> str:
     return ", ".join(names + (["…"] if len(fields) > limit else [])) or "nothing"
 
 
+_REASONS = {3: "line longer than {limit} KiB",
+            4: "column {column!r}: infinite value {token!r} (out of range for a double)"}
+
+
 def _parse_block(data, first_line, capacity, colmap, nout, delimiter, skip, name, header):
     """Parse one chunk of at most ``capacity`` rows; returns (values (k, nout), line numbers (k,), skipped)."""
     values = np.empty((capacity, nout))
     lines = np.empty(capacity, dtype=np.int64)
-    rows, skipped, bad = _csvformat.parse(data, values, lines, colmap, nout, ord(delimiter), skip)
-    if bad is not None and not skip:
+    rows, skipped, bad = _csvformat.parse(data, values, lines, colmap, nout, ord(delimiter), skip, MAX_LINE)
+    if bad is not None and (not skip or bad[3] == 3):
         line, field, token, reason = bad
         where = f"{name} line {first_line + line}"
+        token = token.decode("utf-8", errors="replace")
         if reason == 0:
-            token = token.decode("utf-8", errors="replace")
-            raise ImutoolError(f"{where}: column {header[field]!r}: {token!r} is not a number")
+            raise ImutoolError(f"{where}: column {header[field]!r}: {token[:60]!r} is not a number")
         if reason == 1:
             raise ImutoolError(f"{where}: row has {field} field(s), the header has {len(header)}")
-        raise ImutoolError(f"{where}: row has more fields than the header ({len(header)})")
+        if reason == 2:
+            raise ImutoolError(f"{where}: row has more fields than the header ({len(header)})")
+        raise ImutoolError(f"{where}: " + _REASONS[reason].format(limit=MAX_LINE // 1024, column=header[field],
+                                                                    token=token[:60]))
     return values[:rows], lines[:rows] + first_line, skipped
 
 
 class _Table:
-    """A CSV file being read: its header (delimiter, fields, column map) and its rows, chunk by chunk."""
+    """A CSV file being read: its header (delimiter, fields, column map, dialect) and its rows, chunk by chunk.
 
-    def __init__(self, stream, name, wanted, columns, optional=()):
+    ``dialects``: recognise the header's dialect (csv_dialects) and use its column map and units, with
+    ``columns`` on top; ``no_header``: the file has none, its fields are named by position ("1", "2", …)."""
+
+    def __init__(self, stream, name, wanted, columns, optional=(), groups=(), dialects=False, no_header=False):
         self.name, self.wanted = name, wanted
         self.reader = _Lines(stream, name)
-        self.comments, self.header_line, text = self.reader.header()
-        self.delimiter, self.fields = _split_header(text)
-        if _looks_numeric(self.fields):
-            raise ImutoolError(f"{name} line {self.header_line}: no header row (expected {','.join(wanted)}, "
-                               f"found numbers: {_shown([text[:60]])})")
-        self.colmap, self.found = _column_map(self.fields, wanted, columns, name, self.header_line, optional)
+        header = _Header(self.reader, no_header)
+        self.comments, self.preamble, self.header_line = header.comments, header.preamble, header.line
+        self.dialect = None
+        if header.text is None:
+            self.delimiter, first = _split_fields(header.data_text or "")
+            self.fields = [str(i + 1) for i in range(len(first))]
+            self.header_line = self.reader.line - 1
+            self.dialect = recognise_headerless(first) if dialects and not columns else None
+            if self.dialect is None and not no_header:
+                raise ImutoolError(f"{name} line {self.reader.line}: no header row (found numbers: "
+                                   f"{_shown([header.data_text[:60]])}); for a file without header give "
+                                   f"--no-header and positional --columns, e.g. mx=1,my=2,mz=3")
+            if self.dialect is None and not columns:
+                raise ImutoolError(f"{name}: --no-header needs positional --columns, e.g. mx=1,my=2,mz=3")
+            self.dialect = self.dialect or Dialect("no header (positional columns)")
+        else:
+            if "\r" in header.text:
+                raise ImutoolError(f"{name} line {header.line}: the header contains a carriage return (CR) inside "
+                                   f"the line: old Mac CR line ends? convert them with tr '\\r' '\\n'")
+            self.delimiter, self.fields = _split_header(header.text)
+            if dialects:
+                try:
+                    self.dialect = recognise(self.fields, name, strict=not columns)
+                except ImutoolError as exc:
+                    raise ImutoolError(f"{name} line {header.line}: {exc}") from None
+        mapping = dict(self.dialect.columns) if self.dialect else {}
+        mapping.update(columns)
+        self.colmap, self.found = _column_map(self.fields, wanted, mapping, name, self.header_line, optional,
+                                              groups)
         self.rows = 0
 
     def blocks(self, skip: bool):
@@ -226,7 +349,8 @@ class _Table:
     def _cut_off(self, line: bytes, number: int) -> bool:
         """True (and a warning) when the unterminated last line has too few fields: a writer killed mid-row."""
         out, lines = np.empty((1, len(self.wanted))), np.empty(1, dtype=np.int64)
-        _, _, bad = _csvformat.parse(line, out, lines, self.colmap, len(self.wanted), ord(self.delimiter), False)
+        _, _, bad = _csvformat.parse(line, out, lines, self.colmap, len(self.wanted), ord(self.delimiter), False,
+                                     MAX_LINE)
         if bad is None or bad[3] != 1:
             return False
         warnings.warn(f"{self.name} line {number}: dropped an incomplete last line ({bad[1]} of {len(self.fields)}"
@@ -242,7 +366,7 @@ def _check_rows(values, lines, found, name, skip):
     """Rows a reader must refuse: empty time, no values, a partial magnetometer triple. Returns keep mask."""
     empty = _is_empty(values)
     problems = [(empty[:, _T], "column 'time' is empty")]
-    problems.append((empty[:, 1:].all(axis=1), "row has a time but no values"))
+    problems.append((empty[:, 1:_NS].all(axis=1), "row has a time but no values"))
     if "mx" in found:
         partial = empty[:, _MAG].any(axis=1) & ~empty[:, _MAG].all(axis=1)
         problems.append((partial, "magnetometer columns mx,my,mz must be all set or all empty"))
@@ -289,22 +413,34 @@ def read(source, options=None) -> Recording:
     """Read a recording CSV (path or '-' for stdin) into SI units (see the module docstring).
 
     The file is parsed in chunks of CHUNK bytes, so memory holds the parsed arrays, not the text.
-    With ``options.skip_bad_rows`` rows that do not parse are dropped, counted in
-    ``meta['skipped_rows']`` and reported once through :class:`SkippedRowsWarning`; without it the
-    first bad row is an :class:`ImutoolError` naming the file, line and column.
+    The header's dialect (csv_dialects) gives the column map and units where ``options`` do not; a file
+    without a time column is timed by ``options.rate`` (or a preamble ``Fs,50``), else is an error unless
+    ``options.require_time`` is False (then the time is the sample number). With ``options.skip_bad_rows``
+    rows that do not parse are dropped, counted in ``meta['skipped_rows']`` and reported once through
+    :class:`SkippedRowsWarning`; without it the first bad row is an :class:`ImutoolError` naming the file,
+    line and column.
     """
     from imutool.formats import ReadOptions
     options = options or ReadOptions()
     name = _name(source)
-    scale = {key: units.factor(key, getattr(options, f"{key}_unit")) for key in ("time", "acc", "gyr", "mag")}
     with open_input(source) as stream:
-        table = _Table(stream, name, NAMES, options.columns, optional=NAMES[7:])
-        data, skipped = _collect(table, options.skip_bad_rows)
+        table = _Table(stream, name, READ_NAMES, options.columns, optional=READ_NAMES,
+                       groups=tuple(TRIPLES.values()), dialects=True, no_header=options.no_header)
+        raw_units = _units(options, table.dialect)
+        scale = {key: units.factor(key, raw_units[key]) for key in ("acc", "gyr", "mag")}
+        scale["time"], time_note = _timing(table, options, raw_units["time"])
+        clock = _Clock(table.found, raw_units["time"] == SAMPLES, 1e-9 / scale["time"])
+        data, skipped = _collect(table, options.skip_bad_rows, clock)
     if not len(data["time"]) and not len(data["mag_time"]):
         raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
-    meta = {"raw_units": {"time": options.time_unit, "acc": options.acc_unit, "gyr": options.gyr_unit,
-                          "mag": options.mag_unit},
-            "csv": {"delimiter": table.delimiter, "header": table.fields}}
+    meta = {"raw_units": raw_units, "csv": {"delimiter": table.delimiter, "header": table.fields}}
+    if table.dialect is not None:
+        meta["csv"]["dialect"] = table.dialect.name
+    if table.preamble:
+        meta["csv"]["preamble"] = table.preamble[:10]
+        meta["csv"]["preamble_lines"] = len(table.preamble)
+    if time_note:
+        meta["csv"]["time"] = time_note
     if options.columns:
         meta["csv"]["columns"] = dict(options.columns)
     if options.skip_bad_rows:
@@ -322,13 +458,82 @@ def read(source, options=None) -> Recording:
         raise ImutoolError(f"{name}: {exc}") from None
 
 
-def _collect(table: "_Table", skip: bool) -> tuple[dict, int]:
+#: ``meta['csv']['time']`` of a file read without time and rate: the time is the sample number, not seconds.
+SAMPLE_NUMBERS = "sample numbers (no time column, no rate)"
+
+
+def _units(options, dialect) -> dict:
+    """The unit of each quantity: an option changed from its SI default, else the dialect's, else SI."""
+    defaults = type(options)()
+    chosen = {}
+    for key in ("time", "acc", "gyr", "mag"):
+        given = getattr(options, f"{key}_unit")
+        unchanged = given == getattr(defaults, f"{key}_unit")
+        chosen[key] = dialect.units.get(key, given) if dialect is not None and unchanged else given
+    return chosen
+
+
+def _timing(table: "_Table", options, time_unit: str) -> tuple[float, str | None]:
+    """(factor from the file's time values, or sample numbers, to seconds; a note on where time came from)."""
+    rate, source = options.rate, f"--rate {options.rate:g} Hz" if options.rate else None
+    if rate is None and table.preamble:
+        rate = preamble_rate(table.preamble)
+        source = f"the preamble's rate ({rate:g} Hz)" if rate else None
+    if rate is not None and not (0 < rate < 1e9):
+        raise ImutoolError(f"--rate: {rate:g} Hz is not a sample rate")
+    if "time" in table.found:
+        if time_unit != SAMPLES:
+            return units.factor("time", time_unit), None
+        column = table.fields[table.colmap.index(0)]
+        if rate is None:
+            raise ImutoolError(f"{table.name}: column {column!r} counts samples: give the sample rate with --rate HZ")
+        return 1.0 / rate, f"{column!r} / {source}"
+    if rate is not None:
+        return 1.0 / rate, f"row number / {source}"
+    if options.require_time:
+        raise ImutoolError(f"{table.name} line {table.header_line}: no time column (found: {_shown(table.fields)}): "
+                           f"give the sample rate with --rate HZ, or --columns time=NAME")
+    return 1.0, SAMPLE_NUMBERS
+
+
+class _Clock:
+    """The time column of each parsed block, in file units: the row number (from 0) for a file without
+    time column; ``time_ns`` (nanoseconds, ``ns_unit`` = 1 ns in the time column's unit) added; a sample
+    counter (``counter``: x-IMU's 16-bit packet number) unwrapped where it falls back past its top."""
+
+    COUNTER_WRAP = 1 << 16
+
+    def __init__(self, found, counter: bool, ns_unit: float):
+        self.index, self.ns, self.counter, self.ns_unit = "time" not in found, "time_ns" in found, counter, ns_unit
+        self.rows, self.wraps, self.last = 0, 0, None
+
+    def fill(self, values) -> None:
+        """Before the row checks: number the rows of a file without time column."""
+        if self.index:
+            values[:, _T] = np.arange(self.rows, self.rows + len(values))
+            self.rows += len(values)
+
+    def correct(self, values) -> None:
+        """After the row checks (NaN for empty fields): nanoseconds added, a counter unwrapped."""
+        time = values[:, _T]
+        if self.ns:
+            time += values[:, _NS] * self.ns_unit
+        if self.counter and len(time):
+            previous = np.concatenate([[time[0] if self.last is None else self.last], time[:-1]])
+            wraps = self.wraps + np.cumsum(time - previous < -self.COUNTER_WRAP / 2)
+            self.last, self.wraps = time[-1], int(wraps[-1])
+            time += wraps * float(self.COUNTER_WRAP)
+
+
+def _collect(table: "_Table", skip: bool, clock: _Clock) -> tuple[dict, int]:
     """All blocks of ``table`` split into IMU samples (rows with an IMU value or a temperature) and
-    magnetometer samples (rows with mx,my,mz), in file units; returns (arrays by name, skipped rows)."""
+    magnetometer samples (rows with mx,my,mz), in file units with the time made by ``clock``; returns
+    (arrays by name, skipped rows)."""
     parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
     imu_order, mag_order = _Monotonic(table.name), _Monotonic(table.name, "magnetometer ", strict=False)
     skipped = 0
     for values, lines, n in table.blocks(skip):
+        clock.fill(values)
         keep = _check_rows(values, lines, table.found, table.name, skip)
         if not keep.all():
             n += int((~keep).sum())
@@ -336,6 +541,7 @@ def _collect(table: "_Table", skip: bool) -> tuple[dict, int]:
         skipped += n
         empty = _is_empty(values)
         values[empty] = np.nan
+        clock.correct(values)
         imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
         block = values[imu]
         imu_order.check(block[:, _T], lines[imu])
