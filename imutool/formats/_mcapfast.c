@@ -2,20 +2,27 @@
  *
  * scan(data) -> (chunks, entries, compressions, records, loose_messages, data_end, truncated_at, error)
  *     One walk over the top-level records of an MCAP file (``data``: any buffer, starting with the
- *     magic), exactly as mcap._scan_python walks them. ``chunks``: a bytearray of CHUNK_COLUMNS native
- *     int64 per Chunk record (see the C_ names below; mcap._CHUNK_ROW), ``checksum`` 1 when its records
+ *     magic), exactly as mcap.scan.scan_python walks them. ``chunks``: a bytearray of CHUNK_COLUMNS native
+ *     int64 per Chunk record (see the C_ names below; mcap.scan.CHUNK_ROW), ``checksum`` 1 when its records
  *     are a zstd frame whose descriptor says it carries a content checksum. ``entries``: ENTRY_COLUMNS
- *     int64 per Message Index record of the last chunk before it (mcap._ENTRY_ROW: chunk number, channel,
+ *     int64 per Message Index record of the last chunk before it (mcap.scan.ENTRY_ROW: chunk number, channel,
  *     source 0, position of its (time, offset) uint64 pairs, number of whole pairs, slot -1, row 0); a
  *     later index of the same channel in the same chunk replaces the earlier one in place, so each chunk's
  *     entries are rows first..first + count - 1. ``compressions``: the distinct compression names (str,
  *     invalid UTF-8 replaced). ``records``: (opcode, position, body start, end) of each Schema, Channel
- *     and Metadata record, for the caller to read. ``truncated_at``: the position of an incomplete last
- *     record, or None. ``error``: None, or (position, 1) for a chunk whose header runs past its record,
+ *     and Metadata record, for the caller to read. ``data_end``: the position of the DataEnd record, or
+ *     None. ``truncated_at``: the position of an incomplete last record, or None. ``error``: None, or
+ *     (position, 1) for a chunk whose header runs past its record,
  *     (position, 2) for one whose records do; the walk stops there. The walk stops at the Footer. Every
  *     length is checked against the buffer before it is used.
  *
- * decode_chunks(data, extra, chunks, entries, numbers, decompress, fetch, slots) -> list | (k, reason)
+ * walk(records) -> (messages, definitions, broken)
+ *     Walk the records of a decompressed chunk, as mcap.scan.walk_records does: ``messages`` a bytearray of
+ *     (offset, channel id) native int64 pairs of its Message records, ``definitions`` (opcode, body start,
+ *     end) of its Schema and Channel records, ``broken`` the offset of a record that runs past the end (the
+ *     walk stops there) or None.
+ *
+ * decode_chunks(data, extra, chunks, entries, numbers, decompress, fetch, slots) -> list | (k, what, reason)
  *     Decode the messages of the chunks ``numbers`` (an int64 buffer of chunk numbers) into their rows.
  *     A chunk whose checksum column is 1 is decompressed by ``decompress(memoryview, uncompressed size)``
  *     with the GIL held (python-zstandard releases it while it decompresses and verifies the checksum),
@@ -29,10 +36,13 @@
  *     log_time (ns) only where that stamp is zero (the only case it is read: other pages stay untouched),
  *     outs[j] = the 3 float64 at payload offset vectors[j], times scales[j] unless it is 1.0.
  *     Returns, per slot, (frame_id bytes of its first message or None, a stamp is not zero, a stamp is
- *     smaller than the one before it in the same entry); or (k, None) when chunk k's records could not be
- *     decompressed or have the wrong length (the caller decompresses it again to say why); or (k, reason)
- *     when its messages do not fit this decode (the caller uses the general reader). Rows are not
- *     promised anything after a failure.
+ *     smaller than the one before it in the same entry). Before decoding a chunk, its records are walked
+ *     one by one: the messages of each slot's channel must be exactly those its index lists, in order.
+ *     On a failure, (k, what, reason) for chunk k: what 0 when its records could not be decompressed or
+ *     have the wrong length (the caller decompresses it again to say why), 1 when its messages do not
+ *     fit this decode (reason: why; the caller uses the general reader), 2 when its records and its
+ *     message indexes disagree (the caller reads the records). Rows are not promised anything after a
+ *     failure.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -152,7 +162,9 @@ static PyObject *scan(PyObject *self, PyObject *arg) {
     PyObject *truncated = Py_None, *error = Py_None;
     Py_INCREF(truncated);
     Py_INCREF(error);
-    int loose = 0, data_end = 0;
+    int loose = 0;
+    PyObject *data_end = Py_None;
+    Py_INCREF(data_end);
     if (!names || !raw || !records)
         goto done;
     uint64_t pos = 8;   /* after the magic */
@@ -227,18 +239,20 @@ static PyObject *scan(PyObject *self, PyObject *arg) {
         } else if (opcode == 0x05) {
             loose = 1;
         } else if (opcode == 0x0F) {
-            data_end = 1;
+            Py_SETREF(data_end, PyLong_FromUnsignedLongLong(pos));
+            if (!data_end)
+                goto done;
         } else if (opcode == 0x02) {
             break;
         }
         pos = end;
     }
-    if (!truncated || !error)
+    if (!truncated || !error || !data_end)
         goto done;
     PyObject *chunk_table = table_bytes(&chunks), *entry_table = table_bytes(&entries);
     if (chunk_table && entry_table)
         result = Py_BuildValue("(OOOOOOOO)", chunk_table, entry_table, names, records, loose ? Py_True : Py_False,
-                               data_end ? Py_True : Py_False, truncated, error);
+                               data_end, truncated, error);
     Py_XDECREF(chunk_table);
     Py_XDECREF(entry_table);
 done:
@@ -249,11 +263,97 @@ done:
     Py_XDECREF(records);
     Py_XDECREF(truncated);
     Py_XDECREF(error);
+    Py_XDECREF(data_end);
+    PyBuffer_Release(&buffer);
+    return result;
+}
+
+/* ------------------------------------------------------------------------------------------------ walk */
+
+static PyObject *walk(PyObject *self, PyObject *arg) {
+    Py_buffer buffer;
+    if (PyObject_GetBuffer(arg, &buffer, PyBUF_SIMPLE) < 0)
+        return NULL;
+    const unsigned char *d = buffer.buf;
+    const uint64_t size = (uint64_t)buffer.len;
+    Table messages = {0};
+    PyObject *definitions = PyList_New(0), *broken = Py_None, *result = NULL;
+    Py_INCREF(broken);
+    if (!definitions)
+        goto done;
+    uint64_t pos = 0;
+    while (pos < size) {
+        const uint64_t length = size - pos >= 9 ? le64(d + pos + 1) : 0;
+        if (size - pos < 9 || length > size - pos - 9) {
+            Py_SETREF(broken, PyLong_FromUnsignedLongLong(pos));
+            if (!broken)
+                goto done;
+            break;
+        }
+        const unsigned opcode = d[pos];
+        if (opcode == 0x05 && length >= 2) {
+            if (table_row(&messages, 2) < 0)
+                goto done;
+            messages.v[messages.n - 2] = (int64_t)pos;
+            messages.v[messages.n - 1] = le16(d + pos + 9);
+        } else if (opcode == 0x03 || opcode == 0x04) {
+            PyObject *item = Py_BuildValue("(IKK)", opcode, (unsigned long long)(pos + 9),
+                                           (unsigned long long)(pos + 9 + length));
+            if (!item || PyList_Append(definitions, item) < 0) {
+                Py_XDECREF(item);
+                goto done;
+            }
+            Py_DECREF(item);
+        }
+        pos += 9 + length;
+    }
+    PyObject *table = table_bytes(&messages);
+    if (table)
+        result = Py_BuildValue("(OOO)", table, definitions, broken);
+    Py_XDECREF(table);
+done:
+    PyMem_Free(messages.v);
+    Py_XDECREF(definitions);
+    Py_XDECREF(broken);
     PyBuffer_Release(&buffer);
     return result;
 }
 
 /* ------------------------------------------------------------------------------------- decode_chunks */
+
+typedef struct { const unsigned char *offs; int64_t n, next; } Listed;   /* a slot's index in one chunk */
+
+/* Whether the chunk's records, walked one by one, hold exactly the messages its indexes list for each
+ * slot's channel, in the same order (``listed[s]``: the slot's (time, offset) pairs, n of them; n = 0
+ * where the chunk has no index for it). The walk stops at a record that runs past the chunk's end (as
+ * mcap.scan.walk_records does). */
+static int index_agrees(const unsigned char *rec, uint64_t len, const unsigned *channels, Listed *listed,
+                        Py_ssize_t nslots) {
+    uint64_t pos = 0;
+    while (pos < len) {
+        if (len - pos < 9)
+            break;
+        const uint64_t length = u64(rec + pos + 1);
+        if (length > len - pos - 9)
+            break;
+        if (rec[pos] == 0x05 && length >= 2) {
+            const unsigned channel = u16(rec + pos + 9);
+            for (Py_ssize_t s = 0; s < nslots; s++) {
+                if (channels[s] != channel)
+                    continue;
+                Listed *l = &listed[s];
+                if (l->next >= l->n || u64(l->offs + 16 * l->next + 8) != pos)
+                    return 0;
+                l->next++;
+            }
+        }
+        pos += 9 + length;
+    }
+    for (Py_ssize_t s = 0; s < nslots; s++)
+        if (listed[s].next != listed[s].n)
+            return 0;
+    return 1;
+}
 
 typedef struct {
     unsigned channel;
@@ -303,7 +403,7 @@ static int open_slot(Slot *slot, PyObject *spec) {
 }
 
 /* The layout of ``slot`` from the first message, at ``off`` in ``rec``: NULL, or why it does not fit
- * (as mcap._fixed_layout says it); -1 in *failed on a Python error. */
+ * (the fast path then uses the general reader); -1 in *failed on a Python error. */
 static const char *fix_layout(Slot *slot, const unsigned char *rec, uint64_t len, uint64_t off, int *failed) {
     if (len < 47 || off > len - 47)
         return "message index points outside the chunk";
@@ -359,11 +459,19 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
     PyObject *result = NULL;
     const Py_ssize_t nslots = PyTuple_GET_SIZE(specs);
     Slot *slots = PyMem_Calloc(nslots ? (size_t)nslots : 1, sizeof(Slot));
-    if (!slots)
+    Listed *listed = PyMem_Calloc(nslots ? (size_t)nslots : 1, sizeof(Listed));
+    unsigned *channels = PyMem_Calloc(nslots ? (size_t)nslots : 1, sizeof(unsigned));
+    if (!slots || !listed || !channels) {
+        PyMem_Free(slots);
+        PyMem_Free(listed);
+        PyMem_Free(channels);
         return PyErr_NoMemory();
-    for (Py_ssize_t s = 0; s < nslots; s++)
+    }
+    for (Py_ssize_t s = 0; s < nslots; s++) {
         if (open_slot(&slots[s], PyTuple_GET_ITEM(specs, s)) < 0)
             goto done;
+        channels[s] = slots[s].channel;
+    }
     if (PyObject_GetBuffer(data_obj, &data, PyBUF_SIMPLE) < 0 ||
         PyObject_GetBuffer(extra_obj, &extra, PyBUF_SIMPLE) < 0 ||
         PyObject_GetBuffer(chunks_obj, &chunks, PyBUF_SIMPLE) < 0 ||
@@ -398,7 +506,7 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
                 if (!PyErr_ExceptionMatches(PyExc_Exception))
                     goto done;
                 PyErr_Clear();                       /* the caller decompresses it again to say why */
-                result = Py_BuildValue("(LO)", (long long)k, Py_None);
+                result = Py_BuildValue("(LiO)", (long long)k, 0, Py_None);
                 goto done;
             }
         } else if (!(records_obj = PyObject_CallFunction(fetch, "L", (long long)k))) {
@@ -410,13 +518,16 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
             goto done;
         }
         const char *reason = NULL;
-        int failed = 0;
+        int failed = 0, agrees = 1;
         if (chunk[C_CHECKSUM] == 1 && (uint64_t)records.len != (uint64_t)chunk[C_USIZE]) {
-            result = Py_BuildValue("(LO)", (long long)k, Py_None);
+            result = Py_BuildValue("(LiO)", (long long)k, 0, Py_None);
             failed = 1;
         }
-        /* first the layouts this chunk fixes (the GIL held), then every message (the GIL released) */
-        for (int64_t e = chunk[C_FIRST]; !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
+        for (Py_ssize_t s = 0; s < nslots; s++)
+            listed[s].offs = NULL, listed[s].n = listed[s].next = 0;
+        /* the entries checked; the records walked against the indexes (the GIL released); the layouts this
+         * chunk fixes (the GIL held); then every message (the GIL released) */
+        for (int64_t e = chunk[C_FIRST]; !failed && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
             const int64_t *row = entry + e * ENTRY_COLUMNS;
             if (row[E_SLOT] < 0 || row[E_COUNT] <= 0)
                 continue;
@@ -428,12 +539,25 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
                 failed = 1;
                 break;
             }
-            if (!slot->fixed)
-                reason = fix_layout(slot, records.buf, (uint64_t)records.len,
-                                    u64((const unsigned char *)source->buf + row[E_AT] + 8), &failed);
+            listed[row[E_SLOT]].offs = (const unsigned char *)source->buf + row[E_AT];
+            listed[row[E_SLOT]].n = row[E_COUNT];
+        }
+        if (!failed) {
+            Py_BEGIN_ALLOW_THREADS
+            agrees = index_agrees(records.buf, (uint64_t)records.len, channels, listed, nslots);
+            Py_END_ALLOW_THREADS
+        }
+        for (int64_t e = chunk[C_FIRST]; agrees && !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
+            const int64_t *row = entry + e * ENTRY_COLUMNS;
+            if (row[E_SLOT] < 0 || row[E_COUNT] <= 0 || slots[row[E_SLOT]].fixed)
+                continue;
+            Slot *slot = &slots[row[E_SLOT]];
+            const Py_buffer *source = row[E_SOURCE] == 1 ? &extra : &data;
+            reason = fix_layout(slot, records.buf, (uint64_t)records.len,
+                                u64((const unsigned char *)source->buf + row[E_AT] + 8), &failed);
         }
         Py_BEGIN_ALLOW_THREADS
-        for (int64_t e = chunk[C_FIRST]; !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
+        for (int64_t e = chunk[C_FIRST]; agrees && !failed && !reason && e < chunk[C_FIRST] + chunk[C_COUNT]; e++) {
             const int64_t *row = entry + e * ENTRY_COLUMNS;
             if (row[E_SLOT] < 0 || row[E_COUNT] <= 0)
                 continue;
@@ -453,8 +577,9 @@ static PyObject *decode_chunks(PyObject *self, PyObject *args) {
         Py_DECREF(records_obj);
         if (failed)
             goto done;          /* a Python error, or result set */
-        if (reason) {
-            result = Py_BuildValue("(Ls)", (long long)k, reason);
+        if (reason || !agrees) {
+            result = reason ? Py_BuildValue("(Lis)", (long long)k, 1, reason)
+                            : Py_BuildValue("(LiO)", (long long)k, 2, Py_None);
             goto done;
         }
     }
@@ -475,12 +600,15 @@ done:
     if (extra.obj) PyBuffer_Release(&extra);
     if (data.obj) PyBuffer_Release(&data);
     release_slots(slots, nslots);
+    PyMem_Free(listed);
+    PyMem_Free(channels);
     return result;
 }
 
 static PyMethodDef methods[] = {
     {"scan", scan, METH_O, "Walk the top-level records of an MCAP file: chunk and message index tables."},
     {"decode_chunks", decode_chunks, METH_VARARGS, "Decompress chunks and decode their messages into output rows."},
+    {"walk", walk, METH_O, "Walk a chunk's records: its messages (offset, channel), Schema/Channel records."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_mcapfast", NULL, -1, methods};
