@@ -175,7 +175,7 @@ def imu(input, port, baud, protocol, output, force, as_json, read_options, gravi
     from imutool.calibration.model import Calibration
 
     if input is not None:
-        recording = _load(input, read_options)
+        recording = _load(input, read_options, ("acc", "gyr"))
     else:
         recording = _live_imu(port, baud, protocol, read_options, hold, target)
     fit = imucal.calibrate(recording, gravity=gravity, min_duration=min(hold, 1.0))
@@ -213,7 +213,7 @@ def noise(input, output, plot, per_decade, force, as_json, read_options):
     from imutool.calibration import noise as noisecal
     from imutool.calibration.model import Calibration
 
-    fit = noisecal.characterise(_load(input, read_options), per_decade=per_decade)
+    fit = noisecal.characterise(_load(input, read_options, ("acc", "gyr")), per_decade=per_decade)
     cal = fit.calibration
     if plot:
         from imutool.calibration.plot import plot_allan
