@@ -244,10 +244,11 @@ def test_disk_full_on_a_real_file_system_keeps_the_old_file(imutool, full_disk):
         assert sorted(p.name for p in full_disk.iterdir()) == ["out.csv"]
 
 
-def test_disk_full_while_recording_names_the_file(imutool, tmp_path, full_disk):
+@pytest.mark.parametrize("suffix", [".csv", ".mcap"])
+def test_disk_full_while_recording_names_the_file(imutool, tmp_path, full_disk, suffix):
     capture = tmp_path / "capture.txt"
     rows = "".join(f"{i * 0.01:.2f},0.01,-0.02,9.81,0.001,0.002,-0.003,20.5,-3.1,40.2\n" for i in range(20000))
     capture.write_text("time,ax,ay,az,gx,gy,gz,mx,my,mz\n" + rows)
-    out = full_disk / "rec.csv"
+    out = full_disk / ("rec" + suffix)
     assert_one_line_error(imutool("record", "--port", capture, "-o", out),
                           f"{out}: cannot write (No space left on device)")

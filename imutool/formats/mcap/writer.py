@@ -12,7 +12,7 @@ from numpy.lib.stride_tricks import as_strided
 
 from imutool import __version__
 from imutool.errors import ImutoolError
-from imutool.fileio import CountingWriter, atomic_output
+from imutool.fileio import CountingWriter, InPlaceWriter, atomic_output
 from imutool.formats import cdr
 from imutool.formats.mcap.wire import (
     CALIBRATION_ATTACHMENT, CHUNK_SIZE, FRAME_ID, IMU_TOPIC, IMU_TYPE, MAG_TOPIC, MAG_TYPE, MAGIC, METADATA_NAME,
@@ -321,10 +321,7 @@ class RecordingWriter:
         if str(dest) == "-":
             self._stream, self._owned = CountingWriter(sys.stdout.buffer), False
         else:
-            try:
-                self._stream, self._owned = open(dest, "wb"), True
-            except OSError as exc:
-                raise ImutoolError(f"{dest}: cannot write ({exc.strerror})") from None
+            self._stream, self._owned = InPlaceWriter(dest), True   # write errors name the file
         self._container = _Container(self._stream, flush_chunks=True)
         self._imu = self._container.add_channel(IMU_TOPIC, IMU_TYPE)
         self._mag = None
