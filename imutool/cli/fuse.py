@@ -26,7 +26,7 @@ def _params(values) -> dict:
 @click.command("fuse")
 @click.argument("inputs", nargs=-1, metavar="INPUT...")
 @click.option("-c", "--calibration", metavar="YAML", help="Calibration file applied before fusion.")
-@click.option("-a", "--algorithm", metavar="NAME", help="Fusion algorithm (default: the most accurate on BROAD).")
+@click.option("-a", "--algorithm", metavar="NAME", help="Fusion algorithm (default: see --list).")
 @click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE", help="Algorithm parameter (repeatable).")
 @click.option("--frame", type=click.Choice(["ned", "enu"]), default="ned", show_default=True,
               help="Earth frame of the output orientation.")
@@ -65,9 +65,12 @@ def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap,
     if restart_gap is not None and restart_gap <= 0:
         raise click.BadParameter("must be positive seconds", param_hint="--restart-gap")
     algo = registry.get(algorithm)
-    # fuse()'s own options; the algorithm's parameters go in options["params"]
+    # fuse()'s own options; the parameters given (checked here) go in options["params"], so that a
+    # calibration's noise section can set the others
+    given = _params(params)
+    resolved = algo.resolve(given)
     options = {"algorithm": algo.name, "frame": frame, "mag": use_mag, "restart_gap": restart_gap,
-               "params": algo.resolve(_params(params))}
+               "params": {key: resolved[key] for key in given}}
     if calibration:
         from imutool.calibration.model import load_calibration
         load_calibration(calibration)  # validate once, before any work
@@ -241,7 +244,7 @@ def _print_notes(con, source, notes):
 def _listing(table) -> str:
     from imutool.fusion import registry
 
-    lines = []
+    lines = [f"default: {registry.why_default()}", ""]
     for name, algo in table.items():
         default = "  (default)" if name == registry.default() else ""
         lines.append(f"{name}{default}  [{algo.frame.upper()} native{', needs mag' if algo.needs_mag else ''}]")

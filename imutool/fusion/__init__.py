@@ -32,9 +32,11 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
          mag: bool | None = None, restart_gap: float | None = None, **params) -> Orientation:
     """Orientation (body→earth in ``frame``, "ned" or "enu") of every IMU sample of ``recording``.
 
-    ``algorithm``: a registry name (None → the most accurate on BROAD, ``registry.default()``);
-    ``params``: its parameters (``imutool fuse --list``).
-    ``calibration``: a Calibration or a YAML path, applied first (``recording`` itself is not modified).
+    ``algorithm``: a registry name (None → ``registry.default()``, chosen by its rule); ``params``: its
+    parameters (``imutool fuse --list``). Every algorithm's quaternions have w ≥ 0.
+    ``calibration``: a Calibration or a YAML path, applied first (``recording`` itself is not modified); its
+    measured ``noise`` section, when present, sets the noise parameters the algorithm has (``from_noise``)
+    that ``params`` does not give.
     ``mag``: None uses the magnetometer when the recording has one; True requires it; False runs 6D.
     A gap longer than ``restart_gap`` s (None: 0.5 s or 10 sample periods, the longer) re-initialises the
     filter; the restart times are in ``meta["restarts"]``.
@@ -64,7 +66,27 @@ def start(recording: Recording, algorithm: str | None = None, frame: str = "ned"
             from imutool.calibration.model import load_calibration
             calibration = load_calibration(calibration)
         recording = calibration.apply(recording)
+        noise = getattr(calibration, "noise", None)
+        if noise is not None and algo.from_noise is not None:   # measured noise; explicit parameters win
+            values = algo.resolve({**algo.from_noise(noise), **params})
+    _check_sensors(recording, algo)
     return Run(_choose_mag(recording, algo, mag), algo, values, frame, restart_gap)
+
+
+#: a mean |a| below this cannot include gravity (9.8 m/s²), m/s²
+MIN_GRAVITY = 4.0
+
+
+def _check_sensors(recording: Recording, algo) -> None:
+    """An accelerometer that does not measure gravity, or no gyroscope for a filter that needs one, is an
+    error that says what to do."""
+    norms = np.sqrt(np.einsum("ij,ij->i", recording.acc, recording.acc))
+    finite = norms[np.isfinite(norms)]
+    if len(finite) and float(finite.mean()) < MIN_GRAVITY:
+        raise ImutoolError(f"mean |a| = {finite.mean():.1f} m/s²: linear acceleration with gravity removed? "
+                           f"the filters need the specific force (gravity included, ≈ 9.8 m/s² at rest)")
+    if algo.name != "ecompass" and not np.isfinite(recording.gyr).any():
+        raise ImutoolError("no gyroscope samples (accelerometer/magnetometer only): use -a ecompass")
 
 
 class Run:
@@ -93,6 +115,7 @@ class Run:
             segment = rec if b - a == len(rec) else rec.slice(rec.time[a], rec.time[b] if b < len(rec) else None)
             for stop in self._segment_rows(segment, a, b):
                 _to_frame(ori.quat[done:a + stop], self.algo.frame, ori.frame)
+                arrays.positive_w(ori.quat[done:a + stop])
                 done = a + stop
                 yield done
         ori.meta.update(nan_gyr=arrays.nan_rows(rec.gyr), nan_acc=arrays.nan_rows(rec.acc),

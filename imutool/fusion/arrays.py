@@ -266,3 +266,10 @@ def to_frame(quat, native: str, frame: str, in_place: bool = False) -> np.ndarra
     out = quat if in_place else np.empty_like(quat)
     _kernels.left_multiply(p, quat, out)
     return out
+
+
+def positive_w(quat: np.ndarray) -> np.ndarray:
+    """The one sign convention of every algorithm's output: q and −q are the same rotation; rows with w < 0
+    are negated in place, so that w ≥ 0 (NaN rows stay NaN). Returns ``quat``."""
+    np.negative(quat, out=quat, where=quat[:, :1] < 0)
+    return quat

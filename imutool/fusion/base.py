@@ -25,7 +25,8 @@ class Algorithm:
     ``recording`` is already calibrated; without magnetometer (``recording.mag is None``) the algorithm runs 6D
     (or raises ImutoolError when it needs a magnetometer, ``needs_mag``). ``blocks(recording, params, out)``,
     when the algorithm has it, computes the same into ``out`` (N, 4) a block of samples at a time, yielding
-    the number of rows done so far, so that writing the output can overlap the filtering.
+    the number of rows done so far, so that writing the output can overlap the filtering. ``from_noise``, when
+    the algorithm has it, maps a calibration's measured ``noise`` section to its parameters (``fuse -c``).
     """
     name: str
     doc: str
@@ -34,6 +35,7 @@ class Algorithm:
     frame: str = "ned"
     params: dict = field(default_factory=dict)
     needs_mag: bool = False
+    from_noise: Callable | None = None
 
     def resolve(self, given: dict) -> dict:
         """Defaults overridden by ``given`` (strings from the CLI are converted), each checked against its range."""

@@ -8,10 +8,15 @@ from functools import lru_cache
 
 from imutool.errors import ImutoolError
 
-MODULES = ("madgwick", "mahony", "ekf", "vqf", "ecompass")
-#: causal algorithms by mean total error on the 16 shared BROAD trials, best first (default parameters;
-#: benchmarks/broad_accuracy.py, docs/fusion.md). The default is the first one present in this checkout.
-BY_ACCURACY = ("ekf", "vqf", "madgwick", "mahony", "ecompass")
+MODULES = ("madgwick", "mahony", "ekf", "mekf", "vqf", "ecompass")
+
+#: The rule for the default (issue 9): the algorithm whose *worst* ratio of mean total error against the vqf
+#: package, over every data set of the evaluation, is lowest; while no own algorithm is ≤ 1.00 on every set,
+#: the default is the vqf package itself. WORST_RATIO holds each own causal algorithm's worst ratio, as
+#: measured (default parameters; docs/fusion.md has the table and the commands); re-measure and update it
+#: when an algorithm changes.
+WORST_RATIO = {"mekf": 2.1, "ekf": 3.3}
+REFERENCE = "vqf"
 
 
 @lru_cache(maxsize=None)
@@ -32,9 +37,23 @@ def algorithms() -> dict:
 
 
 def default() -> str:
-    """Name of the default algorithm: the most accurate on BROAD among those available."""
+    """Name of the default algorithm by the rule of ``WORST_RATIO``: an own algorithm that is never worse than
+    the vqf package (the lowest worst ratio), else vqf; without the vqf package, the lowest worst ratio."""
     table = algorithms()
-    return next((name for name in BY_ACCURACY if name in table), next(iter(table)))
+    measured = sorted((ratio, name) for name, ratio in WORST_RATIO.items() if name in table)
+    if measured and (measured[0][0] <= 1.0 or REFERENCE not in table):
+        return measured[0][1]
+    return REFERENCE if REFERENCE in table else next(iter(table))
+
+
+def why_default() -> str:
+    """One line saying why ``default()`` is the default."""
+    name = default()
+    if name == REFERENCE:
+        best = min(WORST_RATIO, key=WORST_RATIO.get)
+        return (f"{name}: no own filter is within 1.00× of the vqf package on every evaluation set "
+                f"(best worst ratio: {best} {WORST_RATIO[best]:.2f}×; docs/fusion.md)")
+    return f"{name}: never worse than the vqf package (worst ratio {WORST_RATIO[name]:.2f}×; docs/fusion.md)"
 
 
 def get(name: str | None = None):
