@@ -71,6 +71,12 @@ def ours(rec):
         algo = registry.get("ekf")
         params = algo.resolve({})
         rows["ekf 9D"] = lambda: algo.run(rec, params)
+    if "mekf" in registry.algorithms():
+        algo = registry.get("mekf")
+        params = algo.resolve({})
+        smoothed = algo.resolve({"smooth": True})
+        rows["mekf 9D"] = lambda: algo.run(rec, params)
+        rows["mekf 9D smooth=true (offline, two passes)"] = lambda: algo.run(rec, smoothed)
     rows[f"fuse() default ({registry.default()})"] = lambda: fusion.fuse(rec)
     rows["fuse() madgwick, NED out"] = lambda: fusion.fuse(rec, "madgwick")
     return rows

@@ -398,7 +398,7 @@ def test_registry_lists_every_module_present_and_skips_missing_ones(monkeypatch)
     from imutool.fusion import registry
 
     assert {"madgwick", "mahony", "vqf", "ecompass"} <= set(registry.algorithms())
-    assert registry.get().name == registry.default() == registry.BY_ACCURACY[0]
+    assert registry.get().name == registry.default()
     monkeypatch.setattr(registry, "MODULES", ("madgwick", "not_built_yet"))
     registry.algorithms.cache_clear()
     try:

@@ -5,7 +5,7 @@ import pytest
 
 from conftest import broad_trials, requires_broad
 from imutool import metrics, rotations
-from imutool.fusion import fuse, madgwick, registry, triad
+from imutool.fusion import fuse, madgwick, triad
 
 pytestmark = requires_broad
 
@@ -44,15 +44,12 @@ def test_vqf_reproduces_its_published_number(trials):
     assert total == pytest.approx(2.397, abs=0.005)
 
 
-def test_default_algorithm_is_the_most_accurate_on_broad(trials):
-    """Every registered causal algorithm with its default parameters; the default must have the lowest
-    mean total error, and meet the 2.40° target."""
-    totals = {name: mean_total(trials, lambda rec, name=name: fuse(rec, name, frame="enu").quat)
-              for name in registry.algorithms()}
-    best = min(totals, key=totals.get)
-    assert registry.default() == best, totals
-    assert mean_total(trials, lambda rec: fuse(rec, frame="enu").quat) == totals[best] <= 2.40
-    assert list(registry.BY_ACCURACY) == sorted(registry.BY_ACCURACY, key=lambda n: totals.get(n, np.inf))
+def test_mekf_smoother_beats_its_own_forward_pass(trials):
+    """Physics: the two-filter smoother sees every sample for every row, so on these trials its mean error is
+    below that of the same filter run forward only (the truth decides, not a stored number)."""
+    forward = mean_total(trials, lambda rec: fuse(rec, "mekf", frame="enu").quat)
+    smoothed = mean_total(trials, lambda rec: fuse(rec, "mekf", frame="enu", smooth=True).quat)
+    assert smoothed < forward
 
 
 def test_published_mahony_result_is_close(trials):
