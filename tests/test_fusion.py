@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 from imutool import metrics, rotations
 from imutool.errors import ImutoolError
 from imutool.fusion import ecompass, fuse, madgwick, mahony, triad
+from imutool.fusion.arrays import positive_w
 from imutool.fusion import vqf as vqf_module
 from imutool.recording import Recording
 
@@ -214,12 +215,13 @@ def test_vqf_wrapper_is_vqf():
     import vqf
 
     gyr, acc, mag, dt = oracle_input()
-    direct = vqf.VQF(dt).updateBatch(gyr, acc, mag)["quat9D"]
+    # the package's own sign convention differs: compared with w >= 0 (the same rotations)
+    direct = positive_w(vqf.VQF(dt).updateBatch(gyr, acc, mag)["quat9D"])
     ours = vqf_module.vqf(gyr, acc, mag, dt, frame="enu")
     assert np.max(np.abs(ours - direct)) < 1e-12
     time = np.arange(len(gyr)) * dt
     rec = Recording(time, acc, gyr, mag, time)
-    direct = vqf.VQF(np.median(np.diff(time))).updateBatch(gyr, acc, mag)["quat9D"]  # fuse(): median step
+    direct = positive_w(vqf.VQF(np.median(np.diff(time))).updateBatch(gyr, acc, mag)["quat9D"])  # median step
     assert np.max(np.abs(fuse(rec, "vqf", frame="enu").quat - direct)) < 1e-12
 
 

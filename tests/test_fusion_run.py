@@ -74,7 +74,7 @@ def test_vqf_block_by_block_is_one_vqf_run(monkeypatch, mag):
     acc = np.where(np.isnan(rec.acc), 0.0, rec.acc)
     dt = np.median(np.diff(rec.time))    # fuse()'s constant step for vqf
     direct = vqf.VQF(dt).updateBatch(rec.gyr, acc, rec.mag if mag else None)["quat9D" if mag else "quat6D"]
-    assert np.array_equal(ori.quat, direct)
+    assert np.array_equal(ori.quat, fusion.arrays.positive_w(direct))   # the same rotations, with w >= 0
     assert len(list(fusion.start(rec, "vqf"))) == -(-len(rec) // 777)
 
 

@@ -96,38 +96,31 @@ static void quat_to_dcm(const double q[4], double R[3][3])
 
 static int finite3(const double v[3]) { return isfinite(v[0]) && isfinite(v[1]) && isfinite(v[2]); }
 
-static void symmetrize(double P[NX][NX])
+/* One scalar measurement z = h x + noise (variance r), h sparse (its nnz entries hv at columns idx), folded
+ * into the accumulated correction dx (sequential processing: z is taken net of what dx already explains).
+ * mask: bit i set = state i gets no correction (the gain's row i is zeroed). The Joseph form of such a gain,
+ * P - K Ph' - Ph K' + s K K', is P - Ph Ph' / s except where both rows are masked (there P is unchanged). */
+static void scalar_update(double P[NX][NX], double dx[NX], const int *idx, const double *hv, int nnz, double z,
+                          double r, unsigned mask)
 {
-    for (int i = 0; i < NX; i++)
-        for (int j = 0; j < i; j++) P[i][j] = P[j][i];
-}
-
-/* One scalar measurement z = h x + noise (variance r) folded into the accumulated correction dx (sequential
- * processing: z is taken net of what dx already explains). decouple: no correction of the tilt (dtheta x, y)
- * and, when 2, of the magnetometer bias either. Returns h P h' + r (the innovation variance). */
-static double scalar_update(double P[NX][NX], double dx[NX], const double h[NX], double z, double r, int decouple)
-{
-    double Ph[NX], K[NX], s = r;
+    double Ph[NX], g[NX], s = r;
     for (int i = 0; i < NX; i++) {
         double acc = 0.0;
-        for (int j = 0; j < NX; j++) acc += P[i][j] * h[j];
+        for (int k = 0; k < nnz; k++) acc += P[i][idx[k]] * hv[k];
         Ph[i] = acc;
-        z -= h[i] * dx[i];
     }
-    for (int i = 0; i < NX; i++) s += h[i] * Ph[i];
-    for (int i = 0; i < NX; i++) K[i] = Ph[i] / s;
-    if (decouple) {
-        K[0] = K[1] = 0.0;   /* Joseph form for the modified gain: P - K Ph' - Ph K' + s K K' */
-        if (decouple == 2) K[6] = K[7] = K[8] = 0.0;
-        for (int i = 0; i < NX; i++)
-            for (int j = i; j < NX; j++) P[i][j] += -K[i] * Ph[j] - Ph[i] * K[j] + s * K[i] * K[j];
-    } else {
-        for (int i = 0; i < NX; i++)
-            for (int j = i; j < NX; j++) P[i][j] -= K[i] * Ph[j];
+    for (int k = 0; k < nnz; k++) {
+        s += hv[k] * Ph[idx[k]];
+        z -= hv[k] * dx[idx[k]];
     }
-    symmetrize(P);
-    for (int i = 0; i < NX; i++) dx[i] += K[i] * z;
-    return s;
+    for (int i = 0; i < NX; i++) g[i] = Ph[i] / s;
+    for (int i = 0; i < NX; i++) {
+        int masked = (mask >> i) & 1u;
+        for (int j = i; j < NX; j++)
+            if (!(masked && ((mask >> j) & 1u))) P[i][j] -= Ph[i] * g[j];
+        for (int j = i + 1; j < NX; j++) P[j][i] = P[i][j];
+        if (!masked) dx[i] += g[i] * z;
+    }
 }
 
 /* apply the estimated error: q <- Exp(dtheta) (x) q and the additive states */
@@ -216,11 +209,10 @@ static int update_acc(Filter *f, const Params *p, const double acc[3], double dt
     } else {
         return F_ACC_REJECT;
     }
-    double r = p->acc_psd / (dt > 0.0 ? dt : 1e-3), h[NX] = {0};
-    h[0] = 1.0;
-    scalar_update(f->P, dx, h, -lp[1] / p->gravity, r, 0);
-    h[0] = 0.0; h[1] = 1.0;
-    scalar_update(f->P, dx, h, lp[0] / p->gravity, r, 0);
+    double r = p->acc_psd / (dt > 0.0 ? dt : 1e-3), one = 1.0;
+    static const int tilt_x = 0, tilt_y = 1;
+    scalar_update(f->P, dx, &tilt_x, &one, 1, -lp[1] / p->gravity, r, 0);
+    scalar_update(f->P, dx, &tilt_y, &one, 1, lp[0] / p->gravity, r, 0);
     return flags | F_ACC;
 }
 
@@ -270,16 +262,13 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
     /* z = m - (R' m_e + c); H rows: R' [m_e]x for dtheta, I for dc, R' e1, R' e3 for (dh, dv) */
     double me[3] = {f->h, 0.0, f->v}, pred[3], r = p->mag_psd * f->h * f->h / (dt > 0.0 ? dt : 1e-3);
     for (int i = 0; i < 3; i++) pred[i] = R[0][i] * me[0] + R[2][i] * me[2] + f->c[i];
+    /* no tilt correction from the field; at rest no bias correction either */
+    unsigned mask = 3u | (f->still != 0.0 ? 7u << 6 : 0u);
     for (int i = 0; i < 3; i++) {
         /* row i of R' [m_e]x: (R' [m_e]x)_ij = sum_k R[k][i] (m_e x)_kj, [m_e]x = [[0,-v,0],[v,0,-h],[0,h,0]] */
-        double hrow[NX] = {0};
-        hrow[0] = R[1][i] * me[2];
-        hrow[1] = -R[0][i] * me[2] + R[2][i] * me[0];
-        hrow[2] = -R[1][i] * me[0];
-        hrow[6 + i] = 1.0;
-        hrow[9] = R[0][i];
-        hrow[10] = R[2][i];
-        scalar_update(P, dx, hrow, m[i] - pred[i], r, f->still != 0.0 ? 2 : 1);
+        int idx[6] = {0, 1, 2, 6 + i, 9, 10};
+        double hv[6] = {R[1][i] * me[2], -R[0][i] * me[2] + R[2][i] * me[0], -R[1][i] * me[0], 1.0, R[0][i], R[2][i]};
+        scalar_update(P, dx, idx, hv, 6, m[i] - pred[i], r, mask);
     }
     return flags | F_MAG;
 }
@@ -315,11 +304,10 @@ static int detect_rest(Filter *f, const Params *p, const double g[3], const doub
 
 static int update_rest(Filter *f, const Params *p, const double g[3], double dt, double dx[NX])
 {
-    double r = fmax(p->gyr_psd / dt, f->gyr_dev), h[NX] = {0};
+    double r = fmax(p->gyr_psd / dt, f->gyr_dev), one = 1.0;
     for (int i = 0; i < 3; i++) {
-        h[3 + i] = 1.0;
-        scalar_update(f->P, dx, h, g[i] - f->b[i], r, 0);
-        h[3 + i] = 0.0;
+        int row = 3 + i;
+        scalar_update(f->P, dx, &row, &one, 1, g[i] - f->b[i], r, 0);
     }
     return F_REST;
 }

@@ -214,6 +214,7 @@ def kernel_blocks(kernel, recording, out: np.ndarray, native: str, *args):
         yield n
         return
     out[start] = q0
+    positive_w(out[start:start + 1])
     state = np.zeros(7)
     state[3:] = q0
     yield start + 1
@@ -223,6 +224,7 @@ def kernel_blocks(kernel, recording, out: np.ndarray, native: str, *args):
                      *args, state)
         if bad:
             raise bad_value(bad[0], bad[1] + a, dt)
+        positive_w(out[a:b])
         yield b
 
 

@@ -55,7 +55,7 @@ def ecompass(acc, mag, min_g: float = 0.9, max_g: float = 1.1, frame: str = "ned
     bad = _kernels.ecompass(acc, mag, out, min_g * STANDARD_GRAVITY, max_g * STANDARD_GRAVITY)
     if bad:
         raise arrays.bad_value(*bad, None)
-    return arrays.to_frame(out, "ned", frame, in_place=True)
+    return arrays.positive_w(arrays.to_frame(out, "ned", frame, in_place=True))
 
 
 def _run(recording, params) -> np.ndarray:

@@ -85,7 +85,7 @@ def ekf(gyr, acc, mag=None, dt=None, *, time=None, mag_new=None, q0=None, frame:
     flags = np.zeros(n, np.uint8) if return_flags else None
     for _ in _blocks(gyr, acc, mag, mag_new, dt, q0, frame, {**_DEFAULTS, **params}, quat, bias, flags, max(n, 1)):
         pass
-    quat = arrays.to_frame(quat, "ned", frame, in_place=True)
+    quat = arrays.positive_w(arrays.to_frame(quat, "ned", frame, in_place=True))
     extra = [x for x, wanted in ((bias, return_bias), (flags, return_flags)) if wanted]
     return (quat, *extra) if extra else quat
 

@@ -39,7 +39,7 @@ def madgwick(gyr, acc, mag=None, dt=None, beta: float = 0.1, variant: str = "pap
     state = arrays.state("madgwick: bias", bias)
     out = arrays.run_kernel(_kernels.madgwick, gyr, acc, mag, dt, q0, start, float(beta), variant == "xio",
                             float(zeta), state)
-    return arrays.to_frame(out, NATIVE, frame, in_place=True)
+    return arrays.positive_w(arrays.to_frame(out, NATIVE, frame, in_place=True))
 
 
 def run(recording, params) -> np.ndarray:

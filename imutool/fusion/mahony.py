@@ -30,7 +30,7 @@ def mahony(gyr, acc, mag=None, dt=None, kp: float = 0.5, ki: float = 0.0, q0=Non
     q0, start = arrays.start_quaternion(q0, acc, mag, frame, NATIVE)
     state = arrays.state("mahony: integral", integral)
     out = arrays.run_kernel(_kernels.mahony, gyr, acc, mag, dt, q0, start, float(kp), float(ki), state)
-    return arrays.to_frame(out, NATIVE, frame, in_place=True)
+    return arrays.positive_w(arrays.to_frame(out, NATIVE, frame, in_place=True))
 
 
 def run(recording, params) -> np.ndarray:

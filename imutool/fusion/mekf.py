@@ -100,8 +100,7 @@ def mekf(gyr, acc, mag=None, dt=None, *, time=None, mag_new=None, q0=None, frame
              "flags": np.zeros(n, np.uint8) if return_flags else None}
     for _ in _blocks(gyr, acc, mag, mag_new, dt, q0, frame, {**_DEFAULTS, **params}, quat, extra, max(n, 1)):
         pass
-    quat = arrays.to_frame(quat, "ned", frame, in_place=True)
-    arrays.positive_w(quat)
+    quat = arrays.positive_w(arrays.to_frame(quat, "ned", frame, in_place=True))
     wanted = [extra[key] for key, on in (("bias", return_bias), ("cbias", return_mag_bias),
                                          ("flags", return_flags)) if on]
     return (quat, *wanted) if wanted else quat
@@ -146,6 +145,7 @@ def _blocks(gyr, acc, mag, mag_new, dt, q0, frame, p, quat, extra, block):
         if smooth:
             _smooth(gyr[a:b], acc[a:b], mag[a:b], None if mag_new is None else mag_new[a:b], steps, quat[a:b],
                     cov, state, keywords)
+        arrays.positive_w(quat[a:b])
         yield b
 
 

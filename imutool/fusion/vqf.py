@@ -37,7 +37,7 @@ def vqf(gyr, acc, mag=None, dt: float = 0.01, frame: str = "ned", offline: bool 
     else:
         result = _vqf.VQF(dt, **params).updateBatch(gyr, acc, mag)
     quat = np.ascontiguousarray(result["quat9D" if mag is not None else "quat6D"])
-    return arrays.to_frame(quat, NATIVE, frame)
+    return arrays.positive_w(arrays.to_frame(quat, NATIVE, frame))
 
 
 def _zeros_for_nan(values: np.ndarray) -> np.ndarray:
@@ -76,6 +76,7 @@ def blocks(recording, params, out: np.ndarray):
         b = min(a + BLOCK, len(gyr))
         result = filter_.updateBatch(gyr[a:b], acc[a:b], None if mag is None else mag[a:b])
         out[a:b] = result["quat9D" if mag is not None else "quat6D"]
+        arrays.positive_w(out[a:b])
         yield b
 
 
