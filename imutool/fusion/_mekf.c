@@ -42,7 +42,7 @@ typedef struct {
     double gravity, acc_tau, acc_norm_tol, acc_recovery;
     double mag_norm_tol, mag_dip_tol, mag_heading_tol, mag_recovery;
     double rest_tau, rest_gyr, rest_acc, rest_time;
-    double max_gap, init_tilt_var, init_heading_var, init_bias_var, init_cbias_var;
+    double max_gap, init_tilt_var, init_heading_var, init_bias_var, init_cbias_var, reopen_cbias_var;
     double direction;                                     /* +1 forward in time, -1 backward */
 } Params;
 
@@ -113,13 +113,18 @@ static void scalar_update(double P[NX][NX], double dx[NX], const int *idx, const
         s += hv[k] * Ph[idx[k]];
         z -= hv[k] * dx[idx[k]];
     }
-    for (int i = 0; i < NX; i++) g[i] = Ph[i] / s;
+    double inv = 1.0 / s;
+    for (int i = 0; i < NX; i++) g[i] = Ph[i] * inv;
     for (int i = 0; i < NX; i++) {
-        int masked = (mask >> i) & 1u;
-        for (int j = i; j < NX; j++)
-            if (!(masked && ((mask >> j) & 1u))) P[i][j] -= Ph[i] * g[j];
+        double a = Ph[i];
+        if ((mask >> i) & 1u) {
+            for (int j = i; j < NX; j++)
+                if (!((mask >> j) & 1u)) P[i][j] -= a * g[j];
+        } else {
+            for (int j = i; j < NX; j++) P[i][j] -= a * g[j];
+            dx[i] += g[i] * z;
+        }
         for (int j = i + 1; j < NX; j++) P[j][i] = P[i][j];
-        if (!masked) dx[i] += g[i] * z;
     }
 }
 
@@ -150,12 +155,13 @@ static void reset_orientation_cov(Filter *f, const Params *p)
     f->P[2][2] = p->init_heading_var;
 }
 
-/* re-open the magnetometer bias: a body-fixed offset may have appeared (or the sensor is uncalibrated) */
-static void reset_cbias_cov(Filter *f, const Params *p)
+/* (re-)open the magnetometer bias and field to the variance var: at the start, or when a body-fixed offset
+ * may have appeared (a magnet) or the sensor turns out uncalibrated */
+static void reset_cbias_cov(Filter *f, double var)
 {
     for (int i = 6; i < NX; i++)
         for (int j = 0; j < NX; j++) f->P[i][j] = f->P[j][i] = 0.0;
-    for (int i = 6; i < NX; i++) f->P[i][i] = p->init_cbias_var;
+    for (int i = 6; i < NX; i++) f->P[i][i] = var;
 }
 
 static void propagate(Filter *f, const Params *p, const double gyr[3], double dt)
@@ -252,7 +258,7 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
     double alpha = p->mag_recovery > 0.0 ? fmin(1.0, dt / p->mag_recovery) : 1.0;
     f->disturbed += alpha * ((ok ? 0.0 : 1.0) - f->disturbed);
     if (!ok && f->disturbed >= 0.5) {
-        reset_cbias_cov(f, p);   /* keep the heading; let the offset be learnt again from rotation */
+        reset_cbias_cov(f, p->reopen_cbias_var);   /* keep the heading; learn the offset from rotation */
         f->disturbed = 0.0;
         return F_MAG_REJECT | F_RECOVERY;
     }
@@ -263,7 +269,7 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
     double me[3] = {f->h, 0.0, f->v}, pred[3], r = p->mag_psd * f->h * f->h / (dt > 0.0 ? dt : 1e-3);
     for (int i = 0; i < 3; i++) pred[i] = R[0][i] * me[0] + R[2][i] * me[2] + f->c[i];
     /* no tilt correction from the field; at rest no bias correction either */
-    unsigned mask = 3u | (f->still != 0.0 ? 7u << 6 : 0u);
+    unsigned mask = 3u;
     for (int i = 0; i < 3; i++) {
         /* row i of R' [m_e]x: (R' [m_e]x)_ij = sum_k R[k][i] (m_e x)_kj, [m_e]x = [[0,-v,0],[v,0,-h],[0,h,0]] */
         int idx[6] = {0, 1, 2, 6 + i, 9, 10};
@@ -319,7 +325,7 @@ static void start_filter(Filter *f, const Params *p, const double q0[4])
     quat_normalize(f->q);
     reset_orientation_cov(f, p);
     for (int i = 3; i < 6; i++) f->P[i][i] = p->init_bias_var;
-    reset_cbias_cov(f, p);
+    reset_cbias_cov(f, p->init_cbias_var);
 }
 
 /* the correlations of a first field sample: the heading, the field states and the bias error all come from
@@ -427,15 +433,16 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
                                "acc_psd", "mag_psd", "gravity", "acc_tau", "acc_norm_tol", "acc_recovery",
                                "mag_norm_tol", "mag_dip_tol", "mag_heading_tol", "mag_recovery", "rest_tau",
                                "rest_gyr", "rest_acc", "rest_time", "max_gap", "init_tilt_var",
-                               "init_heading_var", "init_bias_var", "init_cbias_var", "direction", NULL};
+                               "init_heading_var", "init_bias_var", "init_cbias_var", "reopen_cbias_var", "direction",
+                               NULL};
     PyObject *objs[NBUF];
     Params p;
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOOOOO$ddddddddddddddddddddddddd", keywords,
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOOOOO$dddddddddddddddddddddddddd", keywords,
             &objs[0], &objs[1], &objs[2], &objs[3], &objs[4], &objs[5], &objs[6], &objs[7], &objs[8], &objs[9],
             &objs[10], &objs[11], &p.orient_psd, &p.gyr_psd, &p.bias_psd, &p.cbias_psd, &p.field_psd, &p.acc_psd, &p.mag_psd,
             &p.gravity, &p.acc_tau, &p.acc_norm_tol, &p.acc_recovery, &p.mag_norm_tol, &p.mag_dip_tol,
             &p.mag_heading_tol, &p.mag_recovery, &p.rest_tau, &p.rest_gyr, &p.rest_acc, &p.rest_time,
-            &p.max_gap, &p.init_tilt_var, &p.init_heading_var, &p.init_bias_var, &p.init_cbias_var,
+            &p.max_gap, &p.init_tilt_var, &p.init_heading_var, &p.init_bias_var, &p.init_cbias_var, &p.reopen_cbias_var,
             &p.direction))
         return NULL;
     p.direction = p.direction < 0 ? -1.0 : 1.0;

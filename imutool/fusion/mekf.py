@@ -33,7 +33,10 @@ PARAMS = {
     "acc_tau": Param(1.0, "low pass of the earth-frame specific force the acceleration check uses, s", 0.0, 100.0),
     "acc_norm_tol": Param(2.0, "skip gravity while | |low-passed a| − g | exceeds this, m/s²", 0.0, 100.0),
     "acc_recovery": Param(10.0, "trust gravity again after this long without an accepted sample, s", 0.0, 1e9),
-    "mag_bias_init": Param(10.0, "1σ of the magnetometer bias (hard iron) at the start and when re-opened, µT", 0.0, 1e4),
+    "mag_bias_init": Param(2.0, "1σ of the magnetometer bias at the start (residual of a calibration), µT",
+                           0.0, 1e4),
+    "mag_bias_reopen": Param(50.0, "1σ of the magnetometer bias when a lasting disturbance re-opens it (hard "
+                                   "iron of an uncalibrated sensor or a magnet: 20–80), µT", 0.0, 1e4),
     "mag_bias_walk": Param(0.02, "magnetometer bias random walk, µT/√s", 0.0, 100.0),
     "field_walk": Param(0.05, "random walk of the local field's strength and dip, µT/√s", 0.0, 100.0),
     "mag_norm_tol": Param(0.1, "skip the magnetometer when |m − bias| departs from the field by this fraction",
@@ -74,7 +77,8 @@ def settings(p: dict, heading_known: bool = True) -> dict:
         rest_acc=p["rest_acc"], rest_time=p["rest_time"], max_gap=p["max_gap"],
         init_tilt_var=rad(p["init_tilt"]) ** 2,
         init_heading_var=rad(p["init_heading"] if heading_known else 180.0) ** 2,
-        init_bias_var=rad(p["gyr_bias_init"]) ** 2, init_cbias_var=p["mag_bias_init"] ** 2)
+        init_bias_var=rad(p["gyr_bias_init"]) ** 2, init_cbias_var=p["mag_bias_init"] ** 2,
+        reopen_cbias_var=p["mag_bias_reopen"] ** 2)
 
 
 def mekf(gyr, acc, mag=None, dt=None, *, time=None, mag_new=None, q0=None, frame: str = "ned",
