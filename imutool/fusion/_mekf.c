@@ -13,20 +13,27 @@
  *                 the gyro's noise with its unmodelled errors, set so that the tilt gain has the time constant
  *                 tau_acc: orient_psd = acc_psd / tau_acc^2 (steady state of a random walk measured in white
  *                 noise: K = sqrt(q / r) = 1 / tau)
- *   accelerometer z = (-a_e,y, a_e,x) / g with a_e = R a  (earth-frame tilt error), H = [I2 0], per-sample
- *                 variance acc_psd / dt  (a density: the information per second does not depend on the rate)
+ *   accelerometer z = (-a_lp,y, a_lp,x) / g with a_lp the earth-frame specific force R a low-passed over
+ *                 acc_tau (linear acceleration that averages out cancels; gravity is constant in the earth
+ *                 frame, so the low pass does not lag the tilt), H = [I2 0], variance acc_psd / dt per sample
+ *                 (a density: the information per second does not depend on the rate); skipped while
+ *                 | |a_lp| - g | > acc_norm_tol, trusted again after acc_recovery s
  *   magnetometer  z = m - (R' m_e + c),  H = [R' [m_e]x, 0, I3, R' e1, R' e3], variance mag_psd h^2 / dt per
- *                 axis (mag_psd a heading density^2, h the horizontal field);
- *                 the gain's tilt rows are zeroed (Joseph form): the field never tilts the estimate; at rest
- *                 its bias rows too (without rotation the bias and the heading cannot be told apart, and a
- *                 small model error would move both along that direction)
+ *                 axis (mag_psd a heading density^2, h the horizontal field); the gain's tilt rows are
+ *                 zeroed (Joseph form): the field never tilts the estimate. The first sample sets the field
+ *                 states, its errors correlated with the heading through the bias prior (init_cbias_var).
  *   rest          |w_lp - b| < rest_gyr and |a - a_lp| < rest_acc for rest_time: z = w - b, H = [0 I3 0],
  *                 variance max(gyr_psd / dt, observed variance of w)
  *   disturbance   the bias-corrected field m - c is checked against the field states: its norm, its dip and
  *                 its heading (agreement with the gyro-propagated orientation), each with a tolerance widened
- *                 by the current uncertainty. When more than half of the samples are skipped over mag_recovery s
- *                 (low-passed fraction) the magnetometer bias (and field) covariance is re-opened: a body-fixed offset (a magnet) is learnt again
- *                 from rotation, the heading is kept (never adopted from the disturbed field).
+ *                 by the current uncertainty; a sample that fails, or any sample while more than a quarter of
+ *                 the recent ones failed, is skipped. When more than half are skipped (the fraction low-passed
+ *                 over mag_recovery s) the magnetometer bias (and field) covariance is re-opened to
+ *                 reopen_cbias_var: a body-fixed offset (a magnet, an uncalibrated sensor) is learnt from
+ *                 rotation while the gyroscope keeps the heading, which is never adopted from the disturbed
+ *                 field (its error variance is kept small; the innovation goes to the bias states).
+ *   smoothing     run() with direction = -1 runs the same model backward in time; combine() weights the two
+ *                 estimates by their covariances (two-filter smoother, Fraser & Potter 1969).
  * The GIL is released in the loops; the filter lives in a caller buffer between calls (block by block).
  */
 #define PY_SSIZE_T_CLEAN
@@ -253,23 +260,23 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
              && fabs(dip - dip_ref) <= p->mag_dip_tol + 3.0 * sc / ref
              && fabs(heading) <= p->mag_heading_tol + 3.0 * heading_sd;
     int flags = 0;
-    /* the skipped fraction, low-passed over mag_recovery: more than half of the samples disturbed for that
-     * long (0.69 mag_recovery when all are) means the field the magnetometer sees has changed for good */
+    /* hysteresis: within a disturbance (more than a quarter of the recent samples skipped) a sample that
+     * happens to agree is skipped too: it would drag the heading and the gyro bias along with the disturbed
+     * field. The skipped fraction is low-passed over mag_recovery; above one half (after 0.69 mag_recovery s
+     * of skipping) the field the magnetometer sees has changed for good: the bias is re-opened. */
+    int use = ok && f->disturbed <= 0.25;
     double alpha = p->mag_recovery > 0.0 ? fmin(1.0, dt / p->mag_recovery) : 1.0;
-    f->disturbed += alpha * ((ok ? 0.0 : 1.0) - f->disturbed);
-    if (!ok && f->disturbed >= 0.5) {
+    f->disturbed += alpha * ((use ? 0.0 : 1.0) - f->disturbed);
+    if (!use && f->disturbed >= 0.5) {
         reset_cbias_cov(f, p->reopen_cbias_var);   /* keep the heading; learn the offset from rotation */
         f->disturbed = 0.0;
         return F_MAG_REJECT | F_RECOVERY;
     }
-    /* hysteresis: within a disturbance, a sample that happens to agree is not used either (it would drag the
-     * heading and the gyro bias along with the disturbed field) */
-    if (!ok || f->disturbed > 0.25) return F_MAG_REJECT;
+    if (!use) return F_MAG_REJECT;
     /* z = m - (R' m_e + c); H rows: R' [m_e]x for dtheta, I for dc, R' e1, R' e3 for (dh, dv) */
     double me[3] = {f->h, 0.0, f->v}, pred[3], r = p->mag_psd * f->h * f->h / (dt > 0.0 ? dt : 1e-3);
     for (int i = 0; i < 3; i++) pred[i] = R[0][i] * me[0] + R[2][i] * me[2] + f->c[i];
-    /* no tilt correction from the field; at rest no bias correction either */
-    unsigned mask = 3u;
+    unsigned mask = 3u;   /* no tilt correction from the field */
     for (int i = 0; i < 3; i++) {
         /* row i of R' [m_e]x: (R' [m_e]x)_ij = sum_k R[k][i] (m_e x)_kj, [m_e]x = [[0,-v,0],[v,0,-h],[0,h,0]] */
         int idx[6] = {0, 1, 2, 6 + i, 9, 10};
