@@ -241,6 +241,14 @@ static void learn_field(Filter *f, const double m[3])
     f->have_field = 1.0;
 }
 
+/* |angle| <= limit for the angle of (cos, sin) = (c, s) on the unit circle, limit >= 0 in rad */
+static int within(double s, double c, double limit)
+{
+    if (limit >= 3.141592653589793) return 1;
+    if (limit >= 1.5707963267948966) return c >= cos(limit);
+    return c > 0.0 && fabs(s) <= sin(limit);
+}
+
 static int update_mag(Filter *f, const Params *p, const double m[3], double dt, double dx[NX])
 {
     double (*P)[NX] = f->P;
@@ -253,12 +261,13 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
     if (!(norm > 0.0) || !(ref > 0.0) || !(f->h > 1e-6 * ref)) return 0;
     /* the checks, each widened by the uncertainty: 3 sigma of the bias (in field units) and of the heading */
     double sc = sqrt(fmax(P[6][6], fmax(P[7][7], P[8][8])) + fmax(P[9][9], P[10][10]));
-    double dip = atan2(e[2], horiz), dip_ref = atan2(f->v, f->h);
-    double heading = atan2(e[1], e[0]);   /* the corrected field's direction in the estimated earth frame */
+    /* angles compared through their sine and cosine (no inverse trigonometry in the loop): the dip of m - c
+     * against the field's, and its heading (direction in the estimated earth frame) against north */
+    double sin_dip = (e[2] * f->h - horiz * f->v) / (norm * ref), cos_dip = (horiz * f->h + e[2] * f->v) / (norm * ref);
     double heading_sd = sqrt(P[2][2]) + sc / f->h;
     int ok = fabs(norm - ref) <= p->mag_norm_tol * ref + 3.0 * sc
-             && fabs(dip - dip_ref) <= p->mag_dip_tol + 3.0 * sc / ref
-             && fabs(heading) <= p->mag_heading_tol + 3.0 * heading_sd;
+             && within(sin_dip, cos_dip, p->mag_dip_tol + 3.0 * sc / ref)
+             && within(e[1] / horiz, e[0] / horiz, p->mag_heading_tol + 3.0 * heading_sd);
     int flags = 0;
     /* hysteresis: within a disturbance (more than a quarter of the recent samples skipped) a sample that
      * happens to agree is skipped too: it would drag the heading and the gyro bias along with the disturbed

@@ -36,6 +36,9 @@ class Algorithm:
     params: dict = field(default_factory=dict)
     needs_mag: bool = False
     from_noise: Callable | None = None
+    #: parameters whose defaults were chosen with BROAD in view: the grid benchmarks/accuracy.py
+    #: cross-validates them over (leave one trial out), so that the BROAD figure reported is not in-sample
+    tuning_grid: dict | None = None
 
     def resolve(self, given: dict) -> dict:
         """Defaults overridden by ``given`` (strings from the CLI are converted), each checked against its range."""

@@ -23,14 +23,16 @@ from imutool.fusion.base import Algorithm, Param
 from imutool.fusion.ekf import _new_mag_rows, recording_inputs
 
 PARAMS = {
-    "gyr_noise": Param(0.01, "gyroscope white-noise density (data sheets: 0.003–0.015), °/s/√Hz", 1e-5, 10.0),
+    "gyr_noise": Param(0.01, "gyroscope white-noise density (data sheets: 0.003–0.015; the rest update), °/s/√Hz",
+                       1e-5, 10.0),
     "gyr_bias_walk": Param(0.001, "gyroscope bias random walk, °/s/√s", 0.0, 10.0),
     "gyr_bias_init": Param(1.0, "1σ of the initial gyroscope bias (zero-rate offset), °/s", 0.0, 100.0),
     "acc_noise": Param(2.0, "accelerometer disagreement with gravity (linear acceleration ~1–2 m/s² RMS over ~1 s), "
                             "m/s²/√Hz", 1e-4, 100.0),
     "tau_acc": Param(3.0, "time constant of the tilt correction by gravity, s", 0.01, 1000.0),
     "tau_mag": Param(9.0, "time constant of the heading correction by the magnetometer, s", 0.01, 1000.0),
-    "acc_tau": Param(1.0, "low pass of the earth-frame specific force the acceleration check uses, s", 0.0, 100.0),
+    "acc_tau": Param(1.0, "low pass of the earth-frame specific force that measures (and checks) the tilt, s",
+                     0.0, 100.0),
     "acc_norm_tol": Param(2.0, "skip gravity while | |low-passed a| − g | exceeds this, m/s²", 0.0, 100.0),
     "acc_recovery": Param(10.0, "trust gravity again after this long without an accepted sample, s", 0.0, 1e9),
     "mag_bias_init": Param(2.0, "1σ of the magnetometer bias at the start (residual of a calibration), µT",
@@ -206,4 +208,6 @@ ALGORITHM = Algorithm(
     frame="ned",
     params=PARAMS,
     from_noise=from_noise,
+    # chosen while looking at BROAD (and the simulator): reported leave-one-trial-out cross-validated
+    tuning_grid={"mag_bias_init": [2.0, 10.0, 30.0], "acc_tau": [0.3, 1.0, 3.0]},
 )
