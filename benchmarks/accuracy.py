@@ -42,6 +42,8 @@ def estimators(with_ahrs: bool) -> dict:
         label = f"imutool {name}" + (" (default)" if name == registry.default() else "")
         rows[label] = (accuracy.ours(name), name, None)
     rows["imutool vqf offline=true"] = (accuracy.ours("vqf", offline=True), None, None)
+    if "mekf" in registry.algorithms():
+        rows["imutool mekf smooth=true"] = (accuracy.ours("mekf", smooth=True), None, None)
     rows[REFERENCE] = (accuracy.vqf_online, None, None)
     rows["vqf package offline"] = (accuracy.vqf_offline, None, None)
     rows["imufusion"] = (accuracy.imufusion_ahrs, None, None)
