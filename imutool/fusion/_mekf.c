@@ -21,7 +21,8 @@
  *   magnetometer  z = m - (R' m_e + c),  H = [R' [m_e]x, 0, I3, R' e1, R' e3], variance mag_psd h^2 / dt per
  *                 axis (mag_psd a heading density^2, h the horizontal field); the gain's tilt rows are
  *                 zeroed (Joseph form): the field never tilts the estimate. The first sample sets the field
- *                 states, its errors correlated with the heading through the bias prior (init_cbias_var).
+ *                 states (variance init_field_var: that sample may be disturbed), their errors and the
+ *                 heading's correlated through the bias prior (init_cbias_var).
  *   rest          |w_lp - b| < rest_gyr and |a - a_lp| < rest_acc for rest_time: z = w - b, H = [0 I3 0],
  *                 variance max(gyr_psd / dt, observed variance of w)
  *   disturbance   the bias-corrected field m - c is checked against the field states: its norm, its dip and
@@ -49,7 +50,8 @@ typedef struct {
     double gravity, acc_tau, acc_norm_tol, acc_recovery;
     double mag_norm_tol, mag_dip_tol, mag_heading_tol, mag_recovery;
     double rest_tau, rest_gyr, rest_acc, rest_time;
-    double max_gap, init_tilt_var, init_heading_var, init_bias_var, init_cbias_var, reopen_cbias_var;
+    double max_gap, init_tilt_var, init_heading_var, init_bias_var, init_cbias_var, reopen_cbias_var,
+           init_field_var, mag_track;
     double direction;                                     /* +1 forward in time, -1 backward */
 } Params;
 
@@ -62,7 +64,9 @@ typedef struct {
     double disturbed;                        /* fraction of magnetometer samples skipped, low-passed */
     double acc_lp[3];                        /* earth-frame specific force, low-passed over acc_tau */
     double gyr_lp[3], accb_lp[3], gyr_dev;   /* rest detection: body-frame low passes, gyro variance */
-    double have_field, have_lp, have_rest, still;
+    double tracked[3], tracked_age;          /* the field in the body frame, rotated with the gyro; s of
+                                                accepted samples behind it */
+    double have_field, have_lp, have_rest, still, have_tracked;
 } Filter;
 
 static void quat_normalize(double q[4])
@@ -162,13 +166,14 @@ static void reset_orientation_cov(Filter *f, const Params *p)
     f->P[2][2] = p->init_heading_var;
 }
 
-/* (re-)open the magnetometer bias and field to the variance var: at the start, or when a body-fixed offset
- * may have appeared (a magnet) or the sensor turns out uncalibrated */
-static void reset_cbias_cov(Filter *f, double var)
+/* (re-)open the magnetometer bias to the variance var and the field states to init_field_var: at the start,
+ * or when a body-fixed offset may have appeared (a magnet) or the sensor turns out uncalibrated */
+static void reset_cbias_cov(Filter *f, const Params *p, double var)
 {
     for (int i = 6; i < NX; i++)
         for (int j = 0; j < NX; j++) f->P[i][j] = f->P[j][i] = 0.0;
-    for (int i = 6; i < NX; i++) f->P[i][i] = var;
+    for (int i = 6; i < 9; i++) f->P[i][i] = var;
+    f->P[9][9] = f->P[10][10] = p->init_field_var;
 }
 
 static void propagate(Filter *f, const Params *p, const double gyr[3], double dt)
@@ -180,6 +185,12 @@ static void propagate(Filter *f, const Params *p, const double gyr[3], double dt
     memcpy(f->q, q, sizeof q);
     quat_normalize(f->q);
     quat_to_dcm(f->q, R);
+    if (f->have_tracked != 0.0) {   /* an earth-fixed vector seen from the turned body: R(e)' v */
+        double E[3][3], *v = f->tracked, t[3];
+        quat_to_dcm(e, E);
+        for (int i = 0; i < 3; i++) t[i] = E[0][i] * v[0] + E[1][i] * v[1] + E[2][i] * v[2];
+        memcpy(v, t, sizeof t);
+    }
     double (*P)[NX] = f->P;
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++) G[i][j] = -s * R[i][j] * dt;
@@ -260,13 +271,27 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
     double ref = sqrt(f->h * f->h + f->v * f->v);
     if (!(norm > 0.0) || !(ref > 0.0) || !(f->h > 1e-6 * ref)) return 0;
     /* the checks, each widened by the uncertainty: 3 sigma of the bias (in field units) and of the heading */
-    double sc = sqrt(fmax(P[6][6], fmax(P[7][7], P[8][8])) + fmax(P[9][9], P[10][10]));
+    double sc = sqrt(fmax(P[6][6], fmax(P[7][7], P[8][8])));   /* the bias: shifts norm, dip and heading */
+    double sf = sc + sqrt(fmax(P[9][9], P[10][10]));          /* the field states: norm and dip only */
     /* angles compared through their sine and cosine (no inverse trigonometry in the loop): the dip of m - c
      * against the field's, and its heading (direction in the estimated earth frame) against north */
     double sin_dip = (e[2] * f->h - horiz * f->v) / (norm * ref), cos_dip = (horiz * f->h + e[2] * f->v) / (norm * ref);
     double heading_sd = sqrt(P[2][2]) + sc / f->h;
-    int ok = fabs(norm - ref) <= p->mag_norm_tol * ref + 3.0 * sc
-             && within(sin_dip, cos_dip, p->mag_dip_tol + 3.0 * sc / ref)
+    /* agreement with the gyro-propagated field: the accepted field, rotated with the gyro and followed over
+     * mag_track s; a field that changes while the gyro says the device did not turn is disturbed */
+    if (f->have_tracked == 0.0) {
+        memcpy(f->tracked, m, sizeof f->tracked);
+        f->have_tracked = 1.0;
+        f->tracked_age = 0.0;
+    }
+    double *g = f->tracked, dg[3] = {m[0] - g[0], m[1] - g[1], m[2] - g[2]};
+    double gn = sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
+    /* a tracked field with less than mag_track s of accepted samples behind it (one odd first sample) is
+     * not a reference yet */
+    int ok = (f->tracked_age < p->mag_track
+              || sqrt(dg[0] * dg[0] + dg[1] * dg[1] + dg[2] * dg[2]) <= p->mag_norm_tol * gn)
+             && fabs(norm - ref) <= p->mag_norm_tol * ref + 3.0 * sf
+             && within(sin_dip, cos_dip, p->mag_dip_tol + 3.0 * sf / ref)
              && within(e[1] / horiz, e[0] / horiz, p->mag_heading_tol + 3.0 * heading_sd);
     int flags = 0;
     /* hysteresis: within a disturbance (more than a quarter of the recent samples skipped) a sample that
@@ -277,11 +302,19 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
     double alpha = p->mag_recovery > 0.0 ? fmin(1.0, dt / p->mag_recovery) : 1.0;
     f->disturbed += alpha * ((use ? 0.0 : 1.0) - f->disturbed);
     if (!use && f->disturbed >= 0.5) {
-        reset_cbias_cov(f, p->reopen_cbias_var);   /* keep the heading; learn the offset from rotation */
+        /* keep the heading; the strength and dip start again from this sample, the offset is learnt from
+         * rotation (whether the offset or the field changed cannot be told before the device turns) */
+        reset_cbias_cov(f, p, p->reopen_cbias_var);
+        learn_field(f, m);
         f->disturbed = 0.0;
+        memcpy(f->tracked, m, sizeof f->tracked);
+        f->tracked_age = 0.0;
         return F_MAG_REJECT | F_RECOVERY;
     }
     if (!use) return F_MAG_REJECT;
+    double beta = p->mag_track > 0.0 ? fmin(1.0, dt / p->mag_track) : 1.0;
+    for (int i = 0; i < 3; i++) g[i] += beta * dg[i];
+    f->tracked_age += dt;
     /* z = m - (R' m_e + c); H rows: R' [m_e]x for dtheta, I for dc, R' e1, R' e3 for (dh, dv) */
     double me[3] = {f->h, 0.0, f->v}, pred[3], r = p->mag_psd * f->h * f->h / (dt > 0.0 ? dt : 1e-3);
     for (int i = 0; i < 3; i++) pred[i] = R[0][i] * me[0] + R[2][i] * me[2] + f->c[i];
@@ -341,7 +374,7 @@ static void start_filter(Filter *f, const Params *p, const double q0[4])
     quat_normalize(f->q);
     reset_orientation_cov(f, p);
     for (int i = 3; i < 6; i++) f->P[i][i] = p->init_bias_var;
-    reset_cbias_cov(f, p->init_cbias_var);
+    reset_cbias_cov(f, p, p->init_cbias_var);
 }
 
 /* the correlations of a first field sample: the heading, the field states and the bias error all come from
@@ -361,7 +394,7 @@ static void correlate_start(Filter *f, const Params *p)
         for (int b = 0; b < 3; b++) {
             double s = 0.0;
             for (int k = 0; k < 3; k++) s += J[a][k] * J[b][k];
-            f->P[idx[a]][idx[b]] = var * s + (a == b && a == 0 ? f->P[2][2] : 0.0) + (a == b && a > 0 ? 1e-6 * var : 0.0);
+            f->P[idx[a]][idx[b]] = var * s + (a == b ? f->P[idx[a]][idx[a]] : 0.0);   /* + own variance */
         }
         for (int k = 0; k < 3; k++) f->P[idx[a]][6 + k] = f->P[6 + k][idx[a]] = var * J[a][k];
     }
@@ -449,16 +482,16 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
                                "acc_psd", "mag_psd", "gravity", "acc_tau", "acc_norm_tol", "acc_recovery",
                                "mag_norm_tol", "mag_dip_tol", "mag_heading_tol", "mag_recovery", "rest_tau",
                                "rest_gyr", "rest_acc", "rest_time", "max_gap", "init_tilt_var",
-                               "init_heading_var", "init_bias_var", "init_cbias_var", "reopen_cbias_var", "direction",
-                               NULL};
+                               "init_heading_var", "init_bias_var", "init_cbias_var", "reopen_cbias_var", "init_field_var", "mag_track",
+                               "direction", NULL};
     PyObject *objs[NBUF];
     Params p;
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOOOOO$dddddddddddddddddddddddddd", keywords,
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOOOOO$dddddddddddddddddddddddddddd", keywords,
             &objs[0], &objs[1], &objs[2], &objs[3], &objs[4], &objs[5], &objs[6], &objs[7], &objs[8], &objs[9],
             &objs[10], &objs[11], &p.orient_psd, &p.gyr_psd, &p.bias_psd, &p.cbias_psd, &p.field_psd, &p.acc_psd, &p.mag_psd,
             &p.gravity, &p.acc_tau, &p.acc_norm_tol, &p.acc_recovery, &p.mag_norm_tol, &p.mag_dip_tol,
             &p.mag_heading_tol, &p.mag_recovery, &p.rest_tau, &p.rest_gyr, &p.rest_acc, &p.rest_time,
-            &p.max_gap, &p.init_tilt_var, &p.init_heading_var, &p.init_bias_var, &p.init_cbias_var, &p.reopen_cbias_var,
+            &p.max_gap, &p.init_tilt_var, &p.init_heading_var, &p.init_bias_var, &p.init_cbias_var, &p.reopen_cbias_var, &p.init_field_var, &p.mag_track,
             &p.direction))
         return NULL;
     p.direction = p.direction < 0 ? -1.0 : 1.0;
@@ -610,6 +643,7 @@ static PyObject *reverse(PyObject *self, PyObject *args, PyObject *kwargs)
     reset_orientation_cov(&saved->f, &p);
     saved->f.have_rest = 0.0;
     saved->f.have_lp = 0.0;
+    saved->f.have_tracked = 0.0;
     PyBuffer_Release(&view);
     Py_RETURN_NONE;
 }

@@ -40,11 +40,15 @@ PARAMS = {
     "mag_bias_reopen": Param(50.0, "1σ of the magnetometer bias when a lasting disturbance re-opens it (hard "
                                    "iron of an uncalibrated sensor or a magnet: 20–80), µT", 0.0, 1e4),
     "mag_bias_walk": Param(0.02, "magnetometer bias random walk, µT/√s", 0.0, 100.0),
+    "field_init": Param(10.0, "1σ of the field's strength and dip states set from the first sample (it may be "
+                              "disturbed; the Earth's field is 25–65), µT", 0.0, 1e4),
     "field_walk": Param(0.05, "random walk of the local field's strength and dip, µT/√s", 0.0, 100.0),
     "mag_norm_tol": Param(0.1, "skip the magnetometer when |m − bias| departs from the field by this fraction",
                           0.0, 10.0),
     "mag_dip_tol": Param(5.0, "… or its dip departs from the field's by this, °", 0.0, 180.0),
     "mag_heading_tol": Param(5.0, "… or its heading departs from the gyro-propagated one by this, °", 0.0, 180.0),
+    "mag_track": Param(1.0, "… or it departs by mag_norm_tol from the field seen so far rotated with the gyro, "
+                            "followed over this time constant, s", 0.0, 1000.0),
     "mag_recovery": Param(10.0, "re-open the magnetometer bias when most samples are skipped for ~this long "
                                 "(low-passed fraction > ½), s", 0.01, 1e9),
     "rest_tau": Param(0.5, "low pass of the rest detection, s", 0.001, 100.0),
@@ -80,7 +84,8 @@ def settings(p: dict, heading_known: bool = True) -> dict:
         init_tilt_var=rad(p["init_tilt"]) ** 2,
         init_heading_var=rad(p["init_heading"] if heading_known else 180.0) ** 2,
         init_bias_var=rad(p["gyr_bias_init"]) ** 2, init_cbias_var=p["mag_bias_init"] ** 2,
-        reopen_cbias_var=p["mag_bias_reopen"] ** 2)
+        reopen_cbias_var=p["mag_bias_reopen"] ** 2, init_field_var=p["field_init"] ** 2,
+        mag_track=p["mag_track"])
 
 
 def mekf(gyr, acc, mag=None, dt=None, *, time=None, mag_new=None, q0=None, frame: str = "ned",
