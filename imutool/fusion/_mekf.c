@@ -64,7 +64,7 @@ typedef struct {
     double disturbed;                        /* fraction of magnetometer samples skipped, low-passed */
     double acc_lp[3];                        /* earth-frame specific force, low-passed over acc_tau */
     double gyr_lp[3], accb_lp[3], gyr_dev;   /* rest detection: body-frame low passes, gyro variance */
-    double tracked[3], tracked_age;          /* the field in the body frame, rotated with the gyro; s of
+    double tracked[3], tracked_age;          /* m - c in the body frame, rotated with the gyro; s of
                                                 accepted samples behind it */
     double have_field, have_lp, have_rest, still, have_tracked;
 } Filter;
@@ -277,19 +277,19 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
      * against the field's, and its heading (direction in the estimated earth frame) against north */
     double sin_dip = (e[2] * f->h - horiz * f->v) / (norm * ref), cos_dip = (horiz * f->h + e[2] * f->v) / (norm * ref);
     double heading_sd = sqrt(P[2][2]) + sc / f->h;
-    /* agreement with the gyro-propagated field: the accepted field, rotated with the gyro and followed over
-     * mag_track s; a field that changes while the gyro says the device did not turn is disturbed */
+    /* agreement with the gyro-propagated field: the accepted bias-corrected field m - c, rotated with the
+     * gyro and followed over mag_track s; a field that changes while the gyro says the device did not turn
+     * is disturbed. The bias error enters both ends (6 sigma); a tracked field with less than mag_track s
+     * of accepted samples behind it (one odd first sample) is not a reference yet. */
     if (f->have_tracked == 0.0) {
-        memcpy(f->tracked, m, sizeof f->tracked);
+        memcpy(f->tracked, d, sizeof f->tracked);
         f->have_tracked = 1.0;
         f->tracked_age = 0.0;
     }
-    double *g = f->tracked, dg[3] = {m[0] - g[0], m[1] - g[1], m[2] - g[2]};
+    double *g = f->tracked, dg[3] = {d[0] - g[0], d[1] - g[1], d[2] - g[2]};
     double gn = sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
-    /* a tracked field with less than mag_track s of accepted samples behind it (one odd first sample) is
-     * not a reference yet */
     int ok = (f->tracked_age < p->mag_track
-              || sqrt(dg[0] * dg[0] + dg[1] * dg[1] + dg[2] * dg[2]) <= p->mag_norm_tol * gn)
+              || sqrt(dg[0] * dg[0] + dg[1] * dg[1] + dg[2] * dg[2]) <= p->mag_norm_tol * gn + 6.0 * sc)
              && fabs(norm - ref) <= p->mag_norm_tol * ref + 3.0 * sf
              && within(sin_dip, cos_dip, p->mag_dip_tol + 3.0 * sf / ref)
              && within(e[1] / horiz, e[0] / horiz, p->mag_heading_tol + 3.0 * heading_sd);
@@ -307,7 +307,7 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
         reset_cbias_cov(f, p, p->reopen_cbias_var);
         learn_field(f, m);
         f->disturbed = 0.0;
-        memcpy(f->tracked, m, sizeof f->tracked);
+        memcpy(f->tracked, d, sizeof f->tracked);
         f->tracked_age = 0.0;
         return F_MAG_REJECT | F_RECOVERY;
     }
