@@ -256,8 +256,9 @@ static void learn_field(Filter *f, const double m[3])
 static int within(double s, double c, double limit)
 {
     if (limit >= 3.141592653589793) return 1;
-    if (limit >= 1.5707963267948966) return c >= cos(limit);
-    return c > 0.0 && fabs(s) <= sin(limit);
+    if (limit >= 1.0) return limit >= 1.5707963267948966 ? c >= cos(limit) : c > 0.0 && fabs(s) <= sin(limit);
+    double l2 = limit * limit;   /* sin by its series to the 7th power: < 3e-6 off below 1 rad, no libm */
+    return c > 0.0 && fabs(s) <= limit * (1.0 - l2 / 6.0 * (1.0 - l2 / 20.0 * (1.0 - l2 / 42.0)));
 }
 
 static int update_mag(Filter *f, const Params *p, const double m[3], double dt, double dx[NX])

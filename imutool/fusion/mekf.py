@@ -1,16 +1,16 @@
 """``mekf``: orientation Kalman filter that learns the gyroscope bias, the magnetometer bias and the local field.
 
 Error state (11): earth-frame attitude error, gyro bias, magnetometer (hard-iron) bias in the body frame, and
-the local field (north, down). The magnetometer bias is observable from rotation measured by the gyroscope
-(Troni & Whitcomb 2013; PX4 EKF2 and ArduPilot EKF3 estimate the same body-frame offsets), so an uncalibrated
-sensor or a magnet attached to the device is learnt, not rejected. A disturbed field (norm, dip or heading
-away from the states by more than the tolerance plus the current uncertainty) is skipped; after
-``mag_recovery`` s of disturbance the bias is re-opened and learnt again from rotation while the gyroscope
-keeps the heading, so the heading neither freezes nor adopts the disturbed field as north. At rest
-(VQF's rest criteria) the gyro reading is a measurement of the bias. Every parameter is a physical noise
-density or a time constant, so the filter behaves alike at 40 Hz and 1 kHz. ``smooth=true`` runs the same
-filter backward in time and combines both (two-filter smoother) for recorded files. Equations: docs/mekf.md;
-the loop is the C extension ``imutool.fusion._mekf``.
+the local field's strength and dip (north, down). The magnetometer bias is observable from rotation measured by
+the gyroscope (Troni & Whitcomb 2013; PX4 EKF2 and ArduPilot EKF3 estimate the same body-frame offsets), so an
+uncalibrated sensor or a magnet attached to the device is learnt, not rejected. A disturbed field — one that
+disagrees with the gyro-propagated field, or whose norm, dip or heading depart from the states by more than
+the tolerance plus the current uncertainty — is skipped; a lasting disturbance re-opens the bias, which is
+learnt again from rotation while the gyroscope keeps the heading: the heading neither freezes nor adopts the
+disturbed field as north. At rest (VQF's rest criteria) the gyro reading measures the bias. Every parameter is
+a physical noise density or a time constant, so the filter behaves alike at 40 Hz and 1 kHz. ``smooth=true``
+runs the same model backward in time and combines both passes (two-filter smoother) for recorded files.
+Equations and sources: docs/mekf.md; the loop is the C extension ``imutool.fusion._mekf``.
 """
 
 from __future__ import annotations
