@@ -115,9 +115,9 @@ static void scalar_update(double P[NX][NX], double dx[NX], const int *idx, const
                           double r, unsigned mask)
 {
     double Ph[NX], g[NX], s = r;
-    for (int i = 0; i < NX; i++) {
+    for (int i = 0; i < NX; i++) {   /* only the upper triangle is current (mirrored once per sample) */
         double acc = 0.0;
-        for (int k = 0; k < nnz; k++) acc += P[i][idx[k]] * hv[k];
+        for (int k = 0; k < nnz; k++) acc += (i <= idx[k] ? P[i][idx[k]] : P[idx[k]][i]) * hv[k];
         Ph[i] = acc;
     }
     for (int k = 0; k < nnz; k++) {
@@ -135,8 +135,38 @@ static void scalar_update(double P[NX][NX], double dx[NX], const int *idx, const
             for (int j = i; j < NX; j++) P[i][j] -= a * g[j];
             dx[i] += g[i] * z;
         }
-        for (int j = i + 1; j < NX; j++) P[j][i] = P[i][j];
     }
+}
+
+/* The tilt measurement z = (dtheta_x, dtheta_y) + noise (variance r each) in one 2-D update: the same as two
+ * sequential scalar updates, one pass over P. Reads and writes the upper triangle only. */
+static void tilt_update(double P[NX][NX], double dx[NX], double z0, double z1, double r)
+{
+    double a[NX], b[NX];   /* columns 0 and 1 of P */
+    a[0] = P[0][0]; b[0] = P[0][1]; b[1] = P[1][1]; a[1] = P[0][1];
+    for (int i = 2; i < NX; i++) {
+        a[i] = P[0][i];
+        b[i] = P[1][i];
+    }
+    double s00 = a[0] + r, s01 = a[1], s11 = b[1] + r, det = s00 * s11 - s01 * s01;
+    double i00 = s11 / det, i01 = -s01 / det, i11 = s00 / det;
+    z0 -= dx[0];
+    z1 -= dx[1];
+    double k0[NX], k1[NX];
+    for (int i = 0; i < NX; i++) {
+        k0[i] = a[i] * i00 + b[i] * i01;
+        k1[i] = a[i] * i01 + b[i] * i11;
+        dx[i] += k0[i] * z0 + k1[i] * z1;
+    }
+    for (int i = 0; i < NX; i++)
+        for (int j = i; j < NX; j++) P[i][j] -= k0[i] * a[j] + k1[i] * b[j];
+}
+
+/* the lower triangle from the upper one, after the scalar updates of a sample */
+static void mirror(double P[NX][NX])
+{
+    for (int i = 0; i < NX; i++)
+        for (int j = i + 1; j < NX; j++) P[j][i] = P[i][j];
 }
 
 /* apply the estimated error: q <- Exp(dtheta) (x) q and the additive states */
@@ -233,10 +263,7 @@ static int update_acc(Filter *f, const Params *p, const double acc[3], double dt
     } else {
         return F_ACC_REJECT;
     }
-    double r = p->acc_psd / (dt > 0.0 ? dt : 1e-3), one = 1.0;
-    static const int tilt_x = 0, tilt_y = 1;
-    scalar_update(f->P, dx, &tilt_x, &one, 1, -lp[1] / p->gravity, r, 0);
-    scalar_update(f->P, dx, &tilt_y, &one, 1, lp[0] / p->gravity, r, 0);
+    tilt_update(f->P, dx, -lp[1] / p->gravity, lp[0] / p->gravity, p->acc_psd / (dt > 0.0 ? dt : 1e-3));
     return flags | F_ACC;
 }
 
@@ -436,6 +463,7 @@ static int step(Filter *f, const Params *p, const double *g, const double *a, co
         if (mf & F_MAG) inject(f, dm);
         fl |= mf;
     }
+    if (fl & (F_ACC | F_MAG | F_REST)) mirror(f->P);
     return fl;
 }
 
