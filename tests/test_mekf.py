@@ -131,7 +131,8 @@ def test_fuse_refuses_an_accelerometer_without_gravity(tmp_path):
     formats.save(linear, tmp_path / "linear.csv")
     proc = run_imutool("fuse", tmp_path / "linear.csv", "-o", tmp_path / "out.csv")
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
-    assert proc.stderr.count("\n") == 1 and "mean |a| = 0.3 m/s²: linear acceleration with gravity removed?" in proc.stderr
+    assert proc.stderr.count("\n") == 1
+    assert "mean |a| = 0.3 m/s²: linear acceleration with gravity removed?" in proc.stderr
     assert not (tmp_path / "out.csv").exists()
 
 

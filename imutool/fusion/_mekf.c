@@ -184,7 +184,8 @@ static void inject(Filter *f, const double dx[NX])
     f->h += dx[9];
     f->v += dx[10];
     if (f->h < 0.1 * ref) f->h = 0.1 * ref;   /* the field keeps pointing north (h > 0): no flipped solution */
-    double *a = f->acc_lp, c[3] = {dx[1] * a[2] - dx[2] * a[1], dx[2] * a[0] - dx[0] * a[2], dx[0] * a[1] - dx[1] * a[0]};
+    double *a = f->acc_lp;
+    double c[3] = {dx[1] * a[2] - dx[2] * a[1], dx[2] * a[0] - dx[0] * a[2], dx[0] * a[1] - dx[1] * a[0]};
     for (int i = 0; i < 3; i++) a[i] += c[i];   /* the low pass was rotated with the old orientation */
 }
 
@@ -507,20 +508,24 @@ PyDoc_STRVAR(run_doc,
 static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
 {
     static char *keywords[] = {"gyr", "acc", "mag", "mag_new", "dt", "q0", "quat_out", "bias_out", "cbias_out",
-                               "cov_out", "flags_out", "state", "orient_psd", "gyr_psd", "bias_psd", "cbias_psd", "field_psd",
+                               "cov_out", "flags_out", "state", "orient_psd", "gyr_psd", "bias_psd", "cbias_psd",
+                               "field_psd",
                                "acc_psd", "mag_psd", "gravity", "acc_tau", "acc_norm_tol", "acc_recovery",
                                "mag_norm_tol", "mag_dip_tol", "mag_heading_tol", "mag_recovery", "rest_tau",
                                "rest_gyr", "rest_acc", "rest_time", "max_gap", "init_tilt_var",
-                               "init_heading_var", "init_bias_var", "init_cbias_var", "reopen_cbias_var", "init_field_var", "mag_track",
+                               "init_heading_var", "init_bias_var", "init_cbias_var", "reopen_cbias_var",
+                               "init_field_var", "mag_track",
                                "direction", NULL};
     PyObject *objs[NBUF];
     Params p;
     if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOOOOO$dddddddddddddddddddddddddddd", keywords,
             &objs[0], &objs[1], &objs[2], &objs[3], &objs[4], &objs[5], &objs[6], &objs[7], &objs[8], &objs[9],
-            &objs[10], &objs[11], &p.orient_psd, &p.gyr_psd, &p.bias_psd, &p.cbias_psd, &p.field_psd, &p.acc_psd, &p.mag_psd,
+            &objs[10], &objs[11], &p.orient_psd, &p.gyr_psd, &p.bias_psd, &p.cbias_psd, &p.field_psd, &p.acc_psd,
+            &p.mag_psd,
             &p.gravity, &p.acc_tau, &p.acc_norm_tol, &p.acc_recovery, &p.mag_norm_tol, &p.mag_dip_tol,
             &p.mag_heading_tol, &p.mag_recovery, &p.rest_tau, &p.rest_gyr, &p.rest_acc, &p.rest_time,
-            &p.max_gap, &p.init_tilt_var, &p.init_heading_var, &p.init_bias_var, &p.init_cbias_var, &p.reopen_cbias_var, &p.init_field_var, &p.mag_track,
+            &p.max_gap, &p.init_tilt_var, &p.init_heading_var, &p.init_bias_var, &p.init_cbias_var,
+            &p.reopen_cbias_var, &p.init_field_var, &p.mag_track,
             &p.direction))
         return NULL;
     p.direction = p.direction < 0 ? -1.0 : 1.0;

@@ -56,8 +56,10 @@ PARAMS = {
     "rest_acc": Param(0.5, "at rest: accelerometer deviation from its low pass below this, m/s²", 0.0, 100.0),
     "rest_time": Param(1.5, "at rest after this long below both thresholds, s", 0.0, 1e9),
     "gravity": Param(9.81, "local gravity, m/s²", 1.0, 100.0),
-    "init_tilt": Param(20.0, "1σ of the initial inclination (first accelerometer sample; 20°: 3.5 m/s² of motion), °", 1e-3, 180.0),
-    "init_heading": Param(30.0, "1σ of the initial heading apart from the magnetometer bias (it inherits the tilt error), °", 1e-3, 360.0),
+    "init_tilt": Param(20.0, "1σ of the initial inclination (first accelerometer sample; 20°: 3.5 m/s² of "
+                             "motion), °", 1e-3, 180.0),
+    "init_heading": Param(30.0, "1σ of the initial heading apart from the magnetometer bias (it inherits the "
+                                "tilt error), °", 1e-3, 360.0),
     "max_gap": Param(1.0, "a longer time step re-opens the orientation covariance, s", 0.0, 1e9),
     "smooth": Param(False, "offline: forward and backward pass combined (uses future samples)"),
 }
