@@ -114,13 +114,21 @@ def test_default_rule_is_vqf_until_an_own_filter_is_never_worse(monkeypatch):
     assert registry.default() == "mekf" and registry.get().name == "mekf"
 
 
-def test_calibration_noise_sets_the_gyro_noise_model():
-    """Allan-deviation values in rad/s/√Hz and rad/s²/√Hz become °/s/√Hz and °/s/√s (the axes' mean)."""
-    noise = {"gyroscope": {"noise_density": [1e-4, 2e-4, 3e-4], "random_walk": [1e-5, 1e-5, 1e-5]}}
-    params = mekf_module.from_noise(noise)
+def test_calibration_noise_sets_the_gyro_noise_model(tmp_path):
+    """A calibration YAML's noise section (Allan deviation in rad/s/√Hz and rad/s²/√Hz, per axis) becomes
+    mekf's °/s/√Hz and °/s/√s (the axes' mean); a parameter given explicitly wins."""
+    from imutool.calibration.model import Calibration, NoiseCalibration, save_calibration
+
+    gyro = {"noise_density": np.array([1e-4, 2e-4, 3e-4]), "random_walk": np.full(3, 1e-5),
+            "bias_instability": np.full(3, 5e-5)}
+    save_calibration(Calibration(noise=NoiseCalibration(gyroscope=gyro, sample_rate=200.0)), tmp_path / "cal.yaml")
+    rec = simulate("static", duration=3, rate=100, seed=9).recording
+    params = fusion.fuse(rec, "mekf", calibration=tmp_path / "cal.yaml").meta["params"]
     assert params["gyr_noise"] == pytest.approx(np.degrees(2e-4))
     assert params["gyr_bias_walk"] == pytest.approx(np.degrees(1e-5))
-    assert mekf_module.from_noise({}) == {}
+    given = fusion.fuse(rec, "mekf", calibration=tmp_path / "cal.yaml", gyr_noise=0.05)
+    assert given.meta["params"]["gyr_noise"] == 0.05
+    assert fusion.fuse(rec, "mekf").meta["params"]["gyr_noise"] == mekf_module.PARAMS["gyr_noise"].default
 
 
 def test_fuse_refuses_an_accelerometer_without_gravity(tmp_path):
