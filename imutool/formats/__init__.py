@@ -1,4 +1,7 @@
-"""File formats: one module per format (csv.py, mcap.py), chosen by suffix or, for stdin, by content.
+"""File formats: one module per format, chosen by content (the first bytes) or suffix.
+
+Written and read: csv.py, mcap.py (imutool's own formats). Read only: rosbag.py (ROS 1 ``.bag``, ROS 2 bag
+folders and ``.db3``, MCAP with ``ros1`` encoding), ulog.py (PX4 ``.ulg``), dataflash.py (ArduPilot ``.bin``).
 
 Each format module provides
 - ``read(source, options: ReadOptions) -> Recording``
@@ -20,6 +23,12 @@ from dataclasses import dataclass, field
 from imutool.errors import ImutoolError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: the first bytes of each format read (besides CSV, which has none)
+MAGICS = {"mcap": MCAP_MAGIC, "ros1": b"#ROSBAG", "ros2": b"SQLite format 3\x00",
+          "ulog": b"ULog\x01\x12\x35", "dataflash": b"\xa3\x95"}
+SUFFIXES = {".mcap": "mcap", ".csv": "csv", ".tsv": "csv", ".txt": "csv", ".bag": "ros1", ".db3": "ros2",
+            ".ulg": "ulog", ".bin": "dataflash"}
+READ = ".mcap, .csv, .bag (ROS 1), ROS 2 bag folders and .db3, .ulg (PX4), .bin (ArduPilot)"
 
 
 @dataclass
@@ -38,17 +47,26 @@ class ReadOptions:
 
 
 def format_of(path, content: bytes = b"") -> str:
-    """'mcap' or 'csv', from the suffix of ``path`` or, for '-' / unknown suffixes, the first bytes."""
+    """The format of ``path``: from its first bytes (``content``) when they are a known magic, else from
+    its suffix; text of unknown suffix (and '-') is CSV."""
+    for kind, magic in MAGICS.items():
+        if content.startswith(magic):
+            return kind
     suffix = os.path.splitext(str(path))[1].lower()
-    if suffix == ".mcap":
-        return "mcap"
-    if suffix in (".csv", ".tsv", ".txt"):
-        return "csv"
-    if content.startswith(MCAP_MAGIC):
-        return "mcap"
-    if str(path) == "-" or content:
-        return "csv"
-    raise ImutoolError(f"{path}: unknown file type (use .mcap or .csv)")
+    kind = SUFFIXES.get(suffix) or ("csv" if str(path) == "-" or content else None)
+    if kind == "csv" and content and _binary(content):
+        raise ImutoolError(f"{path}: binary content, not CSV text, and no format imutool reads (it reads {READ})")
+    if kind:
+        return kind
+    raise ImutoolError(f"{path}: unknown file type (imutool reads {READ})")
+
+
+def _binary(content: bytes) -> bool:
+    """Whether ``content`` (a file's first bytes) is not text: a NUL byte, or not UTF-8 / Latin-1 text."""
+    if b"\x00" in content:
+        return True
+    control = sum(byte < 9 or 13 < byte < 32 for byte in content)
+    return control > len(content) // 100
 
 
 def _module(kind: str):
@@ -57,6 +75,20 @@ def _module(kind: str):
     else:
         from imutool.formats import csv as module
     return module
+
+
+def _reader(kind: str):
+    """The function reading a file (path) of ``kind``: ``read(path, options) -> Recording``."""
+    if kind in ("mcap", "ros1", "ros2"):
+        from imutool.formats import rosbag
+        return {"mcap": rosbag.read_mcap, "ros1": rosbag.read_ros1, "ros2": rosbag.read_ros2}[kind]
+    if kind == "ulog":
+        from imutool.formats import ulog
+        return ulog.read
+    if kind == "dataflash":
+        from imutool.formats import dataflash
+        return dataflash.read
+    return _module(kind).read
 
 
 def load(path, options: ReadOptions | None = None, **kwargs):
@@ -74,7 +106,10 @@ def load(path, options: ReadOptions | None = None, **kwargs):
                 raise ImutoolError(f"{path}: empty input")
             kind = "mcap" if head.startswith(MCAP_MAGIC) else format_of(path, head)
             return _module(kind).read(stream, options)
-    return _module(_sniff(path)).read(path, options)
+    kind = _sniff(path)
+    if kind == "csv":
+        return _module(kind).read(path, options)
+    return _reader(kind)(path, options)
 
 
 def _is_pipe(path) -> bool:
@@ -134,9 +169,11 @@ def _sniff(path) -> str:
     if not os.path.exists(path):
         raise ImutoolError(f"{path}: no such file")
     if os.path.isdir(path):
-        raise ImutoolError(f"{path}: is a directory, not a recording")
+        if os.path.exists(os.path.join(path, "metadata.yaml")):
+            return "ros2"
+        raise ImutoolError(f"{path}: is a directory, not a recording (a ROS 2 bag folder has a metadata.yaml)")
     with open(path, "rb") as stream:
-        head = stream.read(len(MCAP_MAGIC))
+        head = stream.read(4096)
     if not head:
         raise ImutoolError(f"{path}: empty file")
-    return format_of(path, head) if not head.startswith(MCAP_MAGIC) else "mcap"
+    return format_of(path, head)

@@ -1,0 +1,131 @@
+"""ArduPilot DataFlash logs (``.bin``), read with pymavlink.
+
+IMU: ``IMU`` messages (``GyrX..Z`` rad/s, ``AccX..Z`` m/s², temperature ``T`` °C), one instance: logs since
+ArduPilot 4.0 carry it in the field ``I``, older ones log ``IMU``, ``IMU2``, ``IMU3``. Magnetometer: ``MAG``
+(``MagX..Z`` in milligauss, ×0.1 → µT), ``I`` or ``MAG2``/``MAG3`` the same way. ``MagX..Z`` are the field
+as ArduPilot corrected it: the offsets it added (``OfsX..Z``, the ``COMPASS_OFS`` parameters; motor
+compensation ``MOfsX..Z``/``MOX..Z``) are kept in ``meta["dataflash"]``. Time: ``TimeUS`` µs since boot, or
+``TimeMS`` ms in old logs. A log without IMU messages reads as a magnetometer-only recording.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import warnings
+
+import numpy as np
+
+from imutool.errors import ImutoolError
+
+UT_PER_MILLIGAUSS = 0.1
+
+
+def _spec(text: str | None, base: str) -> int | None:
+    """'IMU' / 'IMU2' / 'IMU:1' (``base`` 'IMU') -> the instance number 0 / 1 / 1."""
+    if text is None:
+        return None
+    found = re.fullmatch(rf"{base}(\d?)(?::(\d+))?", text.strip().upper())
+    if not found or (found[1] and found[2]):
+        raise ImutoolError(f"topic {text!r}: expected {base}, {base}2, {base}3 or {base}:N")
+    return int(found[2]) if found[2] else (int(found[1]) - 1 if found[1] else 0)
+
+
+class _Log:
+    """The messages of one DataFlash log, by name, as lists of pymavlink messages."""
+
+    def __init__(self, name: str):
+        from pymavlink import DFReader
+        self.name = name
+        with contextlib.redirect_stderr(io.StringIO()) as chatter:   # pymavlink prints bad headers
+            try:
+                self.reader = DFReader.DFReader_binary(name, zero_time_base=False)
+            except (OSError, ValueError, IndexError, KeyError, TypeError) as exc:
+                raise ImutoolError(f"{name}: not a readable DataFlash log ({' '.join(str(exc).split())})") \
+                    from None
+            self.messages = {}
+            wanted = [f"{base}{n}" for base in ("IMU", "MAG") for n in ("", "2", "3")]
+            while True:
+                message = self.reader.recv_match(type=wanted)
+                if message is None:
+                    break
+                self.messages.setdefault(message.get_type(), []).append(message)
+        self.damaged = bool(chatter.getvalue())
+
+    def truncated(self) -> bool:
+        """Whether the last record runs past the end of the file."""
+        offsets = [(found[-1], kind) for kind, found in enumerate(self.reader.offsets) if found]
+        if not offsets:
+            return False
+        last, kind = max(offsets)
+        return last + self.reader.formats[kind].len > self.reader.data_len
+
+    def instance(self, base: str, instance: int) -> list:
+        """The messages of ``base`` ('IMU', 'MAG') of one instance (field I, or the name IMU2…)."""
+        plain = self.messages.get(base, [])
+        if plain and "I" in plain[0].get_fieldnames():
+            return [m for m in plain if m.I == instance]
+        return self.messages.get(base if instance == 0 else f"{base}{instance + 1}", [])
+
+    def instances(self, base: str) -> list:
+        plain = self.messages.get(base, [])
+        if plain and "I" in plain[0].get_fieldnames():
+            return sorted({m.I for m in plain})
+        return [k for k, suffix in enumerate(("", "2", "3")) if self.messages.get(base + suffix)]
+
+
+def _time(messages: list) -> np.ndarray:
+    fields = messages[0].get_fieldnames()
+    if "TimeUS" in fields:
+        return np.array([m.TimeUS for m in messages], dtype=np.float64) * 1e-6
+    return np.array([m.TimeMS for m in messages], dtype=np.float64) * 1e-3
+
+
+def _columns(messages: list, names) -> np.ndarray:
+    return np.array([[getattr(m, name) for name in names] for m in messages], dtype=np.float64).reshape(-1, len(names))
+
+
+def read(path, options):
+    """Read a DataFlash log into a :class:`~imutool.Recording` (SI units, mag in µT, time in s since boot)."""
+    from imutool.recording import Recording
+    name = str(path)
+    log = _Log(name)
+    if log.truncated() or log.damaged:
+        warnings.warn(f"{name}: the log is truncated or damaged: read every complete message", stacklevel=3)
+    imu_instance = _spec(options.imu_topic, "IMU")
+    mag_instance = _spec(options.mag_topic, "MAG")
+    imu = log.instance("IMU", imu_instance or 0)
+    mag = log.instance("MAG", mag_instance or 0)
+    found = f"IMU instances {log.instances('IMU') or 'none'}, MAG instances {log.instances('MAG') or 'none'}"
+    if imu_instance is not None and not imu:
+        raise ImutoolError(f"{name}: no IMU instance {imu_instance} in the log ({found})")
+    if mag_instance is not None and not mag:
+        raise ImutoolError(f"{name}: no MAG instance {mag_instance} in the log ({found})")
+    if not imu and not mag:
+        raise ImutoolError(f"{name}: no IMU or MAG messages in the log (was IMU and compass logging off? "
+                           f"set LOG_BITMASK)")
+    meta = {"source": name, "format": "dataflash", "topics": {}, "dataflash": {}}
+    time, acc, gyr, temperature = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), None
+    if imu:
+        time = _time(imu)
+        gyr = _columns(imu, ("GyrX", "GyrY", "GyrZ"))
+        acc = _columns(imu, ("AccX", "AccY", "AccZ"))
+        if "T" in imu[0].get_fieldnames():
+            temperature = _columns(imu, ("T",))[:, 0]
+        meta["topics"]["imu"] = f"IMU instance {imu_instance or 0}"
+    mag_time = mag_values = None
+    if mag:
+        mag_time = _time(mag)
+        mag_values = _columns(mag, ("MagX", "MagY", "MagZ")) * UT_PER_MILLIGAUSS
+        meta["topics"]["mag"] = f"MAG instance {mag_instance or 0}"
+        offsets = _columns(mag[-1:], ("OfsX", "OfsY", "OfsZ"))[0]
+        meta["dataflash"]["mag_offsets_mGauss"] = offsets.tolist()
+        motor = [f for f in ("MOfsX", "MOfsY", "MOfsZ", "MOX", "MOY", "MOZ") if f in mag[0].get_fieldnames()]
+        meta["dataflash"]["mag_motor_offsets_mGauss"] = _columns(mag[-1:], motor[:3])[0].tolist()
+        meta.setdefault("notes", []).append(
+            "MAG MagX..Z include the offsets OfsX..Z (COMPASS_OFS) ArduPilot applied: raw = Mag - Ofs")
+    if not imu:
+        meta.setdefault("notes", []).append("no IMU messages in the log: a magnetometer-only recording")
+    return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, temperature=temperature,
+                     meta=meta)

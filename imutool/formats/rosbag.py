@@ -1,0 +1,610 @@
+"""ROS bags: ROS 1 ``.bag``, ROS 2 bag folders (``metadata.yaml`` + ``.db3`` or ``.mcap``), bare ``.db3``
+files, and MCAP whose messages are ROS 1 serialised (what ``mcap convert`` makes of a ROS 1 bag).
+
+sensor_msgs/Imu (linear_acceleration m/s², angular_velocity rad/s) and sensor_msgs/MagneticField (tesla)
+are read into a :class:`~imutool.Recording` (mag in µT); time is header.stamp (the bag's receive time when
+every stamp is zero). A message has a fixed layout once its frame_id's length is known, so messages are
+decoded in bulk with numpy, grouped by length, never one by one:
+
+- ROS 1 (``.bag`` v2.0 and ``ros1`` MCAP): ``seq u32, sec u32, nsec u32, frame_id (u32 length + bytes)``,
+  then the float64 fields packed without padding. The ``.bag`` file is walked here, chunk by chunk, with the
+  bag's own per-chunk index giving where each message is; rosbags reads the ROS 2 bags.
+- ROS 2 (CDR): the layouts of :mod:`imutool.formats.cdr`. A ROS 2 bag folder holding MCAP files goes
+  through imutool's own MCAP reader.
+"""
+
+from __future__ import annotations
+
+import bz2
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from imutool.errors import ImutoolError
+from imutool.formats import cdr
+
+ROS1_MAGIC = b"#ROSBAG V2.0\n"
+SQLITE_MAGIC = b"SQLite format 3\x00"
+IMU_TYPES = ("sensor_msgs/msg/Imu", "sensor_msgs/Imu")
+MAG_TYPES = ("sensor_msgs/msg/MagneticField", "sensor_msgs/MagneticField")
+UT_PER_TESLA = 1e6
+
+# ROS 1 serialisation: the fields after the header, packed (no alignment)
+_ROS1_BODY = {"imu": [("orientation", "<f8", (4,)), ("orientation_covariance", "<f8", (9,)),
+                      ("angular_velocity", "<f8", (3,)), ("angular_velocity_covariance", "<f8", (9,)),
+                      ("linear_acceleration", "<f8", (3,)), ("linear_acceleration_covariance", "<f8", (9,))],
+              "mag": [("magnetic_field", "<f8", (3,)), ("magnetic_field_covariance", "<f8", (9,))]}
+_NEEDED = {"imu": ("header", "angular_velocity", "linear_acceleration"), "mag": ("header", "magnetic_field")}
+_TYPE_NAMES = {"imu": "sensor_msgs/Imu", "mag": "sensor_msgs/MagneticField"}
+
+
+def _ros1_layout(kind: str, frame_len: int) -> np.dtype:
+    """ROS 1 message of ``kind`` whose frame_id has ``frame_len`` bytes (no NUL)."""
+    fields = [("seq", "<u4", ()), ("sec", "<u4", ()), ("nanosec", "<u4", ()), ("frame_id_len", "<u4", ()),
+              ("frame_id", f"S{frame_len}", ())] + _ROS1_BODY[kind]
+    return np.dtype([(name, fmt, shape) if shape else (name, fmt) for name, fmt, shape in fields])
+
+
+def _cdr_layout(kind: str, frame_len: int) -> np.dtype:
+    """ROS 2 CDR message of ``kind`` whose frame_id takes ``frame_len`` bytes (with its NUL)."""
+    fields = cdr.imu_fields(frame_len) if kind == "imu" else cdr.magnetic_field_fields(frame_len)
+    return cdr.layout(fields)
+
+
+# --- decoding messages in bulk ------------------------------------------------------------------------------
+
+@dataclass
+class Messages:
+    """The raw messages of one topic: their bytes back to back in ``data`` (uint8), where each starts and how
+    long it is, and the bag's receive time (ns) of each."""
+
+    topic: str
+    msgtype: str
+    data: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    log_time: np.ndarray
+
+    @classmethod
+    def join(cls, topic: str, msgtype: str, blobs: list, log_time) -> "Messages":
+        lengths = np.fromiter((len(b) for b in blobs), dtype=np.int64, count=len(blobs))
+        start = np.zeros(len(blobs), dtype=np.int64)
+        np.cumsum(lengths[:-1], out=start[1:])
+        data = np.frombuffer(b"".join(blobs), dtype=np.uint8)
+        return cls(topic, msgtype, data, start, lengths, np.asarray(log_time, dtype=np.int64))
+
+
+@dataclass
+class Decoded:
+    """One topic decoded: time (s), the (k, 3) vectors in imutool units, frame_id of the first message."""
+
+    topic: str
+    time: np.ndarray
+    values: dict
+    frame_id: str
+
+
+def _u32(data: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    return sliding_window_view(data, 4)[positions].copy().view("<u4")[:, 0].astype(np.int64)
+
+
+def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
+    """Decode Imu (``kind`` 'imu') or MagneticField ('mag') messages serialised as ``encoding`` ('ros1' or
+    'cdr'); a message that does not have the layout is an error naming the topic and what is missing."""
+    k = len(messages.start)
+    data = messages.data
+    if k and (messages.length < 16).any():
+        raise _layout_error(messages, kind, name, "messages shorter than a header")
+    frame_len = _u32(data, messages.start + 12) if k else np.zeros(0, np.int64)
+    layouts, make = {}, (_ros1_layout if encoding == "ros1" else _cdr_layout)
+    for length, flen in set(zip(messages.length.tolist(), frame_len.tolist())):
+        layout = make(kind, flen)
+        if layout.itemsize != length and not (encoding == "cdr" and 0 <= length - layout.itemsize < 8):
+            raise _layout_error(messages, kind, name, f"messages of {length} bytes for a frame_id of {flen} "
+                                f"bytes, not the {layout.itemsize} of {_TYPE_NAMES[kind]}")
+        layouts[length, flen] = layout
+    if encoding == "cdr" and k and (data[messages.start + 1] != 1).any():
+        raise _layout_error(messages, kind, name, "big-endian CDR")
+    sec = np.empty(k, np.int64)
+    nanosec = np.empty(k, np.int64)
+    vectors = ("angular_velocity", "linear_acceleration") if kind == "imu" else ("magnetic_field",)
+    values = {field: np.empty((k, 3)) for field in vectors}
+    frame_id = ""
+    for (length, flen), layout in layouts.items():
+        rows = np.flatnonzero((messages.length == length) & (frame_len == flen)) if len(layouts) > 1 \
+            else np.arange(k)
+        block = _rows(data, messages.start[rows], layout.itemsize).view(layout)[:, 0]
+        sec[rows], nanosec[rows] = block["sec"], block["nanosec"]
+        for field in vectors:
+            values[field][rows] = block[field]
+        if rows.size and (not frame_id or rows[0] == 0):
+            frame_id = block["frame_id"][0].decode(errors="replace")
+    time = cdr.seconds(sec, nanosec)
+    if k and not time.any():
+        warnings.warn(f"{name}: every {messages.topic} header.stamp is zero; using the bag's receive time",
+                      stacklevel=3)
+        time = messages.log_time.astype(np.float64) * 1e-9
+    if kind == "imu":
+        out = {"gyr": values["angular_velocity"], "acc": values["linear_acceleration"]}
+    else:
+        out = {"mag": values["magnetic_field"] * UT_PER_TESLA}
+    return Decoded(messages.topic, time, out, frame_id)
+
+
+def first_frame(messages: Messages, encoding: str) -> str:
+    """The frame_id of the first message ('' without messages): after the stamp, a u32 length (ROS 1: of the
+    bytes; CDR: including the NUL) and the bytes."""
+    if not len(messages.start):
+        return ""
+    first = int(messages.start[0])
+    size = int(_u32(messages.data, messages.start[:1] + 12)[0]) - (encoding == "cdr")
+    return messages.data[first + 16:first + 16 + max(size, 0)].tobytes().decode(errors="replace")
+
+
+def _rows(data: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
+    """(k, size) bytes starting at ``starts``: one strided copy when the starts are evenly spaced, else a gather."""
+    if len(starts) > 1:
+        step = int(starts[1] - starts[0])
+        if step >= size and int(starts[-1] - starts[0]) == step * (len(starts) - 1) and \
+                (np.diff(starts) == step).all():
+            view = np.ndarray((len(starts),), dtype=f"V{size}", buffer=data, offset=int(starts[0]),
+                              strides=(step,))
+            return view.copy().view(np.uint8).reshape(len(starts), size)
+    return sliding_window_view(data, size)[starts] if len(starts) else np.zeros((0, size), np.uint8)
+
+
+def _layout_error(messages: Messages, kind: str, name: str, what: str) -> ImutoolError:
+    needed = ", ".join(_NEEDED[kind])
+    return ImutoolError(f"{name}: topic {messages.topic} [{messages.msgtype}] cannot be read as "
+                        f"{_TYPE_NAMES[kind]} ({what}; needs {needed})")
+
+
+def missing_fields(definition: str, kind: str) -> list:
+    """The fields imutool needs that the (ROS 1 / ros2msg) message ``definition`` text lacks."""
+    main = definition.split("\n" + "=" * 10)[0]
+    names = {line.split("#")[0].split()[1] for line in main.splitlines()
+             if len(line.split("#")[0].split()) >= 2}
+    return [field for field in _NEEDED[kind] if field not in names]
+
+
+# --- choosing the topics ------------------------------------------------------------------------------------
+
+def _namespace(topic: str) -> str:
+    return topic.rstrip("/").rsplit("/", 1)[0]
+
+
+def choose(imu_topics: list, mag_topics: list, options, frame_of=None) -> tuple[str, str | None]:
+    """The IMU topic and the magnetometer topic (or None) to read.
+
+    ``--imu-topic``/``--mag-topic`` (``options``) when given; else the only one; with several
+    magnetometers, the one in the IMU topic's namespace, else the one whose frame_id (``frame_of(topic)``,
+    leading '/' ignored) is the IMU's.
+    """
+    imu = _chosen(imu_topics, options.imu_topic, "IMU", "--imu-topic", "sensor_msgs/Imu")
+    if options.mag_topic is not None:
+        return imu, _chosen(mag_topics, options.mag_topic, "magnetometer", "--mag-topic",
+                            "sensor_msgs/MagneticField")
+    if len(mag_topics) <= 1:
+        return imu, (mag_topics[0] if mag_topics else None)
+    near = [t for t in mag_topics if _namespace(t) == _namespace(imu)]
+    if len(near) != 1 and frame_of is not None:
+        frame = frame_of(imu).lstrip("/")
+        near = [t for t in (near or mag_topics) if frame_of(t).lstrip("/") == frame]
+    if len(near) == 1:
+        return imu, near[0]
+    raise ImutoolError(f"several magnetometer topics ({', '.join(sorted(mag_topics))}) and none next to "
+                       f"{imu}: choose one with --mag-topic")
+
+
+def _chosen(topics: list, wanted: str | None, what: str, option: str, msgtype: str) -> str:
+    listed = ", ".join(sorted(topics)) or "none"
+    if wanted is not None:
+        if wanted in topics:
+            return wanted
+        raise ImutoolError(f"no {msgtype} topic {wanted!r} (available: {listed})")
+    if len(topics) == 1:
+        return topics[0]
+    if topics:
+        raise ImutoolError(f"several {what} topics ({listed}): choose one with {option}")
+    raise ImutoolError(f"no {msgtype} topic")
+
+
+# --- assembling the recording -------------------------------------------------------------------------------
+
+def recording(imu: Decoded, mag: Decoded | None, name: str, fmt: str, meta: dict | None = None):
+    """A Recording from decoded topics, each sorted by stamp when the bag is not (with a warning)."""
+    from imutool.recording import Recording
+    imu_time, acc, gyr = _sorted(imu, name, "acc", "gyr")
+    mag_time = mag_values = None
+    if mag is not None:
+        mag_time, mag_values = _sorted(mag, name, "mag")
+    meta = dict(meta or {})
+    meta.update(source=name, format=fmt)
+    meta["topics"] = {"imu": imu.topic, "frame_id": imu.frame_id}
+    if mag is not None:
+        meta["topics"].update(mag=mag.topic, mag_frame_id=mag.frame_id)
+        bad = int(np.isnan(mag_values).any(axis=1).sum())
+        if bad:
+            meta.setdefault("notes", []).append(f"{bad} of {len(mag_values)} {mag.topic} messages hold NaN")
+    return Recording(time=imu_time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, meta=meta)
+
+
+def _sorted(decoded: Decoded, name: str, *keys):
+    time = decoded.time
+    if len(time) > 1 and (time[1:] < time[:-1]).any():
+        warnings.warn(f"{name}: {decoded.topic} messages are not in header.stamp order; sorted them by stamp",
+                      stacklevel=4)
+        order = np.argsort(time, kind="stable")
+        return (time[order],) + tuple(decoded.values[key][order] for key in keys)
+    return (time,) + tuple(decoded.values[key] for key in keys)
+
+
+# --- ROS 1 .bag ---------------------------------------------------------------------------------------------
+
+_OP_MESSAGE, _OP_BAG_HEADER, _OP_INDEX, _OP_CHUNK, _OP_CONNECTION = 2, 3, 4, 5, 7
+
+
+def _header(raw) -> dict:
+    """A bag record header (``len name=value`` fields) as {name: bytes}."""
+    fields, pos = {}, 0
+    while pos + 4 <= len(raw):
+        size = int.from_bytes(raw[pos:pos + 4], "little")
+        name, _, value = bytes(raw[pos + 4:pos + 4 + size]).partition(b"=")
+        fields[name.decode(errors="replace")] = value
+        pos += 4 + size
+    return fields
+
+
+def _records(data, pos: int, end: int):
+    """(header, data start, data length) of each complete record in ``data[pos:end]``; then, as the last
+    item, (None, position of the first incomplete record or ``end``, 0)."""
+    while pos + 8 <= end:
+        hlen = int.from_bytes(data[pos:pos + 4], "little")
+        if pos + 8 + hlen > end:
+            break
+        dlen = int.from_bytes(data[pos + 4 + hlen:pos + 8 + hlen], "little")
+        if pos + 8 + hlen + dlen > end:
+            break
+        yield _header(data[pos + 4:pos + 4 + hlen]), pos + 8 + hlen, dlen
+        pos += 8 + hlen + dlen
+    yield None, pos, 0
+
+
+def _u32_field(header: dict, key: str) -> int:
+    return int.from_bytes(header[key][:4], "little")
+
+
+@dataclass
+class _Chunk:
+    compression: str
+    size: int
+    start: int
+    length: int
+    index: dict        # connection id -> (k, 3) uint32 [sec, nsec, offset], from the index records after it
+
+
+class _Ros1Bag:
+    """A ROS 1 bag v2.0: its connections and chunks, found by walking the top-level records."""
+
+    def __init__(self, data, name: str):
+        self.data, self.name = data, name
+        self.connections, self.chunks, self.truncated = {}, [], None
+        for header, start, length in _records(data, len(ROS1_MAGIC), len(data)):
+            if header is None:
+                if start < len(data):
+                    self.truncated = f"the record at byte {start} is incomplete"
+                break
+            op = header.get("op", b"\0")[0]
+            if op == _OP_CHUNK:
+                self.chunks.append(_Chunk(header.get("compression", b"none").decode(),
+                                          _u32_field(header, "size"), start, length, {}))
+            elif op == _OP_INDEX and self.chunks:
+                count = _u32_field(header, "count")
+                entries = np.frombuffer(data, dtype="<u4", count=3 * count, offset=start).reshape(count, 3)
+                self.chunks[-1].index[_u32_field(header, "conn")] = entries
+            elif op == _OP_CONNECTION:
+                self._connection(header, start, length)
+
+    def _connection(self, header: dict, start: int, length: int) -> None:
+        fields = _header(self.data[start:start + length])
+        msgtype = fields.get("type", b"").decode(errors="replace")
+        self.connections[_u32_field(header, "conn")] = (
+            header.get("topic", b"").decode(errors="replace"), msgtype,
+            fields.get("message_definition", b"").decode(errors="replace"))
+
+    def chunk_bytes(self, chunk: _Chunk) -> np.ndarray:
+        raw = self.data[chunk.start:chunk.start + chunk.length]
+        try:
+            if chunk.compression == "none":
+                out = bytes(raw)
+            elif chunk.compression == "bz2":
+                out = bz2.decompress(raw)
+            elif chunk.compression == "lz4":
+                import lz4.frame
+                out = lz4.frame.decompress(bytes(raw))
+            else:
+                raise ImutoolError(f"{self.name}: chunk at byte {chunk.start}: unknown compression "
+                                   f"{chunk.compression!r}")
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise ImutoolError(f"{self.name}: chunk at byte {chunk.start} is corrupt ({exc})") from None
+        return np.frombuffer(out, dtype=np.uint8)
+
+    def walk_chunk(self, records: np.ndarray) -> dict:
+        """Message positions per connection of a chunk without an index (a cut bag); connections found on the way."""
+        found = {}
+        buffer = records.tobytes()
+        for header, start, length in _records(buffer, 0, len(buffer)):
+            if header is None:
+                break
+            op = header.get("op", b"\0")[0]
+            if op == _OP_CONNECTION:
+                self.data, saved = buffer, self.data
+                self._connection(header, start, length)
+                self.data = saved
+            elif op == _OP_MESSAGE:
+                time = header.get("time", bytes(8))
+                found.setdefault(_u32_field(header, "conn"), []).append(
+                    (int.from_bytes(time[:4], "little"), int.from_bytes(time[4:8], "little"), start, length))
+        return found
+
+    def topics(self, types: tuple) -> dict:
+        """{topic: [connection ids]} of the connections whose type is in ``types``."""
+        out = {}
+        for conn, (topic, msgtype, _) in self.connections.items():
+            if msgtype in types:
+                out.setdefault(topic, []).append(conn)
+        return out
+
+
+def read_ros1(path, options) -> "Recording":
+    """Read a ROS 1 bag (v2.0; chunks uncompressed, bz2 or lz4)."""
+    import mmap
+    name = str(path)
+    try:
+        with open(path, "rb") as stream:
+            data = mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError) as exc:
+        raise ImutoolError(f"{name}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    if data[:len(ROS1_MAGIC)] != ROS1_MAGIC:
+        version = bytes(data[:16]).split(b"\n")[0].decode(errors="replace")
+        raise ImutoolError(f"{name}: not a ROS 1 bag v2.0 (starts with {version!r}); "
+                           f"convert old bags with 'rosbag fix'")
+    bag = _Ros1Bag(data, name)
+    chunks = [(chunk, bag.chunk_bytes(chunk)) for chunk in bag.chunks]
+    positions = []
+    for chunk, records in chunks:
+        positions.append(_message_positions(bag, chunk, records))
+    if bag.truncated:
+        warnings.warn(f"{name}: truncated bag ({bag.truncated}): read every complete chunk", stacklevel=3)
+    imu_topics, mag_topics = bag.topics(IMU_TYPES), bag.topics(MAG_TYPES)
+
+    cache = {}
+
+    def gather(topic: str) -> Messages:
+        if topic not in cache:
+            conns = mag_topics.get(topic) or imu_topics.get(topic)
+            cache[topic] = _gather_ros1(bag, chunks, positions, topic, conns)
+        return cache[topic]
+
+    def frame_of(topic: str) -> str:
+        return first_frame(gather(topic), "ros1")
+
+    try:
+        imu, mag = choose(list(imu_topics), list(mag_topics), options, frame_of)
+    except ImutoolError as exc:
+        others = ", ".join(sorted({f"{t} [{m}]" for t, m, _ in bag.connections.values()})) or "none"
+        raise ImutoolError(f"{name}: {exc} (topics: {others})") from None
+    decoded = []
+    for topic, kind in ((imu, "imu"), (mag, "mag")):
+        if topic is None:
+            decoded.append(None)
+            continue
+        conn = (imu_topics if kind == "imu" else mag_topics)[topic][0]
+        missing = missing_fields(bag.connections[conn][2], kind) if bag.connections[conn][2] else []
+        if missing:
+            raise ImutoolError(f"{name}: topic {topic} [{bag.connections[conn][1]}] cannot be read as "
+                               f"{_TYPE_NAMES[kind]}: its message definition has no {', '.join(missing)}")
+        decoded.append(decode(gather(topic), kind, "ros1", name))
+    if not len(decoded[0].time):
+        raise ImutoolError(f"{name}: topic {imu} has no complete message" + (" (truncated bag)" if bag.truncated
+                                                                                 else ""))
+    return recording(decoded[0], decoded[1], name, "ros1-bag")
+
+
+def _message_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dict:
+    """{connection: (sec, nsec, data start, data length) arrays} of a chunk's messages, from its index
+    (vectorised: record header length, then data length, read at each indexed offset) or by walking it."""
+    out = {}
+    if not chunk.index:
+        for conn, rows in bag.walk_chunk(records).items():
+            rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
+            out[conn] = tuple(rows.T)
+        return out
+    for conn, entries in chunk.index.items():
+        offset = entries[:, 2].astype(np.int64)
+        if offset.size and offset.max() + 8 > len(records):
+            raise ImutoolError(f"{bag.name}: chunk at byte {chunk.start}: its index points outside it")
+        hlen = _u32(records, offset)
+        if offset.size and (offset + hlen + 8).max() > len(records):
+            raise ImutoolError(f"{bag.name}: chunk at byte {chunk.start} is corrupt (a record runs past its end)")
+        dlen = _u32(records, offset + 4 + hlen)
+        start = offset + 8 + hlen
+        if offset.size and (start + dlen).max() > len(records):
+            raise ImutoolError(f"{bag.name}: chunk at byte {chunk.start} is corrupt (a message runs past its end)")
+        out[conn] = (entries[:, 0].astype(np.int64), entries[:, 1].astype(np.int64), start, dlen)
+    return out
+
+
+def _gather_ros1(bag, chunks, positions, topic: str, conns: list) -> Messages:
+    """All messages of ``conns`` (one topic) as :class:`Messages`, in chunk order."""
+    parts, base, log = [], 0, []
+    starts, lengths = [], []
+    for (chunk, records), found in zip(chunks, positions):
+        used = [found[c] for c in conns if c in found]
+        if not used:
+            continue
+        parts.append(records)
+        for sec, nsec, start, length in used:
+            starts.append(start + base)
+            lengths.append(length)
+            log.append(sec * 1_000_000_000 + nsec)
+        base += len(records)
+    msgtype = bag.connections[conns[0]][1] if conns else ""
+    if not parts:
+        empty = np.zeros(0, np.int64)
+        return Messages(topic, msgtype, np.zeros(0, np.uint8), empty, empty, empty)
+    start, length, log_time = (np.concatenate(x) for x in (starts, lengths, log))
+    if len(conns) > 1:   # several connections of one topic: interleave them by receive time
+        order = np.argsort(log_time, kind="stable")
+        start, length, log_time = start[order], length[order], log_time[order]
+    data = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    return Messages(topic, msgtype, data, start, length, log_time)
+
+
+# --- ROS 2 bags (rosbags) and ros1 MCAP ---------------------------------------------------------------------
+
+def read_ros2(path, options) -> "Recording":
+    """Read a ROS 2 bag folder or a bare ``.db3``: MCAP storage through imutool's MCAP reader, sqlite3
+    through rosbags (raw CDR bytes, decoded here in bulk)."""
+    name = str(path)
+    mcaps = sorted(Path(path).glob("*.mcap")) if os.path.isdir(path) else []
+    if mcaps:
+        return _read_mcap_storage(path, mcaps, options)
+    from rosbags.rosbag2 import Reader, ReaderError
+    try:
+        with Reader(Path(path)) as reader:
+            return _read_rosbags(reader, name, options)
+    except ReaderError as exc:
+        raise ImutoolError(f"{name}: cannot read the ROS 2 bag ({' '.join(str(exc).split())})") from None
+
+
+def _read_mcap_storage(path, mcaps: list, options):
+    from imutool.formats import mcap
+    if len(mcaps) > 1:
+        raise ImutoolError(f"{path}: a ROS 2 bag split into {len(mcaps)} MCAP files; read each of them "
+                           f"({', '.join(p.name for p in mcaps)})")
+    result = read_mcap(mcaps[0], options)
+    result.meta.update(source=str(path), format="ros2-bag (mcap)")
+    return result
+
+
+def _read_rosbags(reader, name: str, options):
+    connections = {c.topic: c for c in reader.connections}
+    imu_topics = [t for t, c in connections.items() if c.msgtype in IMU_TYPES]
+    mag_topics = [t for t, c in connections.items() if c.msgtype in MAG_TYPES]
+    cache = {}
+
+    def messages(topic: str) -> Messages:
+        if topic not in cache:
+            conn = connections[topic]
+            blobs, times = [], []
+            for _, timestamp, raw in reader.messages(connections=[conn]):
+                blobs.append(raw)
+                times.append(timestamp)
+            cache[topic] = Messages.join(topic, conn.msgtype, blobs, times)
+        return cache[topic]
+
+    def frame_of(topic: str) -> str:
+        return first_frame(messages(topic), "cdr")
+
+    try:
+        imu, mag = choose(imu_topics, mag_topics, options, frame_of)
+    except ImutoolError as exc:
+        others = ", ".join(sorted(f"{t} [{c.msgtype}]" for t, c in connections.items())) or "none"
+        raise ImutoolError(f"{name}: {exc} (topics: {others})") from None
+    for topic in (imu, mag):
+        if topic is not None and connections[topic].ext.serialization_format != "cdr":
+            raise ImutoolError(f"{name}: topic {topic} is serialised as "
+                               f"{connections[topic].ext.serialization_format!r}, not cdr")
+    decoded_imu = decode(messages(imu), "imu", "cdr", name)
+    decoded_mag = decode(messages(mag), "mag", "cdr", name) if mag else None
+    if not len(decoded_imu.time):
+        raise ImutoolError(f"{name}: topic {imu} has no message")
+    return recording(decoded_imu, decoded_mag, name, "ros2-bag (sqlite3)")
+
+
+def mcap_channels(path) -> list | None:
+    """(topic, schema name, message encoding, schema text) of every channel in an MCAP file's summary; None
+    when the file has no readable summary (cut short: imutool's MCAP reader then copes with it)."""
+    from mcap.reader import make_reader
+    try:
+        with open(path, "rb") as stream:
+            summary = make_reader(stream).get_summary()
+    except Exception:      # no footer / damaged summary: left to the MCAP reader, which says what is wrong
+        return None
+    if summary is None:
+        return None
+    out = []
+    for channel in summary.channels.values():
+        schema = summary.schemas.get(channel.schema_id)
+        out.append((channel.topic, schema.name if schema else "", channel.message_encoding,
+                    schema.data.decode(errors="replace") if schema else ""))
+    return out
+
+
+def read_mcap(path, options):
+    """Read an MCAP file: IMU channels with ``ros1`` encoding here, ``cdr`` ones by imutool's fast MCAP
+    reader (given the magnetometer next to the chosen IMU when there are several)."""
+    import dataclasses
+
+    from imutool.formats import mcap
+    channels = mcap_channels(path)
+    if channels is None:
+        return mcap.read(path, options)
+    imu_topics = [t for t, s, e, _ in channels if s in IMU_TYPES]
+    if any(e == "ros1" for t, s, e, _ in channels if s in IMU_TYPES):
+        return _read_ros1_mcap(path, channels, options)
+    mag_topics = [t for t, s, e, _ in channels if s in MAG_TYPES and e == "cdr"]
+    if options.mag_topic is None and len(mag_topics) > 1 and imu_topics:
+        try:
+            _, mag = choose([t for t, s, e, _ in channels if s in IMU_TYPES and e == "cdr"], mag_topics, options)
+        except ImutoolError:
+            mag = None          # the MCAP reader says which topics there are and what to choose
+        if mag is not None:
+            options = dataclasses.replace(options, mag_topic=mag)
+    return mcap.read(path, options)
+
+
+def _read_ros1_mcap(path, channels: list, options):
+    from mcap.reader import make_reader
+    name = str(path)
+    encodings = {t: (s, e, d) for t, s, e, d in channels}
+    imu_topics = [t for t, (s, e, _) in encodings.items() if s in IMU_TYPES and e == "ros1"]
+    mag_topics = [t for t, (s, e, _) in encodings.items() if s in MAG_TYPES and e == "ros1"]
+    cache = {}
+
+    def messages(topic: str) -> Messages:
+        if topic not in cache:
+            blobs, times = [], []
+            with open(path, "rb") as stream:
+                for _, _, message in make_reader(stream).iter_messages(topics=[topic], log_time_order=False):
+                    blobs.append(message.data)
+                    times.append(message.log_time)
+            cache[topic] = Messages.join(topic, encodings[topic][0], blobs, times)
+        return cache[topic]
+
+    def frame_of(topic: str) -> str:
+        return first_frame(messages(topic), "ros1")
+
+    try:
+        imu, mag = choose(imu_topics, mag_topics, options, frame_of)
+    except ImutoolError as exc:
+        others = ", ".join(sorted(f"{t} [{s}, {e}]" for t, (s, e, _) in encodings.items())) or "none"
+        raise ImutoolError(f"{name}: {exc} (topics: {others})") from None
+    decoded = []
+    for topic, kind in ((imu, "imu"), (mag, "mag")):
+        if topic is None:
+            decoded.append(None)
+            continue
+        missing = missing_fields(encodings[topic][2], kind) if encodings[topic][2] else []
+        if missing:
+            raise ImutoolError(f"{name}: topic {topic} [{encodings[topic][0]}] cannot be read as "
+                               f"{_TYPE_NAMES[kind]}: its message definition has no {', '.join(missing)}")
+        decoded.append(decode(messages(topic), kind, "ros1", name))
+    if not len(decoded[0].time):
+        raise ImutoolError(f"{name}: topic {imu} has no message")
+    return recording(decoded[0], decoded[1], name, "mcap (ros1)")
