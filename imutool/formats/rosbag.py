@@ -374,7 +374,7 @@ def read_ros1(path, options) -> "Recording":
         raise ImutoolError(f"{name}: not a ROS 1 bag v2.0 (starts with {version!r}); "
                            f"convert old bags with 'rosbag fix'")
     bag = _Ros1Bag(data, name)
-    chunks = [(chunk, bag.chunk_bytes(chunk)) for chunk in bag.chunks]
+    chunks = list(zip(bag.chunks, _in_threads(bag.chunk_bytes, bag.chunks)))
     positions = []
     for chunk, records in chunks:
         positions.append(_message_positions(bag, chunk, records))
@@ -415,11 +415,24 @@ def read_ros1(path, options) -> "Recording":
     return recording(decoded[0], decoded[1], name, "ros1-bag")
 
 
+READ_THREADS = min(4, os.cpu_count() or 1)   # chunks decompressed in parallel (bz2, lz4: without the GIL)
+
+
+def _in_threads(work, items: list) -> list:
+    """``[work(item) for item in items]``, in READ_THREADS threads when there are several items."""
+    if READ_THREADS < 2 or len(items) < 2:
+        return [work(item) for item in items]
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(READ_THREADS) as pool:
+        return list(pool.map(work, items))
+
+
 def _message_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dict:
     """{connection: (sec, nsec, data start, data length) arrays} of a chunk's messages, from its index
     (vectorised: record header length, then data length, read at each indexed offset) or by walking it."""
     out = {}
-    if not chunk.index:
+    if not chunk.index or not all(conn in bag.connections for conn in chunk.index):
+        # a cut bag: no index after the chunk, or no connection records at the end of the file
         for conn, rows in bag.walk_chunk(records).items():
             rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
             out[conn] = tuple(rows.T)
@@ -554,7 +567,7 @@ def read_mcap(path, options):
     from imutool.formats import mcap
     channels = mcap_channels(path)
     if channels is None:
-        return mcap.read(path, options)
+        return _with_topics(mcap.read(path, options))
     imu_topics = [t for t, s, e, _ in channels if s in IMU_TYPES]
     if any(e == "ros1" for t, s, e, _ in channels if s in IMU_TYPES):
         return _read_ros1_mcap(path, channels, options)
@@ -566,7 +579,16 @@ def read_mcap(path, options):
             mag = None          # the MCAP reader says which topics there are and what to choose
         if mag is not None:
             options = dataclasses.replace(options, mag_topic=mag)
-    return mcap.read(path, options)
+    return _with_topics(mcap.read(path, options))
+
+
+def _with_topics(result):
+    """The MCAP reader's channel choice (``meta["mcap"]``) also under ``meta["topics"]``, as for every bag."""
+    chosen = result.meta.get("mcap", {})
+    result.meta["topics"] = {"imu": chosen.get("imu_topic"), "frame_id": chosen.get("frame_id")}
+    if chosen.get("mag_topic"):
+        result.meta["topics"]["mag"] = chosen["mag_topic"]
+    return result
 
 
 def _read_ros1_mcap(path, channels: list, options):
