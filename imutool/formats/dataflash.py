@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import re
+import sys
+import tempfile
 import warnings
 
 import numpy as np
@@ -20,6 +23,7 @@ import numpy as np
 from imutool.errors import ImutoolError
 
 UT_PER_MILLIGAUSS = 0.1
+MAGIC = b"\xa3\x95"        # every message starts with these two bytes
 
 
 def _spec(text: str | None, base: str) -> int | None:
@@ -32,13 +36,29 @@ def _spec(text: str | None, base: str) -> int | None:
     return int(found[2]) if found[2] else (int(found[1]) - 1 if found[1] else 0)
 
 
+@contextlib.contextmanager
+def _stderr_captured():
+    """What is written to stderr meanwhile (by Python or C code, file descriptor 2), kept from the user."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink, contextlib.redirect_stderr(io.StringIO()) as python:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield python
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            python.write(sink.read().decode(errors="replace"))
+
+
 class _Log:
     """The messages of one DataFlash log, by name, as lists of pymavlink messages."""
 
     def __init__(self, name: str):
         from pymavlink import DFReader
         self.name = name
-        with contextlib.redirect_stderr(io.StringIO()) as chatter:   # pymavlink prints bad headers
+        with _stderr_captured() as chatter:   # pymavlink prints bad headers (Python and its Cython indexer)
             try:
                 self.reader = DFReader.DFReader_binary(name, zero_time_base=False)
             except (OSError, ValueError, IndexError, KeyError, TypeError) as exc:
@@ -52,6 +72,7 @@ class _Log:
                     break
                 self.messages.setdefault(message.get_type(), []).append(message)
         self.damaged = bool(chatter.getvalue())
+
 
     def truncated(self) -> bool:
         """Whether the last record runs past the end of the file."""
@@ -90,6 +111,9 @@ def read(path, options):
     """Read a DataFlash log into a :class:`~imutool.Recording` (SI units, mag in µT, time in s since boot)."""
     from imutool.recording import Recording
     name = str(path)
+    with open(path, "rb") as stream:
+        if stream.read(2) != MAGIC:
+            raise ImutoolError(f"{name}: not an ArduPilot DataFlash log (it does not start with the bytes A3 95)")
     log = _Log(name)
     if log.truncated() or log.damaged:
         warnings.warn(f"{name}: the log is truncated or damaged: read every complete message", stacklevel=3)
@@ -119,10 +143,12 @@ def read(path, options):
         mag_time = _time(mag)
         mag_values = _columns(mag, ("MagX", "MagY", "MagZ")) * UT_PER_MILLIGAUSS
         meta["topics"]["mag"] = f"MAG instance {mag_instance or 0}"
-        offsets = _columns(mag[-1:], ("OfsX", "OfsY", "OfsZ"))[0]
-        meta["dataflash"]["mag_offsets_mGauss"] = offsets.tolist()
-        motor = [f for f in ("MOfsX", "MOfsY", "MOfsZ", "MOX", "MOY", "MOZ") if f in mag[0].get_fieldnames()]
-        meta["dataflash"]["mag_motor_offsets_mGauss"] = _columns(mag[-1:], motor[:3])[0].tolist()
+        fields = mag[0].get_fieldnames()
+        for key, names in (("mag_offsets_mGauss", ("OfsX", "OfsY", "OfsZ")),
+                           ("mag_motor_offsets_mGauss", ("MOfsX", "MOfsY", "MOfsZ")),
+                           ("mag_motor_offsets_mGauss", ("MOX", "MOY", "MOZ"))):
+            if all(name in fields for name in names):     # the last logged values
+                meta["dataflash"][key] = _columns(mag[-1:], names)[0].tolist()
         meta.setdefault("notes", []).append(
             "MAG MagX..Z include the offsets OfsX..Z (COMPASS_OFS) ArduPilot applied: raw = Mag - Ofs")
     if not imu:

@@ -38,11 +38,14 @@ def _label(name: str, instance: int) -> str:
 
 def read(path, options):
     """Read a ULog file into a :class:`~imutool.Recording` (SI units, mag in µT, time in s since boot)."""
+    import struct
+
     from pyulog import ULog
+    from pyulog.exceptions import ULogException
     name = str(path)
     try:
-        log = ULog(name, list(set(IMU_TOPICS + MAG_TOPICS)), disable_str_exceptions=True)
-    except (OSError, ValueError, IndexError, TypeError) as exc:   # pyulog's complaints about a damaged file
+        log = ULog(name, sorted(set(IMU_TOPICS + MAG_TOPICS)), disable_str_exceptions=True)
+    except (ULogException, struct.error, ValueError, IndexError, KeyError, TypeError) as exc:   # a damaged file
         raise ImutoolError(f"{name}: not a readable ULog file ({' '.join(str(exc).split())})") from None
     if log.file_corruption:
         warnings.warn(f"{name}: the ULog file is damaged or truncated: read every complete message", stacklevel=3)
