@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 from imutool.errors import ImutoolError
 from imutool.formats import cdr
@@ -88,8 +87,14 @@ class Decoded:
     frame_id: str
 
 
+def _at(data: np.ndarray, dtype) -> np.ndarray:
+    """``data`` (uint8) seen as one ``dtype`` item starting at every byte (for gathers at any offsets)."""
+    dtype = np.dtype(dtype)
+    return np.ndarray((max(len(data) - dtype.itemsize + 1, 0),), dtype=dtype, buffer=data, strides=(1,))
+
+
 def _u32(data: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    return sliding_window_view(data, 4)[positions].copy().view("<u4")[:, 0].astype(np.int64)
+    return _at(data, "<u4")[positions].astype(np.int64)
 
 
 def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
@@ -101,7 +106,8 @@ def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
         raise _layout_error(messages, kind, name, "messages shorter than a header")
     frame_len = _u32(data, messages.start + 12) if k else np.zeros(0, np.int64)
     layouts, make = {}, (_ros1_layout if encoding == "ros1" else _cdr_layout)
-    for length, flen in set(zip(messages.length.tolist(), frame_len.tolist())):
+    kinds = np.unique(messages.length * (1 << 32) + frame_len) if k else []
+    for length, flen in ((int(key) >> 32, int(key) & 0xFFFFFFFF) for key in kinds):
         layout = make(kind, flen)
         if layout.itemsize != length and not (encoding == "cdr" and 0 <= length - layout.itemsize < 8):
             raise _layout_error(messages, kind, name, f"messages of {length} bytes for a frame_id of {flen} "
@@ -154,7 +160,7 @@ def _rows(data: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
             view = np.ndarray((len(starts),), dtype=f"V{size}", buffer=data, offset=int(starts[0]),
                               strides=(step,))
             return view.copy().view(np.uint8).reshape(len(starts), size)
-    return sliding_window_view(data, size)[starts] if len(starts) else np.zeros((0, size), np.uint8)
+    return _at(data, f"V{size}")[starts].view(np.uint8).reshape(len(starts), size)
 
 
 def _layout_error(messages: Messages, kind: str, name: str, what: str) -> ImutoolError:
@@ -320,7 +326,7 @@ class _Ros1Bag:
         raw = self.data[chunk.start:chunk.start + chunk.length]
         try:
             if chunk.compression == "none":
-                out = bytes(raw)
+                return np.frombuffer(self.data, dtype=np.uint8, count=chunk.length, offset=chunk.start)
             elif chunk.compression == "bz2":
                 out = bz2.decompress(raw)
             elif chunk.compression == "lz4":
@@ -374,10 +380,11 @@ def read_ros1(path, options) -> "Recording":
         raise ImutoolError(f"{name}: not a ROS 1 bag v2.0 (starts with {version!r}); "
                            f"convert old bags with 'rosbag fix'")
     bag = _Ros1Bag(data, name)
-    chunks = list(zip(bag.chunks, _in_threads(bag.chunk_bytes, bag.chunks)))
-    positions = []
-    for chunk, records in chunks:
-        positions.append(_message_positions(bag, chunk, records))
+    compressed = any(chunk.compression != "none" for chunk in bag.chunks)
+    chunks = list(zip(bag.chunks, _in_threads(bag.chunk_bytes, bag.chunks) if compressed
+                      else [bag.chunk_bytes(chunk) for chunk in bag.chunks]))
+    positions = [_message_positions(bag, chunk, records) for chunk, records in chunks]
+    buffer, bases = _one_buffer(bag, chunks)
     if bag.truncated:
         warnings.warn(f"{name}: truncated bag ({bag.truncated}): read every complete chunk", stacklevel=3)
     imu_topics, mag_topics = bag.topics(IMU_TYPES), bag.topics(MAG_TYPES)
@@ -387,7 +394,7 @@ def read_ros1(path, options) -> "Recording":
     def gather(topic: str) -> Messages:
         if topic not in cache:
             conns = mag_topics.get(topic) or imu_topics.get(topic)
-            cache[topic] = _gather_ros1(bag, chunks, positions, topic, conns)
+            cache[topic] = _gather_ros1(bag, buffer, bases, positions, topic, conns)
         return cache[topic]
 
     def frame_of(topic: str) -> str:
@@ -452,30 +459,33 @@ def _message_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dic
     return out
 
 
-def _gather_ros1(bag, chunks, positions, topic: str, conns: list) -> Messages:
+def _one_buffer(bag: _Ros1Bag, chunks: list) -> tuple[np.ndarray, list]:
+    """All chunks' records in one uint8 array, and where each chunk starts in it: the file itself when no
+    chunk is compressed (no copy), else the decompressed chunks back to back."""
+    if all(chunk.compression == "none" for chunk, _ in chunks):
+        return np.frombuffer(bag.data, dtype=np.uint8), [chunk.start for chunk, _ in chunks]
+    sizes = [len(records) for _, records in chunks]
+    bases = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64).tolist() if sizes else []
+    return (np.concatenate([records for _, records in chunks]) if chunks else np.zeros(0, np.uint8)), bases
+
+
+def _gather_ros1(bag, buffer: np.ndarray, bases: list, positions: list, topic: str, conns: list) -> Messages:
     """All messages of ``conns`` (one topic) as :class:`Messages`, in chunk order."""
-    parts, base, log = [], 0, []
-    starts, lengths = [], []
-    for (chunk, records), found in zip(chunks, positions):
-        used = [found[c] for c in conns if c in found]
-        if not used:
-            continue
-        parts.append(records)
-        for sec, nsec, start, length in used:
+    starts, lengths, log = [], [], []
+    for base, found in zip(bases, positions):
+        for sec, nsec, start, length in (found[c] for c in conns if c in found):
             starts.append(start + base)
             lengths.append(length)
             log.append(sec * 1_000_000_000 + nsec)
-        base += len(records)
     msgtype = bag.connections[conns[0]][1] if conns else ""
-    if not parts:
+    if not starts:
         empty = np.zeros(0, np.int64)
-        return Messages(topic, msgtype, np.zeros(0, np.uint8), empty, empty, empty)
+        return Messages(topic, msgtype, buffer, empty, empty, empty)
     start, length, log_time = (np.concatenate(x) for x in (starts, lengths, log))
     if len(conns) > 1:   # several connections of one topic: interleave them by receive time
         order = np.argsort(log_time, kind="stable")
         start, length, log_time = start[order], length[order], log_time[order]
-    data = parts[0] if len(parts) == 1 else np.concatenate(parts)
-    return Messages(topic, msgtype, data, start, length, log_time)
+    return Messages(topic, msgtype, buffer, start, length, log_time)
 
 
 # --- ROS 2 bags (rosbags) and ros1 MCAP ---------------------------------------------------------------------

@@ -1,0 +1,180 @@
+"""Reading speed of bags, flight logs and MCAP: ``imutool.load`` next to the reference library's own loop.
+
+    python benchmarks/bench_readers.py [--copies 20] [--repeat 3] [--realdata ../shared/realdata]
+
+Each line: IMU samples, our wall time and samples/s, the reference's, and the ratio (best of --repeat runs,
+same process, same file). The references are what a user would write with each library:
+
+- ROS 1 bag: rosbags ``rosbag1.Reader`` + ``Typestore.deserialize_ros1`` of every Imu and MagneticField
+  message. Files: the real phidgets bag (bz2 chunks), and its messages ×--copies (each copy's stamps shifted
+  by its duration) rewritten by rosbags' writer uncompressed, with lz4 and with bz2.
+- ROS 1 MCAP (``mcap convert`` style): the mcap library's ``iter_messages`` + rosbags ``deserialize_ros1``.
+- ROS 2 sqlite3 bag: rosbags ``rosbag2.Reader`` + ``deserialize_cdr``.
+- MCAP (cdr, written by imutool): mcap's ``make_reader`` + mcap_ros2 ``iter_decoded_messages``.
+- PX4 ULog: pyulog's ``ULog(file, [topics])``, the library's own parse (it already gives numpy arrays, and it
+  is what imutool calls: the ratio shows the cost of what imutool adds).
+- ArduPilot DataFlash: pymavlink ``recv_match`` of every IMU and MAG message (which imutool calls too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+IMU_MAG = ("sensor_msgs/msg/Imu", "sensor_msgs/msg/MagneticField")
+
+
+def best(call, repeat: int) -> float:
+    runs = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        call()
+        runs.append(time.perf_counter() - start)
+    return min(runs)
+
+
+def report(label: str, samples: int, ours: float, reference: float, peer: str) -> None:
+    print(f"{label:<34} {samples:>9} IMU samples  imutool {ours * 1e3:8.1f} ms {samples / ours / 1e3:8.0f} k/s   "
+          f"{peer} {reference * 1e3:8.1f} ms {samples / reference / 1e3:7.0f} k/s   x{reference / ours:5.1f}")
+
+
+def rosbags_ros1_loop(path: Path) -> int:
+    from rosbags.rosbag1 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    store, count = get_typestore(Stores.ROS1_NOETIC), 0
+    with Reader(path) as reader:
+        wanted = [c for c in reader.connections if c.msgtype in IMU_MAG]
+        for connection, _, raw in reader.messages(connections=wanted):
+            store.deserialize_ros1(raw, connection.msgtype)
+            count += 1
+    return count
+
+
+def rosbags_ros2_loop(path: Path) -> int:
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    store, count = get_typestore(Stores.ROS2_HUMBLE), 0
+    with Reader(path) as reader:
+        wanted = [c for c in reader.connections if c.msgtype in IMU_MAG]
+        for connection, _, raw in reader.messages(connections=wanted):
+            store.deserialize_cdr(raw, connection.msgtype)
+            count += 1
+    return count
+
+
+def mcap_ros1_loop(path: Path) -> int:
+    from mcap.reader import make_reader
+    from rosbags.typesys import Stores, get_typestore
+    store, count = get_typestore(Stores.ROS1_NOETIC), 0
+    with open(path, "rb") as stream:
+        for schema, _, message in make_reader(stream).iter_messages():
+            store.deserialize_ros1(message.data, schema.name.replace("/", "/msg/", 1))
+            count += 1
+    return count
+
+
+def mcap_cdr_loop(path: Path) -> int:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    count = 0
+    with open(path, "rb") as stream:
+        for _ in make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            count += 1
+    return count
+
+
+def pyulog_parse(path: Path) -> None:
+    from pyulog import ULog
+
+    from imutool.formats import ulog
+    ULog(str(path), sorted(set(ulog.IMU_TOPICS + ulog.MAG_TOPICS)))
+
+
+def pymavlink_loop(path: Path) -> int:
+    from pymavlink import DFReader
+    reader, count = DFReader.DFReader_binary(str(path), zero_time_base=False), 0
+    while reader.recv_match(type=["IMU", "IMU2", "IMU3", "MAG", "MAG2", "MAG3"]) is not None:
+        count += 1
+    return count
+
+
+def longer_bag(source: Path, dest: Path, copies: int, compression: str | None) -> None:
+    """``source``'s messages ``copies`` times, each copy's header stamps and bag times shifted by its span."""
+    from rosbags.rosbag1 import Reader, Writer
+    writer = Writer(dest)
+    if compression:
+        writer.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
+    with Reader(source) as reader, writer:
+        span = (reader.end_time - reader.start_time) // 10**9 + 1
+        conns = {c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+                 for c in reader.connections}
+        messages = list(reader.messages())
+        for copy in range(copies):
+            for connection, timestamp, raw in messages:
+                sec = int.from_bytes(raw[4:8], "little") + copy * span
+                writer.write(conns[connection.id], timestamp + copy * span * 10**9,
+                             raw[:4] + sec.to_bytes(4, "little") + raw[8:])
+
+
+def ros1_mcap(source: Path, dest: Path) -> None:
+    """``source`` (a ROS 1 bag) as MCAP with ros1 encoding, as ``mcap convert`` writes it."""
+    from mcap.writer import Writer
+    from rosbags.rosbag1 import Reader
+    with open(dest, "wb") as stream, Reader(source) as reader:
+        writer = Writer(stream)
+        writer.start()
+        channels = {}
+        for c in reader.connections:
+            schema = writer.register_schema(c.msgtype.replace("/msg/", "/"), "ros1msg", c.msgdef.data.encode())
+            channels[c.id] = writer.register_channel(c.topic, "ros1", schema)
+        for c, timestamp, raw in reader.messages():
+            writer.add_message(channels[c.id], timestamp, raw, timestamp)
+        writer.finish()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--copies", type=int, default=20, help="copies of the phidgets bag in the long bags")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--realdata", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared"
+                        / "realdata")
+    args = parser.parse_args()
+    import imutool
+    real, repeat = args.realdata, args.repeat
+
+    def row(label, path, peer_call, peer):
+        samples = len(imutool.load(path))
+        report(label, samples, best(lambda: imutool.load(path), repeat), best(lambda: peer_call(path), repeat), peer)
+
+    phidgets = real / "ros1" / "phidgets_imu_upside_down.bag"
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        row("ROS 1 bag, phidgets (bz2)", phidgets, rosbags_ros1_loop, "rosbags")
+        for compression in (None, "lz4", "bz2"):
+            path = tmp / f"long-{compression}.bag"
+            longer_bag(phidgets, path, args.copies, compression)
+            row(f"ROS 1 bag x{args.copies} ({compression or 'uncompressed'})", path, rosbags_ros1_loop, "rosbags")
+        path = tmp / "phidgets-ros1.mcap"
+        ros1_mcap(phidgets, path)
+        row("MCAP ros1, phidgets", path, mcap_ros1_loop, "mcap+rosbags")
+        row("ROS 2 bag sqlite3, razor", real / "ros2" / "sparkfun_razor_ros2_sqlite3", rosbags_ros2_loop, "rosbags")
+        path = tmp / "imutool.mcap"
+        n = 13964 * args.copies
+        imutool.save(imutool.Recording(time=np.arange(n) / 250.0, acc=np.ones((n, 3)), gyr=np.zeros((n, 3)),
+                                       mag=np.ones((n, 3)), mag_time=np.arange(n) / 250.0), path)
+        row("MCAP cdr (imutool's)", path, mcap_cdr_loop, "mcap_ros2")
+    for path in sorted((real / "ulog").glob("*.ulg")):
+        row(f"ULog {path.name[:28]}", path, pyulog_parse, "pyulog  ")
+    for path in sorted((real / "dataflash").glob("*.[bB][iI][nN]")):
+        if len(imutool.load(path)):
+            row(f"DataFlash {path.name[:23]}", path, pymavlink_loop, "pymavlink")
+
+
+if __name__ == "__main__":
+    import warnings
+    warnings.simplefilter("ignore")    # the cut DataFlash log warns on every read
+    main()
