@@ -102,8 +102,12 @@ def input_options(command):
         click.option("--gyr-unit", type=click.Choice(unit_names("gyr")), default="rad/s", show_default=True),
         click.option("--mag-unit", type=click.Choice(unit_names("mag")), default="uT", show_default=True),
         click.option("--skip-bad-rows", is_flag=True, help="Skip (and count) CSV rows that do not parse."),
-        click.option("--imu-topic", metavar="TOPIC", help="MCAP topic with sensor_msgs/msg/Imu."),
-        click.option("--mag-topic", metavar="TOPIC", help="MCAP topic with sensor_msgs/msg/MagneticField."),
+        click.option("--imu-topic", metavar="TOPIC",
+                     help="The IMU to read: a bag/MCAP sensor_msgs/Imu topic, a ULog topic[:instance] "
+                          "(sensor_combined, sensor_accel:1), a DataFlash IMU, IMU2 or IMU:1."),
+        click.option("--mag-topic", metavar="TOPIC",
+                     help="The magnetometer: a MagneticField topic (default: the one next to the IMU), "
+                          "ULog sensor_mag[:N] / vehicle_magnetometer, DataFlash MAG, MAG2 or MAG:1."),
     ]
 
     @functools.wraps(command)

@@ -10,7 +10,7 @@ from imutool.cli.common import input_options, print_json
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
 @input_options
 def command(path, as_json, read_options):
-    """Summarise a recording (.mcap or .csv; '-' reads stdin).
+    """Summarise a recording (.mcap, .csv, ROS bag, .ulg, DataFlash .bin; '-' reads stdin).
 
     Prints sample counts, duration, median rate and jitter, gaps (steps longer than 1.5 median steps),
     magnetometer samples and rate, channels and per-axis value ranges, as text or (--json) as one
@@ -20,6 +20,8 @@ def command(path, as_json, read_options):
     Examples:
       imutool info run.mcap
       imutool info run.csv --json
+      imutool info flight.ulg --imu-topic sensor_accel:1
+      imutool info robot.bag --imu-topic /ardrone/imu      (picks /ardrone/mag)
       imutool simulate static -o - | imutool info -
       imutool info log.csv --columns time=t_ms,ax=AccX,ay=AccY,az=AccZ,gx=GyrX,gy=GyrY,gz=GyrZ \\
           --time-unit ms --acc-unit g --gyr-unit deg/s
