@@ -115,10 +115,12 @@ def format_summary(summary: dict, name: str = "") -> str:
     rows = []
     if name:
         rows.append(("file", name))
-    if summary.get("meta", {}).get("topics"):      # a bag / flight log: what was read from it
-        topics = summary["meta"]["topics"]
+    meta = summary.get("meta", {})
+    topics = meta.get("topics") if meta.get("format") != "mcap" else \
+        {"imu": meta.get("mcap", {}).get("imu_topic"), "mag": meta.get("mcap", {}).get("mag_topic")}
+    if topics and topics.get("imu") or topics and topics.get("mag"):    # what was read from a bag or log
         read = ", ".join(f"{what} {topics[what]}" for what in ("imu", "mag") if topics.get(what))
-        rows.append(("format", f"{summary['meta'].get('format', '?')}: {read}"))
+        rows.append(("format", f"{meta.get('format', '?')}: {read}"))
     rows.append(("samples", f"{summary['samples']} IMU, {summary['mag_samples']} magnetometer"))
     start, end = summary["start"], summary["end"]
     span = f" ({start:.6g} s to {end:.6g} s)" if start is not None else ""

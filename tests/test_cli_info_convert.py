@@ -156,7 +156,7 @@ GARBAGE = {
                         "line 3: column 'gx': 'abc' is not a number"),
     "backwards": (b"time,ax,ay,az,gx,gy,gz\n0.02,1,2,3,4,5,6\n0.01,1,2,3,4,5,6\n",
                   "line 3: time goes backwards (0.02 -> 0.01, line 2)"),
-    "binary": (bytes(range(256)) * 4, "header lacks column"),
+    "binary": (bytes(range(256)) * 4, "binary content, not CSV text"),
 }
 
 

@@ -240,3 +240,27 @@ def test_fuse_and_convert_take_a_bag(tmp_path):
     orientation = tmp_path / "orientation.csv"
     run_imutool("fuse", SPARKFUN, "-o", orientation, check=True)
     assert len(orientation.read_text().splitlines()) == 2144 + 1
+
+
+@pytest.mark.parametrize("storage", ["SQLITE3", "MCAP"])
+def test_ros2_bag_with_two_imus_picks_the_magnetometer_beside_the_chosen_one(tmp_path, storage):
+    """A ROS 2 bag written by rosbags (sqlite3 and mcap storage) with the razor's messages on two
+    namespaces; the cdr MCAP inside is also read on its own (imutool's fast MCAP path)."""
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    dest = tmp_path / "bag"
+    with Reader(ROS2_SQLITE) as reader, Writer(dest, version=9,
+                                                storage_plugin=getattr(StoragePlugin, storage)) as writer:
+        targets = {c.id: [writer.add_connection(f"/{ns}{c.topic[4:]}", c.msgtype, typestore=store)
+                          for ns in ("ardrone", "front")] for c in reader.connections}
+        for c, timestamp, raw in reader.messages():
+            for target in targets[c.id]:
+                writer.write(target, timestamp, raw)
+    paths = [dest] + sorted(dest.glob("*.mcap"))
+    for path in paths:
+        recording = load(path, imu_topic="/front/data_raw")
+        assert recording.meta.get("topics", {}).get("mag", recording.meta.get("mcap", {}).get("mag_topic")) \
+            == "/front/mag"
+        np.testing.assert_array_equal(recording.mag, load(ROS2_SQLITE).mag)
+        one_line_error(run_imutool("info", path), "several", "--imu-topic")

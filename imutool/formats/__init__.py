@@ -105,6 +105,8 @@ def load(path, options: ReadOptions | None = None, **kwargs):
             if not head:
                 raise ImutoolError(f"{path}: empty input")
             kind = "mcap" if head.startswith(MCAP_MAGIC) else format_of(path, head)
+            if kind not in ("mcap", "csv"):
+                raise ImutoolError(f"{path}: a {kind} file cannot be read from a pipe (give the file itself)")
             return _module(kind).read(stream, options)
     kind = _sniff(path)
     if kind == "csv":

@@ -506,12 +506,14 @@ def read_ros2(path, options) -> "Recording":
 
 
 def _read_mcap_storage(path, mcaps: list, options):
-    from imutool.formats import mcap
     if len(mcaps) > 1:
         raise ImutoolError(f"{path}: a ROS 2 bag split into {len(mcaps)} MCAP files; read each of them "
                            f"({', '.join(p.name for p in mcaps)})")
     result = read_mcap(mcaps[0], options)
-    result.meta.update(source=str(path), format="ros2-bag (mcap)")
+    chosen = result.meta.get("mcap", {})
+    result.meta.update(source=str(path), format="ros2-bag (mcap)",
+                       topics={"imu": chosen.get("imu_topic"), "frame_id": chosen.get("frame_id"),
+                               "mag": chosen.get("mag_topic")})
     return result
 
 
@@ -577,7 +579,7 @@ def read_mcap(path, options):
     from imutool.formats import mcap
     channels = mcap_channels(path)
     if channels is None:
-        return _with_topics(mcap.read(path, options))
+        return mcap.read(path, options)
     imu_topics = [t for t, s, e, _ in channels if s in IMU_TYPES]
     if any(e == "ros1" for t, s, e, _ in channels if s in IMU_TYPES):
         return _read_ros1_mcap(path, channels, options)
@@ -589,16 +591,7 @@ def read_mcap(path, options):
             mag = None          # the MCAP reader says which topics there are and what to choose
         if mag is not None:
             options = dataclasses.replace(options, mag_topic=mag)
-    return _with_topics(mcap.read(path, options))
-
-
-def _with_topics(result):
-    """The MCAP reader's channel choice (``meta["mcap"]``) also under ``meta["topics"]``, as for every bag."""
-    chosen = result.meta.get("mcap", {})
-    result.meta["topics"] = {"imu": chosen.get("imu_topic"), "frame_id": chosen.get("frame_id")}
-    if chosen.get("mag_topic"):
-        result.meta["topics"]["mag"] = chosen["mag_topic"]
-    return result
+    return mcap.read(path, options)
 
 
 def _read_ros1_mcap(path, channels: list, options):
