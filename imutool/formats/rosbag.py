@@ -249,6 +249,39 @@ def _sorted(decoded: Decoded, name: str, *keys):
     return (time,) + tuple(decoded.values[key] for key in keys)
 
 
+def read_topics(name: str, fmt: str, encoding: str, types: dict, fetch, options):
+    """The Recording of a bag whose topics are ``types`` {topic: (msgtype, message definition or '')}:
+    the topics chosen (:func:`choose`), their definitions checked, ``fetch(topic) -> Messages`` decoded
+    as ``encoding`` ('ros1' or 'cdr'); ``fmt`` names the format in meta."""
+    cache = {}
+
+    def messages(topic: str) -> Messages:
+        if topic not in cache:
+            cache[topic] = fetch(topic)
+        return cache[topic]
+
+    imu_topics = [t for t, (msgtype, _) in types.items() if msgtype in IMU_TYPES]
+    mag_topics = [t for t, (msgtype, _) in types.items() if msgtype in MAG_TYPES]
+    try:
+        imu, mag = choose(imu_topics, mag_topics, options, lambda topic: first_frame(messages(topic), encoding))
+    except ImutoolError as exc:
+        listed = ", ".join(sorted(f"{t} [{msgtype}]" for t, (msgtype, _) in types.items())) or "none"
+        raise ImutoolError(f"{name}: {exc} (topics: {listed})") from None
+    decoded = []
+    for topic, kind in ((imu, "imu"), (mag, "mag")):
+        if topic is None:
+            decoded.append(None)
+            continue
+        missing = missing_fields(types[topic][1], kind) if types[topic][1] else []
+        if missing:
+            raise ImutoolError(f"{name}: topic {topic} [{types[topic][0]}] cannot be read as "
+                               f"{_TYPE_NAMES[kind]}: its message definition has no {', '.join(missing)}")
+        decoded.append(decode(messages(topic), kind, encoding, name))
+    if not len(decoded[0].time):
+        raise ImutoolError(f"{name}: topic {imu} has no complete message")
+    return recording(decoded[0], decoded[1], name, fmt)
+
+
 # --- ROS 1 .bag ---------------------------------------------------------------------------------------------
 
 _OP_MESSAGE, _OP_BAG_HEADER, _OP_INDEX, _OP_CHUNK, _OP_CONNECTION = 2, 3, 4, 5, 7
@@ -357,14 +390,6 @@ class _Ros1Bag:
                     (int.from_bytes(time[:4], "little"), int.from_bytes(time[4:8], "little"), start, length))
         return found
 
-    def topics(self, types: tuple) -> dict:
-        """{topic: [connection ids]} of the connections whose type is in ``types``."""
-        out = {}
-        for conn, (topic, msgtype, _) in self.connections.items():
-            if msgtype in types:
-                out.setdefault(topic, []).append(conn)
-        return out
-
 
 def read_ros1(path, options) -> "Recording":
     """Read a ROS 1 bag (v2.0; chunks uncompressed, bz2 or lz4)."""
@@ -378,7 +403,7 @@ def read_ros1(path, options) -> "Recording":
     if data[:len(ROS1_MAGIC)] != ROS1_MAGIC:
         version = bytes(data[:16]).split(b"\n")[0].decode(errors="replace")
         raise ImutoolError(f"{name}: not a ROS 1 bag v2.0 (starts with {version!r}); "
-                           f"convert old bags with 'rosbag fix'")
+                           f"ROS 1's 'rosbag filter IN OUT True' rewrites an old bag as v2.0")
     bag = _Ros1Bag(data, name)
     compressed = any(chunk.compression != "none" for chunk in bag.chunks)
     chunks = list(zip(bag.chunks, _in_threads(bag.chunk_bytes, bag.chunks) if compressed
@@ -387,39 +412,12 @@ def read_ros1(path, options) -> "Recording":
     buffer, bases = _one_buffer(bag, chunks)
     if bag.truncated:
         warnings.warn(f"{name}: truncated bag ({bag.truncated}): read every complete chunk", stacklevel=3)
-    imu_topics, mag_topics = bag.topics(IMU_TYPES), bag.topics(MAG_TYPES)
-
-    cache = {}
-
-    def gather(topic: str) -> Messages:
-        if topic not in cache:
-            conns = mag_topics.get(topic) or imu_topics.get(topic)
-            cache[topic] = _gather_ros1(bag, buffer, bases, positions, topic, conns)
-        return cache[topic]
-
-    def frame_of(topic: str) -> str:
-        return first_frame(gather(topic), "ros1")
-
-    try:
-        imu, mag = choose(list(imu_topics), list(mag_topics), options, frame_of)
-    except ImutoolError as exc:
-        others = ", ".join(sorted({f"{t} [{m}]" for t, m, _ in bag.connections.values()})) or "none"
-        raise ImutoolError(f"{name}: {exc} (topics: {others})") from None
-    decoded = []
-    for topic, kind in ((imu, "imu"), (mag, "mag")):
-        if topic is None:
-            decoded.append(None)
-            continue
-        conn = (imu_topics if kind == "imu" else mag_topics)[topic][0]
-        missing = missing_fields(bag.connections[conn][2], kind) if bag.connections[conn][2] else []
-        if missing:
-            raise ImutoolError(f"{name}: topic {topic} [{bag.connections[conn][1]}] cannot be read as "
-                               f"{_TYPE_NAMES[kind]}: its message definition has no {', '.join(missing)}")
-        decoded.append(decode(gather(topic), kind, "ros1", name))
-    if not len(decoded[0].time):
-        raise ImutoolError(f"{name}: topic {imu} has no complete message" + (" (truncated bag)" if bag.truncated
-                                                                                 else ""))
-    return recording(decoded[0], decoded[1], name, "ros1-bag")
+    conns, types = {}, {}
+    for conn, (topic, msgtype, definition) in bag.connections.items():
+        conns.setdefault(topic, []).append(conn)
+        types.setdefault(topic, (msgtype, definition))
+    return read_topics(name, "ros1-bag", "ros1", types,
+                       lambda topic: _gather_ros1(bag, buffer, bases, positions, topic, conns[topic]), options)
 
 
 READ_THREADS = min(4, os.cpu_count() or 1)   # chunks decompressed in parallel (bz2, lz4: without the GIL)
@@ -519,37 +517,19 @@ def _read_mcap_storage(path, mcaps: list, options):
 
 def _read_rosbags(reader, name: str, options):
     connections = {c.topic: c for c in reader.connections}
-    imu_topics = [t for t, c in connections.items() if c.msgtype in IMU_TYPES]
-    mag_topics = [t for t, c in connections.items() if c.msgtype in MAG_TYPES]
-    cache = {}
 
-    def messages(topic: str) -> Messages:
-        if topic not in cache:
-            conn = connections[topic]
-            blobs, times = [], []
-            for _, timestamp, raw in reader.messages(connections=[conn]):
-                blobs.append(raw)
-                times.append(timestamp)
-            cache[topic] = Messages.join(topic, conn.msgtype, blobs, times)
-        return cache[topic]
+    def fetch(topic: str) -> Messages:
+        conn = connections[topic]
+        if conn.ext.serialization_format != "cdr":
+            raise ImutoolError(f"{name}: topic {topic} is serialised as {conn.ext.serialization_format!r}, not cdr")
+        blobs, times = [], []
+        for _, timestamp, raw in reader.messages(connections=[conn]):
+            blobs.append(raw)
+            times.append(timestamp)
+        return Messages.join(topic, conn.msgtype, blobs, times)
 
-    def frame_of(topic: str) -> str:
-        return first_frame(messages(topic), "cdr")
-
-    try:
-        imu, mag = choose(imu_topics, mag_topics, options, frame_of)
-    except ImutoolError as exc:
-        others = ", ".join(sorted(f"{t} [{c.msgtype}]" for t, c in connections.items())) or "none"
-        raise ImutoolError(f"{name}: {exc} (topics: {others})") from None
-    for topic in (imu, mag):
-        if topic is not None and connections[topic].ext.serialization_format != "cdr":
-            raise ImutoolError(f"{name}: topic {topic} is serialised as "
-                               f"{connections[topic].ext.serialization_format!r}, not cdr")
-    decoded_imu = decode(messages(imu), "imu", "cdr", name)
-    decoded_mag = decode(messages(mag), "mag", "cdr", name) if mag else None
-    if not len(decoded_imu.time):
-        raise ImutoolError(f"{name}: topic {imu} has no message")
-    return recording(decoded_imu, decoded_mag, name, "ros2-bag (sqlite3)")
+    types = {topic: (c.msgtype, "") for topic, c in connections.items()}
+    return read_topics(name, "ros2-bag (sqlite3)", "cdr", types, fetch, options)
 
 
 def mcap_channels(path) -> list | None:
@@ -596,40 +576,14 @@ def read_mcap(path, options):
 
 def _read_ros1_mcap(path, channels: list, options):
     from mcap.reader import make_reader
-    name = str(path)
-    encodings = {t: (s, e, d) for t, s, e, d in channels}
-    imu_topics = [t for t, (s, e, _) in encodings.items() if s in IMU_TYPES and e == "ros1"]
-    mag_topics = [t for t, (s, e, _) in encodings.items() if s in MAG_TYPES and e == "ros1"]
-    cache = {}
+    types = {topic: (schema, definition) for topic, schema, encoding, definition in channels if encoding == "ros1"}
 
-    def messages(topic: str) -> Messages:
-        if topic not in cache:
-            blobs, times = [], []
-            with open(path, "rb") as stream:
-                for _, _, message in make_reader(stream).iter_messages(topics=[topic], log_time_order=False):
-                    blobs.append(message.data)
-                    times.append(message.log_time)
-            cache[topic] = Messages.join(topic, encodings[topic][0], blobs, times)
-        return cache[topic]
+    def fetch(topic: str) -> Messages:
+        blobs, times = [], []
+        with open(path, "rb") as stream:
+            for _, _, message in make_reader(stream).iter_messages(topics=[topic], log_time_order=False):
+                blobs.append(message.data)
+                times.append(message.log_time)
+        return Messages.join(topic, types[topic][0], blobs, times)
 
-    def frame_of(topic: str) -> str:
-        return first_frame(messages(topic), "ros1")
-
-    try:
-        imu, mag = choose(imu_topics, mag_topics, options, frame_of)
-    except ImutoolError as exc:
-        others = ", ".join(sorted(f"{t} [{s}, {e}]" for t, (s, e, _) in encodings.items())) or "none"
-        raise ImutoolError(f"{name}: {exc} (topics: {others})") from None
-    decoded = []
-    for topic, kind in ((imu, "imu"), (mag, "mag")):
-        if topic is None:
-            decoded.append(None)
-            continue
-        missing = missing_fields(encodings[topic][2], kind) if encodings[topic][2] else []
-        if missing:
-            raise ImutoolError(f"{name}: topic {topic} [{encodings[topic][0]}] cannot be read as "
-                               f"{_TYPE_NAMES[kind]}: its message definition has no {', '.join(missing)}")
-        decoded.append(decode(messages(topic), kind, "ros1", name))
-    if not len(decoded[0].time):
-        raise ImutoolError(f"{name}: topic {imu} has no message")
-    return recording(decoded[0], decoded[1], name, "mcap (ros1)")
+    return read_topics(str(path), "mcap (ros1)", "ros1", types, fetch, options)
