@@ -22,6 +22,7 @@ def pymavlink_messages(path, kind: str) -> list:
     out = []
     while (message := log.recv_match(type=kind)) is not None:
         out.append(message.to_dict())
+    log.close()
     return out
 
 

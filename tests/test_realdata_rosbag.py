@@ -197,8 +197,8 @@ def test_truncated_bag_reads_the_complete_chunks(tmp_path):
 def test_a_schema_without_the_needed_fields_is_one_line_naming_topic_and_field(tmp_path):
     from rosbags.rosbag1 import Writer
     dest = tmp_path / "odd.bag"
-    definition = "geometry_msgs/Vector3 angular_velocity\ngeometry_msgs/Vector3 linear_acceleration\n" \
-                 "=" * 1 + "\n" + "=" * 80 + "\nMSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"
+    definition = ("geometry_msgs/Vector3 angular_velocity\ngeometry_msgs/Vector3 linear_acceleration\n"
+                  + "=" * 80 + "\nMSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n")   # no header
     with Writer(dest) as writer:
         conn = writer.add_connection("/odd/imu", "sensor_msgs/msg/Imu", msgdef=definition, md5sum="0" * 32)
         writer.write(conn, 1, bytes(48))

@@ -115,7 +115,9 @@ def read(path, options):
         if stream.read(2) != MAGIC:
             raise ImutoolError(f"{name}: not an ArduPilot DataFlash log (it does not start with the bytes A3 95)")
     log = _Log(name)
-    if log.truncated() or log.damaged:
+    truncated = log.truncated()
+    log.reader.close()
+    if truncated or log.damaged:
         warnings.warn(f"{name}: the log is truncated or damaged: read every complete message", stacklevel=3)
     imu_instance = _spec(options.imu_topic, "IMU")
     mag_instance = _spec(options.mag_topic, "MAG")
@@ -153,5 +155,8 @@ def read(path, options):
             "MAG MagX..Z include the offsets OfsX..Z (COMPASS_OFS) ArduPilot applied: raw = Mag - Ofs")
     if not imu:
         meta.setdefault("notes", []).append("no IMU messages in the log: a magnetometer-only recording")
-    return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, temperature=temperature,
-                     meta=meta)
+    try:
+        return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time,
+                         temperature=temperature, meta=meta)
+    except ImutoolError as exc:     # e.g. time going backwards: a log of several boots
+        raise ImutoolError(f"{name}: {exc}") from None

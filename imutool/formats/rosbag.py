@@ -27,7 +27,6 @@ from imutool.errors import ImutoolError
 from imutool.formats import cdr
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
-SQLITE_MAGIC = b"SQLite format 3\x00"
 IMU_TYPES = ("sensor_msgs/msg/Imu", "sensor_msgs/Imu")
 MAG_TYPES = ("sensor_msgs/msg/MagneticField", "sensor_msgs/MagneticField")
 UT_PER_TESLA = 1e6
@@ -127,7 +126,7 @@ def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
         sec[rows], nanosec[rows] = block["sec"], block["nanosec"]
         for field in vectors:
             values[field][rows] = block[field]
-        if rows.size and (not frame_id or rows[0] == 0):
+        if rows.size and rows[0] == 0:
             frame_id = block["frame_id"][0].decode(errors="replace")
     time = cdr.seconds(sec, nanosec)
     if k and not time.any():
@@ -284,7 +283,7 @@ def read_topics(name: str, fmt: str, encoding: str, types: dict, fetch, options)
 
 # --- ROS 1 .bag ---------------------------------------------------------------------------------------------
 
-_OP_MESSAGE, _OP_BAG_HEADER, _OP_INDEX, _OP_CHUNK, _OP_CONNECTION = 2, 3, 4, 5, 7
+_OP_MESSAGE, _OP_INDEX, _OP_CHUNK, _OP_CONNECTION = 2, 4, 5, 7
 
 
 def _header(raw) -> dict:
@@ -314,7 +313,7 @@ def _records(data, pos: int, end: int):
 
 
 def _u32_field(header: dict, key: str) -> int:
-    return int.from_bytes(header[key][:4], "little")
+    return int.from_bytes(header.get(key, b"")[:4], "little")
 
 
 @dataclass
@@ -346,10 +345,10 @@ class _Ros1Bag:
                 entries = np.frombuffer(data, dtype="<u4", count=3 * count, offset=start).reshape(count, 3)
                 self.chunks[-1].index[_u32_field(header, "conn")] = entries
             elif op == _OP_CONNECTION:
-                self._connection(header, start, length)
+                self._connection(header, data[start:start + length])
 
-    def _connection(self, header: dict, start: int, length: int) -> None:
-        fields = _header(self.data[start:start + length])
+    def _connection(self, header: dict, data) -> None:
+        fields = _header(data)
         msgtype = fields.get("type", b"").decode(errors="replace")
         self.connections[_u32_field(header, "conn")] = (
             header.get("topic", b"").decode(errors="replace"), msgtype,
@@ -381,9 +380,7 @@ class _Ros1Bag:
                 break
             op = header.get("op", b"\0")[0]
             if op == _OP_CONNECTION:
-                self.data, saved = buffer, self.data
-                self._connection(header, start, length)
-                self.data = saved
+                self._connection(header, buffer[start:start + length])
             elif op == _OP_MESSAGE:
                 time = header.get("time", bytes(8))
                 found.setdefault(_u32_field(header, "conn"), []).append(

@@ -72,7 +72,10 @@ def read(path, options):
     info = log.msg_info_dict
     meta["device"] = " ".join(str(info[k]) for k in ("ver_hw", "sys_name") if k in info) or None
     from imutool.recording import Recording
-    return Recording(time=time, acc=acc, gyr=gyr, mag=mag, mag_time=mag_time, meta=meta)
+    try:
+        return Recording(time=time, acc=acc, gyr=gyr, mag=mag, mag_time=mag_time, meta=meta)
+    except ImutoolError as exc:     # e.g. time going backwards: a log of several boots
+        raise ImutoolError(f"{name}: {exc}") from None
 
 
 def _imu_spec(topics: dict, wanted):
@@ -143,7 +146,8 @@ def _mag(topics: dict, spec):
         time_us = data["timestamp"].astype(np.int64) + relative
         keep = relative != INVALID_RELATIVE
         keep[1:] &= time_us[1:] != time_us[:-1]
-        values = _xyz(data, "magnetometer_ga")[keep] * UT_PER_GAUSS
-        return time_us[keep] * 1e-6, values, "sensor_combined (magnetometer_ga)"
+        values, time_us = _xyz(data, "magnetometer_ga")[keep] * UT_PER_GAUSS, time_us[keep]
+        order = np.argsort(time_us, kind="stable")     # a relative stamp may reach back past the previous one
+        return time_us[order] * 1e-6, values[order], "sensor_combined (magnetometer_ga)"
     prefix = "magnetometer_ga" if spec[0] == "vehicle_magnetometer" else ""
     return _stamp(data), _xyz(data, prefix) * UT_PER_GAUSS, _label(*spec)
