@@ -38,10 +38,12 @@ def _spec(text: str | None, base: str) -> int | None:
 
 @contextlib.contextmanager
 def _stderr_captured():
-    """What is written to stderr meanwhile (by Python or C code, file descriptor 2), kept from the user."""
+    """What is written to stderr meanwhile (by Python or C code, file descriptor 2) and by Python to stdout,
+    kept from the user."""
     sys.stderr.flush()
     saved = os.dup(2)
-    with tempfile.TemporaryFile() as sink, contextlib.redirect_stderr(io.StringIO()) as python:
+    with tempfile.TemporaryFile() as sink, contextlib.redirect_stderr(io.StringIO()) as python, \
+            contextlib.redirect_stdout(python):       # some of its complaints go to stdout, which is data
         os.dup2(sink.fileno(), 2)
         try:
             yield python
@@ -61,16 +63,15 @@ class _Log:
         with _stderr_captured() as chatter:   # pymavlink prints bad headers (Python and its Cython indexer)
             try:
                 self.reader = DFReader.DFReader_binary(name, zero_time_base=False)
-            except (OSError, ValueError, IndexError, KeyError, TypeError) as exc:
-                raise ImutoolError(f"{name}: not a readable DataFlash log ({' '.join(str(exc).split())})") \
-                    from None
-            self.messages = {}
-            wanted = [f"{base}{n}" for base in ("IMU", "MAG") for n in ("", "2", "3")]
-            while True:
-                message = self.reader.recv_match(type=wanted)
-                if message is None:
-                    break
-                self.messages.setdefault(message.get_type(), []).append(message)
+                self.messages = {}
+                wanted = [f"{base}{n}" for base in ("IMU", "MAG") for n in ("", "2", "3")]
+                while (message := self.reader.recv_match(type=wanted)) is not None:
+                    self.messages.setdefault(message.get_type(), []).append(message)
+            except OSError:
+                raise
+            except Exception as exc:    # pymavlink raises bare Exception (and others) for a damaged FMT
+                raise ImutoolError(f"{name}: a damaged DataFlash log ({' '.join(str(exc).split())}); "
+                                   f"pymavlink cannot read it") from None
         self.damaged = bool(chatter.getvalue())
 
 
@@ -97,19 +98,23 @@ class _Log:
 
 
 def _time(messages: list) -> np.ndarray:
-    fields = messages[0].get_fieldnames()
-    if "TimeUS" in fields:
-        return np.array([m.TimeUS for m in messages], dtype=np.float64) * 1e-6
-    return np.array([m.TimeMS for m in messages], dtype=np.float64) * 1e-3
+    """Seconds since boot: TimeUS (µs), or TimeMS (ms) in old logs."""
+    if "TimeUS" in messages[0].get_fieldnames():
+        return _columns(messages, ("TimeUS",))[:, 0] * 1e-6
+    return _columns(messages, ("TimeMS",))[:, 0] * 1e-3
 
 
 def _columns(messages: list, names) -> np.ndarray:
-    return np.array([[getattr(m, name) for name in names] for m in messages], dtype=np.float64).reshape(-1, len(names))
+    try:
+        rows = [[getattr(m, name) for name in names] for m in messages]
+    except AttributeError as exc:       # a damaged FMT record: the message lacks the field
+        raise ImutoolError(f"a damaged DataFlash log: {messages[0].get_type()} messages have no field "
+                           f"{exc.name or exc}") from None
+    return np.array(rows, dtype=np.float64).reshape(-1, len(names))
 
 
 def read(path, options):
     """Read a DataFlash log into a :class:`~imutool.Recording` (SI units, mag in µT, time in s since boot)."""
-    from imutool.recording import Recording
     name = str(path)
     with open(path, "rb") as stream:
         if stream.read(2) != MAGIC:
@@ -119,19 +124,30 @@ def read(path, options):
     log.reader.close()
     if truncated or log.damaged:
         warnings.warn(f"{name}: the log is truncated or damaged: read every complete message", stacklevel=3)
-    imu_instance = _spec(options.imu_topic, "IMU")
-    mag_instance = _spec(options.mag_topic, "MAG")
-    imu = log.instance("IMU", imu_instance or 0)
-    mag = log.instance("MAG", mag_instance or 0)
+    imu_instance = _spec(options.imu_topic, "IMU") or 0
+    mag_instance = _spec(options.mag_topic, "MAG") or 0
+    imu, mag = log.instance("IMU", imu_instance), log.instance("MAG", mag_instance)
     found = f"IMU instances {log.instances('IMU') or 'none'}, MAG instances {log.instances('MAG') or 'none'}"
-    if imu_instance is not None and not imu:
+    if options.imu_topic is not None and not imu:
         raise ImutoolError(f"{name}: no IMU instance {imu_instance} in the log ({found})")
-    if mag_instance is not None and not mag:
+    if options.mag_topic is not None and not mag:
         raise ImutoolError(f"{name}: no MAG instance {mag_instance} in the log ({found})")
     if not imu and not mag:
         raise ImutoolError(f"{name}: no IMU or MAG messages in the log (was IMU and compass logging off? "
                            f"set LOG_BITMASK)")
     meta = {"source": name, "format": "dataflash", "topics": {}, "dataflash": {}}
+    if imu:
+        meta["topics"]["imu"] = f"IMU instance {imu_instance}"
+    if mag:
+        meta["topics"]["mag"] = f"MAG instance {mag_instance}"
+    try:
+        return _recording(imu, mag, meta)
+    except ImutoolError as exc:     # a damaged format; time going backwards (a log of several boots)
+        raise ImutoolError(f"{name}: {exc}") from None
+
+
+def _recording(imu: list, mag: list, meta: dict):
+    from imutool.recording import Recording
     time, acc, gyr, temperature = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), None
     if imu:
         time = _time(imu)
@@ -139,12 +155,12 @@ def read(path, options):
         acc = _columns(imu, ("AccX", "AccY", "AccZ"))
         if "T" in imu[0].get_fieldnames():
             temperature = _columns(imu, ("T",))[:, 0]
-        meta["topics"]["imu"] = f"IMU instance {imu_instance or 0}"
+    else:
+        meta.setdefault("notes", []).append("no IMU messages in the log: a magnetometer-only recording")
     mag_time = mag_values = None
     if mag:
         mag_time = _time(mag)
         mag_values = _columns(mag, ("MagX", "MagY", "MagZ")) * UT_PER_MILLIGAUSS
-        meta["topics"]["mag"] = f"MAG instance {mag_instance or 0}"
         fields = mag[0].get_fieldnames()
         for key, names in (("mag_offsets_mGauss", ("OfsX", "OfsY", "OfsZ")),
                            ("mag_motor_offsets_mGauss", ("MOfsX", "MOfsY", "MOfsZ")),
@@ -153,10 +169,5 @@ def read(path, options):
                 meta["dataflash"][key] = _columns(mag[-1:], names)[0].tolist()
         meta.setdefault("notes", []).append(
             "MAG MagX..Z include the offsets OfsX..Z (COMPASS_OFS) ArduPilot applied: raw = Mag - Ofs")
-    if not imu:
-        meta.setdefault("notes", []).append("no IMU messages in the log: a magnetometer-only recording")
-    try:
-        return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time,
-                         temperature=temperature, meta=meta)
-    except ImutoolError as exc:     # e.g. time going backwards: a log of several boots
-        raise ImutoolError(f"{name}: {exc}") from None
+    return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, temperature=temperature,
+                     meta=meta)
