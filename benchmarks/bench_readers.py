@@ -42,26 +42,16 @@ def report(label: str, samples: int, ours: float, reference: float, peer: str) -
           f"{peer} {reference * 1e3:8.1f} ms {samples / reference / 1e3:7.0f} k/s   x{reference / ours:5.1f}")
 
 
-def rosbags_ros1_loop(path: Path) -> int:
-    from rosbags.rosbag1 import Reader
+def rosbags_loop(path: Path, ros2: bool = False) -> int:
+    """Every Imu and MagneticField message of a ROS 1 (or 2) bag, deserialised by rosbags."""
+    from rosbags import rosbag1, rosbag2
     from rosbags.typesys import Stores, get_typestore
-    store, count = get_typestore(Stores.ROS1_NOETIC), 0
-    with Reader(path) as reader:
+    store = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+    deserialize, count = store.deserialize_cdr if ros2 else store.deserialize_ros1, 0
+    with (rosbag2 if ros2 else rosbag1).Reader(path) as reader:
         wanted = [c for c in reader.connections if c.msgtype in IMU_MAG]
         for connection, _, raw in reader.messages(connections=wanted):
-            store.deserialize_ros1(raw, connection.msgtype)
-            count += 1
-    return count
-
-
-def rosbags_ros2_loop(path: Path) -> int:
-    from rosbags.rosbag2 import Reader
-    from rosbags.typesys import Stores, get_typestore
-    store, count = get_typestore(Stores.ROS2_HUMBLE), 0
-    with Reader(path) as reader:
-        wanted = [c for c in reader.connections if c.msgtype in IMU_MAG]
-        for connection, _, raw in reader.messages(connections=wanted):
-            store.deserialize_cdr(raw, connection.msgtype)
+            deserialize(raw, connection.msgtype)
             count += 1
     return count
 
@@ -153,15 +143,16 @@ def main() -> None:
     phidgets = real / "ros1" / "phidgets_imu_upside_down.bag"
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        row("ROS 1 bag, phidgets (bz2)", phidgets, rosbags_ros1_loop, "rosbags")
+        row("ROS 1 bag, phidgets (bz2)", phidgets, rosbags_loop, "rosbags")
         for compression in (None, "lz4", "bz2"):
             path = tmp / f"long-{compression}.bag"
             longer_bag(phidgets, path, args.copies, compression)
-            row(f"ROS 1 bag x{args.copies} ({compression or 'uncompressed'})", path, rosbags_ros1_loop, "rosbags")
+            row(f"ROS 1 bag x{args.copies} ({compression or 'uncompressed'})", path, rosbags_loop, "rosbags")
         path = tmp / "phidgets-ros1.mcap"
         ros1_mcap(phidgets, path)
         row("MCAP ros1, phidgets", path, mcap_ros1_loop, "mcap+rosbags")
-        row("ROS 2 bag sqlite3, razor", real / "ros2" / "sparkfun_razor_ros2_sqlite3", rosbags_ros2_loop, "rosbags")
+        row("ROS 2 bag sqlite3, razor", real / "ros2" / "sparkfun_razor_ros2_sqlite3",
+            lambda path: rosbags_loop(path, ros2=True), "rosbags")
         path = tmp / "imutool.mcap"
         n = 13964 * args.copies
         imutool.save(imutool.Recording(time=np.arange(n) / 250.0, acc=np.ones((n, 3)), gyr=np.zeros((n, 3)),
