@@ -118,7 +118,7 @@ def format_summary(summary: dict, name: str = "") -> str:
     meta = summary.get("meta", {})
     topics = meta.get("topics") if meta.get("format") != "mcap" else \
         {"imu": meta.get("mcap", {}).get("imu_topic"), "mag": meta.get("mcap", {}).get("mag_topic")}
-    if topics and topics.get("imu") or topics and topics.get("mag"):    # what was read from a bag or log
+    if topics and (topics.get("imu") or topics.get("mag")):    # what was read from a bag or log
         read = ", ".join(f"{what} {topics[what]}" for what in ("imu", "mag") if topics.get(what))
         rows.append(("format", f"{meta.get('format', '?')}: {read}"))
     rows.append(("samples", f"{summary['samples']} IMU, {summary['mag_samples']} magnetometer"))

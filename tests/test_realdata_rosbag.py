@@ -264,3 +264,10 @@ def test_ros2_bag_with_two_imus_picks_the_magnetometer_beside_the_chosen_one(tmp
             == "/front/mag"
         np.testing.assert_array_equal(recording.mag, load(ROS2_SQLITE).mag)
         one_line_error(run_imutool("info", path), "several", "--imu-topic")
+
+
+def test_read_only_formats_are_refused_as_outputs_and_pipes(tmp_path):
+    out = tmp_path / "out.bag"
+    one_line_error(run_imutool("convert", SPARKFUN, out), str(out), "writes only .csv and .mcap")
+    assert not out.exists()
+    one_line_error(run_imutool("info", "-", input=SPARKFUN.read_bytes()), "pipe", "give the file itself")

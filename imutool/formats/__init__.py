@@ -47,8 +47,22 @@ class ReadOptions:
 
 
 def format_of(path, content: bytes = b"") -> str:
-    """The format of ``path``: from its first bytes (``content``) when they are a known magic, else from
-    its suffix; text of unknown suffix (and '-') is CSV."""
+    """'mcap' or 'csv', the format written to ``path`` (from its suffix; '-' is CSV); a suffix of a format
+    only read (.bag, .ulg…) is an error. With ``content``, the format read (see :func:`read_format`)."""
+    if content:
+        return read_format(path, content)
+    kind = SUFFIXES.get(os.path.splitext(str(path))[1].lower()) or ("csv" if str(path) == "-" else None)
+    if kind in ("csv", "mcap"):
+        return kind
+    if kind:
+        raise ImutoolError(f"{path}: imutool reads {os.path.splitext(str(path))[1]} files but writes only .csv "
+                           f"and .mcap")
+    raise ImutoolError(f"{path}: unknown file type (imutool writes .csv and .mcap, and reads {READ})")
+
+
+def read_format(path, content: bytes) -> str:
+    """The format of the file ``path`` that starts with ``content``: a known magic decides, else the suffix;
+    text of unknown suffix (and '-') is CSV, binary content of no known format an error."""
     for kind, magic in MAGICS.items():
         if content.startswith(magic):
             return kind
@@ -62,7 +76,7 @@ def format_of(path, content: bytes = b"") -> str:
 
 
 def _binary(content: bytes) -> bool:
-    """Whether ``content`` (a file's first bytes) is not text: a NUL byte, or not UTF-8 / Latin-1 text."""
+    """Whether ``content`` (a file's first bytes) is not text: a NUL byte, or more than 1 % control characters."""
     if b"\x00" in content:
         return True
     control = sum(byte < 9 or 13 < byte < 32 for byte in content)
@@ -92,7 +106,8 @@ def _reader(kind: str):
 
 
 def load(path, options: ReadOptions | None = None, **kwargs):
-    """Read a recording (.mcap or .csv, '-' for stdin, a named pipe) into a :class:`~imutool.Recording`.
+    """Read a recording into a :class:`~imutool.Recording`: .mcap or .csv ('-' for stdin, a named pipe), or
+    a file or folder of the formats only read (ROS bags, PX4 ULog, ArduPilot DataFlash: docs/formats.md).
 
     Keyword arguments are :class:`ReadOptions` fields, e.g. ``load("x.csv", acc_unit="g")``.
     """
@@ -101,10 +116,10 @@ def load(path, options: ReadOptions | None = None, **kwargs):
         # a named pipe or a character device (``<(cat x.mcap)``, /dev/stdin) is opened once and its first
         # bytes are peeked, not read: what is read from a pipe is gone
         with open(path, "rb") as stream:
-            head = stream.peek(len(MCAP_MAGIC))[:len(MCAP_MAGIC)]
+            head = stream.peek(64)[:64]
             if not head:
                 raise ImutoolError(f"{path}: empty input")
-            kind = "mcap" if head.startswith(MCAP_MAGIC) else format_of(path, head)
+            kind = read_format(path, head)
             if kind not in ("mcap", "csv"):
                 raise ImutoolError(f"{path}: a {kind} file cannot be read from a pipe (give the file itself)")
             return _module(kind).read(stream, options)
@@ -166,8 +181,11 @@ def _sniff(path) -> str:
     path = str(path)
     if path == "-":
         import sys
-        head = sys.stdin.buffer.peek(len(MCAP_MAGIC))[:len(MCAP_MAGIC)]
-        return "mcap" if head.startswith(MCAP_MAGIC) else "csv"
+        head = sys.stdin.buffer.peek(64)[:64]
+        kind = read_format("<stdin>", head) if head else "csv"
+        if kind not in ("mcap", "csv"):
+            raise ImutoolError(f"<stdin>: a {kind} file cannot be read from a pipe (give the file itself)")
+        return kind
     if not os.path.exists(path):
         raise ImutoolError(f"{path}: no such file")
     if os.path.isdir(path):
@@ -178,4 +196,4 @@ def _sniff(path) -> str:
         head = stream.read(4096)
     if not head:
         raise ImutoolError(f"{path}: empty file")
-    return format_of(path, head)
+    return read_format(path, head)
