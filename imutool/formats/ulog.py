@@ -70,7 +70,9 @@ def read(path, options):
             meta.setdefault("notes", []).append(
                 "vehicle_magnetometer holds the field after PX4's own calibration (sensor_mag is raw)")
     info = log.msg_info_dict
-    meta["device"] = " ".join(str(info[k]) for k in ("ver_hw", "sys_name") if k in info) or None
+    device = " ".join(str(info[k]) for k in ("ver_hw", "sys_name") if k in info)
+    if device:
+        meta["device"] = device
     from imutool.recording import Recording
     try:
         return Recording(time=time, acc=acc, gyr=gyr, mag=mag, mag_time=mag_time, meta=meta)
