@@ -115,6 +115,12 @@ def format_summary(summary: dict, name: str = "") -> str:
     rows = []
     if name:
         rows.append(("file", name))
+    meta = summary.get("meta", {})
+    topics = meta.get("topics") if meta.get("format") != "mcap" else \
+        {"imu": meta.get("mcap", {}).get("imu_topic"), "mag": meta.get("mcap", {}).get("mag_topic")}
+    if topics and (topics.get("imu") or topics.get("mag")):    # what was read from a bag or log
+        read = ", ".join(f"{what} {topics[what]}" for what in ("imu", "mag") if topics.get(what))
+        rows.append(("format", f"{meta.get('format', '?')}: {read}"))
     csv = summary.get("meta", {}).get("csv", {})
     if csv.get("dialect"):
         rows.append(("dialect", csv["dialect"]))

@@ -1,0 +1,173 @@
+"""ArduPilot DataFlash logs (``.bin``), read with pymavlink.
+
+IMU: ``IMU`` messages (``GyrX..Z`` rad/s, ``AccX..Z`` m/s², temperature ``T`` °C), one instance: logs since
+ArduPilot 4.0 carry it in the field ``I``, older ones log ``IMU``, ``IMU2``, ``IMU3``. Magnetometer: ``MAG``
+(``MagX..Z`` in milligauss, ×0.1 → µT), ``I`` or ``MAG2``/``MAG3`` the same way. ``MagX..Z`` are the field
+as ArduPilot corrected it: the offsets it added (``OfsX..Z``, the ``COMPASS_OFS`` parameters; motor
+compensation ``MOfsX..Z``/``MOX..Z``) are kept in ``meta["dataflash"]``. Time: ``TimeUS`` µs since boot, or
+``TimeMS`` ms in old logs. A log without IMU messages reads as a magnetometer-only recording.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import re
+import sys
+import tempfile
+import warnings
+
+import numpy as np
+
+from imutool.errors import ImutoolError
+
+UT_PER_MILLIGAUSS = 0.1
+MAGIC = b"\xa3\x95"        # every message starts with these two bytes
+
+
+def _spec(text: str | None, base: str) -> int | None:
+    """'IMU' / 'IMU2' / 'IMU:1' (``base`` 'IMU') -> the instance number 0 / 1 / 1."""
+    if text is None:
+        return None
+    found = re.fullmatch(rf"{base}(\d?)(?::(\d+))?", text.strip().upper())
+    if not found or (found[1] and found[2]):
+        raise ImutoolError(f"topic {text!r}: expected {base}, {base}2, {base}3 or {base}:N")
+    return int(found[2]) if found[2] else (int(found[1]) - 1 if found[1] else 0)
+
+
+@contextlib.contextmanager
+def _stderr_captured():
+    """What is written to stderr meanwhile (by Python or C code, file descriptor 2) and by Python to stdout,
+    kept from the user."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink, contextlib.redirect_stderr(io.StringIO()) as python, \
+            contextlib.redirect_stdout(python):       # some of its complaints go to stdout, which is data
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield python
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            python.write(sink.read().decode(errors="replace"))
+
+
+class _Log:
+    """The messages of one DataFlash log, by name, as lists of pymavlink messages."""
+
+    def __init__(self, name: str):
+        from pymavlink import DFReader
+        self.name = name
+        with _stderr_captured() as chatter:   # pymavlink prints bad headers (Python and its Cython indexer)
+            try:
+                self.reader = DFReader.DFReader_binary(name, zero_time_base=False)
+                self.messages = {}
+                wanted = [f"{base}{n}" for base in ("IMU", "MAG") for n in ("", "2", "3")]
+                while (message := self.reader.recv_match(type=wanted)) is not None:
+                    self.messages.setdefault(message.get_type(), []).append(message)
+            except OSError:
+                raise
+            except Exception as exc:    # pymavlink raises bare Exception (and others) for a damaged FMT
+                raise ImutoolError(f"{name}: a damaged DataFlash log ({' '.join(str(exc).split())}); "
+                                   f"pymavlink cannot read it") from None
+        self.damaged = bool(chatter.getvalue())
+
+
+    def truncated(self) -> bool:
+        """Whether the last record runs past the end of the file."""
+        offsets = [(found[-1], kind) for kind, found in enumerate(self.reader.offsets) if found]
+        if not offsets:
+            return False
+        last, kind = max(offsets)
+        return last + self.reader.formats[kind].len > self.reader.data_len
+
+    def instance(self, base: str, instance: int) -> list:
+        """The messages of ``base`` ('IMU', 'MAG') of one instance (field I, or the name IMU2…)."""
+        plain = self.messages.get(base, [])
+        if plain and "I" in plain[0].get_fieldnames():
+            return [m for m in plain if m.I == instance]
+        return self.messages.get(base if instance == 0 else f"{base}{instance + 1}", [])
+
+    def instances(self, base: str) -> list:
+        plain = self.messages.get(base, [])
+        if plain and "I" in plain[0].get_fieldnames():
+            return sorted({m.I for m in plain})
+        return [k for k, suffix in enumerate(("", "2", "3")) if self.messages.get(base + suffix)]
+
+
+def _time(messages: list) -> np.ndarray:
+    """Seconds since boot: TimeUS (µs), or TimeMS (ms) in old logs."""
+    if "TimeUS" in messages[0].get_fieldnames():
+        return _columns(messages, ("TimeUS",))[:, 0] * 1e-6
+    return _columns(messages, ("TimeMS",))[:, 0] * 1e-3
+
+
+def _columns(messages: list, names) -> np.ndarray:
+    try:
+        rows = [[getattr(m, name) for name in names] for m in messages]
+    except AttributeError as exc:       # a damaged FMT record: the message lacks the field
+        raise ImutoolError(f"a damaged DataFlash log: {messages[0].get_type()} messages have no field "
+                           f"{exc.name or exc}") from None
+    return np.array(rows, dtype=np.float64).reshape(-1, len(names))
+
+
+def read(path, options):
+    """Read a DataFlash log into a :class:`~imutool.Recording` (SI units, mag in µT, time in s since boot)."""
+    name = str(path)
+    with open(path, "rb") as stream:
+        if stream.read(2) != MAGIC:
+            raise ImutoolError(f"{name}: not an ArduPilot DataFlash log (it does not start with the bytes A3 95)")
+    log = _Log(name)
+    truncated = log.truncated()
+    log.reader.close()
+    if truncated or log.damaged:
+        warnings.warn(f"{name}: the log is truncated or damaged: read every complete message", stacklevel=3)
+    imu_instance = _spec(options.imu_topic, "IMU") or 0
+    mag_instance = _spec(options.mag_topic, "MAG") or 0
+    imu, mag = log.instance("IMU", imu_instance), log.instance("MAG", mag_instance)
+    found = f"IMU instances {log.instances('IMU') or 'none'}, MAG instances {log.instances('MAG') or 'none'}"
+    if options.imu_topic is not None and not imu:
+        raise ImutoolError(f"{name}: no IMU instance {imu_instance} in the log ({found})")
+    if options.mag_topic is not None and not mag:
+        raise ImutoolError(f"{name}: no MAG instance {mag_instance} in the log ({found})")
+    if not imu and not mag:
+        raise ImutoolError(f"{name}: no IMU or MAG messages in the log (was IMU and compass logging off? "
+                           f"set LOG_BITMASK)")
+    meta = {"source": name, "format": "dataflash", "topics": {}, "dataflash": {}}
+    if imu:
+        meta["topics"]["imu"] = f"IMU instance {imu_instance}"
+    if mag:
+        meta["topics"]["mag"] = f"MAG instance {mag_instance}"
+    try:
+        return _recording(imu, mag, meta)
+    except ImutoolError as exc:     # a damaged format; time going backwards (a log of several boots)
+        raise ImutoolError(f"{name}: {exc}") from None
+
+
+def _recording(imu: list, mag: list, meta: dict):
+    from imutool.recording import Recording
+    time, acc, gyr, temperature = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), None
+    if imu:
+        time = _time(imu)
+        gyr = _columns(imu, ("GyrX", "GyrY", "GyrZ"))
+        acc = _columns(imu, ("AccX", "AccY", "AccZ"))
+        if "T" in imu[0].get_fieldnames():
+            temperature = _columns(imu, ("T",))[:, 0]
+    else:
+        meta.setdefault("notes", []).append("no IMU messages in the log: a magnetometer-only recording")
+    mag_time = mag_values = None
+    if mag:
+        mag_time = _time(mag)
+        mag_values = _columns(mag, ("MagX", "MagY", "MagZ")) * UT_PER_MILLIGAUSS
+        fields = mag[0].get_fieldnames()
+        for key, names in (("mag_offsets_mGauss", ("OfsX", "OfsY", "OfsZ")),
+                           ("mag_motor_offsets_mGauss", ("MOfsX", "MOfsY", "MOfsZ")),
+                           ("mag_motor_offsets_mGauss", ("MOX", "MOY", "MOZ"))):
+            if all(name in fields for name in names):     # the last logged values
+                meta["dataflash"][key] = _columns(mag[-1:], names)[0].tolist()
+        meta.setdefault("notes", []).append(
+            "MAG MagX..Z include the offsets OfsX..Z (COMPASS_OFS) ArduPilot applied: raw = Mag - Ofs")
+    return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, temperature=temperature,
+                     meta=meta)
