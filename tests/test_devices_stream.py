@@ -129,9 +129,10 @@ def test_a_file_of_captured_bytes_replays(tmp_path):
         np.testing.assert_allclose(np.concatenate([b.acc for b in batches]), rec.acc, atol=0.003)
 
 
-def test_device_time_going_backwards_is_skipped_and_counted():
+def test_device_time_going_backwards_or_repeating_is_skipped_and_counted():
     lines = b"boot\r\n" + b"".join(f"{t},0,0,9.8,0,0,0\r\n".encode() for t in (1.0, 2.0, 1.5, 3.0, 3.0))
     with stream(io.BytesIO(lines)) as source:
         t = np.concatenate([b.time for b in source])
-        assert t.tolist() == [1.0, 2.0, 3.0, 3.0]
+        assert t.tolist() == [1.0, 2.0, 3.0]                 # strictly increasing device time
         assert source.rejected()["time went backwards"] == 1
+        assert source.rejected()["repeated timestamp"] == 1  # 0.1 s resolution: a repeat is no real sample

@@ -15,11 +15,14 @@ import datetime
 import os
 import time as _time
 
-from imutool.devices.base import Parser, Sample, to_recording
+import numpy as np
+
+from imutool.devices.base import Block, Parser, Sample, to_recording
 from imutool.devices.serial_port import list_ports, open_port, read_chunk
+from imutool.devices.timecheck import TimeCheck
 from imutool.errors import ImutoolError
 
-__all__ = ["stream", "list_ports", "make_parser", "DeviceStream", "DeviceError", "Parser", "Sample"]
+__all__ = ["stream", "list_ports", "make_parser", "DeviceStream", "DeviceError", "Parser", "Sample", "Block"]
 
 #: Host timestamps of the samples in one read are spread over at most this many seconds before it
 #: (until the device's period is measured over PERIOD_WINDOW seconds of arrivals).
@@ -27,6 +30,9 @@ MAX_SPREAD = 0.25
 PERIOD_WINDOW = 2.0
 DETECT_LIMIT = 256 * 1024
 DRAIN_LIMIT, DRAIN_SECONDS = 1 << 20, 0.5
+#: Reads of a serial port are at least this far apart (s), so that each brings many lines, not one:
+#: 4 ms of a 10 kHz text device is ~3.5 KB, well within what a tty buffers (~20 KB on a pty, 64 KB USB).
+READ_PACE = 0.004
 
 
 class DeviceError(ImutoolError):
@@ -96,6 +102,8 @@ class DeviceStream:
         self._last_read = 0.0
         self._arrivals = collections.deque()   # (host time, samples so far) over the last PERIOD_WINDOW s
         self._skipped = collections.Counter()   # samples rejected by the stream itself (their timestamps)
+        self._times = TimeCheck()                # device timestamps that continue the stream
+        self._read_at = -float("inf")
         self._stop = False
         self._chunks: list = []     # (host time, bytes) kept while detecting the protocol
         self._gen = self._run()
@@ -132,9 +140,10 @@ class DeviceStream:
 
     def rejected(self) -> dict:
         """Skipped input: reason -> count (banners, garbage bytes, checksum errors, bad lines …)."""
-        counts = dict(self.parser.rejected) if self.parser else {}
+        counts = collections.Counter(self.parser.rejected if self.parser else {})
         counts.update(self._skipped)
-        return counts
+        counts.update(self._times.rejected)
+        return dict(counts)
 
     def meta(self) -> dict:
         """What the device really sent, for the recording's metadata."""
@@ -149,24 +158,25 @@ class DeviceStream:
 
     # -- the loop -------------------------------------------------------------------------------
     def _run(self):
-        pending: list = []          # (sample, time) not yet yielded
+        pending: list = []          # Blocks with their final times, not yet yielded
         next_yield = self._interval
         last_good = 0.0
         while True:
             try:
+                self._pace()
                 data = read_chunk(self.source)
             except Exception as exc:   # noqa: BLE001 - SerialException, OSError: the device is gone
                 if not _is_port_error(exc):
                     raise
-                yield self._batch(pending + self._flush())
+                yield self._batch(pending + [self._flush()])
                 raise DeviceError("device lost", f"{self.name}: device lost ({_reason(exc)})") from None
             now = self.elapsed()
             if not data and not hasattr(self.source, "in_waiting"):
-                yield self._batch(pending + self._flush())   # the end of a file or BytesIO
+                yield self._batch(pending + [self._flush()])   # the end of a file or BytesIO
                 return
             new = self._receive(data, now)
-            if new:
-                pending += new
+            if len(new):
+                pending.append(new)
                 last_good = now
             if self._stop:
                 yield self._batch(pending + self._drain())
@@ -174,30 +184,36 @@ class DeviceStream:
             if now - last_good > self._timeout:
                 if self.parser is None and self._chunks:
                     self._give_up_detecting(now, force=True)
-                yield self._batch(pending + self._flush())
+                yield self._batch(pending + [self._flush()])
                 raise DeviceError("no data", self._silence_message())
             if now >= next_yield:
                 yield self._batch(pending)
                 pending = []
                 next_yield = now + self._interval
 
-    def _receive(self, data: bytes, now: float) -> list:
+    def _pace(self) -> None:
+        """Wait until READ_PACE s have passed since the last read of a serial port."""
+        if hasattr(self.source, "in_waiting"):
+            wait = self._read_at + READ_PACE - _time.monotonic()
+            if wait > 0:
+                _time.sleep(wait)
+            self._read_at = _time.monotonic()
+
+    def _receive(self, data: bytes, now: float) -> Block:
         """Parse ``data`` read at ``now``; while the protocol is unknown, keep it until detection decides."""
         self.bytes += len(data)
         if self.parser is not None:
-            return self._timed(self.parser.feed(data), now) if data else []
+            return self._timed(self.parser.feed_block(data), now) if data else Block.empty()
         if data:
             self._chunks.append((now, data))
             self._detect(self._chunks)
         if self.parser is None:
             if self._chunks:
                 self._give_up_detecting(now)
-            return []
-        new = []
-        for when, chunk in self._chunks:
-            new += self._timed(self.parser.feed(chunk), when)
+            return Block.empty()
+        new = [self._timed(self.parser.feed_block(chunk), when) for when, chunk in self._chunks]
         self._chunks = []
-        return new
+        return Block.concat(new)
 
     def _detect(self, chunks) -> None:
         from imutool.devices.detect import detect
@@ -225,41 +241,51 @@ class DeviceStream:
                     break
                 data = self.source.read(waiting)
                 total += len(data)
-                out += self._receive(data, self.elapsed())
+                out.append(self._receive(data, self.elapsed()))
         except Exception:   # noqa: BLE001 - the device vanished at the same moment: keep what we have
             pass
-        return out + self._flush()
+        return out + [self._flush()]
 
-    def _flush(self) -> list:
-        return self._timed(self.parser.flush(), self.elapsed()) if self.parser else []
+    def _flush(self) -> Block:
+        """At the end: what the parser holds back, and the sample waiting for its next one's timestamp."""
+        if self.parser is None:
+            return Block.empty()
+        held = self._timed(self.parser.flush_block(), self.elapsed())
+        if self.time_source != "device":
+            return held
+        last = self._times.flush(self.parser.time_resolution)
+        self._count(last)
+        return Block.concat([held, last])
 
-    def _timed(self, samples: list, now: float) -> list:
-        """Pair each sample with its time (device or host), dropping ones whose time goes backwards.
+    def _timed(self, block: Block, now: float) -> Block:
+        """The samples of ``block`` with their times (device or host); device times that do not continue
+        the stream are dropped (:mod:`imutool.devices.timecheck`).
 
         Host time: the samples of one read end at the read time ``now`` and are spaced by the device's
         sample period measured over the last seconds (never before the previous sample), so a read that
         came late after a scheduling hiccup does not smear its samples over the hiccup.
         """
-        if not samples:
-            return []
+        n = len(block)
+        if not n:
+            return block
         if self.time_source is None:
-            self.time_source = "device" if samples[0].time is not None else "host monotonic"
-        n = len(samples)
-        step = self._host_step(now, n) if self.time_source != "device" else 0.0
-        out = []
-        for k, sample in enumerate(samples):
-            if self.time_source == "device":
-                t = sample.time
-                if t is None or t < self._last_time:
-                    self._skipped["no timestamp" if t is None else "time went backwards"] += 1
-                    continue
-            else:
-                t = now - step * (n - 1 - k)
-            self._last_time = t
-            out.append((sample, t))
-        self.samples += len(out)
-        self.mag_samples += sum(s.mag is not None for s, _ in out)
-        return out
+            self.time_source = "host monotonic" if np.isnan(block.time[0]) else "device"
+        if self.time_source == "device":
+            missing = np.isnan(block.time)
+            if missing.any():
+                self._skipped["no timestamp"] += int(missing.sum())
+                block = block.take(~missing)
+            block = self._times.check(block, self.parser.time_resolution)
+        else:
+            step = self._host_step(now, n)
+            block = block.with_time(now - step * np.arange(n - 1, -1, -1, dtype=float))
+            self._last_time = now
+        self._count(block)
+        return block
+
+    def _count(self, block: Block) -> None:
+        self.samples += len(block)
+        self.mag_samples += int(np.count_nonzero(~np.isnan(block.mag[:, 0])))
 
     def _host_step(self, now: float, n: int) -> float:
         """Spacing of the host timestamps of ``n`` samples read at ``now`` (s)."""
@@ -278,7 +304,7 @@ class DeviceStream:
         return step
 
     def _batch(self, pending: list):
-        return to_recording(pending, self.meta())
+        return to_recording(Block.concat(pending), self.meta())
 
     def _silence_message(self) -> str:
         if not self.bytes:

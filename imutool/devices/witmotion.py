@@ -32,6 +32,7 @@ def checksum(packet: bytes) -> int:
 
 class WitMotionParser(Parser):
     name = "witmotion"
+    time_resolution = 0.001          # 0x50 time packets count milliseconds
 
     def __init__(self, mag_unit: str = "mG"):
         super().__init__()
