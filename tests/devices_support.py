@@ -19,3 +19,28 @@ def motion_recording(n: int = 1000, rate: float = 200.0, seed: int = 0, mag: boo
     if not mag:
         return Recording(t, acc, gyr)
     return Recording(t, acc, gyr, field, t.copy())
+
+
+def printed(recording: Recording, indices) -> np.ndarray:
+    """What a 10-field text device (``FakeDevice`` layout 10, ``%.6f``) sends for ``indices``, read back
+    with Python's float(): time, acc, gyr, mag, one row each (the oracle of the line-noise counts)."""
+    rows = np.column_stack([recording.time, recording.acc, recording.gyr, recording.mag])[list(indices)]
+    return np.array([[float(f"{v:.6f}") for v in row] for row in rows]).reshape(-1, 10)
+
+
+def noise_counts(recorded: np.ndarray, recording: Recording, device) -> dict:
+    """How the rows of ``recorded`` ((k, 10): time, acc, gyr, mag) compare with what ``device`` sent:
+    ``intact`` samples sent intact and recorded, ``lost`` those missing, ``corrupted`` rows equal to no
+    sample sent (a damaged line taken as a sample; a damaged line whose numbers survived, e.g. CR turned
+    into a tab, is not counted), ``wrong_values`` those whose acc/gyr/mag differ from every damaged
+    sample's by more than 1e-3 (the others differ in their time or their last digits only)."""
+    intact = {tuple(row) for row in printed(recording, device.sent).tolist()}
+    damaged = printed(recording, device.damaged)
+    known = intact | {tuple(row) for row in damaged.tolist()}
+    rows = [tuple(row) for row in recorded.tolist()]
+    corrupted = np.array([row for row in rows if row not in known]).reshape(-1, 10)
+    wrong = sum(bool(np.abs(damaged[:, 1:] - row[1:]).max(axis=1).min() > 1e-3) if len(damaged) else True
+                for row in corrupted)
+    kept = intact & set(rows)
+    return {"damaged": len(device.damaged), "intact": len(kept), "lost": len(intact) - len(kept),
+            "corrupted": len(corrupted), "wrong_values": wrong}

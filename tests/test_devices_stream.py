@@ -136,3 +136,33 @@ def test_device_time_going_backwards_or_repeating_is_skipped_and_counted():
         assert t.tolist() == [1.0, 2.0, 3.0]                 # strictly increasing device time
         assert source.rejected()["time went backwards"] == 1
         assert source.rejected()["repeated timestamp"] == 1  # 0.1 s resolution: a repeat is no real sample
+
+
+def times_through_stream(times, fmt="{:.4f}"):
+    lines = b"boot\r\n" + b"".join(f"{fmt.format(t)},0,0,9.8,0,0,0\r\n".encode() for t in times)
+    with stream(io.BytesIO(lines)) as source:
+        return np.concatenate([b.time for b in source]).tolist(), source.rejected()
+
+
+def test_a_flipped_timestamp_digit_is_rejected_and_costs_no_intact_sample():
+    times = [round(0.001 * i, 4) for i in range(100)]
+    flipped = list(times)
+    flipped[40] = 0.0480           # 0.0400: a digit flipped upwards, far ahead
+    flipped[60] = 0.0620           # 0.0600: flipped by two periods only, the next sample fits before it
+    flipped[80] = 8.0800           # 0.0800: a leading digit
+    kept, rejected = times_through_stream(flipped)
+    assert kept == [t for i, t in enumerate(times) if i not in (40, 60, 80)]
+    assert rejected == {"banner or text": 1, "time jump": 2, "time out of order": 1}
+
+
+def test_a_device_that_pauses_or_loses_lines_keeps_its_samples():
+    times = [0.001 * i for i in range(50)] + [5.0 + 0.001 * i for i in range(50)]
+    del times[20:23]                # three lines lost on the wire
+    kept, rejected = times_through_stream(times)
+    assert kept == pytest.approx(times) and rejected == {"banner or text": 1}
+
+
+def test_coarse_timestamps_may_repeat():
+    ms = [int(i * 0.8) for i in range(200)]        # millis() at 1.25 kHz: every fifth value repeats
+    kept, rejected = times_through_stream(ms, fmt="{:d}")
+    assert kept == ms and rejected == {"banner or text": 1}

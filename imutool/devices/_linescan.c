@@ -1,11 +1,13 @@
 /* Text lines from a serial device, scanned in bulk for imutool.devices.text (CPython buffer protocol).
  *
- * scan(data, prefix, info, values, forms) -> (lines, consumed)
+ * scan(data, prefix, crlf, info, values, forms) -> (lines, consumed)
  *     Splits the complete lines of ``data`` (ended by CR or LF; blank lines skipped) and fills, per line i,
  *     the int64 buffer ``info`` (rows x 5: start, end, field count, status, checksum) and, for a line of
  *     bare numbers, the float64 buffer ``values`` and the int8 buffer ``forms`` (rows x MAX_FIELDS each).
  *     ``start``/``end`` delimit the text after ``prefix`` and before a checksum. ``consumed`` is the offset
  *     after the last complete line. ``info`` must have a row for every CR and LF in ``data``.
+ *     ``crlf``: the stream ends its lines with CR LF, so a control byte right after a CR is its damaged LF
+ *     and is dropped (else it would spoil the next, intact, line).
  *
  *     status: 0 numbers, 1 other text (a header, banner or label:value line: for Python to read),
  *             2 not text (a byte >= 0x80 or a control character other than tab), 3 empty field (two
@@ -142,7 +144,8 @@ static int line(const unsigned char *p, const unsigned char *q, const unsigned c
 
 static PyObject *scan(PyObject *self, PyObject *args) {
     Py_buffer data, prefix, info, values, forms;
-    if (!PyArg_ParseTuple(args, "y*y*w*w*w*", &data, &prefix, &info, &values, &forms)) return NULL;
+    int crlf;
+    if (!PyArg_ParseTuple(args, "y*y*pw*w*w*", &data, &prefix, &crlf, &info, &values, &forms)) return NULL;
     PyObject *result = NULL;
     Py_ssize_t rows = info.len / (Py_ssize_t)(INFO_COLUMNS * sizeof(int64_t));
     if (values.len < rows * MAX_FIELDS * (Py_ssize_t)sizeof(double) || forms.len < rows * MAX_FIELDS) {
@@ -152,6 +155,9 @@ static PyObject *scan(PyObject *self, PyObject *args) {
     const unsigned char *base = data.buf, *s = base, *stop = base + data.len;
     Py_ssize_t n = 0, consumed = 0;
     while (s < stop) {
+        if (crlf && s > base && s[-1] == '\r' && s < stop && *s != '\n' && *s != '\r' && *s != '\t'
+            && (*s < 0x20 || *s >= 0x80))
+            s++;                                    /* the LF of "\r\n", damaged */
         const unsigned char *e = s;
         while (e < stop && *e != '\n' && *e != '\r') e++;
         if (e >= stop) break;                       /* an unfinished line: left for the next call */
@@ -179,7 +185,7 @@ done:
 }
 
 static PyMethodDef methods[] = {
-    {"scan", scan, METH_VARARGS, "scan(data, prefix, info, values, forms) -> (lines, consumed)"},
+    {"scan", scan, METH_VARARGS, "scan(data, prefix, crlf, info, values, forms) -> (lines, consumed)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -10,7 +10,9 @@ garbage, corrupted lines / checksum errors, and a disappearance (the master side
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 import os
 import random
 import select
@@ -39,18 +41,21 @@ class FakeDevice:
       ``raw_floats``: send ``Raw:`` floats with ", " (calibrated_orientation.ino; gyro in °/s).
     - ``garbage``: probability per sample of a burst of junk bytes before it (never contains 0x55, so
       every intact WitMotion packet stays recoverable); ``corrupt``: probability per sample that one of its
-      lines / packets is damaged (a wrong checksum for WitMotion).
+      lines / packets is damaged (a wrong checksum for WitMotion); ``flips``: probability per sample that
+      ``flip_bits`` random bits of its bytes (CR LF included) are inverted, as line noise does.
+    - ``checksum`` (csv): end each line with an NMEA-style ``*hh`` (XOR of the bytes before the ``*``).
     - ``count``: samples to send (default: the whole recording; ``loop`` repeats it forever); then
       ``then="unplug"`` closes the pty (the device disappears) after ``linger`` s, ``"silent"`` keeps it open.
     - ``wait_for_reader``: start sending once the port is opened (nothing is lost to pyserial's input flush).
 
-    ``sent`` lists the indices of the samples sent intact, ``sent_mag`` those whose magnetometer part is intact
-    and ``sent_at`` the monotonic time each intact sample was written.
+    ``sent`` lists the indices of the samples sent intact, ``sent_mag`` those whose magnetometer part is intact,
+    ``sent_at`` the monotonic time each intact sample was written and ``damaged`` the samples sent damaged.
     """
 
     def __init__(self, recording, protocol: str = "csv", rate: float | None = None, *, layout: int | None = None,
                  uni: bool = True, raw_floats: bool = False, banner: bool | bytes = True, garbage: float = 0.0,
-                 corrupt: float = 0.0, count: int | None = None, loop: bool = False, then: str = "unplug",
+                 corrupt: float = 0.0, flips: float = 0.0, flip_bits: int = 1, checksum: bool = False,
+                 count: int | None = None, loop: bool = False, then: str = "unplug",
                  linger: float = 0.3, wait_for_reader: bool = True, seed: int = 0):
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {PROTOCOLS}")
@@ -59,7 +64,8 @@ class FakeDevice:
         self.layout = layout or (9 if recording.has_mag else 6)
         self.uni, self.raw_floats = uni, raw_floats
         self.banner = BANNERS[protocol] if banner is True else (banner or b"")
-        self.garbage, self.corrupt = garbage, corrupt
+        self.garbage, self.corrupt, self.flips, self.flip_bits = garbage, corrupt, flips, flip_bits
+        self.checksum = checksum
         self.count = len(recording) if count is None else count
         self.loop, self.then, self.linger = loop, then, linger
         self.wait_for_reader = wait_for_reader
@@ -70,6 +76,7 @@ class FakeDevice:
         self.sent: list[int] = []
         self.sent_mag: list[int] = []
         self.sent_at: list[float] = []
+        self.damaged: list[int] = []
         self.bytes_sent = 0
         self._stop = threading.Event()
         self._thread = None
@@ -193,17 +200,47 @@ class FakeDevice:
             view = view[written:]
         self.bytes_sent += len(data)
 
-    def _send(self, i: int) -> None:
-        if self.garbage and self._random.random() < self.garbage:
-            self._write(self._junk())
+    def capture(self, count: int | None = None) -> bytes:
+        """The bytes the device would send for its first ``count`` samples (default: ``count``), banner
+        first, with the same damage; ``sent``/``damaged`` are filled as if they had been sent."""
+        frames = [self.banner]
+        for k in range(self.count if count is None else count):
+            data, intact, mag_intact = self.frame(k % len(self.recording))
+            frames.append(data)
+            self._sent(k % len(self.recording), intact, mag_intact)
+        return b"".join(frames)
+
+    def frame(self, i: int) -> tuple[bytes, bool, bool]:
+        """The bytes of sample ``i`` with the damage asked for (garbage, corruption, bit flips), and whether
+        the sample (and its mag) went out intact."""
+        junk = self._junk() if self.garbage and self._random.random() < self.garbage else b""
         damaged = self.corrupt and self._random.random() < self.corrupt
         data, intact, mag_intact = self.encode(i, damaged)
+        if self.flips and self._random.random() < self.flips:
+            data = self.flip(data)
+            intact = mag_intact = False
+        return junk + data, intact, mag_intact
+
+    def _send(self, i: int) -> None:
+        data, intact, mag_intact = self.frame(i)
         self._write(data)
-        if intact:
-            self.sent.append(i)
-            self.sent_at.append(time.monotonic())
-            if mag_intact:
-                self.sent_mag.append(i)
+        self._sent(i, intact, mag_intact)
+
+    def _sent(self, i: int, intact: bool, mag_intact: bool) -> None:
+        if not intact:
+            self.damaged.append(i)
+            return
+        self.sent.append(i)
+        self.sent_at.append(time.monotonic())
+        if mag_intact:
+            self.sent_mag.append(i)
+
+    def flip(self, data: bytes) -> bytes:
+        """``data`` with ``flip_bits`` different random bits inverted."""
+        damaged = bytearray(data)
+        for bit in self._random.sample(range(8 * len(data)), min(self.flip_bits, 8 * len(data))):
+            damaged[bit // 8] ^= 1 << (bit % 8)
+        return bytes(damaged)
 
     def _junk(self) -> bytes:
         size = self._random.randint(3, 40)
@@ -238,7 +275,10 @@ class FakeDevice:
         r = self.recording
         values = {10: [r.time[i], *r.acc[i], *r.gyr[i], *self._mag[i]], 9: [*r.acc[i], *r.gyr[i], *self._mag[i]],
                   7: [r.time[i], *r.acc[i], *r.gyr[i]], 6: [*r.acc[i], *r.gyr[i]]}[self.layout]
-        return ",".join(f"{v:.6f}" for v in values).encode() + b"\r\n"
+        line = ",".join(f"{v:.6f}" for v in values).encode()
+        if self.checksum:
+            line += b"*%02X" % functools.reduce(operator.xor, line, 0)
+        return line + b"\r\n"
 
     def _motioncal(self, i: int) -> list[bytes]:
         r = self.recording

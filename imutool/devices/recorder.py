@@ -43,6 +43,8 @@ def record(stream, output, duration: float | None = None, stop=None, on_batch=No
     undetectable). Whatever was received before the end is written and the file is finished.
     The output is created with the first samples (so a device that never sends leaves no empty file),
     or at a clean end without samples. ``on_batch(batch, stream)`` is called after each batch.
+    The writer runs in a thread of its own (:class:`BackgroundWriter`): reading the port never waits
+    for a chunk to be compressed or a disk to catch up.
     """
     if open_writer is None:
         from imutool.formats import open_writer
@@ -52,14 +54,11 @@ def record(stream, output, duration: float | None = None, stop=None, on_batch=No
     try:
         for batch in stream:
             if len(batch) and reason != "output closed":
-                try:
-                    writer = writer or open_writer(output, meta=stream.meta(),
-                                                   temperature=batch.temperature is not None)
-                    _write(writer, batch)
-                except OSError as exc:
-                    if exc.errno != errno.EPIPE and not isinstance(exc, BrokenPipeError):
-                        raise
-                    reason, message = "output closed", f"{output}: the reading end of the pipe closed"
+                writer = writer or BackgroundWriter(open_writer(output, meta=stream.meta(),
+                                                                temperature=batch.temperature is not None))
+                writer.put(batch)
+                if writer.error is not None:
+                    reason, message = _write_failed(writer.error, output)
                     break
             if on_batch is not None:
                 on_batch(batch, stream)
@@ -78,11 +77,57 @@ def record(stream, output, duration: float | None = None, stop=None, on_batch=No
     finally:
         stream.close()
         if writer is None and reason in CLEAN_STOPS and reason != "output closed":
-            writer = open_writer(output, meta=stream.meta())
+            writer = BackgroundWriter(open_writer(output, meta=stream.meta()))
         if writer is not None:
-            _close(writer)
+            error = writer.close()
+            if error is not None and reason != "output closed":
+                reason, message = _write_failed(error, output)
     return RecordResult(reason, message, str(output), stream.protocol, stream.samples, stream.mag_samples,
                         stream.rejected(), stream.elapsed(), stream.bytes)
+
+
+class BackgroundWriter:
+    """A streaming file writer fed from a queue by its own thread; ``error`` is the exception that stopped it."""
+
+    def __init__(self, writer):
+        import queue
+        import threading
+
+        self.writer, self.error = writer, None
+        self._queue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="imutool-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, batch) -> None:
+        """Queue a Recording batch to be written (returns at once)."""
+        self._queue.put(batch)
+
+    def close(self):
+        """Write what is queued, finish the file; returns the exception that stopped writing (or None)."""
+        self._queue.put(None)
+        self._thread.join()
+        try:
+            self.writer.close()
+        except BrokenPipeError:
+            pass
+        except OSError as exc:
+            self.error = self.error or exc
+        return self.error
+
+    def _run(self) -> None:
+        while (batch := self._queue.get()) is not None:
+            if self.error is None:
+                try:
+                    _write(self.writer, batch)
+                except Exception as exc:   # noqa: BLE001 - handed to the reading thread, which decides
+                    self.error = exc
+
+
+def _write_failed(exc, output) -> tuple[str, str]:
+    """The end of a recording whose writer failed: a closed pipe is a clean end, anything else is raised."""
+    if isinstance(exc, OSError) and (exc.errno == errno.EPIPE or isinstance(exc, BrokenPipeError)):
+        return "output closed", f"{output}: the reading end of the pipe closed"
+    raise exc
 
 
 _STOP_MESSAGES = {
@@ -109,10 +154,3 @@ def _write(writer, batch) -> None:
     writer.add_imu(batch.time, batch.acc, batch.gyr, mag, temperature=batch.temperature)
     if not on_row.all():
         writer.add_mag(batch.mag_time[~on_row], batch.mag[~on_row])
-
-
-def _close(writer) -> None:
-    try:
-        writer.close()
-    except BrokenPipeError:
-        pass

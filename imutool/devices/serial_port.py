@@ -39,13 +39,19 @@ def open_port(port: str, baud: int = 115200, timeout: float = READ_TIMEOUT):
         raise ImutoolError(f"{port}: cannot open serial port ({exc})") from None
 
 
-def read_chunk(source, size: int = 65536) -> bytes:
+def read_chunk(source, size: int = 65536, limit: int = 1 << 20) -> bytes:
     """The bytes available now from ``source`` (waits up to the port timeout for the first one).
 
-    Serial ports: ``read(in_waiting)``, one system call per chunk instead of pyserial's byte-per-call
-    ``readline``. Other objects with ``.read(n)`` (files, BytesIO): ``read(size)``; ``b""`` means end.
+    Serial ports: ``read(in_waiting)`` until nothing more is waiting (a tty hands over at most 4 KiB per
+    read) or ``limit`` bytes, one system call per piece instead of pyserial's byte-per-call ``readline``.
+    Other objects with ``.read(n)`` (files, BytesIO): ``read(size)``; ``b""`` means end.
     """
     waiting = getattr(source, "in_waiting", None)
     if waiting is None:
         return source.read(size)
-    return source.read(waiting or 1)
+    pieces = [source.read(waiting or 1)]
+    total = len(pieces[0])
+    while total < limit and (waiting := source.in_waiting):
+        pieces.append(source.read(waiting))
+        total += len(pieces[-1])
+    return b"".join(pieces)

@@ -14,7 +14,9 @@ so far (line noise turns digits into other digits, separators into others, bytes
   of numbers (all but one agreeing) must keep it; a field that later breaks its form in more than
   ``FORM_RELEASE`` of its lines (and more than 4) is taken as free-form (``%g`` printing) and released;
 - checksum: a line ending in NMEA-style ``*hh`` must match (XOR of the bytes after an optional ``$``);
-  once the stream has sent a checksummed line, a line without one is rejected ("missing checksum").
+  once the stream has sent a checksummed line, a line without one is rejected ("missing checksum");
+- in a CR LF stream a control byte right after a CR is the damaged LF and is dropped, so the next
+  (intact) line is not lost with it.
 
 Values themselves are never judged by their size or their jumps: real motion jumps. Timestamp order is
 checked by the stream for every protocol (:mod:`imutool.devices.timecheck`).
@@ -74,11 +76,14 @@ class FieldForms:
                 self._learn(np.concatenate(self._learning))
         if self.learnt and start < len(codes):
             bad = (codes[start:] != self.form) & self.fixed
+            misses = self._misses + np.cumsum(bad, axis=0)
+            seen = self._checked + np.arange(1, len(bad) + 1)[:, None]
+            over = (misses > 4) & (misses > FORM_RELEASE * seen)        # released after this line
+            bad[1:] &= ~np.maximum.accumulate(over, axis=0)[:-1]
             ok[start:] = ~bad.any(axis=1)
             self._misses += bad.sum(axis=0)
-            self._checked += len(codes) - start
-            release = (self._misses > 4) & (self._misses > FORM_RELEASE * self._checked)
-            self.fixed &= ~release
+            self._checked += len(bad)
+            self.fixed &= ~over.any(axis=0)
         return ok
 
     def _learn(self, seen: np.ndarray) -> None:
@@ -114,6 +119,7 @@ class TextParser(Parser):
         self._forms = None           # FieldForms of that layout
         self._first = True           # the first line may have been cut by opening the port mid-line
         self._checksummed = False    # the stream has sent a line with a correct checksum
+        self._crlf = None            # the stream ends its lines with CR LF (decided from its first lines)
         self._rest = b""
 
     # -- bytes -> lines ------------------------------------------------------------------------------
@@ -131,7 +137,9 @@ class TextParser(Parser):
             info = np.empty((bound, 5), np.int64)
             values = np.empty((bound, _linescan.MAX_FIELDS))
             forms = np.empty((bound, _linescan.MAX_FIELDS), np.int8)
-            n, consumed = _linescan.scan(buffer, self._prefix, info, values, forms)
+            if self._crlf is None and bound >= 8:
+                self._crlf = buffer.count(b"\r\n") * 2 >= 0.9 * bound
+            n, consumed = _linescan.scan(buffer, self._prefix, bool(self._crlf), info, values, forms)
             pieces = self._lines(buffer, info[:n], values[:n], forms[:n])
         self._rest = buffer[consumed:]
         if len(self._rest) > MAX_LINE:
@@ -214,7 +222,7 @@ class TextParser(Parser):
         form_ok = self._forms.check(forms[rows, :self._width])
         self._count("numeric form", ~form_ok)
         rows = rows[form_ok]
-        self._time_resolution()
+        self._time_resolution(forms[rows])
         return self._block(values[rows])
 
     def _count(self, reason: str, mask: np.ndarray) -> None:
@@ -222,12 +230,13 @@ class TextParser(Parser):
         if count:
             self.rejected[reason] += count
 
-    def _time_resolution(self) -> None:
+    def _time_resolution(self, forms: np.ndarray) -> None:
+        """The step of the time field: from its learnt form, or the last line's while learning."""
         index = self._layout.get("time")
-        if index is None or not self._forms.learnt or not self._forms.fixed[index]:
-            self.time_resolution = None
+        if index is None or (self._forms.learnt and not self._forms.fixed[index]) or not len(forms):
+            self.time_resolution = None if index is None or self._forms.learnt else self.time_resolution
             return
-        form = int(self._forms.form[index])
+        form = int(self._forms.form[index] if self._forms.learnt else forms[-1, index])
         decimals = 0 if form < 0 else form
         self.time_resolution = None if form == _linescan.FORM_EXPONENT else 10.0 ** -decimals * self.scale["time"]
 
