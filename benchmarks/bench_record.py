@@ -3,10 +3,12 @@
 Throughput: the fake device (in this process) sends N = rate × seconds intact samples and then unplugs;
 the recorder runs as the real `imutool record` subprocess. For 1 kHz and 10 kHz 9-axis text and 2 kHz
 WitMotion, into MCAP and CSV: samples sent vs in the file (zero lost is the target), the sender's delay
-(time it needed to send vs nominal: a pty holds the sender back when the reader falls behind, where a real
-UART would drop bytes), the recorder's CPU (user + system) as % of one core over its wall time, and its
+(time it needed to send vs nominal, and the time it was blocked by a full pty: a pty holds the sender back
+when the reader falls behind, where a real UART would drop bytes; on a loaded machine the sender, a Python
+thread of this process, may also fall behind by itself), the recorder's CPU (user + system) as % of one core over its wall time, and its
 resident memory. For comparison, a naive pyserial ``readline()`` loop (the usual hobby recorder) on the
-1 kHz text device, CPU measured the same way.
+1 kHz text device, CPU measured the same way, and `cat` on the 10 kHz text device: the back-pressure that the
+machine's load alone puts on the sender.
 
 Noise: N lines of a 1 kHz 10-field text stream (time, acc, gyr, mag), 5 % of them with random bits
 flipped, with and without NMEA ``*hh`` checksums, replayed through ``imutool.devices.stream``; counted:
@@ -125,7 +127,8 @@ def throughput(case: str, fmt: str, seconds: float, folder: Path) -> None:
     rss = (f"RSS MiB after 1 s {mem[0] / 1024:.0f}, at end {mem[-1] / 1024:.0f}, peak {ours['peak_kib'] / 1024:.0f}"
            if mem else f"RSS peak {ours['peak_kib'] / 1024:.0f} MiB")
     print(f"{case:8s} -> {fmt:4s}  offered {rate:6.0f} Hz  sent {len(sent):6d}  in file {len(rec):6d}  "
-          f"lost {len(sent) - len(rec):4d}  exact {exact!s:5s}  sender {took:6.2f} s for {nominal:6.2f} s  "
+          f"lost {len(sent) - len(rec):4d}  exact {exact!s:5s}  sender {took:6.2f} s for {nominal:6.2f} s, "
+          f"blocked {device.blocked:5.2f} s  "
           f"CPU {ours['cpu_percent']:5.1f} % of a core  {rss}")
     if len(rec) != len(sent):
         print("   ", ours["stderr"].strip().splitlines()[0])
@@ -143,7 +146,21 @@ def naive(seconds: float, folder: Path) -> None:
     lines = out.read_text().count("\n") - 2      # minus the banner
     took, nominal = sender_delay(device, rate)
     print(f"peer: pyserial readline() loop, text1k -> txt  sent {len(device.sent)}  lines {lines}  "
-          f"sender {took:.2f} s for {nominal:.2f} s  CPU {result['cpu_percent']:.1f} % of a core")
+          f"sender {took:.2f} s for {nominal:.2f} s, blocked {device.blocked:.2f} s  "
+          f"CPU {result['cpu_percent']:.1f} % of a core")
+
+
+def floor(seconds: float, folder: Path) -> None:
+    """The 10 kHz text device read by `cat` (C, blocking reads, no parsing): the back-pressure this machine
+    puts on the sender by itself, at its current load."""
+    rate = 10000.0
+    n = int(seconds * rate)
+    device = FakeDevice(motion_recording(n, rate=rate), "csv", rate=rate, count=n, linger=0.5)
+    result = run(["sh", "-c", f"stty -F {device.path} raw -echo && exec cat {device.path} > /dev/null"], device)
+    device.stop()
+    took, nominal = sender_delay(device, rate)
+    print(f"floor: cat, text10k -> /dev/null  sender {took:.2f} s for {nominal:.2f} s, "
+          f"blocked {device.blocked:.2f} s  CPU {result['cpu_percent']:.1f} % of a core")
 
 
 # ---------------------------------------------------------------------------------------------- noise
@@ -220,6 +237,7 @@ def main() -> None:
             throughput(case, fmt, args.seconds, Path(folder))
         if not args.no_naive:
             naive(args.seconds, Path(folder))
+            floor(args.seconds, Path(folder))
 
 
 if __name__ == "__main__":

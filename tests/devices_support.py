@@ -33,7 +33,8 @@ def noise_counts(recorded: np.ndarray, recording: Recording, device) -> dict:
     ``intact`` samples sent intact and recorded, ``lost`` those missing, ``corrupted`` rows equal to no
     sample sent (a damaged line taken as a sample; a damaged line whose numbers survived, e.g. CR turned
     into a tab, is not counted), ``wrong_values`` those whose acc/gyr/mag differ from every damaged
-    sample's by more than 1e-3 (the others differ in their time or their last digits only)."""
+    sample's by more than 1e-3 (the others differ in their time or their last digits only), ``survived``
+    damaged lines recorded with the numbers they were sent with."""
     intact = {tuple(row) for row in printed(recording, device.sent).tolist()}
     damaged = printed(recording, device.damaged)
     known = intact | {tuple(row) for row in damaged.tolist()}
@@ -42,5 +43,6 @@ def noise_counts(recorded: np.ndarray, recording: Recording, device) -> dict:
     wrong = sum(bool(np.abs(damaged[:, 1:] - row[1:]).max(axis=1).min() > 1e-3) if len(damaged) else True
                 for row in corrupted)
     kept = intact & set(rows)
+    survived = sum(row not in intact and row in known for row in rows)
     return {"damaged": len(device.damaged), "intact": len(kept), "lost": len(intact) - len(kept),
-            "corrupted": len(corrupted), "wrong_values": wrong}
+            "corrupted": len(corrupted), "wrong_values": wrong, "survived": survived}

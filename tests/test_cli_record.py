@@ -11,7 +11,7 @@ import pytest
 
 import imutool
 from conftest import imutool_command, run_imutool
-from devices_support import motion_recording
+from devices_support import motion_recording, noise_counts
 from imutool.recording import Recording
 from imutool.devices.fake import FakeDevice
 
@@ -248,3 +248,45 @@ def test_a_devices_temperature_is_kept_in_csv(tmp_path):
     rec = imutool.load(out)
     assert len(rec) == len(device.sent) == 200 and rec.temperature is not None
     np.testing.assert_allclose(rec.temperature, temperature[device.sent], atol=0.005 + 1e-9, rtol=0)
+
+
+def recorded_rows(path) -> np.ndarray:
+    rec = imutool.load(path)
+    return np.column_stack([rec.time, rec.acc, rec.gyr, rec.mag_held()])
+
+
+@pytest.mark.parametrize("checksum", [False, True])
+def test_bit_flipped_lines_are_rejected_with_counts(tmp_path, checksum):
+    """Line noise on a 1 kHz text device over a pty: every damaged line that the stream's own structure
+    can tell is rejected and counted; with NMEA checksums no damaged line gets into the file."""
+    source = motion_recording(3000, rate=1000, seed=2)
+    out = tmp_path / "noisy.csv"
+    with FakeDevice(source, "csv", rate=1000, layout=10, flips=0.05, checksum=checksum, count=3000, seed=5) as device:
+        proc = run_imutool("record", "--port", device.path, "--protocol", "csv", "-o", out, "--json")
+    assert proc.returncode == 1 and "device lost" in proc.stderr, proc.stderr
+    summary = json.loads(proc.stdout)
+    counts = noise_counts(recorded_rows(out), source, device)
+    assert counts["damaged"] > 100 and counts["lost"] <= 2            # intact lines are not thrown out
+    rejected = summary["rejected"]
+    assert summary["samples"] == counts["intact"] + counts["corrupted"] + counts["survived"]
+    assert rejected["not text"] > 10 and rejected.get("checksum error", 0) > (80 if checksum else -1)
+    if checksum:
+        assert counts["corrupted"] == 0
+    else:   # digits flipped into other digits are numbers like any other: only a checksum tells
+        assert counts["wrong_values"] < 0.25 * counts["damaged"]
+    assert np.all(np.diff(imutool.load(out).time) > 0)
+
+
+@pytest.mark.parametrize("protocol, rate, fmt", [("csv", 10000, "mcap"), ("witmotion", 2000, "csv")])
+def test_no_intact_sample_is_lost_at_a_high_rate(tmp_path, protocol, rate, fmt):
+    """A bounded count of samples at 10 kHz text / 2 kHz WitMotion: every one is in the file."""
+    n = 15000 if protocol == "csv" else 4000
+    source = motion_recording(n, rate=rate, seed=3)
+    out = tmp_path / f"fast.{fmt}"
+    with FakeDevice(source, protocol, rate=rate, count=n, linger=0.5) as device:
+        proc = run_imutool("record", "--port", device.path, "--protocol", protocol, "-o", out)
+    assert proc.returncode == 1 and "device lost" in proc.stderr, proc.stderr
+    rec = imutool.load(out)
+    assert len(rec) == len(device.sent) == n
+    atol = CSV_TOL if protocol == "csv" else (0.5 * 16 * 9.8 / 32768 + 1e-9, 0.5 * 2000 / 32768 * DEG + 1e-9)
+    assert_prefix_of_sent(rec, device, source, atol)

@@ -18,7 +18,7 @@ import time as _time
 import numpy as np
 
 from imutool.devices.base import Block, Parser, Sample, to_recording
-from imutool.devices.serial_port import list_ports, open_port, read_chunk
+from imutool.devices.serial_port import PortReader, list_ports, open_port, read_chunk
 from imutool.devices.timecheck import TimeCheck
 from imutool.errors import ImutoolError
 
@@ -30,8 +30,10 @@ MAX_SPREAD = 0.25
 PERIOD_WINDOW = 2.0
 DETECT_LIMIT = 256 * 1024
 DRAIN_LIMIT, DRAIN_SECONDS = 1 << 20, 0.5
-#: Reads of a serial port are at least this far apart (s), so that each brings many lines, not one:
-#: 4 ms of a 10 kHz text device is ~3.5 KB, well within what a tty buffers (~20 KB on a pty, 64 KB USB).
+#: The stream takes what its serial port brought at most this often (s), so that each read brings many
+#: lines, not one. A port with a file descriptor is read meanwhile by a thread of its own (PortReader),
+#: so nothing waits in the tty's small buffer (~20 KB on a pty: 24 ms of 10 kHz text); without one,
+#: 4 ms of a 10 kHz text device is ~3.5 KB.
 READ_PACE = 0.004
 
 
@@ -104,6 +106,7 @@ class DeviceStream:
         self._skipped = collections.Counter()   # samples rejected by the stream itself (their timestamps)
         self._times = TimeCheck()                # device timestamps that continue the stream
         self._read_at = -float("inf")
+        self._reader = PortReader.of(source)      # None: read the source in this thread
         self._stop = False
         self._chunks: list = []     # (host time, bytes) kept while detecting the protocol
         self._gen = self._run()
@@ -128,6 +131,8 @@ class DeviceStream:
     def close(self) -> None:
         """Stop iterating and close the port (only if this stream opened it)."""
         self._gen.close()
+        if self._reader is not None:
+            self._reader.stop()
         if self._owned:
             try:
                 self.source.close()
@@ -164,7 +169,7 @@ class DeviceStream:
         while True:
             try:
                 self._pace()
-                data = read_chunk(self.source)
+                data = self._reader.read() if self._reader else read_chunk(self.source)
             except Exception as exc:   # noqa: BLE001 - SerialException, OSError: the device is gone
                 if not _is_port_error(exc):
                     raise
@@ -236,10 +241,13 @@ class DeviceStream:
         out, total, end = [], 0, _time.monotonic() + DRAIN_SECONDS
         try:
             while self.parser is not None and total < DRAIN_LIMIT and _time.monotonic() < end:
-                waiting = getattr(self.source, "in_waiting", 0)
-                if not waiting:
+                if self._reader is not None:
+                    data = self._reader.read(timeout=0.005)
+                else:
+                    waiting = getattr(self.source, "in_waiting", 0)
+                    data = self.source.read(waiting) if waiting else b""
+                if not data:
                     break
-                data = self.source.read(waiting)
                 total += len(data)
                 out.append(self._receive(data, self.elapsed()))
         except Exception:   # noqa: BLE001 - the device vanished at the same moment: keep what we have

@@ -49,7 +49,8 @@ class FakeDevice:
     - ``wait_for_reader``: start sending once the port is opened (nothing is lost to pyserial's input flush).
 
     ``sent`` lists the indices of the samples sent intact, ``sent_mag`` those whose magnetometer part is intact,
-    ``sent_at`` the monotonic time each intact sample was written and ``damaged`` the samples sent damaged.
+    ``sent_at`` the monotonic time each intact sample was written and ``damaged`` the samples sent damaged;
+    ``blocked`` is the time (s) it waited because the reader's buffer was full (back-pressure).
     """
 
     def __init__(self, recording, protocol: str = "csv", rate: float | None = None, *, layout: int | None = None,
@@ -78,6 +79,7 @@ class FakeDevice:
         self.sent_at: list[float] = []
         self.damaged: list[int] = []
         self.bytes_sent = 0
+        self.blocked = 0.0             # s spent waiting for the reader to make room (back-pressure)
         self._stop = threading.Event()
         self._thread = None
         self.master, slave = os.openpty()
@@ -195,7 +197,9 @@ class FakeDevice:
             try:
                 written = os.write(self.master, view)
             except BlockingIOError:
+                waited = time.monotonic()
                 select.select([], [self.master], [], 0.05)
+                self.blocked += time.monotonic() - waited
                 continue
             view = view[written:]
         self.bytes_sent += len(data)

@@ -55,3 +55,30 @@ def read_chunk(source, size: int = 65536, limit: int = 1 << 20) -> bytes:
         pieces.append(source.read(waiting))
         total += len(pieces[-1])
     return b"".join(pieces)
+
+
+class PortReader:
+    """A serial port read by a C thread without the GIL (``_portreader``), as fast as bytes arrive."""
+
+    def __init__(self, fd: int):
+        from imutool.devices._portreader import Reader
+        self._reader = Reader(fd)
+
+    @classmethod
+    def of(cls, source) -> "PortReader | None":
+        """A reader for ``source`` when it is a serial port with a file descriptor, else None."""
+        if not hasattr(source, "in_waiting"):
+            return None
+        try:
+            fd = source.fileno()
+        except Exception:   # noqa: BLE001 - URL ports (loop://, socket://) have none: read them directly
+            return None
+        return cls(fd) if isinstance(fd, int) and fd >= 0 else None
+
+    def read(self, timeout: float = READ_TIMEOUT) -> bytes:
+        """Everything received so far, waiting up to ``timeout`` s for a first byte (b"": nothing came).
+        Raises OSError once the port failed and everything before the failure was read."""
+        return self._reader.take(timeout)
+
+    def stop(self) -> None:
+        self._reader.stop()
