@@ -98,8 +98,8 @@ def run(command, device) -> dict:
         time.sleep(0.05)
     wall = time.monotonic() - start
     cpu = usage.ru_utime + usage.ru_stime
-    return {"wall": wall, "cpu_percent": 100 * cpu / wall, "memory": memory, "peak_kib": usage.ru_maxrss,
-            "stderr": proc.stderr.read().decode(errors="replace")}
+    return {"wall": wall, "cpu_percent": 100 * cpu / wall, "memory": memory,      # (ru_maxrss would count
+            "stderr": proc.stderr.read().decode(errors="replace")}                 # this process, forked)
 
 
 def sender_delay(device, rate: float) -> tuple[float, float]:
@@ -124,8 +124,8 @@ def throughput(case: str, fmt: str, seconds: float, folder: Path) -> None:
         np.abs(rec.acc - source.acc[sent]).max() <= tol[0] and np.abs(rec.gyr - source.gyr[sent]).max() <= tol[1])
     took, nominal = sender_delay(device, rate)
     mem = ours["memory"]
-    rss = (f"RSS MiB after 1 s {mem[0] / 1024:.0f}, at end {mem[-1] / 1024:.0f}, peak {ours['peak_kib'] / 1024:.0f}"
-           if mem else f"RSS peak {ours['peak_kib'] / 1024:.0f} MiB")
+    rss = (f"RSS MiB after 1 s {mem[0] / 1024:.0f}, at end {mem[-1] / 1024:.0f}, max {max(mem) / 1024:.0f}"
+           if mem else "RSS not sampled")
     print(f"{case:8s} -> {fmt:4s}  offered {rate:6.0f} Hz  sent {len(sent):6d}  in file {len(rec):6d}  "
           f"lost {len(sent) - len(rec):4d}  exact {exact!s:5s}  sender {took:6.2f} s for {nominal:6.2f} s, "
           f"blocked {device.blocked:5.2f} s  "

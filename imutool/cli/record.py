@@ -50,8 +50,10 @@ def command(port, baud, protocol, duration, output, columns, prefix, time_unit, 
     """Record live serial IMU data to MCAP or CSV.
 
     Understands generic text lines (CSV, tab, space or label:value; 10 numbers = time, acc, gyr, mag;
-    9 = acc, gyr, mag; 7 = time, acc, gyr; 6 = acc, gyr), PJRC MotionCal / Adafruit Raw: and Uni:
-    lines, and WitMotion WT901 0x55 packets. Ctrl-C, SIGTERM, --duration, a closed stdout pipe and an
+    9 = acc, gyr, mag; 7 = time, acc, gyr; 6 = acc, gyr; an NMEA-style *hh checksum at the end is
+    checked), PJRC MotionCal / Adafruit Raw: and Uni: lines, and WitMotion WT901 0x55 packets. Lines
+    that disagree with the stream so far (line noise) are skipped and counted by reason.
+    Ctrl-C, SIGTERM, --duration, a closed stdout pipe and an
     unplugged device all finish the file; the summary goes to stderr (stdout with --json).
     Exit code 0 when you or --duration ended it, 1 when the device failed.
 

@@ -32,9 +32,9 @@ DETECT_LIMIT = 256 * 1024
 DRAIN_LIMIT, DRAIN_SECONDS = 1 << 20, 0.5
 #: The stream takes what its serial port brought at most this often (s), so that each read brings many
 #: lines, not one. A port with a file descriptor is read meanwhile by a thread of its own (PortReader),
-#: so nothing waits in the tty's small buffer (~20 KB on a pty: 24 ms of 10 kHz text); without one,
-#: 4 ms of a 10 kHz text device is ~3.5 KB.
-READ_PACE = 0.004
+#: so nothing waits in the tty's small buffer (~20 KB on a pty: 24 ms of 10 kHz text); a port without one
+#: is read every 4 ms (~3.5 KB of a 10 kHz text device).
+READ_PACE, READ_PACE_UNBUFFERED = 0.02, 0.004
 
 
 class DeviceError(ImutoolError):
@@ -199,7 +199,8 @@ class DeviceStream:
     def _pace(self) -> None:
         """Wait until READ_PACE s have passed since the last read of a serial port."""
         if hasattr(self.source, "in_waiting"):
-            wait = self._read_at + READ_PACE - _time.monotonic()
+            pace = READ_PACE if self._reader is not None else READ_PACE_UNBUFFERED
+            wait = self._read_at + pace - _time.monotonic()
             if wait > 0:
                 _time.sleep(wait)
             self._read_at = _time.monotonic()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -65,7 +65,7 @@ class Block:
         return Block(*(part[rows] for part in self))
 
     def with_time(self, time: np.ndarray) -> "Block":
-        return replace(self, time=time)
+        return Block(time, self.acc, self.gyr, self.mag, self.temperature)
 
     def samples(self) -> list[Sample]:
         """The same samples as :class:`Sample` tuples (None where a Block has NaN)."""
