@@ -45,13 +45,12 @@ class Block:
 
     @classmethod
     def from_samples(cls, samples: list[Sample]) -> "Block":
-        n, nan3 = len(samples), (np.nan,) * 3
-        none = np.nan
-        return cls(np.array([none if s.time is None else s.time for s in samples], float).reshape(n),
+        n, nan, nan3 = len(samples), np.nan, (np.nan,) * 3
+        return cls(np.array([nan if s.time is None else s.time for s in samples], float).reshape(n),
                    np.array([s.acc for s in samples], float).reshape(n, 3),
                    np.array([s.gyr for s in samples], float).reshape(n, 3),
                    np.array([nan3 if s.mag is None else s.mag for s in samples], float).reshape(n, 3),
-                   np.array([none if s.temperature is None else s.temperature for s in samples], float).reshape(n))
+                   np.array([nan if s.temperature is None else s.temperature for s in samples], float).reshape(n))
 
     @classmethod
     def concat(cls, blocks: list["Block"]) -> "Block":
