@@ -183,6 +183,11 @@ def test_nmea_dollar_and_prefix_are_covered_by_the_checksum():
     assert len(samples) == 3 and samples[0].acc == (1, 2, 3) and not parser.rejected
 
 
+def test_a_separator_after_the_prefix_is_not_an_empty_field():
+    samples, parser = parse(b"IMU,1,2,3,4,5,6\r\nIMU, 2,2,3,4,5,6\r\nIMU,,3,2,3,4,5,6\r\n", prefix="IMU")
+    assert [s.acc[0] for s in samples] == [1, 2] and parser.rejected == {"empty field": 1}
+
+
 def test_a_damaged_lf_does_not_take_the_next_line_with_it():
     rows = stream_rows(20)
     data = lines(rows)

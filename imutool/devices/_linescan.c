@@ -134,6 +134,8 @@ static int line(const unsigned char *p, const unsigned char *q, const unsigned c
     if (nprefix) {
         if (end - p < nprefix || memcmp(p, prefix, (size_t)nprefix) != 0) { info[3] = NO_PREFIX; return 0; }
         p += nprefix;
+        for (int hard = 0; p < end && is_separator(*p); p++)     /* "IMU,1,2": one separator after it */
+            if (*p != ' ' && hard++) break;
     }
     info[0] = p - base;
     info[1] = end - base;
