@@ -35,13 +35,16 @@ def _source_options(command):
 
 @click.group(name="calibrate")
 def command():
-    """Calibrate accelerometer, magnetometer or gyroscope into a calibration YAML.
+    """Calibrate accelerometer, magnetometer, gyroscope (or accelerometer + gyroscope together: imu)
+    or the sensor noise into a calibration YAML.
 
     \b
     Examples:
       imutool calibrate mag sample_data/mag-dance.mcap -o cal.yaml --plot mag.png
       imutool calibrate accel sample_data/six-pose.mcap -o cal.yaml --method multi-pose
       imutool calibrate gyro still.csv -o cal.yaml
+      imutool calibrate imu poses.mcap -o cal.yaml
+      imutool calibrate noise still-2h.mcap -o cal.yaml --plot allan.png
       imutool calibrate mag --port /dev/ttyACM0 -o cal.yaml
     """
 
@@ -59,10 +62,14 @@ def command():
 def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot, target):
     """Fit magnetometer hard iron and soft iron (ellipsoid fit with outlier rejection).
 
+    Raw-count magnetometers (QMC5883L, HMC5883L logs): --mag-unit counts --field-strength µT fits in counts
+    and scales the soft iron so the corrected field is in µT (the hard iron stays in counts).
+
     \b
     Examples:
       imutool calibrate mag rec.mcap -o cal.yaml
       imutool calibrate mag rec.csv --field-strength 48.5 --plot mag.png --json
+      imutool calibrate mag qmc5883l.csv --mag-unit counts --field-strength 48.5
     """
     from imutool.calibration import mag as magcal
     from imutool.calibration.model import Calibration
@@ -71,13 +78,14 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
     if field_strength is not None:
         magcal._check_given_field(field_strength)
     if input is not None:
-        recording = _load(input, read_options)
+        recording = _load(input, read_options, ("mag",), need_time=False)
         if not recording.has_mag:
             raise ImutoolError(f"{input}: the recording has no magnetometer samples")
         raw, time = recording.mag, recording.mag_time
     else:
         raw, time = _live_mag(port, baud, protocol, read_options, target)
-    fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model)
+    unit = "counts" if read_options.mag_unit == "counts" else "uT"
+    fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit, force=force)
     cal = fit.calibration
     if plot:
         from imutool.calibration.plot import plot_mag
@@ -87,8 +95,10 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
 
 @command.command("accel")
 @_source_options
-@click.option("--method", type=click.Choice(["six-pose", "multi-pose"]), default="six-pose", show_default=True,
-              help="six-pose: per-axis offset and scale; multi-pose: full 3×3 matrix from ≥ 9 poses.")
+@click.option("--method", type=click.Choice(["six-pose", "multi-pose", "multi-pose-symmetric"]), default="six-pose",
+              show_default=True, help="six-pose: per-axis offset and scale; multi-pose: offset, scale and "
+              "misalignment (lower-triangular matrix, imu_tk convention) from ≥ 9 poses; multi-pose-symmetric: "
+              "the older symmetric matrix.")
 @click.option("--gravity", type=float, default=9.80665, show_default=True, help="Local gravity, m/s².")
 @click.option("--hold", type=float, default=1.5, show_default=True, help="Seconds a pose must be held still.")
 def accel(input, port, baud, protocol, output, force, as_json, read_options, method, gravity, hold):
@@ -106,7 +116,7 @@ def accel(input, port, baud, protocol, output, force, as_json, read_options, met
     from imutool.calibration.model import Calibration
 
     if input is not None:
-        recording = _load(input, read_options)
+        recording = _load(input, read_options, ("acc",))
         fit = accelcal.calibrate(recording, method=method, gravity=gravity, min_duration=min(hold, 1.0))
     else:
         fit = _live_accel(port, baud, protocol, read_options, method, gravity, hold)
@@ -132,7 +142,7 @@ def gyro(input, port, baud, protocol, output, force, as_json, read_options, dura
     from imutool.calibration.model import Calibration
 
     if input is not None:
-        fit = gyrocal.calibrate(_load(input, read_options))
+        fit = gyrocal.calibrate(_load(input, read_options, ("acc", "gyr")))
     else:
         fit = _live_gyro(port, baud, protocol, read_options, duration)
     cal = fit.calibration
@@ -141,11 +151,92 @@ def gyro(input, port, baud, protocol, output, force, as_json, read_options, dura
     _finish("gyroscope", Calibration(gyroscope=cal), fit.verdict, output, force, as_json, rows)
 
 
+@command.command("imu")
+@_source_options
+@click.option("--gravity", type=float, default=9.80665, show_default=True, help="Local gravity, m/s².")
+@click.option("--hold", type=float, default=1.5, show_default=True, help="Seconds a pose must be held still.")
+@click.option("--poses", "target", type=click.IntRange(12, 100), default=20, show_default=True,
+              help="Live: still poses to collect.")
+def imu(input, port, baud, protocol, output, force, as_json, read_options, gravity, hold, target):
+    """Accelerometer and gyroscope from one recording of ≥ 12 still poses with hand rotations between them.
+
+    The accelerometer gets offset, scale and misalignment (multi-pose, imu_tk frame); the gyroscope gets
+    its bias from the still poses and its scale and misalignment from the rotations between them
+    (Tedaldi et al. 2014 / imu_tk). Hold each pose still for 2 s, then rotate to a new face or tilt.
+    Live (--port), the guide says when to hold still and when to rotate.
+
+    \b
+    Examples:
+      imutool simulate six-pose --poses 20 --gyro-scale 1.02,0.98,1.01 -o poses.mcap
+      imutool calibrate imu poses.mcap -o cal.yaml
+      imutool calibrate imu --port /dev/ttyACM0 --poses 20 -o cal.yaml
+    """
+    from imutool.calibration import imu as imucal
+    from imutool.calibration.model import Calibration
+
+    if input is not None:
+        recording = _load(input, read_options, ("acc", "gyr"))
+    else:
+        recording = _live_imu(port, baud, protocol, read_options, hold, target)
+    fit = imucal.calibrate(recording, gravity=gravity, min_duration=min(hold, 1.0))
+    acc, gyr = fit.accel.calibration, fit.gyro.calibration
+    rows = [("accelerometer offset m/s²", _vec(acc.offset)), ("accelerometer matrix", _mat(acc.matrix)),
+            ("gyroscope offset rad/s", _vec(gyr.offset, 6)), ("gyroscope matrix", _mat(gyr.matrix)),
+            ("poses / rotations", f"{gyr.quality['poses']} / {gyr.quality['rotations']}"),
+            ("residuals", f"{acc.quality['residual_rms']:.4f} m/s², {gyr.quality['residual_rms_deg']:.3f}°")]
+    _finish("imu", Calibration(accelerometer=acc, gyroscope=gyr), fit.verdict, output, force, as_json, rows)
+
+
+@command.command("noise")
+@click.argument("input", metavar="STILL")
+@click.option("-o", "--output", metavar="CAL.yaml", type=click.Path(dir_okay=False),
+              help="Calibration file to write (other sections in it are kept). Default: YAML on stdout.")
+@click.option("--plot", metavar="OUT.png", type=click.Path(dir_okay=False),
+              help="Write a PNG of the Allan deviation curves (needs the 'plot' extra).")
+@click.option("--per-decade", type=click.IntRange(2, 50), default=10, show_default=True,
+              help="Averaging times per decade of τ.")
+@click.option("--force", is_flag=True, help="Write the result even when the verdict is poor.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object on stdout.")
+@input_options
+def noise(input, output, plot, per_decade, force, as_json, read_options):
+    """Noise densities, random walks and bias instabilities from a long still recording (Allan deviation).
+
+    Record the device lying still, untouched, at a steady temperature: an hour or more shows the
+    random walk (a few minutes give the white noise only). The YAML gets a `noise` section;
+    `imutool export --to kalibr` turns it into Kalibr's imu.yaml.
+
+    \b
+    Examples:
+      imutool calibrate noise still-2h.mcap -o cal.yaml --plot allan.png
+      imutool export cal.yaml --to kalibr -o imu.yaml
+    """
+    from imutool.calibration import noise as noisecal
+    from imutool.calibration.model import Calibration
+
+    fit = noisecal.characterise(_load(input, read_options, ("acc", "gyr")), per_decade=per_decade)
+    cal = fit.calibration
+    if plot:
+        from imutool.calibration.plot import plot_allan
+        plot_allan(fit.allan, cal, plot)
+    rows = [("sample rate", f"{cal.sample_rate:.6g} Hz"), ("duration", f"{cal.quality['duration']:.0f} s")]
+    for name in ("gyroscope", "accelerometer"):
+        values = getattr(cal, name)
+        if values is not None:
+            rows += [(f"{name} {key.replace('_', ' ')}", _vec(values[key], 7)) for key in values]
+    _finish("noise", Calibration(noise=cal), fit.verdict, output, force, as_json, rows)
+
+
 # ----------------------------------------------------------------------------------------------- helpers
 
-def _load(path, read_options):
+def _load(path, read_options, sensors, need_time=True):
+    """The recording, without the samples in which ``sensors`` have NaN (dropped with a warning)."""
+    import dataclasses
+
     from imutool.formats import load
-    return load(path, read_options)
+    from imutool.missing import drop_nan
+    if not need_time:
+        read_options = dataclasses.replace(read_options, require_time=False)
+    return drop_nan(load(path, read_options), sensors, "<stdin>" if path == "-" else str(path))
 
 
 def _check_verdict(sensor, verdict, force):
@@ -155,18 +246,25 @@ def _check_verdict(sensor, verdict, force):
 
 
 def _finish(sensor, calibration, verdict, output, force, as_json, rows):
-    """Refuse a poor fit (unless --force), write/print the calibration, render the summary on stderr."""
+    """Refuse a poor fit (unless --force), write/print the calibration, render the summary on stderr.
+
+    ``sensor`` names the section; "imu" writes the accelerometer and gyroscope sections (JSON: both)."""
     from imutool.calibration.model import save_calibration
     from imutool.cli.common import console, print_json
 
     _check_verdict(sensor, verdict, force)
-    section = calibration.to_dict()[sensor]
+    doc = calibration.to_dict()
     if output:
         save_calibration(calibration, output)
     elif not as_json:
         click.echo(calibration.to_yaml(), nl=False)
     if as_json:
-        print_json({"sensor": sensor, **section, "output": output})
+        if sensor == "imu":
+            body = {name: doc[name] for name in ("accelerometer", "gyroscope")}
+            body["verdict"], body["reasons"] = verdict.level, list(verdict.reasons)
+        else:
+            body = doc[sensor]
+        print_json({"sensor": sensor, **body, "output": output})
     out = console()
     if out.is_terminal:
         from rich.table import Table
@@ -240,6 +338,12 @@ def _live_accel(port, baud, protocol, read_options, method, gravity, hold):
     from imutool.calibration.live import AccelGuide
     guide = _run_live(_Rendered(AccelGuide(method=method, hold=hold)), port, baud, protocol, read_options)
     return guide.inner.result(gravity)
+
+
+def _live_imu(port, baud, protocol, read_options, hold, target):
+    from imutool.calibration.live import ImuGuide
+    guide = _run_live(_Rendered(ImuGuide(hold=hold, target=target)), port, baud, protocol, read_options)
+    return guide.inner.recording()
 
 
 def _live_gyro(port, baud, protocol, read_options, duration):

@@ -25,7 +25,8 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 @dataclass
 class ReadOptions:
     """How to read a recording. CSV: ``columns`` maps imutool names (time, ax…mz) to the file's header
-    names; units are those the file is in. MCAP: the topics to read (None = the only/first suitable one)."""
+    names; units are those the file is in (a unit the header states wins over an SI default). MCAP: the
+    topics to read (None = the only/first suitable one)."""
 
     columns: dict = field(default_factory=dict)
     time_unit: str = "s"
@@ -35,6 +36,9 @@ class ReadOptions:
     skip_bad_rows: bool = False
     imu_topic: str | None = None
     mag_topic: str | None = None
+    rate: float | None = None        # CSV without a time column, or time in samples: the sample rate (Hz)
+    no_header: bool = False          # CSV without header: ``columns`` name fields by position ("1", "2", …)
+    require_time: bool = True        # False: a CSV without time and rate is read with sample numbers as time
 
 
 def format_of(path, content: bytes = b"") -> str:
@@ -107,17 +111,19 @@ def open_writer(path, meta: dict | None = None, format: str | None = None, tempe
 
 
 def save_orientation(orientation, path, ready=None, **kwargs) -> None:
-    """Write an orientation series: orientation CSV (DESIGN §4) or MCAP (/imu/data + /tf).
+    """Write an orientation series: orientation CSV (DESIGN §4) or MCAP (/imu/data + /tf; ``recording=``
+    the IMU samples it was fused from, for /imu/data's angular velocity and linear acceleration).
 
     ``ready``: while ``orientation`` is still being computed, an iterator of the number of its leading rows
     that are final (``fusion.Run``): CSV is written as the rows come, MCAP once they are all there."""
     kind = kwargs.pop("format", None) or (format_of(path) if str(path) != "-" else "csv")
+    recording = kwargs.pop("recording", None)     # MCAP's /imu/data carries its acc and gyr (REP-145)
     if kind == "csv":
         _module(kind).write_orientation(orientation, path, ready=ready, **kwargs)
         return
     for _ in ready or ():
         pass
-    _module(kind).write_orientation(orientation, path, **kwargs)
+    _module(kind).write_orientation(orientation, path, recording=recording, **kwargs)
 
 
 def load_orientation(path):
