@@ -241,14 +241,14 @@ class DeviceStream:
         DRAIN_SECONDS, for a device that never pauses), then what the parser holds back."""
         out, total, end = [], 0, _time.monotonic() + DRAIN_SECONDS
         try:
-            while self.parser is not None and total < DRAIN_LIMIT and _time.monotonic() < end:
-                if self._reader is not None:
-                    data = self._reader.read(timeout=0.005)
-                else:
-                    waiting = getattr(self.source, "in_waiting", 0)
-                    data = self.source.read(waiting) if waiting else b""
-                if not data:
+            if self._reader is not None:       # its thread has already taken what the port held
+                out.append(self._receive(self._reader.read(timeout=0), self.elapsed()))
+            while self._reader is None and self.parser is not None and total < DRAIN_LIMIT \
+                    and _time.monotonic() < end:
+                waiting = getattr(self.source, "in_waiting", 0)
+                if not waiting:
                     break
+                data = self.source.read(waiting)
                 total += len(data)
                 out.append(self._receive(data, self.elapsed()))
         except Exception:   # noqa: BLE001 - the device vanished at the same moment: keep what we have
