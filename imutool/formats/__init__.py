@@ -1,4 +1,7 @@
-"""File formats: one module per format (csv.py, mcap.py), chosen by suffix or, for stdin, by content.
+"""File formats: one module per format, chosen by content (the first bytes) or suffix.
+
+Written and read: csv.py, mcap.py (imutool's own formats). Read only: rosbag.py (ROS 1 ``.bag``, ROS 2 bag
+folders and ``.db3``, MCAP with ``ros1`` encoding), ulog.py (PX4 ``.ulg``), dataflash.py (ArduPilot ``.bin``).
 
 Each format module provides
 - ``read(source, options: ReadOptions) -> Recording``
@@ -20,6 +23,12 @@ from dataclasses import dataclass, field
 from imutool.errors import ImutoolError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: the first bytes of each format read (besides CSV, which has none)
+MAGICS = {"mcap": MCAP_MAGIC, "ros1": b"#ROSBAG", "ros2": b"SQLite format 3\x00",
+          "ulog": b"ULog\x01\x12\x35", "dataflash": b"\xa3\x95"}
+SUFFIXES = {".mcap": "mcap", ".csv": "csv", ".tsv": "csv", ".txt": "csv", ".bag": "ros1", ".db3": "ros2",
+            ".ulg": "ulog", ".bin": "dataflash"}
+READ = ".mcap, .csv, .bag (ROS 1), ROS 2 bag folders and .db3, .ulg (PX4), .bin (ArduPilot)"
 
 
 @dataclass
@@ -42,17 +51,40 @@ class ReadOptions:
 
 
 def format_of(path, content: bytes = b"") -> str:
-    """'mcap' or 'csv', from the suffix of ``path`` or, for '-' / unknown suffixes, the first bytes."""
+    """'mcap' or 'csv', the format written to ``path`` (from its suffix; '-' is CSV); a suffix of a format
+    only read (.bag, .ulg…) is an error. With ``content``, the format read (see :func:`read_format`)."""
+    if content:
+        return read_format(path, content)
+    kind = SUFFIXES.get(os.path.splitext(str(path))[1].lower()) or ("csv" if str(path) == "-" else None)
+    if kind in ("csv", "mcap"):
+        return kind
+    if kind:
+        raise ImutoolError(f"{path}: imutool reads {os.path.splitext(str(path))[1]} files but writes only .csv "
+                           f"and .mcap")
+    raise ImutoolError(f"{path}: unknown file type (imutool writes .csv and .mcap, and reads {READ})")
+
+
+def read_format(path, content: bytes) -> str:
+    """The format of the file ``path`` that starts with ``content``: a known magic decides, else the suffix;
+    text of unknown suffix (and '-') is CSV, binary content of no known format an error."""
+    for kind, magic in MAGICS.items():
+        if content.startswith(magic):
+            return kind
     suffix = os.path.splitext(str(path))[1].lower()
-    if suffix == ".mcap":
-        return "mcap"
-    if suffix in (".csv", ".tsv", ".txt"):
-        return "csv"
-    if content.startswith(MCAP_MAGIC):
-        return "mcap"
-    if str(path) == "-" or content:
-        return "csv"
-    raise ImutoolError(f"{path}: unknown file type (use .mcap or .csv)")
+    kind = SUFFIXES.get(suffix) or ("csv" if str(path) == "-" or content else None)
+    if kind == "csv" and content and _binary(content):
+        raise ImutoolError(f"{path}: binary content, not CSV text, and no format imutool reads (it reads {READ})")
+    if kind:
+        return kind
+    raise ImutoolError(f"{path}: unknown file type (imutool reads {READ})")
+
+
+def _binary(content: bytes) -> bool:
+    """Whether ``content`` (a file's first bytes) is not text: a NUL byte, or more than 1 % control characters."""
+    if b"\x00" in content:
+        return True
+    control = sum(byte < 9 or 13 < byte < 32 for byte in content)
+    return control > len(content) // 100
 
 
 def _module(kind: str):
@@ -63,8 +95,23 @@ def _module(kind: str):
     return module
 
 
+def _reader(kind: str):
+    """The function reading a file (path) of ``kind``: ``read(path, options) -> Recording``."""
+    if kind in ("mcap", "ros1", "ros2"):
+        from imutool.formats import rosbag
+        return {"mcap": rosbag.read_mcap, "ros1": rosbag.read_ros1, "ros2": rosbag.read_ros2}[kind]
+    if kind == "ulog":
+        from imutool.formats import ulog
+        return ulog.read
+    if kind == "dataflash":
+        from imutool.formats import dataflash
+        return dataflash.read
+    return _module(kind).read
+
+
 def load(path, options: ReadOptions | None = None, **kwargs):
-    """Read a recording (.mcap or .csv, '-' for stdin, a named pipe) into a :class:`~imutool.Recording`.
+    """Read a recording into a :class:`~imutool.Recording`: .mcap or .csv ('-' for stdin, a named pipe), or
+    a file or folder of the formats only read (ROS bags, PX4 ULog, ArduPilot DataFlash: docs/formats.md).
 
     Keyword arguments are :class:`ReadOptions` fields, e.g. ``load("x.csv", acc_unit="g")``.
     """
@@ -73,12 +120,17 @@ def load(path, options: ReadOptions | None = None, **kwargs):
         # a named pipe or a character device (``<(cat x.mcap)``, /dev/stdin) is opened once and its first
         # bytes are peeked, not read: what is read from a pipe is gone
         with open(path, "rb") as stream:
-            head = stream.peek(len(MCAP_MAGIC))[:len(MCAP_MAGIC)]
+            head = stream.peek(64)[:64]
             if not head:
                 raise ImutoolError(f"{path}: empty input")
-            kind = "mcap" if head.startswith(MCAP_MAGIC) else format_of(path, head)
+            kind = read_format(path, head)
+            if kind not in ("mcap", "csv"):
+                raise ImutoolError(f"{path}: a {kind} file cannot be read from a pipe (give the file itself)")
             return _module(kind).read(stream, options)
-    return _module(_sniff(path)).read(path, options)
+    kind = _sniff(path)
+    if kind == "csv":
+        return _module(kind).read(path, options)
+    return _reader(kind)(path, options)
 
 
 def _is_pipe(path) -> bool:
@@ -135,14 +187,19 @@ def _sniff(path) -> str:
     path = str(path)
     if path == "-":
         import sys
-        head = sys.stdin.buffer.peek(len(MCAP_MAGIC))[:len(MCAP_MAGIC)]
-        return "mcap" if head.startswith(MCAP_MAGIC) else "csv"
+        head = sys.stdin.buffer.peek(64)[:64]
+        kind = read_format("<stdin>", head) if head else "csv"
+        if kind not in ("mcap", "csv"):
+            raise ImutoolError(f"<stdin>: a {kind} file cannot be read from a pipe (give the file itself)")
+        return kind
     if not os.path.exists(path):
         raise ImutoolError(f"{path}: no such file")
     if os.path.isdir(path):
-        raise ImutoolError(f"{path}: is a directory, not a recording")
+        if os.path.exists(os.path.join(path, "metadata.yaml")):
+            return "ros2"
+        raise ImutoolError(f"{path}: is a directory, not a recording (a ROS 2 bag folder has a metadata.yaml)")
     with open(path, "rb") as stream:
-        head = stream.read(len(MCAP_MAGIC))
+        head = stream.read(4096)
     if not head:
         raise ImutoolError(f"{path}: empty file")
-    return format_of(path, head) if not head.startswith(MCAP_MAGIC) else "mcap"
+    return read_format(path, head)

@@ -214,6 +214,7 @@ def kernel_blocks(kernel, recording, out: np.ndarray, native: str, *args):
         yield n
         return
     out[start] = q0
+    positive_w(out[start:start + 1])
     state = np.zeros(7)
     state[3:] = q0
     yield start + 1
@@ -223,6 +224,7 @@ def kernel_blocks(kernel, recording, out: np.ndarray, native: str, *args):
                      *args, state)
         if bad:
             raise bad_value(bad[0], bad[1] + a, dt)
+        positive_w(out[a:b])
         yield b
 
 
@@ -266,3 +268,10 @@ def to_frame(quat, native: str, frame: str, in_place: bool = False) -> np.ndarra
     out = quat if in_place else np.empty_like(quat)
     _kernels.left_multiply(p, quat, out)
     return out
+
+
+def positive_w(quat: np.ndarray) -> np.ndarray:
+    """The one sign convention of every algorithm's output: q and −q are the same rotation; rows with w < 0
+    are negated in place, so that w ≥ 0 (NaN rows stay NaN). Returns ``quat``."""
+    np.negative(quat, out=quat, where=quat[:, :1] < 0)
+    return quat
