@@ -168,6 +168,13 @@ def test_readers_on_arbitrary_bytes(data, suffix):
     _load_bytes(data, suffix)
 
 
+def test_ulog_resync_before_the_file_start_is_a_clean_error():
+    """A message header claiming 65535 bytes near the start of a ULog: pyulog's resync seeks before
+    the file start (OSError EINVAL); found by benchmarks/fuzz.py."""
+    data = b"ULog\x01\x12\x35\x01" + struct.pack("<Q", 0) + struct.pack("<HB", 65535, ord("z")) + b"\x00" * 10
+    assert _load_bytes(data, ".ulg") is None
+
+
 # --- the calibration loader --------------------------------------------------------------------------
 
 YAML_VALUES = st.recursive(

@@ -45,7 +45,8 @@ def read(path, options):
     name = str(path)
     try:
         log = ULog(name, sorted(set(IMU_TOPICS + MAG_TOPICS)), disable_str_exceptions=True)
-    except (ULogException, struct.error, ValueError, IndexError, KeyError, TypeError) as exc:   # a damaged file
+    except (ULogException, struct.error, ValueError, IndexError, KeyError, TypeError,
+            OSError) as exc:   # a damaged file (OSError: pyulog seeks before the start to resync)
         raise ImutoolError(f"{name}: not a readable ULog file ({' '.join(str(exc).split())})") from None
     if log.file_corruption:
         warnings.warn(f"{name}: the ULog file is damaged or truncated: read every complete message", stacklevel=3)
