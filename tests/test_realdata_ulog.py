@@ -1,5 +1,6 @@
 """PX4 ULog files read by imutool, checked against pyulog's arrays of the same files."""
 
+import io
 import json
 
 import numpy as np
@@ -14,6 +15,7 @@ pytestmark = requires_realdata
 ULOG = REALDATA / "ulog"
 OLD = ULOG / "pyulog_sample.ulg"                                  # old 72-byte sensor_combined with the mag
 NEW = ULOG / "pyulog_sample_logging_tagged_and_default_params.ulg"  # sensor_accel/gyro/mag instances
+APPENDED = ULOG / "pyulog_sample_appended_multiple.ulg"               # data appended at 3 offsets
 
 
 def pyulog_topic(path, name, instance=0) -> dict:
@@ -87,13 +89,60 @@ def test_damaged_ulog_is_one_line(tmp_path):
     one_line_error(run_imutool("info", broken), str(broken), "ULog")
 
 
-def test_cut_ulog_reads_what_is_complete(tmp_path):
+def test_cut_ulog_reads_what_is_complete_and_says_so(tmp_path):
     cut = tmp_path / "cut.ulg"
     data = OLD.read_bytes()
     cut.write_bytes(data[:len(data) // 3])
-    recording, full = load(cut), load(OLD)
+    with pytest.warns(UserWarning, match="ends inside a message") as caught:
+        recording = load(cut)
+    full = load(OLD)
     assert 0 < len(recording) < len(full)
     np.testing.assert_array_equal(recording.acc, full.acc[:len(recording)])
+    end = _warned_byte(caught)
+    assert len(data) // 3 - 3 - 65535 <= end < len(data) // 3       # the last (incomplete) message's start
+    assert len(caught) == 1
+
+
+def _warned_byte(caught) -> int:
+    """The byte offset a ULog warning names ('... at byte 1,234: ...')."""
+    return int(str(caught[0].message).rsplit(" at byte ", 1)[1].split(":")[0].replace(",", ""))
+
+
+def test_damage_in_the_middle_reads_the_valid_part_with_one_warning(tmp_path):
+    """The pattern of benchmarks/fuzz.py's hangs: another log's bytes spliced into the middle. pyulog
+    alone resyncs one byte at a time (minutes); the damaged region is cut off before pyulog sees it."""
+    data, other = OLD.read_bytes(), NEW.read_bytes()
+    middle = len(data) // 2
+    damaged = tmp_path / "damaged.ulg"
+    damaged.write_bytes(data[:middle] + other[100_000:400_000] + data[middle:])
+    with pytest.warns(UserWarning, match="damaged|ends inside") as caught:
+        recording = load(damaged)
+    assert len(caught) == 1
+    end = _warned_byte(caught)
+    assert middle - 3 - 65535 <= end <= middle + 300_000
+    full = pyulog_topic(OLD, "sensor_combined")
+    kept = pyulog_topic(OLD, "sensor_combined")["timestamp"][:len(recording)]
+    np.testing.assert_array_equal(recording.time, kept * 1e-6)
+    assert len(full["timestamp"]) * 0.4 < len(recording) < len(full["timestamp"])
+
+
+def test_appended_data_is_followed_and_damage_in_it_keeps_what_is_before(tmp_path):
+    """The flag-bits message's appended-data offsets (434369, 451825, 469281 in this file) are where
+    the stream goes on; damage at the second one is found there (the walk went through the first) and
+    keeps the log up to it, as pyulog reads that prefix."""
+    data = APPENDED.read_bytes()
+    offsets = [int(o) for o in np.frombuffer(data[16 + 3 + 16:16 + 3 + 40], "<u8")]
+    assert offsets == [434369, 451825, 469281]
+    damaged = tmp_path / "damaged.ulg"
+    damaged.write_bytes(data[:offsets[1]] + b"\xff" * 64 + data[offsets[1] + 64:])
+    with pytest.warns(UserWarning, match="damaged") as caught:
+        recording = load(damaged)
+    assert _warned_byte(caught) == offsets[1]
+    from pyulog import ULog
+    prefix = ULog(io.BytesIO(data[:offsets[1]]), ["sensor_combined"]).get_dataset("sensor_combined").data
+    np.testing.assert_array_equal(recording.time, prefix["timestamp"] * 1e-6)
+    # the appended parts hold info messages only: every sample is before them
+    assert len(recording) == len(load(APPENDED)) == len(pyulog_topic(APPENDED, "sensor_combined")["timestamp"])
 
 
 def test_calibrate_mag_on_a_flight_log_gives_a_verdict_or_the_reason():
