@@ -389,3 +389,51 @@ def test_compiled_and_python_chunk_walks_agree():
         assert compiled == mcapscan.walk_records_python(records)
     assert mcapscan.walk_records(whole) == ({2: [at[1], at[4]], 7: [at[3]]},       # a 1-byte message has no channel
                                             [(0x03, at[0] + 9, at[1]), (0x04, at[2] + 9, at[3])], None)
+
+
+def top_records(data):
+    """(opcode, record bytes) of each top-level record between the magics, by the mcap spec's framing."""
+    pos, out = 8, []
+    while pos < len(data) - 8:
+        length = struct.unpack_from("<Q", data, pos + 1)[0]
+        out.append((data[pos], data[pos:pos + 9 + length]))
+        pos += 9 + length
+    assert pos == len(data) - 8
+    return out
+
+
+def with_footer_moved(data, before_chunk: int):
+    """``data`` with its Footer record moved in front of its ``before_chunk``-th Chunk record."""
+    records = top_records(data)
+    footer = next(r for r in records if r[0] == 0x02)
+    records.remove(footer)
+    chunks = [k for k, (opcode, _) in enumerate(records) if opcode == 0x06]
+    records.insert(chunks[before_chunk], footer)
+    return data[:8] + b"".join(r for _, r in records) + data[-8:]
+
+
+def test_a_footer_moved_into_the_middle_still_reads_every_chunk(tmp_path, decode):
+    """benchmarks/fuzz.py (seed 14, #28574): a Footer moved into the middle hid the chunks after it and
+    the summary; 245 of 4,288 messages were read without a warning."""
+    rec, data, summary = written(tmp_path)
+    back, notes = read(with_footer_moved(data, 1))
+    assert_same_samples(back, rec)
+    assert len(back.mag_time) == len(rec.mag_time)
+    assert "damaged.mcap: the file does not end with a Footer: its Statistics and chunk index were found by " \
+           "walking every record" in notes
+    assert any(note.startswith("damaged.mcap: the data section fails its CRC") for note in notes), notes
+    assert not any("Statistics record counts" in note for note in notes), notes    # every message read
+
+
+def test_a_footer_moved_and_a_chunk_cut_out_are_warned_with_the_statistics_count(tmp_path, decode):
+    """The Statistics record found by the walk is checked against what the chunks hold."""
+    rec, data, summary = written(tmp_path)
+    index = summary.chunk_indexes[2]
+    lost_imu = sorted(t for t, c in chunk_messages(data, index) if c == channel_id(summary, "/imu/data_raw"))
+    start = index.chunk_start_offset
+    cut = data[:start] + data[start + index.chunk_length + index.message_index_length:]
+    back, notes = read(with_footer_moved(cut, 1))
+    keep = ~np.isin(np.round(rec.time * 1e9).astype(np.int64), lost_imu)
+    assert_same_samples(back, rec, keep)
+    assert f"damaged.mcap: the Statistics record counts {N} /imu/data_raw messages, the chunk records hold " \
+           f"{N - len(lost_imu)} ({len(lost_imu)} missing)" in notes

@@ -10,10 +10,8 @@ import threading
 import zlib
 from dataclasses import dataclass
 
-from imutool.formats.mcap.scan import Audit, Scan
+from imutool.formats.mcap.scan import OP_CHUNK_INDEX, OP_STATISTICS, Audit, Scan
 from imutool.formats.mcap.wire import MAGIC, OP_FOOTER
-
-_OP_CHUNK_INDEX, _OP_STATISTICS = 0x08, 0x0B
 _FOOTER = struct.Struct("<BQQQI")          # opcode, length 20, summary start, summary offset start, CRC
 _RECORD_HEAD = struct.Struct("<BQ").unpack_from
 _COUNT = struct.Struct("<HQ").unpack_from  # an entry of Statistics.channel_message_counts
@@ -59,24 +57,44 @@ def read_summary(data, data_end: int | None) -> Summary | None:
     return summary
 
 
+def walked_summary(data, scan: Scan) -> Summary | None:
+    """The summary of a file without a Footer at its end, from the Statistics and ChunkIndex records its
+    walk found (None when there are none)."""
+    if not scan.summary_records:
+        return None
+    summary = Summary(moved="the file does not end with a Footer: its Statistics and chunk index were found "
+                            "by walking every record")
+    try:
+        for opcode, body, end in scan.summary_records:
+            _summary_record(data, opcode, body, end - body, summary)
+    except (struct.error, ValueError) as exc:
+        return Summary(problem=f"the summary records are malformed ({exc})")
+    return summary
+
+
 def _read_summary_records(data, pos: int, end: int, summary: Summary) -> None:
     while pos < end:
         opcode, length = _RECORD_HEAD(data, pos)
         body = pos + 9
         if length > end - body:
             raise ValueError(f"a record at byte {pos} runs past the summary")
-        if opcode == _OP_STATISTICS:
-            counts, (map_length,) = {}, _U32(data, body + 42)
-            if 46 + map_length > length:
-                raise ValueError("Statistics channel counts run past the record")
-            for entry in range(body + 46, body + 46 + map_length - 9, 10):
-                channel, count = _COUNT(data, entry)
-                counts[channel] = count
-            summary.channel_counts = counts
-        elif opcode == _OP_CHUNK_INDEX:
-            summary.chunk_positions = summary.chunk_positions or []
-            summary.chunk_positions.append(_U64(data, body + 16)[0])
+        _summary_record(data, opcode, body, length, summary)
         pos = body + length
+
+
+def _summary_record(data, opcode: int, body: int, length: int, summary: Summary) -> None:
+    """Add a Statistics record's message counts or a ChunkIndex record's chunk position to ``summary``."""
+    if opcode == OP_STATISTICS:
+        counts, (map_length,) = {}, _U32(data, body + 42)
+        if 46 + map_length > length:
+            raise ValueError("Statistics channel counts run past the record")
+        for entry in range(body + 46, body + 46 + map_length - 9, 10):
+            channel, count = _COUNT(data, entry)
+            counts[channel] = count
+        summary.channel_counts = counts
+    elif opcode == OP_CHUNK_INDEX:
+        summary.chunk_positions = summary.chunk_positions or []
+        summary.chunk_positions.append(_U64(data, body + 16)[0])
 
 
 def check(scan: Scan, summary: Summary | None, channels: list, counts: dict, audit: Audit | None,

@@ -237,7 +237,7 @@ def _gc_paused():
 def _read_records(data: bytes, name: str, options, general: bool):
     scan = scan_file(data)
     complete = scan.data_end is not None        # a cut summary loses no samples
-    summary = integrity.read_summary(data, scan.data_end)
+    summary = integrity.read_summary(data, scan.data_end) or integrity.walked_summary(data, scan)
     try:
         if scan.loose_messages or general:
             raise NotFast("messages outside chunks" if scan.loose_messages else "general path asked for")

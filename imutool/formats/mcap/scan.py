@@ -60,6 +60,8 @@ class Scan:
     extra: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint64))   # pairs of walked chunks
     walked: dict = field(default_factory=dict)      # chunk number -> its records, until they are decoded
     damaged: bool = False                           # a chunk walked without indexes is corrupt
+    summary_records: list = field(default_factory=list)   # (opcode, body, end) of the Statistics and
+    #: ChunkIndex records found walking a file that does not end with a Footer (else the Footer finds them)
 
     def chunk(self, k: int) -> Chunk:
         row = self.chunks[k]
@@ -79,20 +81,27 @@ _CHUNK_HEAD = struct.Struct("<QII").unpack_from          # chunk at +16: uncompr
 _RECORDS_LENGTH = struct.Struct("<Q").unpack_from
 _U16 = struct.Struct("<H").unpack_from
 U8 = np.dtype("<u8")
+OP_CHUNK_INDEX, OP_STATISTICS = 0x08, 0x0B
 _CHUNK_ERRORS = {1: "its header runs past the record", 2: "records run past the record"}
 
 
 def scan_file(data: bytes) -> Scan:
     """Walk the top-level records: schemas, channels, metadata, chunks and their message indexes
-    (in C when _mcapfast is built, else scan_python: the same tables)."""
-    if _mcapfast is not None:
+    (in C when _mcapfast is built, else scan_python: the same tables). A file that does not end with a
+    Footer is walked to its end, past a Footer elsewhere (records moved or appended after it), and its
+    Statistics and ChunkIndex records are kept: nothing else points at them."""
+    whole = not ends_with_footer(data)
+    if _mcapfast is not None and not whole:
         chunks, entries, compressions, records, loose, data_end, truncated_at, error = _mcapfast.scan(data)
         chunks, entries = np.frombuffer(chunks, CHUNK_ROW), np.frombuffer(entries, ENTRY_ROW)
     else:
-        chunks, entries, compressions, records, loose, data_end, truncated_at, error = scan_python(data)
+        chunks, entries, compressions, records, loose, data_end, truncated_at, error = scan_python(data, whole)
     scan = Scan(loose_messages=loose, data_end=data_end, truncated_at=truncated_at, chunks=chunks, entries=entries,
                  compressions=compressions)
     for opcode, position, body, end in records:     # in file order: the first damaged record is the error
+        if opcode in (OP_STATISTICS, OP_CHUNK_INDEX):
+            scan.summary_records.append((opcode, body, end))
+            continue
         record = parse_record(opcode, data[body:end], position)
         if opcode == OP_SCHEMA:
             scan.schemas[record.id] = record
@@ -105,14 +114,24 @@ def scan_file(data: bytes) -> Scan:
     return scan
 
 
-def scan_python(data: bytes) -> tuple:
-    """_mcapfast.scan in Python (see its description): the tables as arrays."""
+def ends_with_footer(data) -> bool:
+    """Whether the file ends with a Footer record (opcode, length 20, 20 bytes) and the magic."""
+    at = len(data) - len(MAGIC) - 29
+    return at >= len(MAGIC) and data[at] == OP_FOOTER and _RECORDS_LENGTH(data, at + 1)[0] == 20 \
+        and data[len(data) - len(MAGIC):] == MAGIC
+
+
+def scan_python(data: bytes, whole: bool = False) -> tuple:
+    """_mcapfast.scan in Python (see its description): the tables as arrays. ``whole``: walk past a Footer
+    to the closing magic, and list the Statistics and ChunkIndex records with the records to parse."""
     chunks, entries, compressions, records = [], [], [], []
     indexes = {}                       # channel -> its entry, for the last chunk
     loose = False
     data_end = truncated_at = error = None
     pos, size = len(MAGIC), len(data)
     while pos < size:
+        if whole and pos == size - len(MAGIC) and data[pos:size] == MAGIC:
+            break
         if pos + 9 > size:
             truncated_at = pos
             break
@@ -146,13 +165,13 @@ def scan_python(data: bytes) -> tuple:
                 and bool(data[start + 4] & 0x04)
             chunks.append((pos, start, start + rlen, usize, crc, compressions.index(compression), checksum, 0, 0))
             indexes = {}
-        elif opcode in (OP_SCHEMA, OP_CHANNEL, OP_METADATA):
+        elif opcode in (OP_SCHEMA, OP_CHANNEL, OP_METADATA) or whole and opcode in (OP_STATISTICS, OP_CHUNK_INDEX):
             records.append((opcode, pos, body, end))
         elif opcode == OP_MESSAGE:
             loose = True
         elif opcode == OP_DATA_END:
             data_end = pos
-        elif opcode == OP_FOOTER:
+        elif opcode == OP_FOOTER and not whole:
             break
         pos = end
     chunks, entries = np.array(chunks, dtype=CHUNK_ROW), np.array(entries, dtype=ENTRY_ROW)
