@@ -417,11 +417,11 @@ def statistics_count(data: bytes) -> int | None:
     return sum(count for cid, count in counts if schemas[channels[cid]] in wanted)
 
 
-def make_input(seeds: list[dict], seed: int, index: int) -> dict:
-    """Input ``index`` of run ``seed``: a seed file, 1–3 mutations, a description."""
+def make_input(seeds: list[dict], seed: int, index: int, serial=SERIAL_SEEDS) -> dict:
+    """Input ``index`` of run ``seed``: a seed file (or a ``serial`` stream), 1–3 mutations, a description."""
     rng = random.Random(seed * 1_000_003 + index)
     pool = seeds + [{"name": f"serial:{k}", "suffix": ".bin", "kind": "serial:" + k, "options": {},
-                     "data": serial_seed_bytes(k)} for k in SERIAL_SEEDS]
+                     "data": serial_seed_bytes(k)} for k in serial]
     base = rng.choice(pool)
     data, steps = base["data"], []
     for _ in range(rng.choice([1, 1, 1, 2, 3])):
@@ -626,12 +626,20 @@ def main() -> None:
     parser.add_argument("--show", type=int, default=5, help="failures of each kind to list")
     parser.add_argument("--deep", action="store_true",
                         help="also summarise, fuse and calibrate every recording read (slower)")
+    parser.add_argument("--suffixes", metavar=".ulg,.mcap",
+                        help="only the seed files of these suffixes (.bin: the serial streams); the inputs "
+                             "then differ from an unrestricted run's (give the same --suffixes with --only)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         worker(args.deep)
         return
     seeds = load_seeds()
+    serial = SERIAL_SEEDS
+    if args.suffixes:
+        wanted = {suffix.strip().lower() for suffix in args.suffixes.split(",")}
+        seeds = [s for s in seeds if s["suffix"].lower() in wanted]
+        serial = SERIAL_SEEDS if ".bin" in wanted else []
     directory = tempfile.mkdtemp(prefix="imutool-fuzz-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
     log_path = os.path.join(directory, "workers.log")
     log = open(log_path, "w")
@@ -641,10 +649,10 @@ def main() -> None:
     counts = dict.fromkeys(OUTCOMES, 0)
     listed: dict[str, list] = {}
     start = time.perf_counter()
-    print(f"imutool fuzz: {len(seeds)} seed files + {len(SERIAL_SEEDS)} serial streams, seed {args.seed}, "
+    print(f"imutool fuzz: {len(seeds)} seed files + {len(serial)} serial streams, seed {args.seed}, "
           f"{len(indexes)} inputs, {args.workers} worker(s)", flush=True)
     pending = iter(indexes)
-    busy = [w for w in workers if _submit(w, pending, seeds, args.seed)]
+    busy = [w for w in workers if _submit(w, pending, seeds, args.seed, serial)]
     while busy:
         deadline = min(w.sent for w in busy) + TIME_LIMIT
         readable, _, _ = select.select([w.proc.stdout for w in busy], [], [], max(0.0, deadline - time.perf_counter()))
@@ -660,7 +668,7 @@ def main() -> None:
                     Path(args.save, name).write_bytes(job["data"])
             if args.only is not None:
                 print(json.dumps(result), job["seed"], job["mutation"])
-            if not _submit(w, pending, seeds, args.seed):
+            if not _submit(w, pending, seeds, args.seed, serial):
                 busy.remove(w)
             done = sum(counts.values())
             if done % 5000 == 0:
@@ -684,11 +692,11 @@ def main() -> None:
         os.rmdir(directory)
 
 
-def _submit(w, pending, seeds, seed) -> bool:
+def _submit(w, pending, seeds, seed, serial) -> bool:
     index = next(pending, None)
     if index is None:
         return False
-    w.send(make_input(seeds, seed, index))
+    w.send(make_input(seeds, seed, index, serial))
     return True
 
 

@@ -26,6 +26,8 @@ from imutool.errors import ImutoolError
 from imutool.formats import mcap
 from imutool.recording import Recording
 
+from realdata_support import REALDATA, requires_realdata
+
 pytestmark = pytest.mark.filterwarnings("ignore")    # readers warn about the damage; that is allowed
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_data"
@@ -166,6 +168,19 @@ def test_mcap_reader_clean_error_or_recording(data):
 @given(st.binary(max_size=2000), st.sampled_from([".csv", ".mcap"]))
 def test_readers_on_arbitrary_bytes(data, suffix):
     _load_bytes(data, suffix)
+
+
+ULOG_SEED = REALDATA / "ulog" / "pyulog_sample_appended_multiple.ulg"
+
+
+@requires_realdata
+@settings(FUZZ, max_examples=max(10, EXAMPLES // 4))
+@given(st.data())
+def test_ulog_reader_clean_error_or_recording(draw):
+    """Byte damage anywhere in the first 96 KiB of a real ULog (definitions, subscriptions, data): pyulog
+    resynchronising byte by byte took minutes on such inputs (benchmarks/fuzz.py seed 15)."""
+    data = draw.draw(mutated(ULOG_SEED.read_bytes()[:96 * 1024]))
+    _load_bytes(data, ".ulg")
 
 
 def test_ulog_resync_before_the_file_start_is_a_clean_error():

@@ -106,6 +106,8 @@ FIELD_BYTES = {"int8_t": 1, "uint8_t": 1, "bool": 1, "char": 1, "int16_t": 2, "u
 #: the smallest payload of each message type: B flags, F format, I info, M multi info, P parameter,
 #: Q default parameter, A add subscription, R remove, D data, L log line, C tagged log line, S sync, O dropout
 MIN_PAYLOAD = {ord(t): n for t, n in zip("BFIMPQARDLCSO", (40, 3, 2, 3, 2, 3, 4, 2, 2, 9, 11, 8, 2))}
+_HEAD = struct.Struct("<HB").unpack_from       # a message header: payload bytes, type
+_D = ord("D")
 DEFINITIONS = {ord(t) for t in "BFIMPQ"}         # the section before the first A, L or C
 DATA = {ord(t) for t in "IMPQARDLCSO"}
 
@@ -125,12 +127,18 @@ def valid_length(data) -> tuple[int, str | None, int]:
             appended.pop(0)                 # the data appended there continues the stream
             continue
         limit = appended[0] if appended else len(data)
-        if pos + 3 > limit or pos + 3 + struct.unpack_from("<H", data, pos)[0] > limit:
+        size, kind = _HEAD(data, pos) if pos + 3 <= limit else (limit, 0)
+        if pos + 3 + size > limit:
             if appended:
                 return pos, f"the ULog file is damaged (a message reaching past the appended data from " \
                             f"byte {limit:,} on)", count
             return pos, "the ULog file ends inside a message (cut or damaged)", count
-        size, kind = struct.unpack_from("<HB", data, pos)
+        if kind == _D and size >= 2:        # the bulk of a log: checked here, without a slice or a call
+            bounds = sizes.get(data[pos + 3] | data[pos + 4] << 8)
+            if bounds is not None and bounds[0] <= size - 2 <= bounds[1]:
+                pos += 3 + size
+                count += 1
+                continue
         payload = data[pos + 3:pos + 3 + size]
         in_data = in_data or kind in (ord("A"), ord("L"), ord("C"))
         problem = _message_problem(kind, payload, in_data, count, formats, sizes)
