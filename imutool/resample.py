@@ -1,7 +1,10 @@
 """Resample a uniformly sampled recording to a lower rate, as a sensor sampling at that rate would see it.
 
 - accelerometer and magnetometer: polyphase resampling (``scipy.signal.resample_poly``: a linear-phase
-  Kaiser-window FIR low pass below the new Nyquist frequency, then decimation; zero delay);
+  Kaiser-window FIR low pass below the new Nyquist frequency, then decimation; zero delay). The signal is
+  extended past both ends by point reflection about the end sample (2 x_0 − x_k, ``antireflect``), which
+  keeps its value and slope there: zero padding would pull the first and last samples towards 0 (gravity's
+  9.81 m/s² read as about half of it);
 - gyroscope: the rotation is integrated at the original rate (q_k = q_{k−1} ⊗ exp(ω_k·dt), sample k
   covering (t_{k−1}, t_k]), interpolated (slerp) at the new times t'_j, and the new sample is the mean
   rate over the new interval: ω'_j = log(q(t'_{j−1})⁻¹ ⊗ q(t'_j)) / Δt' (ω'_0 = ω'_1). Integrating the
@@ -38,7 +41,7 @@ def resample(recording, rate: float):
     count = len(time)
 
     def low_pass(values):
-        return resample_poly(values, ratio.numerator, ratio.denominator, axis=0)[:count]
+        return resample_poly(values, ratio.numerator, ratio.denominator, axis=0, padtype="antireflect")[:count]
 
     acc = low_pass(recording.acc)
     mag = low_pass(recording.mag) if recording.has_mag else None

@@ -104,6 +104,19 @@ def test_resampled_acc_keeps_the_band_and_removes_what_would_alias():
         assert np.allclose(out.mag, out.acc * 5)
 
 
+def test_resampled_acc_is_right_up_to_the_edges():
+    # an offset, a slope and a slow swing: every new sample, the first and the last included, is the
+    # analytic value (a zero-padded filter would give about half of the 9.81 m/s² at both ends)
+    def acc(t):
+        x = 9.81 + 0.3 * t + np.sin(2 * np.pi * 0.7 * t + 0.4)
+        return np.column_stack([x, -x, 0 * t])
+
+    rec = uniform_recording(2000 / 7, 20, lambda t: np.zeros((len(t), 3)), acc)
+    for rate in (100, 40):
+        out = resample(rec, rate)
+        assert np.abs(out.acc - acc(out.time)).max() < 5e-3
+
+
 def test_integrating_the_resampled_gyro_follows_the_simulated_truth():
     sim = simulate("random", duration=20, rate=1000, seed=2, errors=SensorErrors.ideal())
     out = resample(sim.recording, 100)
