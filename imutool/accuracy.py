@@ -221,9 +221,16 @@ def _real_candidates() -> list:
 
 
 def ours(name: str, **params) -> Callable:
-    """imutool algorithm ``name`` with ``params`` as an estimator (ENU)."""
-    from imutool.fusion import fuse
-    return lambda rec: fuse(rec, name, frame="enu", **params).quat
+    """imutool algorithm ``name`` with ``params`` as an estimator (ENU); NaN rows for a recording without a
+    magnetometer when the algorithm needs one (``ecompass`` on a 6-axis log of the real set)."""
+    from imutool.fusion import fuse, registry
+    needs_mag = registry.algorithms()[name].needs_mag
+
+    def estimate(rec):
+        if needs_mag and not rec.has_mag:
+            return np.full((len(rec), 4), np.nan)
+        return fuse(rec, name, frame="enu", **params).quat
+    return estimate
 
 
 def vqf_online(rec) -> np.ndarray:
