@@ -83,6 +83,17 @@ def test_smoother_is_closer_to_the_truth_than_the_forward_pass():
     assert smoothed < forward
 
 
+@pytest.mark.parametrize("scenario", ["static", "walk"])
+def test_smoother_keeps_the_heading_through_an_attached_magnet(scenario):
+    # the magnet is there from the backward pass's start: that pass must learn it (or say it cannot: no
+    # rotation, heading unknown) rather than carry the forward's final bias into the samples before it
+    sim = simulate(scenario, duration=60, rate=100, seed=8, errors=CALIBRATED)
+    rec = with_magnet(sim.recording, 30.0, MAGNET)
+    forward = total(fusion.fuse(rec, "mekf").quat, sim.truth.quat)
+    smoothed = total(fusion.fuse(rec, "mekf", smooth=True).quat, sim.truth.quat)
+    assert smoothed < forward + 0.25 and smoothed < 3.0
+
+
 def test_block_by_block_is_bit_identical_to_one_call(monkeypatch):
     sim = simulate("walk", duration=30, rate=100, seed=6)
     rec = with_magnet(sim.recording, 10.0, MAGNET)

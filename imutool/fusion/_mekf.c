@@ -33,8 +33,11 @@
  *                 reopen_cbias_var: a body-fixed offset (a magnet, an uncalibrated sensor) is learnt from
  *                 rotation while the gyroscope keeps the heading, which is never adopted from the disturbed
  *                 field (its error variance is kept small; the innovation goes to the bias states).
- *   smoothing     run() with direction = -1 runs the same model backward in time; combine() weights the two
- *                 estimates by their covariances (two-filter smoother, Fraser & Potter 1969).
+ *   smoothing     run() with direction = -1 runs the same model backward in time from reverse(): the forward's
+ *                 final gyro bias, the magnetometer bias and field restarted from their priors (a magnet
+ *                 attached at one instant is there from the backward pass's start and its disappearance is
+ *                 caught by the same checks), the orientation covariance re-opened; combine() weights the
+ *                 two estimates by their covariances (two-filter smoother, Fraser & Potter 1969).
  * The GIL is released in the loops; the filter lives in a caller buffer between calls (block by block).
  */
 #define PY_SSIZE_T_CLEAN
@@ -658,26 +661,33 @@ static PyObject *combine(PyObject *self, PyObject *args)
 }
 
 PyDoc_STRVAR(reverse_doc,
-"reverse(state) -> None\n\n"
-"Turn a forward filter's state into the start of a backward pass over the same recording: the biases, the\n"
-"field and their covariance are kept, the orientation covariance is re-opened (init_tilt_var,\n"
-"init_heading_var as given), so that the backward estimate does not reuse the forward measurements.");
+"reverse(state, *, init_tilt_var, init_heading_var, init_cbias_var, init_field_var) -> None\n\n"
+"Turn a forward filter's final state into the start of a backward pass over the same recording. The gyro\n"
+"bias (a property of the gyroscope) is kept with its covariance. What the magnetometer sees can change at\n"
+"an instant (a magnet attached): the magnetometer bias and the field keep the forward's final values as\n"
+"the starting point but restart from the priors of the forward's start (init_cbias_var: a calibrated\n"
+"sensor; init_field_var), and the orientation covariance is re-opened (init_tilt_var, init_heading_var),\n"
+"so that the backward heading and its covariance come from the backward measurements alone.");
 
 static PyObject *reverse(PyObject *self, PyObject *args, PyObject *kwargs)
 {
-    static char *keywords[] = {"state", "init_tilt_var", "init_heading_var", NULL};
+    static char *keywords[] = {"state", "init_tilt_var", "init_heading_var", "init_cbias_var", "init_field_var",
+                               NULL};
     PyObject *obj;
     Params p;
     memset(&p, 0, sizeof p);
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "O$dd", keywords, &obj, &p.init_tilt_var, &p.init_heading_var))
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "O$dddd", keywords, &obj, &p.init_tilt_var,
+                                     &p.init_heading_var, &p.init_cbias_var, &p.init_field_var))
         return NULL;
     Py_buffer view;
     if (get_buffer(obj, &view, "state", 'd', STATE_SIZE, 1) < 0) return NULL;
-    Saved *saved = view.buf;
-    reset_orientation_cov(&saved->f, &p);
-    saved->f.have_rest = 0.0;
-    saved->f.have_lp = 0.0;
-    saved->f.have_tracked = 0.0;
+    Filter *f = &((Saved *)view.buf)->f;
+    reset_cbias_cov(f, &p, p.init_cbias_var);
+    reset_orientation_cov(f, &p);
+    f->have_rest = 0.0;
+    f->have_lp = 0.0;
+    f->have_tracked = 0.0;
+    f->disturbed = 0.0;
     PyBuffer_Release(&view);
     Py_RETURN_NONE;
 }

@@ -164,12 +164,14 @@ def _blocks(gyr, acc, mag, mag_new, dt, q0, frame, p, quat, extra, block):
 
 def _smooth(gyr, acc, mag, mag_new, steps, quat, cov, state, keywords):
     """Replace the forward estimate ``quat`` (with its covariance ``cov``) by the two-filter smoothed one: the
-    filter, continued from its final biases and field with a re-opened orientation covariance, runs back to the
-    first sample and both estimates are weighted by their covariances."""
+    filter runs back to the first sample from its final gyro bias, with the magnetometer bias and the field
+    restarted from their priors (what the magnetometer sees may have changed at an instant: a magnet) and a
+    re-opened orientation covariance; both estimates are weighted by their covariances."""
     from imutool.fusion import _mekf
 
     back, back_cov = np.empty_like(quat), np.empty_like(cov)
-    _mekf.reverse(state, init_tilt_var=keywords["init_tilt_var"], init_heading_var=keywords["init_heading_var"])
+    _mekf.reverse(state, **{key: keywords[key] for key in ("init_tilt_var", "init_heading_var", "init_cbias_var",
+                                                           "init_field_var")})
     _mekf.run(gyr, acc, mag, mag_new, steps, quat[-1], back, None, None, back_cov, None, state,
               **{**keywords, "direction": -1.0})
     _mekf.combine(quat, cov, back, back_cov, quat)
