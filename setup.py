@@ -8,7 +8,8 @@ from setuptools import Extension, setup
 def extensions():
     for source in sorted(Path("imutool").rglob("_*.c")):
         module = ".".join(source.with_suffix("").parts)
-        yield Extension(module, [str(source)], extra_compile_args=["-O3", "-std=c99"])
+        headers = [str(h) for h in sorted(source.parent.glob("*.h"))]  # shared pieces, e.g. fusion/buffers.h
+        yield Extension(module, [str(source)], depends=headers, extra_compile_args=["-O3", "-std=c99"])
 
 
 setup(ext_modules=list(extensions()))

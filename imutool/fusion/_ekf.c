@@ -255,22 +255,8 @@ static int update_mag(Filter *f, const Params *p, const double mag[3])
     return flags | F_MAG;
 }
 
-static int get_buffer(PyObject *obj, Py_buffer *view, const char *name, char kind, Py_ssize_t count, int writable)
-{
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
-    Py_ssize_t itemsize = kind == 'd' ? (Py_ssize_t)sizeof(double) : 1;
-    const char *fmt = view->format ? view->format : "B";
-    if (fmt[0] == '<' || fmt[0] == '=' || fmt[0] == '@') fmt++;
-    int ok = view->itemsize == itemsize && (kind == 'd' ? fmt[0] == 'd' : (fmt[0] == 'B' || fmt[0] == '?'));
-    if (!ok || view->len != count * itemsize) {
-        PyErr_Format(PyExc_ValueError, "_ekf.run: %s must be a contiguous %s buffer of %zd items", name,
-                     kind == 'd' ? "float64" : "uint8", count);
-        PyBuffer_Release(view);
-        return -1;
-    }
-    return 0;
-}
+#define BUFFER_OWNER "_ekf.run"
+#include "buffers.h"
 
 /* What run() keeps between calls in the caller's ``state`` buffer: a flag, then the filter. */
 typedef struct {
