@@ -190,6 +190,18 @@ def test_ulog_resync_before_the_file_start_is_a_clean_error():
     assert _load_bytes(data, ".ulg") is None
 
 
+def test_ulog_nested_format_bomb_is_refused_before_pyulog_flattens_it():
+    """30 formats each nesting the next 10 times: pyulog would flatten 10^30 fields (memory until killed).
+    A data message holds at most 65,535 bytes, so such a subscription is damage."""
+    def message(kind, body):
+        return struct.pack("<HB", len(body), ord(kind)) + body
+    formats = [message("F", f"t{k}:".encode() + b"".join(f"t{k + 1} f{j};".encode() for j in range(10)))
+               for k in range(30)] + [message("F", b"t30:uint64_t timestamp;")]
+    data = b"ULog\x01\x12\x35\x00" + bytes(8) + b"".join(formats) + message("A", b"\x00\x01\x00t0")
+    with pytest.warns(UserWarning, match="oversized format 't0'"):
+        assert _load_bytes(data, ".ulg") is None
+
+
 # --- the calibration loader --------------------------------------------------------------------------
 
 YAML_VALUES = st.recursive(

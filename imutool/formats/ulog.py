@@ -49,12 +49,12 @@ def read(path, options):
     from pyulog import ULog
     from pyulog.exceptions import ULogException
     name = str(path)
-    with open(path, "rb") as file:
-        data = file.read()
-    end, problem, messages = valid_length(data)
-    source = name if problem is None else io.BytesIO(data[:end])
-    del data
     try:
+        with open(path, "rb") as file:
+            data = file.read()
+        end, problem, messages = valid_length(data)
+        source = name if problem is None else io.BytesIO(data[:end])
+        del data
         with contextlib.redirect_stdout(io.StringIO()):     # its notes on damage: our warning says it
             log = ULog(source, sorted(set(IMU_TOPICS + MAG_TOPICS)), disable_str_exceptions=True)
     except (ULogException, struct.error, ValueError, IndexError, KeyError, TypeError,
@@ -163,9 +163,9 @@ def _message_problem(kind, payload, in_data, count, formats, sizes) -> str | Non
             return f"a data message of {size} bytes for no subscription of that size"
     elif kind == ord("A"):
         name = bytes(payload[3:]).decode("ascii", "replace")
-        bounds = _format_bytes(name, formats, 0)
-        if bounds is None:
-            return f"a subscription to the undefined or malformed format {name[:40]!r}"
+        bounds = _format_bytes(name, formats, {}, 0)
+        if bounds is None or bounds[1] > 65535 - 2:    # a D message holds at most 65535 bytes
+            return f"a subscription to an undefined, malformed or oversized format {name[:40]!r}"
         sizes[payload[1] | payload[2] << 8] = bounds
     elif kind == ord("F"):
         name, colon, fields = bytes(payload).decode("ascii", "replace").partition(":")
@@ -185,10 +185,14 @@ def _message_problem(kind, payload, in_data, count, formats, sizes) -> str | Non
     return None
 
 
-def _format_bytes(name: str, formats: dict, depth: int) -> tuple[int, int] | None:
+def _format_bytes(name: str, formats: dict, known: dict, depth: int) -> tuple[int, int] | None:
     """(the bytes without trailing padding, all bytes) of a format's data, nested formats included
-    (pyulog accepts data messages of any size between); None when a type is unknown or nesting loops."""
-    if name not in formats or depth > 16:
+    (pyulog accepts data messages of any size between); None when a type is unknown, a format empty, or
+    nesting loops or is deeper than 32. ``known``: the sizes found so far (each format sized once)."""
+    if name in known:
+        return known[name]
+    known[name] = None                   # while it is being sized: a loop back to it is malformed
+    if name not in formats or depth > 32:
         return None
     low = total = 0
     for field in formats[name].split(";"):
@@ -196,12 +200,15 @@ def _format_bytes(name: str, formats: dict, depth: int) -> tuple[int, int] | Non
             continue
         kind, _, field_name = field.partition(" ")
         kind, _, count = kind.partition("[")
-        count = int(count.rstrip("]")) if count.rstrip("]").isdigit() else 1
-        inner = (FIELD_BYTES[kind],) * 2 if kind in FIELD_BYTES else _format_bytes(kind, formats, depth + 1)
+        count = max(int(count.rstrip("]")) if count.rstrip("]").isdigit() else 1, 1)   # [0]: pyulog's scalar
+        inner = (FIELD_BYTES[kind],) * 2 if kind in FIELD_BYTES else _format_bytes(kind, formats, known, depth + 1)
         if inner is None:
             return None
         low = low if field_name.startswith("_padding") else total + (count - 1) * inner[1] + inner[0]
         total += count * inner[1]
+    if not total:
+        return None
+    known[name] = low, total
     return low, total
 
 
