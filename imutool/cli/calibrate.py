@@ -59,24 +59,35 @@ def command():
               help="Write a PNG of raw vs corrected samples (needs the 'plot' extra).")
 @click.option("--coverage", "target", type=click.FloatRange(1, 100), default=80.0, show_default=True,
               help="Live: stop when this percent of the sphere is covered.")
-def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot, target):
+@click.option("--gravity/--no-gravity", default=None,
+              help="Fit with the attitude from the gyroscope + accelerometer (the earth field fixed in the world "
+                   "frame: vehicle compasses, yaw + small tilt). Default: on when the recording has them and the "
+                   "sphere coverage is partial.")
+def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot, target,
+        gravity):
     """Fit magnetometer hard iron and soft iron (ellipsoid fit with outlier rejection).
 
     Raw-count magnetometers (QMC5883L, HMC5883L logs): --mag-unit counts --field-strength µT fits in counts
     and scales the soft iron so the corrected field is in µT (the hard iron stays in counts).
+
+    Vehicles (car, boat, aircraft: all headings, ±20–25° tilt) cannot be turned over: --gravity uses the
+    attitude of a 6D fusion so the earth field's norm and dip are fixed (automatic for such recordings).
 
     \b
     Examples:
       imutool calibrate mag rec.mcap -o cal.yaml
       imutool calibrate mag rec.csv --field-strength 48.5 --plot mag.png --json
       imutool calibrate mag qmc5883l.csv --mag-unit counts --field-strength 48.5
+      imutool calibrate mag flight.ulg --gravity -o cal.yaml
     """
     from imutool.calibration import mag as magcal
+    from imutool.calibration import magfit
     from imutool.calibration.model import Calibration
     from imutool.errors import ImutoolError
 
     if field_strength is not None:
         magcal._check_given_field(field_strength)
+    recording = None
     if input is not None:
         recording = _load(input, read_options, ("mag",), need_time=False)
         if not recording.has_mag:
@@ -85,7 +96,20 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
     else:
         raw, time = _live_mag(port, baud, protocol, read_options, target)
     unit = "counts" if read_options.mag_unit == "counts" else "uT"
-    fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit, force=force)
+    if gravity:
+        if recording is None or unit == "counts" or not magfit.has_attitude(recording):
+            raise ImutoolError(f"{input or port}: --gravity needs a recording (not --port) in µT with accelerometer "
+                               f"and gyroscope samples over the magnetometer's time span")
+    elif gravity is None:
+        gravity = (recording is not None and unit == "uT" and magfit.has_attitude(recording)
+                   and magfit.is_partial(raw))
+    if gravity:
+        from imutool.missing import drop_nan
+        fit = magfit.calibrate_mag_gravity(drop_nan(recording, ("acc", "gyr"), str(input)),
+                                           field_strength=field_strength, model=model)
+    else:
+        fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit,
+                                   force=force)
     cal = fit.calibration
     if plot:
         from imutool.calibration.plot import plot_mag
@@ -284,7 +308,16 @@ def _mag_rows(cal):
             ("residual rms", f"{q['residual_rms_percent']:.2f} % of the field"),
             ("coverage", f"{q['coverage_percent']:.0f} % of the sphere"),
             ("outliers", f"{q['outliers']} of {q['samples']}"),
-            ("direction uncertainty", f"±{q['direction_std_deg']:.3f}°")]
+            *_uncertainty_rows(q)]
+
+
+def _uncertainty_rows(q):
+    if q.get("method") != "gravity":
+        return [("direction uncertainty", f"±{q['direction_std_deg']:.3f}°")]
+    return [("method", f"gravity: attitude from {q['attitude']}"),
+            ("headings / tilt", f"{q['yaw_span_deg']:.0f}° / ±{q['tilt_range_deg']:.0f}°"),
+            ("dip", f"{q['dip_deg']:.2f}°"), ("heading uncertainty", f"±{q['heading_std_deg']:.3f}°"),
+            ("condition", f"{q['condition']:.3g}")]
 
 
 def _vec(values, digits=4):

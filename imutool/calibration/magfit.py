@@ -1,0 +1,393 @@
+"""Magnetometer calibration with the attitude known (``calibrate mag --gravity``): vehicle compasses.
+
+A car, boat or aircraft turns through all headings but tilts only ±20–25°: the raw samples lie on a band
+of the ellipsoid and a sphere/ellipsoid fit is ill-conditioned. With the body attitude R_k (body → NED)
+from a 6D fusion of gyroscope and accelerometer (:mod:`imutool.fusion`, magnetometer off) the earth field
+is fixed in the world frame, B = |B| (cos δ, 0, sin δ) (dip δ), and every sample predicts its own vector:
+
+    A (m_k − b) = Eᵀ R_kᵀ R_z(α_k)ᵀ B,   α_k = α₀ + α₁ (t_k − t̄)
+
+with A the soft iron (symmetric; corrected = A (raw − b), the rotation part of a soft iron is not
+observable) and b the hard iron (µT). Nuisance parameters: the yaw α₀ of the fused attitude (a 6D
+fusion does not know north) and its drift rate α₁ (the vertical gyro bias it cannot observe, rad/s),
+the dip δ, and E, a small tilt (x, y angles) between the fused attitude and the true one (an uncalibrated
+accelerometer offset tilts the fused attitude by up to ~1°). The vertical field enters through A⁻¹ R_kᵀ e₃,
+which makes A's z column observable from yaw-only data, and the tilt variation separates A₃₃ from b_z.
+
+The start is linear (drift and tilt zero): A m_k − c − R_kᵀ w = 0 is homogeneous in (A, c = A b, w); for
+a given w the best (A, c) is linear least squares, and the w with |w| = 1 that leaves the least residual
+is the smallest eigenvector of the 3×3 Schur complement. ``scipy.optimize.least_squares`` then fits all
+parameters. Residuals are in units of the field (|B| = 1 in the fit; A is scaled to the field strength
+afterwards). The soft-iron shape (full, diagonal, hard-iron) is chosen by an F-test as in
+:mod:`imutool.calibration.mag`, and the verdict by the heading uncertainty propagated from the parameter
+covariance (inflated for the residuals' correlation in time), the condition number and the yaw coverage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from imutool.calibration import coverage as cov
+from imutool.calibration import mag as plain
+from imutool.calibration.model import MagCalibration
+from imutool.calibration.quality import FAIR, GOOD, POOR, Verdict, robust_sigma
+from imutool.errors import ImutoolError
+
+#: heading standard error (degrees, 1σ, over the attitudes flown) per verdict
+HEADING_STD = {"good": 0.1, "fair": 0.25}
+#: yaw span (degrees) below which the hard iron cannot be told from the field: refused
+MIN_YAW_SPAN = 90.0
+#: yaw span below which the verdict is at most fair
+FULL_YAW_SPAN = 270.0
+#: normalised condition number beyond which the fit is refused (a parameter combination is not in the data)
+MAX_CONDITION = 1e6
+#: attitude error (degrees RMS beyond the magnetometer noise) above which the verdict is fair / poor
+GOOD_ATTITUDE_ERROR, MAX_ATTITUDE_ERROR = 0.1, 2.0
+FIT_SAMPLES = 6000
+ALGORITHM = "vqf"
+#: fusion parameters: offline (acausal, forward and backward) VQF has the smoothest yaw drift
+_PARAMS = {"vqf": {"offline": True}}
+_SHAPE_COUNT = {"full": 6, "diagonal": 3, "hard-iron": 1}
+_NUISANCE = 5   # dip, yaw, yaw drift, two tilt angles
+
+
+def attitude_at(recording, times, algorithm: str = ALGORITHM):
+    """Body → NED attitude (scipy ``Rotation``) at ``times`` (s) from a 6D fusion (magnetometer off).
+
+    Returns (rotations, mask): ``mask`` marks the times inside the fused IMU span (others are dropped).
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from imutool import rotations
+    from imutool.fusion import fuse
+
+    orientation = fuse(recording, algorithm, frame="ned", mag=False, **_PARAMS.get(algorithm, {}))
+    known = np.all(np.isfinite(orientation.quat), axis=1)
+    time, quat = orientation.time[known], orientation.quat[known]
+    if len(time) < 2:
+        raise ImutoolError("magnetometer --gravity: the 6D fusion gave no attitude (no usable IMU samples)")
+    keep, first = np.unique(time, return_index=True)
+    inside = (times >= keep[0]) & (times <= keep[-1])
+    slerp = Slerp(keep, rotations.to_scipy(quat[first]))
+    return (slerp(times[inside]) if inside.any() else Rotation.identity(0)), inside
+
+
+def has_attitude(recording) -> bool:
+    """True when ``recording`` has accelerometer and gyroscope samples overlapping its magnetometer's."""
+    if not recording.has_mag or len(recording.time) < 2:
+        return False
+    usable = np.all(np.isfinite(recording.acc), axis=1) & np.all(np.isfinite(recording.gyr), axis=1)
+    if usable.sum() < 2:
+        return False
+    overlap = (recording.mag_time >= recording.time[0]) & (recording.mag_time <= recording.time[-1])
+    return bool(overlap.mean() > 0.5)
+
+
+def is_partial(raw) -> bool:
+    """True when the raw field directions leave a half-sphere under 25 % covered (about the sphere fit)."""
+    centre, _ = plain.fit_sphere(raw)
+    d = np.asarray(raw, float) - centre
+    return cov.advice(cov.coverage(d / np.linalg.norm(d, axis=1)[:, None])["halves"]) is not None
+
+
+# --------------------------------------------------------------------------------------------- the model
+
+def _field_in_body(body_to_world, dip, yaw, tilt):
+    """Eᵀ R_kᵀ R_z(α_k)ᵀ (cos δ, 0, sin δ) for each sample: (N, 3)."""
+    world = np.column_stack([np.cos(dip) * np.cos(yaw), -np.cos(dip) * np.sin(yaw), np.full_like(yaw, np.sin(dip))])
+    body = np.einsum("nji,nj->ni", body_to_world, world)
+    return body @ _small_rotation(tilt)     # (Eᵀ v)ᵀ = vᵀ E
+
+
+def _small_rotation(tilt):
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_rotvec([tilt[0], tilt[1], 0.0]).as_matrix()
+
+
+def _unpack(theta, model):
+    """θ = (b 3, M's shape k, δ, α₀, α₁, e_x, e_y) → (b, M = A⁻¹, δ, α₀, α₁, tilt)."""
+    k = _SHAPE_COUNT[model]
+    b, shape, (dip, yaw0, drift, ex, ey) = theta[:3], theta[3:3 + k], theta[3 + k:]
+    m = sum(value * basis for value, basis in zip(shape, plain._BASIS[model]))
+    return b, m, dip, yaw0, drift, (ex, ey)
+
+
+def _residuals(theta, raw, body_to_world, dt, model):
+    """Raw-space residuals m_k − b − M Eᵀ R_kᵀ R_z(α_k)ᵀ B (µT; the attitude is noise-free in the model, so
+    the noisy samples are not regressors: no errors-in-variables bias as with A (m_k − b) − …)."""
+    b, m, dip, yaw0, drift, tilt = _unpack(theta, model)
+    predicted = _field_in_body(body_to_world, dip, yaw0 + drift * dt, tilt)
+    return (raw - b - predicted @ m.T).ravel()
+
+
+def linear_start(raw, body_to_world):
+    """Closed-form (A, b, w) of A m_k − A b = R_kᵀ w with |w| = 1, A symmetric, A positive definite.
+
+    The design is [D₁ | D₂] for the unknowns (A's six entries, c = A b) and w; minimising |D₁ x + D₂ w|
+    over x leaves wᵀ S w, S = D₂ᵀ D₂ − D₂ᵀ D₁ (D₁ᵀ D₁)⁻¹ D₁ᵀ D₂, minimised by S's smallest eigenvector.
+    """
+    n = len(raw)
+    d1 = np.zeros((n, 3, 9))
+    for k, basis in enumerate(plain._BASIS["full"]):
+        d1[:, :, k] = raw @ basis.T
+    d1[:, :, 6:] = -np.eye(3)
+    d2 = -np.transpose(body_to_world, (0, 2, 1))       # −R_kᵀ
+    d1, d2 = d1.reshape(3 * n, 9), d2.reshape(3 * n, 3)
+    solve = np.linalg.lstsq(d1, d2, rcond=None)[0]     # (D₁ᵀD₁)⁻¹ D₁ᵀ D₂
+    schur = d2.T @ d2 - (d2.T @ d1) @ solve
+    w = np.linalg.eigh((schur + schur.T) / 2)[1][:, 0]
+    x = -solve @ w
+    a = sum(value * basis for value, basis in zip(x[:6], plain._BASIS["full"]))
+    if np.linalg.det(a) < 0:
+        a, x, w = -a, -x, -w
+    return a, np.linalg.solve(a, x[6:]), w
+
+
+def _start_theta(model, a, b, w):
+    a = np.linalg.inv(a)     # M = A⁻¹
+    if model == "full":
+        shape = [a[0, 0], a[1, 1], a[2, 2], a[0, 1], a[0, 2], a[1, 2]]
+    elif model == "diagonal":
+        shape = list(np.diag(a))
+    else:
+        shape = [abs(np.linalg.det(a)) ** (1 / 3)]
+    dip = np.arcsin(np.clip(w[2], -1, 1))
+    return np.concatenate([b, shape, [dip, np.arctan2(-w[1], w[0]), 0.0, 0.0, 0.0]])
+
+
+# ------------------------------------------------------------------------------------------------ fitting
+
+def _fit(raw, body_to_world, dt, model, theta0):
+    """Robust fit of one model: least squares, MAD rejection of whole samples, refit. Returns a dict."""
+    from scipy.optimize import least_squares
+
+    keep = np.ones(len(raw), bool)
+    for _ in range(2):
+        result = least_squares(_residuals, theta0, args=(raw[keep], body_to_world[keep], dt[keep], model),
+                               method="lm", x_scale="jac")
+        theta0 = result.x
+        error = np.linalg.norm(_residuals(theta0, raw, body_to_world, dt, model).reshape(-1, 3), axis=1)
+        keep = np.abs(error - np.median(error)) <= plain.OUTLIER_SIGMAS * max(robust_sigma(error), 1e-9)
+    result = least_squares(_residuals, theta0, args=(raw[keep], body_to_world[keep], dt[keep], model),
+                           method="lm", x_scale="jac")
+    residual = result.fun.reshape(-1, 3)
+    return {"theta": result.x, "jac": result.jac, "residual": residual, "inliers": keep,
+            "rms": float(np.sqrt(np.mean(residual ** 2)))}
+
+
+def _covariance(fit):
+    """rms² (JᵀJ)⁻¹ × (1 + ρ)/(1 − ρ), ρ the lag-1 correlation of the residuals (slow attitude errors make
+    neighbouring samples share their error: fewer independent samples than rows); and the condition."""
+    jac, residual = fit["jac"], fit["residual"]
+    normal = jac.T @ jac
+    column = np.sqrt(np.diag(normal))
+    condition = float(np.linalg.cond(normal / np.outer(column, column)))
+    centred = residual - residual.mean(axis=0)
+    rho = float(np.clip(np.sum(centred[1:] * centred[:-1]) / max(np.sum(centred ** 2), 1e-300), 0.0, 0.99))
+    try:
+        covariance = fit["rms"] ** 2 * np.linalg.inv(normal) * (1 + rho) / (1 - rho)
+    except np.linalg.LinAlgError:
+        covariance = np.full_like(normal, np.inf)
+    return covariance, condition, rho
+
+
+def heading_std_deg(theta, covariance, raw, body_to_world, model) -> float:
+    """RMS over the samples of the heading standard error (degrees) of the calibrated compass.
+
+    The heading of the corrected field levelled with the attitude, atan2(L_y, L_x) with L = R_k A (m_k − b),
+    is differentiated by b and A's parameters; the nuisance parameters enter through the covariance.
+    """
+    b, m, *_ = _unpack(theta, model)
+    a = np.linalg.inv(m)
+    k = _SHAPE_COUNT[model]
+    d = raw - b
+    grad = np.empty((len(raw), 3, 3 + k))
+    grad[:, :, :3] = -a
+    for j, basis in enumerate(plain._BASIS[model]):     # ∂A = −A ∂M A
+        grad[:, :, 3 + j] = -(d @ a.T) @ (a @ basis).T
+    levelled = np.einsum("nij,nj->ni", body_to_world, d @ a.T)
+    dl = np.einsum("nij,njk->nik", body_to_world, grad)
+    horizontal = levelled[:, 0] ** 2 + levelled[:, 1] ** 2
+    dh = (levelled[:, 0, None] * dl[:, 1] - levelled[:, 1, None] * dl[:, 0]) / horizontal[:, None]
+    block = covariance[:3 + k, :3 + k]
+    return float(np.degrees(np.sqrt(np.mean(np.einsum("ni,ij,nj->n", dh, block, dh)))))
+
+
+def attitude_error_deg(raw, rms, field) -> float:
+    """RMS angle (degrees) by which the attitude misses the field: the residual beyond the sensor noise.
+
+    The noise σ per axis is estimated from second differences of the samples (variance 6σ² for white
+    noise; the motion adds little to a second difference); the rest of the residual RMS is attitude error.
+    """
+    second = np.diff(raw, n=2, axis=0)
+    noise = np.sqrt(np.mean(second ** 2) / 6.0)
+    return float(np.degrees(np.sqrt(max(rms ** 2 - noise ** 2, 0.0)) / field))
+
+
+def yaw_span_deg(body_to_world) -> float:
+    """Degrees of heading covered: 360° minus the largest gap between the samples' yaw angles."""
+    yaw = np.sort(body_to_world_yaw(body_to_world))
+    gaps = np.diff(np.concatenate([yaw, [yaw[0] + 360.0]]))
+    return float(360.0 - gaps.max())
+
+
+def body_to_world_yaw(body_to_world) -> np.ndarray:
+    """Yaw (degrees, 0…360) of the body x axis projected on the horizontal plane (or of y when x is vertical)."""
+    x = body_to_world[:, :, 0]
+    return np.degrees(np.arctan2(x[:, 1], x[:, 0])) % 360.0
+
+
+def tilt_range_deg(body_to_world) -> float:
+    """Largest angle (degrees) between the samples' vertical directions and their mean."""
+    up = body_to_world[:, 2, :]                     # NED down in the body frame: row 3 of R
+    mean = up.mean(axis=0)
+    mean /= np.linalg.norm(mean)
+    return float(np.degrees(np.arccos(np.clip(up @ mean, -1, 1))).max())
+
+
+def calibrate_mag_gravity(recording, field_strength: float | None = None, model: str = "auto",
+                          algorithm: str = ALGORITHM) -> plain.MagFit:
+    """Hard and soft iron from a recording with magnetometer, accelerometer and gyroscope (see module doc).
+
+    ``field_strength`` (µT) scales the soft iron so |corrected| equals it (default: the fitted field);
+    ``model``: "auto" or one of :data:`imutool.calibration.mag.MODELS`. A fit the data cannot carry comes
+    back with a poor verdict saying why; unusable input raises :class:`ImutoolError`.
+    """
+    if model != "auto" and model not in plain.MODELS:
+        raise ImutoolError(f"unknown magnetometer model {model!r} (choose from auto, {', '.join(plain.MODELS)})")
+    if not has_attitude(recording):
+        raise ImutoolError("magnetometer --gravity: the recording needs accelerometer and gyroscope samples "
+                           "over the magnetometer's time span (for the attitude)")
+    raw_all, _, _ = plain._checked(recording.mag, recording.mag_time, field_strength, False)
+    rotations, inside = attitude_at(recording, recording.mag_time, algorithm)
+    if inside.sum() < plain.MIN_SAMPLES:
+        raise ImutoolError(f"magnetometer --gravity: only {int(inside.sum())} magnetometer samples lie within "
+                           f"the IMU's time span")
+    every = (raw_all[inside], rotations.as_matrix(), recording.mag_time[inside])
+    step = -(-len(every[0]) // FIT_SAMPLES)
+    raw, matrices, time = (values[::step] for values in every)
+    centre_time = time.mean()
+    dt = time - centre_time
+    a0, b0, w0 = linear_start(raw, matrices)
+
+    names = [model] if model != "auto" else ["hard-iron", "diagonal", "full"]
+    fits = {}
+    for name in names:
+        fits[name] = _fit(raw, matrices, dt, name, _start_theta(name, a0, b0, w0))
+        fits[name]["covariance"], fits[name]["condition"], fits[name]["rho"] = _covariance(fits[name])
+        fits[name]["heading_std"] = heading_std_deg(fits[name]["theta"], fits[name]["covariance"],
+                                                    raw[fits[name]["inliers"]], matrices[fits[name]["inliers"]],
+                                                    name)
+    chosen = model if model != "auto" else _choose(fits)
+    inliers = np.zeros(len(raw_all), bool)
+    inliers[inside] = _classify(fits[chosen], every, centre_time, chosen)
+    return _result(raw_all, raw, matrices, fits, chosen, field_strength, inliers, algorithm)
+
+
+def _classify(fit, every, centre_time, model) -> np.ndarray:
+    """Inlier mask of every sample in ``every`` = (raw, attitude matrices, time) under the final fit."""
+    raw, matrices, time = every
+    error = np.linalg.norm(_residuals(fit["theta"], raw, matrices, time - centre_time, model).reshape(-1, 3), axis=1)
+    sigma = robust_sigma(error[::max(1, len(error) // FIT_SAMPLES)])
+    return np.abs(error - np.median(error)) <= plain.OUTLIER_SIGMAS * max(sigma, 1e-9)
+
+
+def _choose(fits) -> str:
+    """The simplest shape whose residual variance is within chance (F-test, 4·Δp/N + 0.1 %) of the full one."""
+    full_var, count = fits["full"]["rms"] ** 2, int(fits["full"]["inliers"].sum())
+    for name in ("hard-iron", "diagonal"):
+        extra = _SHAPE_COUNT["full"] - _SHAPE_COUNT[name]
+        if fits[name]["rms"] ** 2 <= full_var * (1 + 4 * extra / (3 * count) + 1e-3):
+            return name
+    return "full"
+
+
+def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm) -> plain.MagFit:
+    fit = fits[model]
+    b, m, dip, yaw0, drift, tilt = _unpack(fit["theta"], model)
+    a = np.linalg.inv(m)
+    fitted = abs(float(np.linalg.det(a))) ** (-1 / 3)
+    strength = float(given) if given is not None else fitted
+    corrected = (raw[fit["inliers"]] - b) @ (strength * a).T
+    norms = np.linalg.norm(corrected, axis=1)
+    covered = cov.coverage(corrected / norms[:, None])
+    quality = {
+        "model": model,
+        "method": "gravity",
+        "attitude": f"{algorithm} 6D (gyroscope + accelerometer)",
+        "samples": int(len(raw_all)),
+        "fit_samples": int(len(raw)),
+        "outliers": int((~fit["inliers"]).sum()),
+        "residual_rms_percent": round(100 * fit["rms"] / fitted, 4),
+        "coverage_percent": round(covered["percent"], 1),
+        "coverage_halves": {k: round(v, 1) for k, v in covered["halves"].items()},
+        "yaw_span_deg": round(yaw_span_deg(matrices), 1),
+        "tilt_range_deg": round(tilt_range_deg(matrices), 1),
+        "fitted_field": round(fitted, 4),
+        "positive_definite": bool(np.linalg.eigvalsh(m).min() > 0),
+        "dip_deg": round(float(np.degrees(dip)), 3),
+        "yaw_drift_deg_per_s": round(float(np.degrees(drift)), 4),
+        "attitude_tilt_deg": [round(float(np.degrees(v)), 3) for v in tilt],
+        "heading_std_deg": round(fit["heading_std"], 4),
+        "hard_iron_std": [round(float(v), 4) for v in np.sqrt(np.diag(fit["covariance"])[:3])],
+        "condition": round(fit["condition"], 2),
+        "residual_correlation": round(fit["rho"], 3),
+        "attitude_error_deg": round(attitude_error_deg(raw[fit["inliers"]], fit["rms"], fitted), 3),
+        "residual_rms_by_model": {name: round(100 * f["rms"] / fitted, 4) for name, f in fits.items()},
+    }
+    verdict = _judge(quality, fitted, given)
+    quality.update(verdict.to_dict())
+    return plain.MagFit(MagCalibration(b, strength * a, strength, quality), verdict, inliers, model)
+
+
+def _judge(quality: dict, fitted: float, given) -> Verdict:
+    """Observability verdict: yaw coverage, condition number, heading uncertainty, residuals, field."""
+    verdict = Verdict()
+    low, high = plain.EARTH_FIELD
+    if not low <= fitted <= high:
+        verdict.add(POOR, f"field {fitted:.0f} µT: a magnet or iron nearby, or the wrong --mag-unit? "
+                          f"(Earth's field is 25–65 µT)")
+    if given is not None and abs(fitted - given) > 0.25 * given:
+        verdict.add(FAIR, f"the fitted field {fitted:.1f} µT differs from the given {given:.1f} µT by more "
+                          f"than 25 %: check the units and the local field value")
+    if not quality["positive_definite"]:
+        verdict.add(POOR, "the fitted soft iron is not positive definite (not an ellipsoid): the data do not "
+                          "determine it")
+    span = quality["yaw_span_deg"]
+    if span < MIN_YAW_SPAN:
+        verdict.add(POOR, f"the heading turned through only {span:.0f}°: the hard iron cannot be told from the "
+                          f"earth field; turn through at least {MIN_YAW_SPAN:.0f}° (a full circle is best)")
+    elif span < FULL_YAW_SPAN:
+        verdict.add(FAIR, f"the heading turned through {span:.0f}°: drive or fly a full circle for a better fit")
+    condition = quality["condition"]
+    if condition > MAX_CONDITION:
+        verdict.add(POOR, f"condition number {condition:.1e}: the attitudes flown do not separate the "
+                          f"{quality['model']} soft iron from the hard iron")
+    spread = quality["heading_std_deg"]
+    if spread > HEADING_STD["fair"]:
+        verdict.add(POOR, f"heading uncertainty ±{spread:.2f}° (1σ from the fit's covariance): the data do not "
+                          f"determine the {quality['model']} fit; turn through more headings and tilts")
+    elif spread > HEADING_STD["good"]:
+        verdict.add(FAIR, f"heading uncertainty ±{spread:.2f}° (1σ from the fit's covariance)")
+    attitude = quality["attitude_error_deg"]
+    if attitude > MAX_ATTITUDE_ERROR:
+        verdict.add(POOR, f"the attitude misses the field by {attitude:.1f}° RMS beyond the sensor noise: the "
+                          f"field was disturbed or the gyroscope/accelerometer are wrong")
+    elif attitude > GOOD_ATTITUDE_ERROR:
+        verdict.add(FAIR, f"the 6D attitude misses the field by {attitude:.2f}° RMS beyond the sensor noise: the "
+                          f"fit is good to about a degree of heading (calibrate the accelerometer and gyroscope "
+                          f"first: -c)")
+    if quality["model"] != "full":
+        verdict.add(GOOD, f"the data show no more soft iron than the {quality['model']} model")
+    rms = quality["residual_rms_percent"]
+    if rms > 5:
+        verdict.add(POOR, f"residuals are {rms:.1f} % of the field: the field changed during the recording "
+                          f"(iron moved, motors or currents on?) or the attitude is wrong")
+    elif rms > 2:
+        verdict.add(FAIR, f"residuals are {rms:.1f} % of the field (noisy sensor, disturbed field or attitude "
+                          f"errors)")
+    share = quality["outliers"] / max(quality["fit_samples"], 1)
+    if share > 0.2:
+        verdict.add(POOR, f"{100 * share:.0f} % of the samples are outliers: the field was disturbed during "
+                          f"the recording")
+    return verdict

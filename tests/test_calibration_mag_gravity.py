@@ -1,0 +1,108 @@
+"""`calibrate mag --gravity`: the earth field fixed in the world frame by the 6D attitude (issue 12 item 4).
+
+Oracles: the simulator's true hard and soft iron and its true earth field; heading errors against the true
+yaw with scipy rotations (`mag.heading_errors_deg`); the fit with the simulator's TRUE attitude (the model
+itself must then be nearly exact); the real command in a subprocess.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import run_imutool
+from scipy.spatial.transform import Rotation
+
+from imutool import rotations
+from imutool.calibration import mag, magfit
+from imutool.formats.csv import write as write_csv
+from imutool.simulate import SensorErrors, simulate
+
+Z_UP = Rotation.from_rotvec([np.pi, 0.0, 0.0])   # the partial dance is flown z up
+
+
+def _partial(seed, **errors):
+    return simulate("mag-dance", seed=seed, coverage="partial", errors=SensorErrors(mag_noise=0.5, **errors))
+
+
+def _worst_heading(cal, sim, tilt):
+    grid = mag.evaluation_rotations(tilt) * Z_UP
+    return np.abs(mag.heading_errors_deg(cal, sim.calibration.magnetometer, sim.earth_field, grid)).max()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_partial_coverage_with_fused_attitude(seed):
+    sim = _partial(seed)
+    fit = magfit.calibrate_mag_gravity(sim.recording)
+    truth = sim.calibration.magnetometer
+    assert fit.verdict.accepted, fit.verdict.summary()
+    assert np.linalg.norm(fit.calibration.hard_iron - truth.hard_iron) < 2.0          # µT of 29 µT
+    assert _worst_heading(fit.calibration, sim, 20) < 2.0
+    assert abs(fit.quality["dip_deg"] - 60.0) < 0.5                                   # the simulated dip
+    assert abs(fit.quality["yaw_drift_deg_per_s"] - np.degrees(sim.errors.gyro_bias[2])) < 0.2
+
+
+def test_accepted_where_the_plain_fit_refuses_and_says_what_limits_it():
+    """The plain fit refuses the partial dance; --gravity fits it, but the 6D attitude's errors (gyro bias,
+    uncalibrated accelerometer) limit it to about a degree of heading: the verdict says fair, not good."""
+    sim = _partial(0)
+    assert not mag.calibrate_mag(sim.recording.mag).verdict.accepted
+    fit = magfit.calibrate_mag_gravity(sim.recording)
+    assert fit.verdict.level == "fair"
+    assert "6D attitude misses the field" in fit.verdict.summary()
+
+
+def test_the_model_is_exact_with_the_true_attitude(monkeypatch):
+    """With the simulator's attitude (yaw offset and drift left unknown) only the noise remains."""
+    sim = _partial(4)
+    truth_quat = sim.truth.quat
+    monkeypatch.setattr(magfit, "attitude_at", lambda rec, times, algorithm=None:
+                        (rotations.to_scipy(truth_quat), np.ones(len(times), bool)))
+    fit = magfit.calibrate_mag_gravity(sim.recording)
+    assert np.abs(fit.calibration.hard_iron - sim.calibration.magnetometer.hard_iron).max() < 0.2
+    assert _worst_heading(fit.calibration, sim, 20) < 0.4
+
+
+def test_too_few_headings_are_refused():
+    sim = _partial(1)
+    short = sim.recording.slice(0.0, 2.0)          # one turn takes 15–25 s: under 90° of heading
+    fit = magfit.calibrate_mag_gravity(short)
+    assert not fit.verdict.accepted
+    assert "heading turned through only" in fit.verdict.summary()
+
+
+def test_a_magnetometer_only_recording_has_no_attitude():
+    sim = simulate("mag-dance", seed=0, coverage="partial", mag_rate=20)
+    rec = sim.recording
+    from imutool.recording import Recording
+    mag_only = Recording(np.empty(0), np.empty((0, 3)), np.empty((0, 3)), rec.mag, rec.mag_time)
+    assert not magfit.has_attitude(mag_only)
+    assert magfit.has_attitude(rec)
+    assert magfit.is_partial(rec.mag)
+    assert not magfit.is_partial(simulate("mag-dance", seed=0).recording.mag)
+
+
+def test_cli_uses_the_attitude_automatically_for_partial_coverage(tmp_path):
+    sim = _partial(2)
+    path, out = tmp_path / "vehicle.csv", tmp_path / "cal.yaml"
+    write_csv(sim.recording, path)
+    proc = run_imutool("calibrate", "mag", path, "-o", out, "--json", check=True)
+    result = json.loads(proc.stdout)
+    assert result["quality"]["method"] == "gravity"
+    truth = sim.calibration.magnetometer.hard_iron
+    assert np.linalg.norm(np.array(result["hard_iron"]) - truth) < 2.0
+    assert out.exists()
+    plain = run_imutool("calibrate", "mag", path, "--no-gravity")
+    assert plain.returncode == 1 and "rejected" in plain.stderr and not plain.stdout
+
+
+def test_cli_gravity_without_imu_is_a_clear_error(tmp_path):
+    sim = simulate("mag-dance", seed=0, coverage="partial")
+    path = tmp_path / "mag.csv"
+    rec = sim.recording
+    with open(path, "w") as f:
+        f.write("time,mx,my,mz\n")
+        for t, m in zip(rec.mag_time, rec.mag):
+            f.write(f"{t},{m[0]},{m[1]},{m[2]}\n")
+    proc = run_imutool("calibrate", "mag", path, "--gravity")
+    assert proc.returncode == 1
+    assert "--gravity needs" in proc.stderr and "Traceback" not in proc.stderr
