@@ -23,40 +23,57 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from imutool.calibration import accel, gyro, imu, mag, noise
-from imutool.calibration.model import MagCalibration
+from imutool.calibration import accel, gyro, imu, mag, magfit, noise
+from imutool.calibration.model import Calibration, MagCalibration
 from imutool.simulate import SensorErrors, simulate
 
 
-def plain_li_griffiths(raw, field):
+def plain_li_griffiths(raw):
     centre, w = mag.fit_ellipsoid(raw)
     fitted = np.linalg.det(w) ** (-1 / 3)
     return MagCalibration(centre, fitted * w, fitted)
 
 
-def sphere_only(raw, field):
+def sphere_only(raw):
     centre, radius = mag.fit_sphere(raw)
     return MagCalibration(centre, np.eye(3), radius)
 
 
-def min_max(raw, field):
+def min_max(raw):
     top, bottom = raw.max(axis=0), raw.min(axis=0)
     centre, half = (top + bottom) / 2, (top - bottom) / 2
     return MagCalibration(centre, np.diag(half.mean() / half), half.mean())
 
 
-def ours(raw, field):
+def ours(raw):
     fit = mag.calibrate_mag(raw)
     return fit.calibration if fit.verdict.accepted else fit
 
 
-def forced(raw, field):
+def forced(raw):
     """What `--force` writes when the verdict is poor."""
     return mag.calibrate_mag(raw).calibration
 
 
+def gravity(sim):
+    """`calibrate mag --gravity`: the attitude of a 6D fusion of the uncalibrated IMU."""
+    fit = magfit.calibrate_mag_gravity(sim.recording)
+    return fit.calibration if fit.verdict.accepted else fit
+
+
+def gravity_calibrated_imu(sim):
+    """`calibrate imu` on a 20-pose recording of the same sensor (another seed), then `--gravity -c`."""
+    poses = simulate("six-pose", seed=sim.seed + 100, poses=20, errors=sim.errors, mag_rate=0)
+    fit = imu.calibrate(poses.recording)
+    cal = Calibration(accelerometer=fit.accel.calibration, gyroscope=fit.gyro.calibration)
+    result = magfit.calibrate_mag_gravity(sim.recording, calibration=cal)
+    return result.calibration if result.verdict.accepted else result
+
+
 METHODS = {"imutool": ours, "imutool --force": forced, "plain Li-Griffiths": plain_li_griffiths,
            "sphere (hard iron)": sphere_only, "min/max": min_max}
+#: methods that need the whole recording (the attitude), not the magnetometer samples alone
+GRAVITY_METHODS = {"imutool --gravity": gravity, "imutool --gravity -c imu.yaml": gravity_calibrated_imu}
 
 
 #: body z up (the partial dance's attitude): the evaluation grid is turned onto it, so the partial case is
@@ -64,14 +81,17 @@ METHODS = {"imutool": ours, "imutool --force": forced, "plain Li-Griffiths": pla
 Z_UP = Rotation.from_rotvec([np.pi, 0.0, 0.0])
 
 
-def mag_case(name, seeds, tilt, upright=False, **options):
+def mag_case(name, seeds, tilt, upright=False, with_attitude=False, **options):
     errors = options.pop("errors")
-    rows = {m: [] for m in METHODS}
+    methods = {name: (lambda sim, f=f: f(sim.recording.mag)) for name, f in METHODS.items()}
+    if with_attitude:
+        methods.update(GRAVITY_METHODS)
+    rows = {m: [] for m in methods}
     for seed in range(seeds):
         sim = simulate("mag-dance", seed=seed, errors=errors, **options)
         truth = sim.calibration.magnetometer
-        for method, function in METHODS.items():
-            result = function(sim.recording.mag, truth.field_strength)
+        for method, function in methods.items():
+            result = function(sim)
             if not isinstance(result, MagCalibration):
                 rows[method].append(("refused", result.verdict.summary()))
                 continue
@@ -82,15 +102,15 @@ def mag_case(name, seeds, tilt, upright=False, **options):
                                                    mag.evaluation_rotations(tilt) * turn)).max()
             rows[method].append((np.linalg.norm(result.hard_iron - truth.hard_iron), level, tilted))
     print(f"\n{name}")
-    print(f"  {'method':22s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}")
+    print(f"  {'method':30s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}")
     for method, results in rows.items():
         refused = [r for r in results if r[0] == "refused"]
         fitted = np.array([r for r in results if r[0] != "refused"], float)
         if len(fitted):
             worst = fitted.max(axis=0)
-            line = f"  {method:22s} {worst[0]:17.3f} {worst[1]:16.3f} {worst[2]:17.3f}"
+            line = f"  {method:30s} {worst[0]:17.3f} {worst[1]:16.3f} {worst[2]:17.3f}"
         else:
-            line = f"  {method:22s} {'—':>17s} {'—':>16s} {'—':>17s}"
+            line = f"  {method:30s} {'—':>17s} {'—':>16s} {'—':>17s}"
         if refused:
             line += f"   refused {len(refused)}/{len(results)}: {refused[0][1]}"
         print(line)
@@ -198,7 +218,7 @@ def speed_case():
         wall.append(time.perf_counter() - start)
         cpu.append(time.process_time() - start_cpu)
     start = time.process_time()
-    plain_li_griffiths(raw, 50.0)
+    plain_li_griffiths(raw)
     plain = time.process_time() - start
     print(f"\nspeed: {len(raw)} magnetometer samples (best of 3; load average {os.getloadavg()[0]:.1f}): "
           f"imutool full pipeline {min(cpu):.3f} s CPU, {min(wall):.3f} s wall; plain Li-Griffiths alone "
@@ -214,8 +234,9 @@ def main():
              args.seeds, 30, errors=noise)
     mag_case("magnetometer, 5 % outliers of 20–60 µT (target: heading ≤ 0.2°)", args.seeds, 30,
              errors=SensorErrors(mag_noise=0.5, mag_outliers=0.05))
-    mag_case("magnetometer, partial coverage: yaw + ±20° tilt, z up as in the dance (target: ±20° heading "
-             "≤ 1.5° or a refusal)", args.seeds, 20, upright=True, errors=noise, coverage="partial")
+    mag_case("magnetometer, partial coverage: yaw + ±20° tilt, z up as in the dance (targets: plain ±20° "
+             "heading ≤ 1.5° or a refusal; --gravity ≤ 0.5°)", args.seeds, 20, upright=True, with_attitude=True,
+             errors=noise, coverage="partial")
     accel_case(args.seeds)
     gyro_case(args.seeds)
     noise_case(args.seeds)

@@ -13,7 +13,8 @@ from conftest import run_imutool
 from scipy.spatial.transform import Rotation
 
 from imutool import rotations
-from imutool.calibration import mag, magfit
+from imutool.calibration import imu, mag, magfit
+from imutool.calibration.model import Calibration
 from imutool.formats.csv import write as write_csv
 from imutool.simulate import SensorErrors, simulate
 
@@ -51,11 +52,24 @@ def test_accepted_where_the_plain_fit_refuses_and_says_what_limits_it():
     assert "6D attitude misses the field" in fit.verdict.summary()
 
 
+@pytest.mark.parametrize("seed", [0, 3])
+def test_with_the_imu_calibrated_first_the_heading_is_within_half_a_degree(seed):
+    """`calibrate imu` on a 20-pose recording of the same sensor, then --gravity with it (the target)."""
+    sim = _partial(seed)
+    poses = simulate("six-pose", seed=seed + 100, poses=20, errors=sim.errors, mag_rate=0)
+    fit = imu.calibrate(poses.recording)
+    cal = Calibration(accelerometer=fit.accel.calibration, gyroscope=fit.gyro.calibration)
+    result = magfit.calibrate_mag_gravity(sim.recording, calibration=cal)
+    assert result.verdict.level == "good", result.verdict.summary()
+    assert np.linalg.norm(result.calibration.hard_iron - sim.calibration.magnetometer.hard_iron) < 0.5
+    assert _worst_heading(result.calibration, sim, 20) < 0.5
+
+
 def test_the_model_is_exact_with_the_true_attitude(monkeypatch):
     """With the simulator's attitude (yaw offset and drift left unknown) only the noise remains."""
     sim = _partial(4)
     truth_quat = sim.truth.quat
-    monkeypatch.setattr(magfit, "attitude_at", lambda rec, times, algorithm=None:
+    monkeypatch.setattr(magfit, "attitude_at", lambda rec, times, algorithm=None, calibration=None:
                         (rotations.to_scipy(truth_quat), np.ones(len(times), bool)))
     fit = magfit.calibrate_mag_gravity(sim.recording)
     assert np.abs(fit.calibration.hard_iron - sim.calibration.magnetometer.hard_iron).max() < 0.2

@@ -2,25 +2,27 @@
 
 A car, boat or aircraft turns through all headings but tilts only ±20–25°: the raw samples lie on a band
 of the ellipsoid and a sphere/ellipsoid fit is ill-conditioned. With the body attitude R_k (body → NED)
-from a 6D fusion of gyroscope and accelerometer (:mod:`imutool.fusion`, magnetometer off) the earth field
-is fixed in the world frame, B = |B| (cos δ, 0, sin δ) (dip δ), and every sample predicts its own vector:
+from a 6D fusion of gyroscope and accelerometer (offline VQF, magnetometer off) the earth field is fixed
+in the world frame, B = (cos δ, 0, sin δ) (dip δ, unit length in the fit), and every sample predicts its
+own vector (residuals in raw space, µT):
 
-    A (m_k − b) = Eᵀ R_kᵀ R_z(α_k)ᵀ B,   α_k = α₀ + α₁ (t_k − t̄)
+    m_k = b + M Q_kᵀ R_kᵀ R_z(α_k)ᵀ B,   α_k = α₀ + α₁ (t_k − t̄)
 
-with A the soft iron (symmetric; corrected = A (raw − b), the rotation part of a soft iron is not
-observable) and b the hard iron (µT). Nuisance parameters: the yaw α₀ of the fused attitude (a 6D
-fusion does not know north) and its drift rate α₁ (the vertical gyro bias it cannot observe, rad/s),
-the dip δ, and E, a small tilt (x, y angles) between the fused attitude and the true one (an uncalibrated
-accelerometer offset tilts the fused attitude by up to ~1°). The vertical field enters through A⁻¹ R_kᵀ e₃,
-which makes A's z column observable from yaw-only data, and the tilt variation separates A₃₃ from b_z.
+M = A⁻¹ (A the soft iron, corrected = A (raw − b), symmetric: the rotation part of a soft iron is not
+observable), b the hard iron. Nuisance parameters: the yaw α₀ of the fused attitude (a 6D fusion does not
+know north) and its drift rate α₁ (the vertical gyro bias it cannot observe, rad/s), the dip δ, and the
+horizontal accelerometer offset o (in g) that tilted the fused attitude: the fusion levelled the body down
+direction d̂_k = R_kᵀ e₃ along the measured specific force, the true one is d_k ∝ d̂_k + o, and Q_kᵀ is the
+smallest rotation taking d̂_k to d_k. The vertical field enters through M R_kᵀ e₃, which makes M's z column
+observable from yaw-only data, and the tilt variation separates M₃₃ from b_z.
 
-The start is linear (drift and tilt zero): A m_k − c − R_kᵀ w = 0 is homogeneous in (A, c = A b, w); for
-a given w the best (A, c) is linear least squares, and the w with |w| = 1 that leaves the least residual
-is the smallest eigenvector of the 3×3 Schur complement. ``scipy.optimize.least_squares`` then fits all
-parameters. Residuals are in units of the field (|B| = 1 in the fit; A is scaled to the field strength
-afterwards). The soft-iron shape (full, diagonal, hard-iron) is chosen by an F-test as in
-:mod:`imutool.calibration.mag`, and the verdict by the heading uncertainty propagated from the parameter
-covariance (inflated for the residuals' correlation in time), the condition number and the yaw coverage.
+The start is linear (no drift, no offset): A m_k − c − R_kᵀ w = 0 is homogeneous in (A, c = A b, w); for a
+given w the best (A, c) is linear least squares, and the unit w that leaves the least residual is the
+smallest eigenvector of the 3×3 Schur complement. ``scipy.optimize.least_squares`` then fits everything.
+The soft-iron shape (full, diagonal, hard-iron) is chosen by an F-test as in :mod:`imutool.calibration.mag`;
+the verdict by the yaw span, the condition number, the heading uncertainty propagated from the parameter
+covariance (inflated for the residuals' correlation in time) and the attitude error left beyond the sensor
+noise (an uncalibrated accelerometer or gyroscope: calibrate them first, ``calibration=``).
 """
 
 from __future__ import annotations
@@ -44,15 +46,17 @@ MAX_CONDITION = 1e6
 #: attitude error (degrees RMS beyond the magnetometer noise) above which the verdict is fair / poor
 GOOD_ATTITUDE_ERROR, MAX_ATTITUDE_ERROR = 0.1, 2.0
 FIT_SAMPLES = 6000
+GRAVITY = 9.80665   # m/s², to report the fitted accelerometer offset
 ALGORITHM = "vqf"
 #: fusion parameters: offline (acausal, forward and backward) VQF has the smoothest yaw drift
 _PARAMS = {"vqf": {"offline": True}}
 _SHAPE_COUNT = {"full": 6, "diagonal": 3, "hard-iron": 1}
-_NUISANCE = 5   # dip, yaw, yaw drift, two tilt angles
 
 
-def attitude_at(recording, times, algorithm: str = ALGORITHM):
+def attitude_at(recording, times, algorithm: str = ALGORITHM, calibration=None):
     """Body → NED attitude (scipy ``Rotation``) at ``times`` (s) from a 6D fusion (magnetometer off).
+
+    ``calibration``: a Calibration whose accelerometer and gyroscope sections are applied first.
 
     Returns (rotations, mask): ``mask`` marks the times inside the fused IMU span (others are dropped).
     """
@@ -61,7 +65,11 @@ def attitude_at(recording, times, algorithm: str = ALGORITHM):
     from imutool import rotations
     from imutool.fusion import fuse
 
-    orientation = fuse(recording, algorithm, frame="ned", mag=False, **_PARAMS.get(algorithm, {}))
+    if calibration is not None:
+        from imutool.calibration.model import Calibration
+        calibration = Calibration(accelerometer=calibration.accelerometer, gyroscope=calibration.gyroscope)
+    orientation = fuse(recording, algorithm, frame="ned", calibration=calibration, mag=False,
+                       **_PARAMS.get(algorithm, {}))
     known = np.all(np.isfinite(orientation.quat), axis=1)
     time, quat = orientation.time[known], orientation.quat[known]
     if len(time) < 2:
@@ -92,31 +100,40 @@ def is_partial(raw) -> bool:
 
 # --------------------------------------------------------------------------------------------- the model
 
-def _field_in_body(body_to_world, dip, yaw, tilt):
-    """Eᵀ R_kᵀ R_z(α_k)ᵀ (cos δ, 0, sin δ) for each sample: (N, 3)."""
+def _field_in_body(body_to_world, dip, yaw, offset):
+    """Q_kᵀ R_kᵀ R_z(α_k)ᵀ (cos δ, 0, sin δ) for each sample: (N, 3).
+
+    Q_k tilts the fused attitude by the accelerometer ``offset`` o (in g): the fusion levelled the body
+    down direction d̂_k = R_kᵀ e₃ along the measured specific force, so the true one is d_k ∝ d̂_k + o, and
+    Q_kᵀ is the smallest rotation taking d̂_k to d_k (Rodrigues).
+    """
     world = np.column_stack([np.cos(dip) * np.cos(yaw), -np.cos(dip) * np.sin(yaw), np.full_like(yaw, np.sin(dip))])
     body = np.einsum("nji,nj->ni", body_to_world, world)
-    return body @ _small_rotation(tilt)     # (Eᵀ v)ᵀ = vᵀ E
-
-
-def _small_rotation(tilt):
-    from scipy.spatial.transform import Rotation
-    return Rotation.from_rotvec([tilt[0], tilt[1], 0.0]).as_matrix()
+    down = body_to_world[:, 2, :]
+    true_down = down + offset
+    true_down /= np.linalg.norm(true_down, axis=1)[:, None]
+    axis = np.cross(down, true_down)
+    sin = np.linalg.norm(axis, axis=1)
+    cos = np.einsum("ij,ij->i", down, true_down)
+    axis /= np.maximum(sin, 1e-300)[:, None]
+    along = np.einsum("ij,ij->i", axis, body)
+    return (body * cos[:, None] + np.cross(axis, body) * sin[:, None]
+            + axis * (along * (1 - cos))[:, None])
 
 
 def _unpack(theta, model):
-    """θ = (b 3, M's shape k, δ, α₀, α₁, e_x, e_y) → (b, M = A⁻¹, δ, α₀, α₁, tilt)."""
+    """θ = (b 3, M's shape k, δ, α₀, α₁, o 3) → (b, M = A⁻¹, δ, α₀, α₁, accelerometer offset o in g)."""
     k = _SHAPE_COUNT[model]
-    b, shape, (dip, yaw0, drift, ex, ey) = theta[:3], theta[3:3 + k], theta[3 + k:]
+    b, shape, (dip, yaw0, drift), offset = theta[:3], theta[3:3 + k], theta[3 + k:6 + k], np.append(theta[6 + k:], 0.0)
     m = sum(value * basis for value, basis in zip(shape, plain._BASIS[model]))
-    return b, m, dip, yaw0, drift, (ex, ey)
+    return b, m, dip, yaw0, drift, offset
 
 
 def _residuals(theta, raw, body_to_world, dt, model):
     """Raw-space residuals m_k − b − M Eᵀ R_kᵀ R_z(α_k)ᵀ B (µT; the attitude is noise-free in the model, so
     the noisy samples are not regressors: no errors-in-variables bias as with A (m_k − b) − …)."""
-    b, m, dip, yaw0, drift, tilt = _unpack(theta, model)
-    predicted = _field_in_body(body_to_world, dip, yaw0 + drift * dt, tilt)
+    b, m, dip, yaw0, drift, offset = _unpack(theta, model)
+    predicted = _field_in_body(body_to_world, dip, yaw0 + drift * dt, offset)
     return (raw - b - predicted @ m.T).ravel()
 
 
@@ -246,11 +263,13 @@ def tilt_range_deg(body_to_world) -> float:
 
 
 def calibrate_mag_gravity(recording, field_strength: float | None = None, model: str = "auto",
-                          algorithm: str = ALGORITHM) -> plain.MagFit:
+                          algorithm: str = ALGORITHM, calibration=None) -> plain.MagFit:
     """Hard and soft iron from a recording with magnetometer, accelerometer and gyroscope (see module doc).
 
     ``field_strength`` (µT) scales the soft iron so |corrected| equals it (default: the fitted field);
-    ``model``: "auto" or one of :data:`imutool.calibration.mag.MODELS`. A fit the data cannot carry comes
+    ``model``: "auto" or one of :data:`imutool.calibration.mag.MODELS`; ``calibration``: a Calibration whose
+    accelerometer and gyroscope sections correct the IMU before the fusion (its magnetometer section is not
+    used). A fit the data cannot carry comes
     back with a poor verdict saying why; unusable input raises :class:`ImutoolError`.
     """
     if model != "auto" and model not in plain.MODELS:
@@ -259,7 +278,7 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
         raise ImutoolError("magnetometer --gravity: the recording needs accelerometer and gyroscope samples "
                            "over the magnetometer's time span (for the attitude)")
     raw_all, _, _ = plain._checked(recording.mag, recording.mag_time, field_strength, False)
-    rotations, inside = attitude_at(recording, recording.mag_time, algorithm)
+    rotations, inside = attitude_at(recording, recording.mag_time, algorithm, calibration)
     if inside.sum() < plain.MIN_SAMPLES:
         raise ImutoolError(f"magnetometer --gravity: only {int(inside.sum())} magnetometer samples lie within "
                            f"the IMU's time span")
@@ -304,7 +323,7 @@ def _choose(fits) -> str:
 
 def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm) -> plain.MagFit:
     fit = fits[model]
-    b, m, dip, yaw0, drift, tilt = _unpack(fit["theta"], model)
+    b, m, dip, yaw0, drift, offset = _unpack(fit["theta"], model)
     a = np.linalg.inv(m)
     fitted = abs(float(np.linalg.det(a))) ** (-1 / 3)
     strength = float(given) if given is not None else fitted
@@ -327,7 +346,7 @@ def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm) -> p
         "positive_definite": bool(np.linalg.eigvalsh(m).min() > 0),
         "dip_deg": round(float(np.degrees(dip)), 3),
         "yaw_drift_deg_per_s": round(float(np.degrees(drift)), 4),
-        "attitude_tilt_deg": [round(float(np.degrees(v)), 3) for v in tilt],
+        "accelerometer_offset": [round(float(GRAVITY * v), 4) for v in offset],
         "heading_std_deg": round(fit["heading_std"], 4),
         "hard_iron_std": [round(float(v), 4) for v in np.sqrt(np.diag(fit["covariance"])[:3])],
         "condition": round(fit["condition"], 2),

@@ -63,8 +63,11 @@ def command():
               help="Fit with the attitude from the gyroscope + accelerometer (the earth field fixed in the world "
                    "frame: vehicle compasses, yaw + small tilt). Default: on when the recording has them and the "
                    "sphere coverage is partial.")
+@click.option("-c", "--calibration", "imu_calibration", metavar="CAL.yaml", type=click.Path(dir_okay=False),
+              help="--gravity: accelerometer and gyroscope calibration applied before the attitude is fused "
+                   "(from 'calibrate imu'; an uncalibrated accelerometer limits the fit to about a degree).")
 def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot, target,
-        gravity):
+        gravity, imu_calibration):
     """Fit magnetometer hard iron and soft iron (ellipsoid fit with outlier rejection).
 
     Raw-count magnetometers (QMC5883L, HMC5883L logs): --mag-unit counts --field-strength µT fits in counts
@@ -79,6 +82,7 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
       imutool calibrate mag rec.csv --field-strength 48.5 --plot mag.png --json
       imutool calibrate mag qmc5883l.csv --mag-unit counts --field-strength 48.5
       imutool calibrate mag flight.ulg --gravity -o cal.yaml
+      imutool calibrate mag drive.mcap --gravity -c imu.yaml -o cal.yaml
     """
     from imutool.calibration import mag as magcal
     from imutool.calibration import magfit
@@ -104,9 +108,11 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
         gravity = (recording is not None and unit == "uT" and magfit.has_attitude(recording)
                    and magfit.is_partial(raw))
     if gravity:
+        from imutool.calibration.model import load_calibration
         from imutool.missing import drop_nan
-        fit = magfit.calibrate_mag_gravity(drop_nan(recording, ("acc", "gyr"), str(input)),
-                                           field_strength=field_strength, model=model)
+        fit = magfit.calibrate_mag_gravity(
+            drop_nan(recording, ("acc", "gyr"), str(input)), field_strength=field_strength, model=model,
+            calibration=load_calibration(imu_calibration) if imu_calibration else None)
     else:
         fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit,
                                    force=force)
