@@ -10,6 +10,7 @@ import json
 import numpy as np
 import pytest
 from conftest import run_imutool
+from realdata_support import REALDATA, requires_realdata
 from scipy.spatial.transform import Rotation
 
 from imutool import rotations
@@ -120,3 +121,22 @@ def test_cli_gravity_without_imu_is_a_clear_error(tmp_path):
     proc = run_imutool("calibrate", "mag", path, "--gravity")
     assert proc.returncode == 1
     assert "--gravity needs" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@requires_realdata
+def test_real_magnetometer_only_log_does_not_use_the_attitude():
+    """ArduPlane center_0003.bin logs MAG only (no IMU messages, see its README): the plain fit runs."""
+    path = REALDATA / "dataflash" / "flightdata_center_0003.bin"
+    proc = run_imutool("calibrate", "mag", path, "--json", "--force", check=True)
+    assert json.loads(proc.stdout)["quality"].get("method") != "gravity"
+    forced = run_imutool("calibrate", "mag", path, "--gravity")
+    assert forced.returncode == 1 and "--gravity needs" in forced.stderr and "Traceback" not in forced.stderr
+
+
+@requires_realdata
+def test_real_bag_with_the_magnetometer_in_another_frame_is_refused():
+    """sparkfun_razor.bag stamps its Imu with frame '/imu' and its MagneticField with '/magnetometer' (README):
+    the magnetometer axes are not the IMU's, so no attitude explains the field, and the fit says so."""
+    proc = run_imutool("calibrate", "mag", REALDATA / "ros1" / "sparkfun_razor.bag", "--gravity")
+    assert proc.returncode == 1 and not proc.stdout
+    assert "the attitude misses the field" in proc.stderr
