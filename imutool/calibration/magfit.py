@@ -122,7 +122,9 @@ def _field_in_body(body_to_world, dip, yaw, offset):
 
 
 def _unpack(theta, model):
-    """θ = (b 3, M's shape k, δ, α₀, α₁, o 3) → (b, M = A⁻¹, δ, α₀, α₁, accelerometer offset o in g)."""
+    """θ = (b 3, M's shape k, δ, α₀, α₁, o_x, o_y) → (b, M = A⁻¹, δ, α₀, α₁, accelerometer offset o in g).
+
+    The vertical offset o_z is held at 0: under ±20° of tilt it trades with b_z."""
     k = _SHAPE_COUNT[model]
     b, shape, (dip, yaw0, drift), offset = theta[:3], theta[3:3 + k], theta[3 + k:6 + k], np.append(theta[6 + k:], 0.0)
     m = sum(value * basis for value, basis in zip(shape, plain._BASIS[model]))
