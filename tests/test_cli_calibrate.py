@@ -147,7 +147,9 @@ def test_partial_coverage_is_refused_with_a_reason(tmp_path):
     sim = simulate("mag-dance", seed=7, coverage="partial", duration=30)
     path, out = tmp_path / "partial.csv", tmp_path / "cal.yaml"
     save(sim.recording, path)
-    one_line_error(run_imutool("calibrate", "mag", path, "-o", out), "rejected", "coverage", "rotate about")
+    # the plain fit (a recording with IMU data would get --gravity: tests/test_calibration_mag_gravity.py)
+    one_line_error(run_imutool("calibrate", "mag", path, "-o", out, "--no-gravity"), "rejected", "coverage",
+                   "rotate about")
     assert not out.exists()
 
 
