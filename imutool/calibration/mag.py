@@ -440,9 +440,8 @@ def _result(raw, shift, size, model, fits, given, force=False) -> MagFit:
     return MagFit(MagCalibration(hard_iron, soft_iron, strength, quality), verdict, inliers, model)
 
 
-def _judge(quality: dict, fitted: float, given) -> Verdict:
-    """Verdict with reasons a person can act on."""
-    verdict = Verdict()
+def check_field(verdict: Verdict, fitted: float, given) -> None:
+    """Add to ``verdict`` when the fitted field (µT) is not Earth's or disagrees with the ``given`` one."""
     low, high = EARTH_FIELD
     if not low <= fitted <= high:
         verdict.add(POOR, f"field {fitted:.0f} µT: a magnet or iron nearby, or the wrong --mag-unit? "
@@ -450,6 +449,12 @@ def _judge(quality: dict, fitted: float, given) -> Verdict:
     if given is not None and abs(fitted - given) > 0.25 * given:
         verdict.add(FAIR, f"the fitted field {fitted:.1f} µT differs from the given {given:.1f} µT by more "
                           f"than 25 %: check the units and the local field value")
+
+
+def _judge(quality: dict, fitted: float, given) -> Verdict:
+    """Verdict with reasons a person can act on."""
+    verdict = Verdict()
+    check_field(verdict, fitted, given)
     advice = cov.advice(quality["coverage_halves"])
     covered = f"coverage {quality['coverage_percent']:.0f} %"
     model = quality["model"]

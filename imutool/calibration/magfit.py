@@ -364,13 +364,7 @@ def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm) -> p
 def _judge(quality: dict, fitted: float, given) -> Verdict:
     """Observability verdict: yaw coverage, condition number, heading uncertainty, residuals, field."""
     verdict = Verdict()
-    low, high = plain.EARTH_FIELD
-    if not low <= fitted <= high:
-        verdict.add(POOR, f"field {fitted:.0f} µT: a magnet or iron nearby, or the wrong --mag-unit? "
-                          f"(Earth's field is 25–65 µT)")
-    if given is not None and abs(fitted - given) > 0.25 * given:
-        verdict.add(FAIR, f"the fitted field {fitted:.1f} µT differs from the given {given:.1f} µT by more "
-                          f"than 25 %: check the units and the local field value")
+    plain.check_field(verdict, fitted, given)
     if not quality["positive_definite"]:
         verdict.add(POOR, "the fitted soft iron is not positive definite (not an ellipsoid): the data do not "
                           "determine it")
