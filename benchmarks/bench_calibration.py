@@ -10,6 +10,10 @@ grid is reported, the worst over the seeds. Tilt error (degrees): the angle betw
 true specific force over 2000 random orientations (`imutool.calibration.accel.tilt_errors_deg`), RMS and
 max, worst over the seeds.
 
+Partial coverage also runs `calibrate mag --gravity` (the attitude of a 6D fusion fixes the earth field in
+the world frame), on the uncalibrated IMU and with `calibrate imu` of 20 poses of the same sensor applied
+first (`-c imu.yaml`), next to the plain fit it replaces.
+
 Baselines from the same run (classic methods, written here from their definitions; no peer library
 offers a magnetometer fit on arrays): a plain Li–Griffiths algebraic ellipsoid fit, a linear sphere fit
 (hard iron only) and the hobby min/max per-axis fit.
