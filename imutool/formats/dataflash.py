@@ -54,15 +54,30 @@ def _stderr_captured():
             python.write(sink.read().decode(errors="replace"))
 
 
+def _forward_reader():
+    """pymavlink's binary reader, made to refuse a message that does not move it forward: a damaged FMT
+    record declaring a length below the 3-byte header makes pymavlink step back and read it forever."""
+    from pymavlink import DFReader
+
+    class ForwardReader(DFReader.DFReader_binary):
+        def _parse_next(self):
+            start = self.offset
+            message = super()._parse_next()
+            if message is not None and self.offset <= start:
+                raise ValueError(f"the message at byte {start:,} is shorter than its header (a damaged FMT record)")
+            return message
+
+    return ForwardReader
+
+
 class _Log:
     """The messages of one DataFlash log, by name, as lists of pymavlink messages."""
 
     def __init__(self, name: str):
-        from pymavlink import DFReader
         self.name = name
         with _stderr_captured() as chatter:   # pymavlink prints bad headers (Python and its Cython indexer)
             try:
-                self.reader = DFReader.DFReader_binary(name, zero_time_base=False)
+                self.reader = _forward_reader()(name, zero_time_base=False)
                 self.messages = {}
                 wanted = [f"{base}{n}" for base in ("IMU", "MAG") for n in ("", "2", "3")]
                 while (message := self.reader.recv_match(type=wanted)) is not None:

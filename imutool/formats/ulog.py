@@ -77,11 +77,16 @@ def read(path, options):
                            f"sensor_mag, vehicle_magnetometer) in the log; topics: {listed}")
     meta = {"source": name, "format": "ulog", "topics": {}}
     time, acc, gyr = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
-    if imu_spec is not None:
-        time, acc, gyr, meta["topics"]["imu"] = _imu(topics, imu_spec, meta)
     mag_time = mag = None
-    if mag_spec is not None:
-        mag_time, mag, meta["topics"]["mag"] = _mag(topics, mag_spec)
+    try:
+        if imu_spec is not None:
+            time, acc, gyr, meta["topics"]["imu"] = _imu(topics, imu_spec, meta)
+        if mag_spec is not None:
+            mag_time, mag, meta["topics"]["mag"] = _mag(topics, mag_spec)
+    except KeyError as exc:     # a format definition without the fields its topic has (damaged or unknown)
+        chosen = ", ".join(dict.fromkeys(_label(*spec) for spec in (imu_spec, mag_spec) if spec is not None))
+        raise ImutoolError(f"{name}: the {chosen} messages have no field {exc.args[0]!r} "
+                           f"(a damaged or unknown message format)") from None
         if mag_spec[0] == "vehicle_magnetometer":
             meta.setdefault("notes", []).append(
                 "vehicle_magnetometer holds the field after PX4's own calibration (sensor_mag is raw)")
