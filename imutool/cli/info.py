@@ -28,14 +28,23 @@ def command(path, as_json, read_options):
       imutool info CalInertialAndMag.csv --rate 256     # x-IMU packet numbers
       imutool info mag.txt --no-header --columns mx=1,my=2,mz=3 --rate 50
 
+    A file with several IMUs (MCAP topics /imu0/data_raw, /imu1/…; DataFlash IMU, IMU2) lists every
+    sensor, each with its summary (--json: the first's keys plus "sensors": {name: summary}).
+
     Known CSV dialects (EuRoC, x-io, phyphox, rostopic echo -p, Sensor Logger, units in the header)
     need no --columns; the summary names the dialect it read.
     """
-    from imutool.formats import load
+    from imutool.rig import load_rig
     from imutool.summary import format_summary, summarize
 
-    summary = summarize(load(path, read_options))
+    rig = load_rig(path, read_options)
+    summaries = {name: summarize(recording) for name, recording in rig.sensors.items()}
+    name = "<stdin>" if path == "-" else path
+    first = summaries[rig.reference]
     if as_json:
-        print_json(summary)
+        print_json(first if len(rig) == 1 else dict(first, sensors=summaries))
+    elif len(rig) == 1:
+        click.echo(format_summary(first, name))
     else:
-        click.echo(format_summary(summary, "<stdin>" if path == "-" else path))
+        click.echo(f"{name}: {len(rig)} IMUs: {', '.join(rig.names)} (reference {rig.reference})\n")
+        click.echo("\n".join(format_summary(summary, f"{name} [{sensor}]") for sensor, summary in summaries.items()))

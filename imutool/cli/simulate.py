@@ -215,6 +215,12 @@ perfect sensor and the error options then add only what they name."""
                    "drifting 0.3–1 °/s per minute; values drawn from the seed, options override (repeatable).")
 @click.option("--gap", "gaps", type=Gap(), multiple=True,
               help="Lose the IMU and magnetometer samples from START to END s (repeatable).")
+@click.option("--imus", type=click.IntRange(min=1), default=1, show_default=True, metavar="N",
+              help="N IMUs on the body, each with its own noise and biases, turned a few ° and offset in time "
+                   "against IMU 0 (MCAP: /imu0/data_raw …; the truth calibration YAML gets their extrinsics).")
+@click.option("--imu-fault", "imu_faults", multiple=True, metavar="I:KIND@T",
+              help="--imus: IMU I fails from T s: stuck, stuck-x|y|z, clipped[=A,G], biased[=G,A], vibration[=A,F]; "
+                   "@START:END for a window (repeatable; docs/multi.md).")
 @click.option("--truth", "truth_path", metavar="FILE", help="Write the true orientation (orientation CSV).")
 @click.option("--truth-calibration", "truth_cal_path", metavar="FILE",
               help="Write the true calibration (imutool calibration YAML).")
@@ -231,7 +237,7 @@ perfect sensor and the error options then add only what they name."""
 @click.option("--unplug-after", type=click.IntRange(min=0), default=None, metavar="N",
               help="--serve-pty: disappear (close the pty) after N samples.")
 def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses, pose_error_deg, coverage, extra,
-            ideal, disturbances, presets, gaps, truth_path, truth_cal_path, as_json, serve_pty, protocol, serve_rate,
+            ideal, disturbances, presets, gaps, imus, imu_faults, truth_path, truth_cal_path, as_json, serve_pty, protocol, serve_rate,
             garbage, corrupt, unplug_after, **error_values):
     """Simulate SCENARIO with exact ground truth and write the recording to OUT."""
     from imutool.calibration.model import save_calibration
@@ -244,8 +250,14 @@ def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses,
     if not output and not serve_pty:
         raise click.UsageError("Missing option '-o' / '--output'.")
     errors = build_errors(ideal, disturbances, error_values, presets, seed)
+    options = scenario_options(poses, pose_error_deg, coverage, extra)
+    if imus > 1 or imu_faults:
+        _simulate_rig(scenario, imus, imu_faults, output, fmt, truth_path, truth_cal_path, as_json, serve_pty,
+                      dict(duration=duration, rate=rate, mag_rate=mag_rate, seed=seed, errors=errors, frame=frame,
+                           gaps=gaps, **options))
+        return
     sim = simulate(scenario, duration=duration, rate=rate, mag_rate=mag_rate, seed=seed, errors=errors,
-                   frame=frame, gaps=gaps, **scenario_options(poses, pose_error_deg, coverage, extra))
+                   frame=frame, gaps=gaps, **options)
     if output:
         save(sim.recording, output, **({"format": fmt} if fmt else {}))
     if truth_path:
@@ -260,6 +272,33 @@ def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses,
         options = {"count": unplug_after, "loop": False} if unplug_after is not None else {}
         serve(sim.recording, protocol, serve_rate or rate, announce=lambda path: click.echo(path),
               garbage=garbage, corrupt=corrupt, **options)
+
+
+def _simulate_rig(scenario, imus, faults, output, fmt, truth_path, truth_cal_path, as_json, serve_pty, options):
+    """--imus N: the rig to one MCAP (a topic per IMU), the body truth, the truth YAML with extrinsics."""
+    from imutool.errors import ImutoolError
+    from imutool.fileio import atomic_output
+    from imutool.formats import format_of, mcap, save_orientation
+    from imutool.simulate.rig import simulate_rig
+
+    if serve_pty:
+        raise ImutoolError("--serve-pty streams one IMU: it cannot be combined with --imus")
+    if (fmt or format_of(output)) != "mcap" or output == "-" and fmt != "mcap":
+        raise ImutoolError(f"{output}: --imus writes MCAP (a topic per IMU): give an .mcap output")
+    sim = simulate_rig(scenario, imus, faults=faults, **options)
+    mcap.write_rig(sim.rig.sensors, output)
+    if truth_path:
+        save_orientation(sim.truth, truth_path)
+    if truth_cal_path:
+        with atomic_output(truth_cal_path, "w") as stream:
+            stream.write(sim.truth_yaml())
+    if as_json:
+        from imutool.cli.common import print_json
+        doc = summary(sim.reference, output, truth_path, truth_cal_path)
+        doc.update(imus=imus, extrinsics=sim.truth_calibration()["extrinsics"],
+                   faults=[{"imu": f.imu, "kind": f.kind, "start": f.start, "end": f.end, "values": list(f.values)}
+                           for f in sim.faults])
+        print_json(doc)
 
 
 def summary(sim, output, truth_path, truth_cal_path) -> dict:

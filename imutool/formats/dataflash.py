@@ -113,17 +113,23 @@ def _columns(messages: list, names) -> np.ndarray:
     return np.array(rows, dtype=np.float64).reshape(-1, len(names))
 
 
-def read(path, options):
-    """Read a DataFlash log into a :class:`~imutool.Recording` (SI units, mag in µT, time in s since boot)."""
-    name = str(path)
-    with open(path, "rb") as stream:
+def _open(name: str, stacklevel: int = 4) -> _Log:
+    """The parsed log (a warning when it is truncated or damaged)."""
+    with open(name, "rb") as stream:
         if stream.read(2) != MAGIC:
             raise ImutoolError(f"{name}: not an ArduPilot DataFlash log (it does not start with the bytes A3 95)")
     log = _Log(name)
     truncated = log.truncated()
     log.reader.close()
     if truncated or log.damaged:
-        warnings.warn(f"{name}: the log is truncated or damaged: read every complete message", stacklevel=3)
+        warnings.warn(f"{name}: the log is truncated or damaged: read every complete message", stacklevel=stacklevel)
+    return log
+
+
+def read(path, options):
+    """Read a DataFlash log into a :class:`~imutool.Recording` (SI units, mag in µT, time in s since boot)."""
+    name = str(path)
+    log = _open(name)
     imu_instance = _spec(options.imu_topic, "IMU") or 0
     mag_instance = _spec(options.mag_topic, "MAG") or 0
     imu, mag = log.instance("IMU", imu_instance), log.instance("MAG", mag_instance)
@@ -144,6 +150,31 @@ def read(path, options):
         return _recording(imu, mag, meta)
     except ImutoolError as exc:     # a damaged format; time going backwards (a log of several boots)
         raise ImutoolError(f"{name}: {exc}") from None
+
+
+def read_instances(path) -> dict:
+    """Every IMU instance of a log from one parse: {'IMU': Recording, 'IMU2': …}; the magnetometer
+    (instance 0) goes with the first."""
+    name = str(path)
+    log = _open(name, stacklevel=4)
+    instances = log.instances("IMU") or [None]      # None: a magnetometer-only log
+    if instances == [None] and not log.instance("MAG", 0):
+        raise ImutoolError(f"{name}: no IMU or MAG messages in the log (was IMU and compass logging off? "
+                           f"set LOG_BITMASK)")
+    recordings = {}
+    for k in instances:
+        label = "IMU" if not k else f"IMU{k + 1}"
+        meta = {"source": name, "format": "dataflash", "topics": {}, "dataflash": {}}
+        if k is not None:
+            meta["topics"]["imu"] = f"IMU instance {k}"
+        mag = log.instance("MAG", 0) if k == instances[0] else []
+        if mag:
+            meta["topics"]["mag"] = "MAG instance 0"
+        try:
+            recordings[label] = _recording(log.instance("IMU", k) if k is not None else [], mag, meta)
+        except ImutoolError as exc:
+            raise ImutoolError(f"{name}: {label}: {exc}") from None
+    return recordings
 
 
 def _recording(imu: list, mag: list, meta: dict):

@@ -140,14 +140,17 @@ def simulate(scenario: str, *, duration: float | None = None, rate: float = 100.
                       mag["world"] @ to_frame.T if mag else None, mag.get("attached"))
 
 
-def _imu(trajectory, errors, rate, rng) -> dict:
-    """True and raw IMU samples at k / rate (NED truth)."""
+def _imu(trajectory, errors, rate, rng, rotation=None, offset=0.0) -> dict:
+    """True and raw IMU samples stamped k / rate (NED truth of the body). ``rotation`` (3×3, sensor →
+    body frame) and ``offset`` (s): a further IMU on the body, whose sample stamped t measures at t + offset."""
     from imutool.simulate import sensors
 
     time = np.arange(max(1, int(round(trajectory.duration * rate)))) / rate
-    quat, omega, accel = trajectory.evaluate(time)
+    quat, omega, accel = trajectory.evaluate(time + offset)
     quat = _continuous(quat)
     acc_true = rotations.to_scipy(quat).apply(accel - _gravity_ned(errors), inverse=True)
+    if rotation is not None:       # row vectors: v_sensor = Rᵀ v_body
+        omega, acc_true = omega @ rotation, acc_true @ rotation
     gyr, bias = sensors.gyroscope(omega, time, errors, rate, rng("gyro"))
     drift = sensors.gyro_drift(time, errors)
     gyr, bias = np.clip(gyr + drift, -errors.gyro_range, errors.gyro_range), bias + drift

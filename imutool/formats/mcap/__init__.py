@@ -19,8 +19,8 @@ from imutool.formats.mcap.reader import UnsupportedEncoding, read
 from imutool.formats.mcap.wire import (
     CALIBRATION_ATTACHMENT, CHUNK_SIZE, FRAME_ID, IMU_TOPIC, IMU_TYPE, MAG_TOPIC, MAG_TYPE, METADATA_NAME,
     ORIENTATION_TOPIC, TF_TOPIC, TF_TYPE, UT_PER_TESLA, WORLD_FRAME)
-from imutool.formats.mcap.writer import RecordingWriter, write, write_orientation
+from imutool.formats.mcap.writer import RecordingWriter, write, write_orientation, write_rig
 
-__all__ = ["read", "write", "write_orientation", "RecordingWriter", "UnsupportedEncoding", "CALIBRATION_ATTACHMENT", "CHUNK_SIZE",
+__all__ = ["read", "write", "write_orientation", "write_rig", "RecordingWriter", "UnsupportedEncoding", "CALIBRATION_ATTACHMENT", "CHUNK_SIZE",
            "FRAME_ID", "IMU_TOPIC", "IMU_TYPE", "MAG_TOPIC", "MAG_TYPE", "METADATA_NAME", "ORIENTATION_TOPIC",
            "TF_TOPIC", "TF_TYPE", "UT_PER_TESLA", "WORLD_FRAME"]

@@ -307,6 +307,46 @@ def write(recording, dest, calibration=None) -> None:
         container.finish()
 
 
+def write_rig(recordings: dict, dest) -> None:
+    """Write several IMUs of one body to ``dest``: each ``name: Recording`` of ``recordings`` on
+    ``/NAME/data_raw`` (and ``/NAME/mag`` when it has a magnetometer), merged by time into the same chunks;
+    the first recording's meta is the metadata record."""
+    with atomic_output(dest, "wb") as stream:
+        container = _Container(stream)
+        channels = []
+        for name, recording in recordings.items():
+            imu = container.add_channel(f"/{name}/data_raw", IMU_TYPE)
+            mag = container.add_channel(f"/{name}/mag", MAG_TYPE) if recording.has_mag else None
+            channels.append((recording, imu, mag))
+        first = next(iter(recordings.values()), None)
+        if first is not None and first.meta:
+            container.add_metadata(METADATA_NAME, meta_strings(first.meta))
+        timed = [rec for rec, _, _ in channels if len(rec)]
+        if timed:    # blocks of about _BLOCK samples of the fastest sensor, every sensor up to the same time
+            span = max(rec.time[-1] for rec in timed) - min(rec.time[0] for rec in timed)
+            rates = [rec.rate for rec in timed if np.isfinite(rec.rate)]
+            step = _BLOCK / max(rates) if rates else np.inf
+            bounds = min(rec.time[0] for rec in timed) + step * np.arange(1, int(span / step) + 1) if rates else []
+            for t1 in [*bounds, np.inf]:
+                for recording, imu, mag in channels:
+                    _add_until(container, imu, recording.time, t1,
+                               lambda a, b, r=recording: _imu_records(r.time[a:b], r.acc[a:b], r.gyr[a:b]))
+                    if mag:
+                        _add_until(container, mag, recording.mag_time, t1,
+                                   lambda a, b, r=recording: _mag_records(r.mag_time[a:b], r.mag[a:b]))
+                if container._pending_bytes >= CHUNK_SIZE:
+                    container._emit(final=False)
+        container.finish()
+
+
+def _add_until(container, channel, time, t1, records) -> None:
+    """Queue a channel's samples from where it stopped up to (excluding) time ``t1``."""
+    done = container._counts[channel]
+    upto = len(time) if t1 == np.inf else int(np.searchsorted(time, t1, side="left"))
+    if upto > done:
+        container.add_messages(channel, records(done, upto), emit=False)
+
+
 class RecordingWriter:
     """Streaming MCAP writer for live recording: each 64 KiB chunk reaches the file as soon as it is full.
 
