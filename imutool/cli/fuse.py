@@ -40,10 +40,13 @@ def _params(values) -> dict:
 @click.option("--format", "out_format", type=click.Choice(["csv", "mcap"]),
               help="Output format for stdout and directories (default csv; files: from the suffix).")
 @click.option("-j", "--jobs", type=click.IntRange(1), help="Inputs processed in parallel (default: CPU count).")
+@click.option("--imus", metavar="all|A,B,…",
+              help="Fuse several IMUs of the input (MCAP topics /imu0/…, DataFlash IMU, IMU2) into one virtual IMU "
+                   "in the first one's frame: aligned, noise-weighted, a disagreeing one dropped (docs/multi.md).")
 @click.option("--list", "list_only", is_flag=True, help="List the algorithms and their parameters, then exit.")
 @input_options
-def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap, output, out_format, jobs, list_only,
-            read_options):
+def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap, output, out_format, jobs, imus,
+            list_only, read_options):
     """Fuse recordings into orientation (time,qw,qx,qy,qz,roll,pitch,yaw).
 
     \b
@@ -52,6 +55,7 @@ def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap,
       imutool fuse run.mcap -c cal.yaml -a madgwick -p beta=0.05 -o ori.csv
       imutool fuse run.mcap --frame enu -o ori.mcap     /imu/data + /tf for Foxglove
       imutool fuse a.mcap b.mcap c.csv -o out/          in parallel, out/a.csv, out/b.csv, out/c.csv
+      imutool fuse rig.mcap --imus all -c rig.yaml      several IMUs as one virtual IMU
       imutool fuse --list                               algorithms, parameters, defaults
     """
     from imutool.errors import ImutoolError
@@ -71,7 +75,12 @@ def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap,
     resolved = algo.resolve(given)
     options = {"algorithm": algo.name, "frame": frame, "mag": use_mag, "restart_gap": restart_gap,
                "params": {key: resolved[key] for key in given}}
-    if calibration:
+    if imus:
+        options["imus"] = None if imus.strip() == "all" else [name.strip() for name in imus.split(",")]
+    if calibration and imus:
+        from imutool.multi import load_rig_calibration
+        load_rig_calibration(calibration)   # validate once, before any work
+    elif calibration:
         from imutool.calibration.model import load_calibration
         load_calibration(calibration)  # validate once, before any work
     if "-" in inputs and len(inputs) > 1:
@@ -157,10 +166,15 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     stage = stage or (lambda *a, **k: None)
     try:
         stage("reading", os.path.isfile(source) and os.path.getsize(source) > LONG_FILE_BYTES)
-        recording = formats.load(source, read_options)
+        notes = []
+        if "imus" in options:
+            recording, notes = _virtual(source, read_options, options["imus"], calibration)
+            calibration = None          # each sensor's own is applied
+        else:
+            recording = formats.load(source, read_options)
         stage("fusing and writing", len(recording) >= LONG_SAMPLES)
         try:
-            own = {key: value for key, value in options.items() if key != "params"}
+            own = {key: value for key, value in options.items() if key not in ("params", "imus")}
             run = start(recording, calibration=calibration, **own, **options["params"])
         except ImutoolError as exc:
             raise ImutoolError(f"{source}: {exc}") from None
@@ -171,7 +185,6 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     finally:
         if hasattr(stage, "done"):
             stage.done()
-    notes = []
     if not ori.meta["mag"] and options["mag"] is not False:
         notes.append("no magnetometer in the recording: 6D fusion (heading is relative)")
     if ori.meta["restarts"]:
@@ -182,6 +195,39 @@ def _fuse_one(source, dest, out_format, calibration, read_options, options, stag
     if ori.meta["unknown"]:
         notes.append(f"{ori.meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")
     return notes
+
+
+def _virtual(source, read_options, names, calibration):
+    """The virtual IMU of the input's sensors ``names`` (None: all) and notes: extrinsics, drops."""
+    import numpy as np
+
+    from imutool.errors import ImutoolError
+    from imutool.multi import virtual_imu
+    from imutool.rig import load_rig
+
+    try:
+        recording = virtual_imu(load_rig(source, read_options), calibration, names)
+    except ImutoolError as exc:
+        raise ImutoolError(f"{source}: {exc}") from None
+    info = recording.meta["virtual_imu"]
+    notes = [f"virtual IMU of {len(info['sensors'])} sensors in the frame of {info['reference']}"]
+    for name, sensor in info["sensors"].items():
+        if sensor["source"] == "reference":
+            continue
+        angle = np.degrees(np.arccos(np.clip((np.trace(sensor["rotation"]) - 1) / 2, -1, 1)))
+        sigma = f" ± {sensor['rotation_sigma_deg']:.2g}°" if "rotation_sigma_deg" in sensor else ""
+        notes.append(f"{name}: turned {angle:.3f}°{sigma}, time offset {sensor['time_offset'] * 1e3:+.3f} ms "
+                     f"({sensor['source']}), weight {sensor['gyro_weight']:.2f}" +
+                     (f"; {sensor['note']}" if "note" in sensor else ""))
+    for name, sensor in info["sensors"].items():
+        if sensor["dropped"]:
+            spans = ", ".join(f"{a:.2f}–{b:.2f}" for a, b in sensor["dropped"][:5])
+            more = " …" if len(sensor["dropped"]) > 5 else ""
+            notes.append(f"{name} dropped (disagrees with the others) at t = {spans}{more} s")
+        if sensor["disagrees"]:
+            spans = ", ".join(f"{a:.2f}–{b:.2f}" for a, b in sensor["disagrees"][:5])
+            notes.append(f"{name} and the other sensor disagree at t = {spans} s (two sensors: no vote)")
+    return recording, notes
 
 
 def _followed(counts, source, stage, total):

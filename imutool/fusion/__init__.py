@@ -42,6 +42,8 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
     filter; the restart times are in ``meta["restarts"]``.
     NaN samples: NaN gyro holds the orientation, NaN acc/mag skips that correction; rows before the first
     usable accelerometer sample are NaN (``meta["unknown"]`` counts them).
+    A :class:`~imutool.rig.Rig` (several IMUs) is fused as its virtual IMU (:func:`imutool.multi.virtual_imu`,
+    ``calibration`` its rig calibration), in the reference sensor's frame; ``meta["virtual_imu"]`` tells how.
     """
     run = start(recording, algorithm, frame, calibration, mag, restart_gap, **params)
     for _ in run:
@@ -61,6 +63,11 @@ def start(recording: Recording, algorithm: str | None = None, frame: str = "ned"
         raise ImutoolError(f"restart_gap must be positive seconds, got {restart_gap!r}")
     if len(recording) == 0:
         raise ImutoolError("recording has no IMU samples")
+    from imutool.rig import Rig
+    if isinstance(recording, Rig):
+        from imutool.multi import load_rig_calibration, virtual_imu
+        recording = virtual_imu(recording, load_rig_calibration(calibration) if calibration is not None else None)
+        calibration = None          # each sensor's own was applied
     if calibration is not None:
         if isinstance(calibration, (str, os.PathLike)):
             from imutool.calibration.model import load_calibration
@@ -70,7 +77,10 @@ def start(recording: Recording, algorithm: str | None = None, frame: str = "ned"
         if noise is not None and algo.from_noise is not None:   # measured noise; explicit parameters win
             values = algo.resolve({**algo.from_noise(noise), **params})
     _check_sensors(recording, algo)
-    return Run(_choose_mag(recording, algo, mag), algo, values, frame, restart_gap)
+    run = Run(_choose_mag(recording, algo, mag), algo, values, frame, restart_gap)
+    if "virtual_imu" in recording.meta:     # how several IMUs became this one: kept with the output
+        run.orientation.meta["virtual_imu"] = recording.meta["virtual_imu"]
+    return run
 
 
 #: a mean |a| below this cannot include gravity (9.8 m/s²), m/s²

@@ -1,0 +1,101 @@
+"""Extrinsics between two IMUs on one body from their data: time offset and relative rotation.
+
+Conventions: a sample that the other sensor stamped t was taken at reference time t + offset; its
+vectors turn into the reference frame as v_ref = R · v_other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: longest time offset searched, s
+MAX_OFFSET = 0.25
+
+
+def rate_norm(recording) -> np.ndarray:
+    """(N,) |ω| rad/s: independent of the sensor's orientation on the body."""
+    return np.sqrt(np.einsum("ij,ij->i", recording.gyr, recording.gyr))
+
+
+def time_offset(pairs, max_offset: float = MAX_OFFSET) -> tuple[float, list]:
+    """(offset s, peak correlation of each pair) of the other sensor against the reference, from
+    ``pairs`` [(reference, other) Recordings of the same stretches of time, …]: the cross-correlation of
+    |ω| on the reference's median time step, summed over the pairs whose own peak is above
+    ``MIN_PEAK``; its peak refined to a fraction of a step by a parabola through the three correlations
+    around it. A pair's correlation is normalised (1: identical shapes)."""
+    steps = [np.median(np.diff(ref.time)) for ref, _ in pairs if len(ref) > 1]
+    if not steps:
+        return 0.0, [0.0] * len(pairs)
+    step = float(np.median(steps))
+    curves = [_correlation(ref, other, step, int(max_offset / step)) for ref, other in pairs]
+    peaks = [float(curve.max()) if curve is not None else 0.0 for curve, _, _ in curves]
+    good = [k for k, peak in enumerate(peaks) if peak >= MIN_PEAK]
+    if not good:
+        return 0.0, peaks
+    total = sum(curves[k][1] for k in good)
+    lags = curves[good[0]][2]
+    k = int(np.argmax(total))
+    shift = 0.0
+    if 0 < k < len(total) - 1:
+        left, mid, right = total[k - 1], total[k], total[k + 1]
+        curve = left - 2 * mid + right
+        if curve < 0:
+            shift = 0.5 * (left - right) / curve
+    return float((lags[k] + shift) * step), peaks
+
+
+#: a pair whose |ω| correlation peaks below this does not count (a failing or still sensor)
+MIN_PEAK = 0.8
+
+
+def _correlation(reference, other, step: float, most: int):
+    """(normalised correlation, unnormalised correlation, lags) at lags of up to ``most`` steps of
+    ``step`` s (None, …: too short or no motion); corr[k] = Σ a(t + lags[k]·step) b(t)."""
+    from scipy.signal import correlate
+
+    if len(reference) < 8 or len(other) < 8:
+        return None, None, None
+    start, stop = max(reference.time[0], other.time[0]), min(reference.time[-1], other.time[-1])
+    grid = np.arange(start, stop, step)
+    a = _interp(grid, reference.time, rate_norm(reference))
+    b = _interp(grid, other.time, rate_norm(other))
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 8:
+        return None, None, None
+    a, b = np.where(ok, a - a[ok].mean(), 0.0), np.where(ok, b - b[ok].mean(), 0.0)
+    scale = np.sqrt((a * a).sum() * (b * b).sum())
+    if scale == 0 or len(grid) <= most:
+        return None, None, None
+    corr = correlate(a, b, mode="full", method="fft")[len(b) - 1 - most:len(b) + most]
+    return corr / scale, corr, np.arange(-most, most + 1)
+
+
+def relative_rotation(reference_gyr: np.ndarray, other_gyr: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """(R 3×3, 1-σ angle °, fraction of the reference's variance explained) minimising Σ |ω_ref − R ω_other|² over rows without NaN (Wahba's problem,
+    solved by the SVD of Kabsch/Markley). Each sensor's mean is removed first (constant biases).
+
+    The uncertainty is the Cramér–Rao bound for isotropic residual noise σ²: the small-angle covariance
+    P = σ² (Σ |v|² I − v vᵀ)⁻¹, v = R ω_other centred; reported as √(largest eigenvalue of P). It holds
+    only when the motion, not the noise, makes up the vectors: the explained fraction 1 − Σ|a − R b|²/Σ|a|²
+    (near 1 for real rotation, ≤ 0 for a still rig) says whether it does."""
+    ok = np.isfinite(reference_gyr).all(axis=1) & np.isfinite(other_gyr).all(axis=1)
+    a, b = reference_gyr[ok], other_gyr[ok]
+    if len(a) < 3:
+        return np.eye(3), float("inf"), 0.0
+    a, b = a - a.mean(axis=0), b - b.mean(axis=0)
+    u, _, vt = np.linalg.svd(a.T @ b)
+    rotation = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    turned = b @ rotation.T
+    residual = float(((a - turned) ** 2).sum())
+    explained = 1.0 - residual / max(float((a * a).sum()), 1e-300)
+    information = (turned * turned).sum() * np.eye(3) - turned.T @ turned
+    eigen = np.linalg.eigvalsh(information)
+    if eigen.min() <= 0:
+        return rotation, float("inf"), explained
+    sigma2 = residual / (3 * max(len(a) - 3, 1))
+    return rotation, float(np.degrees(np.sqrt(sigma2 / eigen.min()))), explained
+
+
+def _interp(x, xp, fp) -> np.ndarray:
+    """Linear interpolation, NaN outside [xp[0], xp[-1]]."""
+    return np.interp(x, xp, fp, left=np.nan, right=np.nan)

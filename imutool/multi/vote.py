@@ -1,0 +1,142 @@
+"""Noise of each sensor from the others, the χ² vote that drops a sensor while it disagrees, the average.
+
+Every function takes a stack (S, N, 3) of S sensors' vectors on one time base and in one frame (NaN: the
+sensor has no sample there).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: samples averaged before the noise is read (its white-noise part, as an Allan variance at τ = this × Δt:
+#: interpolation to the common time base smooths single samples but not such means)
+NOISE_BLOCK = 10
+#: false-alarm probability of the χ² gate per window and sensor
+GATE_PROBABILITY = 1e-9
+_MAD = 1.482602218505602       # σ of a normal distribution per median absolute deviation
+
+
+def noise_variances(stack: np.ndarray) -> np.ndarray:
+    """(S,) white-noise variance per sample and axis of each sensor, from every pair's difference
+    x_i − x_j (the motion cancels): the robust variance of the first differences of its NOISE_BLOCK-sample
+    means is 2 (σ_i² + σ_j²) / NOISE_BLOCK. Solved by least squares over the pairs (S ≥ 3); two sensors
+    share their sum equally; one gets 1 (its weight does not matter)."""
+    count = stack.shape[0]
+    if count == 1:
+        return np.ones(1)
+    rows, sums = [], []
+    for i in range(count):
+        for j in range(i):
+            blocks = _block_means(stack[i] - stack[j], NOISE_BLOCK)
+            steps = np.diff(blocks, axis=0)
+            steps = steps[np.isfinite(steps).all(axis=1)]
+            if len(steps) < 8:
+                continue
+            spread = _MAD * np.median(np.abs(steps - np.median(steps, axis=0)), axis=0)
+            sums.append(float(np.mean(spread ** 2)) * NOISE_BLOCK / 2)
+            row = np.zeros(count)
+            row[[i, j]] = 1
+            rows.append(row)
+    if not rows:
+        return np.ones(count)
+    if count == 2:
+        return np.full(2, sums[0] / 2)
+    solution = np.linalg.lstsq(np.array(rows), np.array(sums), rcond=None)[0]
+    return np.maximum(solution, 1e-3 * max(sums))
+
+
+def _block_means(values: np.ndarray, size: int) -> np.ndarray:
+    n = len(values) // size * size
+    return values[:n].reshape(-1, size, values.shape[1]).mean(axis=1)
+
+
+def disagreement(stacks: list, window: int, blocks_per_s: float, threshold: float, floors) -> np.ndarray:
+    """(S, S, B) χ² per degree of freedom of every pair's difference x_i − x_j on blocks of ``window``
+    samples (symmetric; 0 on the diagonal), summed over the axes of every stack (gyroscope and
+    accelerometer).
+
+    Each block's mean difference is compared with the pair's offset (a bias difference is no fault): the
+    median of the first :data:`SETTLE` s of blocks, then followed slowly (time constant :data:`TRACK` s, for
+    drifting biases) while the pair agrees (χ² ≤ ``threshold``) and held while it does not. The block noise
+    is read robustly from the first differences of the block means (their lower quartile: faults of up to
+    three quarters of the recording leave it alone), at least ``floors`` (one per stack, in its unit: the
+    resolution below which a difference means nothing)."""
+    count = stacks[0].shape[0]
+    floor = np.concatenate([np.full(stack.shape[2], value) for stack, value in zip(stacks, floors)])
+    means = np.concatenate([_block_means(stack.transpose(1, 0, 2).reshape(stack.shape[1], -1), window)
+                            .reshape(-1, count, stack.shape[2]) for stack in stacks], axis=2)
+    stat = np.zeros((count, count, len(means)))
+    for i in range(count):
+        for j in range(i):
+            stat[i, j] = stat[j, i] = _tracked_chi2(means[:, i] - means[:, j], blocks_per_s, threshold, floor)
+    return stat
+
+
+#: s of blocks whose median starts a pair's offset; time constant (s) it then follows the pair with
+SETTLE, TRACK = 5.0, 10.0
+_Q25 = 0.31863936396437514     # lower quartile of |x| for a standard normal x
+
+
+def _tracked_chi2(d: np.ndarray, blocks_per_s: float, threshold: float, floor: np.ndarray) -> np.ndarray:
+    """(B,) χ²/dof of block mean differences ``d`` (B, dof) against the slowly tracked offset."""
+    out = np.zeros(len(d))
+    ok = np.flatnonzero(np.isfinite(d).all(axis=1))
+    if len(ok) < 5:
+        return out
+    sigma = np.quantile(np.abs(np.diff(d[ok], axis=0)), 0.25, axis=0) / _Q25 / np.sqrt(2)
+    sigma = np.maximum(sigma, floor)
+    offset = np.median(d[ok[:max(1, int(SETTLE * blocks_per_s))]], axis=0)
+    alpha = min(1.0, 1.0 / (TRACK * blocks_per_s))
+    for b in ok:
+        z = (d[b] - offset) / sigma
+        out[b] = float(z @ z) / len(z)
+        if out[b] <= threshold:
+            offset += alpha * (d[b] - offset)
+    return out
+
+
+def gate(dof: int, probability: float = GATE_PROBABILITY) -> float:
+    """χ²/dof threshold of one block's ``dof`` residuals: its χ² quantile, at least 3 (the residual grows a
+    little where the motion is hard: interpolation, small misalignments)."""
+    from scipy.stats import chi2
+    return max(float(chi2.isf(probability, dof)) / dof, 3.0)
+
+
+def dropped(stat: np.ndarray, threshold: float) -> np.ndarray:
+    """(S, B) bool: the blocks where a sensor disagrees with more than half of the others (a majority
+    outvotes it), in runs of two blocks or more; none with fewer than three sensors."""
+    count = stat.shape[0]
+    if count < 3:
+        return np.zeros((count, stat.shape[2]), bool)
+    outvoted = (stat > threshold).sum(axis=1) > (count - 1) / 2
+    outvoted &= ~outvoted.all(axis=0)      # all against all: no majority, nobody is dropped
+    # two blocks in a row at least: a single block over the gate is a hard moment of the motion (an
+    # impact that a residual timing error turns into a difference), not yet a fault
+    before = np.pad(outvoted, ((0, 0), (1, 0)))[:, :-1]
+    after = np.pad(outvoted, ((0, 0), (0, 1)))[:, 1:]
+    return outvoted & (before | after)
+
+
+def per_sample(blocks: np.ndarray, window: int, n: int) -> np.ndarray:
+    """(…, n) block values repeated for each of their ``window`` samples (the last, partial block too)."""
+    out = np.repeat(blocks, window, axis=-1)[..., :n]
+    if out.shape[-1] < n:
+        tail = out[..., -1:] if out.shape[-1] else np.zeros(blocks.shape[:-1] + (1,), blocks.dtype)
+        out = np.concatenate([out, np.repeat(tail, n - out.shape[-1], axis=-1)], axis=-1)
+    return out
+
+
+def intervals(time: np.ndarray, mask: np.ndarray) -> list:
+    """[[start, end], …] s of the runs of True in ``mask`` (end: the last sample's time)."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [[float(time[a]), float(time[b])] for a, b in zip(starts, ends)]
+
+
+def weighted_mean(stack: np.ndarray, variances: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """(N, 3) Σ w_i x_i / Σ w_i, w_i = 1/σ_i², over the sensors kept with a sample (NaN: none)."""
+    weights = (1.0 / variances)[:, None] * (keep & np.isfinite(stack).all(axis=2))
+    values = np.where(weights[:, :, None] > 0, stack, 0.0)
+    total = weights.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total[:, None] > 0, (weights[:, :, None] * values).sum(axis=0) / total[:, None], np.nan)

@@ -1,0 +1,180 @@
+"""The virtual IMU: alignment, noise-weighted averaging and fault voting, judged against the simulator's truth
+(extrinsics, time offsets, true rates, orientation), allantools' Allan deviation and the real imutool command."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import imutool
+from imutool import metrics
+from imutool.errors import ImutoolError
+from imutool.multi import align, load_rig_calibration, virtual_imu
+from imutool.recording import Recording
+from imutool.simulate import SensorErrors
+from imutool.simulate.rig import simulate_rig
+
+DATAFLASH = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "dataflash" / "pymavlink_test.BIN"
+
+
+@pytest.fixture(scope="module")
+def four():
+    return simulate_rig("figure8", imus=4, seed=1, duration=60, mag_rate=0)
+
+
+@pytest.fixture(scope="module")
+def truth_yaml(four, tmp_path_factory):
+    path = tmp_path_factory.mktemp("cal") / "rig.yaml"
+    path.write_text(four.truth_yaml())
+    return path
+
+
+def _sensors(recording):
+    return list(recording.meta["virtual_imu"]["sensors"].values())
+
+
+def test_extrinsics_from_the_data_match_the_truth(four):
+    sensors = _sensors(virtual_imu(four.rig))
+    for i, sensor in enumerate(sensors):
+        error = Rotation.from_matrix(np.array(sensor["rotation"]).T @ four.rotations[i]).magnitude()
+        assert np.degrees(error) <= 0.1
+        assert abs(sensor["time_offset"] - four.offsets[i]) <= 0.2 / 100
+    assert sensors[1]["source"] == "data" and 0 < sensors[1]["rotation_sigma_deg"] < 0.1
+
+
+def test_time_offset_of_a_known_shift():
+    # an independent signal: |ω| of a chirp, the other sensor sampling 3.7 ms late (0.37 periods)
+    time = np.arange(3000) / 100.0
+
+    def rec(t):
+        gyr = np.stack([np.sin(0.5 * t * (1 + 0.05 * t)), np.cos(0.3 * t), 0.2 * np.sin(1.7 * t)], axis=1)
+        return gyr
+
+    reference = Recording(time, np.zeros((3000, 3)), rec(time))
+    late = Recording(time, np.zeros((3000, 3)), rec(time + 0.0037))
+    offset, peaks = align.time_offset([(reference, late)])
+    assert abs(offset - 0.0037) < 0.0002 and peaks[0] > 0.99
+
+
+def test_ideal_sensors_average_to_the_true_rate(tmp_path):
+    sim = simulate_rig("random", imus=3, seed=3, duration=20, mag_rate=0, errors=SensorErrors.ideal())
+    virtual = virtual_imu(sim.rig)
+    inside = slice(5, -5)
+    assert np.abs(virtual.gyr[inside] - sim.gyr_true[0][inside]).max() < 2e-3   # interpolation only
+    assert np.abs(virtual.acc[inside] - sim.acc_true[0][inside]).max() < 2e-2
+
+
+def test_white_noise_density_of_four_is_about_half_of_one(four, truth_yaml):
+    import allantools
+    virtual = virtual_imu(four.rig, truth_yaml)
+    single = four.calibrations[0].apply(four.rig["imu0"])
+
+    def density(values, truth):
+        error = (values - truth)[10:-10, 0]
+        taus, adev, _, _ = allantools.oadev(error, rate=100.0, data_type="freq", taus=[1.0])[:4]
+        return adev[0] * np.sqrt(taus[0])          # σ(τ) = N / √τ
+
+    for kind in ("gyr", "acc"):
+        truth = getattr(four, f"{kind}_true")[0]
+        ratio = density(getattr(virtual, kind), truth) / density(getattr(single, kind), truth)
+        assert ratio <= 0.55, kind
+
+
+@pytest.mark.parametrize("fault", ["2:stuck@30", "2:clipped@30"])
+def test_a_failing_imu_among_three_is_dropped_soon_and_the_orientation_holds(fault, tmp_path):
+    clean = simulate_rig("figure8", imus=3, seed=2, duration=60, mag_rate=0)
+    sim = simulate_rig("figure8", imus=3, seed=2, duration=60, mag_rate=0, faults=[fault])
+    path = tmp_path / "rig.yaml"
+    path.write_text(sim.truth_yaml())
+    fused_clean, fused = imutool.fuse(clean.rig, calibration=path), imutool.fuse(sim.rig, calibration=path)
+    dropped = fused.meta["virtual_imu"]["sensors"]["imu2"]["dropped"]
+    assert dropped and 30 - 0.1 <= dropped[0][0] <= 30.5
+    assert sum(b - a for a, b in dropped) > 25                       # while it disagrees: to the end
+    for name in ("imu0", "imu1"):
+        assert not fused.meta["virtual_imu"]["sensors"][name]["dropped"]
+    error = metrics.rmse_deg(fused.quat, sim.truth.quat)["inclination"]
+    error_clean = metrics.rmse_deg(fused_clean.quat, clean.truth.quat)["inclination"]
+    assert error <= 1.1 * error_clean
+    single = imutool.fuse(sim.rig["imu2"], calibration=sim.calibrations[2])
+    assert metrics.rmse_deg(single.quat, sim.sensor_truth(2).quat)["inclination"] > error
+
+
+def test_fault_free_sensors_are_never_dropped(four):
+    assert not any(sensor["dropped"] for sensor in _sensors(virtual_imu(four.rig)))
+
+
+def test_two_sensors_report_disagreement_but_drop_nothing():
+    sim = simulate_rig("figure8", imus=2, seed=2, duration=30, mag_rate=0, faults=["1:stuck@20"])
+    sensors = _sensors(virtual_imu(sim.rig))
+    assert not sensors[0]["dropped"] and not sensors[1]["dropped"]
+    assert sensors[1]["disagrees"] and 19.9 <= sensors[1]["disagrees"][0][0] <= 20.5
+
+
+def test_extrinsics_from_the_yaml_are_used(four, truth_yaml):
+    sensors = _sensors(virtual_imu(four.rig, truth_yaml))
+    assert sensors[2]["source"] == "calibration"
+    assert np.allclose(sensors[2]["rotation"], four.rotations[2]) and sensors[2]["time_offset"] == four.offsets[2]
+
+
+def test_noise_section_sets_the_weights(four, tmp_path):
+    import yaml
+    doc = four.truth_calibration()
+    noise = {"gyroscope": {"noise_density": [1e-3] * 3, "random_walk": [0] * 3, "bias_instability": [0] * 3},
+             "sample_rate": 100.0}
+    doc["sensors"]["imu3"]["noise"] = noise          # imu3 said to be far noisier than it is
+    path = tmp_path / "noisy.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    weights = [sensor["gyro_weight"] for sensor in _sensors(virtual_imu(four.rig, path))]
+    assert weights[3] < 0.05 and abs(weights[0] - weights[1]) < 0.1
+
+
+def test_select_names_the_reference(four):
+    virtual = virtual_imu(four.rig, names=["imu2", "imu0"])
+    assert virtual.meta["virtual_imu"]["reference"] == "imu2" and list(virtual.meta["virtual_imu"]["sensors"]) == [
+        "imu2", "imu0"]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("extrinsics: {imu1: {rotation: [[1, 0], [0, 1]]}}\n", "not a 3×3 rotation"),
+    ("extrinsics: {imu1: {quaternion: [1, 0, 0], time_offset: 0}}\n", "quaternion"),
+    ("extrinsics: {imu1: 5}\n", "expected a mapping"),
+    ("format: imutool-calibration\nversion: 1\nsensors: {imu1: {gyroscope: {offset: [1, 2]}}}\n", "sensors.imu1"),
+])
+def test_bad_rig_yaml_is_a_clear_error(tmp_path, text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ImutoolError, match=message):
+        load_rig_calibration(path)
+
+
+def test_cli_fuse_imus_all_reports_drops_and_writes_meta(tmp_path, imutool):
+    rig, cal, out = tmp_path / "rig.mcap", tmp_path / "rig.yaml", tmp_path / "ori.mcap"
+    imutool("simulate", "figure8", "--duration", "20", "--imus", "3", "--imu-fault", "1:stuck@12", "--seed", "2",
+            "-o", rig, "--truth-calibration", cal, check=True)
+    proc = imutool("fuse", rig, "--imus", "all", "-c", cal, "-o", out, check=True)
+    assert "virtual IMU of 3 sensors" in proc.stderr and "imu1 dropped" in proc.stderr
+    from mcap.reader import make_reader
+    with open(out, "rb") as stream:
+        meta = [m for m in make_reader(stream).iter_metadata() if m.name == "imutool"][0].metadata
+    assert json.loads(meta["virtual_imu"])["sensors"]["imu1"]["dropped"][0][0] == pytest.approx(12, abs=0.5)
+
+
+def test_cli_fuse_imus_errors(tmp_path, imutool):
+    rig = tmp_path / "rig.mcap"
+    imutool("simulate", "static", "--duration", "3", "--imus", "2", "-o", rig, check=True)
+    proc = imutool("fuse", rig, "--imus", "imu0,imu7", "-o", tmp_path / "o.csv")
+    assert proc.returncode == 1 and "no sensor 'imu7'" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "o.csv").exists()
+    proc = imutool("fuse", rig, "-o", tmp_path / "o.csv")        # without --imus: one topic must be chosen
+    assert proc.returncode == 1 and "several IMU topics" in proc.stderr
+
+
+@pytest.mark.skipif(not DATAFLASH.exists(), reason="../shared/realdata not present")
+def test_dataflash_imu_and_imu2_fuse_with_imus_all(tmp_path, imutool):
+    out = tmp_path / "ori.csv"
+    proc = imutool("fuse", DATAFLASH, "--imus", "all", "-o", out, check=True)
+    assert "virtual IMU of 2 sensors in the frame of IMU" in proc.stderr
+    rows = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert len(rows) == 45 and np.all(np.isfinite(rows[:, 1:5]))
