@@ -37,6 +37,8 @@ FAULT_WINDOW = 0.1
 MAX_ROTATION_SIGMA = 1.0
 #: … or explains less than this fraction of the reference's rate variance
 MIN_EXPLAINED = 0.9
+#: |ω| correlation and explained fraction of the rotation above which the whole overlap's estimate stands
+WELL_ALIGNED = (0.95, 0.99)
 #: s of data per segment the extrinsics are estimated on
 SEGMENT = 5.0
 
@@ -171,13 +173,18 @@ def virtual_imu(rig, calibration=None, names=None):
 def _extrinsics(reference, recording, given, is_reference) -> tuple[np.ndarray, float, dict]:
     """(rotation sensor → reference, time offset s, how they were found) of one sensor.
 
-    Estimated on segments of :data:`SEGMENT` s: the time offset is the median over the segments whose
+    Estimated on the whole overlap; when that does not fit well (:data:`WELL_ALIGNED`), on segments of
+    :data:`SEGMENT` s: the time offset is the median over the segments whose
     |ω| correlate well, the rotation is solved on those of them that it explains well, so that a sensor
     failing for part of the recording is aligned on the rest."""
     if is_reference:
         return np.eye(3), 0.0, {"source": "reference"}
     if given is not None:
         return given[0], given[1], {"source": "calibration"}
+    offset, rotation, sigma, explained, peak = _estimate(reference, recording)
+    if peak >= WELL_ALIGNED[0] and explained >= WELL_ALIGNED[1] and sigma <= MAX_ROTATION_SIGMA:
+        return rotation, offset, {"source": "data", "correlation": peak, "rotation_sigma_deg": sigma,
+                                  "rotation_explained": explained}    # the usual case: one pass
     start, stop = max(reference.time[0], recording.time[0]), min(reference.time[-1], recording.time[-1])
     count = max(1, int((stop - start) // SEGMENT))
     edges = np.linspace(start, stop, count + 1)
@@ -203,6 +210,14 @@ def _extrinsics(reference, recording, given, is_reference) -> tuple[np.ndarray, 
             f"the motion does not show the rotation (σ {sigma:.2g}°, explains {max(explained, 0):.0%}): " \
             f"identity assumed; give extrinsics"
     return rotation, offset, how
+
+
+def _estimate(reference, recording):
+    """(offset, rotation, σ °, explained fraction, |ω| correlation) on the whole overlap."""
+    offset, peaks = align.time_offset([(reference, recording)])
+    rotation, sigma, explained = align.relative_rotation(
+        reference.gyr, _on(reference.time, recording.time + offset, recording.gyr))
+    return offset, rotation, sigma, explained, peaks[0]
 
 
 def _on(time, at, values) -> np.ndarray:

@@ -65,10 +65,13 @@ def disagreement(stacks: list, window: int, blocks_per_s: float, threshold: floa
     floor = np.concatenate([np.full(stack.shape[2], value) for stack, value in zip(stacks, floors)])
     means = np.concatenate([_block_means(stack.transpose(1, 0, 2).reshape(stack.shape[1], -1), window)
                             .reshape(-1, count, stack.shape[2]) for stack in stacks], axis=2)
+    pairs = [(i, j) for i in range(count) for j in range(i)]
     stat = np.zeros((count, count, len(means)))
-    for i in range(count):
-        for j in range(i):
-            stat[i, j] = stat[j, i] = _tracked_chi2(means[:, i] - means[:, j], blocks_per_s, threshold, floor)
+    if pairs:
+        tracked = _tracked_chi2(np.stack([means[:, i] - means[:, j] for i, j in pairs]), blocks_per_s, threshold,
+                                floor)
+        for (i, j), row in zip(pairs, tracked):
+            stat[i, j] = stat[j, i] = row
     return stat
 
 
@@ -78,20 +81,38 @@ _Q25 = 0.31863936396437514     # lower quartile of |x| for a standard normal x
 
 
 def _tracked_chi2(d: np.ndarray, blocks_per_s: float, threshold: float, floor: np.ndarray) -> np.ndarray:
-    """(B,) χ²/dof of block mean differences ``d`` (B, dof) against the slowly tracked offset."""
-    out = np.zeros(len(d))
-    ok = np.flatnonzero(np.isfinite(d).all(axis=1))
-    if len(ok) < 5:
-        return out
-    sigma = np.quantile(np.abs(np.diff(d[ok], axis=0)), 0.25, axis=0) / _Q25 / np.sqrt(2)
+    """(P, B) χ²/dof of the block mean differences ``d`` (P pairs, B blocks, dof) against each pair's
+    slowly tracked offset."""
+    pairs, count = d.shape[:2]
+    out = np.zeros((pairs, count))
+    ok = np.isfinite(d).all(axis=2)
+    sigma = np.empty((pairs, d.shape[2]))
+    offset = np.zeros((pairs, d.shape[2]))
+    settle = max(1, int(SETTLE * blocks_per_s))
+    for p in range(pairs):
+        rows = d[p][ok[p]]
+        if len(rows) < 5:
+            ok[p] = False
+            sigma[p] = np.inf
+            continue
+        sigma[p] = np.quantile(np.abs(np.diff(rows, axis=0)), 0.25, axis=0) / _Q25 / np.sqrt(2)
+        offset[p] = np.median(rows[:settle], axis=0)
     sigma = np.maximum(sigma, floor)
-    offset = np.median(d[ok[:max(1, int(SETTLE * blocks_per_s))]], axis=0)
-    alpha = min(1.0, 1.0 / (TRACK * blocks_per_s))
-    for b in ok:
-        z = (d[b] - offset) / sigma
-        out[b] = float(z @ z) / len(z)
-        if out[b] <= threshold:
-            offset += alpha * (d[b] - offset)
+    # causal, a second of blocks at a time: each is judged against the offset of the second before, which
+    # then moves towards the mean of the blocks that agreed (weight: their share of the time constant)
+    step = max(1, int(round(blocks_per_s)))
+    for b in range(0, count, step):
+        part = slice(b, b + step)
+        z = (d[:, part] - offset[:, None]) / sigma[:, None]
+        chi2 = np.where(ok[:, part], np.einsum("pbi,pbi->pb", z, z) / d.shape[2], 0.0)
+        out[:, part] = chi2
+        agree = ok[:, part] & (chi2 <= threshold)
+        used = agree.sum(axis=1)
+        moved = used > 0
+        if moved.any():
+            mean = np.einsum("pb,pbi->pi", agree, np.where(agree[:, :, None], d[:, part], 0.0))[moved]
+            share = np.minimum(1.0, used[moved] / (TRACK * blocks_per_s))[:, None]
+            offset[moved] += share * (mean / used[moved, None] - offset[moved])
     return out
 
 

@@ -1,0 +1,160 @@
+"""Several IMUs as one virtual IMU (issue 14): accuracy next to the best single IMU of the same run, and cost.
+
+    python benchmarks/bench_multi.py [--seeds 3] [--duration 60]
+
+All numbers are against the simulator's truth (``imutool.simulate.rig``), in-sample (nothing is tuned):
+
+1. 4 IMUs, per scenario: white-noise density of the virtual gyroscope and accelerometer over one IMU's
+   (Allan deviation at τ = 1 s of the error against the true rate, allantools), the largest extrinsic
+   rotation error (°) and time-offset error (sample periods) estimated from the data.
+2. Orientation error (RMS, °, the default algorithm, 6D, every IMU calibrated with its true calibration,
+   the constant initial heading removed) of the virtual IMU over the best single IMU; ``noisy``: the same
+   with 10× the default white noise (a phone-grade IMU), where noise rather than the algorithm's own
+   model error decides.
+3. A stuck or clipped IMU among 3: when it was dropped (s after the fault) and the orientation error over
+   the fault-free run's.
+4. Cost: reading the N-topic MCAP (load_rig) + the virtual IMU + one fusion, next to N single-topic reads
+   and one fusion of one IMU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from dataclasses import replace
+
+import numpy as np
+
+import imutool
+from imutool import metrics, rotations
+from imutool.multi import virtual_imu
+from imutool.simulate import SensorErrors
+from imutool.simulate.rig import simulate_rig
+
+SCENARIOS = ("static", "walk", "random", "figure8")
+
+
+def density(values, truth, rate) -> float:
+    import allantools
+    error = (values - truth)[10:-10].mean(axis=1) * np.sqrt(3)    # the axes' mean, scaled back to one axis
+    taus, adev = allantools.oadev(error, rate=rate, data_type="freq", taus=[1.0])[:2]
+    return float(adev[0] * np.sqrt(taus[0]))
+
+
+def heading_aligned_error(orientation, truth) -> float:
+    """RMS total error (°) after removing the mean heading difference of the first second (6D: heading is
+    relative)."""
+    e = rotations.multiply(orientation.quat, rotations.conjugate(truth.quat))
+    first = slice(0, 100)
+    h = float(np.median(2 * np.arctan2(e[first, 3], e[first, 0])))
+    turn = np.broadcast_to([np.cos(-h / 2), 0, 0, np.sin(-h / 2)], orientation.quat.shape)
+    return metrics.rmse_deg(rotations.multiply(turn, orientation.quat), truth.quat)["total"]
+
+
+def truth_file(sim, folder) -> str:
+    path = os.path.join(folder, "rig.yaml")
+    with open(path, "w") as stream:
+        stream.write(sim.truth_yaml())
+    return path
+
+
+def alignment_and_noise(scenario, seed, duration, folder) -> dict:
+    from scipy.spatial.transform import Rotation
+    sim = simulate_rig(scenario, imus=4, seed=seed, duration=duration, mag_rate=0)
+    estimated = virtual_imu(sim.rig).meta["virtual_imu"]["sensors"]
+    rotation = max(np.degrees(Rotation.from_matrix(np.array(s["rotation"]).T @ sim.rotations[i]).magnitude())
+                   for i, s in enumerate(estimated.values()))
+    offset = max(abs(s["time_offset"] - sim.offsets[i]) * 100 for i, s in enumerate(estimated.values()))
+    virtual = virtual_imu(sim.rig, truth_file(sim, folder))
+    single = sim.calibrations[0].apply(sim.rig["imu0"])
+    ratios = {kind: density(getattr(virtual, kind), getattr(sim, f"{kind}_true")[0], 100.0) /
+              density(getattr(single, kind), getattr(sim, f"{kind}_true")[0], 100.0) for kind in ("gyr", "acc")}
+    return {"rotation": rotation, "offset": offset, **ratios}
+
+
+def orientation_ratio(scenario, seed, duration, folder, errors=None) -> tuple[float, float]:
+    sim = simulate_rig(scenario, imus=4, seed=seed, duration=duration, mag_rate=0, errors=errors)
+    singles = [heading_aligned_error(imutool.fuse(sim.rig[name], calibration=sim.calibrations[i]),
+                                     sim.sensor_truth(i)) for i, name in enumerate(sim.rig)]
+    virtual = heading_aligned_error(imutool.fuse(sim.rig, calibration=truth_file(sim, folder)), sim.truth)
+    return virtual, min(singles), float(np.mean(singles))
+
+
+def fault(kind, seed, duration, folder) -> tuple[float, float]:
+    clean = simulate_rig("figure8", imus=3, seed=seed, duration=duration, mag_rate=0)
+    sim = simulate_rig("figure8", imus=3, seed=seed, duration=duration, mag_rate=0,
+                       faults=[f"2:{kind}@{duration / 2:g}"])
+    path = truth_file(sim, folder)
+    fused, fused_clean = imutool.fuse(sim.rig, calibration=path), imutool.fuse(clean.rig, calibration=path)
+    dropped = fused.meta["virtual_imu"]["sensors"]["imu2"]["dropped"]
+    delay = dropped[0][0] - duration / 2 if dropped else float("nan")
+    error = metrics.rmse_deg(fused.quat, sim.truth.quat)["total"]
+    return delay, error / metrics.rmse_deg(fused_clean.quat, clean.truth.quat)["total"]
+
+
+def cost(imus, duration, folder, repeat=3) -> tuple[float, float]:
+    from imutool.formats import mcap
+    from imutool.rig import load_rig
+    sim = simulate_rig("figure8", imus=imus, seed=1, duration=duration, mag_rate=0)
+    path = os.path.join(folder, "cost.mcap")
+    mcap.write_rig(sim.rig.sensors, path)
+
+    def ours():
+        imutool.fuse(load_rig(path))
+
+    def singles():
+        for name in sim.rig:
+            imutool.load(path, imu_topic=f"/{name}/data_raw")
+        imutool.fuse(sim.rig["imu0"])
+
+    return best(ours, repeat), best(singles, repeat)
+
+
+def best(call, repeat):
+    runs = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        call()
+        runs.append(time.perf_counter() - start)
+    return min(runs)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=60.0)
+    args = parser.parse_args()
+    seeds = range(1, args.seeds + 1)
+    noisy = replace(SensorErrors(), gyro_noise_density=10 * SensorErrors().gyro_noise_density,
+                    acc_noise_density=10 * SensorErrors().acc_noise_density)
+    with tempfile.TemporaryDirectory() as folder:
+        print(f"4 IMUs, {args.duration:g} s at 100 Hz, seeds {list(seeds)} (mean; max for the alignment errors)")
+        print(f"{'scenario':10} {'gyro N ratio':>12} {'acc N ratio':>12} {'rot err °':>10} {'offset err':>10}"
+              f" {'ori virtual':>12} {'ori best 1':>11} {'ratio':>6} {'mean 1':>7} {'ratio':>6}")
+        for scenario in SCENARIOS:
+            rows = [alignment_and_noise(scenario, seed, args.duration, folder) for seed in seeds]
+            ori = np.array([orientation_ratio(scenario, seed, args.duration, folder) for seed in seeds])
+            print(f"{scenario:10} {np.mean([r['gyr'] for r in rows]):12.3f} {np.mean([r['acc'] for r in rows]):12.3f}"
+                  f" {max(r['rotation'] for r in rows):10.4f} {max(r['offset'] for r in rows):10.3f}"
+                  f" {ori[:, 0].mean():12.3f} {ori[:, 1].mean():11.3f} {np.mean(ori[:, 0] / ori[:, 1]):6.2f}"
+                  f" {ori[:, 2].mean():7.3f} {np.mean(ori[:, 0] / ori[:, 2]):6.2f}")
+        for scenario in ("static", "figure8"):
+            ori = np.array([orientation_ratio(scenario, seed, args.duration, folder, noisy) for seed in seeds])
+            print(f"{scenario + ' noisy':23} {'':>12} {'':>10} {'':>10} {ori[:, 0].mean():12.3f} "
+                  f"{ori[:, 1].mean():11.3f} {np.mean(ori[:, 0] / ori[:, 1]):6.2f} {ori[:, 2].mean():7.3f} "
+                  f"{np.mean(ori[:, 0] / ori[:, 2]):6.2f}")
+        print("\nOne IMU of 3 fails at half time (figure8): dropped after (s), orientation error / fault-free run")
+        for kind in ("stuck", "stuck-z", "clipped", "biased", "vibration"):
+            found = np.array([fault(kind, seed, args.duration, folder) for seed in seeds])
+            print(f"  {kind:10} dropped after {np.nanmax(found[:, 0]):+.2f} s (worst)   error ratio "
+                  f"{found[:, 1].max():.3f} (worst)")
+        print("\nCost (best of 3): load_rig + virtual IMU + one fusion vs N single-topic reads + one fusion")
+        for imus in (2, 4):
+            ours, reference = cost(imus, args.duration, folder)
+            print(f"  {imus} IMUs: {ours * 1e3:7.1f} ms vs {reference * 1e3:7.1f} ms  ({ours / reference:.2f}×)")
+
+
+if __name__ == "__main__":
+    main()
