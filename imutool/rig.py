@@ -86,7 +86,11 @@ def _mcap_rig(path, options) -> Rig:
     from imutool import formats
     from imutool.formats import rosbag
 
+    from imutool.formats import mcap
+
     channels = rosbag.mcap_channels(path) or []
+    cdr = all(encoding == "cdr" for _, schema, encoding, _ in channels
+              if schema in rosbag.IMU_TYPES + rosbag.MAG_TYPES)
     imus = [topic for topic, schema, _, _ in channels if schema in rosbag.IMU_TYPES]
     mags = [topic for topic, schema, _, _ in channels if schema in rosbag.MAG_TYPES]
     if len(imus) <= 1:
@@ -99,8 +103,9 @@ def _mcap_rig(path, options) -> Rig:
     for k, (name, topic) in enumerate(zip(names, imus)):
         near = [m for m in mags if rosbag._namespace(m) == rosbag._namespace(topic)]
         mag = near[0] if len(near) == 1 else (mags[0] if len(mags) == 1 and k == 0 else None)
-        recording = formats.load(path, dataclasses.replace(options, imu_topic=topic, mag_topic=mag or (
-            mags[0] if mags else None)))
+        chosen = dataclasses.replace(options, imu_topic=topic, mag_topic=mag or (mags[0] if mags else None))
+        # imutool's own CDR topics straight to the MCAP reader (the channels are listed once, here)
+        recording = mcap.read(path, chosen) if cdr else formats.load(path, chosen)
         if mag is None and recording.mag is not None:     # another sensor's magnetometer
             recording = Recording(recording.time, recording.acc, recording.gyr, None, None,
                                   recording.temperature, recording.meta)
