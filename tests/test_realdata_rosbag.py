@@ -263,7 +263,10 @@ def test_ros2_bag_with_two_imus_picks_the_magnetometer_beside_the_chosen_one(tmp
         assert recording.meta.get("topics", {}).get("mag", recording.meta.get("mcap", {}).get("mag_topic")) \
             == "/front/mag"
         np.testing.assert_array_equal(recording.mag, load(ROS2_SQLITE).mag)
-        one_line_error(run_imutool("info", path), "several", "--imu-topic")
+        if path.suffix == ".mcap":       # an MCAP's IMU topics are a rig: info lists them (issue 14)
+            assert "2 IMUs: ardrone, front" in run_imutool("info", path, check=True).stdout.decode()
+        else:
+            one_line_error(run_imutool("info", path), "several", "--imu-topic")
 
 
 def test_read_only_formats_are_refused_as_outputs_and_pipes(tmp_path):

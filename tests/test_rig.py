@@ -85,7 +85,8 @@ def test_faults_change_only_their_imu_and_window():
     sim = simulate_rig("figure8", imus=3, seed=1, duration=10, faults=["2:stuck@4:6", "1:clipped=3,0.2@5"])
     time = sim.rig["imu2"].time
     stuck = (time >= 4) & (time < 6)
-    assert np.ptp(sim.rig["imu2"].gyr[stuck], axis=0).max() == 0 and np.ptp(sim.rig["imu2"].acc[stuck], axis=0).max() == 0
+    for values in (sim.rig["imu2"].gyr[stuck], sim.rig["imu2"].acc[stuck]):
+        assert np.ptp(values, axis=0).max() == 0
     assert np.array_equal(sim.rig["imu2"].gyr[~stuck], clean.rig["imu2"].gyr[~stuck])
     assert np.array_equal(sim.rig["imu0"].acc, clean.rig["imu0"].acc)
     late = sim.rig["imu1"].time >= 5

@@ -237,8 +237,8 @@ perfect sensor and the error options then add only what they name."""
 @click.option("--unplug-after", type=click.IntRange(min=0), default=None, metavar="N",
               help="--serve-pty: disappear (close the pty) after N samples.")
 def command(scenario, output, fmt, duration, rate, mag_rate, seed, frame, poses, pose_error_deg, coverage, extra,
-            ideal, disturbances, presets, gaps, imus, imu_faults, truth_path, truth_cal_path, as_json, serve_pty, protocol, serve_rate,
-            garbage, corrupt, unplug_after, **error_values):
+            ideal, disturbances, presets, gaps, imus, imu_faults, truth_path, truth_cal_path, as_json, serve_pty,
+            protocol, serve_rate, garbage, corrupt, unplug_after, **error_values):
     """Simulate SCENARIO with exact ground truth and write the recording to OUT."""
     from imutool.calibration.model import save_calibration
     from imutool.errors import ImutoolError

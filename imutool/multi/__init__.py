@@ -174,9 +174,9 @@ def _extrinsics(reference, recording, given, is_reference) -> tuple[np.ndarray, 
     """(rotation sensor → reference, time offset s, how they were found) of one sensor.
 
     Estimated on the whole overlap; when that does not fit well (:data:`WELL_ALIGNED`), on segments of
-    :data:`SEGMENT` s: the time offset is the median over the segments whose
-    |ω| correlate well, the rotation is solved on those of them that it explains well, so that a sensor
-    failing for part of the recording is aligned on the rest."""
+    :data:`SEGMENT` s: the time offset on the runs of segments whose |ω| correlate well, the rotation on
+    those of them that it explains well, so that a sensor failing for part of the recording is aligned on
+    the rest."""
     if is_reference:
         return np.eye(3), 0.0, {"source": "reference"}
     if given is not None:

@@ -71,8 +71,9 @@ def _correlation(reference, other, step: float, most: int):
 
 
 def relative_rotation(reference_gyr: np.ndarray, other_gyr: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """(R 3×3, 1-σ angle °, fraction of the reference's variance explained) minimising Σ |ω_ref − R ω_other|² over rows without NaN (Wahba's problem,
-    solved by the SVD of Kabsch/Markley). Each sensor's mean is removed first (constant biases).
+    """(R 3×3, 1-σ angle °, fraction of the reference's variance explained) minimising
+    Σ |ω_ref − R ω_other|² over rows without NaN (Wahba's problem, solved by the SVD of Kabsch/Markley).
+    Each sensor's mean is removed first (constant biases).
 
     The uncertainty is the Cramér–Rao bound for isotropic residual noise σ²: the small-angle covariance
     P = σ² (Σ |v|² I − v vᵀ)⁻¹, v = R ω_other centred; reported as √(largest eigenvalue of P). It holds

@@ -63,7 +63,8 @@ def parse_fault(text) -> Fault:
     if end is not None and not end > start:
         raise ImutoolError(f"--imu-fault {text!r}: END must be after START")
     if values and (found[2].startswith("stuck") or len(values) > 2):
-        raise ImutoolError(f"--imu-fault {text!r}: {found[2]} takes {'no' if found[2].startswith('stuck') else 'at most two'} values")
+        allowed = "no" if found[2].startswith("stuck") else "at most two"
+        raise ImutoolError(f"--imu-fault {text!r}: {found[2]} takes {allowed} values")
     defaults = _DEFAULTS.get(found[2], ())
     values = values + tuple(defaults[len(values):])
     return Fault(int(found[1]), found[2], start, end, values)
@@ -100,7 +101,8 @@ class RigSimulation:
         further IMU's under ``sensors``, and ``extrinsics`` (rotation sensor → reference, quaternion
         [w, x, y, z], time_offset s) of every IMU."""
         doc = self.calibrations[0].to_dict()
-        doc["sensors"] = {f"imu{i}": {k: v for k, v in cal.to_dict().items() if k not in ("format", "version", "created")}
+        head = ("format", "version", "created")
+        doc["sensors"] = {f"imu{i}": {k: v for k, v in cal.to_dict().items() if k not in head}
                           for i, cal in enumerate(self.calibrations) if i}
         doc["extrinsics"] = {f"imu{i}": {"rotation": self.rotations[i].tolist(),
                                          "quaternion": _quaternion(self.rotations[i]).tolist(),
