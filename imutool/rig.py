@@ -84,9 +84,7 @@ def load_rig(path, options=None, **kwargs) -> Rig:
 
 def _mcap_rig(path, options) -> Rig:
     from imutool import formats
-    from imutool.formats import rosbag
-
-    from imutool.formats import mcap
+    from imutool.formats import mcap, rosbag
 
     channels = rosbag.mcap_channels(path) or []
     cdr = all(encoding == "cdr" for _, schema, encoding, _ in channels
@@ -102,7 +100,10 @@ def _mcap_rig(path, options) -> Rig:
         names = list(imus)
     for k, (name, topic) in enumerate(zip(names, imus)):
         near = [m for m in mags if rosbag._namespace(m) == rosbag._namespace(topic)]
-        mag = near[0] if len(near) == 1 else (mags[0] if len(mags) == 1 and k == 0 else None)
+        if options.mag_topic is not None:         # --mag-topic: the reference's magnetometer
+            mag = options.mag_topic if k == 0 else None
+        else:
+            mag = near[0] if len(near) == 1 else (mags[0] if len(mags) == 1 and k == 0 else None)
         chosen = dataclasses.replace(options, imu_topic=topic, mag_topic=mag or (mags[0] if mags else None))
         # imutool's own CDR topics straight to the MCAP reader (the channels are listed once, here)
         recording = mcap.read(path, chosen) if cdr else formats.load(path, chosen)
