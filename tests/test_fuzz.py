@@ -26,6 +26,8 @@ from imutool.errors import ImutoolError
 from imutool.formats import mcap
 from imutool.recording import Recording
 
+from realdata_support import REALDATA, requires_realdata
+
 pytestmark = pytest.mark.filterwarnings("ignore")    # readers warn about the damage; that is allowed
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_data"
@@ -168,11 +170,36 @@ def test_readers_on_arbitrary_bytes(data, suffix):
     _load_bytes(data, suffix)
 
 
+ULOG_SEED = REALDATA / "ulog" / "pyulog_sample_appended_multiple.ulg"
+
+
+@requires_realdata
+@settings(FUZZ, max_examples=max(10, EXAMPLES // 4))
+@given(st.data())
+def test_ulog_reader_clean_error_or_recording(draw):
+    """Byte damage anywhere in the first 96 KiB of a real ULog (definitions, subscriptions, data): pyulog
+    resynchronising byte by byte took minutes on such inputs (benchmarks/fuzz.py seed 15)."""
+    data = draw.draw(mutated(ULOG_SEED.read_bytes()[:96 * 1024]))
+    _load_bytes(data, ".ulg")
+
+
 def test_ulog_resync_before_the_file_start_is_a_clean_error():
     """A message header claiming 65535 bytes near the start of a ULog: pyulog's resync seeks before
     the file start (OSError EINVAL); found by benchmarks/fuzz.py."""
     data = b"ULog\x01\x12\x35\x01" + struct.pack("<Q", 0) + struct.pack("<HB", 65535, ord("z")) + b"\x00" * 10
     assert _load_bytes(data, ".ulg") is None
+
+
+def test_ulog_nested_format_bomb_is_refused_before_pyulog_flattens_it():
+    """30 formats each nesting the next 10 times: pyulog would flatten 10^30 fields (memory until killed).
+    A data message holds at most 65,535 bytes, so such a subscription is damage."""
+    def message(kind, body):
+        return struct.pack("<HB", len(body), ord(kind)) + body
+    formats = [message("F", f"t{k}:".encode() + b"".join(f"t{k + 1} f{j};".encode() for j in range(10)))
+               for k in range(30)] + [message("F", b"t30:uint64_t timestamp;")]
+    data = b"ULog\x01\x12\x35\x00" + bytes(8) + b"".join(formats) + message("A", b"\x00\x01\x00t0")
+    with pytest.warns(UserWarning, match="oversized format 't0'"):
+        assert _load_bytes(data, ".ulg") is None
 
 
 # --- the calibration loader --------------------------------------------------------------------------
