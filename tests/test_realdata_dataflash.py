@@ -115,3 +115,13 @@ def test_not_a_dataflash_log_is_one_line(tmp_path):
     path = tmp_path / "notes.bin"
     path.write_text("hello\n")
     one_line_error(run_imutool("info", path), str(path), "DataFlash")
+
+
+def test_a_damaged_fmt_length_is_one_line_not_a_hang(tmp_path):
+    """fuzz.py seed 21 input 9910: eight bytes overwritten in a FMT record give a message type a length
+    below its 3-byte header, and pymavlink stepped back onto the same message forever."""
+    data = bytearray(CUT.read_bytes())
+    data[894:902] = b"\x00" * 6 + b"\xf8\x7f"
+    damaged = tmp_path / "damaged.BIN"
+    damaged.write_bytes(bytes(data))
+    one_line_error(run_imutool("info", damaged, timeout=60), str(damaged), "damaged FMT")

@@ -150,3 +150,12 @@ def test_calibrate_mag_on_a_flight_log_gives_a_verdict_or_the_reason():
     proc = run_imutool("calibrate", "mag", OLD)
     line = one_line_error(proc, "magnetometer")
     assert "rotate" in line
+
+
+def test_a_format_without_its_topics_fields_is_one_line(tmp_path):
+    """A flipped letter in sensor_combined's format definition (fuzz.py, seed 21) renames its gyro field: the
+    file stays a valid ULog, but the topic lacks what imutool reads — a one-line error, not a KeyError."""
+    renamed = tmp_path / "renamed.ulg"
+    renamed.write_bytes(OLD.read_bytes().replace(b"sensor_combined:uint64_t timestamp;float[3] gyro_rad;",
+                                                 b"sensor_combined:uint64_t timestamp;float[3] gyro_rax;", 1))
+    one_line_error(run_imutool("info", renamed), str(renamed), "sensor_combined", "no field")
