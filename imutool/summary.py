@@ -95,6 +95,12 @@ def summarize(recording: Recording) -> dict:
     return summary
 
 
+def summarize_file(path, options=None) -> dict:
+    """The summary of the recording at ``path`` (read with :class:`~imutool.formats.ReadOptions` ``options``)."""
+    from imutool.formats import load
+    return summarize(load(path, options))
+
+
 def _json_safe(meta: dict) -> dict:
     safe = {}
     for key, value in (meta or {}).items():

@@ -7,27 +7,36 @@ import functools
 import click
 
 from imutool.cli.common import input_options
+from imutool.cli.many import scheduler_options
 
 
-def _source_options(command):
-    """INPUT or --port (+ --baud, --protocol), -o, --json."""
+def _source_options(command=None, *, many: bool = False):
+    """INPUT or --port (+ --baud, --protocol), -o, --json. ``many``: INPUT... (``inputs``, with -o DIR/ and
+    --scheduler for several) instead of one ``input``."""
+    if command is None:
+        return functools.partial(_source_options, many=many)
     options = [
+        click.argument("inputs", nargs=-1, metavar="[INPUT...]") if many else
         click.argument("input", required=False, metavar="[INPUT]"),
         click.option("--port", "-p", metavar="PORT", help="Calibrate live from this serial device instead."),
         click.option("--baud", type=int, default=115200, show_default=True, help="Serial baud rate (--port)."),
         click.option("--protocol", default="auto", show_default=True, help="Wire protocol (--port)."),
-        click.option("-o", "--output", metavar="CAL.yaml", type=click.Path(dir_okay=False),
-                     help="Calibration file to write (other sections in it are kept). Default: YAML on stdout."),
+        click.option("-o", "--output", metavar="CAL.yaml", type=click.Path(dir_okay=many),
+                     help="Calibration file to write (other sections in it are kept). Default: YAML on stdout."
+                          + (" Several inputs: a directory DIR/ (DIR/NAME.yaml each)." if many else "")),
         click.option("--force", is_flag=True, help="Write the calibration even when the verdict is poor."),
         click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object on stdout."),
     ]
 
     @functools.wraps(command)
-    def wrapper(*args, input, port, **kwargs):
-        if (input is None) == (port is None):
+    def wrapper(*args, port, **kwargs):
+        given = kwargs["inputs"] if many else kwargs["input"] is not None
+        if bool(given) == (port is not None):
             raise click.UsageError("give either a recording INPUT or --port (not both)")
-        return command(*args, input=input, port=port, **kwargs)
+        return command(*args, port=port, **kwargs)
 
+    if many:
+        wrapper = scheduler_options(wrapper)
     for option in reversed(options):
         wrapper = option(wrapper)
     return input_options(wrapper)
@@ -50,7 +59,7 @@ def command():
 
 
 @command.command("mag")
-@_source_options
+@_source_options(many=True)
 @click.option("--field-strength", type=float, metavar="µT",
               help="Local field strength (µT): scale the soft iron to it. Default: the fitted field.")
 @click.option("--model", type=click.Choice(["auto", "full", "diagonal", "hard-iron"]), default="auto",
@@ -59,7 +68,8 @@ def command():
               help="Write a PNG of raw vs corrected samples (needs the 'plot' extra).")
 @click.option("--coverage", "target", type=click.FloatRange(1, 100), default=80.0, show_default=True,
               help="Live: stop when this percent of the sphere is covered.")
-def mag(input, port, baud, protocol, output, force, as_json, read_options, field_strength, model, plot, target):
+def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers, read_options, field_strength, model,
+        plot, target):
     """Fit magnetometer hard iron and soft iron (ellipsoid fit with outlier rejection).
 
     Raw-count magnetometers (QMC5883L, HMC5883L logs): --mag-unit counts --field-strength µT fits in counts
@@ -70,6 +80,7 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
       imutool calibrate mag rec.mcap -o cal.yaml
       imutool calibrate mag rec.csv --field-strength 48.5 --plot mag.png --json
       imutool calibrate mag qmc5883l.csv --mag-unit counts --field-strength 48.5
+      imutool calibrate mag fleet/*.mcap -o cals/ --scheduler local     cals/NAME.yaml for each input
     """
     from imutool.calibration import mag as magcal
     from imutool.calibration.model import Calibration
@@ -77,6 +88,10 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
 
     if field_strength is not None:
         magcal._check_given_field(field_strength)
+    if len(inputs) > 1 or scheduler:
+        return _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model,
+                         plot)
+    input = inputs[0] if inputs else None
     if input is not None:
         recording = _load(input, read_options, ("mag",), need_time=False)
         if not recording.has_mag:
@@ -91,6 +106,27 @@ def mag(input, port, baud, protocol, output, force, as_json, read_options, field
         from imutool.calibration.plot import plot_mag
         plot_mag(raw, cal, fit.inliers, plot)
     _finish("magnetometer", Calibration(magnetometer=cal), fit.verdict, output, force, as_json, _mag_rows(cal))
+
+
+def _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model, plot):
+    """Several recordings (or --scheduler): DIR/NAME.yaml for each, a table of the fits."""
+    import os
+
+    from imutool import batch
+    from imutool.cli.many import run_batch
+    from imutool.errors import ImutoolError
+
+    if not output or not (output.endswith(os.sep) or os.path.isdir(output)):
+        raise ImutoolError(f"{len(inputs)} input(s) with --scheduler or several inputs need an output directory: "
+                           "-o DIR/")
+    if plot or "-" in inputs:
+        raise ImutoolError("--plot and stdin ('-') take a single INPUT, without --scheduler")
+    columns = [("output", lambda r: r.output), ("model", lambda r: r.value["model"]),
+               ("rms %", lambda r: f"{r.value['residual_rms_percent']:.2f}"),
+               ("coverage %", lambda r: f"{r.value['coverage_percent']:.0f}"), ("verdict", lambda r: r.value["verdict"])]
+    run_batch("calibrating", lambda **how: batch.calibrate_mag_many(
+        inputs, output, field_strength=field_strength, model=model, force=force, read_options=read_options, **how),
+        len(inputs), scheduler=scheduler, workers=workers, as_json=as_json, columns=columns)
 
 
 @command.command("accel")

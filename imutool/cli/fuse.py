@@ -8,10 +8,7 @@ import sys
 import click
 
 from imutool.cli.common import input_options
-
-LONG_FILE_BYTES = 16 << 20  # progress is shown for inputs this large …
-LONG_SAMPLES = 200_000      # … or this long
-
+from imutool.cli.many import scheduler_options
 
 def _params(values) -> dict:
     params = {}
@@ -40,10 +37,12 @@ def _params(values) -> dict:
 @click.option("--format", "out_format", type=click.Choice(["csv", "mcap"]),
               help="Output format for stdout and directories (default csv; files: from the suffix).")
 @click.option("-j", "--jobs", type=click.IntRange(1), help="Inputs processed in parallel (default: CPU count).")
+@scheduler_options
+@click.option("--json", "as_json", is_flag=True, help="Several inputs: print the per-file results as JSON.")
 @click.option("--list", "list_only", is_flag=True, help="List the algorithms and their parameters, then exit.")
 @input_options
-def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap, output, out_format, jobs, list_only,
-            read_options):
+def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap, output, out_format, jobs,
+            scheduler, workers, as_json, list_only, read_options):
     """Fuse recordings into orientation (time,qw,qx,qy,qz,roll,pitch,yaw).
 
     \b
@@ -52,6 +51,7 @@ def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap,
       imutool fuse run.mcap -c cal.yaml -a madgwick -p beta=0.05 -o ori.csv
       imutool fuse run.mcap --frame enu -o ori.mcap     /imu/data + /tf for Foxglove
       imutool fuse a.mcap b.mcap c.csv -o out/          in parallel, out/a.csv, out/b.csv, out/c.csv
+      imutool fuse logs/*.mcap -o out/ --scheduler tcp://head:8786     one Dask task per file
       imutool fuse --list                               algorithms, parameters, defaults
     """
     from imutool.errors import ImutoolError
@@ -74,40 +74,40 @@ def command(inputs, calibration, algorithm, params, frame, use_mag, restart_gap,
     if calibration:
         from imutool.calibration.model import load_calibration
         load_calibration(calibration)  # validate once, before any work
-    if "-" in inputs and len(inputs) > 1:
-        raise ImutoolError("stdin ('-') can only be fused alone")
-    jobs_list = _outputs(inputs, output, out_format)
+    if "-" in inputs and (len(inputs) > 1 or scheduler):
+        raise ImutoolError("stdin ('-') can only be fused alone, without --scheduler")
+    pairs = _outputs(inputs, output, out_format)
+    from imutool import batch
     from imutool.cli.common import console
 
-    if len(jobs_list) == 1:
-        source, dest = jobs_list[0]
-        notes = _fuse_one(source, dest, out_format, calibration, read_options, options, _Stages(source))
+    if len(pairs) == 1 and scheduler is None and not as_json:
+        (source, dest), stage = pairs[0], _Stages(pairs[0][0])
+        try:
+            notes = batch.fuse_file(source, dest, options=options, out_format=out_format, calibration=calibration,
+                                    read_options=read_options, stage=stage)
+        finally:
+            stage.done()
         if notes:   # rich only when there is something to print (its import is ~20 ms of start-up)
             _print_notes(console(), source, notes)
         return
-    _run_parallel(console(), jobs_list, out_format, calibration, read_options, options, jobs)
+    from imutool.cli.many import run_batch
+
+    calls = [(source, dest, options, out_format, calibration, read_options) for source, dest in pairs]
+    run_batch("fusing", lambda **how: batch.run_many(batch.fuse_task, calls, **how), len(calls),
+              scheduler=scheduler, workers=workers, jobs=jobs or os.cpu_count() or 1, as_json=as_json,
+              columns=[("output", lambda result: result.output)])
 
 
 def _outputs(inputs, output, out_format) -> list[tuple[str, str]]:
     """(input, output) pairs; several inputs need ``-o DIR/``."""
+    from imutool.batch import output_paths
     from imutool.errors import ImutoolError
 
-    is_dir = output.endswith(os.sep) or os.path.isdir(output)
-    if not is_dir:
+    if not (output.endswith(os.sep) or os.path.isdir(output)):
         if len(inputs) > 1:
             raise ImutoolError(f"{len(inputs)} inputs need an output directory: -o DIR/")
         return [(inputs[0], output)]
-    os.makedirs(output, exist_ok=True)
-    suffix = "." + (out_format or "csv")
-    pairs, seen = [], {}
-    for source in inputs:
-        stem = "stdin" if source == "-" else os.path.splitext(os.path.basename(source))[0]
-        dest = os.path.join(output, stem + suffix)
-        if dest in seen:
-            raise ImutoolError(f"{source} and {seen[dest]} would both be written to {dest}")
-        seen[dest] = source
-        pairs.append((source, dest))
-    return pairs
+    return list(zip(inputs, output_paths(inputs, output, "." + (out_format or "csv"))))
 
 
 def _maybe_terminal() -> bool:
@@ -146,94 +146,6 @@ class _Stages:
     def done(self):
         if self.bar is not None:
             self.bar.stop()
-
-
-def _fuse_one(source, dest, out_format, calibration, read_options, options, stage=None) -> list[str]:
-    """Read, fuse and write one input; returns notes for the user (gaps, 6D, unknown rows)."""
-    from imutool import formats
-    from imutool.errors import ImutoolError
-    from imutool.fusion import start
-
-    stage = stage or (lambda *a, **k: None)
-    try:
-        stage("reading", os.path.isfile(source) and os.path.getsize(source) > LONG_FILE_BYTES)
-        recording = formats.load(source, read_options)
-        stage("fusing and writing", len(recording) >= LONG_SAMPLES)
-        try:
-            own = {key: value for key, value in options.items() if key != "params"}
-            run = start(recording, calibration=calibration, **own, **options["params"])
-        except ImutoolError as exc:
-            raise ImutoolError(f"{source}: {exc}") from None
-        ori = run.orientation
-        # the filter runs in a thread while the rows it has finished are written
-        formats.save_orientation(ori, dest, ready=_followed(run.in_background(), source, stage, len(ori)),
-                                 recording=recording, **({"format": out_format} if out_format else {}))
-    finally:
-        if hasattr(stage, "done"):
-            stage.done()
-    notes = []
-    if not ori.meta["mag"] and options["mag"] is not False:
-        notes.append("no magnetometer in the recording: 6D fusion (heading is relative)")
-    if ori.meta["restarts"]:
-        times = ", ".join(f"{t:.3f}" for t in ori.meta["restarts"][:5])
-        more = " …" if len(ori.meta["restarts"]) > 5 else ""
-        notes.append(f"{len(ori.meta['restarts'])} gap(s) longer than {ori.meta['restart_gap']:g} s: "
-                     f"re-initialised at t = {times}{more} s")
-    if ori.meta["unknown"]:
-        notes.append(f"{ori.meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")
-    return notes
-
-
-def _followed(counts, source, stage, total):
-    """``counts`` (rows fused) shown as progress, with the input's name put before a fusion error."""
-    from imutool.errors import ImutoolError
-    try:
-        for done in counts:
-            if hasattr(stage, "progress"):
-                stage.progress(done, total)
-            yield done
-    except ImutoolError as exc:
-        raise ImutoolError(f"{source}: {exc}") from None
-
-
-def _worker(source, dest, out_format, calibration, read_options, options):
-    from imutool.errors import ImutoolError
-    try:
-        return _fuse_one(source, dest, out_format, calibration, read_options, options), None
-    except ImutoolError as exc:
-        return None, str(exc)
-    except OSError as exc:
-        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        return None, f"{where}{exc.strerror or exc}"
-
-
-def _run_parallel(con, pairs, out_format, calibration, read_options, options, jobs):
-    import concurrent.futures as cf
-    import multiprocessing
-
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from imutool.errors import ImutoolError
-
-    workers = min(jobs or os.cpu_count() or 1, len(pairs))
-    failed = 0
-    with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-        futures = {pool.submit(_worker, s, d, out_format, calibration, read_options, options): (s, d)
-                   for s, d in pairs}
-        columns = (TextColumn("fusing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=con, disable=not con.is_terminal, transient=True) as progress:
-            task = progress.add_task("fuse", total=len(pairs))
-            for future in cf.as_completed(futures):
-                source, dest = futures[future]
-                notes, error = future.result()
-                if error:
-                    failed += 1
-                    con.print(f"imutool: error: {error}", markup=False, highlight=False)
-                else:
-                    _print_notes(con, source, notes)
-                progress.advance(task)
-    if failed:
-        raise ImutoolError(f"{failed} of {len(pairs)} inputs failed")
 
 
 def _print_notes(con, source, notes):

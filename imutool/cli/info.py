@@ -3,14 +3,17 @@
 import click
 
 from imutool.cli.common import input_options, print_json
+from imutool.cli.many import scheduler_options
 
 
 @click.command()
-@click.argument("path", metavar="FILE")
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
+@click.argument("paths", nargs=-1, required=True, metavar="FILE...")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object (several files: "
+              "a list of {source, ok, error, value: summary, …}).")
+@scheduler_options
 @input_options(require_time=False)
-def command(path, as_json, read_options):
-    """Summarise a recording (.mcap, .csv, ROS bag, .ulg, DataFlash .bin; '-' reads stdin).
+def command(paths, as_json, scheduler, workers, read_options):
+    """Summarise recordings (.mcap, .csv, ROS bag, .ulg, DataFlash .bin; '-' reads stdin).
 
     Prints sample counts, duration, median rate and jitter, gaps (steps longer than 1.5 median steps),
     magnetometer samples and rate, channels and per-axis value ranges, as text or (--json) as one
@@ -27,15 +30,26 @@ def command(path, as_json, read_options):
           --time-unit ms --acc-unit g --gyr-unit deg/s
       imutool info CalInertialAndMag.csv --rate 256     # x-IMU packet numbers
       imutool info mag.txt --no-header --columns mx=1,my=2,mz=3 --rate 50
+      imutool info logs/*.mcap --json --scheduler local --workers 4
 
     Known CSV dialects (EuRoC, x-io, phyphox, rostopic echo -p, Sensor Logger, units in the header)
     need no --columns; the summary names the dialect it read.
     """
-    from imutool.formats import load
-    from imutool.summary import format_summary, summarize
+    from imutool.errors import ImutoolError
+    from imutool.summary import format_summary, summarize_file
 
-    summary = summarize(load(path, read_options))
-    if as_json:
-        print_json(summary)
-    else:
-        click.echo(format_summary(summary, "<stdin>" if path == "-" else path))
+    if "-" in paths and (len(paths) > 1 or scheduler):
+        raise ImutoolError("stdin ('-') can only be summarised alone, without --scheduler")
+    if len(paths) == 1 and scheduler is None:
+        summary = summarize_file(paths[0], read_options)
+        if as_json:
+            print_json(summary)
+        else:
+            click.echo(format_summary(summary, "<stdin>" if paths[0] == "-" else paths[0]))
+        return
+    from imutool import batch
+    from imutool.cli.many import run_batch
+
+    run_batch("summarising", lambda **how: batch.info_many(paths, read_options=read_options, **how), len(paths),
+              scheduler=scheduler, workers=workers, as_json=as_json,
+              text=lambda result: format_summary(result.value, result.source) + "\n")

@@ -1,0 +1,299 @@
+"""Many recordings at once: each file one task, run in-process, on a local process pool or on a Dask cluster.
+
+A task never raises: a file that fails becomes a :class:`FileResult` with ``error`` set, the others go on.
+Warnings a reader raises for a file (skipped rows, a damaged MCAP) come back in the result, so that a worker
+on another machine does not swallow them.
+
+From Python::
+
+    from dask.distributed import Client
+    from imutool.batch import fuse_many
+    results = fuse_many(paths, "out/", algorithm="vqf", client=Client("tcp://host:8786"))
+    failed = [r for r in results if not r.ok]
+
+Dask is optional (``pip install 'imutool[dask]'``); without a client the files run one after another, or
+with ``jobs=N`` on a local process pool.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+
+from imutool.errors import ImutoolError
+
+
+@dataclass
+class FileResult:
+    """What became of one input: the output written (None for ``info``), an error (None when it worked),
+    notes and warnings for the user, a JSON-ready value (``info``: the summary; ``calibrate``: the quality),
+    and the task's wall time on its worker (s)."""
+
+    source: str
+    output: str | None = None
+    error: str | None = None
+    notes: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    value: dict | None = None
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+    def to_dict(self) -> dict:
+        return {"ok": self.ok, **asdict(self)}
+
+
+# ------------------------------------------------------------------------------------------------ running tasks
+
+def run_many(task, calls, *, client=None, jobs: int = 1, on_done=None) -> list:
+    """``task(*args)`` for each ``args`` of ``calls`` (the first argument is the input's path) → FileResults
+    in the order of ``calls``. ``client``: a ``dask.distributed.Client`` (each call one task); else ``jobs``
+    local processes (1: in this process). ``on_done(result)`` is called as each one finishes."""
+    calls = [tuple(args) for args in calls]
+    on_done = on_done or (lambda result: None)
+    if client is not None:
+        finished = _on_dask(client, task, calls)
+    elif jobs > 1 and len(calls) > 1:
+        finished = _on_pool(task, calls, min(jobs, len(calls)))
+    else:
+        finished = ((index, task(*args)) for index, args in enumerate(calls))
+    results = [None] * len(calls)
+    for index, result in finished:
+        results[index] = result
+        on_done(result)
+    return results
+
+
+def _on_dask(client, task, calls):
+    from dask.distributed import as_completed
+
+    futures = {client.submit(task, *args, pure=False): index for index, args in enumerate(calls)}
+    for future in as_completed(futures):
+        index = futures.pop(future)
+        try:
+            result = future.result()
+        except Exception as exc:  # the worker died or the task could not run there: that file fails
+            result = FileResult(str(calls[index][0]), error=f"{calls[index][0]}: task failed on the cluster: "
+                                                           f"{type(exc).__name__}: {exc}")
+        future.release()
+        yield index, result
+
+
+def _on_pool(task, calls, workers):
+    import concurrent.futures as cf
+    import multiprocessing
+
+    with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        futures = {pool.submit(task, *args): index for index, args in enumerate(calls)}
+        for future in cf.as_completed(futures):
+            index = futures[future]
+            try:
+                result = future.result()
+            except Exception as exc:  # a worker process died (killed, out of memory)
+                result = FileResult(str(calls[index][0]), error=f"{calls[index][0]}: worker failed: {exc}")
+            yield index, result
+
+
+def guarded(source, output, work) -> FileResult:
+    """Run ``work(result)`` for one input, turning its errors and warnings into the result's fields."""
+    result = FileResult(str(source), None if output is None else str(output))
+    start = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            work(result)
+        except ImutoolError as exc:
+            result.error = _named(source, str(exc))
+        except OSError as exc:
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else f"{source}: "
+            result.error = f"{where}{exc.strerror or exc}"
+        except MemoryError:
+            result.error = f"{source}: out of memory"
+        except Exception as exc:  # a bug for one file must not stop the others; say what it was
+            result.error = f"{source}: internal error: {type(exc).__name__}: {exc}"
+    result.warnings = list(dict.fromkeys(_named(source, str(w.message)) for w in caught))
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+def _named(source, message: str) -> str:
+    """``message``, starting with the input's name if it does not mention it."""
+    return message if str(source) in message else f"{source}: {message}"
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str, workers: int | None = None):
+    """A Dask client: ``"local"`` starts a ``LocalCluster`` of ``workers`` single-threaded processes (default:
+    the CPU count), anything else is a scheduler address (``tcp://host:8786``)."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise ImutoolError("--scheduler needs Dask: pip install 'imutool[dask]'") from None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # dask's start-up chatter (ports in use, …) is not the user's business
+        if scheduler == "local":
+            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                                   dashboard_address=None)
+            client = Client(cluster)
+        else:
+            cluster = None
+            try:
+                client = Client(scheduler, timeout="5s")
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise ImutoolError(f"{scheduler}: cannot connect to the Dask scheduler ({exc})") from None
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+# -------------------------------------------------------------------------------------------------- the commands
+
+def output_paths(sources, out_dir, suffix: str) -> list:
+    """One output per input in ``out_dir``, named after the input (``a/run.mcap`` → ``DIR/run.csv``);
+    two inputs that would write the same file are an error (before any work)."""
+    os.makedirs(out_dir, exist_ok=True)
+    outputs, seen = [], {}
+    for source in sources:
+        stem = "stdin" if str(source) == "-" else os.path.splitext(os.path.basename(str(source)))[0]
+        dest = os.path.join(str(out_dir), stem + suffix)
+        if dest in seen:
+            raise ImutoolError(f"{source} and {seen[dest]} would both be written to {dest}")
+        seen[dest] = source
+        outputs.append(dest)
+    return outputs
+
+
+def fuse_file(source, dest, *, options: dict, out_format=None, calibration=None, read_options=None,
+              stage=None) -> list:
+    """Read, fuse and write one input (``options``: algorithm, frame, mag, restart_gap, params); returns
+    notes for the user (gaps, 6D, leading samples without orientation). ``stage(name, long)`` and
+    ``stage.progress(done, total)`` follow the work (the CLI's progress bar)."""
+    from imutool import formats
+    from imutool.fusion import start
+
+    stage = stage or (lambda *a, **k: None)
+    stage("reading", os.path.isfile(source) and os.path.getsize(source) > (16 << 20))
+    recording = formats.load(source, read_options)
+    stage("fusing and writing", len(recording) >= 200_000)
+    try:
+        own = {key: value for key, value in options.items() if key != "params"}
+        run = start(recording, calibration=calibration, **own, **options.get("params", {}))
+    except ImutoolError as exc:
+        raise ImutoolError(_named(source, str(exc))) from None
+    ori = run.orientation
+    # the filter runs in a thread while the rows it has finished are written
+    formats.save_orientation(ori, dest, ready=_followed(run.in_background(), source, stage, len(ori)),
+                             recording=recording, **({"format": out_format} if out_format else {}))
+    return _fusion_notes(ori.meta, options.get("mag"))
+
+
+def _followed(counts, source, stage, total):
+    """``counts`` (rows fused) shown as progress, with the input's name put before a fusion error."""
+    try:
+        for done in counts:
+            if hasattr(stage, "progress"):
+                stage.progress(done, total)
+            yield done
+    except ImutoolError as exc:
+        raise ImutoolError(_named(source, str(exc))) from None
+
+
+def _fusion_notes(meta, use_mag) -> list:
+    notes = []
+    if not meta["mag"] and use_mag is not False:
+        notes.append("no magnetometer in the recording: 6D fusion (heading is relative)")
+    if meta["restarts"]:
+        times = ", ".join(f"{t:.3f}" for t in meta["restarts"][:5])
+        more = " …" if len(meta["restarts"]) > 5 else ""
+        notes.append(f"{len(meta['restarts'])} gap(s) longer than {meta['restart_gap']:g} s: "
+                     f"re-initialised at t = {times}{more} s")
+    if meta["unknown"]:
+        notes.append(f"{meta['unknown']} leading sample(s) without a usable accelerometer: orientation NaN")
+    return notes
+
+
+def fuse_task(source, dest, options, out_format=None, calibration=None, read_options=None) -> FileResult:
+    """One file of :func:`fuse_many` (a task for a worker)."""
+    def work(result):
+        result.notes = fuse_file(source, dest, options=options, out_format=out_format, calibration=calibration,
+                                 read_options=read_options)
+    return guarded(source, dest, work)
+
+
+def fuse_many(paths, out_dir, *, algorithm: str | None = None, params: dict | None = None, frame: str = "ned",
+              mag: bool | None = None, restart_gap: float | None = None, calibration=None,
+              out_format: str = "csv", read_options=None, client=None, jobs: int = 1, on_done=None) -> list:
+    """Fuse each recording of ``paths`` into ``out_dir/NAME.csv`` (or ``.mcap``) → FileResults in input order.
+
+    ``algorithm``, ``params``, ``frame`` (ned|enu), ``mag``, ``restart_gap`` (s) are :func:`imutool.fuse`'s;
+    ``calibration`` a YAML path (read on each worker). ``client``: a ``dask.distributed.Client``.
+    """
+    from imutool.fusion import registry
+
+    algo = registry.get(algorithm)
+    given = dict(params or {})
+    resolved = algo.resolve(given)
+    options = {"algorithm": algo.name, "frame": frame, "mag": mag, "restart_gap": restart_gap,
+               "params": {key: resolved[key] for key in given}}
+    paths = [os.fspath(p) for p in paths]
+    outputs = output_paths(paths, out_dir, "." + out_format)
+    calls = [(src, dest, options, out_format, calibration, read_options) for src, dest in zip(paths, outputs)]
+    return run_many(fuse_task, calls, client=client, jobs=jobs, on_done=on_done)
+
+
+def info_task(source, read_options=None) -> FileResult:
+    """One file of :func:`info_many`: its summary (:func:`imutool.summary.summarize`) as ``value``."""
+    def work(result):
+        from imutool.summary import summarize_file
+        result.value = summarize_file(source, read_options)
+    return guarded(source, None, work)
+
+
+def info_many(paths, *, read_options=None, client=None, jobs: int = 1, on_done=None) -> list:
+    """The summary of each recording of ``paths`` → FileResults (``value``: the summary dict)."""
+    calls = [(os.fspath(p), read_options) for p in paths]
+    return run_many(info_task, calls, client=client, jobs=jobs, on_done=on_done)
+
+
+def calibrate_mag_task(source, dest, fit_options, read_options=None) -> FileResult:
+    """One file of :func:`calibrate_mag_many`: the magnetometer fit written to ``dest`` (YAML) unless rejected;
+    ``value`` is the fit's quality with its verdict."""
+    def work(result):
+        import dataclasses
+
+        from imutool.calibration import mag as magcal
+        from imutool.calibration.model import Calibration, save_calibration
+        from imutool.formats import load
+        from imutool.missing import drop_nan
+
+        options = dataclasses.replace(read_options, require_time=False) if read_options else None
+        recording = drop_nan(load(source, options), ("mag",), str(source))
+        if not recording.has_mag:
+            raise ImutoolError(f"{source}: the recording has no magnetometer samples")
+        force = fit_options.get("force", False)
+        unit = "counts" if read_options is not None and read_options.mag_unit == "counts" else "uT"
+        fit = magcal.calibrate_mag(recording.mag, time=recording.mag_time, unit=unit, **fit_options)
+        result.value = {**fit.quality, "verdict": fit.verdict.level, "reasons": list(fit.verdict.reasons)}
+        if not fit.verdict.accepted and not force:
+            raise ImutoolError(f"magnetometer calibration rejected: {fit.verdict.summary()} "
+                               "(--force writes it anyway)")
+        save_calibration(Calibration(magnetometer=fit.calibration), dest)
+    return guarded(source, dest, work)
+
+
+def calibrate_mag_many(paths, out_dir, *, field_strength: float | None = None, model: str = "auto",
+                       force: bool = False, read_options=None, client=None, jobs: int = 1, on_done=None) -> list:
+    """Fit the magnetometer of each recording of ``paths`` into ``out_dir/NAME.yaml`` → FileResults."""
+    paths = [os.fspath(p) for p in paths]
+    outputs = output_paths(paths, out_dir, ".yaml")
+    fit_options = {"field_strength": field_strength, "model": model, "force": force}
+    calls = [(src, dest, fit_options, read_options) for src, dest in zip(paths, outputs)]
+    return run_many(calibrate_mag_task, calls, client=client, jobs=jobs, on_done=on_done)

@@ -1,0 +1,112 @@
+"""Many recordings at once (imutool.batch, --scheduler): a real Dask LocalCluster of 2 worker processes, real
+simulated MCAP/CSV files, the real `imutool` command. The oracle for each file is the same file run alone
+(the single-input path, unchanged since before batches existed) and the simulator's truth."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from conftest import run_imutool
+
+import imutool  # noqa: E402
+from imutool import batch, metrics  # noqa: E402
+from imutool.simulate import simulate  # noqa: E402
+from imutool.summary import summarize  # noqa: E402
+
+distributed = pytest.importorskip("dask.distributed", reason="dask[distributed] (the 'dask' extra) not installed")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """Three small simulated recordings (MCAP, CSV, MCAP), their simulations, and a broken file."""
+    root = tmp_path_factory.mktemp("batch")
+    sims = {"fig.mcap": simulate("figure8", duration=20, seed=1),
+            "dance.csv": simulate("mag-dance", duration=20, seed=2),
+            "walk.mcap": simulate("walk", duration=20, seed=3)}
+    for name, sim in sims.items():
+        imutool.save(sim.recording, root / name)
+    (root / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)  # magic, then nothing readable
+    return root, sims
+
+
+@pytest.fixture(scope="module")
+def client():
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        yield client
+
+
+def test_fuse_many_on_two_workers_matches_each_file_fused_alone(files, client, tmp_path):
+    root, sims = files
+    paths = [root / name for name in sims] + [root / "broken.mcap"]
+    done = []
+    results = batch.fuse_many(paths, tmp_path / "out", client=client, on_done=done.append)
+    assert [r.source for r in results] == [str(p) for p in paths] and len(done) == len(paths)
+    assert [r.ok for r in results] == [True, True, True, False]
+    assert "broken.mcap" in results[-1].error and not (tmp_path / "out" / "broken.csv").exists()
+    assert len({pid for pid in client.run(os.getpid).values()}) == 2  # two worker processes, not threads
+    for name, sim in sims.items():
+        alone = tmp_path / f"alone-{name}.csv"
+        run_imutool("fuse", root / name, "-o", alone, check=True)
+        written = tmp_path / "out" / (os.path.splitext(name)[0] + ".csv")
+        assert written.read_bytes() == alone.read_bytes()
+        ori = imutool.load_orientation(written)
+        assert metrics.rmse_deg(ori.quat, sim.truth.quat)["inclination"] < 4.0  # uncalibrated simulated sensors
+
+
+def test_info_many_equals_the_summary_of_each_file(files, client):
+    root, sims = files
+    results = batch.info_many([root / name for name in sims], client=client)
+    for result, sim in zip(results, sims.values()):
+        assert result.ok
+        assert result.value["samples"] == len(sim.recording.time)
+        assert result.value == summarize(imutool.load(result.source))
+
+
+def test_calibrate_mag_many_recovers_the_true_hard_iron(files, client, tmp_path):
+    from imutool.calibration.model import load_calibration
+
+    root, sims = files
+    results = batch.calibrate_mag_many([root / "dance.csv", root / "broken.mcap"], tmp_path / "cal", client=client)
+    assert results[0].ok and not results[1].ok and "broken.mcap" in results[1].error
+    fitted = load_calibration(results[0].output).magnetometer
+    truth = sims["dance.csv"].calibration.magnetometer
+    assert np.linalg.norm(fitted.hard_iron - truth.hard_iron) < 1.0  # µT, of a field of ≈ 50 µT
+
+
+def test_cli_scheduler_local_reports_each_failure_and_goes_on(files, tmp_path):
+    root, sims = files
+    names = list(sims)
+    proc = run_imutool("fuse", *(root / n for n in names), root / "broken.mcap", tmp_path / "missing.csv",
+                       "-o", f"{tmp_path / 'out'}/", "--scheduler", "local", "--workers", "2", "--json")
+    assert proc.returncode == 1
+    rows = json.loads(proc.stdout)
+    assert [row["ok"] for row in rows] == [True, True, True, False, False]
+    assert sorted(os.listdir(tmp_path / "out")) == sorted(os.path.splitext(n)[0] + ".csv" for n in names)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("imutool: error:")]
+    assert any("broken.mcap" in line for line in errors) and any("missing.csv" in line for line in errors)
+    assert errors[-1].startswith("imutool: error: 2 of 5 inputs failed") and "Traceback" not in proc.stderr
+
+
+def test_cli_info_many_json_sequential(files, tmp_path):
+    root, sims = files
+    proc = run_imutool("info", *(root / n for n in sims), "--json", check=True)
+    rows = json.loads(proc.stdout)
+    assert [row["value"]["samples"] for row in rows] == [len(s.recording.time) for s in sims.values()]
+
+
+def test_unreachable_scheduler_is_one_line(files):
+    root, sims = files
+    proc = run_imutool("info", root / "fig.mcap", "--scheduler", "tcp://127.0.0.1:9", timeout=60)
+    assert proc.returncode == 1 and proc.stderr.startswith("imutool: error: tcp://127.0.0.1:9: cannot connect")
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_the_cli_imports_dask_only_for_scheduler():
+    import subprocess
+    import sys
+    code = ("import sys, imutool.cli.fuse, imutool.cli.info, imutool.cli.calibrate; "
+            "print(any(m.split('.')[0] in ('dask', 'distributed') for m in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
