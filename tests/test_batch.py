@@ -56,6 +56,16 @@ def test_fuse_many_on_two_workers_matches_each_file_fused_alone(files, client, t
         assert metrics.rmse_deg(ori.quat, sim.truth.quat)["inclination"] < 4.0  # uncalibrated simulated sensors
 
 
+def test_a_readers_warning_on_a_worker_comes_back_with_its_file(files, client, tmp_path):
+    root, _ = files
+    whole = (root / "fig.mcap").read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(whole[:len(whole) * 2 // 3])  # the recorder was killed
+    result, = batch.info_many([tmp_path / "cut.mcap"], client=client)
+    assert result.ok and result.warnings and all(w.startswith(str(tmp_path / "cut.mcap")) for w in result.warnings)
+    assert any("truncated" in w or "incomplete" in w for w in result.warnings), result.warnings
+    assert 0 < result.value["samples"] < 2000
+
+
 def test_info_many_equals_the_summary_of_each_file(files, client):
     root, sims = files
     results = batch.info_many([root / name for name in sims], client=client)
@@ -82,7 +92,9 @@ def test_cli_scheduler_local_reports_each_failure_and_goes_on(files, tmp_path):
     proc = run_imutool("fuse", *(root / n for n in names), root / "broken.mcap", tmp_path / "missing.csv",
                        "-o", f"{tmp_path / 'out'}/", "--scheduler", "local", "--workers", "2", "--json")
     assert proc.returncode == 1
-    rows = json.loads(proc.stdout)
+    doc = json.loads(proc.stdout)
+    rows = doc["results"]
+    assert (doc["inputs"], doc["failed"]) == (5, 2)
     assert [row["ok"] for row in rows] == [True, True, True, False, False]
     assert sorted(os.listdir(tmp_path / "out")) == sorted(os.path.splitext(n)[0] + ".csv" for n in names)
     errors = [line for line in proc.stderr.splitlines() if line.startswith("imutool: error:")]
@@ -90,10 +102,21 @@ def test_cli_scheduler_local_reports_each_failure_and_goes_on(files, tmp_path):
     assert errors[-1].startswith("imutool: error: 2 of 5 inputs failed") and "Traceback" not in proc.stderr
 
 
+def test_cli_calibrate_mag_many_writes_one_yaml_per_accepted_fit(files, tmp_path):
+    """A figure-8 covers 14 % of the sphere: its fit is rejected (as alone), the mag dance's is written."""
+    root, sims = files
+    proc = run_imutool("calibrate", "mag", root / "dance.csv", root / "fig.mcap", "-o", f"{tmp_path}/")
+    assert proc.returncode == 1 and os.listdir(tmp_path) == ["dance.yaml"] and proc.stdout == b""
+    alone = run_imutool("calibrate", "mag", root / "fig.mcap", "-o", tmp_path / "alone.yaml")
+    assert alone.returncode == 1 and "rejected" in alone.stderr and not (tmp_path / "alone.yaml").exists()
+    assert f"imutool: error: {root / 'fig.mcap'}: magnetometer calibration rejected" in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == f"imutool: error: 1 of 2 inputs failed ({root / 'fig.mcap'})"
+
+
 def test_cli_info_many_json_sequential(files, tmp_path):
     root, sims = files
     proc = run_imutool("info", *(root / n for n in sims), "--json", check=True)
-    rows = json.loads(proc.stdout)
+    rows = json.loads(proc.stdout)["results"]
     assert [row["value"]["samples"] for row in rows] == [len(s.recording.time) for s in sims.values()]
 
 

@@ -39,13 +39,13 @@ def run_batch(label, runner, total, *, scheduler=None, workers=None, jobs=1, as_
             progress.advance(task)
 
         results = runner(client=client, jobs=1 if client is not None else jobs, on_done=done)
+    failed = [result.source for result in results if not result.ok]
     if as_json:
-        print_json([result.to_dict() for result in results])
+        print_json({"inputs": len(results), "failed": len(failed), "results": [r.to_dict() for r in results]})
     elif text is not None:
         click.echo("\n".join(text(result) for result in results if result.ok), nl=False)
     elif columns:
         _table(con, results, columns)
-    failed = [result.source for result in results if not result.ok]
     if failed:
         names = ", ".join(failed[:3]) + (" …" if len(failed) > 3 else "")
         raise ImutoolError(f"{len(failed)} of {len(results)} inputs failed ({names})")
