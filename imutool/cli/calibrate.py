@@ -117,8 +117,7 @@ def _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, 
     from imutool.errors import ImutoolError
 
     if not output or not (output.endswith(os.sep) or os.path.isdir(output)):
-        raise ImutoolError(f"{len(inputs)} input(s) with --scheduler or several inputs need an output directory: "
-                           "-o DIR/")
+        raise ImutoolError("several inputs (or --scheduler) need an output directory: -o DIR/")
     if plot or "-" in inputs:
         raise ImutoolError("--plot and stdin ('-') take a single INPUT, without --scheduler")
     columns = [("output", lambda r: r.output), ("model", lambda r: r.value["model"]),

@@ -10,6 +10,7 @@ import click
 from imutool.cli.common import input_options
 from imutool.cli.many import scheduler_options
 
+
 def _params(values) -> dict:
     params = {}
     for item in values:
