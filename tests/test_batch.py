@@ -133,3 +133,15 @@ def test_the_cli_imports_dask_only_for_scheduler():
     code = ("import sys, imutool.cli.fuse, imutool.cli.info, imutool.cli.calibrate; "
             "print(any(m.split('.')[0] in ('dask', 'distributed') for m in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("args, message", [
+    (("fuse", "x.mcap", "--workers", "2"), "--workers sets the size of --scheduler local"),
+    (("calibrate", "mag", "--port", "/dev/null", "--scheduler", "local"), "--scheduler runs recording INPUTs"),
+    (("fuse", "-", "--scheduler", "local"), "stdin ('-') can only be fused alone, without --scheduler"),
+    (("calibrate", "mag", "a.csv", "b.csv", "-o", "cal.yaml"), "several inputs (or --scheduler) need an output"),
+])
+def test_scheduler_usage_errors_before_any_work(args, message, tmp_path):
+    proc = run_imutool(*args, cwd=tmp_path)
+    assert proc.returncode in (1, 2) and message in proc.stderr and "Traceback" not in proc.stderr
+    assert os.listdir(tmp_path) == []

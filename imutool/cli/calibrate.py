@@ -88,6 +88,8 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
 
     if field_strength is not None:
         magcal._check_given_field(field_strength)
+    if scheduler and port:
+        raise click.UsageError("--scheduler runs recording INPUTs, not --port")
     if len(inputs) > 1 or scheduler:
         return _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model,
                          plot)

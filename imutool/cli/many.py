@@ -4,17 +4,24 @@ files done, each file's errors and notes as it finishes, a summary table (or ``-
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import click
 
 
 def scheduler_options(command):
     """``--scheduler tcp://HOST:PORT|local`` and ``--workers N`` (local cluster size)."""
-    command = click.option("--workers", type=click.IntRange(1), metavar="N",
-                           help="--scheduler local: worker processes (default: CPU count).")(command)
+    @functools.wraps(command)
+    def checked(*args, scheduler, workers, **kwargs):
+        if workers is not None and scheduler != "local":
+            raise click.UsageError("--workers sets the size of --scheduler local")
+        return command(*args, scheduler=scheduler, workers=workers, **kwargs)
+
+    with_workers = click.option("--workers", type=click.IntRange(1), metavar="N",
+                                help="--scheduler local: worker processes (default: CPU count).")(checked)
     return click.option("--scheduler", metavar="ADDRESS",
                         help="Run each input as a task on a Dask cluster: tcp://HOST:8786, or 'local' for a "
-                             "LocalCluster on this machine (needs: pip install 'imutool[dask]').")(command)
+                             "LocalCluster on this machine (needs: pip install 'imutool[dask]').")(with_workers)
 
 
 def run_batch(label, runner, total, *, scheduler=None, workers=None, jobs=1, as_json=False, columns=None,
