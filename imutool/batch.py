@@ -104,7 +104,9 @@ def guarded(source, output, work) -> FileResult:
     result = FileResult(str(source), None if output is None else str(output))
     start = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+        warnings.simplefilter("always")      # every file's own warnings, not once per worker …
+        for category in (DeprecationWarning, PendingDeprecationWarning):
+            warnings.simplefilter("ignore", category)   # … and not the libraries' notes to developers
         try:
             work(result)
         except ImutoolError as exc:
