@@ -265,13 +265,37 @@ def info_many(paths, *, read_options=None, client=None, jobs: int = 1, on_done=N
     return run_many(info_task, calls, client=client, jobs=jobs, on_done=on_done)
 
 
+def fit_mag(raw, time, recording, name: str, *, unit: str = "uT", field_strength=None, model: str = "auto",
+            force: bool = False, gravity: bool | None = None, imu_calibration=None):
+    """``calibrate mag``'s fit of ``raw`` (M,3) at ``time`` (s): with the attitude (``gravity``; None: when
+    ``recording`` has acc + gyr over the magnetometer's span and the sphere coverage is partial) or the plain
+    ellipsoid. ``recording`` is None live; ``imu_calibration`` a YAML path applied before the attitude."""
+    from imutool.calibration import mag as magcal
+    from imutool.calibration import magfit
+
+    if gravity:
+        if recording is None or unit == "counts" or not magfit.has_attitude(recording):
+            raise ImutoolError(f"{name}: --gravity needs a recording (not --port) in µT with accelerometer "
+                               f"and gyroscope samples over the magnetometer's time span")
+    elif gravity is None:
+        gravity = (recording is not None and unit == "uT" and magfit.has_attitude(recording)
+                   and magfit.is_partial(raw))
+    if not gravity:
+        return magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit,
+                                    force=force)
+    from imutool.calibration.model import load_calibration
+    from imutool.missing import drop_nan
+    return magfit.calibrate_mag_gravity(
+        drop_nan(recording, ("acc", "gyr"), name), field_strength=field_strength, model=model,
+        calibration=load_calibration(imu_calibration) if imu_calibration else None)
+
+
 def calibrate_mag_task(source, dest, fit_options, read_options=None) -> FileResult:
     """One file of :func:`calibrate_mag_many`: the magnetometer fit written to ``dest`` (YAML) unless rejected;
     ``value`` is the fit's quality with its verdict."""
     def work(result):
         import dataclasses
 
-        from imutool.calibration import mag as magcal
         from imutool.calibration.model import Calibration, save_calibration
         from imutool.formats import load
         from imutool.missing import drop_nan
@@ -280,11 +304,10 @@ def calibrate_mag_task(source, dest, fit_options, read_options=None) -> FileResu
         recording = drop_nan(load(source, options), ("mag",), str(source))
         if not recording.has_mag:
             raise ImutoolError(f"{source}: the recording has no magnetometer samples")
-        force = fit_options.get("force", False)
         unit = "counts" if read_options is not None and read_options.mag_unit == "counts" else "uT"
-        fit = magcal.calibrate_mag(recording.mag, time=recording.mag_time, unit=unit, **fit_options)
+        fit = fit_mag(recording.mag, recording.mag_time, recording, str(source), unit=unit, **fit_options)
         result.value = {**fit.quality, "verdict": fit.verdict.level, "reasons": list(fit.verdict.reasons)}
-        if not fit.verdict.accepted and not force:
+        if not fit.verdict.accepted and not fit_options["force"]:
             raise ImutoolError(f"magnetometer calibration rejected: {fit.verdict.summary()} "
                                "(--force writes it anyway)")
         save_calibration(Calibration(magnetometer=fit.calibration), dest)
@@ -292,10 +315,13 @@ def calibrate_mag_task(source, dest, fit_options, read_options=None) -> FileResu
 
 
 def calibrate_mag_many(paths, out_dir, *, field_strength: float | None = None, model: str = "auto",
-                       force: bool = False, read_options=None, client=None, jobs: int = 1, on_done=None) -> list:
-    """Fit the magnetometer of each recording of ``paths`` into ``out_dir/NAME.yaml`` → FileResults."""
+                       force: bool = False, gravity: bool | None = None, imu_calibration=None, read_options=None,
+                       client=None, jobs: int = 1, on_done=None) -> list:
+    """Fit the magnetometer of each recording of ``paths`` into ``out_dir/NAME.yaml`` → FileResults
+    (``gravity``, ``imu_calibration``: see :func:`fit_mag`)."""
     paths = [os.fspath(p) for p in paths]
     outputs = output_paths(paths, out_dir, ".yaml")
-    fit_options = {"field_strength": field_strength, "model": model, "force": force}
+    fit_options = {"field_strength": field_strength, "model": model, "force": force, "gravity": gravity,
+                   "imu_calibration": imu_calibration}
     calls = [(src, dest, fit_options, read_options) for src, dest in zip(paths, outputs)]
     return run_many(calibrate_mag_task, calls, client=client, jobs=jobs, on_done=on_done)

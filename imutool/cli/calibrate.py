@@ -68,20 +68,33 @@ def command():
               help="Write a PNG of raw vs corrected samples (needs the 'plot' extra).")
 @click.option("--coverage", "target", type=click.FloatRange(1, 100), default=80.0, show_default=True,
               help="Live: stop when this percent of the sphere is covered.")
+@click.option("--gravity/--no-gravity", default=None,
+              help="Fit with the attitude from the gyroscope + accelerometer (the earth field fixed in the world "
+                   "frame: vehicle compasses, yaw + small tilt). Default: on when the recording has them and the "
+                   "sphere coverage is partial.")
+@click.option("-c", "--calibration", "imu_calibration", metavar="CAL.yaml", type=click.Path(dir_okay=False),
+              help="--gravity: accelerometer and gyroscope calibration applied before the attitude is fused "
+                   "(from 'calibrate imu'; an uncalibrated accelerometer limits the fit to about a degree).")
 def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers, read_options, field_strength, model,
-        plot, target):
+        plot, target, gravity, imu_calibration):
     """Fit magnetometer hard iron and soft iron (ellipsoid fit with outlier rejection).
 
     Raw-count magnetometers (QMC5883L, HMC5883L logs): --mag-unit counts --field-strength µT fits in counts
     and scales the soft iron so the corrected field is in µT (the hard iron stays in counts).
+
+    Vehicles (car, boat, aircraft: all headings, ±20–25° tilt) cannot be turned over: --gravity uses the
+    attitude of a 6D fusion so the earth field's norm and dip are fixed (automatic for such recordings).
 
     \b
     Examples:
       imutool calibrate mag rec.mcap -o cal.yaml
       imutool calibrate mag rec.csv --field-strength 48.5 --plot mag.png --json
       imutool calibrate mag qmc5883l.csv --mag-unit counts --field-strength 48.5
+      imutool calibrate mag flight.ulg --gravity -o cal.yaml
+      imutool calibrate mag drive.mcap --gravity -c imu.yaml -o cal.yaml
       imutool calibrate mag fleet/*.mcap -o cals/ --scheduler local     cals/NAME.yaml for each input
     """
+    from imutool.batch import fit_mag
     from imutool.calibration import mag as magcal
     from imutool.calibration.model import Calibration
     from imutool.errors import ImutoolError
@@ -92,8 +105,9 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
         raise click.UsageError("--scheduler runs recording INPUTs, not --port")
     if len(inputs) > 1 or scheduler:
         return _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model,
-                         plot)
+                         plot, gravity, imu_calibration)
     input = inputs[0] if inputs else None
+    recording = None
     if input is not None:
         recording = _load(input, read_options, ("mag",), need_time=False)
         if not recording.has_mag:
@@ -101,8 +115,9 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
         raw, time = recording.mag, recording.mag_time
     else:
         raw, time = _live_mag(port, baud, protocol, read_options, target)
-    unit = "counts" if read_options.mag_unit == "counts" else "uT"
-    fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit, force=force)
+    fit = fit_mag(raw, time, recording, str(input or port), unit="counts" if read_options.mag_unit == "counts" else "uT",
+                  field_strength=field_strength, model=model, force=force, gravity=gravity,
+                  imu_calibration=imu_calibration)
     cal = fit.calibration
     if plot:
         from imutool.calibration.plot import plot_mag
@@ -110,7 +125,8 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
     _finish("magnetometer", Calibration(magnetometer=cal), fit.verdict, output, force, as_json, _mag_rows(cal))
 
 
-def _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model, plot):
+def _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model, plot, gravity,
+              imu_calibration):
     """Several recordings (or --scheduler): DIR/NAME.yaml for each, a table of the fits."""
     import os
 
@@ -126,7 +142,8 @@ def _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, 
                ("rms %", lambda r: f"{r.value['residual_rms_percent']:.2f}"),
                ("coverage %", lambda r: f"{r.value['coverage_percent']:.0f}"), ("verdict", lambda r: r.value["verdict"])]
     run_batch("calibrating", lambda **how: batch.calibrate_mag_many(
-        inputs, output, field_strength=field_strength, model=model, force=force, read_options=read_options, **how),
+        inputs, output, field_strength=field_strength, model=model, force=force, gravity=gravity,
+        imu_calibration=imu_calibration, read_options=read_options, **how),
         len(inputs), scheduler=scheduler, workers=workers, as_json=as_json, columns=columns)
 
 
@@ -321,7 +338,16 @@ def _mag_rows(cal):
             ("residual rms", f"{q['residual_rms_percent']:.2f} % of the field"),
             ("coverage", f"{q['coverage_percent']:.0f} % of the sphere"),
             ("outliers", f"{q['outliers']} of {q['samples']}"),
-            ("direction uncertainty", f"±{q['direction_std_deg']:.3f}°")]
+            *_uncertainty_rows(q)]
+
+
+def _uncertainty_rows(q):
+    if q.get("method") != "gravity":
+        return [("direction uncertainty", f"±{q['direction_std_deg']:.3f}°")]
+    return [("method", f"gravity: attitude from {q['attitude']}"),
+            ("headings / tilt", f"{q['yaw_span_deg']:.0f}° / ±{q['tilt_range_deg']:.0f}°"),
+            ("dip", f"{q['dip_deg']:.2f}°"), ("heading uncertainty", f"±{q['heading_std_deg']:.3f}°"),
+            ("condition", f"{q['condition']:.3g}")]
 
 
 def _vec(values, digits=4):
