@@ -95,6 +95,25 @@ def summarize(recording: Recording) -> dict:
     return summary
 
 
+def summarize_file(path, options=None) -> dict:
+    """The summary of the recording at ``path`` (read with :class:`~imutool.formats.ReadOptions` ``options``);
+    a file with several IMUs: the reference sensor's summary plus ``reference`` and ``sensors`` {name: summary}."""
+    from imutool.rig import load_rig
+    rig = load_rig(path, options)
+    summaries = {name: summarize(recording) for name, recording in rig.sensors.items()}
+    first = summaries[rig.reference]
+    return first if len(rig) == 1 else dict(first, reference=rig.reference, sensors=summaries)
+
+
+def format_file_summary(summary: dict, name: str) -> str:
+    """:func:`format_summary` of a :func:`summarize_file` result: one block, or one per sensor of a rig."""
+    sensors = summary.get("sensors")
+    if not sensors:
+        return format_summary(summary, name)
+    head = f"{name}: {len(sensors)} IMUs: {', '.join(sensors)} (reference {summary['reference']})\n\n"
+    return head + "\n".join(format_summary(one, f"{name} [{sensor}]") for sensor, one in sensors.items())
+
+
 def _json_safe(meta: dict) -> dict:
     safe = {}
     for key, value in (meta or {}).items():
