@@ -274,3 +274,14 @@ def test_read_only_formats_are_refused_as_outputs_and_pipes(tmp_path):
     one_line_error(run_imutool("convert", SPARKFUN, out), str(out), "writes only .csv and .mcap")
     assert not out.exists()
     one_line_error(run_imutool("info", "-", input=SPARKFUN.read_bytes()), "pipe", "give the file itself")
+
+
+def test_a_damaged_frame_id_length_is_one_line(tmp_path):
+    """fuzz.py seed 22 input 14640: a frame_id length of 2.9e9 in an Imu message made numpy try a 2.9 GB string
+    field (a TypeError traceback); no message can be longer than itself."""
+    def damage(topic, raw):
+        return raw if topic != "/imu/data_raw" else raw[:12] + (2903628368).to_bytes(4, "little") + raw[16:]
+
+    dest = tmp_path / "damaged.bag"
+    copy_bag(SPARKFUN, dest, transform=damage)
+    one_line_error(run_imutool("info", dest), str(dest), "/imu/data_raw", "frame_id of 2903628368 bytes")

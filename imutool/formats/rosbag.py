@@ -107,6 +107,8 @@ def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
     layouts, make = {}, (_ros1_layout if encoding == "ros1" else _cdr_layout)
     kinds = np.unique(messages.length * (1 << 32) + frame_len) if k else []
     for length, flen in ((int(key) >> 32, int(key) & 0xFFFFFFFF) for key in kinds):
+        if flen > length:       # a damaged length field: no layout can hold it (nor should numpy try)
+            raise _layout_error(messages, kind, name, f"a frame_id of {flen} bytes in a message of {length} bytes")
         layout = make(kind, flen)
         if layout.itemsize != length and not (encoding == "cdr" and 0 <= length - layout.itemsize < 8):
             raise _layout_error(messages, kind, name, f"messages of {length} bytes for a frame_id of {flen} "
