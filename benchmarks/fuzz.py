@@ -319,7 +319,7 @@ def mutate_mcap(data: bytes, rng: random.Random) -> tuple[bytes, str]:
         records[i], records[k] = records[k], records[i]
         return join_records(records), f"mcap: swap records {i},{k}"
     if op == 3:
-        indexes = [k for k, (o, _) in enumerate(records) if o == 7]
+        indexes = [k for k, (o, body) in enumerate(records) if o == 7 and len(body) >= 6]
         if indexes:
             k = rng.choice(indexes)
             body = records[k][1]
@@ -338,7 +338,7 @@ def mutate_mcap(data: bytes, rng: random.Random) -> tuple[bytes, str]:
                 records[k] = (7, struct.pack("<HI", channel, 16 * len(entries)) + b"".join(entries))
                 return join_records(records), f"mcap: message index {k} entry {e} {action}"
     if op == 4:
-        stats = [k for k, (o, _) in enumerate(records) if o == 11]
+        stats = [k for k, (o, body) in enumerate(records) if o == 11 and len(body) >= 8]
         if stats:
             k = stats[0]
             body = bytearray(records[k][1])
