@@ -324,7 +324,7 @@ def mutate_mcap(data: bytes, rng: random.Random) -> tuple[bytes, str]:
             k = rng.choice(indexes)
             body = records[k][1]
             channel, length = struct.unpack_from("<HI", body, 0)
-            entries = [body[6 + 16 * e:22 + 16 * e] for e in range(length // 16)]
+            entries = [body[6 + 16 * e:22 + 16 * e] for e in range(min(length, len(body) - 6) // 16)]
             if entries:
                 e = rng.randrange(len(entries))
                 action = rng.choice(["drop", "duplicate", "offset"])
