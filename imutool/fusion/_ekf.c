@@ -341,18 +341,7 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
     const char kinds[NBUF] = {'d', 'd', 'd', 'B', 'd', 'd', 'd', 'd', 'B', 'd'};
     const Py_ssize_t counts[NBUF] = {3 * n, 3 * n, 3 * n, n, n, 4, 4 * n, 3 * n, n, STATE_SIZE};
     const int optional[NBUF] = {0, 0, 0, 1, 0, 0, 0, 1, 1, 1};
-    int used = 0, error = 0;
-    for (; used < NBUF; used++) {
-        if (objs[used] == Py_None && optional[used]) {
-            views[used].buf = NULL;
-            views[used].obj = NULL;
-            continue;
-        }
-        if (get_buffer(objs[used], &views[used], names[used], kinds[used], counts[used], used >= 6) < 0) {
-            error = 1;
-            break;
-        }
-    }
+    int used = get_buffers(NBUF, objs, views, names, kinds, counts, optional, 6), error = used < NBUF;
     if (!error) {
         const double *gyr = views[0].buf, *acc = views[1].buf, *mag = views[2].buf, *dt = views[4].buf;
         const unsigned char *mag_new = views[3].buf;

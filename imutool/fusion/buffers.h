@@ -22,4 +22,21 @@ static int get_buffer(PyObject *obj, Py_buffer *view, const char *name, char kin
     return 0;
 }
 
+/* get_buffer for each of ``count`` arguments (those from ``first_writable`` on writable); an ``optional`` one
+ * given as None gets a NULL view. Returns how many views it filled: ``count``, or fewer with an exception set
+ * (release views[0..returned) with release_buffers either way). */
+static int get_buffers(int count, PyObject *const objs[], Py_buffer views[], const char *const names[],
+                       const char kinds[], const Py_ssize_t counts[], const int optional[], int first_writable)
+{
+    for (int i = 0; i < count; i++) {
+        if (objs[i] == Py_None && optional[i]) {
+            views[i].buf = NULL;
+            views[i].obj = NULL;
+        } else if (get_buffer(objs[i], &views[i], names[i], kinds[i], counts[i], i >= first_writable) < 0) {
+            return i;
+        }
+    }
+    return count;
+}
+
 #endif
