@@ -60,8 +60,15 @@ def forced(raw):
 
 
 def gravity(sim):
-    """`calibrate mag --gravity`: the attitude of a 6D fusion of the uncalibrated IMU."""
+    """`calibrate mag --gravity`: the attitude of a 6D fusion of the uncalibrated IMU, its accelerometer offset
+    and gyroscope bias fitted through the fusion's sensitivity."""
     fit = magfit.calibrate_mag_gravity(sim.recording)
+    return fit.calibration if fit.verdict.accepted else fit
+
+
+def gravity_fixed_attitude(sim):
+    """The plain attitude model it replaces: the fused attitude taken as exact (no IMU errors fitted)."""
+    fit = magfit.calibrate_mag_gravity(sim.recording, imu_errors=False)
     return fit.calibration if fit.verdict.accepted else fit
 
 
@@ -77,7 +84,8 @@ def gravity_calibrated_imu(sim):
 METHODS = {"imutool": ours, "imutool --force": forced, "plain Li-Griffiths": plain_li_griffiths,
            "sphere (hard iron)": sphere_only, "min/max": min_max}
 #: methods that need the whole recording (the attitude), not the magnetometer samples alone
-GRAVITY_METHODS = {"imutool --gravity": gravity, "imutool --gravity -c imu.yaml": gravity_calibrated_imu}
+GRAVITY_METHODS = {"imutool --gravity": gravity, "--gravity, attitude as fused": gravity_fixed_attitude,
+                   "imutool --gravity -c imu.yaml": gravity_calibrated_imu}
 
 
 #: body z up (the partial dance's attitude): the evaluation grid is turned onto it, so the partial case is

@@ -40,17 +40,20 @@ def test_partial_coverage_with_fused_attitude(seed):
     assert np.linalg.norm(fit.calibration.hard_iron - truth.hard_iron) < 2.0          # µT of 29 µT
     assert _worst_heading(fit.calibration, sim, 20) < 2.0
     assert abs(fit.quality["dip_deg"] - 60.0) < 0.5                                   # the simulated dip
-    assert abs(fit.quality["yaw_drift_deg_per_s"] - np.degrees(sim.errors.gyro_bias[2])) < 0.2
+    # the horizontal accelerometer offset the fused attitude inherited is fitted (the vertical one also
+    # carries the tilt gain of the scale factors, so only x and y are the offset itself)
+    assert np.abs(np.array(fit.quality["accelerometer_offset"][:2]) - sim.errors.acc_offset[:2]).max() < 0.06
 
 
-def test_accepted_where_the_plain_fit_refuses_and_says_what_limits_it():
-    """The plain fit refuses the partial dance; --gravity fits it, but the 6D attitude's errors (gyro bias,
-    uncalibrated accelerometer) limit it to about a degree of heading: the verdict says fair, not good."""
-    sim = _partial(0)
+def test_accepted_where_the_plain_fit_refuses_and_the_imu_errors_are_fitted():
+    """The plain fit refuses the partial dance; --gravity fits it with the IMU errors the 6D attitude inherits
+    (accelerometer offset, gyroscope bias) as parameters: without them the heading is degrees off."""
+    sim = _partial(5)
     assert not mag.calibrate_mag(sim.recording.mag).verdict.accepted
     fit = magfit.calibrate_mag_gravity(sim.recording)
-    assert fit.verdict.level == "fair"
-    assert "6D attitude misses the field" in fit.verdict.summary()
+    assert fit.verdict.accepted, fit.verdict.summary()
+    fixed = magfit.calibrate_mag_gravity(sim.recording, imu_errors=False)
+    assert _worst_heading(fit.calibration, sim, 20) < 0.5 * _worst_heading(fixed.calibration, sim, 20)
 
 
 @pytest.mark.parametrize("seed", [0, 3])
@@ -67,12 +70,13 @@ def test_with_the_imu_calibrated_first_the_heading_is_within_half_a_degree(seed)
 
 
 def test_the_model_is_exact_with_the_true_attitude(monkeypatch):
-    """With the simulator's attitude (yaw offset and drift left unknown) only the noise remains."""
+    """With the simulator's attitude (yaw offset and drift left unknown, no IMU errors to fit) only the noise
+    remains."""
     sim = _partial(4)
     truth_quat = sim.truth.quat
     monkeypatch.setattr(magfit, "attitude_at", lambda rec, times, algorithm=None, calibration=None:
                         (rotations.to_scipy(truth_quat), np.ones(len(times), bool)))
-    fit = magfit.calibrate_mag_gravity(sim.recording)
+    fit = magfit.calibrate_mag_gravity(sim.recording, imu_errors=False)
     assert np.abs(fit.calibration.hard_iron - sim.calibration.magnetometer.hard_iron).max() < 0.2
     assert _worst_heading(fit.calibration, sim, 20) < 0.4
 

@@ -6,17 +6,22 @@ from a 6D fusion of gyroscope and accelerometer (offline VQF, magnetometer off) 
 in the world frame, B = (cos δ, 0, sin δ) (dip δ, unit length in the fit), and every sample predicts its
 own vector (residuals in raw space, µT):
 
-    m_k = b + M Q_kᵀ R_kᵀ R_z(α_k)ᵀ B,   α_k = α₀ + α₁ (t_k − t̄)
+    m_k = b + M R_k(c)ᵀ R_z(α_k)ᵀ B,   α_k = α₀ + α₁ (t_k − t̄)
 
 M = A⁻¹ (A the soft iron, corrected = A (raw − b), symmetric: the rotation part of a soft iron is not
 observable), b the hard iron. Nuisance parameters: the yaw α₀ of the fused attitude (a 6D fusion does not
-know north) and its drift rate α₁ (the vertical gyro bias it cannot observe, rad/s), the dip δ, and the
-horizontal accelerometer offset o (in g) that tilted the fused attitude: the fusion levelled the body down
-direction d̂_k = R_kᵀ e₃ along the measured specific force, the true one is d_k ∝ d̂_k + o, and Q_kᵀ is the
-smallest rotation taking d̂_k to d_k. The vertical field enters through M R_kᵀ e₃, which makes M's z column
-observable from yaw-only data, and the tilt variation separates M₃₃ from b_z.
+know north), its drift rate α₁, the dip δ, and the IMU errors c = (accelerometer offset o, m/s²; gyroscope
+bias β, rad/s) that the fused attitude inherits. An accelerometer offset tilts the levelled attitude by an
+amount that depends on the attitude (the vertical part o_z as a gain on the tilt, which also stands for the
+difference of the vertical and horizontal scale factors), and a horizontal gyroscope bias tilts it by the
+filter's lag; both are filtered by the fusion's own dynamics, so their effect is taken from the fusion
+itself: R_k(c) ≈ Exp(Φ_k c) R_k(c₀), Φ_k the (3 × 6) sensitivity of the fused attitude (NED rotation
+vector) to the correction c applied to the raw samples, by finite differences of six extra fusions. The
+fit is repeated about the new c (Gauss–Newton on the fusion, :data:`IMU_ITERATIONS` times). The vertical
+field enters through M R_kᵀ e₃, which makes M's z column observable from yaw-only data, and the tilt
+variation separates M₃₃ from b_z.
 
-The start is linear (no drift, no offset): A m_k − c − R_kᵀ w = 0 is homogeneous in (A, c = A b, w); for a
+The start is linear (no drift, no IMU error): A m_k − c − R_kᵀ w = 0 is homogeneous in (A, c = A b, w); for a
 given w the best (A, c) is linear least squares, and the unit w that leaves the least residual is the
 smallest eigenvector of the 3×3 Schur complement. ``scipy.optimize.least_squares`` then fits everything.
 The soft-iron shape (full, diagonal, hard-iron) is chosen by an F-test as in :mod:`imutool.calibration.mag`;
@@ -26,6 +31,8 @@ noise (an uncalibrated accelerometer or gyroscope: calibrate them first, ``calib
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
@@ -46,7 +53,10 @@ MAX_CONDITION = 1e6
 #: attitude error (degrees RMS beyond the magnetometer noise) above which the verdict is fair / poor
 GOOD_ATTITUDE_ERROR, MAX_ATTITUDE_ERROR = 0.1, 2.0
 FIT_SAMPLES = 6000
-GRAVITY = 9.80665   # m/s², to report the fitted accelerometer offset
+#: outer iterations: the fusion re-run with the IMU correction found, its sensitivity taken anew
+IMU_ITERATIONS = 3
+#: finite-difference steps of the IMU correction c: accelerometer offset (m/s²), gyroscope bias (rad/s)
+IMU_STEPS = np.array([0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3])
 ALGORITHM = "vqf"
 #: fusion parameters: offline (acausal, forward and backward) VQF has the smoothest yaw drift
 _PARAMS = {"vqf": {"offline": True}}
@@ -80,6 +90,27 @@ def attitude_at(recording, times, algorithm: str = ALGORITHM, calibration=None):
     return (slerp(times[inside]) if inside.any() else Rotation.identity(0)), inside
 
 
+def _corrected(recording, correction):
+    """``recording`` with the accelerometer offset ``correction[:3]`` (m/s²) and the gyroscope bias
+    ``correction[3:]`` (rad/s) subtracted."""
+    return replace(recording, acc=recording.acc - correction[:3], gyr=recording.gyr - correction[3:])
+
+
+def attitude_sensitivity(recording, times, correction, algorithm: str = ALGORITHM):
+    """The fused attitude at ``times`` with the IMU ``correction`` c (6,) applied, and its sensitivity to c.
+
+    Returns (matrices (N, 3, 3) body → NED, Φ (N, 3, 6) NED rotation vector per unit of c, inside mask):
+    R_k(c + δ) ≈ Exp(Φ_k δ) R_k(c), by forward differences of :data:`IMU_STEPS`.
+    """
+    base, inside = attitude_at(_corrected(recording, correction), times, algorithm)
+    phi = np.empty((int(inside.sum()), 3, len(correction)))
+    for j, step in enumerate(IMU_STEPS):
+        moved, _ = attitude_at(_corrected(recording, correction + step * np.eye(len(correction))[j]), times,
+                               algorithm)
+        phi[:, :, j] = (moved * base.inv()).as_rotvec() / step
+    return base.as_matrix(), phi, inside
+
+
 def has_attitude(recording) -> bool:
     """True when ``recording`` has accelerometer and gyroscope samples overlapping its magnetometer's."""
     if not recording.has_mag or len(recording.time) < 2:
@@ -100,42 +131,28 @@ def is_partial(raw) -> bool:
 
 # --------------------------------------------------------------------------------------------- the model
 
-def _field_in_body(body_to_world, dip, yaw, offset):
-    """Q_kᵀ R_kᵀ R_z(α_k)ᵀ (cos δ, 0, sin δ) for each sample: (N, 3).
-
-    Q_k tilts the fused attitude by the accelerometer ``offset`` o (in g): the fusion levelled the body
-    down direction d̂_k = R_kᵀ e₃ along the measured specific force, so the true one is d_k ∝ d̂_k + o, and
-    Q_kᵀ is the smallest rotation taking d̂_k to d_k (Rodrigues).
-    """
+def _field_in_body(body_to_world, phi, dip, yaw, correction):
+    """R_k(c)ᵀ R_z(α_k)ᵀ (cos δ, 0, sin δ) for each sample: (N, 3), the attitude moved by the IMU correction
+    ``correction`` through its sensitivity ``phi`` (small angles: w − (Φ_k c) × w in NED)."""
     world = np.column_stack([np.cos(dip) * np.cos(yaw), -np.cos(dip) * np.sin(yaw), np.full_like(yaw, np.sin(dip))])
-    body = np.einsum("nji,nj->ni", body_to_world, world)
-    down = body_to_world[:, 2, :]
-    true_down = down + offset
-    true_down /= np.linalg.norm(true_down, axis=1)[:, None]
-    axis = np.cross(down, true_down)
-    sin = np.linalg.norm(axis, axis=1)
-    cos = np.einsum("ij,ij->i", down, true_down)
-    axis /= np.maximum(sin, 1e-300)[:, None]
-    along = np.einsum("ij,ij->i", axis, body)
-    return (body * cos[:, None] + np.cross(axis, body) * sin[:, None]
-            + axis * (along * (1 - cos))[:, None])
+    world = world - np.cross(phi @ correction, world)
+    return np.einsum("nji,nj->ni", body_to_world, world)
 
 
 def _unpack(theta, model):
-    """θ = (b 3, M's shape k, δ, α₀, α₁, o_x, o_y) → (b, M = A⁻¹, δ, α₀, α₁, accelerometer offset o in g).
-
-    The vertical offset o_z is held at 0: under ±20° of tilt it trades with b_z."""
+    """θ = (b 3, M's shape k, δ, α₀, α₁, c 6) → (b, M = A⁻¹, δ, α₀, α₁, IMU correction c: accelerometer
+    offset m/s², gyroscope bias rad/s)."""
     k = _SHAPE_COUNT[model]
-    b, shape, (dip, yaw0, drift), offset = theta[:3], theta[3:3 + k], theta[3 + k:6 + k], np.append(theta[6 + k:], 0.0)
+    b, shape, (dip, yaw0, drift), correction = theta[:3], theta[3:3 + k], theta[3 + k:6 + k], theta[6 + k:]
     m = sum(value * basis for value, basis in zip(shape, plain._BASIS[model]))
-    return b, m, dip, yaw0, drift, offset
+    return b, m, dip, yaw0, drift, correction
 
 
-def _residuals(theta, raw, body_to_world, dt, model):
-    """Raw-space residuals m_k − b − M Eᵀ R_kᵀ R_z(α_k)ᵀ B (µT; the attitude is noise-free in the model, so
+def _residuals(theta, raw, body_to_world, phi, dt, model):
+    """Raw-space residuals m_k − b − M R_k(c)ᵀ R_z(α_k)ᵀ B (µT; the attitude is noise-free in the model, so
     the noisy samples are not regressors: no errors-in-variables bias as with A (m_k − b) − …)."""
-    b, m, dip, yaw0, drift, offset = _unpack(theta, model)
-    predicted = _field_in_body(body_to_world, dip, yaw0 + drift * dt, offset)
+    b, m, dip, yaw0, drift, correction = _unpack(theta, model)
+    predicted = _field_in_body(body_to_world, phi, dip, yaw0 + drift * dt, correction)
     return (raw - b - predicted @ m.T).ravel()
 
 
@@ -162,7 +179,7 @@ def linear_start(raw, body_to_world):
     return a, np.linalg.solve(a, x[6:]), w
 
 
-def _start_theta(model, a, b, w):
+def _start_theta(model, a, b, w, imu_count=len(IMU_STEPS)):
     a = np.linalg.inv(a)     # M = A⁻¹
     if model == "full":
         shape = [a[0, 0], a[1, 1], a[2, 2], a[0, 1], a[0, 2], a[1, 2]]
@@ -171,23 +188,23 @@ def _start_theta(model, a, b, w):
     else:
         shape = [abs(np.linalg.det(a)) ** (1 / 3)]
     dip = np.arcsin(np.clip(w[2], -1, 1))
-    return np.concatenate([b, shape, [dip, np.arctan2(-w[1], w[0]), 0.0, 0.0, 0.0]])
+    return np.concatenate([b, shape, [dip, np.arctan2(-w[1], w[0]), 0.0], np.zeros(imu_count)])
 
 
 # ------------------------------------------------------------------------------------------------ fitting
 
-def _fit(raw, body_to_world, dt, model, theta0):
+def _fit(raw, body_to_world, phi, dt, model, theta0):
     """Robust fit of one model: least squares, MAD rejection of whole samples, refit. Returns a dict."""
     from scipy.optimize import least_squares
 
     keep = np.ones(len(raw), bool)
     for _ in range(2):
-        result = least_squares(_residuals, theta0, args=(raw[keep], body_to_world[keep], dt[keep], model),
-                               method="lm", x_scale="jac")
+        result = least_squares(_residuals, theta0, args=(raw[keep], body_to_world[keep], phi[keep], dt[keep],
+                                                         model), method="lm", x_scale="jac")
         theta0 = result.x
-        error = np.linalg.norm(_residuals(theta0, raw, body_to_world, dt, model).reshape(-1, 3), axis=1)
+        error = np.linalg.norm(_residuals(theta0, raw, body_to_world, phi, dt, model).reshape(-1, 3), axis=1)
         keep = np.abs(error - np.median(error)) <= plain.OUTLIER_SIGMAS * max(robust_sigma(error), 1e-9)
-    result = least_squares(_residuals, theta0, args=(raw[keep], body_to_world[keep], dt[keep], model),
+    result = least_squares(_residuals, theta0, args=(raw[keep], body_to_world[keep], phi[keep], dt[keep], model),
                            method="lm", x_scale="jac")
     residual = result.fun.reshape(-1, 3)
     return {"theta": result.x, "jac": result.jac, "residual": residual, "inliers": keep,
@@ -265,13 +282,14 @@ def tilt_range_deg(body_to_world) -> float:
 
 
 def calibrate_mag_gravity(recording, field_strength: float | None = None, model: str = "auto",
-                          algorithm: str = ALGORITHM, calibration=None) -> plain.MagFit:
+                          algorithm: str = ALGORITHM, calibration=None, imu_errors: bool = True) -> plain.MagFit:
     """Hard and soft iron from a recording with magnetometer, accelerometer and gyroscope (see module doc).
 
     ``field_strength`` (µT) scales the soft iron so |corrected| equals it (default: the fitted field);
     ``model``: "auto" or one of :data:`imutool.calibration.mag.MODELS`; ``calibration``: a Calibration whose
     accelerometer and gyroscope sections correct the IMU before the fusion (its magnetometer section is not
-    used). A fit the data cannot carry comes
+    used); ``imu_errors`` False takes the fused attitude as exact (no accelerometer offset or gyroscope bias
+    fitted: the plain attitude model, for comparison). A fit the data cannot carry comes
     back with a poor verdict saying why; unusable input raises :class:`ImutoolError`.
     """
     if model != "auto" and model not in plain.MODELS:
@@ -280,21 +298,38 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
         raise ImutoolError("magnetometer --gravity: the recording needs accelerometer and gyroscope samples "
                            "over the magnetometer's time span (for the attitude)")
     raw_all, _, _ = plain._checked(recording.mag, recording.mag_time, field_strength, False)
-    rotations, inside = attitude_at(recording, recording.mag_time, algorithm, calibration)
-    if inside.sum() < plain.MIN_SAMPLES:
-        raise ImutoolError(f"magnetometer --gravity: only {int(inside.sum())} magnetometer samples lie within "
-                           f"the IMU's time span")
-    every = (raw_all[inside], rotations.as_matrix(), recording.mag_time[inside])
-    step = -(-len(every[0]) // FIT_SAMPLES)
-    raw, matrices, time = (values[::step] for values in every)
-    centre_time = time.mean()
-    dt = time - centre_time
-    a0, b0, w0 = linear_start(raw, matrices)
-
+    if calibration is not None:
+        from imutool.calibration.model import Calibration
+        recording = Calibration(accelerometer=calibration.accelerometer, gyroscope=calibration.gyroscope).apply(
+            recording)
+    correction = np.zeros(len(IMU_STEPS) if imu_errors else 0)
     names = [model] if model != "auto" else ["hard-iron", "diagonal", "full"]
+    for iteration in range(IMU_ITERATIONS if imu_errors else 1):
+        if imu_errors:
+            matrices, phi, inside = attitude_sensitivity(recording, recording.mag_time, correction, algorithm)
+        else:
+            rotations, inside = attitude_at(recording, recording.mag_time, algorithm)
+            matrices, phi = rotations.as_matrix(), np.zeros((int(inside.sum()), 3, 0))
+        if inside.sum() < plain.MIN_SAMPLES:
+            raise ImutoolError(f"magnetometer --gravity: only {int(inside.sum())} magnetometer samples lie "
+                               f"within the IMU's time span")
+        if imu_errors and yaw_span_deg(matrices) < MIN_YAW_SPAN:   # refused anyway: too little to fit them
+            imu_errors, phi, correction = False, phi[:, :, :0], correction[:0]
+        every = (raw_all[inside], matrices, phi, recording.mag_time[inside])
+        step = -(-len(every[0]) // FIT_SAMPLES)
+        raw, matrices, phi, time = (values[::step] for values in every)
+        centre_time = time.mean()
+        dt = time - centre_time
+        a0, b0, w0 = linear_start(raw, matrices)
+        if imu_errors and iteration < IMU_ITERATIONS - 1:     # the IMU correction, with the most general soft iron
+            fit = _fit(raw, matrices, phi, dt, names[-1], _start_theta(names[-1], a0, b0, w0, phi.shape[2]))
+            correction = correction + _unpack(fit["theta"], names[-1])[5]
+        if not imu_errors:
+            break
+
     fits = {}
     for name in names:
-        fits[name] = _fit(raw, matrices, dt, name, _start_theta(name, a0, b0, w0))
+        fits[name] = _fit(raw, matrices, phi, dt, name, _start_theta(name, a0, b0, w0, phi.shape[2]))
         fits[name]["covariance"], fits[name]["condition"], fits[name]["rho"] = _covariance(fits[name])
         fits[name]["heading_std"] = heading_std_deg(fits[name]["theta"], fits[name]["covariance"],
                                                     raw[fits[name]["inliers"]], matrices[fits[name]["inliers"]],
@@ -302,13 +337,14 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
     chosen = model if model != "auto" else _choose(fits)
     inliers = np.zeros(len(raw_all), bool)
     inliers[inside] = _classify(fits[chosen], every, centre_time, chosen)
-    return _result(raw_all, raw, matrices, fits, chosen, field_strength, inliers, algorithm)
+    return _result(raw_all, raw, matrices, fits, chosen, field_strength, inliers, algorithm, correction)
 
 
 def _classify(fit, every, centre_time, model) -> np.ndarray:
-    """Inlier mask of every sample in ``every`` = (raw, attitude matrices, time) under the final fit."""
-    raw, matrices, time = every
-    error = np.linalg.norm(_residuals(fit["theta"], raw, matrices, time - centre_time, model).reshape(-1, 3), axis=1)
+    """Inlier mask of every sample in ``every`` = (raw, attitude matrices, sensitivities, time) under the fit."""
+    raw, matrices, phi, time = every
+    error = np.linalg.norm(_residuals(fit["theta"], raw, matrices, phi, time - centre_time, model).reshape(-1, 3),
+                           axis=1)
     sigma = robust_sigma(error[::max(1, len(error) // FIT_SAMPLES)])
     return np.abs(error - np.median(error)) <= plain.OUTLIER_SIGMAS * max(sigma, 1e-9)
 
@@ -323,9 +359,10 @@ def _choose(fits) -> str:
     return "full"
 
 
-def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm) -> plain.MagFit:
+def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm, correction) -> plain.MagFit:
     fit = fits[model]
-    b, m, dip, yaw0, drift, offset = _unpack(fit["theta"], model)
+    b, m, dip, yaw0, drift, found = _unpack(fit["theta"], model)
+    correction = correction + found
     a = np.linalg.inv(m)
     fitted = abs(float(np.linalg.det(a))) ** (-1 / 3)
     strength = float(given) if given is not None else fitted
@@ -348,7 +385,9 @@ def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm) -> p
         "positive_definite": bool(np.linalg.eigvalsh(m).min() > 0),
         "dip_deg": round(float(np.degrees(dip)), 3),
         "yaw_drift_deg_per_s": round(float(np.degrees(drift)), 4),
-        "accelerometer_offset": [round(float(GRAVITY * v), 4) for v in offset],
+        "imu_errors_fitted": bool(len(correction)),
+        "accelerometer_offset": [round(float(v), 4) for v in correction[:3]],
+        "gyroscope_bias": [round(float(v), 6) for v in correction[3:]],
         "heading_std_deg": round(fit["heading_std"], 4),
         "hard_iron_std": [round(float(v), 4) for v in np.sqrt(np.diag(fit["covariance"])[:3])],
         "condition": round(fit["condition"], 2),
