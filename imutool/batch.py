@@ -348,7 +348,7 @@ def calibrate_mag_task(source, dest, fit_options, read_options=None) -> FileResu
         if not fit.verdict.accepted and not fit_options["force"]:
             raise ImutoolError(f"magnetometer calibration rejected: {fit.verdict.summary()} "
                                "(--force writes it anyway)")
-        save_calibration(Calibration(magnetometer=fit.calibration), dest)
+        save_calibration(Calibration(magnetometer=fit.calibration).with_device_ids(recording.meta), dest)
     return guarded(source, dest, work)
 
 

@@ -1,5 +1,6 @@
 """Exports checked against each target's own model equation (FIELD-NOTES), a C compiler and a pty."""
 
+import dataclasses
 import os
 import shutil
 import struct
@@ -13,7 +14,8 @@ import yaml
 from conftest import run_imutool
 from imutool.calibration import export
 from imutool.calibration.model import (AccelCalibration, Calibration, GyroCalibration, MagCalibration,
-                                       save_calibration)
+                                       load_calibration, save_calibration)
+from imutool.simulate import simulate
 
 SOFT = np.array([[1.05, 0.04, -0.03], [0.04, 0.95, 0.02], [-0.03, 0.02, 1.0]])
 CAL = Calibration(
@@ -191,3 +193,34 @@ def test_px4_writes_the_device_ids_and_refuses_without_them(tmp_path):
     assert "param set CAL_MAG0_ID 4242" in run_imutool("export", path, "--to", "px4", check=True).stdout.decode()
     bad = run_imutool("export", path, "--to", "px4", "--device-id", "compass=1")
     assert bad.returncode == 2 and "expected mag=ID" in bad.stderr
+
+
+def _with_ids(recording, **ids):
+    return dataclasses.replace(recording, meta=dict(recording.meta, device_ids=ids))
+
+
+def test_device_ids_of_the_recording_reach_the_yaml_and_the_px4_export(tmp_path):
+    """Readers put the sensors' ids in meta["device_ids"] (wave-3 contract); each calibrate command writes
+    the ids of the sensors it calibrated into sensor.device_ids, merging keeps the others', and the PX4
+    export then needs no --device-id. Ids are PX4's, as the ULog's sensor_* topics carry them."""
+    from imutool.formats import save
+    poses, dance = tmp_path / "poses.mcap", tmp_path / "dance.mcap"
+    save(_with_ids(simulate("six-pose", seed=1, poses=14, mag_rate=0).recording, acc=1310988, gyro=1310989,
+                   mag=7), poses)
+    save(_with_ids(simulate("mag-dance", seed=1).recording, mag=396825, acc=5), dance)
+    cal = tmp_path / "cal.yaml"
+    run_imutool("calibrate", "imu", poses, "-o", cal, check=True)
+    assert load_calibration(cal).sensor["device_ids"] == {"acc": 1310988, "gyro": 1310989}   # no mag section
+    run_imutool("calibrate", "mag", dance, "-o", cal, check=True)
+    assert load_calibration(cal).sensor["device_ids"] == {"acc": 1310988, "gyro": 1310989, "mag": 396825}
+    text = run_imutool("export", cal, "--to", "px4", check=True).stdout.decode()
+    assert "param set CAL_MAG0_ID 396825" in text and "param set CAL_ACC0_ID 1310988" in text
+    assert "param set CAL_GYRO0_ID 1310989" in text
+
+
+def test_device_ids_only_when_the_recording_knows_them():
+    cal = Calibration(magnetometer=CAL.magnetometer)
+    assert cal.with_device_ids({}) is cal
+    assert cal.with_device_ids({"device_ids": {"acc": 3}}) is cal                  # not a sensor calibrated here
+    assert cal.with_device_ids({"device_ids": {"mag": True}}) is cal               # not an id
+    assert cal.with_device_ids({"device_ids": {"mag": np.int64(9)}}).sensor == {"device_ids": {"mag": 9}}

@@ -22,6 +22,8 @@ from imutool.errors import ImutoolError
 FORMAT = "imutool-calibration"
 VERSION = 1
 SECTIONS = ("accelerometer", "gyroscope", "magnetometer", "noise")
+#: the key of each section's sensor in ``Recording.meta["device_ids"]`` and ``sensor.device_ids``
+DEVICE_ID_KEYS = {"accelerometer": "acc", "gyroscope": "gyro", "magnetometer": "mag"}
 _EQUATIONS = {
     "accelerometer": "corrected = matrix @ (raw - offset)      [m/s^2]",
     "gyroscope": "corrected = matrix @ (raw - offset)      [rad/s] (no matrix: identity)",
@@ -101,10 +103,25 @@ class Calibration:
         return Recording(recording.time, acc, gyr, mag, recording.mag_time, recording.temperature, meta)
 
     def merged_into(self, base: "Calibration") -> "Calibration":
-        """``base`` with every section that this calibration has replaced by this one's."""
+        """``base`` with every section that this calibration has replaced by this one's (``sensor`` info
+        merged key by key, ``sensor.device_ids`` id by id: a magnetometer fit keeps the IMU's ids)."""
         update = {name: getattr(self, name) for name in SECTIONS if getattr(self, name) is not None}
         sensor = dict(base.sensor, **self.sensor)
+        ids = {**(base.sensor.get("device_ids") or {}), **(self.sensor.get("device_ids") or {})}
+        if ids:
+            sensor["device_ids"] = ids
         return replace(base, sensor=sensor, **update)
+
+    def with_device_ids(self, meta: dict) -> "Calibration":
+        """This calibration with ``sensor.device_ids`` taken from a recording's ``meta["device_ids"]``
+        ({"mag"|"acc"|"gyro": int}, filled by the ULog/DataFlash readers): the ids of the sensors it has a
+        section for (PX4 export writes them as CAL_MAG0_ID … without --device-id). Unchanged without ids."""
+        known = (meta or {}).get("device_ids") or {}
+        ids = {key: int(known[key]) for section, key in DEVICE_ID_KEYS.items()
+               if getattr(self, section) is not None and _is_id(known.get(key))}
+        if not ids:
+            return self
+        return replace(self, sensor=dict(self.sensor, device_ids={**(self.sensor.get("device_ids") or {}), **ids}))
 
     def to_dict(self) -> dict:
         """The YAML document as plain Python data."""
@@ -431,6 +448,11 @@ def _plain(value):
 
 def _text(value):
     return None if value is None else str(value)
+
+
+def _is_id(value) -> bool:
+    """A device id: an integer (numpy's too), not a bool."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
 def _now() -> str:

@@ -122,7 +122,8 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
     if plot:
         from imutool.calibration.plot import plot_mag
         plot_mag(raw, cal, fit.inliers, plot)
-    _finish("magnetometer", Calibration(magnetometer=cal), fit.verdict, output, force, as_json, _mag_rows(cal))
+    _finish("magnetometer", Calibration(magnetometer=cal), fit.verdict, output, force, as_json, _mag_rows(cal),
+            recording)
 
 
 def _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model, plot, gravity,
@@ -169,6 +170,7 @@ def accel(input, port, baud, protocol, output, force, as_json, read_options, met
     from imutool.calibration import accel as accelcal
     from imutool.calibration.model import Calibration
 
+    recording = None
     if input is not None:
         recording = _load(input, read_options, ("acc",))
         fit = accelcal.calibrate(recording, method=method, gravity=gravity, min_duration=min(hold, 1.0))
@@ -177,7 +179,7 @@ def accel(input, port, baud, protocol, output, force, as_json, read_options, met
     cal = fit.calibration
     rows = [("method", cal.method), ("offset m/s²", _vec(cal.offset)), ("matrix", _mat(cal.matrix)),
             ("poses", str(cal.quality["poses"])), ("residual rms m/s²", f"{cal.quality['residual_rms']:.4f}")]
-    _finish("accelerometer", Calibration(accelerometer=cal), fit.verdict, output, force, as_json, rows)
+    _finish("accelerometer", Calibration(accelerometer=cal), fit.verdict, output, force, as_json, rows, recording)
 
 
 @command.command("gyro")
@@ -195,14 +197,16 @@ def gyro(input, port, baud, protocol, output, force, as_json, read_options, dura
     from imutool.calibration import gyro as gyrocal
     from imutool.calibration.model import Calibration
 
+    recording = None
     if input is not None:
-        fit = gyrocal.calibrate(_load(input, read_options, ("acc", "gyr")))
+        recording = _load(input, read_options, ("acc", "gyr"))
+        fit = gyrocal.calibrate(recording)
     else:
         fit = _live_gyro(port, baud, protocol, read_options, duration)
     cal = fit.calibration
     rows = [("offset rad/s", _vec(cal.offset, 6)), ("noise std rad/s", _vec(cal.quality["noise_std"], 6)),
             ("still period", f"{cal.quality['t0']:.1f}–{cal.quality['t1']:.1f} s ({cal.quality['samples']} samples)")]
-    _finish("gyroscope", Calibration(gyroscope=cal), fit.verdict, output, force, as_json, rows)
+    _finish("gyroscope", Calibration(gyroscope=cal), fit.verdict, output, force, as_json, rows, recording)
 
 
 @command.command("imu")
@@ -238,7 +242,8 @@ def imu(input, port, baud, protocol, output, force, as_json, read_options, gravi
             ("gyroscope offset rad/s", _vec(gyr.offset, 6)), ("gyroscope matrix", _mat(gyr.matrix)),
             ("poses / rotations", f"{gyr.quality['poses']} / {gyr.quality['rotations']}"),
             ("residuals", f"{acc.quality['residual_rms']:.4f} m/s², {gyr.quality['residual_rms_deg']:.3f}°")]
-    _finish("imu", Calibration(accelerometer=acc, gyroscope=gyr), fit.verdict, output, force, as_json, rows)
+    _finish("imu", Calibration(accelerometer=acc, gyroscope=gyr), fit.verdict, output, force, as_json, rows,
+            recording)
 
 
 @command.command("noise")
@@ -299,14 +304,17 @@ def _check_verdict(sensor, verdict, force):
         raise ImutoolError(f"{sensor} calibration rejected: {verdict.summary()} (--force writes it anyway)")
 
 
-def _finish(sensor, calibration, verdict, output, force, as_json, rows):
+def _finish(sensor, calibration, verdict, output, force, as_json, rows, recording=None):
     """Refuse a poor fit (unless --force), write/print the calibration, render the summary on stderr.
 
-    ``sensor`` names the section; "imu" writes the accelerometer and gyroscope sections (JSON: both)."""
+    ``sensor`` names the section; "imu" writes the accelerometer and gyroscope sections (JSON: both).
+    ``recording``: the input, whose ``meta["device_ids"]`` go into ``sensor.device_ids``."""
     from imutool.calibration.model import save_calibration
     from imutool.cli.common import console, print_json
 
     _check_verdict(sensor, verdict, force)
+    if recording is not None:
+        calibration = calibration.with_device_ids(recording.meta)
     doc = calibration.to_dict()
     if output:
         save_calibration(calibration, output)
