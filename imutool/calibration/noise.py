@@ -9,14 +9,22 @@ one pass over x per τ (the sums are in the C extension ``_allan``), for log-spa
 interval from χ² with the equivalent degrees of freedom of SP 1065 Table 5 (the smaller of the white-noise
 and random-walk values, so the interval is never too narrow).
 
-Parameters (IEEE Std 952 Annex C), per axis:
+Parameters (IEEE Std 952 Annex C), per axis, from the whole curve: the model
 
-- white-noise density N (unit/√Hz): the line σ = N/√τ fitted on the −½ slope, read at τ = 1 s;
-- random walk K (unit/s/√Hz): the line σ = K √(τ/3) fitted on the +½ slope, read at τ = 3 s;
-- bias instability B (unit): the minimum of the flat part / 0.664 (√(2 ln 2 / π)).
+    σ²(τ) = N²/τ + C + K² τ/3
 
-The −½ and +½ parts are the τ where that term carries ≥ 90 % of the variance of a fit of
-σ² = N²/τ + C + K² τ/3 (non-negative least squares, weighted by the degrees of freedom).
+(white noise, a flat bias-instability term, rate random walk) fitted by weighted least squares over every τ,
+the weight of each point its variance 2σ⁴/dof with σ² from the model (iterated, :data:`REWEIGHTS` times; the
+first round uses the measured σ², which favours the points that came out low), with N², C, K² ≥ 0 (NNLS):
+
+- white-noise density N (unit/√Hz) and random walk K (unit/s/√Hz): the fitted coefficients. Reading the −½
+  and +½ slopes as lines (at τ = 1 s and 3 s) uses only the part of the curve where one term dominates; with a
+  crossover τ_c near 30 s a 2 h recording leaves the +½ part a few noisy points, while the full model
+  also uses the crossover region, where both terms are known to add.
+- bias instability B (unit): the minimum of the curve / 0.664 (√(2 ln 2 / π)).
+
+The random walk "shows" when its term carries ≥ 90 % of the model variance at two τ or more; otherwise K is
+the upper bound from the longest τ and the verdict says so.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ DOMINANT = 0.9             # share of the variance that makes a part of the curv
 MIN_DURATION = 60.0        # s: shorter recordings show hardly more than the white noise
 MAX_MOVING = 0.02          # share of samples that may look like motion
 BIAS_INSTABILITY_FACTOR = 0.664
+REWEIGHTS = 3              # rounds of the weighted fit with the weights from the model's σ²
 
 
 @dataclass
@@ -114,10 +123,10 @@ def parameters(allan: AllanDeviation) -> dict:
         white, flat, walk = _terms(allan.tau, sigma, dof)
         model = white / allan.tau + flat + walk * allan.tau / 3
         share_white, share_walk = white / allan.tau / model, walk * allan.tau / 3 / model
-        result["noise_density"][axis] = _line(allan.tau, sigma, dof, share_white >= DOMINANT, -0.5, 1.0)
-        on_walk = share_walk >= DOMINANT
-        if on_walk.sum() >= 2:
-            result["random_walk"][axis] = _line(allan.tau, sigma, dof, on_walk, 0.5, 3.0)
+        result["noise_density"][axis] = np.sqrt(white) if white > 0 else _line(
+            allan.tau, sigma, dof, share_white >= DOMINANT, -0.5, 1.0)
+        if (share_walk >= DOMINANT).sum() >= 2:
+            result["random_walk"][axis] = np.sqrt(walk)
         else:
             # no +½ part yet: the longest τ bounds it from above
             result["random_walk"][axis] = sigma[-1] * np.sqrt(3.0 / allan.tau[-1])
@@ -132,14 +141,21 @@ def parameters(allan: AllanDeviation) -> dict:
 
 
 def _terms(tau, sigma, dof):
-    """Non-negative (N², C, K²) of σ² = N²/τ + C + K² τ/3, relative residuals weighted by √dof."""
+    """Non-negative (N², C, K²) of σ² = N²/τ + C + K² τ/3 by weighted least squares: each point's residual
+    divided by its standard deviation σ²·√(2/dof), σ² the model's (after a first round with the measured)."""
     from scipy.optimize import nnls
 
-    weight = np.sqrt(dof)
-    design = np.column_stack([1 / tau, np.ones_like(tau), tau / 3]) * (weight / sigma ** 2)[:, None]
-    scale = np.abs(design).max(axis=0)
-    solution, _ = nnls(design / scale, weight)
-    return solution / scale
+    basis = np.column_stack([1 / tau, np.ones_like(tau), tau / 3])
+    variance = sigma ** 2
+    model = variance
+    for _ in range(REWEIGHTS + 1):
+        weight = np.sqrt(dof / 2) / model
+        design = basis * weight[:, None]
+        scale = np.abs(design).max(axis=0)
+        solution, _ = nnls(design / scale, variance * weight)
+        solution /= scale
+        model = np.maximum(basis @ solution, variance.min() * 1e-6)
+    return solution
 
 
 def _line(tau, sigma, dof, mask, slope, at):
