@@ -319,8 +319,12 @@ def fit_mag(raw, time, recording, name: str, *, unit: str = "uT", field_strength
         gravity = (recording is not None and unit == "uT" and magfit.has_attitude(recording)
                    and magfit.is_partial(raw))
     if not gravity:
-        return magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit,
-                                    force=force)
+        fit = magcal.calibrate_mag(raw, field_strength=field_strength, time=time, model=model, unit=unit,
+                                   force=force)
+        if (recording is not None and not fit.verdict.accepted and not magfit.has_attitude(recording)
+                and magfit.is_partial(raw)):
+            magfit.note_no_attitude(fit)
+        return fit
     from imutool.calibration.model import load_calibration
     from imutool.missing import drop_nan
     return magfit.calibrate_mag_gravity(

@@ -138,6 +138,18 @@ def test_real_magnetometer_only_log_does_not_use_the_attitude():
 
 
 @requires_realdata
+def test_real_flight_log_without_imu_is_refused_with_the_reason(tmp_path):
+    """The flight log of issue 12 (ArduPlane, all headings, level flight, MAG only): the plain fit cannot carry
+    a soft iron from 11 % coverage and the attitude method needs the IMU the log lacks: refused, saying both,
+    no file written (the issue saw a "good" full soft iron with a field 2.6 µT off the log's own)."""
+    path, out = REALDATA / "dataflash" / "flightdata_center_0003.bin", tmp_path / "cal.yaml"
+    proc = run_imutool("calibrate", "mag", path, "-o", out)
+    assert proc.returncode == 1 and not out.exists() and "Traceback" not in proc.stderr
+    assert "coverage 11 %" in proc.stderr and "-Z half is empty" in proc.stderr
+    assert "no accelerometer and gyroscope samples" in proc.stderr and "LOG_BITMASK" in proc.stderr
+
+
+@requires_realdata
 def test_real_bag_with_the_magnetometer_in_another_frame_is_refused():
     """sparkfun_razor.bag stamps its Imu with frame '/imu' and its MagneticField with '/magnetometer' (README):
     the magnetometer axes are not the IMU's, so no attitude explains the field, and the fit says so."""

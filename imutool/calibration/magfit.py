@@ -122,6 +122,15 @@ def has_attitude(recording) -> bool:
     return bool(overlap.mean() > 0.5)
 
 
+def note_no_attitude(fit) -> None:
+    """Add to a refused plain ``fit`` of a recording without IMU samples that the vehicle method needs them
+    (a flight log with the IMU not logged: the plain fit is all that the file allows)."""
+    fit.verdict.add(POOR, "the recording has no accelerometer and gyroscope samples, so --gravity (the attitude: "
+                          "vehicles, all headings with small tilts) cannot be used; log the IMU too (ArduPilot: "
+                          "IMU in LOG_BITMASK)")
+    fit.calibration.quality.update(fit.verdict.to_dict())
+
+
 def is_partial(raw) -> bool:
     """True when the raw field directions leave a half-sphere under 25 % covered (about the sphere fit)."""
     centre, _ = plain.fit_sphere(raw)
