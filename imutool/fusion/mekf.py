@@ -35,8 +35,8 @@ PARAMS = {
                      0.0, 100.0),
     "acc_norm_tol": Param(2.0, "skip gravity while | |low-passed a| − g | exceeds this, m/s²", 0.0, 100.0),
     "acc_recovery": Param(10.0, "trust gravity again after this long without an accepted sample, s", 0.0, 1e9),
-    "mag_bias_init": Param(2.0, "1σ of the magnetometer bias at the start (residual of a calibration), µT",
-                           0.0, 1e4),
+    "mag_bias_init": Param(1.0, "1σ of the magnetometer bias at the start (residual of a calibration: ArduPilot "
+                                "accepts up to 1.6 µT RMS), µT", 0.0, 1e4),
     "mag_bias_reopen": Param(50.0, "1σ of the magnetometer bias when a lasting disturbance re-opens it (hard "
                                    "iron of an uncalibrated sensor or a magnet: 20–80), µT", 0.0, 1e4),
     "mag_bias_walk": Param(0.02, "magnetometer bias random walk, µT/√s", 0.0, 100.0),
@@ -218,5 +218,5 @@ ALGORITHM = Algorithm(
     params=PARAMS,
     from_noise=from_noise,
     # chosen while looking at BROAD (and the simulator): reported leave-one-trial-out cross-validated
-    tuning_grid={"mag_bias_init": [2.0, 10.0, 30.0], "acc_tau": [0.3, 1.0, 3.0]},
+    tuning_grid={"mag_bias_init": [0.5, 1.0, 2.0, 10.0, 30.0], "acc_tau": [0.3, 1.0, 3.0]},
 )
