@@ -173,9 +173,40 @@ def gyro_case(seeds):
         print(f"  {name:26s} scale {worst[0]:.4f} %   misalignment {worst[1]:.4f}°   bias {worst[2]:.5f} °/s")
 
 
+def slope_reading(allan):
+    """The plain method `calibrate noise` replaces (IEEE Std 952's graphical reading): N from the line of slope
+    −½ at τ = 1 s, K from the line of slope +½ at τ = 3 s, each line through the τ where its term carries
+    ≥ 90 % of the fitted model's variance (weighted by the degrees of freedom). (N, K) per axis."""
+    values = []
+    for axis in range(allan.adev.shape[1]):
+        sigma = allan.adev[:, axis]
+        white, flat, walk = noise._terms(allan.tau, sigma, allan.dof)
+        model = white / allan.tau + flat + walk * allan.tau / 3
+        lines = []
+        for share, slope, at in ((white / allan.tau / model, -0.5, 1.0), (walk * allan.tau / 3 / model, 0.5, 3.0)):
+            mask = share >= noise.DOMINANT
+            if not mask.any():
+                mask = np.arange(len(allan.tau)) == np.argmin(np.abs(np.log(allan.tau / at)))
+            level = np.log(sigma[mask]) - slope * np.log(allan.tau[mask] / at)
+            lines.append(np.exp(np.average(level, weights=allan.dof[mask])))
+        values.append(lines)
+    return np.array(values).T
+
+
+def cramer_rao_random_walk(density, walk, duration, rate):
+    """1σ relative error of K that ANY unbiased estimator has from ``duration`` s of white noise N plus a rate
+    random walk K (Whittle's Fisher information of the one-sided spectrum S(f) = N² + K²/(2πf)², IEEE 952)."""
+    f = np.arange(1, int(duration * rate / 2) + 1) / duration
+    spectrum = density ** 2 + walk ** 2 / (2 * np.pi * f) ** 2
+    d = np.stack([np.ones_like(f), 1 / (2 * np.pi * f) ** 2]) / spectrum
+    covariance = np.linalg.inv(d @ d.T)
+    return 0.5 * np.sqrt(covariance[1, 1]) / walk ** 2
+
+
 def noise_case(seeds):
-    """2 h still at 200 Hz: N and K per axis against the simulated densities; the plain estimate it replaces
-    is the white noise from a still period's standard deviation (std/√rate, what `calibrate gyro` reports)."""
+    """2 h still at 200 Hz: N and K per axis against the simulated densities, next to the slope reading it
+    replaces, the white noise from a still period's standard deviation (std/√rate, what `calibrate gyro`
+    reports) and the Cramér–Rao bound of K for the recording (the statistics of 2 h)."""
     import os
 
     cases = (("crossover ≈ 3 s: gyro K 1e-4, accel K 1.5e-3",
@@ -184,21 +215,35 @@ def noise_case(seeds):
     for title, errors in cases:
         print(f"\nnoise, 2 h still at 200 Hz, {title} (target: N and K within 10 %; worst |error| over seeds and "
               f"axes)")
-        worst = {key: 0.0 for key in ("gyro N", "gyro K", "acc N", "acc K", "gyro N from std")}
+        keys = ("N", "K", "N slopes", "K slopes")
+        worst = {(sensor, key): 0.0 for sensor in ("gyro", "acc") for key in keys}
+        worst[("gyro", "N from std")] = 0.0
         seconds = []
         for seed in range(seeds):
             sim = simulate("static", duration=7200, rate=200, mag_rate=0, seed=seed, errors=errors)
             start, start_cpu = time.perf_counter(), time.process_time()
-            cal = noise.characterise(sim.recording).calibration
+            fit = noise.characterise(sim.recording)
             seconds.append((time.perf_counter() - start, time.process_time() - start_cpu))
-            for key, found, truth in (("gyro N", cal.gyroscope["noise_density"], errors.gyro_noise_density),
-                                      ("gyro K", cal.gyroscope["random_walk"], errors.gyro_bias_walk),
-                                      ("acc N", cal.accelerometer["noise_density"], errors.acc_noise_density),
-                                      ("acc K", cal.accelerometer["random_walk"], errors.acc_bias_walk),
-                                      ("gyro N from std", sim.recording.gyr[:2000].std(axis=0) / np.sqrt(200.0),
-                                       errors.gyro_noise_density)):
-                worst[key] = max(worst[key], float(np.max(np.abs(found / truth - 1))))
-        print("  " + "   ".join(f"{key} {100 * value:.1f} %" for key, value in worst.items()))
+            cal = fit.calibration
+            for sensor, name, density, walk in (("gyro", "gyroscope", errors.gyro_noise_density, errors.gyro_bias_walk),
+                                                ("acc", "accelerometer", errors.acc_noise_density, errors.acc_bias_walk)):
+                slopes = slope_reading(fit.allan[name])
+                found = {"N": getattr(cal, name)["noise_density"], "K": getattr(cal, name)["random_walk"],
+                         "N slopes": slopes[0], "K slopes": slopes[1]}
+                for key, value in found.items():
+                    truth = density if key.startswith("N") else walk
+                    worst[(sensor, key)] = max(worst[(sensor, key)], float(np.max(np.abs(value / truth - 1))))
+            std = sim.recording.gyr[:2000].std(axis=0) / np.sqrt(200.0)
+            worst[("gyro", "N from std")] = max(worst[("gyro", "N from std")],
+                                                float(np.max(np.abs(std / errors.gyro_noise_density - 1))))
+        for sensor, density, walk in (("gyro", errors.gyro_noise_density, errors.gyro_bias_walk),
+                                      ("acc", errors.acc_noise_density, errors.acc_bias_walk)):
+            bound = cramer_rao_random_walk(density, walk, 7200.0, 200.0)
+            print(f"  {sensor:4s} full-model fit: N {100 * worst[(sensor, 'N')]:.1f} %  K {100 * worst[(sensor, 'K')]:.1f} %"
+                  f"   | slope reading (replaced): N {100 * worst[(sensor, 'N slopes')]:.1f} %  "
+                  f"K {100 * worst[(sensor, 'K slopes')]:.1f} %   | Cramér–Rao bound of K for 2 h: 1σ {100 * bound:.1f} %"
+                  f" (worst of {3 * seeds} axes ≈ {100 * 2.1 * bound:.0f} % for an ideal estimator)")
+        print(f"  gyro N from a still period's std/√rate (the plain estimate): {100 * worst[('gyro', 'N from std')]:.1f} %")
         wall, cpu = np.max(seconds, axis=0)
         print(f"  time for 1.44 M samples × 6 axes: {wall:.2f} s wall, {cpu:.2f} s CPU (worst; load average "
               f"{os.getloadavg()[0]:.1f})")
@@ -240,19 +285,28 @@ def speed_case():
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--only", choices=("mag", "partial", "accel", "gyro", "noise", "speed"),
+                        help="run one part (partial: the partial-coverage magnetometer case alone)")
     args = parser.parse_args()
-    noise = SensorErrors(mag_noise=0.5)
-    mag_case("magnetometer, full coverage, 0.5 µT noise (targets: hard iron ≤ 0.1 µT, level heading ≤ 0.1°)",
-             args.seeds, 30, errors=noise)
-    mag_case("magnetometer, 5 % outliers of 20–60 µT (target: heading ≤ 0.2°)", args.seeds, 30,
-             errors=SensorErrors(mag_noise=0.5, mag_outliers=0.05))
-    mag_case("magnetometer, partial coverage: yaw + ±20° tilt, z up as in the dance (targets: plain ±20° "
-             "heading ≤ 1.5° or a refusal; --gravity ≤ 0.5°)", args.seeds, 20, upright=True, with_attitude=True,
-             errors=noise, coverage="partial")
-    accel_case(args.seeds)
-    gyro_case(args.seeds)
-    noise_case(args.seeds)
-    speed_case()
+    run = (lambda part: args.only in (None, part))
+    errors = SensorErrors(mag_noise=0.5)
+    if run("mag"):
+        mag_case("magnetometer, full coverage, 0.5 µT noise (targets: hard iron ≤ 0.1 µT, level heading ≤ 0.1°)",
+                 args.seeds, 30, errors=errors)
+        mag_case("magnetometer, 5 % outliers of 20–60 µT (target: heading ≤ 0.2°)", args.seeds, 30,
+                 errors=SensorErrors(mag_noise=0.5, mag_outliers=0.05))
+    if run("mag") or args.only == "partial":
+        mag_case("magnetometer, partial coverage: yaw + ±20° tilt, z up as in the dance (targets: plain ±20° "
+                 "heading ≤ 1.5° or a refusal; --gravity ≤ 0.5°)", args.seeds, 20, upright=True,
+                 with_attitude=True, errors=errors, coverage="partial")
+    if run("accel"):
+        accel_case(args.seeds)
+    if run("gyro"):
+        gyro_case(args.seeds)
+    if run("noise"):
+        noise_case(args.seeds)
+    if run("speed"):
+        speed_case()
 
 
 if __name__ == "__main__":

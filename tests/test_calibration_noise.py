@@ -66,6 +66,20 @@ def test_noise_parameters_match_the_simulated_densities(still):
     assert fit.verdict.level == "good"
 
 
+def test_the_full_model_fit_reads_n_and_k_off_an_exact_curve_with_a_crossover_inside():
+    """IEEE 952's σ² = N²/τ + C + K²τ/3 evaluated exactly (crossover at 30 s, a flat term): the fit over every τ
+    gives back N and K, where reading the ±½ slopes as lines would be biased by the neighbouring terms."""
+    tau = np.logspace(-2, 3, 60)
+    density, flat, walk = 1.75e-4, 2e-10, 1e-5
+    sigma = np.sqrt(density ** 2 / tau + flat + walk ** 2 * tau / 3)
+    curve = noise.AllanDeviation(tau, sigma[:, None], sigma[:, None], sigma[:, None], np.ones_like(tau),
+                                 np.full_like(tau, 50.0))
+    found = noise.parameters(curve)
+    assert found["noise_density"][0] == pytest.approx(density, rel=1e-6)
+    assert found["random_walk"][0] == pytest.approx(walk, rel=1e-6)
+    assert not found["notes"]
+
+
 def test_a_short_recording_gives_an_upper_bound_for_the_random_walk():
     sim = simulate("static", duration=120, rate=100, mag_rate=0, seed=3, errors=SensorErrors(gyro_bias_walk=1e-6))
     fit = noise.characterise(sim.recording)

@@ -96,19 +96,16 @@ def _corrected(recording, correction):
     return replace(recording, acc=recording.acc - correction[:3], gyr=recording.gyr - correction[3:])
 
 
-def attitude_sensitivity(recording, times, correction, algorithm: str = ALGORITHM):
-    """The fused attitude at ``times`` with the IMU ``correction`` c (6,) applied, and its sensitivity to c.
-
-    Returns (matrices (N, 3, 3) body → NED, Φ (N, 3, 6) NED rotation vector per unit of c, inside mask):
-    R_k(c + δ) ≈ Exp(Φ_k δ) R_k(c), by forward differences of :data:`IMU_STEPS`.
+def attitude_sensitivity(recording, times, base, algorithm: str = ALGORITHM):
+    """Φ (N, 3, 6): the NED rotation vector by which the fused attitude ``base`` (a scipy ``Rotation`` at
+    ``times``, inside the IMU span) moves per unit of the IMU correction c, R_k(c + δ) ≈ Exp(Φ_k δ) R_k(c),
+    by forward differences of :data:`IMU_STEPS` (six fusions; it changes little with c, so it is taken once).
     """
-    base, inside = attitude_at(_corrected(recording, correction), times, algorithm)
-    phi = np.empty((int(inside.sum()), 3, len(correction)))
+    phi = np.empty((len(base), 3, len(IMU_STEPS)))
     for j, step in enumerate(IMU_STEPS):
-        moved, _ = attitude_at(_corrected(recording, correction + step * np.eye(len(correction))[j]), times,
-                               algorithm)
+        moved, _ = attitude_at(_corrected(recording, step * np.eye(len(IMU_STEPS))[j]), times, algorithm)
         phi[:, :, j] = (moved * base.inv()).as_rotvec() / step
-    return base.as_matrix(), phi, inside
+    return phi
 
 
 def has_attitude(recording) -> bool:
@@ -311,34 +308,33 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
         from imutool.calibration.model import Calibration
         recording = Calibration(accelerometer=calibration.accelerometer, gyroscope=calibration.gyroscope).apply(
             recording)
-    correction = np.zeros(len(IMU_STEPS) if imu_errors else 0)
     names = [model] if model != "auto" else ["hard-iron", "diagonal", "full"]
+    rotations, inside = attitude_at(recording, recording.mag_time, algorithm)
+    if inside.sum() < plain.MIN_SAMPLES:
+        raise ImutoolError(f"magnetometer --gravity: only {int(inside.sum())} magnetometer samples lie within "
+                           f"the IMU's time span")
+    # too few headings (refused below) cannot carry the IMU errors either
+    imu_errors = imu_errors and yaw_span_deg(rotations.as_matrix()) >= MIN_YAW_SPAN
+    times = recording.mag_time
+    phi = (attitude_sensitivity(recording, times, rotations, algorithm) if imu_errors
+           else np.zeros((len(rotations), 3, 0)))
+    correction = np.zeros(phi.shape[2])
+    step = -(-int(inside.sum()) // FIT_SAMPLES)
     for iteration in range(IMU_ITERATIONS if imu_errors else 1):
-        if imu_errors:
-            matrices, phi, inside = attitude_sensitivity(recording, recording.mag_time, correction, algorithm)
-        else:
-            rotations, inside = attitude_at(recording, recording.mag_time, algorithm)
-            matrices, phi = rotations.as_matrix(), np.zeros((int(inside.sum()), 3, 0))
-        if inside.sum() < plain.MIN_SAMPLES:
-            raise ImutoolError(f"magnetometer --gravity: only {int(inside.sum())} magnetometer samples lie "
-                               f"within the IMU's time span")
-        if imu_errors and yaw_span_deg(matrices) < MIN_YAW_SPAN:   # refused anyway: too little to fit them
-            imu_errors, phi, correction = False, phi[:, :, :0], correction[:0]
-        every = (raw_all[inside], matrices, phi, recording.mag_time[inside])
-        step = -(-len(every[0]) // FIT_SAMPLES)
-        raw, matrices, phi, time = (values[::step] for values in every)
+        if iteration:   # the fusion again, with the IMU correction found so far
+            rotations, _ = attitude_at(_corrected(recording, correction), times, algorithm)
+        every = (raw_all[inside], rotations.as_matrix(), phi, times[inside])
+        raw, matrices, phi_fit, time = (values[::step] for values in every)
         centre_time = time.mean()
         dt = time - centre_time
         a0, b0, w0 = linear_start(raw, matrices)
-        if imu_errors and iteration < IMU_ITERATIONS - 1:     # the IMU correction, with the most general soft iron
-            fit = _fit(raw, matrices, phi, dt, names[-1], _start_theta(names[-1], a0, b0, w0, phi.shape[2]))
+        if iteration < IMU_ITERATIONS - 1 and imu_errors:     # the correction, with the most general soft iron
+            fit = _fit(raw, matrices, phi_fit, dt, names[-1], _start_theta(names[-1], a0, b0, w0, phi.shape[2]))
             correction = correction + _unpack(fit["theta"], names[-1])[5]
-        if not imu_errors:
-            break
 
     fits = {}
     for name in names:
-        fits[name] = _fit(raw, matrices, phi, dt, name, _start_theta(name, a0, b0, w0, phi.shape[2]))
+        fits[name] = _fit(raw, matrices, phi_fit, dt, name, _start_theta(name, a0, b0, w0, phi.shape[2]))
         fits[name]["covariance"], fits[name]["condition"], fits[name]["rho"] = _covariance(fits[name])
         fits[name]["heading_std"] = heading_std_deg(fits[name]["theta"], fits[name]["covariance"],
                                                     raw[fits[name]["inliers"]], matrices[fits[name]["inliers"]],
