@@ -54,12 +54,12 @@ MAX_CONDITION = 1e6
 GOOD_ATTITUDE_ERROR, MAX_ATTITUDE_ERROR = 0.1, 2.0
 FIT_SAMPLES = 6000
 #: outer iterations: the fusion re-run with the IMU correction found, its sensitivity taken anew
-IMU_ITERATIONS = 3
+IMU_ITERATIONS = 4
 #: finite-difference steps of the IMU correction c: accelerometer offset (m/s²), gyroscope bias (rad/s)
 IMU_STEPS = np.array([0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3])
 ALGORITHM = "vqf"
 #: fusion parameters: offline (acausal, forward and backward) VQF has the smoothest yaw drift
-_PARAMS = {"vqf": {"offline": True}}
+_PARAMS = {"vqf": {"offline": True, "motion_bias": False, "rest_bias": False}}
 _SHAPE_COUNT = {"full": 6, "diagonal": 3, "hard-iron": 1}
 
 
@@ -106,6 +106,13 @@ def attitude_sensitivity(recording, times, base, algorithm: str = ALGORITHM):
         moved, _ = attitude_at(_corrected(recording, step * np.eye(len(IMU_STEPS))[j]), times, algorithm)
         phi[:, :, j] = (moved * base.inv()).as_rotvec() / step
     return phi
+
+
+def _yaw_rate_per_bias(phi, time) -> float:
+    """Heading drift (rad/s) of the fused attitude per rad/s of the gyroscope's z bias: the slope in time of
+    the vertical part of its sensitivity. The yaw drift α₁ fitted (an exact rotation, where Φ c is only
+    linear) is handed to the bias this way, so the next fusion has almost none left to linearise."""
+    return float(np.polyfit(time, phi[:, 2, 5], 1)[0])
 
 
 def has_attitude(recording) -> bool:
@@ -330,7 +337,9 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
         a0, b0, w0 = linear_start(raw, matrices)
         if iteration < IMU_ITERATIONS - 1 and imu_errors:     # the correction, with the most general soft iron
             fit = _fit(raw, matrices, phi_fit, dt, names[-1], _start_theta(names[-1], a0, b0, w0, phi.shape[2]))
-            correction = correction + _unpack(fit["theta"], names[-1])[5]
+            *_, drift, found = _unpack(fit["theta"], names[-1])
+            correction = correction + found
+            correction[5] += drift / _yaw_rate_per_bias(phi_fit, time)
 
     fits = {}
     for name in names:
