@@ -43,6 +43,8 @@ def test_partial_coverage_with_fused_attitude(seed):
     # the horizontal accelerometer offset the fused attitude inherited is fitted (the vertical one also
     # carries the tilt gain of the scale factors, so only x and y are the offset itself)
     assert np.abs(np.array(fit.quality["accelerometer_offset"][:2]) - sim.errors.acc_offset[:2]).max() < 0.06
+    # and the gyroscope bias (rad/s, against its mean over the recording: it walks)
+    assert np.abs(np.array(fit.quality["gyroscope_bias"]) - sim.gyro_bias.mean(axis=0)).max() < 2e-3
 
 
 def test_accepted_where_the_plain_fit_refuses_and_the_imu_errors_are_fitted():
