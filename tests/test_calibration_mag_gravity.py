@@ -158,3 +158,4 @@ def test_real_bag_with_the_magnetometer_in_another_frame_is_refused():
     proc = run_imutool("calibrate", "mag", REALDATA / "ros1" / "sparkfun_razor.bag", "--gravity")
     assert proc.returncode == 1 and not proc.stdout
     assert "the attitude misses the field" in proc.stderr
+    assert "beyond any MEMS sensor's" in proc.stderr       # the IMU errors it would take are not physical

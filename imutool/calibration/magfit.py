@@ -53,6 +53,9 @@ MAX_CONDITION = 1e6
 #: attitude error (degrees RMS beyond the magnetometer noise) above which the verdict is fair / poor
 GOOD_ATTITUDE_ERROR, MAX_ATTITUDE_ERROR = 0.1, 2.0
 FIT_SAMPLES = 6000
+#: IMU errors beyond any MEMS sensor's (offset ≈ 0.2 g, bias ≈ 11 °/s; the fitted vertical offset also carries
+#: the scale factors' tilt gain): the linearised attitude cannot explain the field, the fit is refused
+MAX_ACCELEROMETER_OFFSET, MAX_GYROSCOPE_BIAS = 2.0, 0.2      # m/s², rad/s
 #: outer iterations: the fusion re-run with the IMU correction found, its sensitivity taken anew
 IMU_ITERATIONS = 4
 #: finite-difference steps of the IMU correction c: accelerometer offset (m/s²), gyroscope bias (rad/s)
@@ -445,6 +448,12 @@ def _judge(quality: dict, fitted: float, given) -> Verdict:
         verdict.add(FAIR, f"the 6D attitude misses the field by {attitude:.2f}° RMS beyond the sensor noise: the "
                           f"fit is good to about a degree of heading (calibrate the accelerometer and gyroscope "
                           f"first: -c)")
+    offset = float(np.linalg.norm(quality["accelerometer_offset"])) if quality["accelerometer_offset"] else 0.0
+    bias = float(np.linalg.norm(quality["gyroscope_bias"])) if quality["gyroscope_bias"] else 0.0
+    if offset > MAX_ACCELEROMETER_OFFSET or bias > MAX_GYROSCOPE_BIAS:
+        verdict.add(POOR, f"the IMU errors the attitude would need (accelerometer offset {offset:.2g} m/s², "
+                          f"gyroscope bias {np.degrees(bias):.2g} °/s) are beyond any MEMS sensor's: the attitude "
+                          f"does not explain the field (magnetometer axes not the IMU's, or a disturbed field?)")
     if quality["model"] != "full":
         verdict.add(GOOD, f"the data show no more soft iron than the {quality['model']} model")
     rms = quality["residual_rms_percent"]
