@@ -82,7 +82,7 @@ def run_set(dataset, rows, cv_choices) -> dict:
         else:
             result = accuracy.evaluate(estimate, dataset, limit)
             row.update(mean=result.mean, per_case=result.errors["total"].tolist(),
-                       validation="defaults as is" if dataset.has_truth else "agreement with vqf offline")
+                       validation="defaults as is" if dataset.has_truth else f"agreement with {dataset.compared_with}")
         row["seconds"] = time.perf_counter() - t0
         out[label] = row
     reference = out[REFERENCE]["per_case"]
@@ -117,7 +117,7 @@ def set_table(dataset, results) -> str:
                          f"{row['seconds']:.1f} |")
     if not truth:
         labels = list(results)
-        lines += ["", "No truth: total RMS difference (deg) to the vqf package offline, per file; consistency, "
+        lines += ["", f"No truth: total RMS difference (deg) to {dataset.compared_with}, per file; consistency, "
                   "not accuracy.", "", "| file | samples | Hz | " + " | ".join(labels) + " |",
                   "|---|---:|---:|" + "---:|" * len(labels)]
         for index, case in enumerate(dataset.cases):

@@ -18,7 +18,11 @@ Sets (see docs/fusion.md, "How accuracy is measured"):
 - ``sim-<condition>-<rate>``: ``imutool simulate`` static/walk/random/figure8 at 40/100/200 Hz with
   condition calibrated | uncalibrated-mag | attached | indoor | gyro-drift (:data:`CONDITIONS`);
 - ``real``: the files in ``../shared/realdata`` that :func:`imutool.load` reads, without truth
-  (consistency between algorithms only; :func:`real_files`).
+  (consistency between algorithms only; :func:`real_files`);
+- ``real-attitude``: the PX4 logs there, against the vehicle's own attitude estimate (EKF2's
+  ``vehicle_attitude``) and, in a SITL log, its ``vehicle_attitude_groundtruth`` (:func:`real_attitude`);
+- ``real-imus``: the logs with several IMUs, each IMU fused on its own and compared with the first one's
+  estimate by the same algorithm (:func:`real_imus`).
 """
 
 from __future__ import annotations
@@ -59,6 +63,10 @@ class Case:
     recording: object
     truth: np.ndarray | None = None
     mask: np.ndarray | None = None
+    #: without truth: what the estimate is compared with instead — (N, 4) body→ENU quaternions (another
+    #: estimator's, e.g. the device's own), or a Recording of another IMU on the same body whose estimate
+    #: by the same estimator is the reference (held at this recording's times)
+    reference: object = None
 
 
 @dataclass
@@ -66,6 +74,8 @@ class DataSet:
     name: str
     description: str
     cases: list = field(default_factory=list)
+    #: without truth: what each case is compared with (the cases' ``reference``, else the vqf package offline)
+    compared_with: str = "the vqf package offline"
 
     @property
     def has_truth(self) -> bool:
@@ -90,7 +100,7 @@ def set_names(quick: bool = False) -> list:
     """Every set name, in report order (``quick``: BROAD and the simulated sets at 100 Hz)."""
     rates = (100,) if quick else RATES
     sims = [f"sim-{condition}-{rate}" for condition in CONDITIONS for rate in rates]
-    return ["broad", *([] if quick else ["broad-100", "broad-40"]), *sims, "real"]
+    return ["broad", *([] if quick else ["broad-100", "broad-40"]), *sims, "real", "real-attitude", "real-imus"]
 
 
 def datasets(names, quick: bool = False, log=print) -> dict:
@@ -116,6 +126,10 @@ def datasets(names, quick: bool = False, log=print) -> dict:
                                   SIM_DURATION / 2 if quick else SIM_DURATION)
         elif name == "real":
             out[name] = real_files(log)
+        elif name == "real-attitude":
+            out[name] = real_attitude(log)
+        elif name == "real-imus":
+            out[name] = real_imus(log)
         else:
             raise ValueError(f"unknown set {name!r} (choose from {', '.join(set_names())})")
     return out
@@ -205,6 +219,77 @@ def real_files(log=print) -> DataSet:
             continue
         cases.append(Case(name, rec))
     return DataSet("real", f"{REAL_DIR}: files imutool.load reads, no truth (agreement with vqf offline)", cases)
+
+
+def real_attitude(log=print) -> DataSet:
+    """The PX4 logs (``.ulg``) in ``../shared/realdata`` with the vehicle's own attitude: one case per log
+    against EKF2's ``vehicle_attitude`` (an estimate with GPS, declination and its own calibration: its
+    heading is true north, ours magnetic), and one against ``vehicle_attitude_groundtruth`` where a SITL log
+    has it. Both are body (FRD) → NED, held at the IMU times by nearest sample (ENU here)."""
+    import imutool
+
+    cases = []
+    for path in sorted(REAL_DIR.rglob("*.ulg")) if REAL_DIR.is_dir() else []:
+        name = str(path.relative_to(REAL_DIR))
+        try:
+            rec = imutool.load(str(path))
+            attitudes = _ulog_attitudes(path, rec.time)
+        except Exception as exc:
+            log(f"real-attitude: {name} skipped: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+            continue
+        for topic, quat in attitudes.items():
+            cases.append(Case(f"{name} vs {topic}", rec, reference=quat))
+    return DataSet("real-attitude", f"{REAL_DIR}: PX4 logs against the vehicle's own attitude (agreement, not "
+                                    "accuracy; a SITL log's groundtruth is truth)", cases,
+                   "the topic named in the file column (PX4 EKF2's estimate, or SITL groundtruth)")
+
+
+def _ulog_attitudes(path, time) -> dict:
+    """{topic: (N, 4) body→ENU at ``time`` (s since boot)} of the log's attitude topics (pyulog)."""
+    import pyulog
+
+    from imutool.rotations import change_frame
+
+    log = pyulog.ULog(str(path), ["vehicle_attitude", "vehicle_attitude_groundtruth"])
+    out = {}
+    for data in log.data_list:
+        stamps = data.data.get("timestamp_sample", data.data["timestamp"])
+        if not stamps.any():   # SITL groundtruth logs timestamp_sample as 0
+            stamps = data.data["timestamp"]
+        stamps = stamps * 1e-6
+        quat = np.column_stack([data.data[f"q[{i}]"] for i in range(4)]).astype(float)
+        index = np.clip(np.searchsorted(stamps, time), 1, len(stamps) - 1)
+        index -= (time - stamps[index - 1]) < (stamps[index] - time)        # the nearest sample
+        held = change_frame(quat[index], "ned", "enu")
+        held[(time < stamps[0]) | (time > stamps[-1])] = np.nan
+        out[data.name] = held
+    return out
+
+
+def real_imus(log=print) -> DataSet:
+    """The logs in ``../shared/realdata`` with several IMUs (PX4 ``sensor_accel``/``sensor_gyro`` instances):
+    a case per further IMU, its reference the first IMU (same estimator, held at this IMU's times)."""
+    import imutool
+
+    cases = []
+    for path in sorted(REAL_DIR.rglob("*.ulg")) if REAL_DIR.is_dir() else []:
+        name = str(path.relative_to(REAL_DIR))
+        imus = []
+        for instance in range(4):
+            try:
+                rec = imutool.load(str(path), imu_topic=f"sensor_accel:{instance}")
+            except Exception:   # no such instance (or no instances at all: sensor_combined only)
+                break
+            if len(rec) < 100:
+                log(f"real-imus: {name} sensor_accel/gyro:{instance} skipped: {len(rec)} samples")
+                continue
+            imus.append(rec)
+        cases += [Case(f"{name} sensor_accel/gyro:{k} vs :0", rec, reference=imus[0])
+                  for k, rec in enumerate(imus[1:], 1)]
+    if not cases:
+        log("real-imus: no log with several IMUs")
+    return DataSet("real-imus", f"{REAL_DIR}: several IMUs on one vehicle, each fused alone, against the first "
+                                "(agreement between IMUs)", cases, "the same algorithm's estimate from the first IMU")
 
 
 def _real_candidates() -> list:
@@ -323,10 +408,25 @@ def evaluate(estimate: Callable, dataset: DataSet, limit: int | None = None, ref
     errors = {kind: [] for kind in KINDS}
     for case in cases:
         quat = np.asarray(estimate(case.recording), float)
-        truth = case.truth if case.truth is not None else np.asarray((reference or vqf_offline)(case.recording))
+        if case.truth is not None:
+            truth = case.truth
+        elif isinstance(case.reference, np.ndarray):
+            truth = case.reference
+        elif case.reference is not None:   # another IMU on the same body, the same estimator
+            truth = _held(np.asarray(estimate(case.reference), float), case.reference.time, case.recording.time)
+        else:
+            truth = np.asarray((reference or vqf_offline)(case.recording))
         for kind, value in metrics.rmse_deg(quat, truth, case.mask).items():
             errors[kind].append(value)
     return Result([case.name for case in cases], {kind: np.array(values) for kind, values in errors.items()})
+
+
+def _held(quat, time, at) -> np.ndarray:
+    """``quat`` (N, 4) at ``time`` held at the times ``at`` (the last sample at or before; NaN before the first)."""
+    index = np.searchsorted(time, at, side="right") - 1
+    held = quat[np.maximum(index, 0)].copy()
+    held[index < 0] = np.nan
+    return held
 
 
 def evaluate_chosen(make: Callable, name: str, chosen: list, dataset: DataSet) -> Result:

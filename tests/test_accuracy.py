@@ -198,3 +198,42 @@ def test_summary_ranks_by_the_worst_ratio_over_the_sets_with_truth_only():
     rows = [line for line in table.splitlines() if line.startswith("| A") or line.startswith("| B")]
     assert rows[0].startswith("| B | **1.00**") and rows[1].startswith("| A | **1.40**")   # real is ignored
     assert "magnet-40" in table.splitlines()[0] and "real" not in table.splitlines()[0]
+
+
+def test_a_reference_imu_is_fused_by_the_same_estimator_and_held_at_this_imus_times():
+    # two IMUs on one body: the same motion (one seed), the second sampled at other times (its own noise).
+    # Against the first IMU's estimate the second agrees to a degree; turned 10° about the vertical
+    # (its earth frame rotated), the disagreement is the 10°, all of it heading.
+    one = simulate("figure8", duration=20, rate=100, seed=4, frame="enu")
+    two = simulate("figure8", duration=20, rate=97, seed=4, frame="enu")
+    first, second = (one.calibration.apply(one.recording), two.calibration.apply(two.recording))
+    case = accuracy.Case("second vs first", second, reference=first)
+    agreement = accuracy.evaluate(accuracy.ours("mekf"), accuracy.DataSet("r", "", [case]))
+    assert agreement.mean["total"] < 1.5
+
+    turn = np.array([np.cos(np.radians(5)), 0, 0, np.sin(np.radians(5))])      # 10° about z (ENU up)
+
+    def turned(rec):
+        from imutool import rotations
+        return rotations.multiply(turn, accuracy.ours("mekf")(rec))
+    estimate = accuracy.ours("mekf")
+    cases = [accuracy.Case("x", second, reference=turned(first)[np.clip(
+        np.searchsorted(first.time, second.time, side="right") - 1, 0, None)])]
+    result = accuracy.evaluate(estimate, accuracy.DataSet("r", "", cases))
+    assert abs(result.mean["heading"] - 10) < 1.5 and result.mean["inclination"] < 1.0
+    held = accuracy._held(np.arange(12.0).reshape(3, 4), np.array([0.0, 1.0, 2.0]), np.array([-1, 0.5, 1.0, 5.0]))
+    assert np.isnan(held[0]).all() and list(held[1:, 0]) == [0.0, 4.0, 8.0]
+
+
+def test_px4_logs_are_compared_with_the_vehicles_own_attitude_and_a_sitl_groundtruth():
+    from realdata_support import REALDATA
+    if not REALDATA.is_dir():
+        pytest.skip("../shared/realdata not present")
+    dataset = accuracy.datasets(["real-attitude"], log=lambda line: None)["real-attitude"]
+    names = [case.name for case in dataset.cases]
+    assert any(name.endswith("vs vehicle_attitude_groundtruth") for name in names)
+    result = accuracy.evaluate(accuracy.ours("mekf"), dataset)
+    # our tilt agrees within a degree with the SITL vehicle's truth and with PX4 EKF2's own estimate
+    # (headings differ by the declination PX4 applies and a magnetometer filter cannot know: not judged)
+    for name, tilt in zip(names, result.errors["inclination"]):
+        assert tilt < 1.0, name
