@@ -111,6 +111,12 @@ def attitude_sensitivity(recording, times, base, algorithm: str = ALGORITHM):
     return phi
 
 
+def _plausible(correction) -> bool:
+    """True when the IMU correction (accelerometer offset m/s², gyroscope bias rad/s) is a MEMS sensor's."""
+    return bool(np.linalg.norm(correction[:3]) <= MAX_ACCELEROMETER_OFFSET
+                and np.linalg.norm(correction[3:]) <= MAX_GYROSCOPE_BIAS)
+
+
 def _yaw_rate_per_bias(phi, time) -> float:
     """Heading drift (rad/s) of the fused attitude per rad/s of the gyroscope's z bias: the slope in time of
     the vertical part of its sensitivity. The yaw drift α₁ fitted (an exact rotation, where Φ c is only
@@ -331,8 +337,11 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
     correction = np.zeros(phi.shape[2])
     step = -(-int(inside.sum()) // FIT_SAMPLES)
     for iteration in range(IMU_ITERATIONS if imu_errors else 1):
-        if iteration:   # the fusion again, with the IMU correction found so far
+        if iteration and _plausible(proposed):   # the fusion again, with the IMU correction found so far
+            correction = proposed
             rotations, _ = attitude_at(_corrected(recording, correction), times, algorithm)
+        elif iteration:      # not a sensor's error: fit once more about the last fusion, the verdict refuses
+            break
         every = (raw_all[inside], rotations.as_matrix(), phi, times[inside])
         raw, matrices, phi_fit, time = (values[::step] for values in every)
         centre_time = time.mean()
@@ -341,8 +350,8 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
         if iteration < IMU_ITERATIONS - 1 and imu_errors:     # the correction, with the most general soft iron
             fit = _fit(raw, matrices, phi_fit, dt, names[-1], _start_theta(names[-1], a0, b0, w0, phi.shape[2]))
             *_, drift, found = _unpack(fit["theta"], names[-1])
-            correction = correction + found
-            correction[5] += drift / _yaw_rate_per_bias(phi_fit, time)
+            proposed = correction + found
+            proposed[5] += drift / _yaw_rate_per_bias(phi_fit, time)
 
     fits = {}
     for name in names:
@@ -448,9 +457,9 @@ def _judge(quality: dict, fitted: float, given) -> Verdict:
         verdict.add(FAIR, f"the 6D attitude misses the field by {attitude:.2f}° RMS beyond the sensor noise: the "
                           f"fit is good to about a degree of heading (calibrate the accelerometer and gyroscope "
                           f"first: -c)")
-    offset = float(np.linalg.norm(quality["accelerometer_offset"])) if quality["accelerometer_offset"] else 0.0
-    bias = float(np.linalg.norm(quality["gyroscope_bias"])) if quality["gyroscope_bias"] else 0.0
-    if offset > MAX_ACCELEROMETER_OFFSET or bias > MAX_GYROSCOPE_BIAS:
+    correction = np.array(quality["accelerometer_offset"] + quality["gyroscope_bias"])
+    if quality["imu_errors_fitted"] and not _plausible(correction):
+        offset, bias = np.linalg.norm(correction[:3]), np.linalg.norm(correction[3:])
         verdict.add(POOR, f"the IMU errors the attitude would need (accelerometer offset {offset:.2g} m/s², "
                           f"gyroscope bias {np.degrees(bias):.2g} °/s) are beyond any MEMS sensor's: the attitude "
                           f"does not explain the field (magnetometer axes not the IMU's, or a disturbed field?)")
