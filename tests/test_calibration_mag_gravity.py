@@ -76,7 +76,7 @@ def test_the_model_is_exact_with_the_true_attitude(monkeypatch):
     remains."""
     sim = _partial(4)
     truth_quat = sim.truth.quat
-    monkeypatch.setattr(magfit, "attitude_at", lambda rec, times, algorithm=None, calibration=None:
+    monkeypatch.setattr(magfit, "attitude_at", lambda rec, times, algorithm=None:
                         (rotations.to_scipy(truth_quat), np.ones(len(times), bool)))
     fit = magfit.calibrate_mag_gravity(sim.recording, imu_errors=False)
     assert np.abs(fit.calibration.hard_iron - sim.calibration.magnetometer.hard_iron).max() < 0.2

@@ -16,8 +16,10 @@ amount that depends on the attitude (the vertical part o_z as a gain on the tilt
 difference of the vertical and horizontal scale factors), and a horizontal gyroscope bias tilts it by the
 filter's lag; both are filtered by the fusion's own dynamics, so their effect is taken from the fusion
 itself: R_k(c) ≈ Exp(Φ_k c) R_k(c₀), Φ_k the (3 × 6) sensitivity of the fused attitude (NED rotation
-vector) to the correction c applied to the raw samples, by finite differences of six extra fusions. The
-fit is repeated about the new c (Gauss–Newton on the fusion, :data:`IMU_ITERATIONS` times). The vertical
+vector) to the correction c applied to the raw samples, by finite differences of six extra fusions (VQF's
+own bias estimation off). The fit is repeated about the new c (the fusion re-run, :data:`IMU_ITERATIONS`
+rounds; the fitted drift α₁ is handed to the z bias after each). A correction beyond any MEMS sensor's is
+not fused: the fit stops there and the verdict refuses it. The vertical
 field enters through M R_kᵀ e₃, which makes M's z column observable from yaw-only data, and the tilt
 variation separates M₃₃ from b_z.
 
@@ -56,20 +58,19 @@ FIT_SAMPLES = 6000
 #: IMU errors beyond any MEMS sensor's (offset ≈ 0.2 g, bias ≈ 11 °/s; the fitted vertical offset also carries
 #: the scale factors' tilt gain): the linearised attitude cannot explain the field, the fit is refused
 MAX_ACCELEROMETER_OFFSET, MAX_GYROSCOPE_BIAS = 2.0, 0.2      # m/s², rad/s
-#: outer iterations: the fusion re-run with the IMU correction found, its sensitivity taken anew
+#: outer rounds: the fusion re-run with the IMU correction found so far (its sensitivity is taken once)
 IMU_ITERATIONS = 4
 #: finite-difference steps of the IMU correction c: accelerometer offset (m/s²), gyroscope bias (rad/s)
 IMU_STEPS = np.array([0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3])
 ALGORITHM = "vqf"
-#: fusion parameters: offline (acausal, forward and backward) VQF has the smoothest yaw drift
+#: fusion parameters: offline (acausal, forward and backward) VQF has the smoothest yaw drift; its own gyro
+#: bias estimation off, so the attitude is a near-linear function of the bias fitted here
 _PARAMS = {"vqf": {"offline": True, "motion_bias": False, "rest_bias": False}}
 _SHAPE_COUNT = {"full": 6, "diagonal": 3, "hard-iron": 1}
 
 
-def attitude_at(recording, times, algorithm: str = ALGORITHM, calibration=None):
+def attitude_at(recording, times, algorithm: str = ALGORITHM):
     """Body → NED attitude (scipy ``Rotation``) at ``times`` (s) from a 6D fusion (magnetometer off).
-
-    ``calibration``: a Calibration whose accelerometer and gyroscope sections are applied first.
 
     Returns (rotations, mask): ``mask`` marks the times inside the fused IMU span (others are dropped).
     """
@@ -78,11 +79,7 @@ def attitude_at(recording, times, algorithm: str = ALGORITHM, calibration=None):
     from imutool import rotations
     from imutool.fusion import fuse
 
-    if calibration is not None:
-        from imutool.calibration.model import Calibration
-        calibration = Calibration(accelerometer=calibration.accelerometer, gyroscope=calibration.gyroscope)
-    orientation = fuse(recording, algorithm, frame="ned", calibration=calibration, mag=False,
-                       **_PARAMS.get(algorithm, {}))
+    orientation = fuse(recording, algorithm, frame="ned", mag=False, **_PARAMS.get(algorithm, {}))
     known = np.all(np.isfinite(orientation.quat), axis=1)
     time, quat = orientation.time[known], orientation.quat[known]
     if len(time) < 2:
