@@ -1,7 +1,8 @@
 """PX4 ULog files read by imutool, checked against pyulog's arrays of the same files."""
 
-import io
 import json
+import struct
+import warnings
 
 import numpy as np
 import pytest
@@ -104,32 +105,116 @@ def test_cut_ulog_reads_what_is_complete_and_says_so(tmp_path):
 
 
 def _warned_byte(caught) -> int:
-    """The byte offset a ULog warning names ('... at byte 1,234: ...')."""
-    return int(str(caught[0].message).rsplit(" at byte ", 1)[1].split(":")[0].replace(",", ""))
+    """The first byte offset a ULog warning names ('... at byte 1,234: ...' or '... at byte 1,234 (...')."""
+    text = str(caught[0].message).split(" at byte ", 1)[1]
+    return int(text.split(":")[0].split(" ")[0].replace(",", ""))
 
 
-def test_damage_in_the_middle_reads_the_valid_part_with_one_warning(tmp_path):
-    """The pattern of benchmarks/fuzz.py's hangs: another log's bytes spliced into the middle. pyulog
-    alone resyncs one byte at a time (minutes); the damaged region is cut off before pyulog sees it."""
+def _skipped(caught) -> int:
+    """The bytes a damage warning says were skipped in all."""
+    return int(str(caught[0].message).split(" bytes skipped")[0].rsplit(" ", 1)[1].replace(",", ""))
+
+
+def message_starts(data: bytes) -> list[int]:
+    """Where each message of an undamaged ULog begins (the stream after the 16-byte header, each message a
+    uint16 payload size, a type byte and the payload; appended data not followed)."""
+    starts, pos = [], 16
+    while pos + 3 <= len(data):
+        starts.append(pos)
+        pos += 3 + int.from_bytes(data[pos:pos + 2], "little")
+    return starts
+
+
+def assert_equals_pyulog(recording, path):
+    data = pyulog_topic(path, "sensor_combined")
+    np.testing.assert_array_equal(recording.time, data["timestamp"] * 1e-6)
+    np.testing.assert_array_equal(recording.acc, xyz(data, "accelerometer_m_s2"))
+    np.testing.assert_array_equal(recording.gyr, xyz(data, "gyro_rad"))
+
+
+@pytest.mark.parametrize("path", sorted(ULOG.glob("*.ulg")), ids=lambda p: p.name)
+def test_every_field_of_the_topics_read_equals_pyulog(path):
+    """imutool's own decoder against pyulog on every field of every IMU/magnetometer topic and instance,
+    the info messages and the parameters."""
+    from pyulog import ULog
+
+    from imutool.formats import ulog
+    names = sorted(set(ulog.IMU_TOPICS + ulog.MAG_TOPICS))
+    log, reference = ulog.parse(path.read_bytes(), names), ULog(str(path), names)
+    expected = {(d.name, d.multi_id): d.data for d in reference.data_list}
+    assert set(log.topics) == set(expected)
+    for key, array in log.topics.items():
+        assert set(array.dtype.names) == set(expected[key])
+        for name in array.dtype.names:
+            np.testing.assert_array_equal(array[name], expected[key][name], err_msg=f"{key} {name}")
+    assert log.info == reference.msg_info_dict
+    assert log.parameters == reference.initial_parameters
+    assert not log.problems and not log.notes
+
+
+def test_device_ids_are_pyulogs_device_id_fields_or_calibration_parameters():
+    from pyulog import ULog
+    old = ULog(str(OLD), []).initial_parameters
+    assert load(OLD).meta["device_ids"] == {"acc": old["CAL_ACC0_ID"], "gyro": old["CAL_GYRO0_ID"],
+                                           "mag": old["CAL_MAG0_ID"]}
+    new = ULog(str(NEW), []).initial_parameters
+    recording = load(NEW)                    # sensor_combined + vehicle_magnetometer (a device_id field)
+    assert recording.meta["device_ids"] == {
+        "acc": new["CAL_ACC0_ID"], "gyro": new["CAL_GYRO0_ID"],
+        "mag": pyulog_topic(NEW, "vehicle_magnetometer")["device_id"][0]}
+    chosen = load(NEW, imu_topic="sensor_accel:1", mag_topic="sensor_mag:1").meta["device_ids"]
+    assert chosen == {"acc": pyulog_topic(NEW, "sensor_accel", 1)["device_id"][0],
+                      "gyro": pyulog_topic(NEW, "sensor_gyro", 1)["device_id"][0],
+                      "mag": pyulog_topic(NEW, "sensor_mag", 1)["device_id"][0]}
+    assert chosen["mag"] != recording.meta["device_ids"]["mag"] or chosen["acc"] != recording.meta["device_ids"]["acc"]
+
+
+def test_damage_in_the_middle_is_skipped_to_the_next_valid_message(tmp_path):
+    """The pattern of benchmarks/fuzz.py's hangs: another log's bytes spliced into the middle. The damaged
+    region is skipped to the next valid message (pyulog alone resyncs one byte at a time): every sample
+    of the undamaged file is read, and one warning says where and how much was skipped."""
     data, other = OLD.read_bytes(), NEW.read_bytes()
     middle = len(data) // 2
     damaged = tmp_path / "damaged.ulg"
     damaged.write_bytes(data[:middle] + other[100_000:400_000] + data[middle:])
-    with pytest.warns(UserWarning, match="damaged|ends inside") as caught:
+    with pytest.warns(UserWarning, match="damaged") as caught:
         recording = load(damaged)
     assert len(caught) == 1
-    end = _warned_byte(caught)
-    assert middle - 3 - 65535 <= end <= middle + 300_000
-    full = pyulog_topic(OLD, "sensor_combined")
-    kept = pyulog_topic(OLD, "sensor_combined")["timestamp"][:len(recording)]
-    np.testing.assert_array_equal(recording.time, kept * 1e-6)
-    assert len(full["timestamp"]) * 0.4 < len(recording) < len(full["timestamp"])
+    assert middle - 3 - 65535 <= _warned_byte(caught) <= middle + 300_000
+    assert 300_000 <= _skipped(caught) <= 300_000 + 65538
+    assert_equals_pyulog(recording, OLD)
 
 
-def test_appended_data_is_followed_and_damage_in_it_keeps_what_is_before(tmp_path):
+def test_random_bytes_at_a_message_start_are_skipped_exactly(tmp_path):
+    data = OLD.read_bytes()
+    at = message_starts(data)[len(message_starts(data)) // 3]
+    garbage = np.random.default_rng(7).integers(0, 256, 1000, dtype=np.uint8).tobytes()
+    damaged = tmp_path / "damaged.ulg"
+    damaged.write_bytes(data[:at] + garbage + data[at:])
+    with pytest.warns(UserWarning, match="damaged") as caught:
+        recording = load(damaged)
+    assert _warned_byte(caught) == at and _skipped(caught) == 1000
+    assert_equals_pyulog(recording, OLD)
+
+
+def test_an_unknown_message_type_is_skipped_by_its_size(tmp_path):
+    """The spec lets later writers add message types; a reader skips what it does not know."""
+    data = OLD.read_bytes()
+    at = message_starts(data)[len(message_starts(data)) // 2]
+    unknown = struct.pack("<HB", 12, ord("X")) + bytes(range(12))
+    extended = tmp_path / "extended.ulg"
+    extended.write_bytes(data[:at] + unknown + data[at:])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        recording = load(extended)
+    assert_equals_pyulog(recording, OLD)
+    assert any("1 of type 'X'" in note for note in recording.meta["notes"])
+
+
+def test_damage_at_appended_data_skips_to_the_next_appended_part(tmp_path):
     """The flag-bits message's appended-data offsets (434369, 451825, 469281 in this file) are where
-    the stream goes on; damage at the second one is found there (the walk went through the first) and
-    keeps the log up to it, as pyulog reads that prefix."""
+    the stream goes on; damage at the second one is skipped up to the third, and every sample (all
+    before the appended parts, which hold info messages) is read."""
     data = APPENDED.read_bytes()
     offsets = [int(o) for o in np.frombuffer(data[16 + 3 + 16:16 + 3 + 40], "<u8")]
     assert offsets == [434369, 451825, 469281]
@@ -138,11 +223,8 @@ def test_appended_data_is_followed_and_damage_in_it_keeps_what_is_before(tmp_pat
     with pytest.warns(UserWarning, match="damaged") as caught:
         recording = load(damaged)
     assert _warned_byte(caught) == offsets[1]
-    from pyulog import ULog
-    prefix = ULog(io.BytesIO(data[:offsets[1]]), ["sensor_combined"]).get_dataset("sensor_combined").data
-    np.testing.assert_array_equal(recording.time, prefix["timestamp"] * 1e-6)
-    # the appended parts hold info messages only: every sample is before them
-    assert len(recording) == len(load(APPENDED)) == len(pyulog_topic(APPENDED, "sensor_combined")["timestamp"])
+    assert _skipped(caught) == offsets[2] - offsets[1]
+    assert_equals_pyulog(recording, APPENDED)
 
 
 def test_calibrate_mag_on_a_flight_log_gives_a_verdict_or_the_reason():
