@@ -125,3 +125,22 @@ def test_a_damaged_fmt_length_is_one_line_not_a_hang(tmp_path):
     damaged = tmp_path / "damaged.BIN"
     damaged.write_bytes(bytes(data))
     one_line_error(run_imutool("info", damaged, timeout=60), str(damaged), "damaged FMT")
+
+
+def _parameters(path) -> dict:
+    """Every PARM message's value, the last one of each name (pymavlink)."""
+    return {m["Name"]: m["Value"] for m in pymavlink_messages(path, "PARM")}
+
+
+def test_device_ids_are_the_ins_and_compass_parameters():
+    parameters = _parameters(CUT)
+    with pytest.warns(UserWarning, match="truncated"):
+        first = load(CUT).meta["device_ids"]
+    assert first == {"acc": parameters["INS_ACC_ID"], "gyro": parameters["INS_GYR_ID"],
+                     "mag": parameters["COMPASS_DEV_ID"]}
+    with pytest.warns(UserWarning, match="truncated"):
+        second = load(CUT, imu_topic="IMU2", mag_topic="MAG3").meta["device_ids"]
+    assert second == {"acc": parameters["INS_ACC2_ID"], "gyro": parameters["INS_GYR2_ID"],
+                      "mag": parameters["COMPASS_DEV_ID3"]}
+    # a magnetometer-only log: only the compass read has its id
+    assert load(MAG_ONLY).meta["device_ids"] == {"mag": _parameters(MAG_ONLY)["COMPASS_DEV_ID"]}

@@ -23,6 +23,8 @@ import numpy as np
 from imutool.errors import ImutoolError
 
 UT_PER_MILLIGAUSS = 0.1
+#: the parameters holding each sensor instance's device id ({} is "" for instance 0, else instance + 1)
+ID_PARAMETERS = {"acc": "INS_ACC{}_ID", "gyro": "INS_GYR{}_ID", "mag": "COMPASS_DEV_ID{}"}
 MAGIC = b"\xa3\x95"        # every message starts with these two bytes
 
 
@@ -88,6 +90,7 @@ class _Log:
                 raise ImutoolError(f"{name}: a damaged DataFlash log ({' '.join(str(exc).split())}); "
                                    f"pymavlink cannot read it") from None
         self.damaged = bool(chatter.getvalue())
+        self.parameters = dict(self.reader.params)      # PARM messages: the last value of each
 
 
     def truncated(self) -> bool:
@@ -161,6 +164,9 @@ def read(path, options):
         meta["topics"]["imu"] = f"IMU instance {imu_instance}"
     if mag:
         meta["topics"]["mag"] = f"MAG instance {mag_instance}"
+    ids = _device_ids(log.parameters, imu_instance if imu else None, mag_instance if mag else None)
+    if ids:
+        meta["device_ids"] = ids
     try:
         return _recording(imu, mag, meta)
     except ImutoolError as exc:     # a damaged format; time going backwards (a log of several boots)
@@ -185,11 +191,27 @@ def read_instances(path) -> dict:
         mag = log.instance("MAG", 0) if k == instances[0] else []
         if mag:
             meta["topics"]["mag"] = "MAG instance 0"
+        ids = _device_ids(log.parameters, k, 0 if mag else None)
+        if ids:
+            meta["device_ids"] = ids
         try:
             recordings[label] = _recording(log.instance("IMU", k) if k is not None else [], mag, meta)
         except ImutoolError as exc:
             raise ImutoolError(f"{name}: {label}: {exc}") from None
     return recordings
+
+
+def _device_ids(parameters: dict, imu_instance: int | None, mag_instance: int | None) -> dict:
+    """{"acc", "gyro", "mag": device id} of the instances read (None: not read), from the INS_ACC_ID,
+    INS_GYR_ID and COMPASS_DEV_ID parameters (INS_ACC2_ID, COMPASS_DEV_ID2… for the others); 0 is unknown."""
+    chosen = {"acc": imu_instance, "gyro": imu_instance, "mag": mag_instance}
+    ids = {}
+    for sensor, instance in chosen.items():
+        if instance is not None:
+            value = parameters.get(ID_PARAMETERS[sensor].format(str(instance + 1) if instance else ""))
+            if value:
+                ids[sensor] = int(value)
+    return ids
 
 
 def _recording(imu: list, mag: list, meta: dict):
