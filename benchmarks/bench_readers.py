@@ -3,7 +3,9 @@
     python benchmarks/bench_readers.py [--copies 20] [--repeat 3] [--realdata ../shared/realdata]
 
 Each line: IMU samples, our wall time and samples/s, the reference's, and the ratio (best of --repeat runs,
-same process, same file). The references are what a user would write with each library:
+same process, same file). For bz2 bags a second line gives bz2 decompression alone (the chunks one after
+the other, the bz2 module), its share of imutool's time, and the ratio imutool would reach if nothing but
+decompressing on every core were left (the floor of any reader of that bag). The references are what a user would write with each library:
 
 - ROS 1 bag: rosbags ``rosbag1.Reader`` + ``Typestore.deserialize_ros1`` of every Imu and MagneticField
   message. Files: the real phidgets bag (bz2 chunks), and its messages ×--copies (each copy's stamps shifted
@@ -11,8 +13,8 @@ same process, same file). The references are what a user would write with each l
 - ROS 1 MCAP (``mcap convert`` style): the mcap library's ``iter_messages`` + rosbags ``deserialize_ros1``.
 - ROS 2 sqlite3 bag: rosbags ``rosbag2.Reader`` + ``deserialize_cdr``.
 - MCAP (cdr, written by imutool): mcap's ``make_reader`` + mcap_ros2 ``iter_decoded_messages``.
-- PX4 ULog: pyulog's ``ULog(file, [topics])``, the library's own parse (it already gives numpy arrays, and it
-  is what imutool calls: the ratio shows the cost of what imutool adds).
+- PX4 ULog: pyulog's ``ULog(file, [topics])``, the library's own per-message loop (it gives numpy arrays at
+  the end); imutool decodes the file itself (formats/ulog.py).
 - ArduPilot DataFlash: pymavlink ``recv_match`` of every IMU and MAG message (which imutool calls too).
 """
 
@@ -84,6 +86,16 @@ def pyulog_parse(path: Path) -> None:
     ULog(str(path), sorted(set(ulog.IMU_TOPICS + ulog.MAG_TOPICS)))
 
 
+def bz2_alone(path: Path) -> None:
+    """Decompress every chunk of a bz2 ROS 1 bag, one after the other (nothing else)."""
+    import bz2
+
+    from imutool.formats.rosbag import _Ros1Bag
+    data = path.read_bytes()
+    for chunk in _Ros1Bag(data, str(path)).chunks:
+        bz2.decompress(data[chunk.start:chunk.start + chunk.length])
+
+
 def pymavlink_loop(path: Path) -> int:
     from pymavlink import DFReader
     reader, count = DFReader.DFReader_binary(str(path), zero_time_base=False), 0
@@ -138,7 +150,18 @@ def main() -> None:
 
     def row(label, path, peer_call, peer):
         samples = len(imutool.load(path))
-        report(label, samples, best(lambda: imutool.load(path), repeat), best(lambda: peer_call(path), repeat), peer)
+        ours, reference = best(lambda: imutool.load(path), repeat), best(lambda: peer_call(path), repeat)
+        report(label, samples, ours, reference, peer)
+        if "bz2" in label:
+            import os
+
+            from imutool.formats.rosbag import READ_THREADS
+            alone, cores = best(lambda: bz2_alone(path), repeat), min(READ_THREADS, os.cpu_count() or 1)
+            print(f"{'':<34} bz2 decompression alone {alone * 1e3:8.1f} ms = {alone / ours:4.0%} of imutool's "
+                  f"time ({READ_THREADS} threads); on {cores} cores at best x{reference / (alone / cores):4.1f}")
+
+    import os
+    print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
 
     phidgets = real / "ros1" / "phidgets_imu_upside_down.bag"
     with tempfile.TemporaryDirectory() as tmp:
