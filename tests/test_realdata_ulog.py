@@ -152,6 +152,12 @@ def test_every_field_of_the_topics_read_equals_pyulog(path):
     assert not log.problems and not log.notes
 
 
+def test_the_walks_offset_arrays_grow(monkeypatch):
+    from imutool.formats import ulog
+    monkeypatch.setattr(ulog, "WALK_CAPACITY", 64)
+    assert_equals_pyulog(load(OLD), OLD)
+
+
 def test_device_ids_are_pyulogs_device_id_fields_or_calibration_parameters():
     from pyulog import ULog
     old = ULog(str(OLD), []).initial_parameters

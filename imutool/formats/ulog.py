@@ -144,6 +144,20 @@ KEY_VALUE = {_I, _M, _P, _Q}
 STARTS_DATA = {_A, ord("L"), ord("C")}
 DEFINITIONS = {ord(t) for t in "BFIMPQ"}         # the section before the first A, L or C
 DATA = {ord(t) for t in "IMPQARDLCSO"}
+#: what the C walk (``_ulogwalk.walk``) does with each message type, per section: (1 data, 2 key-value,
+#: 3 key-value after a byte, 4 any payload, 5 sync; 0 stop: read here), and the smallest payload
+PASS_DEFINITIONS = {"I": 2, "P": 2, "M": 3, "Q": 3}
+PASS_DATA = {**PASS_DEFINITIONS, "D": 1, "L": 4, "C": 4, "O": 4, "R": 4, "S": 5}
+
+
+def _actions(passed: dict) -> np.ndarray:
+    table = np.zeros((256, 2), np.int32)
+    for kind, what in passed.items():
+        table[ord(kind)] = what, MIN_PAYLOAD[ord(kind)]
+    return table
+
+
+WALK_CAPACITY = 1 << 16  # offsets the walk's arrays hold at first
 RESYNC_CHAIN = 4         # after damage, the stream resumes where this many valid messages follow each other
 
 
@@ -166,19 +180,26 @@ def parse(data: bytes, names) -> Log:
         raise ImutoolError("not a ULog file (it does not start with the ULog magic bytes)")
     walk = _Walk(data)
     walk.run()
-    return Log(walk.topics(names), walk.info, walk.parameters, walk.n + walk.others, walk.problems(), walk.notes())
+    walk.key_values()
+    return Log(walk.topics(names), walk.info, walk.parameters, walk.n + walk.m + walk.others, walk.problems(),
+               walk.notes())
 
 
 class _Walk:
-    """One pass over the message stream: D offsets into ``out`` (by the C walker), the other messages checked
-    and recorded here; damage is skipped by :meth:`resync`."""
+    """One pass over the message stream: the C walk checks the data, key-value, log, dropout and sync
+    messages and puts their offsets into ``out`` (data) and ``passed`` (the others); the rest (formats,
+    subscriptions, flags, whatever the walk stops at) is checked and recorded here; damage is skipped by
+    :meth:`resync`."""
 
     def __init__(self, data: bytes):
         from imutool.formats import _ulogwalk
         self.step = _ulogwalk.walk
         self.data, self.buf = data, np.frombuffer(data, np.uint8)
         self.bounds = np.full((65536, 2), -1, np.int32)     # per message id: data bytes without/with padding
-        self.out, self.n = np.empty(len(data) // 5 + 1, np.int64), 0
+        capacity = min(len(data) // 5 + 1, WALK_CAPACITY)   # doubled when full
+        self.out, self.n = np.empty(capacity, np.int64), 0
+        self.passed, self.m = np.empty(capacity, np.int64), 0
+        self.actions = {False: _actions(PASS_DEFINITIONS), True: _actions(PASS_DATA)}
         self.formats, self.sizes, self.known, self.subscriptions = {}, {}, {}, {}
         self.info, self.parameters = {}, {}
         self.in_data, self.others = False, 0
@@ -190,8 +211,11 @@ class _Walk:
         data, pos, appended = self.data, HEADER_BYTES, []
         while True:
             limit = appended[0] if appended else len(data)
-            if self.in_data:                # (the definitions before hold no data messages)
-                pos, self.n = self.step(data, pos, limit, self.bounds, self.out, self.n)
+            pos, self.n, self.m = self.step(data, pos, limit, self.actions[self.in_data], self.bounds, self.out,
+                                            self.n, self.passed, self.m)
+            if self.n == len(self.out) or self.m == len(self.passed):
+                self.out, self.passed = (np.resize(a, 2 * len(a)) for a in (self.out, self.passed))
+                continue
             if pos >= limit:
                 if not appended:
                     return
@@ -229,13 +253,6 @@ class _Walk:
     def record(self, kind: int, payload: bytes) -> str | None:
         """Check a message that is not a plain data message and record what it defines; None when valid,
         else why not."""
-        if (kind == _P or kind == _I) and len(payload) >= 2:      # most messages of the definitions: checked and kept in one go
-            key_end = 1 + payload[0]
-            type_name, _, key = payload[1:key_end].decode("ascii", "replace").partition(" ")
-            value = payload[key_end:]
-            if key_end <= len(payload) and len(value) == FIELD_BYTES.get(type_name, len(value)):
-                (self.info if kind == _I else self.parameters).setdefault(key, _value(type_name, value))
-                return None
         in_data = self.in_data or kind in STARTS_DATA
         problem = _message_problem(kind, payload, in_data, self.n + self.others, self.formats, self.sizes,
                                    self.known)
@@ -247,6 +264,18 @@ class _Walk:
             self.bounds[msg_id] = self.sizes[msg_id]
             self.subscriptions[msg_id] = payload[3:].decode("ascii", "replace"), payload[0]
         return None
+
+    def key_values(self) -> None:
+        """The first value of each info and parameter key, from the messages the walk passed."""
+        data, info, parameters = self.data, self.info, self.parameters
+        for pos in self.passed[:self.m].tolist():
+            kind = data[pos + 2]
+            if kind == _I or kind == _P:
+                key_end = pos + 4 + data[pos + 3]
+                type_name, _, key = data[pos + 4:key_end].decode("ascii", "replace").partition(" ")
+                raw = data[key_end:pos + 3 + (data[pos] | data[pos + 1] << 8)]
+                unpack = UNPACK.get(type_name)      # (the walk checked a basic type's size)
+                (info if kind == _I else parameters).setdefault(key, unpack(raw)[0] if unpack else _value(type_name, raw))
 
     def next(self, pos: int, limit: int) -> int | None:
         """Where the message at ``pos`` ends when it looks valid (a subscribed id's data of its size, the sync
