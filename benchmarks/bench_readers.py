@@ -5,7 +5,7 @@
 Each line: IMU samples, our wall time and samples/s, the reference's, and the ratio (best of --repeat runs,
 same process, same file). For bz2 bags a second line gives bz2 decompression alone (the chunks one after
 the other, the bz2 module), its share of imutool's time, and the ratio imutool would reach if nothing but
-decompressing on every core were left (the floor of any reader of that bag). The references are what a user would write with each library:
+decompressing were left, on one core and on every core (the floor of any reader of that bag). The references are what a user would write with each library:
 
 - ROS 1 bag: rosbags ``rosbag1.Reader`` + ``Typestore.deserialize_ros1`` of every Imu and MagneticField
   message. Files: the real phidgets bag (bz2 chunks), and its messages ×--copies (each copy's stamps shifted
@@ -158,7 +158,8 @@ def main() -> None:
             from imutool.formats.rosbag import READ_THREADS
             alone, cores = best(lambda: bz2_alone(path), repeat), min(READ_THREADS, os.cpu_count() or 1)
             print(f"{'':<34} bz2 decompression alone {alone * 1e3:8.1f} ms = {alone / ours:4.0%} of imutool's "
-                  f"time ({READ_THREADS} threads); on {cores} cores at best x{reference / (alone / cores):4.1f}")
+                  f"time ({READ_THREADS} threads); bound x{reference / alone:4.1f} on one core, "
+                  f"x{reference / (alone / cores):4.1f} on {cores} free ones")
 
     import os
     print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")

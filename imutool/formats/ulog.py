@@ -358,7 +358,7 @@ class _Walk:
                         f"the next valid message in all: {where}{more}")
         if self.cut is not None:
             said.append(f"the ULog file ends inside a message (cut or damaged) at byte {self.cut:,}: read the "
-                        f"{self.n + self.others:,} messages before it")
+                        f"{self.n + self.m + self.others:,} messages before it")
         return said
 
     def notes(self) -> list[str]:
