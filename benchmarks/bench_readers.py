@@ -5,7 +5,8 @@
 Each line: IMU samples, our wall time and samples/s, the reference's, and the ratio (best of --repeat runs,
 same process, same file). For bz2 bags a second line gives bz2 decompression alone (the chunks one after
 the other, the bz2 module), its share of imutool's time, and the ratio imutool would reach if nothing but
-decompressing were left, on one core and on every core (the floor of any reader of that bag). The references are what a user would write with each library:
+decompressing were left, on one core and on every core (the floor of any reader of that bag). The
+references are what a user would write with each library:
 
 - ROS 1 bag: rosbags ``rosbag1.Reader`` + ``Typestore.deserialize_ros1`` of every Imu and MagneticField
   message. Files: the real phidgets bag (bz2 chunks), and its messages ×--copies (each copy's stamps shifted

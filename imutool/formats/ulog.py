@@ -254,8 +254,8 @@ class _Walk:
         """Check a message that is not a plain data message and record what it defines; None when valid,
         else why not."""
         in_data = self.in_data or kind in STARTS_DATA
-        problem = _message_problem(kind, payload, in_data, self.n + self.others, self.formats, self.sizes,
-                                   self.known)
+        problem = _message_problem(kind, payload, in_data, self.n + self.m + self.others, self.formats,
+                                   self.sizes, self.known)
         if problem is not None:
             return problem
         self.in_data = in_data
@@ -275,7 +275,8 @@ class _Walk:
                 type_name, _, key = data[pos + 4:key_end].decode("ascii", "replace").partition(" ")
                 raw = data[key_end:pos + 3 + (data[pos] | data[pos + 1] << 8)]
                 unpack = UNPACK.get(type_name)      # (the walk checked a basic type's size)
-                (info if kind == _I else parameters).setdefault(key, unpack(raw)[0] if unpack else _value(type_name, raw))
+                value = unpack(raw)[0] if unpack else _value(type_name, raw)
+                (info if kind == _I else parameters).setdefault(key, value)
 
     def next(self, pos: int, limit: int) -> int | None:
         """Where the message at ``pos`` ends when it looks valid (a subscribed id's data of its size, the sync
@@ -315,7 +316,8 @@ class _Walk:
             at = np.arange(lo, min(lo + window, limit - 2))
             size = buf[at].astype(np.int64) | buf[at + 1].astype(np.int64) << 8
             kind = buf[at + 2]
-            msg_id = buf[np.minimum(at + 3, last)].astype(np.int64) | buf[np.minimum(at + 4, last)].astype(np.int64) << 8
+            msg_id = buf[np.minimum(at + 3, last)].astype(np.int64) | \
+                buf[np.minimum(at + 4, last)].astype(np.int64) << 8
             low, high = self.bounds[msg_id].T
             plausible = ((kind == _D) & (low >= 0) & (size - 2 >= low) & (size - 2 <= high)) | \
                 ((kind == _S) & (size >= 8))
@@ -342,6 +344,8 @@ class _Walk:
             fields: list = []
             _flat_fields(name, self.formats, "", 0, fields)
             low = self.sizes[msg_id][0]
+            if not low:                                  # nothing but padding
+                continue
             dtype = np.dtype({"names": [f[0] for f in fields], "formats": [f[1] for f in fields],
                               "offsets": [f[2] for f in fields], "itemsize": low})
             rows = np.lib.stride_tricks.as_strided(self.buf, (len(self.buf) - low + 1, low), (1, 1))[starts]
