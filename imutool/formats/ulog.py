@@ -169,7 +169,6 @@ class Log:
     topics: dict
     info: dict = field(default_factory=dict)
     parameters: dict = field(default_factory=dict)
-    messages: int = 0
     problems: list = field(default_factory=list)
     notes: list = field(default_factory=list)
 
@@ -181,8 +180,7 @@ def parse(data: bytes, names) -> Log:
     walk = _Walk(data)
     walk.run()
     walk.key_values()
-    return Log(walk.topics(names), walk.info, walk.parameters, walk.n + walk.m + walk.others, walk.problems(),
-               walk.notes())
+    return Log(walk.topics(names), walk.info, walk.parameters, walk.problems(), walk.notes())
 
 
 class _Walk:
