@@ -32,6 +32,8 @@ IMU_TOPICS = ("sensor_combined", "sensor_accel", "sensor_gyro")
 MAG_TOPICS = ("sensor_mag", "vehicle_magnetometer", "sensor_combined")
 #: the calibration parameters naming each sensor's device id (PX4), for topics without a device_id field
 ID_PARAMETERS = {"acc": "CAL_ACC{}_ID", "gyro": "CAL_GYRO{}_ID", "mag": "CAL_MAG{}_ID"}
+ID_PARAMETER_NAMES = tuple(name.format(n) for name in ID_PARAMETERS.values() for n in range(10))
+INFO_KEYS = ("ver_hw", "sys_name")         # the device, in meta
 
 
 def _spec(text: str | None) -> tuple[str, int] | None:
@@ -57,7 +59,7 @@ def read(path, options):
     except OSError as exc:
         raise ImutoolError(f"{name}: cannot read the ULog file ({exc.strerror or exc})") from None
     try:
-        log = parse(data, set(IMU_TOPICS + MAG_TOPICS))
+        log = parse(data, set(IMU_TOPICS + MAG_TOPICS), INFO_KEYS + ID_PARAMETER_NAMES)
     except ImutoolError as exc:
         raise ImutoolError(f"{name}: {exc}") from None
     del data
@@ -94,7 +96,7 @@ def read(path, options):
     device_ids = _device_ids(topics, log.parameters, imu_spec, mag_spec)
     if device_ids:
         meta["device_ids"] = device_ids
-    device = " ".join(str(log.info[k]) for k in ("ver_hw", "sys_name") if k in log.info)
+    device = " ".join(str(log.info[k]) for k in INFO_KEYS if k in log.info)
     if device:
         meta["device"] = device
     from imutool.recording import Recording
@@ -173,13 +175,14 @@ class Log:
     notes: list = field(default_factory=list)
 
 
-def parse(data: bytes, names) -> Log:
-    """Decode a ULog file's bytes, keeping the data of the topics ``names`` (all subscriptions are walked)."""
+def parse(data: bytes, names, keys=None) -> Log:
+    """Decode a ULog file's bytes, keeping the data of the topics ``names`` (all subscriptions are walked)
+    and the info and parameter values of ``keys`` (all when None)."""
     if len(data) < HEADER_BYTES or data[:7] != MAGIC:
         raise ImutoolError("not a ULog file (it does not start with the ULog magic bytes)")
     walk = _Walk(data)
     walk.run()
-    walk.key_values()
+    walk.key_values(None if keys is None else {key.encode() for key in keys})
     return Log(walk.topics(names), walk.info, walk.parameters, walk.problems(), walk.notes())
 
 
@@ -263,13 +266,16 @@ class _Walk:
             self.subscriptions[msg_id] = payload[3:].decode("ascii", "replace"), payload[0]
         return None
 
-    def key_values(self) -> None:
-        """The first value of each info and parameter key, from the messages the walk passed."""
+    def key_values(self, keys=None) -> None:
+        """The first value of each info and parameter key (of ``keys``, a set of bytes, when given), from
+        the messages the walk passed."""
         data, info, parameters = self.data, self.info, self.parameters
         for pos in self.passed[:self.m].tolist():
             kind = data[pos + 2]
             if kind == _I or kind == _P:
                 key_end = pos + 4 + data[pos + 3]
+                if keys is not None and data[pos + 4:key_end].partition(b" ")[2] not in keys:
+                    continue
                 type_name, _, key = data[pos + 4:key_end].decode("ascii", "replace").partition(" ")
                 raw = data[key_end:pos + 3 + (data[pos] | data[pos + 1] << 8)]
                 unpack = UNPACK.get(type_name)      # (the walk checked a basic type's size)
