@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 from conftest import run_imutool
+from realdata_support import REALDATA, requires_realdata
 from imutool.calibration import export
 from imutool.calibration.model import (AccelCalibration, Calibration, GyroCalibration, MagCalibration,
                                        load_calibration, save_calibration)
@@ -224,3 +225,27 @@ def test_device_ids_only_when_the_recording_knows_them():
     assert cal.with_device_ids({"device_ids": {"acc": 3}}) is cal                  # not a sensor calibrated here
     assert cal.with_device_ids({"device_ids": {"mag": True}}) is cal               # not an id
     assert cal.with_device_ids({"device_ids": {"mag": np.int64(9)}}).sensor == {"device_ids": {"mag": 9}}
+
+
+@requires_realdata
+def test_device_ids_from_real_logs_reach_the_px4_export(tmp_path):
+    """Real files: the SITL ULog's gyroscope (pyulog's sensor_gyro[0].device_id is the oracle) and the ArduPlane
+    log's compass (pymavlink's COMPASS_DEV_ID parameter); the PX4 export then needs no --device-id."""
+    from pymavlink import mavutil
+    from pyulog import ULog
+
+    sitl = REALDATA / "ulog" / "pyulog_sample_logging_tagged_and_default_params.ulg"
+    gyro_id = int(next(d for d in ULog(str(sitl)).data_list
+                       if d.name == "sensor_gyro" and d.multi_id == 0).data["device_id"][0])
+    plane = REALDATA / "dataflash" / "flightdata_center_0003.bin"
+    log = mavutil.mavlink_connection(str(plane))
+    compass_id = None
+    while (message := log.recv_match(type="PARM")) is not None:
+        if message.Name == "COMPASS_DEV_ID":
+            compass_id = int(message.Value)
+    cal = tmp_path / "cal.yaml"
+    run_imutool("calibrate", "gyro", sitl, "-o", cal, "--force", check=True)
+    run_imutool("calibrate", "mag", plane, "-o", cal, "--force", check=True)
+    assert load_calibration(cal).sensor["device_ids"] == {"gyro": gyro_id, "mag": compass_id}
+    text = run_imutool("export", cal, "--to", "px4", check=True).stdout.decode()
+    assert f"param set CAL_MAG0_ID {compass_id}" in text and f"param set CAL_GYRO0_ID {gyro_id}" in text
