@@ -150,13 +150,20 @@ def _residuals_and_jacobian(theta, points, model):
     return residual, jac
 
 
-def polish(points, centre, w, model: str = "full", steps: int = 4):
+def polish(points, centre, w, model: str = "full", steps: int = 4, weights=None):
     """Gauss–Newton steps with backtracking on outlier-free points (normal equations: fast for 10⁵ points).
 
-    Returns (c, W, J); a step is taken only when it lowers the sum of squared residuals.
+    ``weights`` (N,): of each point's squared residual (None: 1). Returns (c, W, J); a step is taken only
+    when it lowers the (weighted) sum of squared residuals.
     """
+    root = 1.0 if weights is None else np.sqrt(np.asarray(weights, float))
     theta = _pack(model, centre, w)
-    residual, jac = _residuals_and_jacobian(theta, points, model)
+
+    def weighted(theta):
+        residual, jac = _residuals_and_jacobian(theta, points, model)
+        return residual * root, jac * (root if weights is None else root[:, None])
+
+    residual, jac = weighted(theta)
     cost = residual @ residual
     for _ in range(steps):
         step = np.linalg.lstsq(jac.T @ jac, -jac.T @ residual, rcond=1e-12)[0]
@@ -164,7 +171,7 @@ def polish(points, centre, w, model: str = "full", steps: int = 4):
             break
         for _ in range(8):
             trial = theta + step
-            trial_residual = radial_residuals(points, *_unpack(model, trial))
+            trial_residual = radial_residuals(points, *_unpack(model, trial)) * root
             trial_cost = trial_residual @ trial_residual
             if np.isfinite(trial_cost) and trial_cost < cost:
                 break
@@ -173,7 +180,7 @@ def polish(points, centre, w, model: str = "full", steps: int = 4):
             break
         improvement = (cost - trial_cost) / cost
         theta, cost = trial, trial_cost
-        residual, jac = _residuals_and_jacobian(theta, points, model)
+        residual, jac = weighted(theta)
         if improvement < 1e-9:
             break
     centre, w = _unpack(model, theta)
@@ -286,7 +293,7 @@ def _uncertainty(points, inliers, centre, w, jac, rms, model):
 # ------------------------------------------------------------------------------------------------- pipeline
 
 def calibrate_mag(mag, field_strength: float | None = None, time=None, model: str = "auto", unit: str = "uT",
-                  force: bool = False) -> MagFit:
+                  force: bool = False, means=None) -> MagFit:
     """Calibrate from raw magnetometer samples ``mag`` (N, 3) µT at ``time`` (N,) s (optional).
 
     ``field_strength`` (µT) scales the soft iron so |corrected| equals it; by default the fitted field.
@@ -294,6 +301,8 @@ def calibrate_mag(mag, field_strength: float | None = None, time=None, model: st
     ``unit="counts"``: ``mag`` is in raw sensor counts; the fit runs in counts and the soft iron maps counts
     to µT with |corrected| = ``field_strength`` (required); the hard iron stays in counts.
     ``force``: samples that do not look like a field in µT give a poor verdict instead of an error.
+    ``means``: (mean (K, 3), count (K,), weight (K,)) of every recorded sample in small cubes, when ``mag``
+    is a subset of them (:mod:`imutool.calibration.subset`): the chosen fit is polished on those means.
     Raises :class:`ImutoolError` for unusable input; a poor fit comes back with ``verdict.level == "poor"``.
     """
     if model != "auto" and model not in MODELS:
@@ -301,7 +310,7 @@ def calibrate_mag(mag, field_strength: float | None = None, time=None, model: st
     if unit not in ("uT", "counts"):
         raise ImutoolError(f"magnetometer unit must be 'uT' or 'counts', got {unit!r}")
     if unit == "counts":
-        return _in_counts(mag, field_strength, time, model)
+        return _in_counts(mag, field_strength, time, model, means)
     raw, shift, size = _checked(mag, time, field_strength, force)
     points = (raw - shift) / size
 
@@ -335,10 +344,25 @@ def calibrate_mag(mag, field_strength: float | None = None, time=None, model: st
         raise ImutoolError("magnetometer: no ellipsoid or sphere fits the samples (rotate the device about "
                            "all three axes)")
     name = _choose(fits) if model == "auto" else model
+    if means is not None:
+        fits[name] = _polished(fits[name], means, shift, size, name)
     return _result(raw, shift, size, name, fits, field_strength, force)
 
 
-def _in_counts(mag, field_strength, time, model) -> MagFit:
+def _polished(fit, means, shift, size, model):
+    """``fit`` polished on the cube ``means`` (µT, with counts and weights) within the inlier band of its
+    ellipsoid (a cube's mean is pulled towards the cube's own centre, within the noise, so the band is the
+    samples' one)."""
+    centre, w, inliers, rms, *rest = fit
+    points, weights = (means[0] - shift) / size, means[2]
+    residuals = radial_residuals(points, centre, w)
+    keep = np.abs(residuals - np.median(residuals)) <= OUTLIER_SIGMAS * max(rms, 1e-9)
+    if keep.sum() > 3 * len(_BASIS[model]) + 9:
+        centre, w, _ = polish(points[keep], centre, w, model, steps=8, weights=weights[keep])
+    return (centre, w, inliers, rms, *rest)
+
+
+def _in_counts(mag, field_strength, time, model, means=None) -> MagFit:
     """The fit on counts scaled to µT by ``field_strength`` / (sphere-fit radius), expressed back in counts:
     corrected = S (k·raw − k·h) = (k S)(raw − h)."""
     if field_strength is None:
@@ -349,7 +373,9 @@ def _in_counts(mag, field_strength, time, model) -> MagFit:
     if not radius > 0:
         raise ImutoolError("magnetometer: the samples do not span a sphere (rotate the device about all axes)")
     per_count = field_strength / radius
-    fit = calibrate_mag(raw * per_count, field_strength, time, model)
+    if means is not None:
+        means = (means[0] * per_count, *means[1:])
+    fit = calibrate_mag(raw * per_count, field_strength, time, model, means=means)
     cal = fit.calibration
     counts = cal.quality["fitted_field"] / per_count          # the ellipsoid's mean semi-axis, counts
     cal.quality.update(unit="counts", fitted_field_counts=round(counts, 4),

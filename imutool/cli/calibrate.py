@@ -96,6 +96,7 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
     """
     from imutool.batch import fit_mag
     from imutool.calibration import mag as magcal
+    from imutool.calibration import subset
     from imutool.calibration.model import Calibration
     from imutool.errors import ImutoolError
 
@@ -107,17 +108,22 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
         return _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model,
                          plot, gravity, imu_calibration)
     input = inputs[0] if inputs else None
-    recording = None
-    if input is not None:
-        recording = _load(input, read_options, ("mag",), need_time=False)
-        if not recording.has_mag:
-            raise ImutoolError(f"{input}: the recording has no magnetometer samples")
-        raw, time = recording.mag, recording.mag_time
+    unit = "counts" if read_options.mag_unit == "counts" else "uT"
+    streamed = None if input is None else subset.fit_file(input, read_options, gravity=gravity, unit=unit,
+                                                          field_strength=field_strength, model=model, force=force)
+    if streamed is not None:
+        fit, raw = streamed
     else:
-        raw, time = _live_mag(port, baud, protocol, read_options, target)
-    fit = fit_mag(raw, time, recording, str(input or port), unit="counts" if read_options.mag_unit == "counts" else "uT",
-                  field_strength=field_strength, model=model, force=force, gravity=gravity,
-                  imu_calibration=imu_calibration)
+        recording = None
+        if input is not None:
+            recording = _load(input, read_options, ("mag",), need_time=False)
+            if not recording.has_mag:
+                raise ImutoolError(f"{input}: the recording has no magnetometer samples")
+            raw, time = recording.mag, recording.mag_time
+        else:
+            raw, time = _live_mag(port, baud, protocol, read_options, target)
+        fit = fit_mag(raw, time, recording, str(input or port), unit=unit, field_strength=field_strength, model=model,
+                      force=force, gravity=gravity, imu_calibration=imu_calibration)
     cal = fit.calibration
     if plot:
         from imutool.calibration.plot import plot_mag
@@ -338,6 +344,8 @@ def _mag_rows(cal):
             ("residual rms", f"{q['residual_rms_percent']:.2f} % of the field"),
             ("coverage", f"{q['coverage_percent']:.0f} % of the sphere"),
             ("outliers", f"{q['outliers']} of {q['samples']}"),
+            *([("samples fitted", f"{q['subset']['fitted']} of {q['subset']['recorded']} (direction subset, "
+                                  f"polished on {q['subset']['cubes']} cube means)")] if "subset" in q else []),
             *_uncertainty_rows(q)]
 
 
