@@ -9,6 +9,8 @@ from `wait4`):
 
 - **subset**: `imutool calibrate mag FILE --json` (the magnetometer channel streamed chunk group by chunk
   group into `imutool.calibration.subset`, fitted on the direction subset and polished on the cube means);
+- **floor**: every chunk of the file decompressed (Python + zstandard), nothing decoded: the magnetometer
+  messages share their chunks with the IMU's, so no reader can do with less;
 - **full**: what `calibrate mag` did before: `imutool.load` of the whole file and `calibrate_mag` on every
   sample (in a `python -c` child).
 
@@ -43,6 +45,16 @@ fit = calibrate_mag(rec.mag, time=rec.mag_time)
 c = fit.calibration
 print(json.dumps({"hard_iron": c.hard_iron.tolist(), "soft_iron": c.soft_iron.tolist(),
                   "field_strength": c.field_strength, "quality": c.quality}))
+"""
+
+#: The floor: every chunk of the file decompressed (the magnetometer messages share chunks with the IMU's).
+FLOOR = """
+import json, sys
+from imutool.formats.mcap.reader import read_source
+from imutool.formats.mcap.scan import decompress, scan_file
+data, _ = read_source(sys.argv[1])
+scan = scan_file(data)
+print(json.dumps(sum(len(decompress(data, scan.chunk(k))) for k in range(len(scan.chunks)))))
 """
 
 
@@ -113,6 +125,8 @@ def main() -> None:
         path = os.path.join(folder, f"dance-{size}.mcap")
         if not os.path.exists(path):   # in a child: a child's peak RSS counts its parent's before exec
             subprocess.run([sys.executable, __file__, "--simulate", path, str(size)], check=True)
+        _, floor_cpu, _ = timed([sys.executable, "-c", FLOOR, path])
+        print(f"{size:>10} {'floor':>7} {floor_cpu:>8.2f}   (every chunk decompressed, nothing decoded)")
         sub, sub_cpu, sub_rss = timed([sys.executable, "-m", "imutool", "calibrate", "mag", path, "--json"])
         sub_errors, sub_max = heading_max(sub, true_cal, field)
         fitted = sub["quality"].get("subset", {}).get("fitted", sub["quality"]["samples"])

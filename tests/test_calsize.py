@@ -133,3 +133,47 @@ def test_cli_streams_a_long_recording(long_dance):
     errors = [mag.heading_errors_deg(cal, truth, sim.earth_field, GRID) for cal in (streamed, full)]
     assert np.abs(errors[1]).max() < 0.05                               # the full fit, against the truth
     assert np.abs(errors[0] - errors[1]).max() < 0.01
+
+
+def test_blocks_hold_what_the_whole_reader_reads(long_dance):
+    from imutool.calibration import blocks
+    from imutool.formats import ReadOptions, load
+
+    path, _ = long_dance
+    iterator, count, has_imu = blocks.mag_blocks(path, ReadOptions())
+    parts = list(iterator)
+    whole = load(path)
+    assert count == len(whole.mag) and has_imu and len(parts) > 1
+    assert np.array_equal(np.concatenate([p[0] for p in parts]), whole.mag_time)
+    assert np.array_equal(np.concatenate([p[1] for p in parts]), whole.mag)
+
+
+def test_a_damaged_chunk_is_read_whole_with_the_readers_warning(long_dance, tmp_path):
+    """The stream gives up on a chunk that fails its checksum; the whole read skips it and says so."""
+    from imutool.formats.mcap.reader import read_source
+    from imutool.formats.mcap.scan import scan_file
+
+    path, _ = long_dance
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(path.read_bytes())
+    data, _ = read_source(broken)
+    chunk = scan_file(data).chunks[10]
+    del data
+    with open(broken, "r+b") as stream:
+        stream.seek(int(chunk["start"]) + 100)
+        stream.write(b"\xff" * 16)
+    proc = run_imutool("calibrate", "mag", broken, "--json", check=True)
+    assert "is corrupt" in proc.stderr
+    assert "subset" not in json.loads(proc.stdout)["quality"]
+
+
+def test_a_recording_without_summary_is_read_whole(tmp_path):
+    from imutool.calibration import blocks
+    from imutool.formats import ReadOptions
+
+    path = tmp_path / "cut.mcap"
+    sim = simulate("mag-dance", duration=20.0, rate=100.0, seed=1)
+    from imutool.formats import save
+    save(sim.recording, path)
+    path.write_bytes(path.read_bytes()[:-200])
+    assert blocks.mag_blocks(path, ReadOptions()) is None
