@@ -149,7 +149,8 @@ def test_blocks_hold_what_the_whole_reader_reads(long_dance):
 
 
 def test_a_damaged_chunk_is_read_whole_with_the_readers_warning(long_dance, tmp_path):
-    """The stream gives up on a chunk that fails its checksum; the whole read skips it and says so."""
+    """The stream gives up on a chunk that fails its checksum; the whole read skips it and says so, and
+    its samples go through the same subset."""
     from imutool.formats.mcap.reader import read_source
     from imutool.formats.mcap.scan import scan_file
 
@@ -164,7 +165,8 @@ def test_a_damaged_chunk_is_read_whole_with_the_readers_warning(long_dance, tmp_
         stream.write(b"\xff" * 16)
     proc = run_imutool("calibrate", "mag", broken, "--json", check=True)
     assert "is corrupt" in proc.stderr
-    assert "subset" not in json.loads(proc.stdout)["quality"]
+    recorded = json.loads(proc.stdout)["quality"]["subset"]["recorded"]     # the subset of what was read
+    assert len(long_dance[1].recording.mag) - 300 < recorded < len(long_dance[1].recording.mag)
 
 
 def test_a_recording_without_summary_is_read_whole(tmp_path):

@@ -1,12 +1,12 @@
 /* The cube table of calibration/subset.py: per occupied cube the sum and count of its samples and the
  * K samples of smallest priority, in an open-addressing hash table (linear probing), one pass, no GIL.
  *
- * insert(keys, prio, values, time, sums, counts, tkey, tsum, tcount, rprio, rval, rtime, limit) -> int
+ * insert(keys, prio, values, time, sums, counts, tkey, tsum, tcount, rprio, rval, rtime, limit) -> (int, int)
  *   Row i adds sums[i] and counts[i] to the cube keys[i] and offers (prio[i], values[i], time[i]) as one of
  *   its K samples (prio UINT64_MAX: no sample offered; an equal priority already kept: a duplicate, not
  *   kept twice). tkey (C,) int64 (-1: empty slot, C a power of two), tsum (C, 3), tcount (C,), rprio (C, K)
  *   uint64 (UINT64_MAX: empty), rval (C, K, 3), rtime (C, K). Stops after the row that makes more than
- *   ``limit`` cubes occupied: returns the number of rows consumed (all of them when it did not stop).
+ *   ``limit`` cubes occupied: returns (rows consumed (all of them when it did not stop), cubes occupied).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -105,7 +105,7 @@ static PyObject *insert(PyObject *self, PyObject *args)
     Py_END_ALLOW_THREADS
 
     for (int j = 0; j < 12; j++) PyBuffer_Release(&v[j]);
-    return PyLong_FromSsize_t(i);
+    return Py_BuildValue("nn", i, occupied);
 }
 
 static PyMethodDef methods[] = {

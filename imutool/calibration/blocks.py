@@ -138,8 +138,11 @@ def _decode(stream, group: list, channel_id: int):
     from imutool.formats.mcap.wire import MAGIC
 
     start, end = group[0][0], max(chunk[1] for chunk in group)
+    data = bytearray(len(MAGIC) + end - start)
+    data[:len(MAGIC)] = MAGIC
     stream.seek(start)
-    data = MAGIC + stream.read(end - start)
+    if stream.readinto(memoryview(data)[len(MAGIC):]) != end - start:
+        raise NotStreamed("the file is shorter than its summary says")
     chunks, entries, compressions, _, loose, _, truncated, error = _mcapfast.scan(data)
     chunks, entries = np.frombuffer(chunks, CHUNK_ROW), np.frombuffer(entries, ENTRY_ROW).copy()
     if loose or truncated is not None or error is not None or len(chunks) != len(group):

@@ -95,15 +95,15 @@ class SphereSubset:
         if not self.total:
             self.level = _start_level(values, self.voxels)
         self.total += len(values)
-        needed = _level_for(float(np.abs(values).max()))
+        needed = _level_for(max(float(values.max()), -float(values.min())))
         if needed > self.level:
             self._coarsen(needed - self.level)
         prio, ones, start = priority(values), np.ones(len(values)), 0
         while start < len(values):
             keys = _cube_keys(values[start:], self.level)
-            start += _insert(self._table, keys, prio[start:], values[start:], time[start:], values[start:],
-                             ones[start:], self.voxels)
-            occupied = int(np.count_nonzero(self._table[0] >= 0))
+            used, occupied = _insert(self._table, keys, prio[start:], values[start:], time[start:], values[start:],
+                                     ones[start:], self.voxels)
+            start += used
             if occupied > self.voxels:
                 # cubes on a shell go as h⁻²: jump to about the level that fits (at least one)
                 self._coarsen(max(1, int(np.ceil(0.5 * np.log2(occupied / self.voxels)))))
@@ -116,10 +116,9 @@ class SphereSubset:
             self._table = _table(len(self._table[0]), self.per_voxel)
             none = np.full(len(mean), np.iinfo(np.uint64).max, np.uint64)
             _insert(self._table, _cube_keys(mean, self.level), none, mean, np.zeros(len(mean)),
-                    mean * count[:, None], count, len(mean))
-            _insert(self._table, _cube_keys(values, self.level), prio, values, time, np.zeros_like(values),
-                    np.zeros(len(values)), len(values))
-            occupied = int(np.count_nonzero(self._table[0] >= 0))
+                    mean * count[:, None], count, len(values) + len(mean))
+            _, occupied = _insert(self._table, _cube_keys(values, self.level), prio, values, time,
+                                  np.zeros_like(values), np.zeros(len(values)), len(values) + len(mean))
             if occupied <= self.voxels:
                 return
             steps = max(1, int(np.ceil(0.5 * np.log2(occupied / self.voxels))))
@@ -176,7 +175,8 @@ def _table(capacity: int, per_voxel: int) -> tuple:
             np.zeros((capacity, per_voxel)))
 
 
-def _insert(table, keys, prio, values, time, sums, counts, limit) -> int:
+def _insert(table, keys, prio, values, time, sums, counts, limit) -> tuple[int, int]:
+    """_subset.insert: (rows consumed, cubes occupied)."""
     from imutool.calibration import _subset
     return _subset.insert(keys, prio, values, time, np.ascontiguousarray(sums), np.ascontiguousarray(counts),
                           *table, limit)
@@ -212,16 +212,19 @@ class Streamed:
 def stream(blocks, name: str = "", unit: str = "µT") -> Streamed:
     """Pass (time (k,) s, mag (k, 3)) ``blocks`` through a :class:`SphereSubset`, dropping NaN samples
     (one :class:`~imutool.missing.DroppedSamplesWarning`) and checking for a saturated axis on the way."""
+    from imutool.calibration.quality import check_samples
+
     subset, watch = SphereSubset(), _Saturation(unit)
     dropped, first_bad, last_bad = 0, None, None
     for time, values in blocks:
-        finite = np.isfinite(values).all(axis=1)
-        if not finite.all():
-            bad = time[~finite]
-            dropped += len(bad)
-            first_bad = bad[0] if first_bad is None else first_bad
-            last_bad = bad[-1]
-            time, values = time[finite], values[finite]
+        if not np.isfinite(values.sum()):      # (a sum of finite values that overflows is looked at too)
+            nan = np.isnan(values).any(axis=1)
+            if nan.any():
+                dropped += int(nan.sum())
+                first_bad = time[nan][0] if first_bad is None else first_bad
+                last_bad = time[nan][-1]
+                time, values = time[~nan], values[~nan]
+            check_samples(values, "magnetometer", time)        # an infinite value is an error, as before
         watch.check(values, time)
         subset.add(values, time)
     if dropped and subset.total:
@@ -249,9 +252,8 @@ def calibrate(streamed: Streamed, **options):
 def fit_file(path, read_options, *, gravity=None, unit: str = "uT", **options):
     """``calibrate mag`` of a recording file in bounded memory: (fit, the samples fitted), or None when the
     file is to be read whole — it is not streamed (:func:`imutool.calibration.blocks.mag_blocks`), has at
-    most :data:`SUBSET_FROM` magnetometer samples, or is for the attitude-aided fit (``gravity``; None:
-    when it has IMU samples and the subset's sphere coverage is partial, as ``fit_mag`` decides)."""
-    from imutool.calibration import blocks, magfit
+    most :data:`SUBSET_FROM` magnetometer samples, or is for the attitude-aided fit (see :func:`_plain`)."""
+    from imutool.calibration import blocks
 
     found = None if gravity else blocks.mag_blocks(path, read_options)
     if found is None or found[1] <= SUBSET_FROM:
@@ -261,9 +263,29 @@ def fit_file(path, read_options, *, gravity=None, unit: str = "uT", **options):
         streamed = stream(iterator, str(path), "counts" if unit == "counts" else "µT")
     except blocks.NotStreamed:
         return None
-    if gravity is None and has_imu and unit == "uT" and magfit.is_partial(streamed.values):
+    if not _plain(streamed, gravity, has_imu, unit):
         return None
     return calibrate(streamed, unit=unit, **options), streamed.values
+
+
+def fit_samples(raw, time, recording, name: str, *, gravity=None, unit: str = "uT", **options):
+    """The same for samples already read (``recording``: the one they are from, None live): (fit, the
+    samples fitted), or None for at most :data:`SUBSET_FROM` samples or the attitude-aided fit."""
+    from imutool.calibration import magfit
+
+    if gravity or len(raw) <= SUBSET_FROM:
+        return None
+    streamed = stream(in_blocks(time, raw), name, "counts" if unit == "counts" else "µT")
+    if not _plain(streamed, gravity, recording is not None and magfit.has_attitude(recording), unit):
+        return None
+    return calibrate(streamed, unit=unit, **options), streamed.values
+
+
+def _plain(streamed: Streamed, gravity, has_imu: bool, unit: str) -> bool:
+    """Whether the plain ellipsoid fit is the one wanted: not ``gravity``, and with ``gravity`` None not a
+    recording with IMU samples whose (subset's) sphere coverage is partial (as ``batch.fit_mag`` decides)."""
+    from imutool.calibration import magfit
+    return not gravity and not (gravity is None and has_imu and unit == "uT" and magfit.is_partial(streamed.values))
 
 
 def in_blocks(time, values, size: int = 1 << 16):

@@ -108,12 +108,10 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
         return _mag_many(inputs, output, force, as_json, scheduler, workers, read_options, field_strength, model,
                          plot, gravity, imu_calibration)
     input = inputs[0] if inputs else None
-    unit = "counts" if read_options.mag_unit == "counts" else "uT"
-    streamed = None if input is None else subset.fit_file(input, read_options, gravity=gravity, unit=unit,
-                                                          field_strength=field_strength, model=model, force=force)
-    if streamed is not None:
-        fit, raw = streamed
-    else:
+    options = {"unit": "counts" if read_options.mag_unit == "counts" else "uT", "field_strength": field_strength,
+               "model": model, "force": force, "gravity": gravity}
+    streamed = None if input is None else subset.fit_file(input, read_options, **options)   # a direction subset
+    if streamed is None:
         recording = None
         if input is not None:
             recording = _load(input, read_options, ("mag",), need_time=False)
@@ -122,8 +120,11 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
             raw, time = recording.mag, recording.mag_time
         else:
             raw, time = _live_mag(port, baud, protocol, read_options, target)
-        fit = fit_mag(raw, time, recording, str(input or port), unit=unit, field_strength=field_strength, model=model,
-                      force=force, gravity=gravity, imu_calibration=imu_calibration)
+        streamed = subset.fit_samples(raw, time, recording, str(input or port), **options)
+    if streamed is not None:
+        fit, raw = streamed
+    else:
+        fit = fit_mag(raw, time, recording, str(input or port), imu_calibration=imu_calibration, **options)
     cal = fit.calibration
     if plot:
         from imutool.calibration.plot import plot_mag
