@@ -4,20 +4,23 @@ An ellipsoid fit needs every direction the device pointed in, not every sample: 
 carries no more information than a quick one, yet in a least-squares fit over all samples it outweighs it.
 :class:`SphereSubset` keeps a bounded, order-free selection that any number of samples can stream through:
 
-1. **Voxels** (while streaming; the centre is not known yet): raw space is cut into cubes of side h = 2^L
+1. **Cubes** (while streaming; the centre is not known yet): raw space is cut into cubes of side h = 2^L
    (raw units; nested grids, so a coarser level is the floor of a finer one). Each cube keeps the sum
    and number of its samples, and its ``per_voxel`` samples of smallest priority, a hash of the sample's
    bits (so the choice does not depend on order, block boundaries or duplication), with the cube's count
    spread over them as weights. When more than ``voxels`` cubes are occupied, L grows (by about what the
-   count says) and the cubes are merged into the coarser ones.
-2. **Directions** (at the end): the pool is centred on its sphere fit and binned by the direction of the
-   centred field into ``BANDS × SECTORS`` equal-area cells (bands of equal height in z: Archimedes). Each
-   cell keeps ``per_cell`` samples, drawn by weight (Efraimidis–Spirakis keys −ln u / w with u from the
-   same hash): within a cell the samples keep their recorded proportions (field vs spikes), across cells
-   every direction counts alike.
+   count says) and the cubes are merged into the coarser ones. The table is in C (``_subset.c``).
+2. **Directions** (at the end): the kept samples are centred on their sphere fit and binned by the
+   direction of the centred field into ``BANDS × SECTORS`` equal-area cells (bands of equal height in z:
+   Archimedes). Each cell keeps ``per_cell`` samples, drawn by weight (Efraimidis–Spirakis keys −ln u / w
+   with u from the same hash): within a cell the samples keep their recorded proportions (field vs
+   spikes), across cells every direction counts alike. These are real samples: the robust fit, its
+   outlier rejection and verdict see the noise as recorded.
+3. **Cube means** (:meth:`SphereSubset.means`): every sample's information for the final polish, weighted
+   by count, capped per direction cell.
 
-The result is a few ten thousand real samples (no averages: residuals and outlier rejection see the noise
-as recorded) whatever the recording's length.
+:func:`stream` and :func:`calibrate` run a recording's blocks through it into ``calibrate_mag``;
+:func:`fit_file` and :func:`fit_samples` are what ``calibrate mag`` calls.
 """
 
 from __future__ import annotations
