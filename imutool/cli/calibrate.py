@@ -110,9 +110,9 @@ def mag(inputs, port, baud, protocol, output, force, as_json, scheduler, workers
     input = inputs[0] if inputs else None
     options = {"unit": "counts" if read_options.mag_unit == "counts" else "uT", "field_strength": field_strength,
                "model": model, "force": force, "gravity": gravity}
+    recording = None      # (a file fitted streamed has no Recording: no device ids from it)
     streamed = None if input is None else subset.fit_file(input, read_options, **options)   # a direction subset
     if streamed is None:
-        recording = None
         if input is not None:
             recording = _load(input, read_options, ("mag",), need_time=False)
             if not recording.has_mag:
