@@ -4,15 +4,19 @@ The first sensor is the reference. Each sensor's samples stay in its own sensor 
 extrinsics relate them (``imutool.multi``): v_ref = R_i · v_i, and a sample that sensor i stamped t_i
 was taken at reference time t_i + offset_i.
 
-Read from: MCAP (every sensor_msgs/Imu topic, named by its namespace: ``/imu1/data_raw`` → ``imu1``, with
-the magnetometer of the same namespace), ArduPilot DataFlash (``IMU``, ``IMU2``, ``IMU3`` or the
-instances of field ``I``, one parse of the log); any other recording is a rig of one sensor.
+Read from: MCAP and ROS 1/2 bags (every sensor_msgs/Imu topic, named by its namespace: ``/imu1/data_raw`` →
+``imu1``, with the magnetometer of the same namespace), ArduPilot DataFlash (``IMU``, ``IMU2``, ``IMU3`` or
+the instances of field ``I``, one parse of the log), PX4 ULog (``sensor_accel:k`` + ``sensor_gyro:k``), CSV
+column groups (``ax0 … gz0``, ``ax1 …`` → ``imu0``, ``imu1``); a recording with one IMU is a rig of one sensor.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import re
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from imutool.errors import ImutoolError
 from imutool.recording import Recording
@@ -67,51 +71,179 @@ class Rig:
 
 
 def load_rig(path, options=None, **kwargs) -> Rig:
-    """Every IMU of the recording at ``path`` as a :class:`Rig` (options as for :func:`imutool.load`)."""
+    """Every IMU of the recording at ``path`` as a :class:`Rig` (options as for :func:`imutool.load`);
+    with ``imu_topic`` given, the one sensor it names."""
     from imutool import formats
 
     options = options or formats.ReadOptions(**kwargs)
-    kind = formats._sniff(path) if str(path) != "-" and not formats._is_pipe(path) else "csv"
-    if kind == "mcap" and options.imu_topic is None:
-        return _mcap_rig(path, options)
-    if kind == "dataflash" and options.imu_topic is None:
-        from imutool.formats import dataflash
-        return Rig(dataflash.read_instances(path), {"source": str(path), "format": "dataflash"})
+    kind = formats._sniff(path) if str(path) != "-" and not formats._is_pipe(path) else "pipe"
+    several = _READERS.get(kind) if options.imu_topic is None else None
+    rig = several(path, options) if several is not None else None
+    if rig is not None:
+        return rig
     recording = formats.load(path, options)
     name = str((recording.meta.get("topics") or {}).get("imu") or "imu")
     return Rig({name: recording}, {"source": str(path)})
 
 
-def _mcap_rig(path, options) -> Rig:
+def _mcap_rig(path, options) -> Rig | None:
     from imutool import formats
     from imutool.formats import mcap, rosbag
 
     channels = rosbag.mcap_channels(path) or []
     cdr = all(encoding == "cdr" for _, schema, encoding, _ in channels
               if schema in rosbag.IMU_TYPES + rosbag.MAG_TYPES)
-    imus = [topic for topic, schema, _, _ in channels if schema in rosbag.IMU_TYPES]
-    mags = [topic for topic, schema, _, _ in channels if schema in rosbag.MAG_TYPES]
-    if len(imus) <= 1:
-        recording = formats.load(path, options)
-        return Rig({_sensor_name(imus[0]) if imus else "imu": recording}, {"source": str(path), "format": "mcap"})
-    sensors = {}
+    # imutool's own CDR topics straight to the MCAP reader (the channels are listed once, here)
+    read = mcap.read if cdr else formats.load
+    return _topic_rig(path, options, [(topic, schema) for topic, schema, _, _ in channels], read, "mcap")
+
+
+def _bag_rig(path, options, kind: str = "ros1") -> Rig | None:
+    """ROS 1 bag or ROS 2 bag folder (``kind`` 'ros1' or 'ros2'): its topics from the bag's index (rosbags),
+    each IMU read by imutool's reader."""
+    from imutool import formats
+
+    try:
+        if kind == "ros2":
+            from rosbags.rosbag2 import Reader
+        else:
+            from rosbags.rosbag1 import Reader
+        with Reader(Path(path)) as reader:
+            topics = [(c.topic, c.msgtype) for c in reader.connections]
+    except Exception:          # not readable as a bag: imutool's reader says what is wrong
+        return None
+    return _topic_rig(path, options, topics, formats.load, "bag")
+
+
+def _topic_rig(path, options, topics, read, fmt) -> Rig | None:
+    """One sensor per IMU topic of ``topics`` [(topic, message type), …], named by its namespace
+    (``/imu1/data_raw`` → ``imu1``), with the magnetometer of its namespace (a single one beside no IMU goes
+    with the first); ``read(path, options)`` reads one. None when there are fewer than two IMU topics."""
+    from imutool.formats import rosbag
+
+    imus = list(dict.fromkeys(topic for topic, kind in topics if kind in rosbag.IMU_TYPES))
+    mags = list(dict.fromkeys(topic for topic, kind in topics if kind in rosbag.MAG_TYPES))
+    if len(imus) < 2:
+        return None
     names = [_sensor_name(topic) for topic in imus]
     if len(set(names)) < len(names):          # two IMU topics in one namespace: the topics name them
         names = list(imus)
+    spaces = {rosbag._namespace(topic) for topic in imus}
+    lone = [m for m in mags if rosbag._namespace(m) not in spaces]     # beside no IMU
+    sensors = {}
     for k, (name, topic) in enumerate(zip(names, imus)):
         near = [m for m in mags if rosbag._namespace(m) == rosbag._namespace(topic)]
         if options.mag_topic is not None:         # --mag-topic: the reference's magnetometer
             mag = options.mag_topic if k == 0 else None
         else:
-            mag = near[0] if len(near) == 1 else (mags[0] if len(mags) == 1 and k == 0 else None)
+            mag = near[0] if len(near) == 1 else (lone[0] if len(lone) == 1 and k == 0 and not near else None)
         chosen = dataclasses.replace(options, imu_topic=topic, mag_topic=mag or (mags[0] if mags else None))
-        # imutool's own CDR topics straight to the MCAP reader (the channels are listed once, here)
-        recording = mcap.read(path, chosen) if cdr else formats.load(path, chosen)
-        if mag is None and recording.mag is not None:     # another sensor's magnetometer
-            recording = Recording(recording.time, recording.acc, recording.gyr, None, None,
-                                  recording.temperature, recording.meta)
-        sensors[name] = recording
-    return Rig(sensors, {"source": str(path), "format": "mcap"})
+        recording = read(path, chosen)
+        sensors[name] = recording if mag is not None else _without_mag(recording)
+    return Rig(sensors, {"source": str(path), "format": fmt})
+
+
+def _dataflash_rig(path, options) -> Rig:
+    from imutool.formats import dataflash
+    return Rig(dataflash.read_instances(path), {"source": str(path), "format": "dataflash"})
+
+
+#: most instances of one uORB topic PX4 logs (ORB_MULTI_MAX_INSTANCES)
+ULOG_INSTANCES = 4
+
+
+def _ulog_rig(path, options) -> Rig | None:
+    """PX4 ULog: one sensor per instance k logged in both ``sensor_accel:k`` and ``sensor_gyro:k``, named
+    so (``--imus sensor_accel:1,sensor_accel:0`` as ``--imu-topic``), each read by imutool's ULog reader;
+    the magnetometer (the reader's choice, or ``--mag-topic``) goes with the first."""
+    from imutool.formats import ulog
+
+    instances = _ulog_instances(path)
+    if len(instances) < 2:
+        return None
+    sensors = {}
+    for k in instances:
+        name = f"sensor_accel:{k}"
+        recording = ulog.read(path, dataclasses.replace(options, imu_topic=name))
+        sensors[name] = recording if k == instances[0] else _without_mag(recording)
+    return Rig(sensors, {"source": str(path), "format": "ulog"})
+
+
+def _ulog_instances(path) -> list:
+    """The instances k with messages in both sensor_accel:k and sensor_gyro:k (pyulog, those two topics
+    only); [] when pyulog cannot read the file (imutool's reader then says why)."""
+    import contextlib
+    import io
+
+    from pyulog import ULog
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            log = ULog(str(path), ["sensor_accel", "sensor_gyro"], disable_str_exceptions=True)
+    except Exception:
+        return []
+    logged = {(d.name, d.multi_id) for d in log.data_list if len(d.data.get("timestamp", ()))}
+    return [k for k in range(ULOG_INSTANCES) if {("sensor_accel", k), ("sensor_gyro", k)} <= logged]
+
+
+#: a CSV column of sensor group N: ``ax0``, ``gz1``, ``mx2`` (also ``ax_0``)
+_GROUPED = re.compile(r"^([agm][xyz])_?(\d+)$")
+
+
+def _csv_rig(path, options) -> Rig | None:
+    """CSV with column groups ``ax0 ay0 az0 gx0 gy0 gz0 [mx0 my0 mz0] ax1 …`` on one time column: one
+    sensor per group N with all six IMU columns, named ``imuN``, each read by imutool's CSV reader with
+    ``--columns`` mapping that group (its magnetometer when it has one)."""
+    from imutool.formats import csv
+
+    if options.columns or options.no_header:
+        return None
+    groups = {}
+    for name in _csv_header(path):
+        found = _GROUPED.match(name.strip().lower())
+        if found:
+            groups.setdefault(int(found[2]), {})[found[1]] = name.strip()
+    imu = [axis for axis in csv.NAMES[1:7]]
+    complete = sorted(n for n, columns in groups.items() if set(imu) <= set(columns))
+    if len(complete) < 2:
+        return None
+    sensors = {}
+    for n in complete:
+        columns = {key: groups[n].get(key, "-") for key in csv.NAMES[1:10]}
+        if any(columns[key] == "-" for key in ("mx", "my", "mz")):
+            columns.update(mx="-", my="-", mz="-")
+        sensors[f"imu{n}"] = csv.read(path, dataclasses.replace(options, columns=columns))
+    return Rig(sensors, {"source": str(path), "format": "csv"})
+
+
+def _csv_header(path) -> list:
+    """The fields of a CSV file's first line that is neither blank nor a ``#`` comment (, ; tab or blanks)."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as stream:
+            for _, line in zip(range(100), stream):
+                text = line.strip()
+                if text and not text.startswith("#"):
+                    for delimiter in (",", ";", "\t"):
+                        if delimiter in text:
+                            return text.split(delimiter)
+                    return text.split()
+    except OSError:
+        pass            # the CSV reader says what is wrong
+    return []
+
+
+_READERS = {"mcap": _mcap_rig, "ros1": _bag_rig, "ros2": functools.partial(_bag_rig, kind="ros2"), "ulog": _ulog_rig, "dataflash": _dataflash_rig,
+            "csv": _csv_rig}
+
+
+def _without_mag(recording) -> Recording:
+    """The recording without its magnetometer (another sensor's, or one the rig gives to the first)."""
+    if recording.mag is None:
+        return recording
+    meta = dict(recording.meta)
+    for key in ("topics", "mcap"):
+        if isinstance(meta.get(key), dict):
+            meta[key] = {k: v for k, v in meta[key].items() if not k.startswith("mag")}
+    return Recording(recording.time, recording.acc, recording.gyr, None, None, recording.temperature, meta)
 
 
 def _sensor_name(topic: str) -> str:

@@ -132,7 +132,8 @@ def test_magnetometer_next_to_the_chosen_imu(tmp_path):
         recording = load(dest, imu_topic=f"/{ns}/imu")
         assert_equal_to_rosbags(recording, reference, f"/{ns}/imu", f"/{ns}/mag")
         assert recording.meta["topics"]["mag"] == f"/{ns}/mag"
-    one_line_error(run_imutool("info", dest), "several IMU topics", "--imu-topic", "/ardrone/imu")
+    one_line_error(run_imutool("convert", dest, tmp_path / "one.csv"), "several IMU topics", "--imu-topic",
+                   "/ardrone/imu")     # one recording: which IMU? (info lists both: a rig, issue 14)
     one_line_error(run_imutool("info", dest, "--imu-topic", "/nope"), "/nope", "/front/imu")
 
 
@@ -263,10 +264,8 @@ def test_ros2_bag_with_two_imus_picks_the_magnetometer_beside_the_chosen_one(tmp
         assert recording.meta.get("topics", {}).get("mag", recording.meta.get("mcap", {}).get("mag_topic")) \
             == "/front/mag"
         np.testing.assert_array_equal(recording.mag, load(ROS2_SQLITE).mag)
-        if path.suffix == ".mcap":       # an MCAP's IMU topics are a rig: info lists them (issue 14)
-            assert "2 IMUs: ardrone, front" in run_imutool("info", path, check=True).stdout.decode()
-        else:
-            one_line_error(run_imutool("info", path), "several", "--imu-topic")
+        # a bag's (and an MCAP's) IMU topics are a rig: info lists them (issue 14)
+        assert "2 IMUs: ardrone, front" in run_imutool("info", path, check=True).stdout.decode()
 
 
 def test_read_only_formats_are_refused_as_outputs_and_pipes(tmp_path):

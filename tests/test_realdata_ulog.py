@@ -36,7 +36,8 @@ def test_sensor_combined_equals_pyulog(path):
     np.testing.assert_array_equal(recording.acc, xyz(data, "accelerometer_m_s2"))
     np.testing.assert_array_equal(recording.gyr, xyz(data, "gyro_rad"))
     assert recording.meta["format"] == "ulog" and recording.meta["topics"]["imu"] == "sensor_combined"
-    summary = json.loads(run_imutool("info", path, "--json", check=True).stdout)
+    # (sensor_accel/sensor_gyro instances make a log a rig, whose info leads with the first: issue 14)
+    summary = json.loads(run_imutool("info", path, "--imu-topic", "sensor_combined", "--json", check=True).stdout)
     assert summary["samples"] == len(data["timestamp"])
 
 

@@ -173,3 +173,118 @@ def test_dataflash_imu_and_imu2_as_two_sensors_agree_with_pymavlink():
     assert np.allclose(rig["IMU2"].time, rows[:, 0]) and np.allclose(rig["IMU2"].gyr, rows[:, 1:4])
     assert np.allclose(rig["IMU2"].acc[:, 2], rows[:, 4])
     assert rig["IMU"].has_mag and not rig["IMU2"].has_mag
+
+
+# --- several IMUs in bags, ULog and CSV (oracles: rosbags and pyulog reading the same files) ---------------
+
+from conftest import run_imutool  # noqa: E402
+from realdata_support import REALDATA, requires_realdata  # noqa: E402
+
+SPARKFUN = REALDATA / "ros1" / "sparkfun_razor.bag"
+ROS2_SQLITE = REALDATA / "ros2" / "sparkfun_razor_ros2_sqlite3"
+ULOG_INSTANCES = REALDATA / "ulog" / "pyulog_sample_logging_tagged_and_default_params.ulg"
+RENAMED = {"/imu/data_raw": ["/left/data_raw", "/right/data_raw"], "/imu/mag": ["/right/mag"]}
+
+
+def _gyro_by_rosbags(path, topic) -> np.ndarray:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS1_NOETIC)) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        rows = []
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            rows.append([stamp, msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z])
+    return np.array(rows)
+
+
+def _check_two_bag_imus(path):
+    rig = load_rig(path)
+    assert rig.names == ["left", "right"]
+    for name in rig:
+        expected = _gyro_by_rosbags(path, f"/{name}/data_raw")
+        assert np.allclose(rig[name].time, expected[:, 0], atol=1e-9, rtol=0)
+        assert np.array_equal(rig[name].gyr, expected[:, 1:])
+    assert rig["right"].has_mag and not rig["left"].has_mag        # the magnetometer of its namespace
+    text = run_imutool("info", path, check=True).stdout.decode()
+    assert "2 IMUs: left, right" in text
+
+
+@requires_realdata
+def test_ros1_bag_with_two_imu_topics_is_a_rig_of_two(tmp_path):
+    from rosbags.rosbag1 import Reader, Writer
+    dest = tmp_path / "two.bag"
+    with Reader(SPARKFUN) as reader, Writer(dest) as writer:
+        targets = {c.id: [writer.add_connection(topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+                          for topic in RENAMED[c.topic]] for c in reader.connections}
+        for c, timestamp, raw in reader.messages():
+            for conn in targets[c.id]:
+                writer.write(conn, timestamp, raw)
+    _check_two_bag_imus(dest)
+    assert len(load_rig(dest, imu_topic="/right/data_raw")) == 1     # --imu-topic: that one, as before
+
+
+@requires_realdata
+def test_ros2_bag_with_two_imu_topics_is_a_rig_of_two(tmp_path):
+    from rosbags.rosbag2 import Reader, Writer
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    dest = tmp_path / "bag"
+    with Reader(ROS2_SQLITE) as reader, Writer(dest, version=9) as writer:
+        targets = {c.id: [writer.add_connection(topic, c.msgtype, typestore=store) for topic in RENAMED[c.topic]]
+                   for c in reader.connections}
+        for c, timestamp, raw in reader.messages():
+            for conn in targets[c.id]:
+                writer.write(conn, timestamp, raw)
+    _check_two_bag_imus(dest)
+
+
+@requires_realdata
+def test_ulog_instances_are_a_rig_and_agree_with_pyulog(tmp_path):
+    from pyulog import ULog
+    rig = load_rig(ULOG_INSTANCES)
+    assert rig.names == ["sensor_accel:0", "sensor_accel:1", "sensor_accel:2"]
+    log = ULog(str(ULOG_INSTANCES), ["sensor_gyro"])
+    for data in log.data_list:
+        gyro = rig[f"sensor_accel:{data.multi_id}"]
+        stamps = data.data.get("timestamp_sample", data.data["timestamp"]) * 1e-6
+        assert np.allclose(gyro.time, stamps)
+        assert np.allclose(gyro.gyr, np.column_stack([data.data[a] for a in "xyz"]))
+    assert rig["sensor_accel:0"].has_mag and not rig["sensor_accel:2"].has_mag
+    assert run_imutool("info", ULOG_INSTANCES, check=True).stdout.decode().count("[sensor_accel:") == 3
+    out = tmp_path / "ori.csv"
+    proc = run_imutool("fuse", ULOG_INSTANCES, "--imus", "sensor_accel:1,sensor_accel:2", "-o", out, check=True)
+    assert "sensor_accel:2" in proc.stderr and len(out.read_text().splitlines()) == len(rig["sensor_accel:1"]) + 1
+    one = load_rig(ULOG_INSTANCES, imu_topic="sensor_accel:1")
+    assert len(one) == 1 and np.array_equal(one[one.reference].gyr, rig["sensor_accel:1"].gyr)
+
+
+def test_csv_column_groups_are_a_rig(tmp_path):
+    sim = simulate_rig("figure8", imus=3, seed=3, duration=5)
+    time = sim.rig["imu0"].time             # one time column: every IMU's samples on its rows
+    header = ["time"] + [f"{k}{axis}{i}" for i in range(3) for k in "ag" for axis in "xyz"] + ["mx0", "my0", "mz0"]
+    columns = [time] + [getattr(sim.rig[f"imu{i}"], kind)[:, axis] for i in range(3) for kind in ("acc", "gyr")
+                        for axis in range(3)] + [sim.rig["imu0"].mag[:, axis] for axis in range(3)]
+    path = tmp_path / "groups.csv"
+    np.savetxt(path, np.column_stack(columns), delimiter=",", header=",".join(header), comments="", fmt="%.17g")
+    rig = load_rig(path)
+    assert rig.names == ["imu0", "imu1", "imu2"]
+    for name in rig:
+        assert np.array_equal(rig[name].gyr, sim.rig[name].gyr) and np.array_equal(rig[name].acc, sim.rig[name].acc)
+    assert rig["imu0"].has_mag and np.array_equal(rig["imu0"].mag, sim.rig["imu0"].mag)
+    assert not rig["imu1"].has_mag
+    text = run_imutool("info", path, check=True).stdout.decode()
+    assert "3 IMUs: imu0, imu1, imu2" in text
+    out = tmp_path / "ori.csv"
+    run_imutool("fuse", path, "--imus", "all", "-o", out, check=True)
+    assert len(out.read_text().splitlines()) == len(time) + 1
+
+
+def test_csv_with_one_column_group_or_none_is_one_sensor(tmp_path):
+    path = tmp_path / "one.csv"
+    path.write_text("time,ax0,ay0,az0,gx0,gy0,gz0,ax1,ay1\n0,0,0,9.8,0,0,0,1,1\n0.01,0,0,9.8,0,0,0,1,1\n")
+    assert load_rig(path, columns={"ax": "ax0", "ay": "ay0", "az": "az0", "gx": "gx0", "gy": "gy0",
+                                   "gz": "gz0"}).names == ["imu"]
+    with pytest.raises(ImutoolError, match="header lacks"):          # not a rig: the CSV reader's own error
+        load_rig(path)
