@@ -68,6 +68,9 @@ def start(recording: Recording, algorithm: str | None = None, frame: str = "ned"
         from imutool.multi import load_rig_calibration, virtual_imu
         recording = virtual_imu(recording, load_rig_calibration(calibration) if calibration is not None else None)
         calibration = None          # each sensor's own was applied
+        noise = recording.meta["virtual_imu"]["noise"]      # the average's (≈ 1/√N of one sensor's)
+        if noise is not None and algo.from_noise is not None:    # explicit parameters win
+            values = algo.resolve({**algo.from_noise(noise), **params})
     if calibration is not None:
         if isinstance(calibration, (str, os.PathLike)):
             from imutool.calibration.model import load_calibration

@@ -8,7 +8,9 @@ Steps: each sensor's own calibration; its time offset (cross-correlation of |ω|
 reference (Wahba on the gyroscope vectors), unless the calibration's ``extrinsics`` give them; its samples
 interpolated to the reference's timestamps and turned into the reference frame; each sensor's white
 noise (the calibration's ``noise`` section, else measured against the others); a χ² vote that drops a
-sensor while it disagrees with the others (three or more sensors); the noise-weighted mean.
+sensor while it disagrees with the others (three or more sensors); the noise-weighted mean, whose own
+white noise is ``meta["virtual_imu"]["noise"]`` (a calibration's noise section: ``imutool.fuse`` gives it
+to filters with a noise model, such as mekf's gyr_noise).
 
 Calibration YAML for a rig: the top-level sections are the reference sensor's (a single IMU's file);
 ``sensors: {NAME: {accelerometer: …, gyroscope: …, noise: …}}`` those of the others; ``extrinsics:
@@ -152,8 +154,10 @@ def virtual_imu(rig, calibration=None, names=None):
                              RESOLUTION)
     drop = vote.per_sample(vote.dropped(stat, threshold), window, len(time))
     keep = ~drop
-    variances = {kind: _variances(kind, np.where(keep[:, :, None], stack, np.nan), sensors, cal, rig.reference)
-                 for kind, stack in (("gyroscope", gyr), ("accelerometer", acc))}   # measured where kept
+    found = {kind: _variances(kind, np.where(keep[:, :, None], stack, np.nan), sensors, cal, rig.reference)
+             for kind, stack in (("gyroscope", gyr), ("accelerometer", acc))}       # measured where kept
+    variances = {kind: values for kind, (values, _) in found.items()}
+    known = {kind: values for kind, (values, ok) in found.items() if ok}
     for k, name in enumerate(sensors):
         info[name].update(
             gyro_noise_density=float(np.sqrt(variances["gyroscope"][k] / reference.rate)),
@@ -165,7 +169,8 @@ def virtual_imu(rig, calibration=None, names=None):
     mag, mag_time = _magnetometer(sensors, info)
     meta = dict(reference.meta, virtual_imu={"reference": rig.reference, "sensors": info,
                                              "gate": threshold, "window_s": window / reference.rate
-                                             if len(time) > 1 else 0.0})
+                                             if len(time) > 1 else 0.0,
+                                             "noise": _noise(known, reference.rate)})
     return Recording(time, vote.weighted_mean(acc, variances["accelerometer"], keep),
                      vote.weighted_mean(gyr, variances["gyroscope"], keep), mag, mag_time, meta=meta)
 
@@ -230,20 +235,32 @@ def _on(time, at, values) -> np.ndarray:
     return out
 
 
-def _variances(kind, stack, sensors, cal, reference) -> np.ndarray:
-    """Per-sample white-noise variance of each sensor: its calibration's noise section, else measured."""
-    measured = None
+def _variances(kind, stack, sensors, cal, reference) -> tuple[np.ndarray, bool]:
+    """(per-sample white-noise variance of each sensor: its calibration's noise section, else measured
+    against the others; whether every one is known — else the unknown ones are 1: equal weights)."""
+    measured, tried, known = None, False, True
     out = []
     for k, name in enumerate(sensors):
         own = cal.of(name, name == reference)
         noise = getattr(getattr(own, "noise", None), kind, None) if own is not None else None
         if noise is not None:
             out.append(float(np.mean(np.asarray(noise["noise_density"]) ** 2)) * sensors[reference].rate)
-        else:
-            measured = vote.noise_variances(stack) if measured is None else measured
-            out.append(float(measured[k]))
+            continue
+        if not tried:
+            measured, tried = vote.noise_variances(stack), True
+        known = known and measured is not None
+        out.append(float(measured[k]) if measured is not None else 1.0)
     out = np.array(out)
-    return np.maximum(out, max(1e-3 * out.max(), 1e-300))     # a noiseless sensor: a large, finite weight
+    return np.maximum(out, max(1e-3 * out.max(), 1e-300)), known    # noiseless: a large, finite weight
+
+
+def _noise(variances: dict, rate: float) -> dict:
+    """The virtual IMU's white noise while every sensor is kept, as a calibration's ``noise`` section
+    (noise_density per axis, unit/√Hz; None when not known): the weighted mean's variance is 1 / Σ 1/σᵢ².
+    Filters with a noise model take it from there (``Algorithm.from_noise``)."""
+    section = {kind: {"noise_density": [float(np.sqrt(1 / (1 / v).sum() / rate))] * 3}
+               for kind, v in variances.items()}
+    return dict(section, sample_rate=float(rate)) if section else None
 
 
 def _magnetometer(sensors, info):

@@ -20,10 +20,10 @@ def noise_variances(stack: np.ndarray) -> np.ndarray:
     """(S,) white-noise variance per sample and axis of each sensor, from every pair's difference
     x_i − x_j (the motion cancels): the robust variance of the first differences of its NOISE_BLOCK-sample
     means is 2 (σ_i² + σ_j²) / NOISE_BLOCK. Solved by least squares over the pairs (S ≥ 3); two sensors
-    share their sum equally; one gets 1 (its weight does not matter)."""
+    share their sum equally. None when it cannot be measured (one sensor, or too few samples)."""
     count = stack.shape[0]
     if count == 1:
-        return np.ones(1)
+        return None
     rows, sums = [], []
     for i in range(count):
         for j in range(i):
@@ -38,7 +38,7 @@ def noise_variances(stack: np.ndarray) -> np.ndarray:
             row[[i, j]] = 1
             rows.append(row)
     if not rows:
-        return np.ones(count)
+        return None
     if count == 2:
         return np.full(2, sums[0] / 2)
     solution = np.linalg.lstsq(np.array(rows), np.array(sums), rcond=None)[0]
