@@ -88,14 +88,16 @@ def load_rig(path, options=None, **kwargs) -> Rig:
 
 def _mcap_rig(path, options) -> Rig | None:
     from imutool import formats
-    from imutool.formats import mcap, rosbag
+    from imutool.formats import rosbag
+    from imutool.formats.mcap import reader
 
     channels = rosbag.mcap_channels(path) or []
     cdr = all(encoding == "cdr" for _, schema, encoding, _ in channels
               if schema in rosbag.IMU_TYPES + rosbag.MAG_TYPES)
-    # imutool's own CDR topics straight to the MCAP reader (the channels are listed once, here)
-    read = mcap.read if cdr else formats.load
-    return _topic_rig(path, options, [(topic, schema) for topic, schema, _, _ in channels], read, "mcap")
+    topics = [(topic, schema) for topic, schema, _, _ in channels]
+    if cdr:     # CDR topics (imutool's own, ROS 2): every sensor from one pass of the MCAP reader
+        return _topic_rig(path, options, topics, None, "mcap", lambda chosen: reader.read_topics(path, chosen))
+    return _topic_rig(path, options, topics, formats.load, "mcap")
 
 
 def _bag_rig(path, options, kind: str = "ros1") -> Rig | None:
@@ -115,10 +117,11 @@ def _bag_rig(path, options, kind: str = "ros1") -> Rig | None:
     return _topic_rig(path, options, topics, formats.load, "bag")
 
 
-def _topic_rig(path, options, topics, read, fmt) -> Rig | None:
+def _topic_rig(path, options, topics, read, fmt, read_all=None) -> Rig | None:
     """One sensor per IMU topic of ``topics`` [(topic, message type), …], named by its namespace
     (``/imu1/data_raw`` → ``imu1``), with the magnetometer of its namespace (a single one beside no IMU goes
-    with the first); ``read(path, options)`` reads one. None when there are fewer than two IMU topics."""
+    with the first); ``read(path, options)`` reads one, or ``read_all([(imu topic, mag topic or None), …])``
+    all. None when there are fewer than two IMU topics."""
     from imutool.formats import rosbag
 
     imus = list(dict.fromkeys(topic for topic, kind in topics if kind in rosbag.IMU_TYPES))
@@ -130,15 +133,22 @@ def _topic_rig(path, options, topics, read, fmt) -> Rig | None:
         names = list(imus)
     spaces = {rosbag._namespace(topic) for topic in imus}
     lone = [m for m in mags if rosbag._namespace(m) not in spaces]     # beside no IMU
-    sensors = {}
-    for k, (name, topic) in enumerate(zip(names, imus)):
+    chosen = []
+    for k, topic in enumerate(imus):
         near = [m for m in mags if rosbag._namespace(m) == rosbag._namespace(topic)]
         if options.mag_topic is not None:         # --mag-topic: the reference's magnetometer
-            mag = options.mag_topic if k == 0 else None
+            chosen.append((topic, options.mag_topic if k == 0 else None))
         else:
-            mag = near[0] if len(near) == 1 else (lone[0] if len(lone) == 1 and k == 0 and not near else None)
-        chosen = dataclasses.replace(options, imu_topic=topic, mag_topic=mag or (mags[0] if mags else None))
-        recording = read(path, chosen)
+            chosen.append((topic, near[0] if len(near) == 1 else
+                           (lone[0] if len(lone) == 1 and k == 0 and not near else None)))
+    if read_all is not None:
+        return Rig(dict(zip(names, read_all(chosen))), {"source": str(path), "format": fmt})
+    sensors = {}
+    for name, (topic, mag) in zip(names, chosen):
+        # a sensor without a magnetometer of its own reads one all the same (a reader asks which of
+        # several), then leaves it
+        recording = read(path, dataclasses.replace(options, imu_topic=topic, mag_topic=mag or
+                                                   (mags[0] if mags else None)))
         sensors[name] = recording if mag is not None else _without_mag(recording)
     return Rig(sensors, {"source": str(path), "format": fmt})
 

@@ -178,3 +178,10 @@ def test_dataflash_imu_and_imu2_fuse_with_imus_all(tmp_path, imutool):
     assert "virtual IMU of 2 sensors in the frame of IMU" in proc.stderr
     rows = np.loadtxt(out, delimiter=",", skiprows=1)
     assert len(rows) == 45 and np.all(np.isfinite(rows[:, 1:5]))
+
+
+@pytest.mark.parametrize("dof, probability", [(2, 0.05), (6, 1e-9), (6, 1e-3), (12, 1e-6)])
+def test_gate_is_the_chi2_quantile_per_degree_of_freedom(dof, probability):
+    from scipy.stats import chi2
+    from imutool.multi import vote
+    assert vote.gate(dof, probability) == pytest.approx(max(chi2.isf(probability, dof) / dof, 3.0), rel=1e-9)

@@ -154,7 +154,8 @@ def virtual_imu(rig, calibration=None, names=None):
                              RESOLUTION)
     drop = vote.per_sample(vote.dropped(stat, threshold), window, len(time))
     keep = ~drop
-    found = {kind: _variances(kind, np.where(keep[:, :, None], stack, np.nan), sensors, cal, rig.reference)
+    found = {kind: _variances(kind, stack if keep.all() else np.where(keep[:, :, None], stack, np.nan), sensors,
+                              cal, rig.reference)
              for kind, stack in (("gyroscope", gyr), ("accelerometer", acc))}       # measured where kept
     variances = {kind: values for kind, (values, _) in found.items()}
     known = {kind: values for kind, (values, ok) in found.items() if ok}

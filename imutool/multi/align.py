@@ -51,8 +51,6 @@ MIN_PEAK = 0.8
 def _correlation(reference, other, step: float, most: int):
     """(normalised correlation, unnormalised correlation, lags) at lags of up to ``most`` steps of
     ``step`` s (None, …: too short or no motion); corr[k] = Σ a(t + lags[k]·step) b(t)."""
-    from scipy.signal import correlate
-
     if len(reference) < 8 or len(other) < 8:
         return None, None, None
     start, stop = max(reference.time[0], other.time[0]), min(reference.time[-1], other.time[-1])
@@ -66,7 +64,9 @@ def _correlation(reference, other, step: float, most: int):
     scale = np.sqrt((a * a).sum() * (b * b).sum())
     if scale == 0 or len(grid) <= most:
         return None, None, None
-    corr = correlate(a, b, mode="full", method="fft")[len(b) - 1 - most:len(b) + most]
+    size = 1 << int(len(a) + most).bit_length()      # no wrap-around within ±most
+    full = np.fft.irfft(np.fft.rfft(a, size) * np.conj(np.fft.rfft(b, size)), size)   # full[k] = Σ a[n+k] b[n]
+    corr = np.concatenate([full[size - most:], full[:most + 1]])
     return corr / scale, corr, np.arange(-most, most + 1)
 
 
@@ -80,7 +80,7 @@ def relative_rotation(reference_gyr: np.ndarray, other_gyr: np.ndarray) -> tuple
     only when the motion, not the noise, makes up the vectors: the explained fraction 1 − Σ|a − R b|²/Σ|a|²
     (near 1 for real rotation, ≤ 0 for a still rig) says whether it does."""
     ok = np.isfinite(reference_gyr).all(axis=1) & np.isfinite(other_gyr).all(axis=1)
-    a, b = reference_gyr[ok], other_gyr[ok]
+    a, b = (reference_gyr, other_gyr) if ok.all() else (reference_gyr[ok], other_gyr[ok])
     if len(a) < 3:
         return np.eye(3), float("inf"), 0.0
     a, b = a - a.mean(axis=0), b - b.mean(axis=0)

@@ -6,6 +6,8 @@ sensor has no sample there).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: samples averaged before the noise is read (its white-noise part, as an Allan variance at τ = this × Δt:
@@ -24,11 +26,11 @@ def noise_variances(stack: np.ndarray) -> np.ndarray:
     count = stack.shape[0]
     if count == 1:
         return None
+    means = [_block_means(values, NOISE_BLOCK) for values in stack]     # a difference's means: theirs
     rows, sums = [], []
     for i in range(count):
         for j in range(i):
-            blocks = _block_means(stack[i] - stack[j], NOISE_BLOCK)
-            steps = np.diff(blocks, axis=0)
+            steps = np.diff(means[i] - means[j], axis=0)
             steps = steps[np.isfinite(steps).all(axis=1)]
             if len(steps) < 8:
                 continue
@@ -117,10 +119,23 @@ def _tracked_chi2(d: np.ndarray, blocks_per_s: float, threshold: float, floor: n
 
 
 def gate(dof: int, probability: float = GATE_PROBABILITY) -> float:
-    """χ²/dof threshold of one block's ``dof`` residuals: its χ² quantile, at least 3 (the residual grows a
-    little where the motion is hard: interpolation, small misalignments)."""
-    from scipy.stats import chi2
-    return max(float(chi2.isf(probability, dof)) / dof, 3.0)
+    """χ²/dof threshold of one block's ``dof`` (even) residuals: its χ² quantile, at least 3 (the residual
+    grows a little where the motion is hard: interpolation, small misalignments). The quantile solves
+    P(χ² > x) = e^(−x/2) Σ_{j < dof/2} (x/2)^j / j! = ``probability`` by bisection (no scipy.stats import:
+    ~0.5 s)."""
+    if dof < 2 or dof % 2:
+        raise ValueError(f"gate: an even number of degrees of freedom, not {dof}")
+
+    def survival(x: float) -> float:
+        return math.exp(-x / 2) * sum((x / 2) ** j / math.factorial(j) for j in range(dof // 2))
+
+    low, high = 0.0, 2.0 * dof
+    while survival(high) > probability:
+        low, high = high, 2 * high
+    for _ in range(60):
+        middle = (low + high) / 2
+        low, high = (middle, high) if survival(middle) > probability else (low, middle)
+    return max(high / dof, 3.0)
 
 
 def dropped(stat: np.ndarray, threshold: float) -> np.ndarray:
@@ -156,8 +171,9 @@ def intervals(time: np.ndarray, mask: np.ndarray) -> list:
 
 def weighted_mean(stack: np.ndarray, variances: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """(N, 3) Σ w_i x_i / Σ w_i, w_i = 1/σ_i², over the sensors kept with a sample (NaN: none)."""
-    weights = (1.0 / variances)[:, None] * (keep & np.isfinite(stack).all(axis=2))
-    values = np.where(weights[:, :, None] > 0, stack, 0.0)
+    finite = np.isfinite(stack).all(axis=2)
+    weights = (1.0 / variances)[:, None] * (keep & finite)
+    values = stack if finite.all() else np.where(finite[:, :, None], stack, 0.0)
     total = weights.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total[:, None] > 0, (weights[:, :, None] * values).sum(axis=0) / total[:, None], np.nan)
+        return np.where(total[:, None] > 0, np.einsum("sn,snk->nk", weights, values) / total[:, None], np.nan)

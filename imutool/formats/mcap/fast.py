@@ -141,9 +141,16 @@ READ_THREADS = min(4, os.cpu_count() or 1)   # groups decompressed and decoded i
 
 
 def read_fast(data: bytes, scan: Scan, imu, mag) -> tuple[Samples, Samples]:
-    """Decode the chosen channels: groups of chunks decompressed and decoded into their own rows of the
-    result (each channel's messages in file order), in READ_THREADS threads."""
-    wanted = [(imu.id, Samples("imu"))] + ([(mag.id, Samples("mag"))] if mag is not None else [])
+    """The IMU channel's and the magnetometer channel's (None: empty) samples (:func:`read_channels`)."""
+    found = read_channels(data, scan, [(imu, "imu")] + ([(mag, "mag")] if mag is not None else []))
+    return found[0], found[1] if mag is not None else Samples("mag")
+
+
+def read_channels(data: bytes, scan: Scan, channels: list) -> list:
+    """The Samples of each of ``channels`` [(channel, 'imu' or 'mag'), …] (distinct channels), decoded in
+    one pass: groups of chunks decompressed and decoded into their own rows of the result (each channel's
+    messages in file order), in READ_THREADS threads."""
+    wanted = [(channel.id, Samples(kind)) for channel, kind in channels]
     entries = scan.entries
     entries["slot"] = -1
     totals = []
@@ -183,7 +190,7 @@ def read_fast(data: bytes, scan: Scan, imu, mag) -> tuple[Samples, Samples]:
             starts = entries["row"][(entries["slot"] == slot) & (entries["count"] > 0)]
             starts, time = starts[starts > 0], samples.arrays["time"]
             samples.unsorted = samples.unsorted or bool((time[starts] < time[starts - 1]).any())
-    return wanted[0][1], wanted[1][1] if mag is not None else Samples("mag")
+    return [samples for _, samples in wanted]
 
 
 def group_bounds(sizes: np.ndarray) -> list:

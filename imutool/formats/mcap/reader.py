@@ -17,7 +17,7 @@ import numpy as np
 from imutool.errors import ImutoolError
 from imutool.formats import cdr
 from imutool.formats.mcap import integrity
-from imutool.formats.mcap.fast import Damaged, NotFast, Samples, read_fast
+from imutool.formats.mcap.fast import Damaged, NotFast, Samples, read_channels
 from imutool.formats.mcap.scan import Scan, audit, scan_file, walk_unindexed
 from imutool.formats.mcap.wire import IMU_TYPE, MAG_TYPE, MAGIC, METADATA_NAME, UT_PER_TESLA, meta_from_strings
 
@@ -265,26 +265,32 @@ def _read_checked(data: bytes, scan: Scan, summary, imu, mag) -> tuple[Samples, 
     """The fast read, checked: when a chunk is corrupt, its records disagree with its message indexes, or
     the Statistics count other numbers than were read, every chunk's records are read as the truth and
     read again; returns the samples and the warnings (integrity.check)."""
-    channels = [c for c in (imu, mag) if c is not None]
+    samples, notes = _read_checked_channels(data, scan, summary, [(imu, "imu")] + ([(mag, "mag")] if mag else []))
+    return samples[0], samples[1] if mag is not None else Samples("mag"), notes
+
+
+def _read_checked_channels(data: bytes, scan: Scan, summary, wanted: list) -> tuple[list, list]:
+    """:func:`_read_checked` of the channels ``wanted`` [(channel, kind), …]: their Samples and the warnings."""
+    channels = [c for c, _ in wanted]
 
     def counted(samples):
         return {c.id: len(s.get("time")) for c, s in zip(channels, samples)}
 
-    wanted = np.isin(scan.entries["channel"], [c.id for c in channels])
-    crc = integrity.DataSectionCrc(data, scan, int(scan.chunks["usize"][np.unique(scan.entries["chunk"][wanted])].sum()))
+    chunks = np.isin(scan.entries["channel"], [c.id for c in channels])
+    crc = integrity.DataSectionCrc(data, scan, int(scan.chunks["usize"][np.unique(scan.entries["chunk"][chunks])].sum()))
     try:
-        samples, found = _read_audited(data, scan, summary, imu, mag, counted)
+        samples, found = _read_audited(data, scan, summary, wanted, counted)
     finally:
         crc.wait()      # also on an error: the thread reads ``data`` (a memory-mapped file)
-    return samples[0], samples[1], integrity.check(scan, summary, channels, counted(samples), found, crc)
+    return samples, integrity.check(scan, summary, channels, counted(samples), found, crc)
 
 
-def _read_audited(data: bytes, scan: Scan, summary, imu, mag, counted) -> tuple:
-    """read_fast, then (on a Damaged chunk, or other counts than the Statistics say) scan.audit and
-    read_fast again: the samples and the audit (None when there was none)."""
+def _read_audited(data: bytes, scan: Scan, summary, wanted, counted) -> tuple:
+    """read_channels, then (on a Damaged chunk, or other counts than the Statistics say) scan.audit and
+    read_channels again: the samples and the audit (None when there was none)."""
     try:
         if not scan.damaged:
-            samples = read_fast(data, scan, imu, mag)
+            samples = read_channels(data, scan, wanted)
             said = (summary.channel_counts or {}) if summary is not None and not summary.problem else {}
             if all(said.get(cid, count) == count for cid, count in counted(samples).items()):
                 return samples, None
@@ -292,12 +298,48 @@ def _read_audited(data: bytes, scan: Scan, summary, imu, mag, counted) -> tuple:
         pass
     found = audit(data, scan)
     try:
-        samples = read_fast(data, scan, imu, mag)
+        samples = read_channels(data, scan, wanted)
     except Damaged:   # not expected: the indexes are the records now, the corrupt chunks left out
         raise ImutoolError("the chunks cannot be read consistently (damaged file)") from None
-    if found.corrupt and not len(samples[0].get("time")):
+    if found.corrupt and any(kind == "imu" and not len(s.get("time")) for (_, kind), s in zip(wanted, samples)):
         raise ImutoolError(f"{found.corrupt[0][0]}, and no chunk with IMU samples is intact")
     return samples, found
+
+
+def read_topics(source, topics: list) -> list:
+    """One Recording per (IMU topic, magnetometer topic or None) of ``topics``, from one pass over the file
+    (scanned, checked and decompressed once). A file the fast path does not read in one go (messages
+    outside chunks, truncated, damaged, other layouts) is read topic by topic with :func:`read`."""
+    from imutool.formats import ReadOptions
+
+    def one_by_one():
+        return [read(source, ReadOptions(imu_topic=imu, mag_topic=mag)) for imu, mag in topics]
+
+    data, name = read_source(source)
+    if data[:len(MAGIC)] != MAGIC:
+        return one_by_one()
+    try:
+        with _gc_paused():
+            scan = scan_file(data)
+            if scan.loose_messages or scan.data_end is None or scan.damaged:
+                return one_by_one()
+            summary = integrity.read_summary(data, scan.data_end) or integrity.walked_summary(data, scan)
+            walk_unindexed(data, scan)
+            pairs = [(_pick(scan, _IMU_TYPES, imu, "IMU", "--imu-topic", required=True),
+                      _pick(scan, _MAG_TYPES, mag, "magnetometer", "--mag-topic", required=False) if mag else None)
+                     for imu, mag in topics]
+            wanted = list({c.id: (c, kind) for pair in pairs for c, kind in zip(pair, ("imu", "mag"))
+                           if c is not None}.values())
+            samples, notes = _read_checked_channels(data, scan, summary, wanted)
+    except NotFast:
+        return one_by_one()
+    except ImutoolError as exc:
+        raise ImutoolError(f"{name}: {exc}") from None
+    for note in notes:
+        warnings.warn(f"{name}: {note}", stacklevel=3)
+    found = {c.id: s for (c, _), s in zip(wanted, samples)}
+    return [_recording(scan, imu, mag, found[imu.id], found[mag.id] if mag else Samples("mag"), name)
+            for imu, mag in pairs]
 
 
 def _times(samples: Samples, what: str, name: str) -> tuple[np.ndarray, np.ndarray]:
