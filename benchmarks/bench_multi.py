@@ -7,10 +7,11 @@ All numbers are against the simulator's truth (``imutool.simulate.rig``), in-sam
 1. 4 IMUs, per scenario: white-noise density of the virtual gyroscope and accelerometer over one IMU's
    (Allan deviation at τ = 1 s of the error against the true rate, allantools), the largest extrinsic
    rotation error (°) and time-offset error (sample periods) estimated from the data.
-2. Orientation error (RMS, °, the default algorithm, 6D, every IMU calibrated with its true calibration,
-   the constant initial heading removed) of the virtual IMU over the best single IMU; ``noisy``: the same
-   with 10× the default white noise (a phone-grade IMU), where noise rather than the algorithm's own
-   model error decides.
+2. Orientation error (RMS, °, 6D, every IMU calibrated with its true calibration, the constant initial
+   heading removed) of the virtual IMU over the best single IMU, with the default algorithm and with mekf
+   (which takes the virtual IMU's reduced noise as its gyr_noise); ``noisy``: 10× the default white noise
+   (a phone-grade IMU). ``ideal 1``: the algorithm on one IMU without any sensor error, the floor that no
+   averaging can go below (``floor ratio`` = ideal / best single).
 3. A stuck or clipped IMU among 3: when it was dropped (s after the fault) and the orientation error over
    the fault-free run's.
 4. Cost: reading the N-topic MCAP (load_rig) + the virtual IMU + one fusion, next to N single-topic reads
@@ -29,6 +30,7 @@ import numpy as np
 
 import imutool
 from imutool import metrics, rotations
+from imutool.fusion import registry
 from imutool.multi import virtual_imu
 from imutool.simulate import SensorErrors
 from imutool.simulate.rig import simulate_rig
@@ -74,12 +76,18 @@ def alignment_and_noise(scenario, seed, duration, folder) -> dict:
     return {"rotation": rotation, "offset": offset, **ratios}
 
 
-def orientation_ratio(scenario, seed, duration, folder, errors=None) -> tuple[float, float]:
+def orientation_ratio(scenario, seed, duration, folder, errors=None, algorithm=None) -> tuple:
+    """(virtual, best single, mean single, ideal single) orientation errors, °: ``ideal`` is the algorithm on
+    the reference IMU of the same rig without any sensor error (no noise, no bias): the least error that any
+    averaging of the IMUs could reach (it removes sensor errors, not the algorithm's own)."""
     sim = simulate_rig(scenario, imus=4, seed=seed, duration=duration, mag_rate=0, errors=errors)
-    singles = [heading_aligned_error(imutool.fuse(sim.rig[name], calibration=sim.calibrations[i]),
+    singles = [heading_aligned_error(imutool.fuse(sim.rig[name], algorithm, calibration=sim.calibrations[i]),
                                      sim.sensor_truth(i)) for i, name in enumerate(sim.rig)]
-    virtual = heading_aligned_error(imutool.fuse(sim.rig, calibration=truth_file(sim, folder)), sim.truth)
-    return virtual, min(singles), float(np.mean(singles))
+    virtual = heading_aligned_error(imutool.fuse(sim.rig, algorithm, calibration=truth_file(sim, folder)),
+                                    sim.truth)
+    ideal = simulate_rig(scenario, imus=1, seed=seed, duration=duration, mag_rate=0, errors=SensorErrors.ideal())
+    floor = heading_aligned_error(imutool.fuse(ideal.rig["imu0"], algorithm), ideal.truth)
+    return virtual, min(singles), float(np.mean(singles)), floor
 
 
 def fault(kind, seed, duration, folder) -> tuple[float, float]:
@@ -130,27 +138,35 @@ def main():
     noisy = replace(SensorErrors(), gyro_noise_density=10 * SensorErrors().gyro_noise_density,
                     acc_noise_density=10 * SensorErrors().acc_noise_density)
     with tempfile.TemporaryDirectory() as folder:
-        print(f"4 IMUs, {args.duration:g} s at 100 Hz, seeds {list(seeds)} (mean; max for the alignment errors)")
-        print(f"{'scenario':10} {'gyro N ratio':>12} {'acc N ratio':>12} {'rot err °':>10} {'offset err':>10}"
-              f" {'ori virtual':>12} {'ori best 1':>11} {'ratio':>6} {'mean 1':>7} {'ratio':>6}")
+        print(f"4 IMUs, {args.duration:g} s at 100 Hz, seeds {list(seeds)} (mean; max for the alignment errors); "
+              f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+        print(f"{'scenario':10} {'gyro N ratio':>12} {'acc N ratio':>12} {'rot err °':>10} {'offset err':>10}")
         for scenario in SCENARIOS:
             rows = [alignment_and_noise(scenario, seed, args.duration, folder) for seed in seeds]
-            ori = np.array([orientation_ratio(scenario, seed, args.duration, folder) for seed in seeds])
             print(f"{scenario:10} {np.mean([r['gyr'] for r in rows]):12.3f} {np.mean([r['acc'] for r in rows]):12.3f}"
-                  f" {max(r['rotation'] for r in rows):10.4f} {max(r['offset'] for r in rows):10.3f}"
-                  f" {ori[:, 0].mean():12.3f} {ori[:, 1].mean():11.3f} {np.mean(ori[:, 0] / ori[:, 1]):6.2f}"
-                  f" {ori[:, 2].mean():7.3f} {np.mean(ori[:, 0] / ori[:, 2]):6.2f}")
-        for scenario in ("static", "figure8"):
-            ori = np.array([orientation_ratio(scenario, seed, args.duration, folder, noisy) for seed in seeds])
-            print(f"{scenario + ' noisy':23} {'':>12} {'':>10} {'':>10} {ori[:, 0].mean():12.3f} "
-                  f"{ori[:, 1].mean():11.3f} {np.mean(ori[:, 0] / ori[:, 1]):6.2f} {ori[:, 2].mean():7.3f} "
-                  f"{np.mean(ori[:, 0] / ori[:, 2]):6.2f}")
+                  f" {max(r['rotation'] for r in rows):10.4f} {max(r['offset'] for r in rows):10.3f}")
+        print("\nOrientation error (°, 6D, heading of the first second removed): the virtual IMU, the best and the "
+              "mean single IMU, and one ideal IMU (no sensor error: the floor of any averaging)")
+        print(f"{'algorithm':9} {'scenario':15} {'virtual':>8} {'best 1':>7} {'ratio':>6} {'mean 1':>7} {'ratio':>6}"
+              f" {'ideal 1':>8} {'floor ratio':>11}")
+        cases = [(None, scenario, None) for scenario in SCENARIOS] + \
+                [(None, f"{scenario} noisy", noisy) for scenario in ("static", "walk", "figure8")] + \
+                [("mekf", scenario, None) for scenario in SCENARIOS]
+        for algorithm, label, errors in cases:
+            scenario = label.split()[0]
+            ori = np.array([orientation_ratio(scenario, seed, args.duration, folder, errors, algorithm)
+                            for seed in seeds])
+            name = algorithm or registry.default()
+            print(f"{name:9} {label:15} {ori[:, 0].mean():8.3f} {ori[:, 1].mean():7.3f} "
+                  f"{np.mean(ori[:, 0] / ori[:, 1]):6.2f} {ori[:, 2].mean():7.3f} {np.mean(ori[:, 0] / ori[:, 2]):6.2f}"
+                  f" {ori[:, 3].mean():8.3f} {np.mean(ori[:, 3] / ori[:, 1]):11.2f}", flush=True)
         print("\nOne IMU of 3 fails at half time (figure8): dropped after (s), orientation error / fault-free run")
         for kind in ("stuck", "stuck-z", "clipped", "biased", "vibration"):
             found = np.array([fault(kind, seed, args.duration, folder) for seed in seeds])
             print(f"  {kind:10} dropped after {np.nanmax(found[:, 0]):+.2f} s (worst)   error ratio "
                   f"{found[:, 1].max():.3f} (worst)")
-        print("\nCost (best of 3): load_rig + virtual IMU + one fusion vs N single-topic reads + one fusion")
+        print(f"\nCost (best of 3, load average {os.getloadavg()[0]:.1f}): load_rig + virtual IMU + one fusion vs "
+              f"N single-topic reads + one fusion")
         for imus in (2, 4):
             ours, reference = cost(imus, args.duration, folder)
             print(f"  {imus} IMUs: {ours * 1e3:7.1f} ms vs {reference * 1e3:7.1f} ms  ({ours / reference:.2f}×)")

@@ -288,3 +288,24 @@ def test_csv_with_one_column_group_or_none_is_one_sensor(tmp_path):
                                    "gz": "gz0"}).names == ["imu"]
     with pytest.raises(ImutoolError, match="header lacks"):          # not a rig: the CSV reader's own error
         load_rig(path)
+
+
+def test_mcap_rig_is_read_in_one_pass_and_a_cut_file_topic_by_topic(tmp_path):
+    from imutool.formats import mcap
+    from imutool.formats.mcap.reader import read_topics
+    sim = simulate_rig("walk", imus=3, seed=6, duration=20)
+    path = tmp_path / "rig.mcap"
+    mcap.write_rig(sim.rig.sensors, path)
+    together = read_topics(path, [("/imu2/data_raw", None), ("/imu0/data_raw", "/imu0/mag")])
+    assert np.array_equal(together[0].gyr, sim.rig["imu2"].gyr) and not together[0].has_mag
+    assert np.allclose(together[1].mag, sim.rig["imu0"].mag, rtol=1e-12, atol=0)      # µT → T → µT
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:int(path.stat().st_size * 0.6)])
+    with pytest.warns(UserWarning, match="truncated"):
+        rig = load_rig(cut)
+    for name in rig:            # every complete chunk of every sensor, nothing else
+        n = len(rig[name])
+        assert 0.3 * len(sim.rig[name]) < n < len(sim.rig[name])
+        assert np.array_equal(rig[name].gyr, sim.rig[name].gyr[:n])
+    with pytest.raises(ImutoolError, match="no .*topic '/imu9/data_raw'"):
+        read_topics(path, [("/imu9/data_raw", None)])

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from imutool.multi.vote import finite_rows
+
 #: longest time offset searched, s
 MAX_OFFSET = 0.25
 
@@ -79,17 +81,20 @@ def relative_rotation(reference_gyr: np.ndarray, other_gyr: np.ndarray) -> tuple
     P = σ² (Σ |v|² I − v vᵀ)⁻¹, v = R ω_other centred; reported as √(largest eigenvalue of P). It holds
     only when the motion, not the noise, makes up the vectors: the explained fraction 1 − Σ|a − R b|²/Σ|a|²
     (near 1 for real rotation, ≤ 0 for a still rig) says whether it does."""
-    ok = np.isfinite(reference_gyr).all(axis=1) & np.isfinite(other_gyr).all(axis=1)
+    ok = finite_rows(reference_gyr) & finite_rows(other_gyr)
     a, b = (reference_gyr, other_gyr) if ok.all() else (reference_gyr[ok], other_gyr[ok])
     if len(a) < 3:
         return np.eye(3), float("inf"), 0.0
-    a, b = a - a.mean(axis=0), b - b.mean(axis=0)
-    u, _, vt = np.linalg.svd(a.T @ b)
+    both = np.hstack([a, b])
+    both -= both.mean(axis=0)
+    moments = both.T @ both           # every sum below from these second moments (one pass over the rows)
+    aa, ab, bb = moments[:3, :3], moments[:3, 3:], moments[3:, 3:]
+    u, _, vt = np.linalg.svd(ab)      # ab = Σ a bᵀ
     rotation = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    turned = b @ rotation.T
-    residual = float(((a - turned) ** 2).sum())
-    explained = 1.0 - residual / max(float((a * a).sum()), 1e-300)
-    information = (turned * turned).sum() * np.eye(3) - turned.T @ turned
+    # Σ |a − R b|² = Σ|a|² + Σ|b|² − 2 tr(R abᵀ); v = R b: Σ v vᵀ = R bb Rᵀ, Σ |v|² = tr bb
+    residual = max(float(np.trace(aa) + np.trace(bb) - 2 * np.trace(rotation @ ab.T)), 0.0)
+    explained = 1.0 - residual / max(float(np.trace(aa)), 1e-300)
+    information = np.trace(bb) * np.eye(3) - rotation @ bb @ rotation.T
     eigen = np.linalg.eigvalsh(information)
     if eigen.min() <= 0:
         return rotation, float("inf"), explained

@@ -31,7 +31,7 @@ def noise_variances(stack: np.ndarray) -> np.ndarray:
     for i in range(count):
         for j in range(i):
             steps = np.diff(means[i] - means[j], axis=0)
-            steps = steps[np.isfinite(steps).all(axis=1)]
+            steps = steps[finite_rows(steps)]
             if len(steps) < 8:
                 continue
             spread = _MAD * np.median(np.abs(steps - np.median(steps, axis=0)), axis=0)
@@ -45,6 +45,15 @@ def noise_variances(stack: np.ndarray) -> np.ndarray:
         return np.full(2, sums[0] / 2)
     solution = np.linalg.lstsq(np.array(rows), np.array(sums), rcond=None)[0]
     return np.maximum(solution, 1e-3 * max(sums))
+
+
+def finite_rows(values: np.ndarray) -> np.ndarray:
+    """(…) bool: whether every value along the last axis is finite (their sum is: NaN and ±inf propagate;
+    ~7× faster than ``isfinite(values).all(axis=-1)`` for vectors of 3)."""
+    total = values[..., 0].copy()
+    for k in range(1, values.shape[-1]):
+        total += values[..., k]
+    return np.isfinite(total)
 
 
 def _block_means(values: np.ndarray, size: int) -> np.ndarray:
@@ -86,8 +95,7 @@ def _tracked_chi2(d: np.ndarray, blocks_per_s: float, threshold: float, floor: n
     """(P, B) χ²/dof of the block mean differences ``d`` (P pairs, B blocks, dof) against each pair's
     slowly tracked offset."""
     pairs, count = d.shape[:2]
-    out = np.zeros((pairs, count))
-    ok = np.isfinite(d).all(axis=2)
+    ok = finite_rows(d)
     sigma = np.empty((pairs, d.shape[2]))
     offset = np.zeros((pairs, d.shape[2]))
     settle = max(1, int(SETTLE * blocks_per_s))
@@ -101,21 +109,28 @@ def _tracked_chi2(d: np.ndarray, blocks_per_s: float, threshold: float, floor: n
         offset[p] = np.median(rows[:settle], axis=0)
     sigma = np.maximum(sigma, floor)
     # causal, a second of blocks at a time: each is judged against the offset of the second before, which
-    # then moves towards the mean of the blocks that agreed (weight: their share of the time constant)
+    # then moves towards the mean of the blocks that agreed (weight: their share of the time constant);
+    # in units of σ, the blocks without a value 0 and never agreeing
     step = max(1, int(round(blocks_per_s)))
-    for b in range(0, count, step):
-        part = slice(b, b + step)
-        z = (d[:, part] - offset[:, None]) / sigma[:, None]
-        chi2 = np.where(ok[:, part], np.einsum("pbi,pbi->pb", z, z) / d.shape[2], 0.0)
-        out[:, part] = chi2
-        agree = ok[:, part] & (chi2 <= threshold)
+    seconds = -(-count // step)
+    scaled = np.zeros((pairs, seconds * step, d.shape[2]))
+    scaled[:, :count] = np.where(ok[:, :, None], d, 0.0) / sigma[:, None]
+    scaled = scaled.reshape(pairs, seconds, step, d.shape[2])
+    valid = np.zeros((pairs, seconds * step), bool)
+    valid[:, :count] = ok
+    valid = valid.reshape(pairs, seconds, step)
+    out = np.zeros((pairs, seconds, step))
+    offset /= sigma
+    rate = 1.0 / (TRACK * blocks_per_s)
+    for k in range(seconds):
+        z = scaled[:, k] - offset[:, None]
+        chi2 = np.einsum("pbi,pbi->pb", z, z) / d.shape[2] * valid[:, k]
+        out[:, k] = chi2
+        agree = valid[:, k] & (chi2 <= threshold)
         used = agree.sum(axis=1)
-        moved = used > 0
-        if moved.any():
-            mean = np.einsum("pb,pbi->pi", agree, np.where(agree[:, :, None], d[:, part], 0.0))[moved]
-            share = np.minimum(1.0, used[moved] / (TRACK * blocks_per_s))[:, None]
-            offset[moved] += share * (mean / used[moved, None] - offset[moved])
-    return out
+        mean = np.einsum("pb,pbi->pi", agree, scaled[:, k]) / np.maximum(used, 1)[:, None]
+        offset += (np.minimum(1.0, used * rate) * (used > 0))[:, None] * (mean - offset)
+    return out.reshape(pairs, -1)[:, :count]
 
 
 def gate(dof: int, probability: float = GATE_PROBABILITY) -> float:
@@ -171,7 +186,7 @@ def intervals(time: np.ndarray, mask: np.ndarray) -> list:
 
 def weighted_mean(stack: np.ndarray, variances: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """(N, 3) Σ w_i x_i / Σ w_i, w_i = 1/σ_i², over the sensors kept with a sample (NaN: none)."""
-    finite = np.isfinite(stack).all(axis=2)
+    finite = finite_rows(stack)
     weights = (1.0 / variances)[:, None] * (keep & finite)
     values = stack if finite.all() else np.where(finite[:, :, None], stack, 0.0)
     total = weights.sum(axis=0)
