@@ -91,10 +91,10 @@ def _mcap_rig(path, options) -> Rig | None:
     from imutool.formats import rosbag
     from imutool.formats.mcap import reader
 
-    channels = rosbag.mcap_channels(path) or []
-    cdr = all(encoding == "cdr" for _, schema, encoding, _ in channels
-              if schema in rosbag.IMU_TYPES + rosbag.MAG_TYPES)
-    topics = [(topic, schema) for topic, schema, _, _ in channels]
+    listed = rosbag.mcap_channels(path)
+    channels = [c[:3] for c in listed] if listed is not None else reader.channel_types(path)   # None: cut short
+    cdr = all(encoding == "cdr" for _, schema, encoding in channels if schema in rosbag.IMU_TYPES + rosbag.MAG_TYPES)
+    topics = [(topic, schema) for topic, schema, _ in channels]
     if cdr:     # CDR topics (imutool's own, ROS 2): every sensor from one pass of the MCAP reader
         return _topic_rig(path, options, topics, None, "mcap", lambda chosen: reader.read_topics(path, chosen))
     return _topic_rig(path, options, topics, formats.load, "mcap")
@@ -241,8 +241,8 @@ def _csv_header(path) -> list:
     return []
 
 
-_READERS = {"mcap": _mcap_rig, "ros1": _bag_rig, "ros2": functools.partial(_bag_rig, kind="ros2"), "ulog": _ulog_rig, "dataflash": _dataflash_rig,
-            "csv": _csv_rig}
+_READERS = {"mcap": _mcap_rig, "ros1": _bag_rig, "ros2": functools.partial(_bag_rig, kind="ros2"),
+            "ulog": _ulog_rig, "dataflash": _dataflash_rig, "csv": _csv_rig}
 
 
 def _without_mag(recording) -> Recording:

@@ -276,8 +276,8 @@ def _read_checked_channels(data: bytes, scan: Scan, summary, wanted: list) -> tu
     def counted(samples):
         return {c.id: len(s.get("time")) for c, s in zip(channels, samples)}
 
-    chunks = np.isin(scan.entries["channel"], [c.id for c in channels])
-    crc = integrity.DataSectionCrc(data, scan, int(scan.chunks["usize"][np.unique(scan.entries["chunk"][chunks])].sum()))
+    wanted_chunks = np.unique(scan.entries["chunk"][np.isin(scan.entries["channel"], [c.id for c in channels])])
+    crc = integrity.DataSectionCrc(data, scan, int(scan.chunks["usize"][wanted_chunks].sum()))
     try:
         samples, found = _read_audited(data, scan, summary, wanted, counted)
     finally:
@@ -304,6 +304,19 @@ def _read_audited(data: bytes, scan: Scan, summary, wanted, counted) -> tuple:
     if found.corrupt and any(kind == "imu" and not len(s.get("time")) for (_, kind), s in zip(wanted, samples)):
         raise ImutoolError(f"{found.corrupt[0][0]}, and no chunk with IMU samples is intact")
     return samples, found
+
+
+def channel_types(source) -> list:
+    """(topic, schema name, message encoding) of every channel, from imutool's scan of the records (a file
+    without summary, cut short, too); [] when it is no readable MCAP (:func:`read` says why)."""
+    data, _ = read_source(source)
+    if data[:len(MAGIC)] != MAGIC:
+        return []
+    try:
+        scan = scan_file(data)
+    except ImutoolError:
+        return []
+    return [(c.topic, schema_name(scan, c), c.message_encoding) for c in scan.channels.values()]
 
 
 def read_topics(source, topics: list) -> list:
