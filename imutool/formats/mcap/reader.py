@@ -265,7 +265,8 @@ def _read_checked(data: bytes, scan: Scan, summary, imu, mag) -> tuple[Samples, 
     """The fast read, checked: when a chunk is corrupt, its records disagree with its message indexes, or
     the Statistics count other numbers than were read, every chunk's records are read as the truth and
     read again; returns the samples and the warnings (integrity.check)."""
-    samples, notes = _read_checked_channels(data, scan, summary, [(imu, "imu")] + ([(mag, "mag")] if mag else []))
+    wanted = [(imu, "imu")] + ([(mag, "mag")] if mag is not None else [])
+    samples, notes = _read_checked_channels(data, scan, summary, wanted)
     return samples[0], samples[1] if mag is not None else Samples("mag"), notes
 
 
@@ -339,7 +340,7 @@ def read_topics(source, topics: list) -> list:
             summary = integrity.read_summary(data, scan.data_end) or integrity.walked_summary(data, scan)
             walk_unindexed(data, scan)
             pairs = [(_pick(scan, _IMU_TYPES, imu, "IMU", "--imu-topic", required=True),
-                      _pick(scan, _MAG_TYPES, mag, "magnetometer", "--mag-topic", required=False) if mag else None)
+                      _pick(scan, _MAG_TYPES, mag, "magnetometer", "--mag-topic", required=False) if mag is not None else None)
                      for imu, mag in topics]
             wanted = list({c.id: (c, kind) for pair in pairs for c, kind in zip(pair, ("imu", "mag"))
                            if c is not None}.values())
@@ -351,7 +352,7 @@ def read_topics(source, topics: list) -> list:
     for note in notes:
         warnings.warn(f"{name}: {note}", stacklevel=3)
     found = {c.id: s for (c, _), s in zip(wanted, samples)}
-    return [_recording(scan, imu, mag, found[imu.id], found[mag.id] if mag else Samples("mag"), name)
+    return [_recording(scan, imu, mag, found[imu.id], found[mag.id] if mag is not None else Samples("mag"), name)
             for imu, mag in pairs]
 
 
