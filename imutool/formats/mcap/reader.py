@@ -340,7 +340,7 @@ def read_topics(source, topics: list) -> list:
             summary = integrity.read_summary(data, scan.data_end) or integrity.walked_summary(data, scan)
             walk_unindexed(data, scan)
             pairs = [(_pick(scan, _IMU_TYPES, imu, "IMU", "--imu-topic", required=True),
-                      _pick(scan, _MAG_TYPES, mag, "magnetometer", "--mag-topic", required=False) if mag is not None else None)
+                      None if mag is None else _pick(scan, _MAG_TYPES, mag, "magnetometer", "--mag-topic", False))
                      for imu, mag in topics]
             wanted = list({c.id: (c, kind) for pair in pairs for c, kind in zip(pair, ("imu", "mag"))
                            if c is not None}.values())
