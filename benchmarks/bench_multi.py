@@ -12,6 +12,8 @@ All numbers are against the simulator's truth (``imutool.simulate.rig``), in-sam
    (which takes the virtual IMU's reduced noise as its gyr_noise); ``noisy``: 10× the default white noise
    (a phone-grade IMU). ``ideal 1``: the algorithm on one IMU without any sensor error, the floor that no
    averaging can go below (``floor ratio`` = ideal / best single).
+   Then the error budget of one IMU with the default algorithm: white noise × 10, 5, 1, 0.5 and no sensor
+   error at all (what the noise costs, and so what averaging can win).
 3. A stuck or clipped IMU among 3: when it was dropped (s after the fault) and the orientation error over
    the fault-free run's.
 4. Cost: reading the N-topic MCAP (load_rig) + the virtual IMU + one fusion, next to N single-topic reads
@@ -90,6 +92,25 @@ def orientation_ratio(scenario, seed, duration, folder, errors=None, algorithm=N
     return virtual, min(singles), float(np.mean(singles)), floor
 
 
+#: the error budget of one IMU: white noise (gyro and acc) scaled by these factors, then no error at all
+NOISE_SCALES = (10.0, 5.0, 1.0, 0.5)
+
+
+def budget(scenario, seed, duration) -> list:
+    """Orientation error (°) of the default algorithm on one IMU (the reference of the rig, its true
+    calibration applied) with the default errors and the white noise × each of NOISE_SCALES (0.5: what
+    perfect averaging of 4 IMUs leaves), then with no sensor error at all."""
+    base = SensorErrors()
+    cases = [replace(base, gyro_noise_density=k * base.gyro_noise_density, acc_noise_density=k * base.acc_noise_density)
+             for k in NOISE_SCALES] + [SensorErrors.ideal()]
+    errors = []
+    for case in cases:
+        sim = simulate_rig(scenario, imus=1, seed=seed, duration=duration, mag_rate=0, errors=case)
+        errors.append(heading_aligned_error(imutool.fuse(sim.rig["imu0"], calibration=sim.calibrations[0]),
+                                            sim.truth))
+    return errors
+
+
 def fault(kind, seed, duration, folder) -> tuple[float, float]:
     clean = simulate_rig("figure8", imus=3, seed=seed, duration=duration, mag_rate=0)
     sim = simulate_rig("figure8", imus=3, seed=seed, duration=duration, mag_rate=0,
@@ -102,7 +123,7 @@ def fault(kind, seed, duration, folder) -> tuple[float, float]:
     return delay, error / metrics.rmse_deg(fused_clean.quat, clean.truth.quat)["total"]
 
 
-def cost(imus, duration, folder, repeat=3) -> tuple[float, float]:
+def cost(imus, duration, folder, repeat=9) -> tuple[float, float]:
     from imutool.formats import mcap
     from imutool.rig import load_rig
     sim = simulate_rig("figure8", imus=imus, seed=1, duration=duration, mag_rate=0)
@@ -117,16 +138,19 @@ def cost(imus, duration, folder, repeat=3) -> tuple[float, float]:
             imutool.load(path, imu_topic=f"/{name}/data_raw")
         imutool.fuse(sim.rig["imu0"])
 
-    return best(ours, repeat), best(singles, repeat)
+    return best([ours, singles], repeat)
 
 
-def best(call, repeat):
-    runs = []
+def best(calls, repeat) -> list:
+    """The shortest of ``repeat`` runs of each call (s), the calls taking turns (a busy moment of a shared
+    machine hits both)."""
+    runs = [[] for _ in calls]
     for _ in range(repeat):
-        start = time.perf_counter()
-        call()
-        runs.append(time.perf_counter() - start)
-    return min(runs)
+        for call, times in zip(calls, runs):
+            start = time.perf_counter()
+            call()
+            times.append(time.perf_counter() - start)
+    return [min(times) for times in runs]
 
 
 def main():
@@ -160,12 +184,17 @@ def main():
             print(f"{name:9} {label:15} {ori[:, 0].mean():8.3f} {ori[:, 1].mean():7.3f} "
                   f"{np.mean(ori[:, 0] / ori[:, 1]):6.2f} {ori[:, 2].mean():7.3f} {np.mean(ori[:, 0] / ori[:, 2]):6.2f}"
                   f" {ori[:, 3].mean():8.3f} {np.mean(ori[:, 3] / ori[:, 1]):11.2f}", flush=True)
+        print(f"\nError budget of one IMU ({registry.default()}, °): white noise × "
+              f"{', '.join(f'{k:g}' for k in NOISE_SCALES)} (0.5 ≈ what averaging 4 IMUs leaves), and no error")
+        for scenario in SCENARIOS[1:]:
+            found = np.mean([budget(scenario, seed, args.duration) for seed in seeds], axis=0)
+            print(f"  {scenario:10} " + "  ".join(f"{value:6.3f}" for value in found))
         print("\nOne IMU of 3 fails at half time (figure8): dropped after (s), orientation error / fault-free run")
         for kind in ("stuck", "stuck-z", "clipped", "biased", "vibration"):
             found = np.array([fault(kind, seed, args.duration, folder) for seed in seeds])
             print(f"  {kind:10} dropped after {np.nanmax(found[:, 0]):+.2f} s (worst)   error ratio "
                   f"{found[:, 1].max():.3f} (worst)")
-        print(f"\nCost (best of 3, load average {os.getloadavg()[0]:.1f}): load_rig + virtual IMU + one fusion vs "
+        print(f"\nCost (best of 9, taking turns, load average {os.getloadavg()[0]:.1f}): load_rig + virtual IMU + one fusion vs "
               f"N single-topic reads + one fusion")
         for imus in (2, 4):
             ours, reference = cost(imus, args.duration, folder)
