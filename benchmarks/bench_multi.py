@@ -92,6 +92,22 @@ def orientation_ratio(scenario, seed, duration, folder, errors=None, algorithm=N
     return virtual, min(singles), float(np.mean(singles)), floor
 
 
+def noise_controls(scenario, seed, duration, folder) -> tuple:
+    """mekf: (virtual IMU with its noise passed, the same with mekf's default gyr_noise, best single IMU,
+    best single IMU told half its gyr_noise) orientation errors, °: is it the noise model or the average?"""
+    sim = simulate_rig(scenario, imus=4, seed=seed, duration=duration, mag_rate=0)
+    path = truth_file(sim, folder)
+    default = registry.get("mekf").params["gyr_noise"].default
+
+    def best(**params):
+        return min(heading_aligned_error(imutool.fuse(sim.rig[name], "mekf", calibration=sim.calibrations[i],
+                                                      **params), sim.sensor_truth(i)) for i, name in enumerate(sim.rig))
+
+    return (heading_aligned_error(imutool.fuse(sim.rig, "mekf", calibration=path), sim.truth),
+            heading_aligned_error(imutool.fuse(virtual_imu(sim.rig, path), "mekf"), sim.truth),
+            best(), best(gyr_noise=default / 2))
+
+
 #: the error budget of one IMU: white noise (gyro and acc) scaled by these factors, then no error at all
 NOISE_SCALES = (10.0, 5.0, 1.0, 0.5)
 
@@ -184,6 +200,10 @@ def main():
             print(f"{name:9} {label:15} {ori[:, 0].mean():8.3f} {ori[:, 1].mean():7.3f} "
                   f"{np.mean(ori[:, 0] / ori[:, 1]):6.2f} {ori[:, 2].mean():7.3f} {np.mean(ori[:, 0] / ori[:, 2]):6.2f}"
                   f" {ori[:, 3].mean():8.3f} {np.mean(ori[:, 3] / ori[:, 1]):11.2f}", flush=True)
+        controls = np.array([noise_controls("walk", seed, args.duration, folder) for seed in seeds])
+        ratios = (controls / controls[:, 2:3]).mean(axis=0)
+        print(f"mekf walk controls / best single: virtual {ratios[0]:.2f}, virtual with the default gyr_noise "
+              f"{ratios[1]:.2f}, single told half its gyr_noise {ratios[3]:.2f}")
         print(f"\nError budget of one IMU ({registry.default()}, °): white noise × "
               f"{', '.join(f'{k:g}' for k in NOISE_SCALES)} (0.5 ≈ what averaging 4 IMUs leaves), and no error")
         for scenario in SCENARIOS[1:]:
@@ -194,8 +214,8 @@ def main():
             found = np.array([fault(kind, seed, args.duration, folder) for seed in seeds])
             print(f"  {kind:10} dropped after {np.nanmax(found[:, 0]):+.2f} s (worst)   error ratio "
                   f"{found[:, 1].max():.3f} (worst)")
-        print(f"\nCost (best of 9, taking turns, load average {os.getloadavg()[0]:.1f}): load_rig + virtual IMU + one fusion vs "
-              f"N single-topic reads + one fusion")
+        print(f"\nCost (best of 9, taking turns, load average {os.getloadavg()[0]:.1f}): load_rig + virtual IMU + "
+              f"one fusion vs N single-topic reads + one fusion")
         for imus in (2, 4):
             ours, reference = cost(imus, args.duration, folder)
             print(f"  {imus} IMUs: {ours * 1e3:7.1f} ms vs {reference * 1e3:7.1f} ms  ({ours / reference:.2f}×)")
