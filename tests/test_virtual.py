@@ -185,3 +185,30 @@ def test_gate_is_the_chi2_quantile_per_degree_of_freedom(dof, probability):
     from scipy.stats import chi2
     from imutool.multi import vote
     assert vote.gate(dof, probability) == pytest.approx(max(chi2.isf(probability, dof) / dof, 3.0), rel=1e-9)
+
+
+def test_the_virtual_imus_own_noise_is_the_average_of_four(four, truth_yaml):
+    from imutool.simulate import SensorErrors
+    noise = virtual_imu(four.rig, truth_yaml).meta["virtual_imu"]["noise"]
+    single = SensorErrors()          # every simulated IMU has the default white noise: 1/√4 of it
+    assert noise["gyroscope"]["noise_density"][0] == pytest.approx(single.gyro_noise_density / 2, rel=0.1)
+    assert noise["accelerometer"]["noise_density"][0] == pytest.approx(single.acc_noise_density / 2, rel=0.1)
+
+
+def test_fuse_gives_the_virtual_imus_noise_to_mekf_unless_told_otherwise(tmp_path):
+    sim = simulate_rig("walk", imus=3, seed=1, duration=20, mag_rate=0)
+    path = tmp_path / "rig.yaml"
+    path.write_text(sim.truth_yaml())
+    virtual = virtual_imu(sim.rig, path)
+    density = virtual.meta["virtual_imu"]["noise"]["gyroscope"]["noise_density"][0]      # rad/s/√Hz
+    passed = imutool.fuse(sim.rig, "mekf", calibration=path)
+    assert np.allclose(passed.quat, imutool.fuse(virtual, "mekf", gyr_noise=np.degrees(density)).quat, atol=1e-12)
+    untold = imutool.fuse(virtual, "mekf")                  # mekf's default: one IMU's noise
+    assert not np.allclose(passed.quat, untold.quat, atol=1e-3)
+    mine = imutool.fuse(sim.rig, "mekf", calibration=path, gyr_noise=0.01)     # explicit wins
+    assert np.allclose(mine.quat, untold.quat, atol=1e-12)
+
+
+def test_one_sensor_has_no_measured_noise():
+    sim = simulate_rig("walk", imus=1, seed=2, duration=5)
+    assert virtual_imu(sim.rig).meta["virtual_imu"]["noise"] is None
