@@ -212,8 +212,7 @@ def _csv_rig(path, options) -> Rig | None:
         found = _GROUPED.match(name.strip().lower())
         if found:
             groups.setdefault(int(found[2]), {})[found[1]] = name.strip()
-    imu = [axis for axis in csv.NAMES[1:7]]
-    complete = sorted(n for n, columns in groups.items() if set(imu) <= set(columns))
+    complete = sorted(n for n, columns in groups.items() if set(csv.NAMES[1:7]) <= set(columns))
     if len(complete) < 2:
         return None
     sensors = {}
