@@ -180,18 +180,15 @@ def _ulog_rig(path, options) -> Rig | None:
 
 
 def _ulog_instances(path) -> list:
-    """The instances k with messages in both sensor_accel:k and sensor_gyro:k (pyulog, those two topics
-    only); [] when pyulog cannot read the file (imutool's reader then says why)."""
-    import contextlib
-    import io
-
-    from pyulog import ULog
+    """The instances k with messages in both sensor_accel:k and sensor_gyro:k (the ULog reader's parse of
+    those two topics); [] when the file cannot be parsed (the reader then says why)."""
+    from imutool.formats import ulog
     try:
-        with contextlib.redirect_stdout(io.StringIO()):
-            log = ULog(str(path), ["sensor_accel", "sensor_gyro"], disable_str_exceptions=True)
-    except Exception:
+        with open(path, "rb") as file:
+            log = ulog.parse(file.read(), {"sensor_accel", "sensor_gyro"}, keys=())
+    except (OSError, ImutoolError):
         return []
-    logged = {(d.name, d.multi_id) for d in log.data_list if len(d.data.get("timestamp", ()))}
+    logged = {key for key, rows in log.topics.items() if len(rows)}
     return [k for k in range(ULOG_INSTANCES) if {("sensor_accel", k), ("sensor_gyro", k)} <= logged]
 
 
