@@ -6,6 +6,8 @@ sensor has no sample there).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: samples averaged before the noise is read (its white-noise part, as an Allan variance at τ = this × Δt:
@@ -20,16 +22,16 @@ def noise_variances(stack: np.ndarray) -> np.ndarray:
     """(S,) white-noise variance per sample and axis of each sensor, from every pair's difference
     x_i − x_j (the motion cancels): the robust variance of the first differences of its NOISE_BLOCK-sample
     means is 2 (σ_i² + σ_j²) / NOISE_BLOCK. Solved by least squares over the pairs (S ≥ 3); two sensors
-    share their sum equally; one gets 1 (its weight does not matter)."""
+    share their sum equally. None when it cannot be measured (one sensor, or too few samples)."""
     count = stack.shape[0]
     if count == 1:
-        return np.ones(1)
+        return None
+    means = [_block_means(values, NOISE_BLOCK) for values in stack]     # a difference's means: theirs
     rows, sums = [], []
     for i in range(count):
         for j in range(i):
-            blocks = _block_means(stack[i] - stack[j], NOISE_BLOCK)
-            steps = np.diff(blocks, axis=0)
-            steps = steps[np.isfinite(steps).all(axis=1)]
+            steps = np.diff(means[i] - means[j], axis=0)
+            steps = steps[finite_rows(steps)]
             if len(steps) < 8:
                 continue
             spread = _MAD * np.median(np.abs(steps - np.median(steps, axis=0)), axis=0)
@@ -38,11 +40,20 @@ def noise_variances(stack: np.ndarray) -> np.ndarray:
             row[[i, j]] = 1
             rows.append(row)
     if not rows:
-        return np.ones(count)
+        return None
     if count == 2:
         return np.full(2, sums[0] / 2)
     solution = np.linalg.lstsq(np.array(rows), np.array(sums), rcond=None)[0]
     return np.maximum(solution, 1e-3 * max(sums))
+
+
+def finite_rows(values: np.ndarray) -> np.ndarray:
+    """(…) bool: whether every value along the last axis is finite (their sum is: NaN and ±inf propagate;
+    ~7× faster than ``isfinite(values).all(axis=-1)`` for vectors of 3)."""
+    total = values[..., 0].copy()
+    for k in range(1, values.shape[-1]):
+        total += values[..., k]
+    return np.isfinite(total)
 
 
 def _block_means(values: np.ndarray, size: int) -> np.ndarray:
@@ -84,8 +95,7 @@ def _tracked_chi2(d: np.ndarray, blocks_per_s: float, threshold: float, floor: n
     """(P, B) χ²/dof of the block mean differences ``d`` (P pairs, B blocks, dof) against each pair's
     slowly tracked offset."""
     pairs, count = d.shape[:2]
-    out = np.zeros((pairs, count))
-    ok = np.isfinite(d).all(axis=2)
+    ok = finite_rows(d)
     sigma = np.empty((pairs, d.shape[2]))
     offset = np.zeros((pairs, d.shape[2]))
     settle = max(1, int(SETTLE * blocks_per_s))
@@ -99,28 +109,48 @@ def _tracked_chi2(d: np.ndarray, blocks_per_s: float, threshold: float, floor: n
         offset[p] = np.median(rows[:settle], axis=0)
     sigma = np.maximum(sigma, floor)
     # causal, a second of blocks at a time: each is judged against the offset of the second before, which
-    # then moves towards the mean of the blocks that agreed (weight: their share of the time constant)
+    # then moves towards the mean of the blocks that agreed (weight: their share of the time constant);
+    # in units of σ, the blocks without a value 0 and never agreeing
     step = max(1, int(round(blocks_per_s)))
-    for b in range(0, count, step):
-        part = slice(b, b + step)
-        z = (d[:, part] - offset[:, None]) / sigma[:, None]
-        chi2 = np.where(ok[:, part], np.einsum("pbi,pbi->pb", z, z) / d.shape[2], 0.0)
-        out[:, part] = chi2
-        agree = ok[:, part] & (chi2 <= threshold)
+    seconds = -(-count // step)
+    scaled = np.zeros((pairs, seconds * step, d.shape[2]))
+    scaled[:, :count] = np.where(ok[:, :, None], d, 0.0) / sigma[:, None]
+    scaled = scaled.reshape(pairs, seconds, step, d.shape[2])
+    valid = np.zeros((pairs, seconds * step), bool)
+    valid[:, :count] = ok
+    valid = valid.reshape(pairs, seconds, step)
+    out = np.zeros((pairs, seconds, step))
+    offset /= sigma
+    rate = 1.0 / (TRACK * blocks_per_s)
+    for k in range(seconds):
+        z = scaled[:, k] - offset[:, None]
+        chi2 = np.einsum("pbi,pbi->pb", z, z) / d.shape[2] * valid[:, k]
+        out[:, k] = chi2
+        agree = valid[:, k] & (chi2 <= threshold)
         used = agree.sum(axis=1)
-        moved = used > 0
-        if moved.any():
-            mean = np.einsum("pb,pbi->pi", agree, np.where(agree[:, :, None], d[:, part], 0.0))[moved]
-            share = np.minimum(1.0, used[moved] / (TRACK * blocks_per_s))[:, None]
-            offset[moved] += share * (mean / used[moved, None] - offset[moved])
-    return out
+        mean = np.einsum("pb,pbi->pi", agree, scaled[:, k]) / np.maximum(used, 1)[:, None]
+        offset += (np.minimum(1.0, used * rate) * (used > 0))[:, None] * (mean - offset)
+    return out.reshape(pairs, -1)[:, :count]
 
 
 def gate(dof: int, probability: float = GATE_PROBABILITY) -> float:
-    """χ²/dof threshold of one block's ``dof`` residuals: its χ² quantile, at least 3 (the residual grows a
-    little where the motion is hard: interpolation, small misalignments)."""
-    from scipy.stats import chi2
-    return max(float(chi2.isf(probability, dof)) / dof, 3.0)
+    """χ²/dof threshold of one block's ``dof`` (even) residuals: its χ² quantile, at least 3 (the residual
+    grows a little where the motion is hard: interpolation, small misalignments). The quantile solves
+    P(χ² > x) = e^(−x/2) Σ_{j < dof/2} (x/2)^j / j! = ``probability`` by bisection (no scipy.stats import:
+    ~0.5 s)."""
+    if dof < 2 or dof % 2:
+        raise ValueError(f"gate: an even number of degrees of freedom, not {dof}")
+
+    def survival(x: float) -> float:
+        return math.exp(-x / 2) * sum((x / 2) ** j / math.factorial(j) for j in range(dof // 2))
+
+    low, high = 0.0, 2.0 * dof
+    while survival(high) > probability:
+        low, high = high, 2 * high
+    for _ in range(60):
+        middle = (low + high) / 2
+        low, high = (middle, high) if survival(middle) > probability else (low, middle)
+    return max(high / dof, 3.0)
 
 
 def dropped(stat: np.ndarray, threshold: float) -> np.ndarray:
@@ -156,8 +186,9 @@ def intervals(time: np.ndarray, mask: np.ndarray) -> list:
 
 def weighted_mean(stack: np.ndarray, variances: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """(N, 3) Σ w_i x_i / Σ w_i, w_i = 1/σ_i², over the sensors kept with a sample (NaN: none)."""
-    weights = (1.0 / variances)[:, None] * (keep & np.isfinite(stack).all(axis=2))
-    values = np.where(weights[:, :, None] > 0, stack, 0.0)
+    finite = finite_rows(stack)
+    weights = (1.0 / variances)[:, None] * (keep & finite)
+    values = stack if finite.all() else np.where(finite[:, :, None], stack, 0.0)
     total = weights.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total[:, None] > 0, (weights[:, :, None] * values).sum(axis=0) / total[:, None], np.nan)
+        return np.where(total[:, None] > 0, np.einsum("sn,snk->nk", weights, values) / total[:, None], np.nan)
