@@ -243,6 +243,7 @@ def test_device_ids_from_real_logs_reach_the_px4_export(tmp_path):
     while (message := log.recv_match(type="PARM")) is not None:
         if message.Name == "COMPASS_DEV_ID":
             compass_id = int(message.Value)
+    log.close()
     cal = tmp_path / "cal.yaml"
     run_imutool("calibrate", "gyro", sitl, "-o", cal, "--force", check=True)
     run_imutool("calibrate", "mag", plane, "-o", cal, "--force", check=True)
