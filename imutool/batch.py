@@ -182,7 +182,12 @@ def fuse_file(source, dest, *, options: dict, out_format=None, calibration=None,
     from imutool.fusion import start
 
     stage = stage or (lambda *a, **k: None)
-    stage("reading", os.path.isfile(source) and os.path.getsize(source) > (16 << 20))
+    long = os.path.isfile(source) and os.path.getsize(source) > (16 << 20)
+    if "imus" not in options and (out_format or (formats.format_of(dest) if str(dest) != "-" else "csv")) == "csv":
+        notes = _fuse_streamed(source, dest, options, calibration, read_options, stage, long)
+        if notes is not None:
+            return notes
+    stage("reading", long)
     notes = []
     if "imus" in options:       # several IMUs: each sensor's own calibration is applied in the virtual IMU
         recording, notes = virtual_recording(source, read_options, options["imus"], calibration)
@@ -200,6 +205,29 @@ def fuse_file(source, dest, *, options: dict, out_format=None, calibration=None,
     formats.save_orientation(ori, dest, ready=_followed(run.in_background(), source, stage, len(ori)),
                              recording=recording, **({"format": out_format} if out_format else {}))
     return notes + _fusion_notes(ori.meta, options.get("mag"))
+
+
+def _fuse_streamed(source, dest, options, calibration, read_options, stage, long) -> list | None:
+    """fuse_file's work on a recording streamed block by block (formats.stream, fusion.stream) into a CSV:
+    its notes, or None when it cannot be streamed exactly (then nothing was written)."""
+    from imutool.formats import csv
+    from imutool.formats.stream import open_stream, streamed
+    from imutool.fusion.stream import fused
+
+    meta = {}
+
+    def work():
+        stage("fusing and writing", long)
+        own = {key: value for key, value in options.items() if key != "params"}
+        try:
+            found, blocks = fused(open_stream(source, read_options), calibration=calibration, **own,
+                                  **options.get("params", {}))
+            csv.write_orientation_blocks(blocks, dest)
+        except ImutoolError as exc:
+            raise ImutoolError(_named(source, str(exc))) from None
+        meta.update(found)
+
+    return _fusion_notes(meta, options.get("mag")) if streamed(work) else None
 
 
 def virtual_recording(source, read_options, names, calibration):

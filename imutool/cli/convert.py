@@ -25,9 +25,8 @@ def command(source, dest, out_format, read_options):
       imutool convert log.csv run.mcap --columns time=t_ms,ax=AccX,ay=AccY,az=AccZ,gx=GyrX,gy=GyrY,gz=GyrZ \\
           --time-unit ms --acc-unit g --gyr-unit deg/s
     """
-    from imutool.formats import format_of, load, save
+    from imutool.formats import convert, format_of
 
     if dest != "-" and out_format is None:
         format_of(dest)  # an unknown suffix fails before the input is read
-    recording = load(source, read_options)
-    save(recording, dest, format=out_format)
+    convert(source, dest, read_options, out_format)

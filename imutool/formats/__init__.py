@@ -151,6 +151,25 @@ def save(recording, path, **kwargs) -> None:
     _module(kind).write(recording, path, **kwargs)
 
 
+def convert(source, dest, options: ReadOptions | None = None, format: str | None = None) -> None:
+    """``load(source)`` written to ``dest`` by ``save``: into a CSV block by block (formats.stream, in
+    constant memory) when the input can be streamed exactly, else whole."""
+    kind = format or (format_of(dest) if str(dest) != "-" else "csv")
+    if kind == "csv":
+        from imutool.formats import csv
+        from imutool.formats.stream import Fallback, open_stream, streamed
+
+        def work():
+            stream = open_stream(source, options)
+            csv.write_blocks(stream, dest, stream.has_mag, stream.temperature)
+        try:
+            if streamed(work):
+                return
+        except Fallback:
+            pass
+    save(load(source, options), dest, format=kind)
+
+
 def open_writer(path, meta: dict | None = None, format: str | None = None, temperature: bool = False):
     """A streaming :class:`RecordingWriter` for ``path`` (format from the suffix; '-' is CSV on stdout).
 

@@ -424,15 +424,36 @@ def read(source, options=None) -> Recording:
     options = options or ReadOptions()
     name = _name(source)
     with open_input(source) as stream:
-        table = _Table(stream, name, READ_NAMES, options.columns, optional=READ_NAMES,
-                       groups=tuple(TRIPLES.values()), dialects=True, no_header=options.no_header)
-        raw_units = _units(options, table.dialect)
-        scale = {key: units.factor(key, raw_units[key]) for key in ("acc", "gyr", "mag")}
-        scale["time"], time_note = _timing(table, options, raw_units["time"])
-        clock = _Clock(table.found, raw_units["time"] == SAMPLES, 1e-9 / scale["time"])
+        table, scale, raw_units, time_note, clock = open_table(stream, name, options)
         data, skipped = _collect(table, options.skip_bad_rows, clock)
     if not len(data["time"]) and not len(data["mag_time"]):
         raise ImutoolError(f"{name}: no samples (all {skipped} data rows were bad)")
+    meta = table_meta(table, options, raw_units, time_note, skipped)
+    has_mag = "mx" in table.found
+    try:
+        return Recording(_scaled(data["time"], scale["time"]), _scaled(data["acc"], scale["acc"]),
+                         _scaled(data["gyr"], scale["gyr"]),
+                         _scaled(data["mag"], scale["mag"]) if has_mag else None,
+                         _scaled(data["mag_time"], scale["time"]) if has_mag else None,
+                         data["temperature"] if "temperature" in table.found else None, meta)
+    except ImutoolError as exc:
+        raise ImutoolError(f"{name}: {exc}") from None
+
+
+def open_table(stream, name: str, options) -> tuple:
+    """The recording CSV ``stream`` with its header read: (table, scale factors to SI by quantity, the
+    file's units, a note on where time comes from, the clock of its time column)."""
+    table = _Table(stream, name, READ_NAMES, options.columns, optional=READ_NAMES,
+                   groups=tuple(TRIPLES.values()), dialects=True, no_header=options.no_header)
+    raw_units = _units(options, table.dialect)
+    scale = {key: units.factor(key, raw_units[key]) for key in ("acc", "gyr", "mag")}
+    scale["time"], time_note = _timing(table, options, raw_units["time"])
+    clock = _Clock(table.found, raw_units["time"] == SAMPLES, 1e-9 / scale["time"])
+    return table, scale, raw_units, time_note, clock
+
+
+def table_meta(table, options, raw_units: dict, time_note, skipped: int) -> dict:
+    """``Recording.meta`` of a CSV read (and the skipped-rows warning, once)."""
     meta = {"raw_units": raw_units, "csv": {"delimiter": table.delimiter, "header": table.fields}}
     if table.dialect is not None:
         meta["csv"]["dialect"] = table.dialect.name
@@ -446,16 +467,8 @@ def read(source, options=None) -> Recording:
     if options.skip_bad_rows:
         meta["skipped_rows"] = skipped
         if skipped:
-            warnings.warn(f"{name}: skipped {skipped} bad row(s)", SkippedRowsWarning, stacklevel=2)
-    has_mag = "mx" in table.found
-    try:
-        return Recording(_scaled(data["time"], scale["time"]), _scaled(data["acc"], scale["acc"]),
-                         _scaled(data["gyr"], scale["gyr"]),
-                         _scaled(data["mag"], scale["mag"]) if has_mag else None,
-                         _scaled(data["mag_time"], scale["time"]) if has_mag else None,
-                         data["temperature"] if "temperature" in table.found else None, meta)
-    except ImutoolError as exc:
-        raise ImutoolError(f"{name}: {exc}") from None
+            warnings.warn(f"{table.name}: skipped {skipped} bad row(s)", SkippedRowsWarning, stacklevel=3)
+    return meta
 
 
 #: ``meta['csv']['time']`` of a file read without time and rate: the time is the sample number, not seconds.
@@ -530,35 +543,47 @@ def _collect(table: "_Table", skip: bool, clock: _Clock) -> tuple[dict, int]:
     magnetometer samples (rows with mx,my,mz), in file units with the time made by ``clock``; returns
     (arrays by name, skipped rows)."""
     parts = {key: [] for key in ("time", "acc", "gyr", "temperature", "mag_time", "mag")}
-    imu_order, mag_order = _Monotonic(table.name), _Monotonic(table.name, "magnetometer ", strict=False)
+    mag_order = _Monotonic(table.name, "magnetometer ", strict=False)
     skipped = 0
+    for imu, mag, n in split_blocks(table, skip, clock, mag_order):
+        skipped += n
+        for key, value in {**imu, **mag}.items():
+            parts[key].append(value)
+    data = {key: _join(pieces, 3 if key in ("acc", "gyr", "mag") else None) for key, pieces in parts.items()}
+    if not mag_order.sorted:   # mag-only rows written after later IMU rows: put the samples in time order
+        order = np.argsort(data["mag_time"], kind="stable")
+        data["mag_time"], data["mag"] = data["mag_time"][order], data["mag"][order]
+    return data, skipped
+
+
+def split_blocks(table: "_Table", skip: bool, clock: _Clock, mag_order: "_Monotonic"):
+    """Each parsed block of ``table`` as (IMU arrays by name, magnetometer arrays by name, rows skipped), in
+    file units, compact; IMU rows are checked to be in time order, ``mag_order`` notes whether the
+    magnetometer's are."""
+    imu_order = _Monotonic(table.name)
     for values, lines, n in table.blocks(skip):
         clock.fill(values)
         keep = _check_rows(values, lines, table.found, table.name, skip)
         if not keep.all():
             n += int((~keep).sum())
             values, lines = values[keep], lines[keep]
-        skipped += n
         empty = _is_empty(values)
         values[empty] = np.nan
         clock.correct(values)
         imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
         block = values[imu]
         imu_order.check(block[:, _T], lines[imu])
+        imu_part, mag_part = {}, {}
         for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
             if key != "temperature" or "temperature" in table.found:
-                parts[key].append(np.ascontiguousarray(block[:, columns]))  # compact: the block can go
+                imu_part[key] = np.ascontiguousarray(block[:, columns])  # compact: the block can go
         if "mx" in table.found:
             has_mag = ~empty[:, _MAG].all(axis=1)
             block = values[has_mag]
             mag_order.check(block[:, _T], lines[has_mag])
-            parts["mag_time"].append(np.ascontiguousarray(block[:, _T]))
-            parts["mag"].append(np.ascontiguousarray(block[:, _MAG]))
-    data = {key: _join(pieces, 3 if key in ("acc", "gyr", "mag") else None) for key, pieces in parts.items()}
-    if not mag_order.sorted:   # mag-only rows written after later IMU rows: put the samples in time order
-        order = np.argsort(data["mag_time"], kind="stable")
-        data["mag_time"], data["mag"] = data["mag_time"][order], data["mag"][order]
-    return data, skipped
+            mag_part["mag_time"] = np.ascontiguousarray(block[:, _T])
+            mag_part["mag"] = np.ascontiguousarray(block[:, _MAG])
+        yield imu_part, mag_part, n
 
 
 def _join(pieces, columns):
@@ -763,14 +788,35 @@ def _final_blocks(n: int, ready=None):
 
 
 def _orientation_rows(orientation: Orientation, start: int, stop: int):
-    """The job formatting rows start:stop of an orientation CSV (Euler angles computed in the job)."""
+    """The job formatting rows start:stop of an orientation CSV."""
+    return _orientation_job(orientation.time[start:stop], orientation.quat[start:stop])
+
+
+def _orientation_job(time: np.ndarray, quat: np.ndarray):
+    """The job formatting the orientation rows ``time`` (k,), ``quat`` (k, 4) (Euler angles computed in the job)."""
     def job(buffers):
-        quat = orientation.quat[start:stop]
         table = np.empty((len(quat), 8))
-        table[:, 0], table[:, 1:5] = orientation.time[start:stop], quat
+        table[:, 0], table[:, 1:5] = time, quat
         table[:, 5:8] = _euler_deg(quat)
         return buffers.format(table, _ORIENTATION_SPECS)
     return job
+
+
+def write_orientation_blocks(blocks, dest) -> None:
+    """:func:`write_orientation` of an orientation given as (time (k,), quat (k, 4)) blocks, as they come
+    (fusion.stream); the same bytes."""
+    with atomic_output(dest, "wb") as stream:
+        _write_blocks(stream, ",".join(ORIENTATION_NAMES), (_orientation_job(time, quat) for time, quat in blocks))
+
+
+def write_blocks(blocks, dest, mag: bool, temperature: bool) -> None:
+    """:func:`write` of a recording given as Recording blocks (formats.stream; ``mag`` / ``temperature``: the
+    whole recording has them), each written as it comes; the same bytes as the whole recording's."""
+    names = list(NAMES[:7]) + (["mx", "my", "mz"] if mag else []) + (["temperature"] if temperature else [])
+    specs = [SHORTEST] * len(names)
+    with atomic_output(dest, "wb") as stream:
+        _write_blocks(stream, ",".join(names), (_formatted(part, specs) for block in blocks
+                                                for part in _recording_blocks(block, len(names))))
 
 
 def _euler_deg(quat: np.ndarray) -> np.ndarray:

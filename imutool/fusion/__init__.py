@@ -54,6 +54,28 @@ def fuse(recording: Recording, algorithm: str | None = None, frame: str = "ned",
 def start(recording: Recording, algorithm: str | None = None, frame: str = "ned", calibration=None,
           mag: bool | None = None, restart_gap: float | None = None, **params) -> "Run":
     """A :func:`fuse` checked and set up but not run: iterating the :class:`Run` fuses it block by block."""
+    from imutool.rig import Rig
+    rig = isinstance(recording, Rig)
+    algo, values, frame, own = setup(algorithm, frame, None if rig else calibration, restart_gap, params)
+    if len(recording) == 0:
+        raise ImutoolError("recording has no IMU samples")
+    if rig:
+        from imutool.multi import load_rig_calibration, virtual_imu
+        recording = virtual_imu(recording, load_rig_calibration(calibration) if calibration is not None else None)
+        own = None          # each sensor's own was applied
+    if own is not None:
+        recording = own.apply(recording)
+    _check_sensors(recording, algo)
+    run = Run(_choose_mag(recording, algo, mag), algo, values, frame, restart_gap)
+    if "virtual_imu" in recording.meta:     # how several IMUs became this one: kept with the output
+        run.orientation.meta["virtual_imu"] = recording.meta["virtual_imu"]
+    return run
+
+
+def setup(algorithm, frame: str, calibration, restart_gap, params: dict) -> tuple:
+    """(algorithm, its parameter values, frame, Calibration or None) of a fusion, checked; a calibration's
+    measured noise sets the parameters that ``params`` does not give. ``calibration`` a Calibration, a YAML
+    path, or (a rig's) anything else, passed on."""
     algo = registry.get(algorithm)
     values = algo.resolve(params)
     frame = frame.lower()
@@ -61,26 +83,13 @@ def start(recording: Recording, algorithm: str | None = None, frame: str = "ned"
         raise ImutoolError(f"unknown earth frame {frame!r} (choose from ned, enu)")
     if restart_gap is not None and not restart_gap > 0:
         raise ImutoolError(f"restart_gap must be positive seconds, got {restart_gap!r}")
-    if len(recording) == 0:
-        raise ImutoolError("recording has no IMU samples")
-    from imutool.rig import Rig
-    if isinstance(recording, Rig):
-        from imutool.multi import load_rig_calibration, virtual_imu
-        recording = virtual_imu(recording, load_rig_calibration(calibration) if calibration is not None else None)
-        calibration = None          # each sensor's own was applied
-    if calibration is not None:
-        if isinstance(calibration, (str, os.PathLike)):
-            from imutool.calibration.model import load_calibration
-            calibration = load_calibration(calibration)
-        recording = calibration.apply(recording)
-        noise = getattr(calibration, "noise", None)
-        if noise is not None and algo.from_noise is not None:   # measured noise; explicit parameters win
-            values = algo.resolve({**algo.from_noise(noise), **params})
-    _check_sensors(recording, algo)
-    run = Run(_choose_mag(recording, algo, mag), algo, values, frame, restart_gap)
-    if "virtual_imu" in recording.meta:     # how several IMUs became this one: kept with the output
-        run.orientation.meta["virtual_imu"] = recording.meta["virtual_imu"]
-    return run
+    if isinstance(calibration, (str, os.PathLike)):
+        from imutool.calibration.model import load_calibration
+        calibration = load_calibration(calibration)
+    noise = getattr(calibration, "noise", None)
+    if noise is not None and algo.from_noise is not None:   # measured noise; explicit parameters win
+        values = algo.resolve({**algo.from_noise(noise), **params})
+    return algo, values, frame, calibration
 
 
 #: a mean |a| below this cannot include gravity (9.8 m/s²), m/s²
@@ -191,14 +200,20 @@ def _median_in_place(values: np.ndarray) -> float:
 
 
 def _choose_mag(recording: Recording, algo, mag) -> Recording:
+    _mag_error(recording.has_mag, algo, mag)
+    if mag is False and recording.mag is not None:
+        return Recording(recording.time, recording.acc, recording.gyr, None, None, recording.temperature,
+                         recording.meta)
+    return recording
+
+
+def _mag_error(has_mag: bool, algo, mag) -> None:
+    """The error when ``mag`` (None: use it if there, True: require it, False: ignore it) and the
+    algorithm's needs do not fit a recording with (``has_mag``) or without magnetometer samples."""
     if mag is False:
         if algo.needs_mag:
             raise ImutoolError(f"{algo.name} needs a magnetometer; it cannot run without (drop --no-mag)")
-        if recording.mag is None:
-            return recording
-        return Recording(recording.time, recording.acc, recording.gyr, None, None, recording.temperature,
-                         recording.meta)
-    if not recording.has_mag and (mag or algo.needs_mag):
+        return
+    if not has_mag and (mag or algo.needs_mag):
         raise ImutoolError(f"{algo.name}: the recording has no magnetometer samples, so it cannot run 9D "
                            f"(use --no-mag or mag=False for 6D)")
-    return recording

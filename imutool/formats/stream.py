@@ -1,0 +1,368 @@
+"""Recordings read a block at a time, in constant memory: imutool's own formats (MCAP, CSV) from a file.
+
+``open_stream(path, options)`` → a :class:`Stream`; iterating it yields the recording as consecutive
+:class:`~imutool.Recording` blocks (an MCAP group of chunks, a 4 MiB piece of CSV), each holding the same
+numbers the whole read (``formats.load``) gives for those rows. A stream can be iterated more than once
+(``fuse`` reads it twice: once to survey it, once to fuse it).
+
+Only what can be streamed exactly is: :class:`Fallback` is raised — when opening, or during an iteration,
+before the first block that would differ — for everything the whole read treats as a whole: stdin and
+pipes, magnetometer samples at other times than the IMU's (the zero-order hold and the CSV row merge look
+across blocks), messages out of time order (sorted), MCAP files whose indexes, summary or chunks disagree
+(damaged or cut: the whole read reconciles them and warns), all-zero header stamps (log_time used), the
+mcap library's general path (unchunked files, varying layouts), and a value the Recording refuses (the
+whole read names its sample). The caller then reads the file whole, which gives the same warnings and
+errors as before.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import stat
+import threading
+import warnings
+import zlib
+
+import numpy as np
+
+from imutool.errors import ImutoolError
+from imutool.recording import Recording
+
+
+class Fallback(Exception):
+    """This input (or its rest) cannot be streamed exactly: read it whole. ``args[0]`` says why."""
+
+
+def streamed(work):
+    """``work()`` with the warnings it raises held back: raised once each (the survey and the fusion read
+    the file twice) when it returns; dropped on :class:`Fallback` (the whole read raises its own). Returns
+    whether ``work`` ran to its end."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            work()
+        except Fallback:
+            return False
+    seen = set()
+    for warning in caught:
+        key = (warning.category, str(warning.message))
+        if key not in seen:
+            seen.add(key)
+            warnings.warn(warning.message, stacklevel=3)
+    return True
+
+
+def open_stream(path, options=None) -> "Stream":
+    """The :class:`Stream` of the MCAP or CSV file ``path``; :class:`Fallback` for anything else."""
+    from imutool.formats import ReadOptions, _sniff
+
+    options = options or ReadOptions()
+    path = os.fspath(path)
+    if path == "-":
+        raise Fallback("stdin is read whole")
+    try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            raise Fallback("not a regular file")
+        kind = _sniff(path)
+    except (OSError, ImutoolError) as exc:
+        raise Fallback(str(exc)) from None
+    if kind == "mcap":
+        return McapStream(path, options)
+    if kind == "csv":
+        return CsvStream(path, options)
+    raise Fallback(f"{kind} files are read whole")
+
+
+class Stream:
+    """A recording file read block by block. ``has_mag`` / ``temperature``: the whole read's Recording has
+    a ``mag`` / ``temperature`` (possibly empty); ``meta``: its meta, complete once an iteration has ended.
+    Every block's magnetometer samples, when it has any, share the IMU's timestamps."""
+
+    has_mag = False
+    temperature = False
+
+    def __init__(self):
+        self.meta = {}
+
+    def __iter__(self):
+        raise NotImplementedError
+
+
+# ------------------------------------------------------------------------------------------------------- MCAP
+
+#: groups (fast.GROUP_BYTES of decompressed chunks each) per block
+WINDOW_GROUPS = 2
+_PAGE = mmap.PAGESIZE
+
+
+class McapStream(Stream):
+    """An indexed, intact MCAP file of CDR messages, its chunks decompressed and decoded a window of groups
+    at a time (in C, in threads, the next window while the last one is used); the pages of the file that
+    were read are handed back to the kernel as the read moves on (the memory map would otherwise keep them
+    in the process's resident set)."""
+
+    def __init__(self, path, options):
+        super().__init__()
+        from imutool.formats.mcap import fast, integrity, reader
+        from imutool.formats.mcap.scan import scan_file, walk_unindexed
+
+        if fast._mcapfast is None:
+            raise Fallback("the C decoder is not built")
+        data, self.name = reader.read_source(path)
+        if not isinstance(data, mmap.mmap):
+            raise Fallback("not memory-mapped")
+        self.data = data
+        try:
+            scan = scan_file(data)
+            if scan.data_end is None or scan.loose_messages or scan.damaged:
+                raise Fallback("cut, damaged or with messages outside chunks")
+            summary = integrity.read_summary(data, scan.data_end) or integrity.walked_summary(data, scan)
+            walk_unindexed(data, scan)
+            imu = reader._pick(scan, reader._IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
+            mag = reader._pick(scan, reader._MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic",
+                               required=False)
+        except ImutoolError as exc:      # the whole read says it, named
+            raise Fallback(str(exc)) from None
+        self.scan, self.imu, self.mag = scan, imu, mag
+        channels = [c for c in (imu, mag) if c is not None]
+        entries = scan.entries
+        entries["slot"] = -1
+        self.totals = []
+        for slot, channel in enumerate(channels):
+            mine = np.flatnonzero(entries["channel"] == channel.id)
+            entries["slot"][mine] = slot
+            ends = np.cumsum(entries["count"][mine])
+            entries["row"][mine] = ends - entries["count"][mine]
+            self.totals.append(int(ends[-1]) if len(ends) else 0)
+        self.rows = entries["row"].copy()        # each window's rows are made relative to its own first
+        if summary is not None and integrity.summary_notes(
+                summary, channels, {c.id: t for c, t in zip(channels, self.totals)}, {}, scan):
+            raise Fallback("the summary disagrees with the indexes")
+        if not self.totals[0]:
+            raise Fallback("no IMU messages")
+        self.has_mag = mag is not None
+        self.paired = mag is not None and self.totals[1] > 0    # both channels: paired row by row
+        if self.paired and self.totals[1] != self.totals[0]:
+            raise Fallback("magnetometer samples at their own times")
+        numbers = entries["chunk"][entries["slot"] >= 0]
+        numbers = numbers[np.concatenate(([True], numbers[1:] != numbers[:-1]))]
+        bounds = fast.group_bounds(scan.chunks["usize"][numbers])
+        groups = [numbers[i0:i1] for i0, i1 in zip(bounds[:-1], bounds[1:])]
+        self.windows = [groups[i:i + WINDOW_GROUPS] for i in range(0, len(groups), WINDOW_GROUPS)]
+        self.samples = self.totals[0]
+        self.crc_expected = self._crc_expected(int(scan.chunks["usize"][np.unique(numbers)].sum()))
+        self._dropped = 0
+        self._drop(len(data))        # the scan's pages
+        self._dropped = 0
+        self.meta = self._meta()
+
+    def _crc_expected(self, chunk_bytes: int):
+        """The DataEnd CRC to check, as integrity.DataSectionCrc decides (None: not checked)."""
+        at, data = self.scan.data_end, self.data
+        if len(data) < at + 13 or int.from_bytes(data[at + 1:at + 9], "little") < 4 or chunk_bytes < at:
+            return None
+        return int.from_bytes(data[at + 9:at + 13], "little") or None
+
+    def _meta(self) -> dict:
+        from imutool.formats.mcap.wire import METADATA_NAME, meta_from_strings
+        meta = {}
+        for record in self.scan.metadata:
+            if record.name == METADATA_NAME:
+                meta.update(meta_from_strings(record.metadata))
+            else:
+                meta.setdefault("mcap_metadata", {})[record.name] = dict(record.metadata)
+        meta.update(source=self.name, format="mcap")
+        meta["mcap"] = {"imu_topic": self.imu.topic, "frame_id": ""}
+        if self.mag is not None:
+            meta["mcap"]["mag_topic"] = self.mag.topic
+        return meta
+
+    def _drop(self, stop: int) -> None:
+        """Hand the file's pages before ``stop`` back (those after the last drop)."""
+        start = self._dropped - self._dropped % _PAGE
+        if stop > start:
+            self.data.madvise(mmap.MADV_DONTNEED, start, stop - start)
+            self._dropped = stop
+
+    def _decode(self, window, buffers, crc):
+        """Decode the groups of ``window`` into ``buffers`` (per channel Samples, grown as needed); the CRC
+        ``crc`` = [position, value] carried over the bytes up to the window's last chunk."""
+        from imutool.formats.mcap import fast
+        from imutool.formats.mcap.scan import CorruptChunk, decompress
+
+        scan, entries = self.scan, self.scan.entries
+        chunks = scan.chunks
+        first, last = int(window[0][0]), int(window[-1][-1])
+        span = slice(int(chunks["first"][first]), int(chunks["first"][last] + chunks["count"][last]))
+        for slot, samples in enumerate(buffers):
+            mine = entries["slot"][span] == slot
+            rows = self.rows[span][mine]
+            base = int(rows.min()) if len(rows) else 0
+            total = int(entries["count"][span][mine].sum())
+            entries["row"][span][mine] = rows - base
+            if len(samples.arrays["time"]) < total:
+                samples.allocate(total)
+            samples.filled = total
+        channels = [c for c in (self.imu, self.mag) if c is not None][:len(buffers)]
+        wanted = list(zip([c.id for c in channels], buffers))
+
+        def fetch(k):
+            try:
+                return decompress(self.data, scan.chunk(k))
+            except CorruptChunk:
+                raise fast.Damaged(k) from None
+
+        try:
+            found = fast.in_threads(fast._decode_group, ((self.data, scan, group, wanted, fetch) for group in window))
+        except (fast.Damaged, fast.NotFast) as exc:
+            raise Fallback(f"chunk {exc}: read whole") from None
+        if crc is not None:
+            end = int(chunks["position"][last + 1]) if last + 1 < len(chunks) else self.scan.data_end
+            crc[1] = zlib.crc32(memoryview(self.data)[crc[0]:end], crc[1])
+            crc[0] = end
+        self._drop(int(chunks["end"][last]))
+        return found
+
+    def __iter__(self):
+        from imutool.formats.mcap.fast import Samples
+
+        self._dropped = 0
+        sets = [[Samples("imu")] + ([Samples("mag")] if self.paired else []) for _ in range(2)]
+        crc = [0, 0] if self.crc_expected is not None else None
+        pending, last_time, frame_id = None, None, None
+        held = {"imu": None, "mag": None}        # rows of one channel not yet paired with the other's
+
+        def start(index):
+            box = {}
+
+            def work():
+                try:
+                    box["found"] = self._decode(self.windows[index], sets[index % 2], crc)
+                except BaseException as exc:    # raised in the consumer
+                    box["error"] = exc
+            thread = threading.Thread(target=work, daemon=True)
+            thread.start()
+            return thread, box
+
+        pending = start(0) if self.windows else None
+        for index in range(len(self.windows)):
+            thread, box = pending
+            thread.join()
+            if "error" in box:
+                raise box["error"]
+            buffers = sets[index % 2]
+            arrays = [{name: s.get(name).copy() for name in ("time", *s.vectors)} for s in buffers]
+            pending = start(index + 1) if index + 1 < len(self.windows) else None
+            stamped = False
+            for group in box["found"]:
+                for (name, stamps, unsorted), samples in zip(group, buffers):
+                    if unsorted:
+                        raise Fallback("messages out of stamp order")
+                    if samples.kind == "imu":
+                        stamped = stamped or stamps
+                        frame_id = frame_id or name
+            if index == 0 and not stamped:
+                raise Fallback("header stamps are zero in the first window (log_time may be used)")
+            block = self._paired(arrays, held)
+            if block is None:
+                continue
+            time = block[0]
+            if (last_time is not None and len(time) and time[0] < last_time) or \
+                    (len(time) > 1 and (time[1:] < time[:-1]).any()):
+                raise Fallback("messages out of stamp order")
+            last_time = time[-1] if len(time) else last_time
+            self.meta["mcap"]["frame_id"] = frame_id or ""
+            yield _block(self, *block)
+        if held["imu"] is not None or held["mag"] is not None:
+            raise Fallback("magnetometer samples at their own times")
+        if crc is not None and crc[0] < self.scan.data_end:
+            crc[1] = zlib.crc32(memoryview(self.data)[crc[0]:self.scan.data_end], crc[1])
+        self._dropped = 0
+        if crc is not None and crc[1] != self.crc_expected:
+            warnings.warn(f"{self.name}: the data section fails its CRC (DataEnd says {self.crc_expected:08x}, the "
+                          f"bytes give {crc[1]:08x}): the file is damaged; every chunk read passed its own checksum",
+                          stacklevel=2)
+
+    def _paired(self, arrays, held):
+        """(time, acc, gyr, mag or None) of the rows both channels have so far (the rest held for the next
+        window); the magnetometer's stamps must be the IMU's."""
+        imu = arrays[0]
+        if held["imu"] is not None:
+            imu = {key: np.concatenate([held["imu"][key], value]) for key, value in imu.items()}
+            held["imu"] = None
+        if not self.paired:
+            return imu["time"], imu["acc"], imu["gyr"], None
+        mag = arrays[1]
+        if held["mag"] is not None:
+            mag = {key: np.concatenate([held["mag"][key], value]) for key, value in mag.items()}
+            held["mag"] = None
+        k = min(len(imu["time"]), len(mag["time"]))
+        if len(imu["time"]) > k:
+            held["imu"] = {key: value[k:] for key, value in imu.items()}
+        if len(mag["time"]) > k:
+            held["mag"] = {key: value[k:] for key, value in mag.items()}
+        if not np.array_equal(imu["time"][:k], mag["time"][:k]):
+            raise Fallback("magnetometer samples at their own times")
+        if not k:
+            return None
+        return imu["time"][:k], imu["acc"][:k], imu["gyr"][:k], mag["mag"][:k]
+
+
+def _block(stream: Stream, time, acc, gyr, mag, temperature=None) -> Recording:
+    """A block as a Recording (validated); a value it refuses falls back to the whole read, which names the
+    sample in the whole recording."""
+    if mag is None and stream.has_mag:
+        mag, mag_time = np.empty((0, 3)), np.empty(0)
+    else:
+        mag_time = None if mag is None else time
+    try:
+        return Recording(time, acc, gyr, mag, mag_time, temperature, stream.meta)
+    except ImutoolError:
+        raise Fallback("a value the recording refuses") from None
+
+
+# -------------------------------------------------------------------------------------------------------- CSV
+
+class CsvStream(Stream):
+    """A recording CSV parsed CHUNK bytes (4 MiB) at a time (csv.py's parser), each piece a block."""
+
+    def __init__(self, path, options):
+        super().__init__()
+        from imutool.fileio import open_input
+        from imutool.formats import csv
+
+        self.path, self.options = path, options
+        with open_input(path) as stream:      # the header: errors as the whole read gives them
+            table = csv.open_table(stream, csv._name(path), options)[0]
+        self.has_mag = "mx" in table.found
+        self.temperature = "temperature" in table.found
+        self.samples = None
+
+    def __iter__(self):
+        from imutool.fileio import open_input
+        from imutool.formats import csv
+
+        options = self.options
+        with open_input(self.path) as stream:
+            table, scale, raw_units, time_note, clock = csv.open_table(stream, csv._name(self.path), options)
+            self.meta = csv.table_meta(table, options, raw_units, time_note, 0)
+            mag_order = csv._Monotonic(table.name, "magnetometer ", strict=False)
+            skipped = rows = 0
+            for imu, mag, n in csv.split_blocks(table, options.skip_bad_rows, clock, mag_order):
+                skipped += n
+                time = imu["time"]
+                if self.has_mag and not np.array_equal(mag["mag_time"], time):
+                    raise Fallback("magnetometer samples at their own times")
+                if not mag_order.sorted:
+                    raise Fallback("magnetometer rows out of time order")
+                rows += len(time)
+                if not len(time):
+                    continue
+                yield _block(self, csv._scaled(time, scale["time"]), csv._scaled(imu["acc"], scale["acc"]),
+                             csv._scaled(imu["gyr"], scale["gyr"]),
+                             csv._scaled(mag["mag"], scale["mag"]) if self.has_mag else None,
+                             imu.get("temperature"))
+        if not rows:
+            raise Fallback("no samples")      # the whole read says so
+        self.meta.update(csv.table_meta(table, options, raw_units, time_note, skipped))
