@@ -46,6 +46,8 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <sys/mman.h>
+#include <unistd.h>
 #include <stdint.h>
 #include <string.h>
 
@@ -151,10 +153,14 @@ static Py_ssize_t compression_code(PyObject *names, PyObject *raw, const unsigne
     return failed ? -1 : PyList_GET_SIZE(raw) - 1;
 }
 
-static PyObject *scan(PyObject *self, PyObject *arg) {
+static PyObject *scan(PyObject *self, PyObject *args) {
     Py_buffer buffer;
-    if (PyObject_GetBuffer(arg, &buffer, PyBUF_SIMPLE) < 0)
+    PyObject *arg;
+    int drop = 0;     /* a memory-mapped file: hand the pages walked past back to the kernel as the walk goes */
+    if (!PyArg_ParseTuple(args, "O|p", &arg, &drop) || PyObject_GetBuffer(arg, &buffer, PyBUF_SIMPLE) < 0)
         return NULL;
+    const long page = sysconf(_SC_PAGESIZE);
+    uint64_t dropped = 0;
     const unsigned char *d = buffer.buf;
     const uint64_t size = (uint64_t)buffer.len;
     Table chunks = {0}, entries = {0};
@@ -246,6 +252,11 @@ static PyObject *scan(PyObject *self, PyObject *arg) {
             break;
         }
         pos = end;
+        if (drop && pos - dropped >= (32u << 20)) {
+            const uint64_t stop = pos - pos % (uint64_t)page;
+            madvise((void *)(d + dropped), stop - dropped, MADV_DONTNEED);
+            dropped = stop;
+        }
     }
     if (!truncated || !error || !data_end)
         goto done;
@@ -606,7 +617,7 @@ done:
 }
 
 static PyMethodDef methods[] = {
-    {"scan", scan, METH_O, "Walk the top-level records of an MCAP file: chunk and message index tables."},
+    {"scan", scan, METH_VARARGS, "Walk the top-level records of an MCAP file: chunk and message index tables."},
     {"decode_chunks", decode_chunks, METH_VARARGS, "Decompress chunks and decode their messages into output rows."},
     {"walk", walk, METH_O, "Walk a chunk's records: its messages (offset, channel), Schema/Channel records."},
     {NULL, NULL, 0, NULL}};

@@ -114,9 +114,10 @@ class McapStream(Stream):
             raise Fallback("not memory-mapped")
         self.data = data
         try:
-            scan = scan_file(data)
+            scan = scan_file(data, drop=True)
             if scan.data_end is None or scan.loose_messages or scan.damaged:
                 raise Fallback("cut, damaged or with messages outside chunks")
+            data.madvise(mmap.MADV_DONTNEED)
             summary = integrity.read_summary(data, scan.data_end) or integrity.walked_summary(data, scan)
             walk_unindexed(data, scan)
             imu = reader._pick(scan, reader._IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
@@ -152,7 +153,7 @@ class McapStream(Stream):
         self.windows = [groups[i:i + WINDOW_GROUPS] for i in range(0, len(groups), WINDOW_GROUPS)]
         self.samples = self.totals[0]
         self.crc_expected = self._crc_expected(int(scan.chunks["usize"][np.unique(numbers)].sum()))
-        self._dropped = 0
+        self._dropped, self.verify = 0, False
         self._drop(len(data))        # the scan's pages
         self._dropped = 0
         self.meta = self._meta()
@@ -184,6 +185,33 @@ class McapStream(Stream):
         if stop > start:
             self.data.madvise(mmap.MADV_DONTNEED, start, stop - start)
             self._dropped = stop
+
+    def times(self):
+        """The IMU timestamps (s), a window at a time, from the message indexes' log times (no chunk is
+        decompressed); the iterations after this one check that the stamps decoded are these (else
+        :class:`Fallback`): in imutool's MCAP files header.stamp and log_time are both the sample time."""
+        self.verify = True
+        self._dropped = 0
+        for window in self.windows:
+            yield self._index_times(window)
+            self._drop(int(self.scan.chunks["end"][int(window[-1][-1])]))
+        self._dropped = 0
+
+    def _index_times(self, window) -> np.ndarray:
+        """The log times (as stamps: s) of the IMU messages of ``window``, in the order they are decoded."""
+        from imutool.formats import cdr
+        from imutool.formats.mcap.scan import U8
+
+        scan, entries = self.scan, self.scan.entries
+        first, last = int(window[0][0]), int(window[-1][-1])
+        lo, hi = int(scan.chunks["first"][first]), int(scan.chunks["first"][last] + scan.chunks["count"][last])
+        parts = [np.frombuffer(scan.extra if source else self.data, dtype=U8, count=2 * int(count),
+                               offset=int(at))[0::2]
+                 for slot, source, at, count in zip(*(entries[name][lo:hi].tolist()
+                                                      for name in ("slot", "source", "at", "count")))
+                 if slot == 0 and count]
+        ns = np.concatenate(parts) if parts else np.empty(0, U8)
+        return cdr.seconds(ns // 1_000_000_000, ns % 1_000_000_000)
 
     def _decode(self, window, buffers, crc):
         """Decode the groups of ``window`` into ``buffers`` (per channel Samples, grown as needed); the CRC
@@ -217,6 +245,8 @@ class McapStream(Stream):
             found = fast.in_threads(fast._decode_group, ((self.data, scan, group, wanted, fetch) for group in window))
         except (fast.Damaged, fast.NotFast) as exc:
             raise Fallback(f"chunk {exc}: read whole") from None
+        if self.verify and not np.array_equal(self._index_times(window), buffers[0].get("time")):
+            raise Fallback("header stamps that are not the log times the survey saw")
         if crc is not None:
             end = int(chunks["position"][last + 1]) if last + 1 < len(chunks) else self.scan.data_end
             crc[1] = zlib.crc32(memoryview(self.data)[crc[0]:end], crc[1])

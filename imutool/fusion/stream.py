@@ -56,71 +56,107 @@ class StepCounts:
 class Survey:
     """What the whole fusion needs to know of the recording before its first sample, from one pass over the
     (calibrated) blocks: sample count, time steps, the first usable accelerometer sample (row and value)
-    and magnetometer sample after it, and the sensor checks' sums. Errors come in the whole fusion's order."""
+    and the first magnetometer sample after it, and the sums of the sensor checks.
 
-    def __init__(self, blocks, restart_gap):
-        self.n, self.steps, self.has_mag = 0, StepCounts(), False
+    ``times``: the pass sees only the timestamps (an MCAP's message indexes, no decompression); the rest is
+    then found as the fusion reaches it (:meth:`follow`): the first usable accelerometer sample's block
+    must then hold the magnetometer sample of the initial orientation, and the sensor checks end the
+    fusion (its output discarded) instead of preventing it."""
+
+    def __init__(self, blocks, restart_gap, has_mag: bool, times: bool = False):
+        self.n, self.steps, self.has_mag, self.deferred = 0, StepCounts(), has_mag, times
         self.start, self.acc0, self.mag0 = -1, None, None
-        norm_sum, norm_count, gyro = 0.0, 0, False
-        bad_step = None
-        last, first_step = None, None
+        self.norm_sum, self.norm_count, self.gyro = 0.0, 0, False
+        self.bad_step, last, first_step = None, None, None
         limit = RESTART_GAP if restart_gap is None else restart_gap
         for block in blocks:
-            time = block.time
+            time = block if times else block.time
             steps = np.diff(time, prepend=time[0] if last is None else last)
             if last is None:
                 steps = steps[1:]
-            if bad_step is None and len(steps) and not steps.min() > 0:
+            if self.bad_step is None and len(steps) and not steps.min() > 0:
                 j = int(np.flatnonzero(~(steps > 0))[0])
                 if last is None:      # steps[j] = time[j + 1] - time[j]
-                    bad_step = (self.n + j + 1, float(steps[j]), time[j], time[j + 1])
+                    self.bad_step = (self.n + j + 1, float(steps[j]), time[j], time[j + 1])
                 else:                 # steps[j] = time[j] - (time[j - 1], or the last block's last)
-                    bad_step = (self.n + j, float(steps[j]), last if j == 0 else time[j - 1], time[j])
+                    self.bad_step = (self.n + j, float(steps[j]), last if j == 0 else time[j - 1], time[j])
             if first_step is None and len(steps):
                 first_step = steps[0]
             if (steps > limit).any():
                 raise Fallback("a gap re-initialises the filter")
             self.steps.add(steps)
-            norms = np.sqrt(np.einsum("ij,ij->i", block.acc, block.acc))
-            finite = norms[np.isfinite(norms)]
-            norm_sum, norm_count = norm_sum + float(finite.sum()), norm_count + len(finite)
-            gyro = gyro or bool(np.isfinite(block.gyr).any())
-            mag = block.mag if block.has_mag else None
-            self.has_mag = self.has_mag or mag is not None
-            if self.start < 0:
-                row = arrays.first_valid(block.acc)
-                if row >= 0:
-                    self.start, self.acc0 = self.n + row, block.acc[row].copy()
-            if self.start >= 0 and self.mag0 is None and mag is not None:
-                row = arrays.first_valid(mag, max(self.start - self.n, 0))
-                if row >= 0:
-                    self.mag0 = mag[row].copy()
+            if not times:
+                self._see(block, self.n)
             last = time[-1]
             self.n += len(time)
         if first_step is not None:
             self.steps.add(np.array([first_step]))     # timesteps: dt[0] = dt[1]
-        self.mean_norm = norm_sum / norm_count if norm_count else None
-        self.gyro, self.bad_step = gyro, bad_step
+
+    def _see(self, block, offset: int) -> None:
+        """Tally ``block`` (rows from ``offset``): the sensor checks' sums, the first usable samples."""
+        norms = np.sqrt(np.einsum("ij,ij->i", block.acc, block.acc))
+        finite = norms[np.isfinite(norms)]
+        self.norm_sum, self.norm_count = self.norm_sum + float(finite.sum()), self.norm_count + len(finite)
+        self.gyro = self.gyro or bool(np.isfinite(block.gyr).any())
+        mag = block.mag if block.has_mag else None
+        if not self.deferred:
+            self.has_mag = self.has_mag or mag is not None
+        if self.start < 0:
+            row = arrays.first_valid(block.acc)
+            if row >= 0:
+                self.start, self.acc0 = offset + row, block.acc[row].copy()
+        if self.start >= 0 and self.mag0 is None and mag is not None:
+            row = arrays.first_valid(mag, max(self.start - offset, 0))
+            if row >= 0:
+                self.mag0 = mag[row].copy()
+        if self.deferred and self.start >= offset and self.mag0 is None and self.has_mag:
+            raise Fallback("the initial orientation's magnetometer sample is in a later block")
+
+    def follow(self, blocks):
+        """``blocks``, each tallied before it is fused when the survey saw only timestamps; then the checks."""
+        if not self.deferred:
+            yield from blocks
+            return
+        offset = 0
+        for block in blocks:
+            self._see(block, offset)
+            offset += len(block)
+            yield block
+        self._check_values(None)
 
     def dt(self) -> float:
         """The median time step (s), as np.median of ``arrays.timesteps``."""
         return self.steps.median() if self.n > 1 else 0.01
 
     def check(self, algo, mag) -> None:
-        """fusion.start's errors for the whole recording, in its order."""
+        """fusion.start's errors for the whole recording, in its order (those it can give before the fusion)."""
         from imutool.fusion import _mag_error
         if self.n == 0:
             raise ImutoolError("recording has no IMU samples")
-        if self.mean_norm is not None and self.mean_norm < MIN_GRAVITY:
-            raise ImutoolError(f"mean |a| = {self.mean_norm:.1f} m/s²: linear acceleration with gravity removed? "
-                               f"the filters need the specific force (gravity included, ≈ 9.8 m/s² at rest)")
-        if algo.name != "ecompass" and not self.gyro:
-            raise ImutoolError("no gyroscope samples (accelerometer/magnetometer only): use -a ecompass")
+        if self.deferred:      # the errors that come before these are not known yet: the whole fusion says them
+            try:
+                _mag_error(self.has_mag, algo, mag)
+            except ImutoolError:
+                raise Fallback("an error after the sensor checks") from None
+            if self.bad_step is not None:
+                raise Fallback("an error after the sensor checks")
+            self.algo = algo
+            return
+        self._check_values(algo)
         _mag_error(self.has_mag, algo, mag)
         if self.bad_step is not None:
             i, step, t0, t1 = self.bad_step
             what = "does not advance (duplicate timestamp)" if step == 0 else "goes backwards"
             raise ImutoolError(f"time {what} at sample {i} ({t0:.9g} s -> {t1:.9g} s)")
+
+    def _check_values(self, algo) -> None:
+        algo = algo or self.algo
+        mean = self.norm_sum / self.norm_count if self.norm_count else None
+        if mean is not None and mean < MIN_GRAVITY:
+            raise ImutoolError(f"mean |a| = {mean:.1f} m/s²: linear acceleration with gravity removed? "
+                               f"the filters need the specific force (gravity included, ≈ 9.8 m/s² at rest)")
+        if algo.name != "ecompass" and not self.gyro:
+            raise ImutoolError("no gyroscope samples (accelerometer/magnetometer only): use -a ecompass")
 
 
 def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: bool | None = None,
@@ -144,12 +180,16 @@ def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: boo
                 block = type(block)(block.time, block.acc, block.gyr, None, None, block.temperature, block.meta)
             yield block
 
-    survey = Survey(blocks(), restart_gap)
+    times = getattr(stream, "times", None)
+    if times is not None:
+        survey = Survey(times(), restart_gap, stream.paired and mag is not False, times=True)
+    else:
+        survey = Survey(blocks(), restart_gap, False)
     survey.check(algo, mag)
     meta = {"algorithm": algo.name, "params": values, "frame": frame, "mag": survey.has_mag, "restarts": [],
             "restart_gap": max(RESTART_GAP, 10 * survey.dt()) if restart_gap is None else restart_gap,
             "source": dict(stream.meta), "unknown": 0}
-    return meta, _oriented(kernel(survey, algo, values, blocks()), algo.frame, frame, meta)
+    return meta, _oriented(kernel(survey, algo, values, survey.follow(blocks())), algo.frame, frame, meta)
 
 
 def _oriented(blocks, native: str, frame: str, meta: dict):
@@ -221,15 +261,15 @@ def _mekf(survey, algo, values, blocks):
     """The mekf kernel over the blocks, as mekf._blocks runs it (forward only)."""
     from imutool.fusion import _mekf, mekf
 
-    keywords = mekf.settings({**mekf._DEFAULTS, **values}, survey.mag0 is not None)
     state, last, q0 = np.zeros(_mekf.STATE_SIZE), None, None
     for block, offset, rows in _rows_from_start(survey, blocks):
         quat = np.full((len(block), 4), np.nan)
         dt = _steps(block, last)
         last = block.time[-1]
         if survey.start >= 0 and rows.start < len(block):
-            if q0 is None:
+            if q0 is None:    # the start is known (the survey, or follow() for this block)
                 q0 = _q0(survey, "ned", True)
+                keywords = mekf.settings({**mekf._DEFAULTS, **values}, survey.mag0 is not None)
             a = rows.start
             if block.has_mag:
                 mag, mag_new = block.mag, None

@@ -85,14 +85,15 @@ OP_CHUNK_INDEX, OP_STATISTICS = 0x08, 0x0B
 _CHUNK_ERRORS = {1: "its header runs past the record", 2: "records run past the record"}
 
 
-def scan_file(data: bytes) -> Scan:
+def scan_file(data: bytes, drop: bool = False) -> Scan:
     """Walk the top-level records: schemas, channels, metadata, chunks and their message indexes
     (in C when _mcapfast is built, else scan_python: the same tables). A file that does not end with a
     Footer is walked to its end, past a Footer elsewhere (records moved or appended after it), and its
-    Statistics and ChunkIndex records are kept: nothing else points at them."""
+    Statistics and ChunkIndex records are kept: nothing else points at them. ``drop`` (``data`` a memory map of
+    a file, the C scan): the pages walked past are handed back to the kernel (the resident set stays small)."""
     whole = not ends_with_footer(data)
     if _mcapfast is not None and not whole:
-        chunks, entries, compressions, records, loose, data_end, truncated_at, error = _mcapfast.scan(data)
+        chunks, entries, compressions, records, loose, data_end, truncated_at, error = _mcapfast.scan(data, drop)
         chunks, entries = np.frombuffer(chunks, CHUNK_ROW), np.frombuffer(entries, ENTRY_ROW)
     else:
         chunks, entries, compressions, records, loose, data_end, truncated_at, error = scan_python(data, whole)
