@@ -1,0 +1,237 @@
+"""Streaming (formats.stream, fusion.stream): `fuse` and `convert` of imutool's MCAP and CSV read block by block
+must write the bytes the whole-file path writes (imutool.load, fusion.fuse, save / save_orientation: the
+code that held the whole recording), at any block boundaries; what cannot be streamed exactly falls back to
+the whole path with its warnings. The oracle of every test is that whole path on the same file."""
+
+import filecmp
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import imutool
+from imutool import batch, formats
+from imutool.formats import csv as csvfmt
+from imutool.formats import stream as streamfmt
+from imutool.formats.mcap import fast
+from imutool.formats.stream import Fallback, open_stream
+from imutool.fusion import fuse
+from imutool.fusion.stream import StepCounts
+from imutool.simulate import simulate
+
+from conftest import run_imutool
+
+ALGORITHMS = ["vqf", "mekf", "madgwick", "mahony"]
+
+
+@pytest.fixture(scope="module")
+def recording():
+    """A simulated 200 Hz figure-8 with the simulator's sensor errors (60 s: several MCAP windows)."""
+    return simulate("figure8", duration=60.0, rate=200.0, seed=3).recording
+
+
+@pytest.fixture(scope="module")
+def files(recording, tmp_path_factory):
+    root = tmp_path_factory.mktemp("stream")
+    paths = {"mcap": root / "rec.mcap", "csv": root / "rec.csv"}
+    for path in paths.values():
+        imutool.save(recording, path)
+    return paths
+
+
+def whole_fusion(source, dest, **options):
+    """Today's whole-file path: the recording loaded, fused and written whole."""
+    formats.save_orientation(fuse(imutool.load(source), **options), dest)
+
+
+def streamed_fusion(source, dest, algorithm, calibration=None, mag=None, frame="ned", **params):
+    """batch's streamed fusion; fails the test when it fell back to the whole path."""
+    options = {"algorithm": algorithm, "frame": frame, "mag": mag, "restart_gap": None, "params": params}
+    notes = batch._fuse_streamed(str(source), str(dest), options, calibration, None, lambda *a: None, False)
+    assert notes is not None, "fell back to the whole-file path"
+    return notes
+
+
+def same_file(a, b) -> bool:
+    return filecmp.cmp(a, b, shallow=False)
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv"])
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_streamed_fusion_writes_the_whole_paths_bytes(files, kind, algorithm, tmp_path):
+    streamed_fusion(files[kind], tmp_path / "s.csv", algorithm)
+    whole_fusion(files[kind], tmp_path / "w.csv", algorithm=algorithm)
+    assert same_file(tmp_path / "s.csv", tmp_path / "w.csv")
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv"])
+def test_blocks_cut_at_odd_places(files, kind, tmp_path, monkeypatch):
+    """One chunk per MCAP window, 3-chunk windows, CSV pieces of a prime number of bytes: the same bytes."""
+    whole_fusion(files[kind], tmp_path / "w.csv", algorithm="mekf")
+    whole_fusion(files[kind], tmp_path / "wv.csv", algorithm="vqf")
+    for group_bytes, window, chunk in ((1, 1, 7919), (150_000, 3, 100_003)):
+        monkeypatch.setattr(fast, "GROUP_BYTES", group_bytes)
+        monkeypatch.setattr(streamfmt, "WINDOW_GROUPS", window)
+        monkeypatch.setattr(csvfmt, "CHUNK", chunk)
+        sizes = [len(block) for block in open_stream(files[kind])]
+        assert len(sizes) > 3 and len(set(sizes)) > 1 and sum(sizes) == 12000
+        streamed_fusion(files[kind], tmp_path / "s.csv", "mekf")
+        assert same_file(tmp_path / "s.csv", tmp_path / "w.csv")
+        streamed_fusion(files[kind], tmp_path / "s.csv", "vqf")
+        assert same_file(tmp_path / "s.csv", tmp_path / "wv.csv")
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv"])
+def test_blocks_hold_the_whole_reads_samples(files, kind, monkeypatch):
+    monkeypatch.setattr(csvfmt, "CHUNK", 30011)
+    monkeypatch.setattr(fast, "GROUP_BYTES", 50_000)
+    whole = imutool.load(files[kind])
+    blocks = list(open_stream(files[kind]))
+    assert len(blocks) > 2
+    for name in ("time", "acc", "gyr", "mag", "mag_time"):
+        np.testing.assert_array_equal(np.concatenate([getattr(b, name) for b in blocks]), getattr(whole, name))
+
+
+def test_options_calibration_frame_and_6d(files, tmp_path):
+    cal = Path(__file__).parent.parent / "sample_data" / "figure8-calibration.yaml"   # all three sensors
+    for kind in ("mcap", "csv"):
+        for options in ({"calibration": str(cal)}, {"mag": False}, {"frame": "enu"}):
+            for algorithm in ("mekf", "madgwick"):
+                streamed_fusion(files[kind], tmp_path / "s.csv", algorithm, **options)
+                whole_fusion(files[kind], tmp_path / "w.csv", algorithm=algorithm, **options)
+                assert same_file(tmp_path / "s.csv", tmp_path / "w.csv"), (kind, options, algorithm)
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv"])
+def test_cli_fuse_and_convert_write_the_whole_paths_bytes(files, kind, tmp_path):
+    run_imutool("fuse", files[kind], "-a", "mekf", "-o", tmp_path / "s.csv", check=True)
+    whole_fusion(files[kind], tmp_path / "w.csv", algorithm="mekf")
+    assert same_file(tmp_path / "s.csv", tmp_path / "w.csv")
+    run_imutool("convert", files[kind], tmp_path / "c.csv", check=True)
+    imutool.save(imutool.load(files[kind]), tmp_path / "d.csv")
+    assert same_file(tmp_path / "c.csv", tmp_path / "d.csv")
+
+
+def test_convert_keeps_the_temperature_column(recording, tmp_path):
+    rec = imutool.Recording(recording.time, recording.acc, recording.gyr, recording.mag, recording.mag_time,
+                            20.0 + np.sin(recording.time), {})
+    imutool.save(rec, tmp_path / "t.csv")
+    stream = open_stream(tmp_path / "t.csv")
+    assert stream.temperature
+    csvfmt.write_blocks(stream, tmp_path / "s.csv", stream.has_mag, stream.temperature)
+    imutool.save(imutool.load(tmp_path / "t.csv"), tmp_path / "w.csv")
+    assert same_file(tmp_path / "s.csv", tmp_path / "w.csv")
+
+
+def test_what_cannot_be_streamed_falls_back_to_the_same_output(recording, tmp_path):
+    """Magnetometer rows at their own times, a gap that restarts the filter, the offline smoother."""
+    own = simulate("figure8", duration=20.0, rate=200.0, seed=4).recording
+    mag_apart = imutool.Recording(own.time, own.acc, own.gyr, own.mag[::4], own.time[::4] + 0.001, None, {})
+    keep = (own.time < 8) | (own.time > 9.5)
+    gap = imutool.Recording(own.time[keep], own.acc[keep], own.gyr[keep], own.mag[keep], own.time[keep], None, {})
+    cases = [(mag_apart, "mcap", {}), (mag_apart, "csv", {}), (gap, "mcap", {}), (gap, "csv", {}),
+             (own, "mcap", {"smooth": "true"})]
+    for rec, kind, params in cases:
+        path = tmp_path / f"in.{kind}"
+        imutool.save(rec, path)
+        (tmp_path / "s.csv").unlink(missing_ok=True)
+        options = {"algorithm": "mekf", "frame": "ned", "mag": None, "restart_gap": None, "params": params}
+        assert batch._fuse_streamed(str(path), str(tmp_path / "s.csv"), options, None, None, lambda *a: None,
+                                    False) is None
+        assert not (tmp_path / "s.csv").exists()
+        run_imutool("fuse", path, "-a", "mekf", *[f"-p{k}={v}" for k, v in params.items()], "-o",
+                    tmp_path / "s.csv", check=True)
+        whole_fusion(path, tmp_path / "w.csv", algorithm="mekf", **params)
+        assert same_file(tmp_path / "s.csv", tmp_path / "w.csv"), (kind, params)
+
+
+def whole_warnings(path):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rec = imutool.load(path)
+    return rec, [f"imutool: warning: {w.message}" for w in caught]
+
+
+def cli_warnings(stderr: str) -> list:
+    return [line for line in stderr.splitlines() if line.startswith("imutool: warning:")]
+
+
+def damaged_files(files, tmp_path):
+    """(name, path) of damaged copies of the MCAP: cut mid-chunk, a chunk's bytes flipped, a metadata byte
+    changed (only the data section CRC says so)."""
+    data = files["mcap"].read_bytes()
+    out = []
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:len(data) * 2 // 3])
+    out.append(cut)
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0x55
+    (tmp_path / "flipped.mcap").write_bytes(bytes(flipped))
+    out.append(tmp_path / "flipped.mcap")
+    meta = bytearray(data)
+    at = data.index(b"imutool_version") if b"imutool_version" in data else data.index(b"source")
+    meta[at] ^= 0x01
+    (tmp_path / "meta.mcap").write_bytes(bytes(meta))
+    out.append(tmp_path / "meta.mcap")
+    return out
+
+
+def test_damaged_mcap_gives_the_whole_reads_warnings_and_samples(files, tmp_path):
+    for path in damaged_files(files, tmp_path):
+        rec, said = whole_warnings(path)
+        assert said, path.name        # each damage is one the whole read warns about
+        result = run_imutool("fuse", path, "-a", "mekf", "-o", tmp_path / "s.csv")
+        assert result.returncode == 0, result.stderr
+        assert cli_warnings(result.stderr) == said
+        formats.save_orientation(fuse(rec, algorithm="mekf"), tmp_path / "w.csv")
+        assert same_file(tmp_path / "s.csv", tmp_path / "w.csv"), path.name
+        result = run_imutool("convert", path, tmp_path / "c.csv")
+        assert cli_warnings(result.stderr) == said
+        imutool.save(rec, tmp_path / "d.csv")
+        assert same_file(tmp_path / "c.csv", tmp_path / "d.csv"), path.name
+
+
+def test_a_data_section_crc_mismatch_is_warned_by_the_stream_itself(files, tmp_path):
+    path = damaged_files(files, tmp_path)[2]
+    _, said = whole_warnings(path)
+    assert any("the data section fails its CRC" in line for line in said)
+    stream = open_stream(path)                  # not a fallback: the chunks are intact
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert sum(len(b) for b in stream) == 12000
+    assert [f"imutool: warning: {w.message}" for w in caught] == said
+
+
+def test_an_error_found_late_leaves_no_output(recording, tmp_path):
+    """Gravity removed: the MCAP stream finds it while fusing (its survey saw only timestamps); the error is
+    the whole path's, exit 1, and no half-written file is left."""
+    rec = imutool.Recording(recording.time, recording.acc * 0.1, recording.gyr, recording.mag,
+                            recording.mag_time, None, {})
+    for kind in ("mcap", "csv"):
+        path = tmp_path / f"g.{kind}"
+        imutool.save(rec, path)
+        result = run_imutool("fuse", path, "-a", "mekf", "-o", tmp_path / "out.csv")
+        assert result.returncode == 1
+        assert re.search(r"mean \|a\| = 1\.\d m/s²: linear acceleration with gravity removed\?", result.stderr)
+        assert not (tmp_path / "out.csv").exists()
+
+
+def test_stdin_and_foreign_formats_are_not_streamed(files, tmp_path):
+    with pytest.raises(Fallback):
+        open_stream("-")
+    (tmp_path / "x.ulg").write_bytes(b"ULog\x01\x12\x35" + b"\0" * 64)
+    with pytest.raises(Fallback):
+        open_stream(tmp_path / "x.ulg")
+
+
+def test_step_counts_median_is_numpys(recording):
+    rng = np.random.default_rng(5)
+    for steps in (np.diff(recording.time), rng.choice([0.004, 0.005, 0.0051], 10001), rng.random(777),
+                  np.array([0.3]), np.array([0.2, 0.1])):
+        counts = StepCounts()
+        for piece in np.array_split(steps, 7):
+            if len(piece):
+                counts.add(piece)
+        assert counts.median() == np.median(steps)
