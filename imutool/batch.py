@@ -217,17 +217,27 @@ def _fuse_streamed(source, dest, options, calibration, read_options, stage, long
     meta = {}
 
     def work():
-        stage("fusing and writing", long)
         own = {key: value for key, value in options.items() if key != "params"}
         try:
             found, blocks = fused(open_stream(source, read_options), calibration=calibration, **own,
                                   **options.get("params", {}))
-            csv.write_orientation_blocks(blocks, dest)
+            stage("fusing and writing", long or found["samples"] >= 200_000)
+            csv.write_orientation_blocks(_progressed(blocks, stage, found["samples"]), dest)
         except ImutoolError as exc:
             raise ImutoolError(_named(source, str(exc))) from None
         meta.update(found)
 
     return _fusion_notes(meta, options.get("mag")) if streamed(work) else None
+
+
+def _progressed(blocks, stage, total):
+    """``blocks`` (time, quat), their rows counted into ``stage.progress``."""
+    done = 0
+    for time, quat in blocks:
+        done += len(time)
+        if hasattr(stage, "progress"):
+            stage.progress(done, total)
+        yield time, quat
 
 
 def virtual_recording(source, read_options, names, calibration):

@@ -188,7 +188,7 @@ def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: boo
     survey.check(algo, mag)
     meta = {"algorithm": algo.name, "params": values, "frame": frame, "mag": survey.has_mag, "restarts": [],
             "restart_gap": max(RESTART_GAP, 10 * survey.dt()) if restart_gap is None else restart_gap,
-            "source": dict(stream.meta), "unknown": 0}
+            "source": dict(stream.meta), "unknown": 0, "samples": survey.n}
     return meta, _oriented(kernel(survey, algo, values, survey.follow(blocks())), algo.frame, frame, meta)
 
 
