@@ -219,8 +219,8 @@ def _fuse_streamed(source, dest, options, calibration, read_options, stage, long
     def work():
         own = {key: value for key, value in options.items() if key != "params"}
         try:
-            found, blocks = fused(open_stream(source, read_options), calibration=calibration, **own,
-                                  **options.get("params", {}))
+            found, blocks = fused(open_stream(source, read_options), calibration=calibration,
+                                  survey_values=str(dest) == "-", **own, **options.get("params", {}))
             stage("fusing and writing", long or found["samples"] >= 200_000)
             csv.write_orientation_blocks(_progressed(blocks, stage, found["samples"]), dest)
         except ImutoolError as exc:

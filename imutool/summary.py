@@ -28,43 +28,159 @@ def _float(value) -> float | None:
 def timing(time: np.ndarray) -> dict:
     """Rate and timing of a timestamp series: median rate (Hz), jitter (std of the steps outside gaps, s),
     step range (s), repeated timestamps, and gaps (steps > GAP_FACTOR × median step)."""
-    steps = np.diff(time)
-    positive = steps[steps > 0]
-    result = {"samples": int(len(time)),
-              "start": _float(time[0]) if len(time) else None,
-              "end": _float(time[-1]) if len(time) else None,
-              "duration": float(time[-1] - time[0]) if len(time) > 1 else 0.0,
-              "rate": None, "jitter": None, "step_min": None, "step_median": None, "step_max": None,
-              "repeated_times": int((steps == 0).sum()),
-              "gaps": {"count": 0, "longest": 0.0, "longest_at": None, "missing_samples": 0, "list": []}}
-    if not positive.size:
+    series = Timing()
+    series.add(time)
+    gaps = series.gap_list()
+    if gaps is not None:
+        gaps.add(time)
+    return series.result(gaps)
+
+
+class Timing:
+    """:func:`timing` of a timestamp series given a block at a time (:meth:`add`); the gaps are listed
+    by a second look at the series (:meth:`gap_list`), once the median step is known. Exact whatever the
+    blocks: the distinct steps are counted (exact.StepCounts), the jitter is their exact standard deviation."""
+
+    def __init__(self):
+        from imutool.exact import StepCounts
+
+        self.n, self.start, self.end, self.steps, self.repeated = 0, None, None, StepCounts(), 0
+        self.longest, self.longest_at = 0.0, None
+
+    def add(self, time: np.ndarray) -> None:
+        if not len(time):
+            return
+        steps = np.diff(time) if self.end is None else np.diff(time, prepend=self.end)
+        self.steps.add(steps[steps > 0])
+        self.repeated += int((steps == 0).sum())
+        if len(steps):
+            i = int(np.argmax(steps))
+            if steps[i] > self.longest:          # the first of the longest: where it starts
+                self.longest = float(steps[i])
+                self.longest_at = float(time[i] if self.end is None else (self.end if i == 0 else time[i - 1]))
+        self.start = time[0] if self.start is None else self.start
+        self.end, self.n = time[-1], self.n + len(time)
+
+    def threshold(self) -> float:
+        return GAP_FACTOR * self.steps.median()
+
+    def gap_count(self) -> int:
+        return int(self.counts_above().sum()) if self.steps.total else 0
+
+    def counts_above(self) -> np.ndarray:
+        return self.steps.counts[self.steps.values > self.threshold()]
+
+    def gap_list(self) -> "GapList | None":
+        """The collector of the first gaps (MAX_LISTED_GAPS) for the second look; None when there are none."""
+        return GapList(self.threshold()) if self.gap_count() else None
+
+    def result(self, gaps: "GapList | None") -> dict:
+        result = {"samples": self.n, "start": _float(self.start) if self.n else None,
+                  "end": _float(self.end) if self.n else None,
+                  "duration": float(self.end - self.start) if self.n > 1 else 0.0,
+                  "rate": None, "jitter": None, "step_min": None, "step_median": None, "step_max": None,
+                  "repeated_times": self.repeated,
+                  "gaps": {"count": 0, "longest": 0.0, "longest_at": None, "missing_samples": 0, "list": []}}
+        values = self.steps.values
+        if not len(values):
+            return result
+        median = self.steps.median()
+        regular = values <= GAP_FACTOR * median
+        result.update(rate=1.0 / median, step_median=median, step_min=float(values[0]),
+                      step_max=float(values[-1]), jitter=self.steps.std(regular))
+        if gaps is not None:
+            missing = np.round(values[~regular] / median - 1).astype(np.int64)
+            result["gaps"] = {"count": self.gap_count(), "longest": self.longest, "longest_at": self.longest_at,
+                              "missing_samples": int((missing * self.steps.counts[~regular]).sum()),
+                              "list": gaps.found}
         return result
-    median = float(np.median(positive))
-    is_gap = steps > GAP_FACTOR * median
-    regular = steps[(steps > 0) & ~is_gap]
-    result.update(rate=1.0 / median, step_median=median, step_min=float(positive.min()),
-                  step_max=float(positive.max()), jitter=float(regular.std()) if regular.size else 0.0)
-    where = np.flatnonzero(is_gap)
-    if where.size:
-        lengths = steps[where]
-        longest = int(np.argmax(lengths))
-        result["gaps"] = {
-            "count": int(where.size),
-            "longest": float(lengths[longest]),
-            "longest_at": float(time[where[longest]]),
-            "missing_samples": int(np.round(lengths / median - 1).sum()),
-            "list": [[float(time[i]), float(steps[i])] for i in where[:MAX_LISTED_GAPS]],
-        }
-    return result
 
 
-def _ranges(values: np.ndarray, names) -> dict:
-    ranges = {}
-    for column, name in enumerate(names):
-        finite = values[:, column][~np.isnan(values[:, column])]
-        ranges[name] = {"min": float(finite.min()), "max": float(finite.max()), "mean": float(finite.mean())} \
-            if finite.size else None
-    return ranges
+class GapList:
+    """The first MAX_LISTED_GAPS steps longer than ``threshold`` (s) of a series given a block at a time:
+    [time at the gap's start, step]."""
+
+    def __init__(self, threshold: float):
+        self.threshold, self.found, self.last = threshold, [], None
+
+    def add(self, time: np.ndarray) -> None:
+        if not len(time) or len(self.found) >= MAX_LISTED_GAPS:
+            self.last = time[-1] if len(time) else self.last
+            return
+        starts = time if self.last is None else np.concatenate([[self.last], time])
+        steps = np.diff(starts)
+        for i in np.flatnonzero(steps > self.threshold)[:MAX_LISTED_GAPS - len(self.found)].tolist():
+            self.found.append([float(starts[i]), float(steps[i])])
+        self.last = time[-1]
+
+
+class _Values:
+    """Per axis: count of values, NaN rows, min, max and the exact sum, given a block at a time."""
+
+    def __init__(self, names):
+        from imutool.exact import ExactSum
+
+        self.names, self.rows, self.nan_rows = names, 0, 0
+        self.low, self.high = [np.inf] * len(names), [-np.inf] * len(names)
+        self.sums = [ExactSum() for _ in names]
+
+    def add(self, values: np.ndarray) -> None:
+        self.rows += len(values)
+        self.nan_rows += int(np.isnan(values).any(axis=1).sum())
+        for column in range(len(self.names)):
+            finite = values[:, column][~np.isnan(values[:, column])]
+            if finite.size:
+                self.low[column] = min(self.low[column], float(finite.min()))
+                self.high[column] = max(self.high[column], float(finite.max()))
+                self.sums[column].add(finite)
+
+    def ranges(self) -> dict:
+        return {name: {"min": low, "max": high, "mean": total.mean()} if total.count else None
+                for name, low, high, total in zip(self.names, self.low, self.high, self.sums)}
+
+
+class _Summary:
+    """The summary of a recording given as Recording blocks (:meth:`add`), then its gaps (:meth:`list_gaps`)."""
+
+    def __init__(self, temperature: bool):
+        self.imu, self.mag = Timing(), Timing()
+        self.values = {"acc": _Values(AXES["acc"]), "gyr": _Values(AXES["gyr"]), "mag": _Values(AXES["mag"])}
+        if temperature:
+            self.values["temperature"] = _Values(("temperature",))
+        self.gaps = None
+
+    def add(self, recording: Recording) -> None:
+        self.imu.add(recording.time)
+        for name in ("acc", "gyr"):
+            self.values[name].add(getattr(recording, name))
+        if recording.has_mag:
+            self.mag.add(recording.mag_time)
+            self.values["mag"].add(recording.mag)
+        if "temperature" in self.values and recording.temperature is not None:
+            self.values["temperature"].add(recording.temperature[:, None])
+
+    def gap_lists(self):
+        """The (IMU, magnetometer) GapLists to fill by a second look at the times (None: no gap)."""
+        self.gaps = (self.imu.gap_list(), self.mag.gap_list())
+        return self.gaps
+
+    def result(self, meta: dict) -> dict:
+        imu_gaps, mag_gaps = self.gaps or (None, None)
+        summary = self.imu.result(imu_gaps)
+        channels, missing, ranges = [], {}, {}
+        for channel, values in self.values.items():
+            if channel == "mag" and not values.rows:
+                continue
+            if values.nan_rows < values.rows:
+                channels.append(channel)
+            missing[channel] = values.nan_rows
+            ranges.update(values.ranges())
+        mag = self.mag.result(mag_gaps)
+        summary.update(
+            mag_samples=mag["samples"], mag_rate=mag["rate"], mag_jitter=mag["jitter"], mag_gaps=mag["gaps"],
+            mag_duration=mag["duration"], mag_start=mag["start"], mag_end=mag["end"], channels=channels,
+            missing=missing, ranges=ranges, units=UNITS, meta=_json_safe(meta))
+        return summary
 
 
 def summarize(recording: Recording) -> dict:
@@ -73,32 +189,51 @@ def summarize(recording: Recording) -> dict:
     Keys: ``samples``, ``duration``, ``rate``, ``jitter``, ``gaps``, … (IMU timing, see :func:`timing`),
     ``mag_samples``, ``mag_rate``, ``mag_jitter``, ``mag_gaps``, ``channels`` (those with at least one
     value), ``missing`` (NaN count per channel), ``ranges`` (per axis min/max/mean), ``meta``.
+    Means and the jitter are exact (correctly rounded), so the summary of a recording streamed block by
+    block (:func:`summarize_file`) is the same to the last bit.
     """
-    summary = timing(recording.time)
-    channels, missing, ranges = [], {}, {}
-    sources = {"acc": recording.acc, "gyr": recording.gyr}
-    if recording.has_mag:
-        sources["mag"] = recording.mag
-    if recording.temperature is not None:
-        sources["temperature"] = recording.temperature[:, None]
-    for channel, values in sources.items():
-        nan_rows = int(np.isnan(values).any(axis=1).sum())
-        if nan_rows < len(values):
-            channels.append(channel)
-        missing[channel] = nan_rows
-        ranges.update(_ranges(values, AXES.get(channel, (channel,))))
-    mag = timing(recording.mag_time) if recording.has_mag else timing(np.empty(0))
-    summary.update(
-        mag_samples=mag["samples"], mag_rate=mag["rate"], mag_jitter=mag["jitter"], mag_gaps=mag["gaps"],
-        mag_duration=mag["duration"], mag_start=mag["start"], mag_end=mag["end"], channels=channels,
-        missing=missing, ranges=ranges, units=UNITS, meta=_json_safe(recording.meta))
-    return summary
+    summary = _Summary(recording.temperature is not None)
+    summary.add(recording)
+    imu_gaps, mag_gaps = summary.gap_lists()
+    if imu_gaps is not None:
+        imu_gaps.add(recording.time)
+    if mag_gaps is not None and recording.has_mag:
+        mag_gaps.add(recording.mag_time)
+    return summary.result(recording.meta)
+
+
+def summarize_stream(stream) -> dict:
+    """:func:`summarize` of a formats.stream.Stream, read block by block: once, and a second time (only
+    the times are looked at) when there are gaps to list."""
+    summary = _Summary(stream.temperature)
+    for block in stream.blocks(paired=False):
+        summary.add(block)
+    imu_gaps, mag_gaps = summary.gap_lists()
+    if imu_gaps is not None or mag_gaps is not None:
+        for block in stream.blocks(paired=False):
+            if imu_gaps is not None:
+                imu_gaps.add(block.time)
+            if mag_gaps is not None and block.has_mag:
+                mag_gaps.add(block.mag_time)
+    return summary.result(stream.meta)
 
 
 def summarize_file(path, options=None) -> dict:
     """The summary of the recording at ``path`` (read with :class:`~imutool.formats.ReadOptions` ``options``);
-    a file with several IMUs: the reference sensor's summary plus ``reference`` and ``sensors`` {name: summary}."""
+    a file with several IMUs: the reference sensor's summary plus ``reference`` and ``sensors`` {name: summary}.
+    imutool's own MCAP and CSV files of one IMU are read block by block (formats.stream: constant memory)."""
+    from imutool.formats.stream import Fallback, open_stream, streamed
     from imutool.rig import load_rig
+
+    found = {}
+
+    def work():
+        found["summary"] = summarize_stream(open_stream(path, options))
+    try:
+        if streamed(work):
+            return found["summary"]
+    except Fallback:
+        pass
     rig = load_rig(path, options)
     summaries = {name: summarize(recording) for name, recording in rig.sensors.items()}
     first = summaries[rig.reference]

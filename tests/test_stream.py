@@ -235,3 +235,73 @@ def test_step_counts_median_is_numpys(recording):
             if len(piece):
                 counts.add(piece)
         assert counts.median() == np.median(steps)
+
+
+def test_fuse_to_stdout_is_the_files_bytes(files, tmp_path):
+    """stdout cannot be taken back: the stream is surveyed whole first (a fallback comes before any byte)."""
+    own = simulate("figure8", duration=5.0, rate=200.0, seed=6).recording
+    apart = imutool.Recording(own.time, own.acc, own.gyr, own.mag[::3], own.time[::3] + 0.002, None, {})
+    imutool.save(apart, tmp_path / "apart.mcap")
+    for path in (files["mcap"], files["csv"], tmp_path / "apart.mcap"):
+        shown = run_imutool("fuse", path, "-a", "mekf", check=True).stdout
+        whole_fusion(path, tmp_path / "w.csv", algorithm="mekf")
+        assert shown == (tmp_path / "w.csv").read_bytes(), path.name
+    shown = run_imutool("convert", files["mcap"], "-", check=True).stdout
+    imutool.save(imutool.load(files["mcap"]), tmp_path / "d.csv")
+    assert shown == (tmp_path / "d.csv").read_bytes()
+
+
+def summaries(path, monkeypatch):
+    """(streamed summary at odd block boundaries, the whole recording's summary) as JSON text."""
+    import json
+
+    from imutool.summary import summarize, summarize_stream
+
+    monkeypatch.setattr(csvfmt, "CHUNK", 9973)
+    monkeypatch.setattr(fast, "GROUP_BYTES", 30_000)
+    stream = open_stream(path)
+    assert len(list(stream.blocks(paired=False))) > 2
+    return json.dumps(summarize_stream(stream)), json.dumps(summarize(imutool.load(path)))
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv"])
+def test_info_streamed_is_the_whole_summary(kind, tmp_path, monkeypatch):
+    import json
+
+    """Gaps (listed in a second pass), repeated stamps, magnetometer at its own rate with a gap of its own,
+    NaN rows, a temperature column (CSV): the streamed summary is the whole one to the last bit."""
+    own = simulate("walk", duration=40.0, rate=200.0, seed=7).recording
+    keep = np.ones(len(own), bool)
+    for start in (900, 3000, 3010, 5000):
+        keep[start:start + 7] = False
+    time = own.time[keep]
+    time[100] = time[99]                                       # a repeated timestamp
+    acc = own.acc[keep].copy()
+    acc[200:205] = np.nan
+    mag_rows = np.flatnonzero(keep)[::2]
+    mag_rows = mag_rows[(own.time[mag_rows] < 12) | (own.time[mag_rows] > 14)]
+    rec = imutool.Recording(time, acc, own.gyr[keep], own.mag[mag_rows], own.time[mag_rows] + 0.0013,
+                            20 + time / 100 if kind == "csv" else None, {})
+    path = tmp_path / f"gaps.{kind}"
+    imutool.save(rec, path)
+    streamed, whole = summaries(path, monkeypatch)
+    assert streamed == whole
+    gaps = json.loads(whole)
+    assert gaps["gaps"]["count"] == 5 and gaps["repeated_times"] == 1     # 4 cut out, 1 after the repeat
+    assert gaps["mag_gaps"]["count"] >= 1 and gaps["missing"]["acc"] == 5
+
+
+def test_info_cli_reads_a_stream(files):
+    """`imutool info --json` of the streamed files: the whole recording's summary (exact means and jitter
+    checked against numpy within rounding: an independent computation)."""
+    import json
+
+    from imutool.summary import summarize
+
+    for path in files.values():
+        shown = json.loads(run_imutool("info", path, "--json", check=True).stdout)
+        rec = imutool.load(path)
+        assert shown == json.loads(json.dumps(summarize(rec)))
+        assert shown["ranges"]["ax"]["mean"] == pytest.approx(np.mean(rec.acc[:, 0]), rel=1e-14)
+        steps = np.diff(rec.time)
+        assert shown["jitter"] == pytest.approx(steps.std(), rel=1e-6, abs=1e-18)

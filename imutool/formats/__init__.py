@@ -155,7 +155,7 @@ def convert(source, dest, options: ReadOptions | None = None, format: str | None
     """``load(source)`` written to ``dest`` by ``save``: into a CSV block by block (formats.stream, in
     constant memory) when the input can be streamed exactly, else whole."""
     kind = format or (format_of(dest) if str(dest) != "-" else "csv")
-    if kind == "csv":
+    if kind == "csv" and str(dest) != "-":      # a file: what was written before a Fallback is taken back
         from imutool.formats import csv
         from imutool.formats.stream import Fallback, open_stream, streamed
 

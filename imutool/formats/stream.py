@@ -143,9 +143,7 @@ class McapStream(Stream):
         if not self.totals[0]:
             raise Fallback("no IMU messages")
         self.has_mag = mag is not None
-        self.paired = mag is not None and self.totals[1] > 0    # both channels: paired row by row
-        if self.paired and self.totals[1] != self.totals[0]:
-            raise Fallback("magnetometer samples at their own times")
+        self.paired = mag is not None and self.totals[1] > 0    # magnetometer samples to read
         numbers = entries["chunk"][entries["slot"] >= 0]
         numbers = numbers[np.concatenate(([True], numbers[1:] != numbers[:-1]))]
         bounds = fast.group_bounds(scan.chunks["usize"][numbers])
@@ -190,6 +188,8 @@ class McapStream(Stream):
         """The IMU timestamps (s), a window at a time, from the message indexes' log times (no chunk is
         decompressed); the iterations after this one check that the stamps decoded are these (else
         :class:`Fallback`): in imutool's MCAP files header.stamp and log_time are both the sample time."""
+        if self.paired and self.totals[1] != self.totals[0]:
+            raise Fallback("magnetometer samples at their own times")
         self.verify = True
         self._dropped = 0
         for window in self.windows:
@@ -255,13 +255,35 @@ class McapStream(Stream):
         return found
 
     def __iter__(self):
+        return self.blocks()
+
+    def blocks(self, paired: bool = True):
+        """The Recording blocks; ``paired``: each with the magnetometer samples of its IMU rows (same stamps,
+        else :class:`Fallback`), else with the magnetometer samples of the same window (their own times)."""
+        if paired and self.paired and self.totals[1] != self.totals[0]:
+            raise Fallback("magnetometer samples at their own times")
+        held = {"imu": None, "mag": None}        # rows of one channel not yet paired with the other's
+        for arrays in self._windows():
+            if not paired:
+                imu, mag = arrays[0], arrays[1] if self.paired else None
+                yield _block(self, imu["time"], imu["acc"], imu["gyr"], None if mag is None else mag["mag"],
+                             mag_time=None if mag is None else mag["time"])
+                continue
+            block = self._paired(arrays, held)
+            if block is not None:
+                yield _block(self, *block)
+        if held["imu"] is not None or held["mag"] is not None:
+            raise Fallback("magnetometer samples at their own times")
+
+    def _windows(self):
+        """Per window, per channel read (IMU, then magnetometer when it has samples) its arrays (copies):
+        time (s) and the vectors; each channel checked to be in stamp order."""
         from imutool.formats.mcap.fast import Samples
 
         self._dropped = 0
         sets = [[Samples("imu")] + ([Samples("mag")] if self.paired else []) for _ in range(2)]
         crc = [0, 0] if self.crc_expected is not None else None
-        pending, last_time, frame_id = None, None, None
-        held = {"imu": None, "mag": None}        # rows of one channel not yet paired with the other's
+        last, frame_id = [None, None], None
 
         def start(index):
             box = {}
@@ -294,18 +316,14 @@ class McapStream(Stream):
                         frame_id = frame_id or name
             if index == 0 and not stamped:
                 raise Fallback("header stamps are zero in the first window (log_time may be used)")
-            block = self._paired(arrays, held)
-            if block is None:
-                continue
-            time = block[0]
-            if (last_time is not None and len(time) and time[0] < last_time) or \
-                    (len(time) > 1 and (time[1:] < time[:-1]).any()):
-                raise Fallback("messages out of stamp order")
-            last_time = time[-1] if len(time) else last_time
+            for slot, channel in enumerate(arrays):
+                time = channel["time"]
+                if (last[slot] is not None and len(time) and time[0] < last[slot]) or \
+                        (len(time) > 1 and (time[1:] < time[:-1]).any()):
+                    raise Fallback("messages out of stamp order")
+                last[slot] = time[-1] if len(time) else last[slot]
             self.meta["mcap"]["frame_id"] = frame_id or ""
-            yield _block(self, *block)
-        if held["imu"] is not None or held["mag"] is not None:
-            raise Fallback("magnetometer samples at their own times")
+            yield arrays
         if crc is not None and crc[0] < self.scan.data_end:
             crc[1] = zlib.crc32(memoryview(self.data)[crc[0]:self.scan.data_end], crc[1])
         self._dropped = 0
@@ -339,12 +357,12 @@ class McapStream(Stream):
         return imu["time"][:k], imu["acc"][:k], imu["gyr"][:k], mag["mag"][:k]
 
 
-def _block(stream: Stream, time, acc, gyr, mag, temperature=None) -> Recording:
-    """A block as a Recording (validated); a value it refuses falls back to the whole read, which names the
-    sample in the whole recording."""
+def _block(stream: Stream, time, acc, gyr, mag, temperature=None, mag_time=None) -> Recording:
+    """A block as a Recording (validated): ``mag`` at ``mag_time`` (None: at ``time``); a value it refuses
+    falls back to the whole read, which names the sample in the whole recording."""
     if mag is None and stream.has_mag:
         mag, mag_time = np.empty((0, 3)), np.empty(0)
-    else:
+    elif mag_time is None:
         mag_time = None if mag is None else time
     try:
         return Recording(time, acc, gyr, mag, mag_time, temperature, stream.meta)
@@ -370,6 +388,11 @@ class CsvStream(Stream):
         self.samples = None
 
     def __iter__(self):
+        return self.blocks()
+
+    def blocks(self, paired: bool = True):
+        """The Recording blocks; ``paired``: every IMU row must hold the magnetometer sample (else
+        :class:`Fallback`), else each block has the magnetometer rows of its piece (their own times)."""
         from imutool.fileio import open_input
         from imutool.formats import csv
 
@@ -382,17 +405,19 @@ class CsvStream(Stream):
             for imu, mag, n in csv.split_blocks(table, options.skip_bad_rows, clock, mag_order):
                 skipped += n
                 time = imu["time"]
-                if self.has_mag and not np.array_equal(mag["mag_time"], time):
+                if paired and self.has_mag and not np.array_equal(mag["mag_time"], time):
                     raise Fallback("magnetometer samples at their own times")
                 if not mag_order.sorted:
                     raise Fallback("magnetometer rows out of time order")
-                rows += len(time)
-                if not len(time):
+                mag_time = None if paired or not self.has_mag else csv._scaled(mag["mag_time"], scale["time"])
+                count = len(time) + (0 if mag_time is None else len(mag_time))
+                if not count:
                     continue
+                rows += count
                 yield _block(self, csv._scaled(time, scale["time"]), csv._scaled(imu["acc"], scale["acc"]),
                              csv._scaled(imu["gyr"], scale["gyr"]),
                              csv._scaled(mag["mag"], scale["mag"]) if self.has_mag else None,
-                             imu.get("temperature"))
+                             imu.get("temperature"), mag_time)
         if not rows:
             raise Fallback("no samples")      # the whole read says so
         self.meta.update(csv.table_meta(table, options, raw_units, time_note, skipped))

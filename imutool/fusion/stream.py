@@ -10,7 +10,7 @@ pass fuses each block from the filter state the block before left.
 Streamed: ``madgwick``, ``mahony``, ``mekf``, online ``vqf``. Not streamed (:class:`Fallback`: the caller
 fuses the recording whole): the offline algorithms that use the whole recording at once (``mekf
 smooth=true``, ``vqf offline=true``), the other algorithms, recordings with a gap that re-initialises the
-filter, and time steps too irregular to count (more than MAX_DISTINCT_STEPS distinct values).
+filter, and time steps too irregular to count (more than exact.MAX_DISTINCT distinct values).
 """
 
 from __future__ import annotations
@@ -18,39 +18,19 @@ from __future__ import annotations
 import numpy as np
 
 from imutool.errors import ImutoolError
+from imutool.exact import StepCounts as _StepCounts
+from imutool.exact import TooIrregular
 from imutool.formats.stream import Fallback
 from imutool.fusion import RESTART_GAP, MIN_GRAVITY, _to_frame, arrays, setup
 
-#: distinct time steps counted before the stream gives up (16 bytes each)
-MAX_DISTINCT_STEPS = 1 << 22
-
-
-class StepCounts:
-    """A multiset of float64 time steps as its distinct values and their counts: its median is exactly
-    np.median's of the steps, in memory bounded by the number of distinct values."""
-
-    def __init__(self):
-        self.values, self.counts = np.empty(0), np.empty(0, np.int64)
+class StepCounts(_StepCounts):
+    """exact.StepCounts; too many distinct steps to count is a :class:`Fallback`."""
 
     def add(self, steps: np.ndarray) -> None:
-        values, counts = np.unique(steps, return_counts=True)
-        if len(self.values):
-            merged, inverse = np.unique(np.concatenate([self.values, values]), return_inverse=True)
-            counts = np.bincount(inverse, np.concatenate([self.counts, counts]).astype(np.float64),
-                                 len(merged)).astype(np.int64)
-            values = merged
-        if len(values) > MAX_DISTINCT_STEPS:
-            raise Fallback("too many distinct time steps to count")
-        self.values, self.counts = values, counts
-
-    def median(self) -> float:
-        total = int(self.counts.sum())
-        ends = np.cumsum(self.counts)
-
-        def at(k):     # the k-th smallest (from 0)
-            return self.values[int(np.searchsorted(ends, k, side="right"))]
-        k = total // 2
-        return float((at(k - 1) + at(k)) / 2) if total % 2 == 0 else float(at(k))
+        try:
+            super().add(steps)
+        except TooIrregular as exc:
+            raise Fallback(str(exc)) from None
 
 
 class Survey:
@@ -160,11 +140,13 @@ class Survey:
 
 
 def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: bool | None = None,
-          restart_gap: float | None = None, **params):
+          restart_gap: float | None = None, survey_values: bool = False, **params):
     """(meta, blocks): the orientation of ``stream`` (a formats.stream.Stream) as (time (k,), quat (k, 4))
     blocks in ``frame``, the same rows as ``fusion.fuse`` of the whole recording; ``meta`` (algorithm,
     params, frame, mag, restarts, restart_gap, unknown) is complete when the blocks are all taken.
-    The survey pass runs here; :class:`Fallback` when the fusion cannot be streamed."""
+    The survey pass runs here; :class:`Fallback` when the fusion cannot be streamed. An MCAP's survey reads
+    its timestamps only, so a Fallback may come with the first block; ``survey_values`` (output that
+    cannot be taken back: stdout) reads every block in the survey, so that none can come after it."""
     algo, values, frame, calibration = setup(algorithm, frame, calibration, restart_gap, params)
     kernel = _KERNELS.get(algo.name)
     if kernel is None:
@@ -180,7 +162,7 @@ def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: boo
                 block = type(block)(block.time, block.acc, block.gyr, None, None, block.temperature, block.meta)
             yield block
 
-    times = getattr(stream, "times", None)
+    times = None if survey_values else getattr(stream, "times", None)
     if times is not None:
         survey = Survey(times(), restart_gap, stream.paired and mag is not False, times=True)
     else:
