@@ -1,12 +1,19 @@
-"""Many recordings through imutool.batch.fuse_many (in-process, Dask LocalCluster of 1 and 2 workers), and
-the peak memory of `imutool info`, `convert`, `fuse` against the recording's size.
+"""Many recordings through imutool.batch.fuse_many (in-process, Dask LocalCluster of 1 and 2 workers), the
+peak memory of `imutool info`, `convert`, `fuse` against the recording's size, and `fuse` end to end next to
+the I/O floor and a pandas script.
 
-    python benchmarks/bench_stream.py [--files 8] [--samples 100000] [--rss 1e6,3e6]
+    python benchmarks/bench_stream.py [--files 8] [--samples 100000] [--rss 1e6,1e7] [--csv-max 1e7]
+                                      [--e2e 1e6] [--keep DIR]
 
-Many files: the wall time of each way, the speed-up of 2 workers over 1, and Dask's cost per file:
-(wall of 1 worker − Σ the tasks' own wall times) / files. Memory: each command run alone in a fresh
-process on a simulated 200 Hz figure-8 MCAP of each size, its peak RSS (getrusage of the child), wall and
-CPU time, and bytes per sample. --rss '' skips it.
+Many files (--files 0 skips): the wall time of each way, the speed-up of 2 workers over 1, and Dask's cost per
+file: (wall of 1 worker − Σ the tasks' own wall times) / files. Memory (--rss '' skips): each command run
+alone in a fresh process on a 200 Hz figure-8 recording of each size (MCAP, and CSV up to --csv-max
+samples), its peak RSS (getrusage of the child), wall and CPU time, and bytes per sample. The recordings are
+written a piece at a time (one simulated piece of at most 1 M samples, repeated with its times shifted), so
+that 100 M samples need no more memory than 1 M. End to end (--e2e N, 0 skips): `imutool fuse` of an N-sample
+MCAP → CSV with `-a mekf` and the default algorithm, next to the floor of the same run: `cat` of the file,
+`zstd -d` of its chunks' compressed bytes and `dd` of the output's size; CSV input next to a script of
+pandas.read_csv + the vqf package + numpy.savetxt. Wall times are the best of 3 runs.
 """
 
 import argparse
@@ -28,6 +35,30 @@ def simulated(path, samples):
     from imutool.simulate import simulate
 
     imutool.save(simulate("figure8", duration=samples / 200.0, rate=200.0, seed=1).recording, path)
+    return path
+
+
+PIECE = 1_000_000     # samples simulated at most; longer recordings repeat them with their times shifted
+_PIECES = {}
+
+
+def generated(path, samples):
+    """``path`` (.mcap or .csv) written through imutool's streaming writer a batch at a time: a figure-8 of
+    ``samples`` 200 Hz samples made of repeated pieces of at most PIECE samples (memory: one piece)."""
+    from imutool.formats import open_writer
+    from imutool.simulate import simulate
+
+    n = min(samples, PIECE)
+    if n not in _PIECES:
+        _PIECES[n] = simulate("figure8", duration=n / 200.0, rate=200.0, seed=1).recording
+    piece = _PIECES[n]
+    period = n / 200.0
+    with open_writer(path) as writer:
+        for start in range(0, samples, n):
+            k, shift = min(n, samples - start), (start // n) * period
+            for a in range(0, k, 65536):
+                b = min(a + 65536, k)
+                writer.add_imu(piece.time[a:b] + shift, piece.acc[a:b], piece.gyr[a:b], piece.mag[a:b])
     return path
 
 
@@ -84,34 +115,112 @@ def peak(command) -> tuple:
     return int(out.stdout) / 1024, wall, cpu
 
 
-def memory(root, sizes):
-    print(f"\npeak RSS of one command (fresh process), simulated 200 Hz MCAP, load {os.getloadavg()[0]:.1f}")
-    print(f"{'samples':>10s} {'MCAP MiB':>9s}  {'command':8s} {'RSS MiB':>8s} {'B/sample':>9s} {'wall s':>7s} "
+def memory(root, sizes, csv_max):
+    print(f"\npeak RSS of one command (fresh process), 200 Hz figure-8, {os.cpu_count()} CPUs, "
+          f"load {os.getloadavg()[0]:.1f}")
+    print(f"{'samples':>10s} {'input':>5s} {'MiB':>7s}  {'command':8s} {'RSS MiB':>8s} {'B/sample':>9s} {'wall s':>7s} "
           f"{'CPU s':>6s}")
     for samples in sorted(sizes):
-        path = simulated(os.path.join(root, f"m{samples}.mcap"), samples)
-        size = os.path.getsize(path) / 2 ** 20
-        for name, args in (("info", ["info", path]), ("convert", ["convert", path, os.path.join(root, "c.csv")]),
-                           ("fuse", ["fuse", path, "-o", os.path.join(root, "f.csv")])):
-            rss, wall, cpu = peak(IMUTOOL + args)
-            print(f"{samples:10d} {size:9.0f}  {name:8s} {rss:8.0f} {rss * 2 ** 20 / samples:9.0f} {wall:7.2f} "
-                  f"{cpu:6.2f}")
-        for name in ("c.csv", "f.csv", os.path.basename(path)):
-            os.remove(os.path.join(root, name))
+        for kind in ("mcap", "csv"):
+            if kind == "csv" and samples > csv_max:
+                continue
+            path = generated(os.path.join(root, f"m{samples}.{kind}"), samples)
+            size = os.path.getsize(path) / 2 ** 20
+            out = os.path.join(root, "out.csv")
+            for name, args in (("info", ["info", path]), ("convert", ["convert", path, out]),
+                               ("fuse", ["fuse", path, "-o", out])):
+                rss, wall, cpu = peak(IMUTOOL + args)
+                print(f"{samples:10d} {kind:>5s} {size:7.0f}  {name:8s} {rss:8.0f} {rss * 2 ** 20 / samples:9.1f} "
+                      f"{wall:7.2f} {cpu:6.2f}", flush=True)
+                if os.path.exists(out):
+                    os.remove(out)
+            os.remove(path)
+
+
+def wall(command, **kwargs) -> float:
+    """Best wall time (s) of 3 runs of ``command`` (a list, or a shell string with shell=True)."""
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        subprocess.run(command, check=True, stdout=subprocess.DEVNULL, **kwargs)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+_PANDAS_SCRIPT = """
+import sys, numpy as np, pandas as pd
+from vqf import VQF
+frame = pd.read_csv(sys.argv[1])
+t = frame["time"].to_numpy()
+cols = lambda names: np.ascontiguousarray(frame[names].to_numpy(dtype=float))
+out = VQF(float(np.median(np.diff(t)))).updateBatch(cols(["gx", "gy", "gz"]), cols(["ax", "ay", "az"]),
+                                                   cols(["mx", "my", "mz"]))
+np.savetxt(sys.argv[2], np.column_stack([t, out["quat9D"]]), delimiter=",", fmt="%.9f",
+           header="time,qw,qx,qy,qz", comments="")
+"""
+
+
+def chunk_frames(path, dest) -> int:
+    """The compressed bytes of every chunk of the MCAP ``path`` (zstd frames, concatenated: one zstd
+    stream) written to ``dest``; returns their uncompressed size."""
+    import mmap
+
+    from imutool.formats.mcap.scan import scan_file
+
+    with open(path, "rb") as stream, open(dest, "wb") as out:
+        data = mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ)
+        scan = scan_file(data)
+        for k in range(len(scan.chunks)):
+            out.write(data[scan.chunk(k).data])
+        return int(scan.chunks["usize"].sum())
+
+
+def end_to_end(root, samples):
+    path = generated(os.path.join(root, "e2e.mcap"), samples)
+    out = os.path.join(root, "e2e.csv")
+    frames = os.path.join(root, "chunks.zst")
+    chunk_frames(path, frames)
+    rows = []
+    for algorithm in ("mekf", None):
+        args = IMUTOOL + ["fuse", path, "-o", out] + (["-a", algorithm] if algorithm else [])
+        rows.append((f"imutool fuse -a {algorithm}" if algorithm else "imutool fuse (default)", wall(args)))
+    out_mib = os.path.getsize(out) / 2 ** 20
+    cat = wall(f"cat {path} > /dev/null", shell=True)
+    zstd = wall(["zstd", "-d", "-q", "-c", frames])
+    dd = wall(f"dd if=/dev/zero of={root}/dd.out bs=1M count={max(1, round(out_mib))} status=none", shell=True)
+    floor = cat + zstd + dd
+    print(f"\nend to end, {samples} samples 200 Hz MCAP ({os.path.getsize(path) / 2 ** 20:.0f} MiB) → CSV "
+          f"({out_mib:.0f} MiB), best of 3, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    print(f"floor: cat {cat:.3f} s + zstd -d of the chunks {zstd:.3f} s + dd of the output {dd:.3f} s = {floor:.3f} s")
+    for name, seconds in rows:
+        print(f"{name:28s} {seconds:6.2f} s  {samples / seconds / 1e6:5.2f} M samples/s  {seconds / floor:4.2f}× floor")
+    csv_in = generated(os.path.join(root, "e2e-in.csv"), samples)
+    ours = wall(IMUTOOL + ["fuse", csv_in, "-o", out])
+    script = os.path.join(root, "pandas_vqf.py")
+    with open(script, "w") as stream:
+        stream.write(_PANDAS_SCRIPT)
+    theirs = wall([sys.executable, script, csv_in, os.path.join(root, "pandas.csv")])
+    print(f"CSV input ({os.path.getsize(csv_in) / 2 ** 20:.0f} MiB): imutool fuse (default) {ours:.2f} s, "
+          f"pandas.read_csv + vqf + savetxt {theirs:.2f} s: {theirs / ours:.1f}× faster")
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--files", type=int, default=8)
     parser.add_argument("--samples", type=int, default=100_000)
-    parser.add_argument("--rss", default="1e6,3e6", help="Recording sizes (samples) for the memory table.")
+    parser.add_argument("--rss", default="1e6,1e7", help="Recording sizes (samples) for the memory table.")
+    parser.add_argument("--csv-max", type=float, default=1e7, help="Largest CSV input in the memory table.")
+    parser.add_argument("--e2e", type=float, default=1e6, help="Samples of the end-to-end run (0: skip).")
+    parser.add_argument("--keep", help="Work in this directory (large files need room), not a temporary one.")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as root:
+    with tempfile.TemporaryDirectory(dir=args.keep) as root:
         if args.files:
             many_files(root, args.files, args.samples)
+        if args.e2e:
+            end_to_end(root, int(args.e2e))
         sizes = [int(float(s)) for s in args.rss.split(",") if s.strip()]
         if sizes:
-            memory(root, sizes)
+            memory(root, sizes, args.csv_max)
 
 
 if __name__ == "__main__":
