@@ -29,9 +29,15 @@ class StepCounts:
         self.values, self.counts = np.empty(0), np.empty(0, np.int64)
 
     def add(self, steps: np.ndarray) -> None:
-        if not len(steps):
-            return
-        values, counts = np.unique(steps, return_counts=True)
+        if len(steps):
+            self._merge(*np.unique(steps, return_counts=True))
+
+    def merge(self, other: "StepCounts") -> None:
+        """Add the values counted by ``other``."""
+        if len(other.values):
+            self._merge(other.values, other.counts)
+
+    def _merge(self, values: np.ndarray, counts: np.ndarray) -> None:
         if len(self.values):
             merged, inverse = np.unique(np.concatenate([self.values, values]), return_inverse=True)
             counts = np.bincount(inverse, np.concatenate([self.counts, counts]).astype(np.float64),

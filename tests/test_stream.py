@@ -126,13 +126,10 @@ def test_convert_keeps_the_temperature_column(recording, tmp_path):
 
 
 def test_what_cannot_be_streamed_falls_back_to_the_same_output(recording, tmp_path):
-    """Magnetometer rows at their own times, a gap that restarts the filter, the offline smoother."""
+    """Magnetometer rows at their own times, the offline smoother."""
     own = simulate("figure8", duration=20.0, rate=200.0, seed=4).recording
     mag_apart = imutool.Recording(own.time, own.acc, own.gyr, own.mag[::4], own.time[::4] + 0.001, None, {})
-    keep = (own.time < 8) | (own.time > 9.5)
-    gap = imutool.Recording(own.time[keep], own.acc[keep], own.gyr[keep], own.mag[keep], own.time[keep], None, {})
-    cases = [(mag_apart, "mcap", {}), (mag_apart, "csv", {}), (gap, "mcap", {}), (gap, "csv", {}),
-             (own, "mcap", {"smooth": "true"})]
+    cases = [(mag_apart, "mcap", {}), (mag_apart, "csv", {}), (own, "mcap", {"smooth": "true"})]
     for rec, kind, params in cases:
         path = tmp_path / f"in.{kind}"
         imutool.save(rec, path)
@@ -145,6 +142,46 @@ def test_what_cannot_be_streamed_falls_back_to_the_same_output(recording, tmp_pa
                     tmp_path / "s.csv", check=True)
         whole_fusion(path, tmp_path / "w.csv", algorithm="mekf", **params)
         assert same_file(tmp_path / "s.csv", tmp_path / "w.csv"), (kind, params)
+
+
+def gapped(rate: float, cuts, seed: int = 8):
+    """A simulated recording at ``rate`` Hz with the samples of each (start, stop) row range of ``cuts``
+    removed (gaps), and NaN accelerometer rows after the second gap (a segment starts late)."""
+    own = simulate("walk", duration=4000 / rate, rate=rate, seed=seed).recording
+    keep = np.ones(len(own), bool)
+    for a, b in cuts:
+        keep[a:b] = False
+    acc = own.acc[keep].copy()
+    rows = np.flatnonzero(keep)
+    late = np.flatnonzero(rows >= cuts[1][1])[:3]
+    acc[late] = np.nan
+    return imutool.Recording(own.time[keep], acc, own.gyr[keep], own.mag[keep], own.time[keep], None, {})
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv"])
+def test_gaps_restart_each_segment_as_the_whole_fusion_does(kind, tmp_path, monkeypatch):
+    """Gaps that restart the filter (one leaving a single-sample segment, two in a row), at 200 Hz and at
+    10 Hz (where the default restart gap is 10 steps, so a 0.7 s gap does not restart), the default and
+    a given restart gap, blocks cut at odd places: the same bytes and the same restart notes."""
+    monkeypatch.setattr(fast, "GROUP_BYTES", 40_000)
+    monkeypatch.setattr(csvfmt, "CHUNK", 20011)
+    cases = [(gapped(200.0, [(500, 700), (1500, 1800), (1801, 1990), (2500, 2620)]), None),
+             (gapped(200.0, [(500, 700), (1500, 1800)]), 0.3),
+             (gapped(10.0, [(500, 507), (1500, 1530)]), None)]
+    for rec, restart_gap in cases:
+        path = tmp_path / f"gaps.{kind}"
+        imutool.save(rec, path)
+        for algorithm in ALGORITHMS:
+            options = {"algorithm": algorithm, "frame": "ned", "mag": None, "restart_gap": restart_gap,
+                       "params": {}}
+            notes = batch._fuse_streamed(str(path), str(tmp_path / "s.csv"), options, None, None,
+                                         lambda *a: None, False)
+            assert notes is not None, "fell back"
+            ori = fuse(imutool.load(path), algorithm=algorithm, restart_gap=restart_gap)
+            formats.save_orientation(ori, tmp_path / "w.csv")
+            assert same_file(tmp_path / "s.csv", tmp_path / "w.csv"), (algorithm, restart_gap)
+            assert notes == batch._fusion_notes(ori.meta, None)
+            assert ori.meta["restarts"] and any("re-initialised" in note for note in notes)
 
 
 def whole_warnings(path):

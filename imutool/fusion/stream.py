@@ -7,10 +7,15 @@ sets VQF's sampling time and the default restart gap; the first usable accelerom
 magnetometer sample after it (the initial orientation); the sensor checks of ``fusion.start``. The second
 pass fuses each block from the filter state the block before left.
 
+A gap that re-initialises the filter (``restart_gap``) cuts the recording into segments, each fused from a
+fresh filter as ``fusion.Run`` does: the survey keeps the steps of the pieces between the gaps that might
+(longer than RESTART_GAP, or the restart_gap given), so that each segment's median step is known once the
+whole recording's decides which gaps restart.
+
 Streamed: ``madgwick``, ``mahony``, ``mekf``, online ``vqf``. Not streamed (:class:`Fallback`: the caller
 fuses the recording whole): the offline algorithms that use the whole recording at once (``mekf
-smooth=true``, ``vqf offline=true``), the other algorithms, recordings with a gap that re-initialises the
-filter, and time steps too irregular to count (more than exact.MAX_DISTINCT distinct values).
+smooth=true``, ``vqf offline=true``), the other algorithms, and time steps too irregular to count (more
+than exact.MAX_DISTINCT distinct values).
 """
 
 from __future__ import annotations
@@ -33,83 +38,115 @@ class StepCounts(_StepCounts):
             raise Fallback(str(exc)) from None
 
 
+class Piece:
+    """Rows of the recording between two steps longer than the restart limit: its first row and that
+    row's time and step (the gap; None for the first piece), its other steps (counted), and, surveyed,
+    its first usable accelerometer sample (row, value), the first usable magnetometer sample at or after
+    it, and its first usable magnetometer sample at all."""
+
+    def __init__(self, row: int, time: float, gap):
+        self.row, self.time, self.gap, self.steps, self.first_step = row, time, gap, StepCounts(), None
+        self.acc = self.mag_after = self.mag_first = None
+
+
+class Segment:
+    """Rows ``row`` … ``end`` − 1 fused from one fresh filter: ``start`` (the first usable accelerometer
+    sample, −1: none yet), ``acc0`` and ``mag0`` for its initial orientation, ``dt`` its median step (s);
+    ``state``: the filter's, kept by the kernel."""
+
+    def __init__(self, row: int, end: int, dt: float, pieces: list):
+        self.row, self.end, self.dt, self.state = row, end, dt, None
+        self.start, self.acc0, self.mag0 = -1, None, None
+        for k, piece in enumerate(pieces):
+            if self.start < 0 and piece.acc is not None:
+                (self.start, self.acc0), self.mag0 = piece.acc, piece.mag_after
+                self.mag0 = next((p.mag_first for p in pieces[k + 1:] if p.mag_first is not None), None) \
+                    if self.mag0 is None else self.mag0
+
+
 class Survey:
     """What the whole fusion needs to know of the recording before its first sample, from one pass over the
-    (calibrated) blocks: sample count, time steps, the first usable accelerometer sample (row and value)
-    and the first magnetometer sample after it, and the sums of the sensor checks.
+    (calibrated) blocks: sample count, time steps (of the whole and of each :class:`Piece`), each piece's
+    first usable samples, the sensor checks' sums; then (:meth:`check`) the :class:`Segment` s.
 
     ``times``: the pass sees only the timestamps (an MCAP's message indexes, no decompression); the rest is
-    then found as the fusion reaches it (:meth:`follow`): the first usable accelerometer sample's block
-    must then hold the magnetometer sample of the initial orientation, and the sensor checks end the
-    fusion (its output discarded) instead of preventing it."""
+    then found as the fusion reaches it (:meth:`split`): the block holding a segment's first usable
+    accelerometer sample must then hold the magnetometer sample of its initial orientation, and the sensor
+    checks end the fusion (its output discarded) instead of preventing it."""
 
     def __init__(self, blocks, restart_gap, has_mag: bool, times: bool = False):
         self.n, self.steps, self.has_mag, self.deferred = 0, StepCounts(), has_mag, times
-        self.start, self.acc0, self.mag0 = -1, None, None
+        self.restart_gap, self.pieces, self.segments = restart_gap, [], []
         self.norm_sum, self.norm_count, self.gyro = 0.0, 0, False
-        self.bad_step, last, first_step = None, None, None
+        self.bad_step, last = None, None
         limit = RESTART_GAP if restart_gap is None else restart_gap
         for block in blocks:
             time = block if times else block.time
-            steps = np.diff(time, prepend=time[0] if last is None else last)
+            if not len(time):
+                continue
+            steps = np.empty(len(time))        # steps[i]: into row i; the first row of all has none
+            np.subtract(time[1:], time[:-1], out=steps[1:])
+            steps[0] = time[0] - last if last is not None else np.nan
+            self._bad(steps, time, last)
             if last is None:
-                steps = steps[1:]
-            if self.bad_step is None and len(steps) and not steps.min() > 0:
-                j = int(np.flatnonzero(~(steps > 0))[0])
-                if last is None:      # steps[j] = time[j + 1] - time[j]
-                    self.bad_step = (self.n + j + 1, float(steps[j]), time[j], time[j + 1])
-                else:                 # steps[j] = time[j] - (time[j - 1], or the last block's last)
-                    self.bad_step = (self.n + j, float(steps[j]), last if j == 0 else time[j - 1], time[j])
-            if first_step is None and len(steps):
-                first_step = steps[0]
-            if (steps > limit).any():
-                raise Fallback("a gap re-initialises the filter")
-            self.steps.add(steps)
+                self.pieces.append(Piece(0, float(time[0]), None))
+            cuts = sorted({0, len(time), *np.flatnonzero(steps > limit).tolist()})
+            for lo, hi in zip(cuts[:-1], cuts[1:]):
+                if lo > 0 or (last is not None and steps[0] > limit):
+                    self.pieces.append(Piece(self.n + lo, float(time[lo]), float(steps[lo])))
+                piece = self.pieces[-1]
+                inner = steps[lo + 1:hi] if self.n + lo == piece.row else steps[lo:hi]
+                if piece.first_step is None and len(inner):
+                    piece.first_step = float(inner[0])
+                piece.steps.add(inner)
+                if not times:
+                    self._see(piece, block, lo, hi)
+            self.steps.add(steps[1:] if last is None else steps)
             if not times:
-                self._see(block, self.n)
+                self._tally(block)
             last = time[-1]
             self.n += len(time)
-        if first_step is not None:
-            self.steps.add(np.array([first_step]))     # timesteps: dt[0] = dt[1]
+        if self.n > 1:       # timesteps: dt[0] = dt[1], the step into the second row
+            first = self.pieces[0].first_step
+            self.steps.add(np.array([first if first is not None else self.pieces[1].gap]))
 
-    def _see(self, block, offset: int) -> None:
-        """Tally ``block`` (rows from ``offset``): the sensor checks' sums, the first usable samples."""
+    def _bad(self, steps, time, last) -> None:
+        """Note the first step that is not positive (the whole fusion's error, said in :meth:`check`)."""
+        head = steps[1:] if last is None else steps
+        if self.bad_step is None and len(head) and not head.min() > 0:
+            j = int(np.flatnonzero(~(head > 0))[0]) + (1 if last is None else 0)
+            before = time[j - 1] if j > 0 else last
+            self.bad_step = (self.n + j, float(steps[j]), before, time[j])
+
+    def _tally(self, block) -> None:
         norms = np.sqrt(np.einsum("ij,ij->i", block.acc, block.acc))
         finite = norms[np.isfinite(norms)]
         self.norm_sum, self.norm_count = self.norm_sum + float(finite.sum()), self.norm_count + len(finite)
         self.gyro = self.gyro or bool(np.isfinite(block.gyr).any())
-        mag = block.mag if block.has_mag else None
         if not self.deferred:
-            self.has_mag = self.has_mag or mag is not None
-        if self.start < 0:
-            row = arrays.first_valid(block.acc)
-            if row >= 0:
-                self.start, self.acc0 = offset + row, block.acc[row].copy()
-        if self.start >= 0 and self.mag0 is None and mag is not None:
-            row = arrays.first_valid(mag, max(self.start - offset, 0))
-            if row >= 0:
-                self.mag0 = mag[row].copy()
-        if self.deferred and self.start >= offset and self.mag0 is None and self.has_mag:
-            raise Fallback("the initial orientation's magnetometer sample is in a later block")
+            self.has_mag = self.has_mag or block.has_mag
 
-    def follow(self, blocks):
-        """``blocks``, each tallied before it is fused when the survey saw only timestamps; then the checks."""
-        if not self.deferred:
-            yield from blocks
-            return
-        offset = 0
-        for block in blocks:
-            self._see(block, offset)
-            offset += len(block)
-            yield block
-        self._check_values(None)
-
-    def dt(self) -> float:
-        """The median time step (s), as np.median of ``arrays.timesteps``."""
-        return self.steps.median() if self.n > 1 else 0.01
+    @staticmethod
+    def _see(piece, block, lo: int, hi: int) -> None:
+        """The first usable samples of ``piece`` among rows lo:hi of ``block``."""
+        mag = block.mag[lo:hi] if block.has_mag else None
+        if piece.acc is None:
+            row = arrays.first_valid(block.acc[lo:hi])
+            if row >= 0:
+                piece.acc = (block.row0 + lo + row, block.acc[lo + row].copy())
+                if mag is not None:
+                    after = arrays.first_valid(mag, row)
+                    piece.mag_after = mag[after].copy() if after >= 0 else None
+        elif piece.mag_after is None and mag is not None:
+            after = arrays.first_valid(mag)
+            piece.mag_after = mag[after].copy() if after >= 0 else None
+        if piece.mag_first is None and mag is not None:
+            first = arrays.first_valid(mag)
+            piece.mag_first = mag[first].copy() if first >= 0 else None
 
     def check(self, algo, mag) -> None:
-        """fusion.start's errors for the whole recording, in its order (those it can give before the fusion)."""
+        """fusion.start's errors for the whole recording, in its order (those it can give before the
+        fusion), then the segments."""
         from imutool.fusion import _mag_error
         if self.n == 0:
             raise ImutoolError("recording has no IMU samples")
@@ -121,13 +158,72 @@ class Survey:
             if self.bad_step is not None:
                 raise Fallback("an error after the sensor checks")
             self.algo = algo
+        else:
+            self._check_values(algo)
+            _mag_error(self.has_mag, algo, mag)
+            if self.bad_step is not None:
+                i, step, t0, t1 = self.bad_step
+                what = "does not advance (duplicate timestamp)" if step == 0 else "goes backwards"
+                raise ImutoolError(f"time {what} at sample {i} ({t0:.9g} s -> {t1:.9g} s)")
+        self._segments()
+
+    def _segments(self) -> None:
+        """The segments: the pieces joined where their gap does not restart the filter (fusion.Run's rule)."""
+        whole = self.steps.median() if self.n > 1 else 0.01
+        self.restart = max(RESTART_GAP, 10 * whole) if self.restart_gap is None else self.restart_gap
+        groups = []
+        for piece in self.pieces:
+            if piece.gap is None or piece.gap > self.restart:
+                groups.append([piece])
+            else:
+                groups[-1].append(piece)
+        for k, pieces in enumerate(groups):
+            end = groups[k + 1][0].row if k + 1 < len(groups) else self.n
+            self.segments.append(Segment(pieces[0].row, end, _median_step(pieces), pieces))
+
+    def restarts(self) -> list:
+        """The times (s) at which the filter is re-initialised (fusion.Run's ``meta["restarts"]``)."""
+        return [self._time_at(segment.row) for segment in self.segments[1:]]
+
+    def _time_at(self, row: int) -> float:
+        return next(p.time for p in self.pieces if p.row == row)
+
+    def split(self, blocks):
+        """(block, [(segment, lo, hi)]) of each block: its rows lo:hi that belong to each segment; with a
+        timestamps-only survey the block is first tallied and each segment's start found in it."""
+        offset, k = 0, 0
+        for block in blocks:
+            n = len(block)
+            block.row0 = offset
+            if self.deferred:
+                self._tally(block)
+            slices = []
+            lo = 0
+            while lo < n:
+                while self.segments[k].end <= offset + lo:
+                    k += 1
+                segment = self.segments[k]
+                hi = min(n, segment.end - offset)
+                if self.deferred and segment.start < 0:
+                    self._find_start(segment, block, lo, hi)
+                slices.append((segment, lo, hi))
+                lo = hi
+            offset += n
+            yield block, slices
+        if self.deferred:
+            self._check_values(None)
+
+    def _find_start(self, segment, block, lo: int, hi: int) -> None:
+        row = arrays.first_valid(block.acc[lo:hi])
+        if row < 0:
             return
-        self._check_values(algo)
-        _mag_error(self.has_mag, algo, mag)
-        if self.bad_step is not None:
-            i, step, t0, t1 = self.bad_step
-            what = "does not advance (duplicate timestamp)" if step == 0 else "goes backwards"
-            raise ImutoolError(f"time {what} at sample {i} ({t0:.9g} s -> {t1:.9g} s)")
+        segment.start, segment.acc0 = block.row0 + lo + row, block.acc[lo + row].copy()
+        if self.has_mag:
+            mag = block.mag[lo:hi] if block.has_mag else np.empty((0, 3))
+            after = arrays.first_valid(mag, row)
+            if after < 0:
+                raise Fallback("the initial orientation's magnetometer sample is in a later block")
+            segment.mag0 = mag[after].copy()
 
     def _check_values(self, algo) -> None:
         algo = algo or self.algo
@@ -139,11 +235,28 @@ class Survey:
             raise ImutoolError("no gyroscope samples (accelerometer/magnetometer only): use -a ecompass")
 
 
+def _median_step(pieces) -> float:
+    """np.median of ``arrays.timesteps`` of the rows of ``pieces`` (one segment): every step but the one into
+    its first row, and the second row's step again (dt[0] = dt[1]); 0.01 s for a single sample."""
+    counts, second = StepCounts(), None
+    for k, piece in enumerate(pieces):
+        counts.merge(piece.steps)
+        if k:
+            counts.add(np.array([piece.gap]))
+        if second is None:
+            second = piece.first_step if piece.first_step is not None else (
+                pieces[k + 1].gap if k + 1 < len(pieces) else None)
+    if second is None:
+        return 0.01
+    counts.add(np.array([second]))
+    return counts.median()
+
+
 def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: bool | None = None,
           restart_gap: float | None = None, survey_values: bool = False, **params):
     """(meta, blocks): the orientation of ``stream`` (a formats.stream.Stream) as (time (k,), quat (k, 4))
     blocks in ``frame``, the same rows as ``fusion.fuse`` of the whole recording; ``meta`` (algorithm,
-    params, frame, mag, restarts, restart_gap, unknown) is complete when the blocks are all taken.
+    params, frame, mag, restarts, restart_gap, unknown, samples) is complete when the blocks are all taken.
     The survey pass runs here; :class:`Fallback` when the fusion cannot be streamed. An MCAP's survey reads
     its timestamps only, so a Fallback may come with the first block; ``survey_values`` (output that
     cannot be taken back: stdout) reads every block in the survey, so that none can come after it."""
@@ -155,11 +268,13 @@ def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: boo
         raise Fallback("an offline algorithm uses the whole recording at once")
 
     def blocks():
+        offset = 0
         for block in stream:
             if calibration is not None:
                 block = calibration.apply(block)
             if mag is False and block.mag is not None:
                 block = type(block)(block.time, block.acc, block.gyr, None, None, block.temperature, block.meta)
+            block.row0, offset = offset, offset + len(block)
             yield block
 
     times = None if survey_values else getattr(stream, "times", None)
@@ -168,10 +283,10 @@ def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: boo
     else:
         survey = Survey(blocks(), restart_gap, False)
     survey.check(algo, mag)
-    meta = {"algorithm": algo.name, "params": values, "frame": frame, "mag": survey.has_mag, "restarts": [],
-            "restart_gap": max(RESTART_GAP, 10 * survey.dt()) if restart_gap is None else restart_gap,
-            "source": dict(stream.meta), "unknown": 0, "samples": survey.n}
-    return meta, _oriented(kernel(survey, algo, values, survey.follow(blocks())), algo.frame, frame, meta)
+    meta = {"algorithm": algo.name, "params": values, "frame": frame, "mag": survey.has_mag,
+            "restarts": survey.restarts(), "restart_gap": survey.restart, "source": dict(stream.meta),
+            "unknown": 0, "samples": survey.n}
+    return meta, _oriented(kernel(values, survey.split(blocks())), algo.frame, frame, meta)
 
 
 def _oriented(blocks, native: str, frame: str, meta: dict):
@@ -182,93 +297,104 @@ def _oriented(blocks, native: str, frame: str, meta: dict):
         yield time, quat
 
 
-def _rows_from_start(survey, blocks):
-    """(block, its first row index, the rows from the survey's start on (slice)) of each block."""
-    offset = 0
-    for block in blocks:
-        n = len(block)
-        yield block, offset, slice(min(max(survey.start - offset, 0), n), n)
-        offset += n
-
-
 def _steps(block, last):
+    """dt of each row of ``block`` (the first from ``last``, the block before's last time, when there is one)."""
     dt = np.empty(len(block))
     np.subtract(block.time[1:], block.time[:-1], out=dt[1:])
     dt[0] = block.time[0] - last if last is not None else (dt[1] if len(dt) > 1 else 0.01)
     return dt
 
 
-def _q0(survey, native: str, mag_used: bool) -> np.ndarray:
-    mag = survey.mag0[None] if mag_used and survey.mag0 is not None else None
-    return np.ascontiguousarray(arrays.initial_quaternion(survey.acc0[None], mag, native, 0))
+def _q0(segment, native: str, mag_used: bool) -> np.ndarray:
+    mag = segment.mag0[None] if mag_used and segment.mag0 is not None else None
+    return np.ascontiguousarray(arrays.initial_quaternion(segment.acc0[None], mag, native, 0))
+
+
+def _from_start(segment, block, lo: int, hi: int):
+    """The first row of lo:hi of ``block`` that the segment's filter runs over (None: none of them)."""
+    if segment.start < 0 or segment.start >= block.row0 + hi:
+        return None
+    return max(segment.start - block.row0, lo)
 
 
 def _kernel_filter(name: str):
-    """A filter of _kernels (madgwick, mahony) over the blocks, as arrays.kernel_blocks runs it."""
-    def run(survey, algo, values, blocks):
+    """A filter of _kernels (madgwick, mahony) over the blocks, as arrays.kernel_blocks runs it per segment."""
+    def run(values, split):
         from imutool.fusion import _kernels
+        from imutool.fusion.registry import get
 
         kernel = getattr(_kernels, name)
         args = (float(values["beta"]), values["variant"] == "xio", float(values["zeta"])) if name == "madgwick" \
             else (float(values["kp"]), float(values["ki"]))
-        native = algo.frame
-        state, last = np.zeros(7), None
-        for block, offset, rows in _rows_from_start(survey, blocks):
+        native, last = get(name).frame, None
+        for block, slices in split:
             quat = np.full((len(block), 4), np.nan)
             dt = _steps(block, last)
             last = block.time[-1]
-            a = rows.start
-            if offset <= survey.start < offset + len(block):
-                state[3:] = _q0(survey, native, block.has_mag)
-                quat[a] = state[3:]
-                arrays.positive_w(quat[a:a + 1])
-                a += 1
-            if a < len(block) and survey.start >= 0:
-                b = len(block)
-                mag = block.mag if block.has_mag else None
-                bad = kernel(block.gyr[a:b], block.acc[a:b], None if mag is None else mag[a:b], dt[a:b],
-                             state[3:].copy(), quat[a:b], *args, state)
-                if bad:
-                    name_, index = bad
-                    if name_ == "dt":
-                        raise ImutoolError(f"dt must be positive and finite, got {float(dt[a + index])!r} at "
-                                           f"sample {offset + a + index}")
-                    raise ImutoolError(f"{name_}: infinite value at sample {offset + a + index}")
-                arrays.positive_w(quat[a:b])
+            mag = block.mag if block.has_mag else None
+            for segment, lo, hi in slices:
+                a = _from_start(segment, block, lo, hi)
+                if a is None:
+                    continue
+                if block.row0 + a == segment.start:
+                    segment.state = np.zeros(7)
+                    segment.state[3:] = _q0(segment, native, mag is not None)
+                    quat[a] = segment.state[3:]
+                    arrays.positive_w(quat[a:a + 1])
+                    a += 1
+                if a < hi:
+                    state = segment.state
+                    bad = kernel(block.gyr[a:hi], block.acc[a:hi], None if mag is None else mag[a:hi], dt[a:hi],
+                                 state[3:].copy(), quat[a:hi], *args, state)
+                    if bad:
+                        raise _bad_value(bad, dt, a, block.row0)
+                    arrays.positive_w(quat[a:hi])
             yield block.time, quat
     return run
 
 
-def _mekf(survey, algo, values, blocks):
-    """The mekf kernel over the blocks, as mekf._blocks runs it (forward only)."""
+def _bad_value(bad, dt, a: int, row0: int) -> ImutoolError:
+    name, index = bad
+    if name == "dt":
+        return ImutoolError(f"dt must be positive and finite, got {float(dt[a + index])!r} at sample "
+                            f"{row0 + a + index}")
+    return ImutoolError(f"{name}: infinite value at sample {row0 + a + index}")
+
+
+def _mekf(values, split):
+    """The mekf kernel over the blocks, as mekf._blocks runs it per segment (forward only)."""
     from imutool.fusion import _mekf, mekf
 
-    state, last, q0 = np.zeros(_mekf.STATE_SIZE), None, None
-    for block, offset, rows in _rows_from_start(survey, blocks):
+    last = None
+    for block, slices in split:
         quat = np.full((len(block), 4), np.nan)
         dt = _steps(block, last)
         last = block.time[-1]
-        if survey.start >= 0 and rows.start < len(block):
-            if q0 is None:    # the start is known (the survey, or follow() for this block)
-                q0 = _q0(survey, "ned", True)
-                keywords = mekf.settings({**mekf._DEFAULTS, **values}, survey.mag0 is not None)
-            a = rows.start
-            if block.has_mag:
-                mag, mag_new = block.mag, None
-            else:
-                mag, mag_new = block.gyr, np.zeros(len(block), np.uint8)
-            steps = dt[a:]
-            if offset + a == survey.start:
+        if block.has_mag:
+            mag, mag_new = block.mag, None
+        else:
+            mag, mag_new = block.gyr, np.zeros(len(block), np.uint8)
+        for segment, lo, hi in slices:
+            a = _from_start(segment, block, lo, hi)
+            if a is None:
+                continue
+            steps = dt[a:hi]
+            if segment.state is None:      # its first rows: the filter starts from q0, no step into them
+                segment.q0 = _q0(segment, "ned", True)
+                segment.keywords = mekf.settings({**mekf._DEFAULTS, **values}, segment.mag0 is not None)
+                segment.state = np.zeros(_mekf.STATE_SIZE)
                 steps = steps.copy()
                 steps[0] = 0.0
-            _mekf.run(block.gyr[a:], block.acc[a:], mag[a:], None if mag_new is None else mag_new[a:], steps, q0,
-                      quat[a:], None, None, None, None, state, direction=1.0, **keywords)
-            arrays.positive_w(quat[a:])
+            _mekf.run(block.gyr[a:hi], block.acc[a:hi], mag[a:hi], None if mag_new is None else mag_new[a:hi],
+                      steps, segment.q0, quat[a:hi], None, None, None, None, segment.state, direction=1.0,
+                      **segment.keywords)
+            arrays.positive_w(quat[a:hi])
         yield block.time, quat
 
 
-def _vqf(survey, algo, values, blocks):
-    """The vqf package's online filter over the blocks, as vqf.blocks runs it (the median step as dt)."""
+def _vqf(values, split):
+    """The vqf package's online filter over the blocks, as vqf.blocks runs it per segment (its median step
+    as dt)."""
     import vqf as _vqf_package
 
     from imutool.fusion import vqf
@@ -276,12 +402,15 @@ def _vqf(survey, algo, values, blocks):
     options = {"tauAcc": values["tau_acc"], "tauMag": values["tau_mag"],
                "motionBiasEstEnabled": values["motion_bias"], "restBiasEstEnabled": values["rest_bias"],
                "magDistRejectionEnabled": values["mag_rejection"]}
-    filter_ = _vqf_package.VQF(survey.dt(), **options)
-    for block in blocks:
+    for block, slices in split:
         gyr, acc = vqf._zeros_for_nan(block.gyr), vqf._zeros_for_nan(block.acc)
         mag = vqf._zeros_for_nan(block.mag) if block.has_mag else None
-        result = filter_.updateBatch(gyr, acc, mag)
-        quat = np.array(result["quat9D" if mag is not None else "quat6D"], dtype=np.float64, order="C")
+        quat = np.empty((len(block), 4))
+        for segment, lo, hi in slices:
+            if segment.state is None:
+                segment.state = _vqf_package.VQF(segment.dt, **options)
+            result = segment.state.updateBatch(gyr[lo:hi], acc[lo:hi], None if mag is None else mag[lo:hi])
+            quat[lo:hi] = result["quat9D" if mag is not None else "quat6D"]
         arrays.positive_w(quat)
         yield block.time, quat
 
