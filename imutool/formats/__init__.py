@@ -157,16 +157,13 @@ def convert(source, dest, options: ReadOptions | None = None, format: str | None
     kind = format or (format_of(dest) if str(dest) != "-" else "csv")
     if kind == "csv" and str(dest) != "-":      # a file: what was written before a Fallback is taken back
         from imutool.formats import csv
-        from imutool.formats.stream import Fallback, open_stream, streamed
+        from imutool.formats.stream import open_stream, streamed
 
         def work():
             stream = open_stream(source, options)
             csv.write_blocks(stream, dest, stream.has_mag, stream.temperature)
-        try:
-            if streamed(work):
-                return
-        except Fallback:
-            pass
+        if streamed(work):
+            return
     save(load(source, options), dest, format=kind)
 
 

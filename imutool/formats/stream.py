@@ -36,20 +36,25 @@ class Fallback(Exception):
 
 def streamed(work):
     """``work()`` with the warnings it raises held back: raised once each (the survey and the fusion read
-    the file twice) when it returns; dropped on :class:`Fallback` (the whole read raises its own). Returns
-    whether ``work`` ran to its end."""
+    the file twice) when it returns or fails; dropped on :class:`Fallback` (the whole read raises its
+    own). Returns whether ``work`` ran to its end."""
+    error = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             work()
         except Fallback:
             return False
+        except BaseException as exc:      # raised after its warnings, as the whole read gives them
+            error = exc
     seen = set()
     for warning in caught:
         key = (warning.category, str(warning.message))
         if key not in seen:
             seen.add(key)
             warnings.warn(warning.message, stacklevel=3)
+    if error is not None:
+        raise error
     return True
 
 

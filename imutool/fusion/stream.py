@@ -26,14 +26,15 @@ from imutool.errors import ImutoolError
 from imutool.exact import StepCounts as _StepCounts
 from imutool.exact import TooIrregular
 from imutool.formats.stream import Fallback
-from imutool.fusion import RESTART_GAP, MIN_GRAVITY, _to_frame, arrays, setup
+from imutool.fusion import MIN_GRAVITY, RESTART_GAP, _to_frame, arrays, setup
+
 
 class StepCounts(_StepCounts):
     """exact.StepCounts; too many distinct steps to count is a :class:`Fallback`."""
 
-    def add(self, steps: np.ndarray) -> None:
+    def _merge(self, values: np.ndarray, counts: np.ndarray) -> None:
         try:
-            super().add(steps)
+            super()._merge(values, counts)
         except TooIrregular as exc:
             raise Fallback(str(exc)) from None
 
@@ -58,10 +59,11 @@ class Segment:
         self.row, self.end, self.dt, self.state = row, end, dt, None
         self.start, self.acc0, self.mag0 = -1, None, None
         for k, piece in enumerate(pieces):
-            if self.start < 0 and piece.acc is not None:
-                (self.start, self.acc0), self.mag0 = piece.acc, piece.mag_after
-                self.mag0 = next((p.mag_first for p in pieces[k + 1:] if p.mag_first is not None), None) \
-                    if self.mag0 is None else self.mag0
+            if piece.acc is not None:
+                self.start, self.acc0 = piece.acc
+                later = (p.mag_first for p in pieces[k + 1:] if p.mag_first is not None)
+                self.mag0 = piece.mag_after if piece.mag_after is not None else next(later, None)
+                break
 
 
 class Survey:
