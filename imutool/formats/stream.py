@@ -124,6 +124,7 @@ class McapStream(Stream):
                 raise Fallback("cut, damaged or with messages outside chunks")
             data.madvise(mmap.MADV_DONTNEED)
             summary = integrity.read_summary(data, scan.data_end) or integrity.walked_summary(data, scan)
+            data.madvise(mmap.MADV_DONTNEED)    # the summary's pages
             walk_unindexed(data, scan)
             imu = reader._pick(scan, reader._IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=True)
             mag = reader._pick(scan, reader._MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic",

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import struct
 import threading
+from array import array
+
+import numpy as np
 import zlib
 from dataclasses import dataclass
 
@@ -24,7 +27,7 @@ class Summary:
     (the byte position of each Chunk record it lists; None without one); ``problem`` when the summary
     could not be trusted (then nothing else is set); ``moved`` when it is not where the Footer says."""
     channel_counts: dict | None = None
-    chunk_positions: list | None = None
+    chunk_positions: array | None = None      # uint64 ("Q"): 8 bytes a chunk (a 100 M-sample file has 10^6)
     problem: str | None = None
     moved: str | None = None
 
@@ -93,7 +96,8 @@ def _summary_record(data, opcode: int, body: int, length: int, summary: Summary)
             counts[channel] = count
         summary.channel_counts = counts
     elif opcode == OP_CHUNK_INDEX:
-        summary.chunk_positions = summary.chunk_positions or []
+        if summary.chunk_positions is None:
+            summary.chunk_positions = array("Q")
         summary.chunk_positions.append(_U64(data, body + 16)[0])
 
 
@@ -141,7 +145,8 @@ def summary_notes(summary: Summary, channels: list, counts: dict, skipped: dict,
                          f"({more})")
     if scan is not None and summary.chunk_positions is not None:
         listed, held = len(summary.chunk_positions), len(scan.chunks)
-        stray = len(set(summary.chunk_positions) - set(scan.chunks["position"].tolist()))
+        stray = np.setdiff1d(np.frombuffer(summary.chunk_positions, np.uint64),
+                             scan.chunks["position"].astype(np.uint64)).size
         if listed > held:
             notes.append(f"the chunk index lists {listed} chunks, the data section holds {held} "
                          f"({listed - held} missing)")
