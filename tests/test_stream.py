@@ -342,3 +342,27 @@ def test_info_cli_reads_a_stream(files):
         assert shown["ranges"]["ax"]["mean"] == pytest.approx(np.mean(rec.acc[:, 0]), rel=1e-14)
         steps = np.diff(rec.time)
         assert shown["jitter"] == pytest.approx(steps.std(), rel=1e-6, abs=1e-18)
+
+
+def test_exact_sum_and_std_are_the_correctly_rounded_ones():
+    """Oracle: Python's exact rational arithmetic (fractions) on the same doubles, whatever the blocks."""
+    import math
+    from fractions import Fraction
+
+    from imutool.exact import ExactSum
+
+    rng = np.random.default_rng(9)
+    values = np.concatenate([rng.normal(0, 1, 3000) * 10.0 ** rng.integers(-300, 300, 3000),
+                             [5e-324, -2.5e-310, 1.0, -1.0, 1e308]])
+    total = ExactSum()
+    for piece in np.array_split(values, 11):
+        total.add(piece)
+    assert total.mean() == float(sum(map(Fraction, values.tolist())) / len(values))
+    steps = rng.choice([0.004, 0.005, 0.0051], 5000) + rng.normal(0, 1e-7, 5000)
+    counts = StepCounts()
+    for piece in np.array_split(steps, 5):
+        counts.add(piece)
+    exact = [Fraction(v) for v in steps.tolist()]
+    mean = sum(exact) / len(exact)
+    assert counts.std(np.ones(len(counts.values), bool)) == math.sqrt(float(sum((v - mean) ** 2 for v in exact)
+                                                                           / len(exact)))
