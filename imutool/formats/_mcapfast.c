@@ -120,22 +120,30 @@ static uint32_t le32(const unsigned char *p) {
 }
 static uint16_t le16(const unsigned char *p) { return (uint16_t)(p[0] | p[1] << 8); }
 
-typedef struct { int64_t *v; Py_ssize_t n, cap; } Table;   /* rows of int64, n values used */
+/* Rows of int64 (n values used) in a bytearray grown by a quarter at a time and handed out as it is: a
+ * 100 M-sample MCAP has 10^6 chunks, whose tables are then held once, not two or three times. */
+typedef struct { PyObject *obj; int64_t *v; Py_ssize_t n; } Table;
 
 static int table_row(Table *t, int columns) {
-    if (t->n + columns > t->cap) {
-        Py_ssize_t cap = t->cap ? 2 * t->cap : 64 * columns;
-        int64_t *v = PyMem_Realloc(t->v, (size_t)cap * sizeof(int64_t));
-        if (!v) { PyErr_NoMemory(); return -1; }
-        t->v = v, t->cap = cap;
-    }
+    const Py_ssize_t need = (t->n + columns) * (Py_ssize_t)sizeof(int64_t);
+    if (!t->obj && !(t->obj = PyByteArray_FromStringAndSize(NULL, 0)))
+        return -1;
+    if (need > PyByteArray_GET_SIZE(t->obj) &&
+        PyByteArray_Resize(t->obj, need + need / 4 + 64 * columns * (Py_ssize_t)sizeof(int64_t)) < 0)
+        return -1;
+    t->v = (int64_t *)PyByteArray_AS_STRING(t->obj);
     memset(t->v + t->n, 0, (size_t)columns * sizeof(int64_t));
     t->n += columns;
     return 0;
 }
 
-static PyObject *table_bytes(Table *t) {
-    return PyByteArray_FromStringAndSize((const char *)t->v, t->n * (Py_ssize_t)sizeof(int64_t));
+static PyObject *table_bytes(Table *t) {   /* a new reference to the table, cut to its rows */
+    if (!t->obj && !(t->obj = PyByteArray_FromStringAndSize(NULL, 0)))
+        return NULL;
+    if (PyByteArray_Resize(t->obj, t->n * (Py_ssize_t)sizeof(int64_t)) < 0)
+        return NULL;
+    Py_INCREF(t->obj);
+    return t->obj;
 }
 
 /* The index of ``name`` in ``names`` (a list of str), appended when new; ``raw`` keeps the bytes. */
@@ -252,7 +260,7 @@ static PyObject *scan(PyObject *self, PyObject *args) {
             break;
         }
         pos = end;
-        if (drop && pos - dropped >= (32u << 20)) {
+        if (drop && pos - dropped >= (8u << 20)) {
             const uint64_t stop = pos - pos % (uint64_t)page;
             madvise((void *)(d + dropped), stop - dropped, MADV_DONTNEED);
             dropped = stop;
@@ -267,8 +275,8 @@ static PyObject *scan(PyObject *self, PyObject *args) {
     Py_XDECREF(chunk_table);
     Py_XDECREF(entry_table);
 done:
-    PyMem_Free(chunks.v);
-    PyMem_Free(entries.v);
+    Py_XDECREF(chunks.obj);
+    Py_XDECREF(entries.obj);
     Py_XDECREF(names);
     Py_XDECREF(raw);
     Py_XDECREF(records);
@@ -323,7 +331,7 @@ static PyObject *walk(PyObject *self, PyObject *arg) {
         result = Py_BuildValue("(OOO)", table, definitions, broken);
     Py_XDECREF(table);
 done:
-    PyMem_Free(messages.v);
+    Py_XDECREF(messages.obj);
     Py_XDECREF(definitions);
     Py_XDECREF(broken);
     PyBuffer_Release(&buffer);

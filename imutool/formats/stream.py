@@ -137,12 +137,9 @@ class McapStream(Stream):
         entries["slot"] = -1
         self.totals = []
         for slot, channel in enumerate(channels):
-            mine = np.flatnonzero(entries["channel"] == channel.id)
+            mine = entries["channel"] == channel.id
             entries["slot"][mine] = slot
-            ends = np.cumsum(entries["count"][mine])
-            entries["row"][mine] = ends - entries["count"][mine]
-            self.totals.append(int(ends[-1]) if len(ends) else 0)
-        self.rows = entries["row"].copy()        # each window's rows are made relative to its own first
+            self.totals.append(int(entries["count"][mine].sum()))
         if summary is not None and integrity.summary_notes(
                 summary, channels, {c.id: t for c, t in zip(channels, self.totals)}, {}, scan):
             raise Fallback("the summary disagrees with the indexes")
@@ -229,12 +226,12 @@ class McapStream(Stream):
         chunks = scan.chunks
         first, last = int(window[0][0]), int(window[-1][-1])
         span = slice(int(chunks["first"][first]), int(chunks["first"][last] + chunks["count"][last]))
-        for slot, samples in enumerate(buffers):
+        for slot, samples in enumerate(buffers):     # each message index's first row in the window
             mine = entries["slot"][span] == slot
-            rows = self.rows[span][mine]
-            base = int(rows.min()) if len(rows) else 0
-            total = int(entries["count"][span][mine].sum())
-            entries["row"][span][mine] = rows - base
+            counts = entries["count"][span][mine]
+            ends = np.cumsum(counts)
+            entries["row"][span][mine] = ends - counts
+            total = int(ends[-1]) if len(ends) else 0
             if len(samples.arrays["time"]) < total:
                 samples.allocate(total)
             samples.filled = total
