@@ -122,7 +122,6 @@ class McapStream(Stream):
             scan = scan_file(data, drop=True)
             if scan.data_end is None or scan.loose_messages or scan.damaged:
                 raise Fallback("cut, damaged or with messages outside chunks")
-            data.madvise(mmap.MADV_DONTNEED)
             summary = integrity.read_summary(data, scan.data_end) or integrity.walked_summary(data, scan)
             data.madvise(mmap.MADV_DONTNEED)    # the summary's pages
             walk_unindexed(data, scan)
@@ -155,9 +154,7 @@ class McapStream(Stream):
         self.samples = self.totals[0]
         self.crc_expected = self._crc_expected(int(scan.chunks["usize"][np.unique(numbers)].sum()))
         self._dropped, self.verify = 0, False
-        self._drop(len(data))        # the scan's pages
-        self._dropped = 0
-        self.meta = self._meta()
+        self.meta = reader.recording_meta(scan, imu, mag, "", self.name)
 
     def _crc_expected(self, chunk_bytes: int):
         """The DataEnd CRC to check, as integrity.DataSectionCrc decides (None: not checked)."""
@@ -165,20 +162,6 @@ class McapStream(Stream):
         if len(data) < at + 13 or int.from_bytes(data[at + 1:at + 9], "little") < 4 or chunk_bytes < at:
             return None
         return int.from_bytes(data[at + 9:at + 13], "little") or None
-
-    def _meta(self) -> dict:
-        from imutool.formats.mcap.wire import METADATA_NAME, meta_from_strings
-        meta = {}
-        for record in self.scan.metadata:
-            if record.name == METADATA_NAME:
-                meta.update(meta_from_strings(record.metadata))
-            else:
-                meta.setdefault("mcap_metadata", {})[record.name] = dict(record.metadata)
-        meta.update(source=self.name, format="mcap")
-        meta["mcap"] = {"imu_topic": self.imu.topic, "frame_id": ""}
-        if self.mag is not None:
-            meta["mcap"]["mag_topic"] = self.mag.topic
-        return meta
 
     def _drop(self, stop: int) -> None:
         """Hand the file's pages before ``stop`` back (those after the last drop)."""

@@ -328,6 +328,12 @@ def _recording(scan: Scan, imu, mag, imu_samples: Samples, mag_samples: Samples,
         mag_values = mag_samples.get("mag")
         if order is not None:
             mag_values = mag_values[order]
+    meta = recording_meta(scan, imu, mag, imu_samples.frame_id, name)
+    return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, meta=meta)
+
+
+def recording_meta(scan: Scan, imu, mag, frame_id: str, name: str) -> dict:
+    """``Recording.meta`` of an MCAP read: its metadata records, source, format and the topics read."""
     meta = {}
     for record in scan.metadata:
         if record.name == METADATA_NAME:
@@ -335,7 +341,7 @@ def _recording(scan: Scan, imu, mag, imu_samples: Samples, mag_samples: Samples,
         else:
             meta.setdefault("mcap_metadata", {})[record.name] = dict(record.metadata)
     meta.update(source=name, format="mcap")
-    meta["mcap"] = {"imu_topic": imu.topic, "frame_id": imu_samples.frame_id}
+    meta["mcap"] = {"imu_topic": imu.topic, "frame_id": frame_id}
     if mag is not None:
         meta["mcap"]["mag_topic"] = mag.topic
-    return Recording(time=time, acc=acc, gyr=gyr, mag=mag_values, mag_time=mag_time, meta=meta)
+    return meta
