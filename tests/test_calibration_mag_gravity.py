@@ -40,17 +40,22 @@ def test_partial_coverage_with_fused_attitude(seed):
     assert np.linalg.norm(fit.calibration.hard_iron - truth.hard_iron) < 2.0          # µT of 29 µT
     assert _worst_heading(fit.calibration, sim, 20) < 2.0
     assert abs(fit.quality["dip_deg"] - 60.0) < 0.5                                   # the simulated dip
-    assert abs(fit.quality["yaw_drift_deg_per_s"] - np.degrees(sim.errors.gyro_bias[2])) < 0.2
+    # the horizontal accelerometer offset the fused attitude inherited is fitted (the vertical one also
+    # carries the tilt gain of the scale factors, so only x and y are the offset itself)
+    assert np.abs(np.array(fit.quality["accelerometer_offset"][:2]) - sim.errors.acc_offset[:2]).max() < 0.06
+    # and the gyroscope bias (rad/s, against its mean over the recording: it walks)
+    assert np.abs(np.array(fit.quality["gyroscope_bias"]) - sim.gyro_bias.mean(axis=0)).max() < 2e-3
 
 
-def test_accepted_where_the_plain_fit_refuses_and_says_what_limits_it():
-    """The plain fit refuses the partial dance; --gravity fits it, but the 6D attitude's errors (gyro bias,
-    uncalibrated accelerometer) limit it to about a degree of heading: the verdict says fair, not good."""
-    sim = _partial(0)
+def test_accepted_where_the_plain_fit_refuses_and_the_imu_errors_are_fitted():
+    """The plain fit refuses the partial dance; --gravity fits it with the IMU errors the 6D attitude inherits
+    (accelerometer offset, gyroscope bias) as parameters: without them the heading is degrees off."""
+    sim = _partial(5)
     assert not mag.calibrate_mag(sim.recording.mag).verdict.accepted
     fit = magfit.calibrate_mag_gravity(sim.recording)
-    assert fit.verdict.level == "fair"
-    assert "6D attitude misses the field" in fit.verdict.summary()
+    assert fit.verdict.accepted, fit.verdict.summary()
+    fixed = magfit.calibrate_mag_gravity(sim.recording, imu_errors=False)
+    assert _worst_heading(fit.calibration, sim, 20) < 0.5 * _worst_heading(fixed.calibration, sim, 20)
 
 
 @pytest.mark.parametrize("seed", [0, 3])
@@ -67,12 +72,13 @@ def test_with_the_imu_calibrated_first_the_heading_is_within_half_a_degree(seed)
 
 
 def test_the_model_is_exact_with_the_true_attitude(monkeypatch):
-    """With the simulator's attitude (yaw offset and drift left unknown) only the noise remains."""
+    """With the simulator's attitude (yaw offset and drift left unknown, no IMU errors to fit) only the noise
+    remains."""
     sim = _partial(4)
     truth_quat = sim.truth.quat
-    monkeypatch.setattr(magfit, "attitude_at", lambda rec, times, algorithm=None, calibration=None:
+    monkeypatch.setattr(magfit, "attitude_at", lambda rec, times, algorithm=None:
                         (rotations.to_scipy(truth_quat), np.ones(len(times), bool)))
-    fit = magfit.calibrate_mag_gravity(sim.recording)
+    fit = magfit.calibrate_mag_gravity(sim.recording, imu_errors=False)
     assert np.abs(fit.calibration.hard_iron - sim.calibration.magnetometer.hard_iron).max() < 0.2
     assert _worst_heading(fit.calibration, sim, 20) < 0.4
 
@@ -134,9 +140,22 @@ def test_real_magnetometer_only_log_does_not_use_the_attitude():
 
 
 @requires_realdata
+def test_real_flight_log_without_imu_is_refused_with_the_reason(tmp_path):
+    """The flight log of issue 12 (ArduPlane, all headings, level flight, MAG only): the plain fit cannot carry
+    a soft iron from 11 % coverage and the attitude method needs the IMU the log lacks: refused, saying both,
+    no file written (the issue saw a "good" full soft iron with a field 2.6 µT off the log's own)."""
+    path, out = REALDATA / "dataflash" / "flightdata_center_0003.bin", tmp_path / "cal.yaml"
+    proc = run_imutool("calibrate", "mag", path, "-o", out)
+    assert proc.returncode == 1 and not out.exists() and "Traceback" not in proc.stderr
+    assert "coverage 11 %" in proc.stderr and "-Z half is empty" in proc.stderr
+    assert "no accelerometer and gyroscope samples" in proc.stderr and "LOG_BITMASK" in proc.stderr
+
+
+@requires_realdata
 def test_real_bag_with_the_magnetometer_in_another_frame_is_refused():
     """sparkfun_razor.bag stamps its Imu with frame '/imu' and its MagneticField with '/magnetometer' (README):
     the magnetometer axes are not the IMU's, so no attitude explains the field, and the fit says so."""
     proc = run_imutool("calibrate", "mag", REALDATA / "ros1" / "sparkfun_razor.bag", "--gravity")
     assert proc.returncode == 1 and not proc.stdout
     assert "the attitude misses the field" in proc.stderr
+    assert "beyond any MEMS sensor's" in proc.stderr       # the IMU errors it would take are not physical
