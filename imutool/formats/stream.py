@@ -72,11 +72,12 @@ def open_stream(path, options=None) -> "Stream":
         kind = _sniff(path)
     except (OSError, ImutoolError) as exc:
         raise Fallback(str(exc)) from None
-    if kind == "mcap":
-        return McapStream(path, options)
-    if kind == "csv":
-        return CsvStream(path, options)
-    raise Fallback(f"{kind} files are read whole")
+    if kind not in ("mcap", "csv"):
+        raise Fallback(f"{kind} files are read whole")
+    try:
+        return McapStream(path, options) if kind == "mcap" else CsvStream(path, options)
+    except ImutoolError as exc:      # the whole read says it (or reads what this is: a CSV of several IMUs)
+        raise Fallback(str(exc)) from None
 
 
 class Stream:
