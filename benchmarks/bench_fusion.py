@@ -153,7 +153,7 @@ def end_to_end(rec, workdir: Path, repeat: int = 3) -> dict:
     exe = Path(sys.executable).with_name("imutool")
     cmd = [str(exe) if exe.exists() else sys.executable] + ([] if exe.exists() else ["-m", "imutool"])
     results = {}
-    for algorithm in (None, "madgwick"):
+    for algorithm in (None, "mekf", "madgwick"):
         out = workdir / f"ori-{algorithm}.csv"
         args = cmd + ["fuse", str(source), "-o", str(out)] + (["-a", algorithm] if algorithm else [])
         wall, cpu = min(timed_run(args, remove=out) for _ in range(repeat))

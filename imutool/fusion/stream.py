@@ -288,7 +288,45 @@ def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: boo
     meta = {"algorithm": algo.name, "params": values, "frame": frame, "mag": survey.has_mag,
             "restarts": survey.restarts(), "restart_gap": survey.restart, "source": dict(stream.meta),
             "unknown": 0, "samples": survey.n}
-    return meta, _oriented(kernel(values, survey.split(blocks())), algo.frame, frame, meta)
+    return meta, _oriented(kernel(values, _ahead(survey.split(blocks()))), algo.frame, frame, meta)
+
+
+def _ahead(items, depth: int = 2):
+    """``items`` taken from their iterator by a thread, up to ``depth`` ahead: the next block is read,
+    calibrated and split while the filter (whose kernel releases the GIL) runs over this one. An exception
+    of the iterator comes out where it was raised, after the items before it."""
+    import queue
+    import threading
+
+    ready, stop, end = queue.Queue(depth), threading.Event(), object()
+
+    def produce():
+        try:
+            for item in items:
+                ready.put((item, None))
+                if stop.is_set():
+                    return
+            ready.put((end, None))
+        except BaseException as exc:   # noqa: BLE001 — handed to the consumer
+            ready.put((end, exc))
+
+    thread = threading.Thread(target=produce, name="imutool-read-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, error = ready.get()
+            if item is end:
+                if error is not None:
+                    raise error
+                return
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():   # unblock a producer waiting to put, until it sees ``stop``
+            try:
+                ready.get(timeout=0.05)
+            except queue.Empty:
+                pass
 
 
 def _oriented(blocks, native: str, frame: str, meta: dict):
