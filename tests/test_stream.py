@@ -366,3 +366,31 @@ def test_exact_sum_and_std_are_the_correctly_rounded_ones():
     mean = sum(exact) / len(exact)
     assert counts.std(np.ones(len(counts.values), bool)) == math.sqrt(float(sum((v - mean) ** 2 for v in exact)
                                                                            / len(exact)))
+
+
+def test_read_ahead_keeps_the_order_and_the_place_of_an_error_and_stops_with_its_consumer():
+    import threading
+
+    from imutool.fusion.stream import _ahead
+
+    def items():
+        yield from range(5)
+        raise ValueError("after five")
+
+    seen = []
+    with pytest.raises(ValueError, match="after five"):
+        for item in _ahead(items()):
+            seen.append(item)
+    assert seen == [0, 1, 2, 3, 4]
+    produced = []
+
+    def endless():
+        while True:
+            produced.append(len(produced))
+            yield produced[-1]
+
+    for item in _ahead(endless(), depth=2):
+        if item == 3:
+            break
+    assert not any(t.name == "imutool-read-ahead" and t.is_alive() for t in threading.enumerate())
+    assert len(produced) <= 3 + 2 + 2     # the consumer's items, the queue, one waiting to be put
