@@ -83,6 +83,33 @@ def test_blocks_cut_at_odd_places(files, kind, tmp_path, monkeypatch):
         assert same_file(tmp_path / "s.csv", tmp_path / "wv.csv")
 
 
+@pytest.mark.parametrize("keep", [0, 200_000])
+def test_a_csv_too_large_to_hold_is_read_again_for_the_fusion_to_the_same_bytes(files, tmp_path, monkeypatch, keep):
+    """The survey holds a CSV's parsed blocks for the fusion up to KEEP_BYTES; beyond (none held, or the
+    first few, then dropped) the file is parsed a second time: the same bytes as the whole path."""
+    from imutool.fusion import stream as fusionstream
+
+    monkeypatch.setattr(fusionstream, "KEEP_BYTES", keep)
+    monkeypatch.setattr(csvfmt, "CHUNK", 100_003)
+    parsed = []
+    blocks = streamfmt.CsvStream.blocks
+
+    def counted(self, *args, **kwargs):
+        parsed.append(1)
+        return blocks(self, *args, **kwargs)
+    monkeypatch.setattr(streamfmt.CsvStream, "blocks", counted)
+    for algorithm in ("mekf", "vqf"):
+        whole_fusion(files["csv"], tmp_path / "w.csv", algorithm=algorithm)
+        parsed.clear()
+        streamed_fusion(files["csv"], tmp_path / "s.csv", algorithm)
+        assert same_file(tmp_path / "s.csv", tmp_path / "w.csv")
+        assert len(parsed) == 2, "parsed once: held although too large"
+    monkeypatch.setattr(fusionstream, "KEEP_BYTES", 1 << 30)
+    parsed.clear()
+    streamed_fusion(files["csv"], tmp_path / "s.csv", "vqf")
+    assert same_file(tmp_path / "s.csv", tmp_path / "w.csv") and len(parsed) == 1
+
+
 @pytest.mark.parametrize("kind", ["mcap", "csv"])
 def test_blocks_hold_the_whole_reads_samples(files, kind, monkeypatch):
     monkeypatch.setattr(csvfmt, "CHUNK", 30011)

@@ -280,15 +280,46 @@ def fused(stream, algorithm=None, frame: str = "ned", calibration=None, mag: boo
             yield block
 
     times = None if survey_values else getattr(stream, "times", None)
+    second = blocks
     if times is not None:
         survey = Survey(times(), restart_gap, stream.paired and mag is not False, times=True)
     else:
-        survey = Survey(blocks(), restart_gap, False)
+        kept = _Kept(blocks())
+        survey = Survey(kept, restart_gap, False)
+        if kept.blocks is not None:     # all of it held: the fusion's pass need not read the file again
+            second = kept.replay
     survey.check(algo, mag)
     meta = {"algorithm": algo.name, "params": values, "frame": frame, "mag": survey.has_mag,
             "restarts": survey.restarts(), "restart_gap": survey.restart, "source": dict(stream.meta),
             "unknown": 0, "samples": survey.n}
-    return meta, _oriented(kernel(values, _ahead(survey.split(blocks()))), algo.frame, frame, meta)
+    return meta, _oriented(kernel(values, _ahead(survey.split(second()))), algo.frame, frame, meta)
+
+
+class _Kept:
+    """The blocks of ``blocks`` passed on and held while they hold at most KEEP_BYTES (a CSV parsed once for
+    the survey and the fusion when it is small; ``blocks`` None once it was too large)."""
+
+    def __init__(self, blocks):
+        self._source, self.blocks, self._bytes = blocks, [], 0
+
+    def __iter__(self):
+        for block in self._source:
+            if self.blocks is not None:
+                self._bytes += sum(a.nbytes for a in (block.time, block.acc, block.gyr, block.mag,
+                                                      block.mag_time) if a is not None)
+                if self._bytes <= KEEP_BYTES:
+                    self.blocks.append(block)
+                else:
+                    self.blocks = None
+            yield block
+
+    def replay(self):
+        blocks, self.blocks = self.blocks, None
+        yield from blocks
+
+
+#: the most bytes of parsed samples held from the survey pass for the fusion's (a CSV of ~1 M samples)
+KEEP_BYTES = 96 << 20
 
 
 def _ahead(items, depth: int = 2):
