@@ -80,13 +80,10 @@ def timed(paths, out, client=None):
 
 
 def many_files(root, files, samples):
-    from dask.distributed import Client, LocalCluster
-
     paths = recordings(root, files, samples)
     rows = [("in-process", *timed(paths, os.path.join(root, "seq")))]
     for workers in (1, 2):
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+        with batch.dask_client("local", workers) as client:    # the LocalCluster `--scheduler local` starts
             timed(paths[:workers], os.path.join(root, "warm"), client)  # imports on each worker
             rows.append((f"dask local, {workers} worker(s)", *timed(paths, os.path.join(root, f"w{workers}"), client)))
     print(f"{files} files × {samples} samples (200 Hz MCAP → CSV, default algorithm), {os.cpu_count()} CPUs, "

@@ -128,6 +128,18 @@ def _named(source, message: str) -> str:
     return message if str(source) in message else f"{source}: {message}"
 
 
+def _local_cluster(LocalCluster, workers: int):
+    """A LocalCluster of ``workers`` single-threaded processes whose malloc keeps its own trim threshold:
+    Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536, which makes glibc hand every freed block above 64 KiB
+    back to the kernel, so that each block a task allocates is fresh pages to zero again."""
+    import dask
+
+    environ = {key: value for key, value in dask.config.get("distributed.nanny.pre-spawn-environ").items()
+               if key != "MALLOC_TRIM_THRESHOLD_"}
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str, workers: int | None = None):
     """A Dask client: ``"local"`` starts a ``LocalCluster`` of ``workers`` single-threaded processes (default:
@@ -139,8 +151,7 @@ def dask_client(scheduler: str, workers: int | None = None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # dask's start-up chatter (ports in use, …) is not the user's business
         if scheduler == "local":
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
+            cluster = _local_cluster(LocalCluster, workers or os.cpu_count() or 1)
             client = Client(cluster)
         else:
             cluster = None

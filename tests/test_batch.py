@@ -33,9 +33,21 @@ def files(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def client():
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+    with batch.dask_client("local", 2) as client:     # the LocalCluster `--scheduler local` starts
         yield client
+
+
+def _worker_environment():
+    return {key: os.environ.get(key) for key in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}
+
+
+def test_local_workers_keep_mallocs_own_trim_threshold(client):
+    # Dask's default MALLOC_TRIM_THRESHOLD_=65536 hands every freed block > 64 KiB back to the kernel: each
+    # block a task allocates is then fresh pages to fault in and zero (1 worker: 6.07 s → 5.10 s for 40
+    # files, benchmarks/bench_stream.py). Dask's other settings stay.
+    environments = client.run(_worker_environment)
+    assert len(environments) == 2
+    assert all(env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"} for env in environments.values())
 
 
 def test_fuse_many_on_two_workers_matches_each_file_fused_alone(files, client, tmp_path):
