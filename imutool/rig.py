@@ -91,8 +91,7 @@ def _mcap_rig(path, options) -> Rig | None:
     from imutool.formats import rosbag
     from imutool.formats.mcap import reader
 
-    listed = rosbag.mcap_channels(path)
-    channels = [c[:3] for c in listed] if listed is not None else reader.channel_types(path)   # None: cut short
+    channels = reader.channel_types(path)   # imutool's C scan (the mcap library's summary reader: ~20 ms more)
     cdr = all(encoding == "cdr" for _, schema, encoding in channels if schema in rosbag.IMU_TYPES + rosbag.MAG_TYPES)
     topics = [(topic, schema) for topic, schema, _ in channels]
     if cdr:     # CDR topics (imutool's own, ROS 2): every sensor from one pass of the MCAP reader
