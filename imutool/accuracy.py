@@ -256,38 +256,33 @@ def _ulog_attitudes(path, time) -> dict:
         stamps = data.data.get("timestamp_sample", data.data["timestamp"])
         if not stamps.any():   # SITL groundtruth logs timestamp_sample as 0
             stamps = data.data["timestamp"]
-        stamps = stamps * 1e-6
         quat = np.column_stack([data.data[f"q[{i}]"] for i in range(4)]).astype(float)
-        index = np.clip(np.searchsorted(stamps, time), 1, len(stamps) - 1)
-        index -= (time - stamps[index - 1]) < (stamps[index] - time)        # the nearest sample
-        held = change_frame(quat[index], "ned", "enu")
-        held[(time < stamps[0]) | (time > stamps[-1])] = np.nan
-        out[data.name] = held
+        out[data.name] = _at(stamps * 1e-6, change_frame(quat, "ned", "enu"), time)
     return out
 
 
 def real_imus(log=print) -> DataSet:
-    """The logs in ``../shared/realdata`` with several IMUs (PX4 ``sensor_accel``/``sensor_gyro`` instances):
-    a case per further IMU, its reference the first IMU (same estimator, held at this IMU's times)."""
-    import imutool
+    """The files in ``../shared/realdata`` with several IMUs (:func:`imutool.rig.load_rig`: bag topics, PX4
+    instances, DataFlash IMU/IMU2, CSV column groups): a case per further IMU, its reference the first IMU
+    (the same estimator, at this IMU's times)."""
+    from imutool.rig import load_rig
 
     cases = []
-    for path in sorted(REAL_DIR.rglob("*.ulg")) if REAL_DIR.is_dir() else []:
+    for path in _real_candidates():
         name = str(path.relative_to(REAL_DIR))
-        imus = []
-        for instance in range(4):
-            try:
-                rec = imutool.load(str(path), imu_topic=f"sensor_accel:{instance}")
-            except Exception:   # no such instance (or no instances at all: sensor_combined only)
-                break
-            if len(rec) < 100:
-                log(f"real-imus: {name} sensor_accel/gyro:{instance} skipped: {len(rec)} samples")
-                continue
-            imus.append(rec)
-        cases += [Case(f"{name} sensor_accel/gyro:{k} vs :0", rec, reference=imus[0])
-                  for k, rec in enumerate(imus[1:], 1)]
+        try:
+            rig = load_rig(str(path))
+        except Exception:   # not readable: the real set says why
+            continue
+        if len(rig) < 2:
+            continue
+        imus = {sensor: rig[sensor] for sensor in rig if len(rig[sensor]) >= 100}
+        for sensor in (sensor for sensor in rig if sensor not in imus):
+            log(f"real-imus: {name} {sensor} skipped: {len(rig[sensor])} samples")
+        first, *others = imus or [None]
+        cases += [Case(f"{name} {sensor} vs {first}", imus[sensor], reference=imus[first]) for sensor in others]
     if not cases:
-        log("real-imus: no log with several IMUs")
+        log("real-imus: no file with several IMUs of 100 samples or more")
     return DataSet("real-imus", f"{REAL_DIR}: several IMUs on one vehicle, each fused alone, against the first "
                                 "(agreement between IMUs)", cases, "the same algorithm's estimate from the first IMU")
 
@@ -413,7 +408,7 @@ def evaluate(estimate: Callable, dataset: DataSet, limit: int | None = None, ref
         elif isinstance(case.reference, np.ndarray):
             truth = case.reference
         elif case.reference is not None:   # another IMU on the same body, the same estimator
-            truth = _held(np.asarray(estimate(case.reference), float), case.reference.time, case.recording.time)
+            truth = _at(case.reference.time, np.asarray(estimate(case.reference), float), case.recording.time)
         else:
             truth = np.asarray((reference or vqf_offline)(case.recording))
         for kind, value in metrics.rmse_deg(quat, truth, case.mask).items():
@@ -421,12 +416,13 @@ def evaluate(estimate: Callable, dataset: DataSet, limit: int | None = None, ref
     return Result([case.name for case in cases], {kind: np.array(values) for kind, values in errors.items()})
 
 
-def _held(quat, time, at) -> np.ndarray:
-    """``quat`` (N, 4) at ``time`` held at the times ``at`` (the last sample at or before; NaN before the first)."""
-    index = np.searchsorted(time, at, side="right") - 1
-    held = quat[np.maximum(index, 0)].copy()
-    held[index < 0] = np.nan
-    return held
+def _at(time, quat, at) -> np.ndarray:
+    """Quaternions ``quat`` at ``time`` slerped at the times ``at`` (NaN outside ``time``)."""
+    from imutool.resample import slerp
+
+    out = slerp(time, quat, at)
+    out[(at < time[0]) | (at > time[-1])] = np.nan
+    return out
 
 
 def evaluate_chosen(make: Callable, name: str, chosen: list, dataset: DataSet) -> Result:

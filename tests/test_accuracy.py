@@ -216,13 +216,14 @@ def test_a_reference_imu_is_fused_by_the_same_estimator_and_held_at_this_imus_ti
     def turned(rec):
         from imutool import rotations
         return rotations.multiply(turn, accuracy.ours("mekf")(rec))
-    estimate = accuracy.ours("mekf")
-    cases = [accuracy.Case("x", second, reference=turned(first)[np.clip(
-        np.searchsorted(first.time, second.time, side="right") - 1, 0, None)])]
-    result = accuracy.evaluate(estimate, accuracy.DataSet("r", "", cases))
+    cases = [accuracy.Case("x", second, reference=accuracy._at(first.time, turned(first), second.time))]
+    result = accuracy.evaluate(accuracy.ours("mekf"), accuracy.DataSet("r", "", cases))
     assert abs(result.mean["heading"] - 10) < 1.5 and result.mean["inclination"] < 1.0
-    held = accuracy._held(np.arange(12.0).reshape(3, 4), np.array([0.0, 1.0, 2.0]), np.array([-1, 0.5, 1.0, 5.0]))
-    assert np.isnan(held[0]).all() and list(held[1:, 0]) == [0.0, 4.0, 8.0]
+    # at a reference's own times: outside them NaN, half-way the half rotation (scipy's slerp)
+    quarter = Rotation.from_rotvec([0, 0, np.pi / 2]).as_quat()[[3, 0, 1, 2]]
+    at = accuracy._at(np.array([0.0, 2.0]), np.array([[1.0, 0, 0, 0], quarter]), np.array([-1.0, 1.0, 3.0]))
+    assert np.isnan(at[[0, 2]]).all()
+    assert np.allclose(at[1], Rotation.from_rotvec([0, 0, np.pi / 4]).as_quat()[[3, 0, 1, 2]])
 
 
 def test_px4_logs_are_compared_with_the_vehicles_own_attitude_and_a_sitl_groundtruth():
@@ -237,3 +238,19 @@ def test_px4_logs_are_compared_with_the_vehicles_own_attitude_and_a_sitl_groundt
     # (headings differ by the declination PX4 applies and a magnetometer filter cannot know: not judged)
     for name, tilt in zip(names, result.errors["inclination"]):
         assert tilt < 1.0, name
+
+
+def test_real_imus_compares_each_imu_of_a_rig_file_with_the_first(tmp_path, monkeypatch):
+    # a file of two IMUs on one body (one simulated motion, each IMU with its own rate and noise): the second
+    # is a case whose reference is the first; fused alone they agree within a degree, but not to the 0 of an
+    # IMU compared with itself
+    from imutool.formats import mcap
+
+    sims = [simulate("figure8", duration=20, rate=rate, seed=4) for rate in (100, 97)]
+    mcap.write_rig({f"imu{k}": sim.calibration.apply(sim.recording) for k, sim in enumerate(sims)},
+                   tmp_path / "rig.mcap")
+    monkeypatch.setattr(accuracy, "REAL_DIR", tmp_path)
+    dataset = accuracy.real_imus(log=lambda line: None)
+    assert [case.name for case in dataset.cases] == ["rig.mcap imu1 vs imu0"]
+    total = accuracy.evaluate(accuracy.ours("mekf"), dataset).errors["total"][0]
+    assert 0.01 < total < 1.0, total
