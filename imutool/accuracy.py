@@ -225,7 +225,7 @@ def real_attitude(log=print) -> DataSet:
     """The PX4 logs (``.ulg``) in ``../shared/realdata`` with the vehicle's own attitude: one case per log
     against EKF2's ``vehicle_attitude`` (an estimate with GPS, declination and its own calibration: its
     heading is true north, ours magnetic), and one against ``vehicle_attitude_groundtruth`` where a SITL log
-    has it. Both are body (FRD) → NED, held at the IMU times by nearest sample (ENU here)."""
+    has it. Both are body (FRD) → NED, slerped at the IMU times (ENU here)."""
     import imutool
 
     cases = []
