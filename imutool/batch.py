@@ -128,11 +128,12 @@ def _named(source, message: str) -> str:
     return message if str(source) in message else f"{source}: {message}"
 
 
-def _local_cluster(LocalCluster, workers: int):
+def _local_cluster(workers: int):
     """A LocalCluster of ``workers`` single-threaded processes whose malloc keeps its own trim threshold:
     Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536, which makes glibc hand every freed block above 64 KiB
     back to the kernel, so that each block a task allocates is fresh pages to zero again."""
     import dask
+    from dask.distributed import LocalCluster
 
     environ = {key: value for key, value in dask.config.get("distributed.nanny.pre-spawn-environ").items()
                if key != "MALLOC_TRIM_THRESHOLD_"}
@@ -145,13 +146,13 @@ def dask_client(scheduler: str, workers: int | None = None):
     """A Dask client: ``"local"`` starts a ``LocalCluster`` of ``workers`` single-threaded processes (default:
     the CPU count), anything else is a scheduler address (``tcp://host:8786``)."""
     try:
-        from dask.distributed import Client, LocalCluster
+        from dask.distributed import Client
     except ImportError:
         raise ImutoolError("--scheduler needs Dask: pip install 'imutool[dask]'") from None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # dask's start-up chatter (ports in use, …) is not the user's business
         if scheduler == "local":
-            cluster = _local_cluster(LocalCluster, workers or os.cpu_count() or 1)
+            cluster = _local_cluster(workers or os.cpu_count() or 1)
             client = Client(cluster)
         else:
             cluster = None
