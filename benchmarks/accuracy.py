@@ -85,12 +85,22 @@ def run_set(dataset, rows, cv_choices) -> dict:
                        validation="defaults as is" if dataset.has_truth else f"agreement with {dataset.compared_with}")
         row["seconds"] = time.perf_counter() - t0
         out[label] = row
-    reference = out[REFERENCE]["per_case"]
+    reference = np.asarray(out[REFERENCE]["per_case"])
     for row in out.values():
         n = row["limit"] or len(reference)
         base = float(np.mean(reference[:n]))
         row["ratio"] = float(np.mean(row["per_case"][:n]) / base) if base > 0 else float("nan")
+        row["ratio_90"] = ratio_interval(np.asarray(row["per_case"][:n]), reference[:n])
     return out
+
+
+def ratio_interval(errors, reference, draws: int = 2000) -> list:
+    """90 % bootstrap interval of mean(errors) / mean(reference), recordings resampled in pairs."""
+    if len(errors) < 2 or not np.all(np.isfinite(errors)):
+        return [float("nan")] * 2
+    pick = np.random.default_rng(0).integers(0, len(errors), (draws, len(errors)))
+    ratios = errors[pick].mean(axis=1) / reference[pick].mean(axis=1)
+    return [float(q) for q in np.quantile(ratios, [0.05, 0.95])]
 
 
 def _size(grid):
@@ -101,8 +111,8 @@ def set_table(dataset, results) -> str:
     truth = dataset.has_truth
     head = f"### {dataset.name}: {dataset.description} ({len(dataset.cases)} recordings)"
     if truth:
-        lines = [head, "", "| algorithm | total | ×vqf | heading | inclination | in-sample total | validation | s |",
-                 "|---|---:|---:|---:|---:|---:|---|---:|"]
+        lines = [head, "", "| algorithm | total | ×vqf | ×vqf 90 % | heading | inclination | in-sample total | validation | s |",
+                 "|---|---:|---:|---:|---:|---:|---:|---|---:|"]
     else:
         lines = [head, "", "| algorithm | total | heading | inclination | s |", "|---|---:|---:|---:|---:|"]
     for label, row in sorted(results.items(), key=lambda item: item[1]["mean"]["total"]):
@@ -110,7 +120,9 @@ def set_table(dataset, results) -> str:
         subset = f" (first {row['limit']} recordings)" if row["limit"] and row["limit"] < len(dataset.cases) else ""
         if truth:
             in_sample = f"{row['in_sample']['total']:.3f}" if "in_sample" in row else "="
-            lines.append(f"| {label}{subset} | {m['total']:.3f} | {row['ratio']:.2f} | {m['heading']:.3f} | "
+            low, high = row["ratio_90"]
+            lines.append(f"| {label}{subset} | {m['total']:.3f} | {row['ratio']:.2f} | {low:.2f}–{high:.2f} | "
+                         f"{m['heading']:.3f} | "
                          f"{m['inclination']:.3f} | {in_sample} | {row['validation']} | {row['seconds']:.1f} |")
         else:
             lines.append(f"| {label}{subset} | {m['total']:.3f} | {m['heading']:.3f} | {m['inclination']:.3f} | "
@@ -131,9 +143,12 @@ def summary_table(all_results: dict) -> str:
     sets = [name for name, (dataset, _) in all_results.items() if dataset.has_truth]
     labels = list(next(iter(all_results.values()))[1])
     worst = {label: max(all_results[s][1][label]["ratio"] for s in sets) for label in labels}
-    lines = ["| algorithm | worst | " + " | ".join(map(short_name, sets)) + " |", "|---|---:|" + "---:|" * len(sets)]
+    lines = ["| algorithm | worst | its 90 % | " + " | ".join(map(short_name, sets)) + " |",
+             "|---|---:|---:|" + "---:|" * len(sets)]
     for label in sorted(labels, key=lambda lab: worst[lab]):
-        lines.append(f"| {label} | **{worst[label]:.2f}** | "
+        at = max(sets, key=lambda s: all_results[s][1][label]["ratio"])
+        low, high = all_results[at][1][label].get("ratio_90", [float("nan")] * 2)
+        lines.append(f"| {label} | **{worst[label]:.2f}** | {low:.2f}–{high:.2f} | "
                      + " | ".join(f"{all_results[s][1][label]['ratio']:.2f}" for s in sets) + " |")
     return "\n".join(lines)
 

@@ -42,7 +42,10 @@ BROAD_DIR = SHARED / "datasets" / "broad"
 REAL_DIR = SHARED / "realdata"
 SCENARIOS = ("static", "walk", "random", "figure8")
 RATES = (40, 100, 200)
-SEEDS = (1, 2, 3)
+#: 40 seeds no development looked at (seeds 1–40 were used while developing): with 3 seeds a ratio of set
+#: means moved by ±3 % with the luck of where each recording starts (indoor: 1.02–1.03 on seeds 1–3, 0.98 over
+#: seeds 1–40); the benchmark prints each ratio's 90 % bootstrap interval over the recordings
+SEEDS = tuple(range(101, 141))
 SIM_DURATION = 60.0
 #: condition -> (presets drawn from the seed, sensor sections of the TRUE calibration applied)
 CONDITIONS = {
@@ -184,7 +187,7 @@ def simulated(condition: str, rate: float, seeds=SEEDS, duration: float = SIM_DU
     from imutool.simulate import SensorErrors, simulate
 
     presets, sections = CONDITIONS[condition]
-    cases = []
+    seeds, cases = list(seeds), []
     for seed, scenario in itertools.product(seeds, SCENARIOS):   # seed first: any prefix has every scenario
         errors = SensorErrors()
         for preset in presets:
@@ -193,7 +196,9 @@ def simulated(condition: str, rate: float, seeds=SEEDS, duration: float = SIM_DU
         calibration = Calibration(**{name: getattr(sim.calibration, name) for name in sections})
         cases.append(Case(f"{scenario} seed {seed}", calibration.apply(sim.recording), sim.truth.quat))
     calibrated = ", ".join(sections)
-    text = (f"imutool simulate {'/'.join(SCENARIOS)}, {rate:g} Hz, {duration:g} s, seeds {', '.join(map(str, seeds))}; "
+    span = (f"{seeds[0]}–{seeds[-1]}" if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1))
+            else ", ".join(map(str, seeds)))
+    text = (f"imutool simulate {'/'.join(SCENARIOS)}, {rate:g} Hz, {duration:g} s, seeds {span}; "
             f"{condition}{' (' + ' + '.join(presets) + ')' if presets else ''}; true calibration applied: {calibrated}")
     return DataSet(f"sim-{condition}-{rate:g}", text, cases)
 

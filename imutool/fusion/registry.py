@@ -15,7 +15,7 @@ MODULES = ("madgwick", "mahony", "ekf", "mekf", "vqf", "ecompass")
 #: the default is the vqf package itself. WORST_RATIO holds each own causal algorithm's worst ratio, as
 #: measured (default parameters; docs/fusion.md has the table and the commands); re-measure and update it
 #: when an algorithm changes.
-WORST_RATIO = {"mekf": 1.03, "ekf": 1.78}
+WORST_RATIO = {"mekf": 0.97, "ekf": 1.67}   # simulated sets: 40 seeds (101–140) since 2026-12-16
 REFERENCE = "vqf"
 
 
