@@ -212,3 +212,115 @@ def test_fuse_gives_the_virtual_imus_noise_to_mekf_unless_told_otherwise(tmp_pat
 def test_one_sensor_has_no_measured_noise():
     sim = simulate_rig("walk", imus=1, seed=2, duration=5)
     assert virtual_imu(sim.rig).meta["virtual_imu"]["noise"] is None
+
+
+# The C loops of the virtual IMU (imutool/multi/_virtual.c) against numpy doing the same from the equations
+# (the former Python implementation of each): equal to rounding.
+
+def test_resample_is_numpys_linear_interpolation_then_the_rotation():
+    from imutool.multi import _virtual
+    rng = np.random.default_rng(4)
+    at = np.cumsum(rng.uniform(0.005, 0.015, 500))
+    at[100] = at[99]                                       # a repeated timestamp
+    values = rng.normal(size=(500, 3))
+    time = np.concatenate([np.sort(rng.uniform(at[0] - 0.2, at[-1] + 0.2, 700)), at[::7], [at[0], at[-1]],
+                           rng.uniform(at[0], at[-1], 50)])          # exact hits, both ends, out of order
+    rotation = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    out = np.empty((len(time), 3))
+    _virtual.resample(time, at, values, rotation, out)
+    expected = np.stack([np.interp(time, at, values[:, k], left=np.nan, right=np.nan) for k in range(3)], axis=1)
+    expected = expected @ rotation.T
+    assert np.array_equal(np.isnan(out), np.isnan(expected)) and np.isnan(out).any()
+    assert np.allclose(out, expected, rtol=0, atol=1e-12, equal_nan=True)
+
+
+def test_correlate_is_numpys_full_correlation_around_lag_zero():
+    from imutool.multi import _virtual
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(size=1001), rng.normal(size=1001)
+    out = np.empty(2 * 25 + 1)
+    _virtual.correlate(a, b, out)
+    full = np.correlate(a, b, "full")               # full[len(b) - 1 + k] = Σ a[n + k] b[n]
+    assert np.allclose(out, full[len(b) - 1 - 25:len(b) + 25], rtol=0, atol=1e-10)
+
+
+def test_moments_are_the_centred_second_moments_of_the_finite_rows():
+    from imutool.multi import _virtual
+    rng = np.random.default_rng(6)
+    a, b = rng.normal(3.0, 1.0, (2000, 3)), rng.normal(-1.0, 2.0, (2000, 3))
+    a[10, 1], b[20, 2], b[30, 0] = np.nan, np.inf, np.nan
+    out = np.empty((6, 6))
+    rows = _virtual.moments(a, b, out)
+    both = np.hstack([a, b])
+    both = both[np.isfinite(both).all(axis=1)]
+    both -= both.mean(axis=0)
+    assert rows == 1997 and np.allclose(out, both.T @ both, rtol=1e-12, atol=1e-9)
+
+
+def _tracked_in_numpy(scaled, valid, offset, threshold, rate, step):
+    """The former per-second loop of vote._tracked_chi2, in numpy."""
+    pairs, count, dof = scaled.shape
+    seconds = -(-count // step)
+    padded = np.zeros((pairs, seconds * step, dof))
+    padded[:, :count] = scaled
+    padded = padded.reshape(pairs, seconds, step, dof)
+    ok = np.zeros((pairs, seconds * step), bool)
+    ok[:, :count] = valid
+    ok = ok.reshape(pairs, seconds, step)
+    out = np.zeros((pairs, seconds, step))
+    offset = offset.copy()
+    for k in range(seconds):
+        z = padded[:, k] - offset[:, None]
+        chi2 = np.einsum("pbi,pbi->pb", z, z) / dof * ok[:, k]
+        out[:, k] = chi2
+        agree = ok[:, k] & (chi2 <= threshold)
+        used = agree.sum(axis=1)
+        mean = np.einsum("pb,pbi->pi", agree, padded[:, k]) / np.maximum(used, 1)[:, None]
+        offset += (np.minimum(1.0, used * rate) * (used > 0))[:, None] * (mean - offset)
+    return out.reshape(pairs, -1)[:, :count], offset
+
+
+def test_track_is_the_per_second_loop_in_numpy():
+    from imutool.multi import _virtual
+    rng = np.random.default_rng(7)
+    pairs, count, dof = 3, 1234, 6
+    scaled = rng.normal(size=(pairs, count, dof)) + np.linspace(0, 3, count)[None, :, None]    # a drift to track
+    scaled[1, 600:700] += 8.0                                                               # a fault
+    valid = rng.uniform(size=(pairs, count)) > 0.05
+    scaled[~valid] = 0.0
+    offset = rng.normal(size=(pairs, dof))
+    expected, moved = _tracked_in_numpy(scaled, valid, offset, 3.0, 0.01, 10)
+    out = np.empty((pairs, count))
+    _virtual.track(scaled, valid, offset, 3.0, 0.01, 10, out)
+    assert np.allclose(out, expected, rtol=1e-12, atol=1e-12) and np.allclose(offset, moved, rtol=1e-12, atol=1e-12)
+    assert (out[1, 600:700] > 3.0).mean() > 0.9 and (out[0] <= 3.0).mean() > 0.9       # the loop sees both
+
+
+def test_weighted_mean_and_block_means_are_numpys():
+    from imutool.multi import vote
+    rng = np.random.default_rng(8)
+    stack = rng.normal(size=(3, 1005, 3))
+    stack[1, 5:9] = np.nan
+    keep = rng.uniform(size=(3, 1005)) > 0.3
+    keep[:, 50] = False                                    # nobody: NaN
+    variances = np.array([1.0, 0.5, 4.0])
+    weights = (1 / variances)[:, None] * (keep & np.isfinite(stack).all(axis=2))
+    with np.errstate(invalid="ignore"):                       # 0 / 0 where nobody is kept
+        expected = np.einsum("sn,snk->nk", weights, np.nan_to_num(stack)) / weights.sum(axis=0)[:, None]
+    found = vote.weighted_mean(stack, variances, keep)
+    assert np.isnan(found[50]).all() and np.allclose(found, expected, rtol=1e-12, atol=1e-14, equal_nan=True)
+    assert np.allclose(vote.block_means(stack, 10), stack[:, :1000].reshape(3, 100, 10, 3).mean(axis=2),
+                       rtol=1e-12, atol=1e-14, equal_nan=True)
+
+
+@pytest.mark.parametrize("call", [
+    lambda v: v.resample(np.zeros(4), np.zeros(5), np.zeros((4, 3)), np.eye(3), np.empty((4, 3))),   # values rows
+    lambda v: v.resample(np.zeros(4), np.zeros(4), np.zeros((4, 3)), np.eye(3), np.empty((4, 3), np.float32)),
+    lambda v: v.correlate(np.zeros(8), np.zeros(8), np.empty(4)),                                      # even
+    lambda v: v.track(np.zeros((1, 4, 6)), np.ones((1, 4), np.uint8), np.zeros((1, 6)), 3.0, 0.1, 1,
+                      np.empty((1, 4))),                                                               # not bool
+])
+def test_the_c_loops_refuse_wrong_shapes_and_types(call):
+    from imutool.multi import _virtual
+    with pytest.raises(ValueError):
+        call(_virtual)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from imutool.errors import ImutoolError
-from imutool.multi import align, vote
+from imutool.multi import _virtual, align, vote
 
 __all__ = ["virtual_imu", "RigCalibration", "load_rig_calibration", "FAULT_WINDOW"]
 
@@ -140,38 +140,37 @@ def virtual_imu(rig, calibration=None, names=None):
         sensors[name] = own.apply(recording) if own is not None else recording
     reference = sensors[rig.reference]
     time = reference.time
-    info, gyr, acc = {}, [], []
-    for name, recording in sensors.items():
+    info, gyr, acc = {}, np.empty((len(sensors), len(time), 3)), np.empty((len(sensors), len(time), 3))
+    for k, (name, recording) in enumerate(sensors.items()):
         rotation, offset, how = _extrinsics(reference, recording, cal.extrinsics.get(name), name == rig.reference)
         info[name] = dict(how, rotation=rotation.tolist(), time_offset=offset)
         at = recording.time + offset
-        gyr.append(_on(time, at, recording.gyr) @ rotation.T)
-        acc.append(_on(time, at, recording.acc) @ rotation.T)
-    gyr, acc = np.array(gyr), np.array(acc)
-    window = max(1, int(round(FAULT_WINDOW * reference.rate))) if len(time) > 1 else 1
+        _on(time, at, recording.gyr, rotation, gyr[k])
+        _on(time, at, recording.acc, rotation, acc[k])
+    rate = reference.rate
+    window = max(1, int(round(FAULT_WINDOW * rate))) if len(time) > 1 else 1
     threshold = vote.gate(6)
-    stat = vote.disagreement([gyr, acc], window, reference.rate / window if len(time) > 1 else 1.0, threshold,
-                             RESOLUTION)
+    stat = vote.disagreement([gyr, acc], window, rate / window if len(time) > 1 else 1.0, threshold, RESOLUTION)
     drop = vote.per_sample(vote.dropped(stat, threshold), window, len(time))
     keep = ~drop
     found = {kind: _variances(kind, stack if keep.all() else np.where(keep[:, :, None], stack, np.nan), sensors,
-                              cal, rig.reference)
+                              cal, rig.reference, rate)
              for kind, stack in (("gyroscope", gyr), ("accelerometer", acc))}       # measured where kept
     variances = {kind: values for kind, (values, _) in found.items()}
     known = {kind: values for kind, (values, ok) in found.items() if ok}
     for k, name in enumerate(sensors):
         info[name].update(
-            gyro_noise_density=float(np.sqrt(variances["gyroscope"][k] / reference.rate)),
-            acc_noise_density=float(np.sqrt(variances["accelerometer"][k] / reference.rate)),
+            gyro_noise_density=float(np.sqrt(variances["gyroscope"][k] / rate)),
+            acc_noise_density=float(np.sqrt(variances["accelerometer"][k] / rate)),
             gyro_weight=float((1 / variances["gyroscope"][k]) / (1 / variances["gyroscope"]).sum()),
             dropped=vote.intervals(time, drop[k]),
             disagrees=vote.intervals(time, vote.per_sample(stat[k, 1 - k] > threshold, window, len(time)))
             if len(sensors) == 2 else [])
     mag, mag_time = _magnetometer(sensors, info)
     meta = dict(reference.meta, virtual_imu={"reference": rig.reference, "sensors": info,
-                                             "gate": threshold, "window_s": window / reference.rate
+                                             "gate": threshold, "window_s": window / rate
                                              if len(time) > 1 else 0.0,
-                                             "noise": _noise(known, reference.rate)})
+                                             "noise": _noise(known, rate)})
     return Recording(time, vote.weighted_mean(acc, variances["accelerometer"], keep),
                      vote.weighted_mean(gyr, variances["gyroscope"], keep), mag, mag_time, meta=meta)
 
@@ -226,17 +225,19 @@ def _estimate(reference, recording):
     return offset, rotation, sigma, explained, peaks[0]
 
 
-def _on(time, at, values) -> np.ndarray:
-    """``values`` sampled at ``at`` interpolated (linearly, per axis) to ``time``; NaN outside."""
-    if len(at) == len(time) and np.array_equal(at, time):
+def _on(time, at, values, rotation=None, out=None) -> np.ndarray:
+    """``values`` (M, 3) sampled at ``at`` interpolated (linearly, per axis) to ``time`` and turned by
+    ``rotation`` (v → R v; None: as they are), into ``out`` (N, 3) when given; NaN outside."""
+    if rotation is None and out is None and len(at) == len(time) and np.array_equal(at, time):
         return values
-    out = np.empty((len(time), values.shape[1]))
-    for axis in range(values.shape[1]):
-        out[:, axis] = np.interp(time, at, values[:, axis], left=np.nan, right=np.nan)
+    out = np.empty((len(time), 3)) if out is None else out
+    _virtual.resample(np.ascontiguousarray(time, float), np.ascontiguousarray(at, float),
+                      np.ascontiguousarray(values, float),
+                      np.ascontiguousarray(np.eye(3) if rotation is None else rotation, float), out)
     return out
 
 
-def _variances(kind, stack, sensors, cal, reference) -> tuple[np.ndarray, bool]:
+def _variances(kind, stack, sensors, cal, reference, rate) -> tuple[np.ndarray, bool]:
     """(per-sample white-noise variance of each sensor: its calibration's noise section, else measured
     against the others; whether every one is known — else the unknown ones are 1: equal weights)."""
     measured, tried, known = None, False, True
@@ -245,7 +246,7 @@ def _variances(kind, stack, sensors, cal, reference) -> tuple[np.ndarray, bool]:
         own = cal.of(name, name == reference)
         noise = getattr(getattr(own, "noise", None), kind, None) if own is not None else None
         if noise is not None:
-            out.append(float(np.mean(np.asarray(noise["noise_density"]) ** 2)) * sensors[reference].rate)
+            out.append(float(np.mean(np.asarray(noise["noise_density"]) ** 2)) * rate)
             continue
         if not tried:
             measured, tried = vote.noise_variances(stack), True

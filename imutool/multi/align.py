@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from imutool.multi.vote import finite_rows
+from imutool.multi import _virtual
 
 #: longest time offset searched, s
 MAX_OFFSET = 0.25
@@ -66,9 +66,8 @@ def _correlation(reference, other, step: float, most: int):
     scale = np.sqrt((a * a).sum() * (b * b).sum())
     if scale == 0 or len(grid) <= most:
         return None, None, None
-    size = 1 << int(len(a) + most).bit_length()      # no wrap-around within ±most
-    full = np.fft.irfft(np.fft.rfft(a, size) * np.conj(np.fft.rfft(b, size)), size)   # full[k] = Σ a[n+k] b[n]
-    corr = np.concatenate([full[size - most:], full[:most + 1]])
+    corr = np.empty(2 * most + 1)
+    _virtual.correlate(a, b, corr)          # directly: 2·most + 1 lags are fewer than an FFT's work
     return corr / scale, corr, np.arange(-most, most + 1)
 
 
@@ -81,13 +80,11 @@ def relative_rotation(reference_gyr: np.ndarray, other_gyr: np.ndarray) -> tuple
     P = σ² (Σ |v|² I − v vᵀ)⁻¹, v = R ω_other centred; reported as √(largest eigenvalue of P). It holds
     only when the motion, not the noise, makes up the vectors: the explained fraction 1 − Σ|a − R b|²/Σ|a|²
     (near 1 for real rotation, ≤ 0 for a still rig) says whether it does."""
-    ok = finite_rows(reference_gyr) & finite_rows(other_gyr)
-    a, b = (reference_gyr, other_gyr) if ok.all() else (reference_gyr[ok], other_gyr[ok])
-    if len(a) < 3:
+    moments = np.empty((6, 6))        # every sum below from the second moments of [a, b] less their mean
+    rows = _virtual.moments(np.ascontiguousarray(reference_gyr, float), np.ascontiguousarray(other_gyr, float),
+                            moments)
+    if rows < 3:
         return np.eye(3), float("inf"), 0.0
-    both = np.hstack([a, b])
-    both -= both.mean(axis=0)
-    moments = both.T @ both           # every sum below from these second moments (one pass over the rows)
     aa, ab, bb = moments[:3, :3], moments[:3, 3:], moments[3:, 3:]
     u, _, vt = np.linalg.svd(ab)      # ab = Σ a bᵀ
     rotation = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
@@ -98,7 +95,7 @@ def relative_rotation(reference_gyr: np.ndarray, other_gyr: np.ndarray) -> tuple
     eigen = np.linalg.eigvalsh(information)
     if eigen.min() <= 0:
         return rotation, float("inf"), explained
-    sigma2 = residual / (3 * max(len(a) - 3, 1))
+    sigma2 = residual / (3 * max(rows - 3, 1))
     return rotation, float(np.degrees(np.sqrt(sigma2 / eigen.min()))), explained
 
 

@@ -6,9 +6,12 @@ sensor has no sample there).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
+
+from imutool.multi import _virtual
 
 #: samples averaged before the noise is read (its white-noise part, as an Allan variance at τ = this × Δt:
 #: interpolation to the common time base smooths single samples but not such means)
@@ -26,7 +29,7 @@ def noise_variances(stack: np.ndarray) -> np.ndarray:
     count = stack.shape[0]
     if count == 1:
         return None
-    means = [_block_means(values, NOISE_BLOCK) for values in stack]     # a difference's means: theirs
+    means = block_means(stack, NOISE_BLOCK)                 # a difference's means: theirs
     rows, sums = [], []
     for i in range(count):
         for j in range(i):
@@ -56,9 +59,11 @@ def finite_rows(values: np.ndarray) -> np.ndarray:
     return np.isfinite(total)
 
 
-def _block_means(values: np.ndarray, size: int) -> np.ndarray:
-    n = len(values) // size * size
-    return values[:n].reshape(-1, size, values.shape[1]).mean(axis=1)
+def block_means(stack: np.ndarray, size: int) -> np.ndarray:
+    """(S, N // size, D) means of ``size`` consecutive samples of each sensor of ``stack`` (S, N, D)."""
+    out = np.empty((stack.shape[0], stack.shape[1] // size, stack.shape[2]))
+    _virtual.block_means(np.ascontiguousarray(stack, float), size, out)
+    return out
 
 
 def disagreement(stacks: list, window: int, blocks_per_s: float, threshold: float, floors) -> np.ndarray:
@@ -74,13 +79,11 @@ def disagreement(stacks: list, window: int, blocks_per_s: float, threshold: floa
     resolution below which a difference means nothing)."""
     count = stacks[0].shape[0]
     floor = np.concatenate([np.full(stack.shape[2], value) for stack, value in zip(stacks, floors)])
-    means = np.concatenate([_block_means(stack.transpose(1, 0, 2).reshape(stack.shape[1], -1), window)
-                            .reshape(-1, count, stack.shape[2]) for stack in stacks], axis=2)
+    means = np.concatenate([block_means(stack, window) for stack in stacks], axis=2)      # (S, B, dof)
     pairs = [(i, j) for i in range(count) for j in range(i)]
-    stat = np.zeros((count, count, len(means)))
+    stat = np.zeros((count, count, means.shape[1]))
     if pairs:
-        tracked = _tracked_chi2(np.stack([means[:, i] - means[:, j] for i, j in pairs]), blocks_per_s, threshold,
-                                floor)
+        tracked = _tracked_chi2(np.stack([means[i] - means[j] for i, j in pairs]), blocks_per_s, threshold, floor)
         for (i, j), row in zip(pairs, tracked):
             stat[i, j] = stat[j, i] = row
     return stat
@@ -111,28 +114,14 @@ def _tracked_chi2(d: np.ndarray, blocks_per_s: float, threshold: float, floor: n
     # causal, a second of blocks at a time: each is judged against the offset of the second before, which
     # then moves towards the mean of the blocks that agreed (weight: their share of the time constant);
     # in units of σ, the blocks without a value 0 and never agreeing
-    step = max(1, int(round(blocks_per_s)))
-    seconds = -(-count // step)
-    scaled = np.zeros((pairs, seconds * step, d.shape[2]))
-    scaled[:, :count] = np.where(ok[:, :, None], d, 0.0) / sigma[:, None]
-    scaled = scaled.reshape(pairs, seconds, step, d.shape[2])
-    valid = np.zeros((pairs, seconds * step), bool)
-    valid[:, :count] = ok
-    valid = valid.reshape(pairs, seconds, step)
-    out = np.zeros((pairs, seconds, step))
-    offset /= sigma
-    rate = 1.0 / (TRACK * blocks_per_s)
-    for k in range(seconds):
-        z = scaled[:, k] - offset[:, None]
-        chi2 = np.einsum("pbi,pbi->pb", z, z) / d.shape[2] * valid[:, k]
-        out[:, k] = chi2
-        agree = valid[:, k] & (chi2 <= threshold)
-        used = agree.sum(axis=1)
-        mean = np.einsum("pb,pbi->pi", agree, scaled[:, k]) / np.maximum(used, 1)[:, None]
-        offset += (np.minimum(1.0, used * rate) * (used > 0))[:, None] * (mean - offset)
-    return out.reshape(pairs, -1)[:, :count]
+    scaled = np.where(ok[:, :, None], d, 0.0) / sigma[:, None]
+    out = np.empty((pairs, count))
+    _virtual.track(scaled, ok, offset / sigma, threshold, 1.0 / (TRACK * blocks_per_s),
+                   max(1, int(round(blocks_per_s))), out)
+    return out
 
 
+@functools.lru_cache(maxsize=None)
 def gate(dof: int, probability: float = GATE_PROBABILITY) -> float:
     """χ²/dof threshold of one block's ``dof`` (even) residuals: its χ² quantile, at least 3 (the residual
     grows a little where the motion is hard: interpolation, small misalignments). The quantile solves
@@ -186,9 +175,7 @@ def intervals(time: np.ndarray, mask: np.ndarray) -> list:
 
 def weighted_mean(stack: np.ndarray, variances: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """(N, 3) Σ w_i x_i / Σ w_i, w_i = 1/σ_i², over the sensors kept with a sample (NaN: none)."""
-    finite = finite_rows(stack)
-    weights = (1.0 / variances)[:, None] * (keep & finite)
-    values = stack if finite.all() else np.where(finite[:, :, None], stack, 0.0)
-    total = weights.sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total[:, None] > 0, np.einsum("sn,snk->nk", weights, values) / total[:, None], np.nan)
+    out = np.empty(stack.shape[1:])
+    _virtual.weighted_mean(np.ascontiguousarray(stack, float), 1.0 / np.asarray(variances, float),
+                           np.ascontiguousarray(keep, bool), out)
+    return out
