@@ -1,6 +1,6 @@
 """Several IMUs as one virtual IMU (issue 14): accuracy next to the best single IMU of the same run, and cost.
 
-    python benchmarks/bench_multi.py [--seeds 3] [--duration 60]
+    python benchmarks/bench_multi.py [--seeds 3] [--duration 60] [--cost-only] [--repeat 9]
 
 All numbers are against the simulator's truth (``imutool.simulate.rig``), in-sample (nothing is tuned):
 
@@ -17,7 +17,8 @@ All numbers are against the simulator's truth (``imutool.simulate.rig``), in-sam
 3. A stuck or clipped IMU among 3: when it was dropped (s after the fault) and the orientation error over
    the fault-free run's.
 4. Cost: reading the N-topic MCAP (load_rig) + the virtual IMU + one fusion, next to N single-topic reads
-   and one fusion of one IMU.
+   and one fusion of one IMU, for 2, 3 and 4 IMUs (the load average before each line: a shared machine's
+   numbers move with it).
 """
 
 from __future__ import annotations
@@ -169,56 +170,66 @@ def best(calls, repeat) -> list:
     return [min(times) for times in runs]
 
 
+def accuracy(args, seeds, folder):
+    """Parts 1–3: alignment and noise, orientation, faults."""
+    noisy = replace(SensorErrors(), gyro_noise_density=10 * SensorErrors().gyro_noise_density,
+                    acc_noise_density=10 * SensorErrors().acc_noise_density)
+    print(f"4 IMUs, {args.duration:g} s at 100 Hz, seeds {list(seeds)} (mean; max for the alignment errors); "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    print(f"{'scenario':10} {'gyro N ratio':>12} {'acc N ratio':>12} {'rot err °':>10} {'offset err':>10}")
+    for scenario in SCENARIOS:
+        rows = [alignment_and_noise(scenario, seed, args.duration, folder) for seed in seeds]
+        print(f"{scenario:10} {np.mean([r['gyr'] for r in rows]):12.3f} {np.mean([r['acc'] for r in rows]):12.3f}"
+              f" {max(r['rotation'] for r in rows):10.4f} {max(r['offset'] for r in rows):10.3f}")
+    print("\nOrientation error (°, 6D, heading of the first second removed): the virtual IMU, the best and the "
+          "mean single IMU, and one ideal IMU (no sensor error: the floor of any averaging)")
+    print(f"{'algorithm':9} {'scenario':15} {'virtual':>8} {'best 1':>7} {'ratio':>6} {'mean 1':>7} {'ratio':>6}"
+          f" {'ideal 1':>8} {'floor ratio':>11}")
+    cases = [(None, scenario, None) for scenario in SCENARIOS] + \
+            [(None, f"{scenario} noisy", noisy) for scenario in ("static", "walk", "figure8")] + \
+            [("mekf", scenario, None) for scenario in SCENARIOS]
+    for algorithm, label, errors in cases:
+        scenario = label.split()[0]
+        ori = np.array([orientation_ratio(scenario, seed, args.duration, folder, errors, algorithm)
+                        for seed in seeds])
+        name = algorithm or registry.default()
+        print(f"{name:9} {label:15} {ori[:, 0].mean():8.3f} {ori[:, 1].mean():7.3f} "
+              f"{np.mean(ori[:, 0] / ori[:, 1]):6.2f} {ori[:, 2].mean():7.3f} {np.mean(ori[:, 0] / ori[:, 2]):6.2f}"
+              f" {ori[:, 3].mean():8.3f} {np.mean(ori[:, 3] / ori[:, 1]):11.2f}", flush=True)
+    controls = np.array([noise_controls("walk", seed, args.duration, folder) for seed in seeds])
+    ratios = (controls / controls[:, 2:3]).mean(axis=0)
+    print(f"mekf walk controls / best single: virtual {ratios[0]:.2f}, virtual with the default gyr_noise "
+          f"{ratios[1]:.2f}, single told half its gyr_noise {ratios[3]:.2f}")
+    print(f"\nError budget of one IMU ({registry.default()}, °): white noise × "
+          f"{', '.join(f'{k:g}' for k in NOISE_SCALES)} (0.5 ≈ what averaging 4 IMUs leaves), and no error")
+    for scenario in SCENARIOS[1:]:
+        found = np.mean([budget(scenario, seed, args.duration) for seed in seeds], axis=0)
+        print(f"  {scenario:10} " + "  ".join(f"{value:6.3f}" for value in found))
+    print("\nOne IMU of 3 fails at half time (figure8): dropped after (s), orientation error / fault-free run")
+    for kind in ("stuck", "stuck-z", "clipped", "biased", "vibration"):
+        found = np.array([fault(kind, seed, args.duration, folder) for seed in seeds])
+        print(f"  {kind:10} dropped after {np.nanmax(found[:, 0]):+.2f} s (worst)   error ratio "
+              f"{found[:, 1].max():.3f} (worst)")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--cost-only", action="store_true", help="only the cost (part 4)")
+    parser.add_argument("--repeat", type=int, default=9, help="runs of each call in the cost (the best counts)")
     args = parser.parse_args()
     seeds = range(1, args.seeds + 1)
-    noisy = replace(SensorErrors(), gyro_noise_density=10 * SensorErrors().gyro_noise_density,
-                    acc_noise_density=10 * SensorErrors().acc_noise_density)
     with tempfile.TemporaryDirectory() as folder:
-        print(f"4 IMUs, {args.duration:g} s at 100 Hz, seeds {list(seeds)} (mean; max for the alignment errors); "
-              f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
-        print(f"{'scenario':10} {'gyro N ratio':>12} {'acc N ratio':>12} {'rot err °':>10} {'offset err':>10}")
-        for scenario in SCENARIOS:
-            rows = [alignment_and_noise(scenario, seed, args.duration, folder) for seed in seeds]
-            print(f"{scenario:10} {np.mean([r['gyr'] for r in rows]):12.3f} {np.mean([r['acc'] for r in rows]):12.3f}"
-                  f" {max(r['rotation'] for r in rows):10.4f} {max(r['offset'] for r in rows):10.3f}")
-        print("\nOrientation error (°, 6D, heading of the first second removed): the virtual IMU, the best and the "
-              "mean single IMU, and one ideal IMU (no sensor error: the floor of any averaging)")
-        print(f"{'algorithm':9} {'scenario':15} {'virtual':>8} {'best 1':>7} {'ratio':>6} {'mean 1':>7} {'ratio':>6}"
-              f" {'ideal 1':>8} {'floor ratio':>11}")
-        cases = [(None, scenario, None) for scenario in SCENARIOS] + \
-                [(None, f"{scenario} noisy", noisy) for scenario in ("static", "walk", "figure8")] + \
-                [("mekf", scenario, None) for scenario in SCENARIOS]
-        for algorithm, label, errors in cases:
-            scenario = label.split()[0]
-            ori = np.array([orientation_ratio(scenario, seed, args.duration, folder, errors, algorithm)
-                            for seed in seeds])
-            name = algorithm or registry.default()
-            print(f"{name:9} {label:15} {ori[:, 0].mean():8.3f} {ori[:, 1].mean():7.3f} "
-                  f"{np.mean(ori[:, 0] / ori[:, 1]):6.2f} {ori[:, 2].mean():7.3f} {np.mean(ori[:, 0] / ori[:, 2]):6.2f}"
-                  f" {ori[:, 3].mean():8.3f} {np.mean(ori[:, 3] / ori[:, 1]):11.2f}", flush=True)
-        controls = np.array([noise_controls("walk", seed, args.duration, folder) for seed in seeds])
-        ratios = (controls / controls[:, 2:3]).mean(axis=0)
-        print(f"mekf walk controls / best single: virtual {ratios[0]:.2f}, virtual with the default gyr_noise "
-              f"{ratios[1]:.2f}, single told half its gyr_noise {ratios[3]:.2f}")
-        print(f"\nError budget of one IMU ({registry.default()}, °): white noise × "
-              f"{', '.join(f'{k:g}' for k in NOISE_SCALES)} (0.5 ≈ what averaging 4 IMUs leaves), and no error")
-        for scenario in SCENARIOS[1:]:
-            found = np.mean([budget(scenario, seed, args.duration) for seed in seeds], axis=0)
-            print(f"  {scenario:10} " + "  ".join(f"{value:6.3f}" for value in found))
-        print("\nOne IMU of 3 fails at half time (figure8): dropped after (s), orientation error / fault-free run")
-        for kind in ("stuck", "stuck-z", "clipped", "biased", "vibration"):
-            found = np.array([fault(kind, seed, args.duration, folder) for seed in seeds])
-            print(f"  {kind:10} dropped after {np.nanmax(found[:, 0]):+.2f} s (worst)   error ratio "
-                  f"{found[:, 1].max():.3f} (worst)")
-        print(f"\nCost (best of 9, taking turns, load average {os.getloadavg()[0]:.1f}): load_rig + virtual IMU + "
+        if not args.cost_only:
+            accuracy(args, seeds, folder)
+        print(f"\nCost ({args.duration:g} s at 100 Hz, best of {args.repeat}, taking turns): load_rig + virtual IMU + "
               f"one fusion vs N single-topic reads + one fusion")
-        for imus in (2, 4):
-            ours, reference = cost(imus, args.duration, folder)
-            print(f"  {imus} IMUs: {ours * 1e3:7.1f} ms vs {reference * 1e3:7.1f} ms  ({ours / reference:.2f}×)")
+        for imus in (2, 3, 4):
+            load = os.getloadavg()[0]
+            ours, reference = cost(imus, args.duration, folder, args.repeat)
+            print(f"  {imus} IMUs: {ours * 1e3:7.1f} ms vs {reference * 1e3:7.1f} ms  ({ours / reference:.2f}×)   "
+                  f"load average {load:.1f} on {os.cpu_count()} CPUs", flush=True)
 
 
 if __name__ == "__main__":
