@@ -83,11 +83,10 @@ static PyObject *resample(PyObject *self, PyObject *args)
     PyObject *obj[5];
     if (!PyArg_ParseTuple(args, "OOOOO", &obj[0], &obj[1], &obj[2], &obj[3], &obj[4])) return NULL;
     Py_buffer v[5];
-    Py_ssize_t n = -1, m = -1, dt[1] = {-1}, da[1] = {-1}, dv[2] = {-1, 3}, dr[2] = {3, 3}, dout[2] = {-1, 3};
+    Py_ssize_t dt[1] = {-1}, da[1] = {-1}, dv[2] = {-1, 3}, dr[2] = {3, 3}, dout[2] = {-1, 3};
     if (take(obj[0], &v[0], "time", 'd', 1, dt, 0) < 0) return NULL;
-    n = dt[0];
     if (take(obj[1], &v[1], "at", 'd', 1, da, 0) < 0) return release(v, 1), NULL;
-    m = da[0];
+    Py_ssize_t n = dt[0], m = da[0];
     dv[0] = m;
     dout[0] = n;
     if (take(obj[2], &v[2], "values", 'd', 2, dv, 0) < 0) return release(v, 2), NULL;
