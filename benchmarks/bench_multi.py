@@ -1,6 +1,6 @@
 """Several IMUs as one virtual IMU (issue 14): accuracy next to the best single IMU of the same run, and cost.
 
-    python benchmarks/bench_multi.py [--seeds 3] [--duration 60] [--cost-only] [--repeat 9]
+    python benchmarks/bench_multi.py [--seeds 3] [--first-seed 1] [--duration 60] [--only slow|cost] [--repeat 9]
 
 All numbers are against the simulator's truth (``imutool.simulate.rig``), in-sample (nothing is tuned):
 
@@ -14,6 +14,8 @@ All numbers are against the simulator's truth (``imutool.simulate.rig``), in-sam
    averaging can go below (``floor ratio`` = ideal / best single).
    Then the error budget of one IMU with the default algorithm: white noise × 10, 5, 1, 0.5 and no sensor
    error at all (what the noise costs, and so what averaging can win).
+   Then where the noise decides (``--only slow``): still, or slow random motion, with 1–20× the default
+   white noise: the total (heading-aligned) and the inclination error over the best single IMU's.
 3. A stuck or clipped IMU among 3: when it was dropped (s after the fault) and the orientation error over
    the fault-free run's.
 4. Cost: reading the N-topic MCAP (load_rig) + the virtual IMU + one fusion, next to N single-topic reads
@@ -128,6 +130,34 @@ def budget(scenario, seed, duration) -> list:
     return errors
 
 
+#: (scenario, its options, white noise × the default) where the noise may decide the orientation error
+SLOW_AND_NOISY = [("static", {}, 1.0), ("static", {}, 10.0), ("random", {"intensity": 0.1}, 1.0),
+                  ("random", {"intensity": 0.1}, 5.0), ("random", {"intensity": 0.1}, 10.0),
+                  ("random", {"intensity": 0.1}, 20.0), ("random", {"intensity": 0.05}, 10.0),
+                  ("random", {"intensity": 0.3}, 10.0), ("walk", {}, 10.0), ("figure8", {"period": 40}, 10.0)]
+
+
+def slow_and_noisy(scenario, options, scale, seed, duration, folder) -> tuple:
+    """Default algorithm, 4 IMUs with ``scale`` × the default white noise: (virtual, best single) total
+    (heading-aligned) errors, (virtual, best single, ideal IMU) inclination errors, °."""
+    base = SensorErrors()
+    errors = replace(base, gyro_noise_density=scale * base.gyro_noise_density,
+                     acc_noise_density=scale * base.acc_noise_density)
+    sim = simulate_rig(scenario, imus=4, seed=seed, duration=duration, mag_rate=0, errors=errors, **options)
+    ideal = simulate_rig(scenario, imus=1, seed=seed, duration=duration, mag_rate=0, errors=SensorErrors.ideal(),
+                         **options)
+    virtual = imutool.fuse(sim.rig, calibration=truth_file(sim, folder))
+    singles = [(imutool.fuse(sim.rig[name], calibration=sim.calibrations[i]), sim.sensor_truth(i))
+               for i, name in enumerate(sim.rig)]
+
+    def inclination(orientation, truth):
+        return metrics.rmse_deg(orientation.quat, truth.quat)["inclination"]
+
+    return (heading_aligned_error(virtual, sim.truth), min(heading_aligned_error(*one) for one in singles),
+            inclination(virtual, sim.truth), min(inclination(*one) for one in singles),
+            inclination(imutool.fuse(ideal.rig["imu0"]), ideal.truth))
+
+
 def fault(kind, seed, duration, folder) -> tuple[float, float]:
     clean = simulate_rig("figure8", imus=3, seed=seed, duration=duration, mag_rate=0)
     sim = simulate_rig("figure8", imus=3, seed=seed, duration=duration, mag_rate=0,
@@ -212,17 +242,33 @@ def accuracy(args, seeds, folder):
               f"{found[:, 1].max():.3f} (worst)")
 
 
+def slow(args, seeds, folder):
+    print(f"\nWhere the noise decides ({registry.default()}, 4 IMUs, {args.duration:g} s, seeds {list(seeds)}): virtual / "
+          f"best single IMU (mean of the seeds' ratios), total (heading-aligned) and inclination; inclination °")
+    print(f"{'scenario':34} {'total':>6} {'inclination':>11} {'virtual':>8} {'best 1':>7} {'ideal 1':>8}")
+    for scenario, options, scale in SLOW_AND_NOISY:
+        found = np.array([slow_and_noisy(scenario, options, scale, seed, args.duration, folder) for seed in seeds])
+        label = f"{scenario} {' '.join(f'{k} {v:g}' for k, v in options.items())} noise ×{scale:g}"
+        print(f"{label:34} {np.mean(found[:, 0] / found[:, 1]):6.2f} {np.mean(found[:, 2] / found[:, 3]):11.2f} "
+              f"{found[:, 2].mean():8.3f} {found[:, 3].mean():7.3f} {found[:, 4].mean():8.3f}", flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--duration", type=float, default=60.0)
-    parser.add_argument("--cost-only", action="store_true", help="only the cost (part 4)")
+    parser.add_argument("--first-seed", type=int, default=1, help="seeds first-seed … first-seed + seeds − 1")
+    parser.add_argument("--only", choices=("slow", "cost"), help="only the slow-and-noisy cases, or the cost")
     parser.add_argument("--repeat", type=int, default=9, help="runs of each call in the cost (the best counts)")
     args = parser.parse_args()
-    seeds = range(1, args.seeds + 1)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
     with tempfile.TemporaryDirectory() as folder:
-        if not args.cost_only:
+        if args.only is None:
             accuracy(args, seeds, folder)
+        if args.only in (None, "slow"):
+            slow(args, seeds, folder)
+        if args.only not in (None, "cost"):
+            return
         print(f"\nCost ({args.duration:g} s at 100 Hz, best of {args.repeat}, taking turns): load_rig + virtual IMU + "
               f"one fusion vs N single-topic reads + one fusion")
         for imus in (2, 3, 4):
