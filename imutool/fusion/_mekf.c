@@ -12,7 +12,8 @@
  *                 Q = diag(orient_psd dt I3, bias_psd dt I3, cbias_psd dt I3, field_psd dt I2); orient_psd is
  *                 the gyro's noise with its unmodelled errors, set so that the tilt gain has the time constant
  *                 tau_acc: orient_psd = acc_psd / tau_acc^2 (steady state of a random walk measured in white
- *                 noise: K = sqrt(q / r) = 1 / tau)
+ *                 noise: K = sqrt(q / r) = 1 / tau); at rest (below) the unmodelled errors vanish with the
+ *                 rate and orient_psd is the gyro's white noise gyr_psd
  *   accelerometer z = (-a_lp,y, a_lp,x) / g with a_lp the earth-frame specific force R a low-passed over
  *                 acc_tau (linear acceleration that averages out cancels; gravity is constant in the earth
  *                 frame, so the low pass does not lag the tilt), H = [I2 0], variance acc_psd / dt per sample
@@ -237,8 +238,11 @@ static void propagate(Filter *f, const Params *p, const double gyr[3], double dt
             P[i][j] = FP[i][j] + FP[i][3] * G[j][0] + FP[i][4] * G[j][1] + FP[i][5] * G[j][2];
     for (int i = 0; i < 3; i++)
         for (int j = 3; j < NX; j++) P[i][j] = P[j][i] = FP[i][j];
+    /* at rest the gyro's unmodelled errors (scale, misalignment times the rate; the tilt-set orient_psd)
+     * vanish: the orientation walks only by the gyro's white noise */
+    double q_orient = f->still != 0.0 ? p->gyr_psd : p->orient_psd;
     for (int i = 0; i < 3; i++) {
-        P[i][i] += p->orient_psd * dt;
+        P[i][i] += q_orient * dt;
         P[3 + i][3 + i] += p->bias_psd * dt;
         P[6 + i][6 + i] += p->cbias_psd * dt;
     }
