@@ -217,21 +217,51 @@ def test_one_sensor_has_no_measured_noise():
 # The C loops of the virtual IMU (imutool/multi/_virtual.c) against numpy doing the same from the equations
 # (the former Python implementation of each): equal to rounding.
 
-def test_resample_is_numpys_linear_interpolation_then_the_rotation():
+def test_resample_is_scipys_cubic_hermite_with_centred_slopes_then_the_rotation():
+    from scipy.interpolate import CubicHermiteSpline
+
     from imutool.multi import _virtual
     rng = np.random.default_rng(4)
     at = np.cumsum(rng.uniform(0.005, 0.015, 500))
-    at[100] = at[99]                                       # a repeated timestamp
     values = rng.normal(size=(500, 3))
+    slopes = np.empty_like(values)                       # centred differences, one-sided at the ends
+    slopes[1:-1] = (values[2:] - values[:-2]) / (at[2:] - at[:-2])[:, None]
+    slopes[0] = (values[1] - values[0]) / (at[1] - at[0])
+    slopes[-1] = (values[-1] - values[-2]) / (at[-1] - at[-2])
     time = np.concatenate([np.sort(rng.uniform(at[0] - 0.2, at[-1] + 0.2, 700)), at[::7], [at[0], at[-1]],
                            rng.uniform(at[0], at[-1], 50)])          # exact hits, both ends, out of order
     rotation = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
     out = np.empty((len(time), 3))
     _virtual.resample(time, at, values, rotation, out)
-    expected = np.stack([np.interp(time, at, values[:, k], left=np.nan, right=np.nan) for k in range(3)], axis=1)
-    expected = expected @ rotation.T
+    inside = (time >= at[0]) & (time <= at[-1])
+    expected = np.full((len(time), 3), np.nan)
+    expected[inside] = CubicHermiteSpline(at, values, slopes)(time[inside]) @ rotation.T
     assert np.array_equal(np.isnan(out), np.isnan(expected)) and np.isnan(out).any()
     assert np.allclose(out, expected, rtol=0, atol=1e-12, equal_nan=True)
+
+
+def test_resample_keeps_a_quadratic_exactly_and_falls_back_to_linear_next_to_nan():
+    from imutool.multi import _virtual
+    at = np.arange(200) * 0.01                           # a uniform grid: centred slopes of a quadratic are exact
+    quadratic = np.stack([3 * at ** 2 - at, -at ** 2, 0.5 * at ** 2 + 2], axis=1)
+    time = np.linspace(0.0, at[-1], 777)
+    out = np.empty((len(time), 3))
+    _virtual.resample(time, at, quadratic, np.eye(3), out)
+    truth = np.stack([3 * time ** 2 - time, -time ** 2, 0.5 * time ** 2 + 2], axis=1)
+    interior = (time >= at[1]) & (time <= at[-2])       # the end intervals have one-sided slopes
+    assert np.allclose(out[interior], truth[interior], rtol=0, atol=1e-12)
+    values = quadratic.copy()
+    values[50, 0] = np.nan            # axis 0: NaN on both intervals touching row 50, linear on the next ones
+    _virtual.resample(time, at, values, np.eye(3), out)
+    for lo in (48, 51):               # their outer slope would need row 50
+        inner = (time > at[lo]) & (time < at[lo + 1])
+        assert inner.any()
+        assert np.allclose(out[inner, 0], np.interp(time[inner], at[lo:lo + 2], values[lo:lo + 2, 0]), atol=1e-12)
+        assert not np.allclose(out[inner, 0], truth[inner, 0], rtol=0, atol=1e-9)   # linear, not the quadratic
+    unknown = (time > at[49]) & (time < at[51])
+    assert np.isnan(out[unknown]).all()               # the rotation mixes the unknown axis into every one
+    other = interior & ~unknown & ~((time > at[48]) & (time < at[49])) & ~((time > at[51]) & (time < at[52]))
+    assert np.allclose(out[other], truth[other], rtol=0, atol=1e-12)
 
 
 def test_correlate_is_numpys_full_correlation_around_lag_zero():

@@ -226,7 +226,7 @@ def _estimate(reference, recording):
 
 
 def _on(time, at, values, rotation=None, out=None) -> np.ndarray:
-    """``values`` (M, 3) sampled at ``at`` interpolated (linearly, per axis) to ``time`` and turned by
+    """``values`` (M, 3) sampled at ``at`` interpolated (cubic Hermite per axis, C ``_virtual.resample``) to ``time`` and turned by
     ``rotation`` (v → R v; None: as they are), into ``out`` (N, 3) when given; NaN outside."""
     if rotation is None and out is None and len(at) == len(time) and np.array_equal(at, time):
         return values

@@ -1,8 +1,9 @@
 /* The virtual IMU's per-sample loops (imutool/multi): one pass each, without the GIL.
  *
  * resample(time, at, values, rotation, out)
- *   out[n] = R · v(time[n]): v (M, 3) sampled at ``at`` (M,) (increasing) linearly interpolated per axis
- *   to time (N,), NaN outside [at[0], at[M-1]]; rotation (3, 3) row-major; out (N, 3).
+ *   out[n] = R · v(time[n]): v (M, 3) sampled at ``at`` (M,) (increasing) interpolated per axis (cubic
+ *   Hermite, Catmull-Rom slopes; linear next to a non-finite value) to time (N,), NaN outside
+ *   [at[0], at[M-1]]; rotation (3, 3) row-major; out (N, 3).
  * correlate(a, b, out)
  *   out[k + K] = sum_n a[n + k] b[n] over 0 <= n, n + k < len, for k = -K..K (out: 2K + 1); a, b (L,).
  * moments(a, b, out) -> rows
@@ -75,6 +76,30 @@ static Py_ssize_t locate(const double *at, Py_ssize_t m, double x, Py_ssize_t j)
     return low;
 }
 
+/* Row j's slope of axis k from its neighbours (centred where both exist, with distinct times; else the
+ * one-sided slope of the interval [j0, j0 + 1] being interpolated) */
+static double slope(const double *at, const double *values, Py_ssize_t m, Py_ssize_t j, Py_ssize_t j0, int k)
+{
+    if (j > 0 && j < m - 1 && at[j + 1] > at[j - 1])
+        return (values[3 * (j + 1) + k] - values[3 * (j - 1) + k]) / (at[j + 1] - at[j - 1]);
+    return (values[3 * (j0 + 1) + k] - values[3 * j0 + k]) / (at[j0 + 1] - at[j0]);
+}
+
+/* s = the values at x in [at[j], at[j+1]) by the cubic Hermite polynomial through rows j and j + 1 with the
+ * slopes above (Catmull-Rom: exact for quadratics; a rate's curvature between samples is kept, which linear
+ * interpolation turns into an error); linear where a neighbour is not finite */
+static void hermite(const double *at, const double *values, Py_ssize_t m, Py_ssize_t j, double x, double s[3])
+{
+    double dx = at[j + 1] - at[j], t = (x - at[j]) / dx, t2 = t * t, t3 = t2 * t;
+    double h00 = 2 * t3 - 3 * t2 + 1, h10 = t3 - 2 * t2 + t, h01 = 3 * t2 - 2 * t3, h11 = t3 - t2;
+    const double *a = values + 3 * j;
+    for (int k = 0; k < 3; k++) {
+        double m0 = slope(at, values, m, j, j, k), m1 = slope(at, values, m, j + 1, j, k);
+        double cubic = h00 * a[k] + h10 * dx * m0 + h01 * a[k + 3] + h11 * dx * m1;
+        s[k] = isfinite(cubic) ? cubic : (a[k + 3] - a[k]) * t + a[k];
+    }
+}
+
 PyDoc_STRVAR(resample_doc, "resample(time, at, values, rotation, out): values at ``at`` interpolated to ``time`` "
              "and turned by rotation; NaN outside.");
 
@@ -109,8 +134,7 @@ static PyObject *resample(PyObject *self, PyObject *args)
         if (j == m - 1 || at[j] == x) {
             s[0] = a[0], s[1] = a[1], s[2] = a[2];
         } else {
-            double dx = at[j + 1] - at[j], h = x - at[j];
-            for (int k = 0; k < 3; k++) s[k] = (a[k + 3] - a[k]) / dx * h + a[k];
+            hermite(at, values, m, j, x, s);
         }
         for (int k = 0; k < 3; k++) o[k] = r[3 * k] * s[0] + r[3 * k + 1] * s[1] + r[3 * k + 2] * s[2];
     }
