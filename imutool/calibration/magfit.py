@@ -62,7 +62,16 @@ MAX_ACCELEROMETER_OFFSET, MAX_GYROSCOPE_BIAS = 2.0, 0.2      # m/s², rad/s
 IMU_ITERATIONS = 4
 #: finite-difference steps of the IMU correction c: accelerometer offset (m/s²), gyroscope bias (rad/s)
 IMU_STEPS = np.array([0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3])
+#: prior σ of the IMU errors (data-sheet tolerances of a consumer MEMS IMU, MPU-9250 class: zero-g offset
+#: ±60 mg on x, y and ±80 mg on z, with the ±3 % sensitivity tolerance of 1 g on z, which the z offset also
+#: carries; zero-rate offset ±5 °/s): accelerometer offset m/s², gyroscope bias rad/s
+IMU_PRIOR = np.array([0.6, 0.6, 0.85, 0.087, 0.087, 0.087])
+#: IMU errors fitted as terms of their own: accelerometer offset, x and y gyroscope bias (not the z bias)
+FITTED_IMU_ERRORS = 5
 ALGORITHM = "vqf"
+#: block length (s) of the covariance's scores: twice the fusion's tilt time constant (VQF tauAcc = 3 s),
+#: so a block holds most of the correlation of the fused attitude's errors
+BLOCK_SECONDS = 6.0
 #: fusion parameters: offline (acausal, forward and backward) VQF has the smoothest yaw drift; its own gyro
 #: bias estimation off, so the attitude is a near-linear function of the bias fitted here
 _PARAMS = {"vqf": {"offline": True, "motion_bias": False, "rest_bias": False}}
@@ -97,15 +106,22 @@ def _corrected(recording, correction):
 
 
 def attitude_sensitivity(recording, times, base, algorithm: str = ALGORITHM):
-    """Φ (N, 3, 6): the NED rotation vector by which the fused attitude ``base`` (a scipy ``Rotation`` at
-    ``times``, inside the IMU span) moves per unit of the IMU correction c, R_k(c + δ) ≈ Exp(Φ_k δ) R_k(c),
-    by forward differences of :data:`IMU_STEPS` (six fusions; it changes little with c, so it is taken once).
+    """Φ (N, 3, 6): the body-frame rotation vector by which the fused attitude ``base`` (a scipy ``Rotation``
+    at ``times``, inside the IMU span) moves per unit of the IMU correction c, R_k(c + δ) ≈ R_k(c) Exp(Φ_k δ),
+    by forward differences of :data:`IMU_STEPS` (six fusions, taken once). In the body frame Φ does not change
+    when a later fusion's heading differs (the z bias removed): a world-frame Φ would point the tilt the
+    horizontal biases cause along the first fusion's drifting heading.
     """
     phi = np.empty((len(base), 3, len(IMU_STEPS)))
     for j, step in enumerate(IMU_STEPS):
         moved, _ = attitude_at(_corrected(recording, step * np.eye(len(IMU_STEPS))[j]), times, algorithm)
-        phi[:, :, j] = (moved * base.inv()).as_rotvec() / step
+        phi[:, :, j] = (base.inv() * moved).as_rotvec() / step
     return phi
+
+
+def _padded(found, count) -> np.ndarray:
+    """The fitted IMU correction (without the z bias) as all :data:`IMU_STEPS` entries (zeros after)."""
+    return np.concatenate([found, np.zeros(count - len(found))])
 
 
 def _plausible(correction) -> bool:
@@ -114,11 +130,11 @@ def _plausible(correction) -> bool:
                 and np.linalg.norm(correction[3:]) <= MAX_GYROSCOPE_BIAS)
 
 
-def _yaw_rate_per_bias(phi, time) -> float:
+def _yaw_rate_per_bias(phi, body_to_world, time) -> float:
     """Heading drift (rad/s) of the fused attitude per rad/s of the gyroscope's z bias: the slope in time of
     the vertical part of its sensitivity. The yaw drift α₁ fitted (an exact rotation, where Φ c is only
     linear) is handed to the bias this way, so the next fusion has almost none left to linearise."""
-    return float(np.polyfit(time, phi[:, 2, 5], 1)[0])
+    return float(np.polyfit(time, np.einsum("nj,nj->n", body_to_world[:, 2], phi[:, :, 5]), 1)[0])
 
 
 def has_attitude(recording) -> bool:
@@ -152,10 +168,10 @@ def is_partial(raw) -> bool:
 
 def _field_in_body(body_to_world, phi, dip, yaw, correction):
     """R_k(c)ᵀ R_z(α_k)ᵀ (cos δ, 0, sin δ) for each sample: (N, 3), the attitude moved by the IMU correction
-    ``correction`` through its sensitivity ``phi`` (small angles: w − (Φ_k c) × w in NED)."""
+    ``correction`` through its body-frame sensitivity ``phi`` (small angles: v − (Φ_k c) × v, v = R_kᵀ w)."""
     world = np.column_stack([np.cos(dip) * np.cos(yaw), -np.cos(dip) * np.sin(yaw), np.full_like(yaw, np.sin(dip))])
-    world = world - np.cross(phi @ correction, world)
-    return np.einsum("nji,nj->ni", body_to_world, world)
+    body = np.einsum("nji,nj->ni", body_to_world, world)
+    return body - np.cross(phi @ correction, body)
 
 
 def _unpack(theta, model):
@@ -212,35 +228,59 @@ def _start_theta(model, a, b, w, imu_count=len(IMU_STEPS)):
 
 # ------------------------------------------------------------------------------------------------ fitting
 
-def _fit(raw, body_to_world, phi, dt, model, theta0):
-    """Robust fit of one model: least squares, MAD rejection of whole samples, refit. Returns a dict."""
+def _fit(raw, body_to_world, phi, dt, model, theta0, prior=None):
+    """Robust fit of one model: least squares, MAD rejection of whole samples, refit. Returns a dict.
+
+    ``prior`` (applied, weight): the IMU correction already applied to the fusion and σ_noise / σ_prior per
+    fitted IMU error; the total correction (applied + fitted) is then drawn towards zero like a Gaussian
+    prior of that σ (rows appended to the residuals, so the covariance is the posterior's).
+    """
     from scipy.optimize import least_squares
+
+    def objective(theta, *args):
+        rows = _residuals(theta, *args)
+        if prior is None or not len(prior[1]):
+            return rows
+        return np.concatenate([rows, (prior[0] + theta[-len(prior[1]):]) * prior[1]])
 
     keep = np.ones(len(raw), bool)
     for _ in range(2):
-        result = least_squares(_residuals, theta0, args=(raw[keep], body_to_world[keep], phi[keep], dt[keep],
-                                                         model), method="lm", x_scale="jac")
+        result = least_squares(objective, theta0, args=(raw[keep], body_to_world[keep], phi[keep], dt[keep],
+                                                        model), method="lm", x_scale="jac")
         theta0 = result.x
         error = np.linalg.norm(_residuals(theta0, raw, body_to_world, phi, dt, model).reshape(-1, 3), axis=1)
         keep = np.abs(error - np.median(error)) <= plain.OUTLIER_SIGMAS * max(robust_sigma(error), 1e-9)
-    result = least_squares(_residuals, theta0, args=(raw[keep], body_to_world[keep], phi[keep], dt[keep], model),
+    result = least_squares(objective, theta0, args=(raw[keep], body_to_world[keep], phi[keep], dt[keep], model),
                            method="lm", x_scale="jac")
-    residual = result.fun.reshape(-1, 3)
-    return {"theta": result.x, "jac": result.jac, "residual": residual, "inliers": keep,
+    residual = result.fun[:3 * int(keep.sum())].reshape(-1, 3)
+    return {"theta": result.x, "jac": result.jac, "residual": residual, "inliers": keep, "time": dt[keep],
             "rms": float(np.sqrt(np.mean(residual ** 2)))}
 
 
 def _covariance(fit):
-    """rms² (JᵀJ)⁻¹ × (1 + ρ)/(1 − ρ), ρ the lag-1 correlation of the residuals (slow attitude errors make
-    neighbouring samples share their error: fewer independent samples than rows); and the condition."""
+    """Parameter covariance from the scores of :data:`BLOCK_SECONDS` blocks, H⁻¹ (Σ_b g_b g_bᵀ) H⁻¹ with
+    H = JᵀJ and g_b = J_bᵀ r_b the block's score (a block-HAC "sandwich"), the prior rows' information added
+    as is; the lag-1 correlation ρ of the residuals; and the condition of the column-scaled JᵀJ.
+
+    The residuals are mostly the magnetometer's white noise, but the fused attitude errs slowly (linear
+    acceleration, the filter's lag) in a way that correlates with the weakly determined parameters; rms²(JᵀJ)⁻¹
+    assumes independent rows and was 2–6× too small on simulated partial coverage. Within a block the
+    scores of such slow errors add up, so their share of the parameter error is counted.
+    """
     jac, residual = fit["jac"], fit["residual"]
     normal = jac.T @ jac
     column = np.sqrt(np.diag(normal))
     condition = float(np.linalg.cond(normal / np.outer(column, column)))
     centred = residual - residual.mean(axis=0)
     rho = float(np.clip(np.sum(centred[1:] * centred[:-1]) / max(np.sum(centred ** 2), 1e-300), 0.0, 0.99))
+    rows = residual.size
+    blocks = np.floor((fit["time"] - fit["time"].min()) / BLOCK_SECONDS).astype(int)
+    scores = np.zeros((blocks.max() + 1, jac.shape[1]))
+    np.add.at(scores, np.repeat(blocks, 3), jac[:rows] * residual.reshape(-1, 1))
+    prior = jac[rows:].T @ jac[rows:] * fit["rms"] ** 2
     try:
-        covariance = fit["rms"] ** 2 * np.linalg.inv(normal) * (1 + rho) / (1 - rho)
+        inverse = np.linalg.inv(normal)
+        covariance = inverse @ (scores.T @ scores + prior) @ inverse
     except np.linalg.LinAlgError:
         covariance = np.full_like(normal, np.inf)
     return covariance, condition, rho
@@ -268,14 +308,19 @@ def heading_std_deg(theta, covariance, raw, body_to_world, model) -> float:
     return float(np.degrees(np.sqrt(np.mean(np.einsum("ni,ij,nj->n", dh, block, dh)))))
 
 
+def noise_sigma(raw) -> float:
+    """Magnetometer noise σ per axis (µT) from second differences of the samples (variance 6σ² for white
+    noise; the motion adds little to a second difference)."""
+    return float(np.sqrt(np.mean(np.diff(raw, n=2, axis=0) ** 2) / 6.0))
+
+
 def attitude_error_deg(raw, rms, field) -> float:
     """RMS angle (degrees) by which the attitude misses the field: the residual beyond the sensor noise.
 
     The noise σ per axis is estimated from second differences of the samples (variance 6σ² for white
     noise; the motion adds little to a second difference); the rest of the residual RMS is attitude error.
     """
-    second = np.diff(raw, n=2, axis=0)
-    noise = np.sqrt(np.mean(second ** 2) / 6.0)
+    noise = noise_sigma(raw)
     return float(np.degrees(np.sqrt(max(rms ** 2 - noise ** 2, 0.0)) / field))
 
 
@@ -332,27 +377,33 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
     phi = (attitude_sensitivity(recording, times, rotations, algorithm) if imu_errors
            else np.zeros((len(rotations), 3, 0)))
     correction = np.zeros(phi.shape[2])
+    # the z bias enters through the drift α₁ alone: its other effect on the fused attitude is the same
+    # heading offset and drift (correlation −1.0 with α₀ and α₁), so it is not fitted as a separate term
+    fitted = min(phi.shape[2], FITTED_IMU_ERRORS)
     step = -(-int(inside.sum()) // FIT_SAMPLES)
+    weight = noise_sigma(raw_all[inside]) / IMU_PRIOR[:fitted]
     for iteration in range(IMU_ITERATIONS if imu_errors else 1):
         if iteration and _plausible(proposed):   # the fusion again, with the IMU correction found so far
             correction = proposed
             rotations, _ = attitude_at(_corrected(recording, correction), times, algorithm)
         elif iteration:      # not a sensor's error: fit once more about the last fusion, the verdict refuses
             break
-        every = (raw_all[inside], rotations.as_matrix(), phi, times[inside])
+        every = (raw_all[inside], rotations.as_matrix(), phi[:, :, :fitted], times[inside])
         raw, matrices, phi_fit, time = (values[::step] for values in every)
         centre_time = time.mean()
         dt = time - centre_time
         a0, b0, w0 = linear_start(raw, matrices)
         if iteration < IMU_ITERATIONS - 1 and imu_errors:     # the correction, with the most general soft iron
-            fit = _fit(raw, matrices, phi_fit, dt, names[-1], _start_theta(names[-1], a0, b0, w0, phi.shape[2]))
+            fit = _fit(raw, matrices, phi_fit, dt, names[-1], _start_theta(names[-1], a0, b0, w0, fitted),
+                       (correction[:fitted], weight))
             *_, drift, found = _unpack(fit["theta"], names[-1])
-            proposed = correction + found
-            proposed[5] += drift / _yaw_rate_per_bias(phi_fit, time)
+            proposed = correction + _padded(found, len(correction))
+            proposed[5] += drift / _yaw_rate_per_bias(phi[::step], matrices, time)
 
     fits = {}
     for name in names:
-        fits[name] = _fit(raw, matrices, phi_fit, dt, name, _start_theta(name, a0, b0, w0, phi.shape[2]))
+        fits[name] = _fit(raw, matrices, phi_fit, dt, name, _start_theta(name, a0, b0, w0, fitted),
+                          (correction[:fitted], weight))
         fits[name]["covariance"], fits[name]["condition"], fits[name]["rho"] = _covariance(fits[name])
         fits[name]["heading_std"] = heading_std_deg(fits[name]["theta"], fits[name]["covariance"],
                                                     raw[fits[name]["inliers"]], matrices[fits[name]["inliers"]],
@@ -385,7 +436,7 @@ def _choose(fits) -> str:
 def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm, correction) -> plain.MagFit:
     fit = fits[model]
     b, m, dip, yaw0, drift, found = _unpack(fit["theta"], model)
-    correction = correction + found
+    correction = correction + _padded(found, len(correction))
     a = np.linalg.inv(m)
     fitted = abs(float(np.linalg.det(a))) ** (-1 / 3)
     strength = float(given) if given is not None else fitted
