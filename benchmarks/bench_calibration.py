@@ -193,21 +193,14 @@ def slope_reading(allan):
     return np.array(values).T
 
 
-def cramer_rao_random_walk(density, walk, duration, rate):
-    """1σ relative error of K that ANY unbiased estimator has from ``duration`` s of white noise N plus a rate
-    random walk K (Whittle's Fisher information of the one-sided spectrum S(f) = N² + K²/(2πf)², IEEE 952)."""
-    f = np.arange(1, int(duration * rate / 2) + 1) / duration
-    spectrum = density ** 2 + walk ** 2 / (2 * np.pi * f) ** 2
-    d = np.stack([np.ones_like(f), 1 / (2 * np.pi * f) ** 2]) / spectrum
-    covariance = np.linalg.inv(d @ d.T)
-    return 0.5 * np.sqrt(covariance[1, 1]) / walk ** 2
-
-
 def noise_case(seeds):
-    """2 h still at 200 Hz: N and K per axis against the simulated densities, next to the slope reading it
-    replaces, the white noise from a still period's standard deviation (std/√rate, what `calibrate gyro`
+    """2 h still at 200 Hz: N and K per axis against the simulated densities (`calibrate noise`: maximum
+    likelihood of the spectrum), next to the methods it replaces (the weighted fit of the Allan curve, the slope
+    reading), the white noise from a still period's standard deviation (std/√rate, what `calibrate gyro`
     reports) and the Cramér–Rao bound of K for the recording (the statistics of 2 h)."""
     import os
+
+    from scipy.stats import norm
 
     cases = (("crossover ≈ 3 s: gyro K 1e-4, accel K 1.5e-3",
               SensorErrors(gyro_bias_walk=1e-4, acc_bias_walk=1.5e-3)),
@@ -215,7 +208,7 @@ def noise_case(seeds):
     for title, errors in cases:
         print(f"\nnoise, 2 h still at 200 Hz, {title} (target: N and K within 10 %; worst |error| over seeds and "
               f"axes)")
-        keys = ("N", "K", "N slopes", "K slopes")
+        keys = ("N", "K", "N allan", "K allan", "N slopes", "K slopes")
         worst = {(sensor, key): 0.0 for sensor in ("gyro", "acc") for key in keys}
         worst[("gyro", "N from std")] = 0.0
         seconds = []
@@ -228,7 +221,9 @@ def noise_case(seeds):
             for sensor, name, density, walk in (("gyro", "gyroscope", errors.gyro_noise_density, errors.gyro_bias_walk),
                                                 ("acc", "accelerometer", errors.acc_noise_density, errors.acc_bias_walk)):
                 slopes = slope_reading(fit.allan[name])
+                curve = noise.parameters(fit.allan[name])
                 found = {"N": getattr(cal, name)["noise_density"], "K": getattr(cal, name)["random_walk"],
+                         "N allan": curve["noise_density"], "K allan": curve["random_walk"],
                          "N slopes": slopes[0], "K slopes": slopes[1]}
                 for key, value in found.items():
                     truth = density if key.startswith("N") else walk
@@ -236,13 +231,21 @@ def noise_case(seeds):
             std = sim.recording.gyr[:2000].std(axis=0) / np.sqrt(200.0)
             worst[("gyro", "N from std")] = max(worst[("gyro", "N from std")],
                                                 float(np.max(np.abs(std / errors.gyro_noise_density - 1))))
+        axes = 3 * seeds
         for sensor, density, walk in (("gyro", errors.gyro_noise_density, errors.gyro_bias_walk),
                                       ("acc", errors.acc_noise_density, errors.acc_bias_walk)):
-            bound = cramer_rao_random_walk(density, walk, 7200.0, 200.0)
-            print(f"  {sensor:4s} full-model fit: N {100 * worst[(sensor, 'N')]:.1f} %  K {100 * worst[(sensor, 'K')]:.1f} %"
-                  f"   | slope reading (replaced): N {100 * worst[(sensor, 'N slopes')]:.1f} %  "
-                  f"K {100 * worst[(sensor, 'K slopes')]:.1f} %   | Cramér–Rao bound of K for 2 h: 1σ {100 * bound:.1f} %"
-                  f" (worst of {3 * seeds} axes ≈ {100 * 2.1 * bound:.0f} % for an ideal estimator)")
+            bound = noise.random_walk_bound(density, walk, 7200.0, 200.0)
+            with_flicker = noise.random_walk_bound(density, walk, 7200.0, 200.0, flicker=True)
+            # an efficient estimator's worst of `axes` independent axes: median and P(≤ 10 %)
+            median = norm.ppf(0.5 ** (1 / axes) / 2 + 0.5) * bound
+            reach = (2 * norm.cdf(0.1 / bound) - 1) ** axes
+            print(f"  {sensor:4s} spectral ML: N {100 * worst[(sensor, 'N')]:.1f} %  K {100 * worst[(sensor, 'K')]:.1f} %"
+                  f"   | Allan-curve fit (replaced): N {100 * worst[(sensor, 'N allan')]:.1f} %  "
+                  f"K {100 * worst[(sensor, 'K allan')]:.1f} %   | slope reading: N {100 * worst[(sensor, 'N slopes')]:.1f} %  "
+                  f"K {100 * worst[(sensor, 'K slopes')]:.1f} %")
+            print(f"       Cramér–Rao bound of K for 2 h: 1σ {100 * bound:.1f} % ({100 * with_flicker:.1f} % with a "
+                  f"flicker level fitted too); an efficient estimator's worst of {axes} axes: median "
+                  f"{100 * median:.0f} %, ≤ 10 % with probability {reach:.2f}")
         print(f"  gyro N from a still period's std/√rate (the plain estimate): {100 * worst[('gyro', 'N from std')]:.1f} %")
         wall, cpu = np.max(seconds, axis=0)
         print(f"  time for 1.44 M samples × 6 axes: {wall:.2f} s wall, {cpu:.2f} s CPU (worst; load average "

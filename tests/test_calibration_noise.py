@@ -136,3 +136,59 @@ def test_kalibr_export_needs_the_noise_section(tmp_path):
     save_calibration(Calibration(gyroscope=simulate("static", duration=10).calibration.gyroscope), path)
     proc = run_imutool("export", path, "--to", "kalibr")
     assert proc.returncode == 1 and "calibrate noise" in proc.stderr
+
+
+def _continuous_bound(density, walk, duration, rate):
+    """The Cramér–Rao bound of K written independently of imutool: Whittle's Fisher information of the
+    continuous two-sided spectrum S(f) = N² + K²/(2πf)² (IEEE 952) at the Fourier frequencies j/T up to f_s/2."""
+    f = np.arange(1, int(duration * rate / 2) + 1) / duration
+    spectrum = density ** 2 + walk ** 2 / (2 * np.pi * f) ** 2
+    d = np.stack([np.ones_like(f), 1 / (2 * np.pi * f) ** 2]) / spectrum
+    return 0.5 * np.sqrt(np.linalg.inv(d @ d.T)[1, 1]) / walk ** 2
+
+
+def test_random_walk_bound_agrees_with_the_continuous_spectrum():
+    """The bound from the exact spectrum of the sampled differences equals the continuous-spectrum one (the
+    information on K lies far below Nyquist): 7.0 % for 2 h of the simulator's default gyroscope."""
+    for density, walk in ((1.75e-4, 1e-5), (2.5e-3, 4e-4), (1e-3, 1e-3)):
+        ours = noise.random_walk_bound(density, walk, 7200.0, 200.0)
+        assert ours == pytest.approx(_continuous_bound(density, walk, 7200.0, 200.0), rel=0.02)
+    assert noise.random_walk_bound(1.75e-4, 1e-5, 7200.0, 200.0) == pytest.approx(0.070, abs=0.001)
+    assert noise.random_walk_bound(1.75e-4, 1e-5, 7200.0, 200.0, flicker=True) > 0.085
+
+
+def test_spectral_maximum_likelihood_reaches_the_cramer_rao_bound():
+    """Monte Carlo over 24 records of white noise + rate random walk (drawn here with numpy, as the simulator
+    defines them: per-sample σ = N√f_s, walk steps K/√f_s): the scatter of K is that of an efficient
+    estimator (within the sampling error of 24 draws), unbiased, and N is within 2 % (σ ≈ 0.4 %)."""
+    density, walk, rate, samples = 1e-3, 1e-3, 100.0, 200_000
+    bound = _continuous_bound(density, walk, samples / rate, rate)
+    errors, flicker = [], []
+    for seed in range(24):
+        rng = np.random.default_rng(100 + seed)
+        values = (rng.normal(0, density * np.sqrt(rate), samples)
+                  + np.cumsum(rng.normal(0, walk / np.sqrt(rate), samples)))
+        white, flat, walked = noise.spectral_terms(values, rate)[0]
+        assert np.sqrt(white) == pytest.approx(density, rel=0.02)
+        errors.append(np.sqrt(walked) / walk - 1)
+        flicker.append(flat > 0)
+    errors = np.array(errors)
+    assert 0.6 * bound < errors.std() < 1.4 * bound
+    assert abs(errors.mean()) < 3 * bound / np.sqrt(len(errors))
+    assert np.mean(flicker) <= 0.25          # the flicker term is kept only when the data ask for it
+
+
+def test_spectral_fit_keeps_flicker_noise_when_it_is_there():
+    """White noise + flicker of spectrum B²/(2πf) (shaped here in the frequency domain): the flicker term is
+    kept, its Allan level C = (2 ln 2/π) B² comes back, and N is not pulled up by it."""
+    rate, samples, density, level = 100.0, 2 ** 18, 1e-3, 1e-3
+    rng = np.random.default_rng(5)
+    f = np.fft.rfftfreq(samples, 1 / rate)
+    shape = np.zeros_like(f)
+    shape[1:] = np.sqrt(level ** 2 / (2 * np.pi * f[1:]) * rate * samples / 2)   # two-sided → rfft amplitude
+    spectrum = shape * (rng.normal(size=len(f)) + 1j * rng.normal(size=len(f)))
+    flicker = np.fft.irfft(spectrum, samples)
+    values = rng.normal(0, density * np.sqrt(rate), samples) + flicker
+    white, flat, _ = noise.spectral_terms(values, rate)[0]
+    assert np.sqrt(white) == pytest.approx(density, rel=0.03)
+    assert flat == pytest.approx(2 * np.log(2) / np.pi * level ** 2, rel=0.3)

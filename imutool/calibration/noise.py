@@ -9,19 +9,23 @@ one pass over x per τ (the sums are in the C extension ``_allan``), for log-spa
 interval from χ² with the equivalent degrees of freedom of SP 1065 Table 5 (the smaller of the white-noise
 and random-walk values, so the interval is never too narrow).
 
-Parameters (IEEE Std 952 Annex C), per axis, from the whole curve: the model
+Parameters, per axis: the IEEE Std 952 model of the rate, white noise N (unit/√Hz) + flicker ("bias
+instability") + rate random walk K (unit/s/√Hz), whose two-sided spectrum is S(f) = N² + B_f²/(2πf) + K²/(2πf)².
+N and K are its **maximum-likelihood** values (Whittle's likelihood of the periodogram, :func:`spectral_terms`):
+the first differences d_k = y_k − y_{k−1} are stationary, with the spectrum per sample (ω = 2πf/f_s)
 
-    σ²(τ) = N²/τ + C + K² τ/3
+    S_d(ω) = q² 4 sin²(ω/2) + b² 4 sin²(ω/2)/ω + r²,   q² = f_s N²,  b² = B_f²,  r² = K²/f_s,
 
-(white noise, a flat bias-instability term, rate random walk) fitted by weighted least squares over every τ,
-the weight of each point its variance 2σ⁴/dof with σ² from the model (iterated, :data:`REWEIGHTS` times; the
-first round uses the measured σ², which favours the points that came out low), with N², C, K² ≥ 0 (NNLS):
+linear in θ = (q², b², r²) ≥ 0; −log L = Σ_j log S_d(ω_j) + I_j / S_d(ω_j), I_j the periodogram of the
+differences under a 10 % split-cosine taper (Dahlhaus 1988), over the Fourier frequencies up to
+:data:`SPECTRAL_BAND` f_s (clear of a sensor's anti-alias roll-off), minimised by Fisher scoring. The flicker
+term is kept only when the data ask for it (likelihood ratio 2Δlog L > 2.71, the 5 % point of the boundary
+mixture ½χ²₀ + ½χ²₁): it shares the low frequencies with the random walk, and a term the data cannot tell from
+zero only widens K (Cramér–Rao bound of K for 2 h of the simulator's default gyroscope: 7.0 % without it,
+9.6 % with it). An efficient estimator of K reaches that bound; the weighted fit of σ²(τ) = N²/τ + C + K²τ/3 to
+the Allan curve (:func:`_terms`, the earlier method) treats the overlapping, correlated σ²(τ) as independent.
 
-- white-noise density N (unit/√Hz) and random walk K (unit/s/√Hz): the fitted coefficients. Reading the −½
-  and +½ slopes as lines (at τ = 1 s and 3 s) uses only the part of the curve where one term dominates; with a
-  crossover τ_c near 30 s a 2 h recording leaves the +½ part a few noisy points, while the full model
-  also uses the crossover region, where both terms are known to add.
-- bias instability B (unit): the minimum of the curve / 0.664 (√(2 ln 2 / π)).
+- bias instability B (unit): the minimum of the Allan curve / 0.664 (√(2 ln 2 / π)), IEEE Std 952's reading.
 
 The random walk "shows" when its term carries ≥ 90 % of the model variance at two τ or more; otherwise K is
 the upper bound from the longest τ and the verdict says so.
@@ -45,6 +49,12 @@ MIN_DURATION = 60.0        # s: shorter recordings show hardly more than the whi
 MAX_MOVING = 0.02          # share of samples that may look like motion
 BIAS_INSTABILITY_FACTOR = 0.664
 REWEIGHTS = 3              # rounds of the weighted fit with the weights from the model's σ²
+SPECTRAL_BAND = 0.1        # the likelihood uses the frequencies up to this fraction of the sample rate
+#: split-cosine taper (Tukey) of the differences, share of the record: without it the white noise at the two
+#: ends (y_m − y_0 in the DFT of a difference) leaks ~2q²/m into every frequency, far above the walk's r²
+TAPER = 0.1
+FLICKER_LR = 2.71          # 2Δlog L that keeps the flicker term (5 % point of ½χ²₀ + ½χ²₁)
+FLICKER_ALLAN = 2 * np.log(2) / np.pi     # σ² of flicker noise of spectrum B_f²/(2πf): (2 ln 2 / π) B_f²
 
 
 @dataclass
@@ -113,14 +123,18 @@ def _degrees_of_freedom(n, m):
     return np.maximum(np.minimum(white, walk), 1.0)
 
 
-def parameters(allan: AllanDeviation) -> dict:
-    """{"noise_density", "random_walk", "bias_instability"} → (3,) per axis, and "notes" (list of str)."""
+def parameters(allan: AllanDeviation, terms=None) -> dict:
+    """{"noise_density", "random_walk", "bias_instability"} → (3,) per axis, and "notes" (list of str).
+
+    ``terms`` (k, 3): (N², flicker C, K²) per axis, e.g. from :func:`spectral_terms` (C the flicker's Allan
+    variance); default the weighted fit of the Allan curve (:func:`_terms`).
+    """
     result = {key: np.empty(allan.adev.shape[1]) for key in NOISE_KEYS}
     notes = []
     dof = allan.dof
     for axis in range(allan.adev.shape[1]):
         sigma = allan.adev[:, axis]
-        white, flat, walk = _terms(allan.tau, sigma, dof)
+        white, flat, walk = _terms(allan.tau, sigma, dof) if terms is None else terms[axis]
         model = white / allan.tau + flat + walk * allan.tau / 3
         share_white, share_walk = white / allan.tau / model, walk * allan.tau / 3 / model
         result["noise_density"][axis] = np.sqrt(white) if white > 0 else _line(
@@ -138,6 +152,87 @@ def parameters(allan: AllanDeviation) -> dict:
                          f"is an upper bound")
     result["notes"] = notes
     return result
+
+
+def spectral_terms(values, rate: float, band: float = SPECTRAL_BAND) -> np.ndarray:
+    """(k, 3) maximum-likelihood (N², C, K²) of each column of ``values`` (N,) or (N, k) sampled at ``rate`` Hz:
+    white-noise density² (unit²/Hz), the flicker term's Allan variance C = (2 ln 2/π) B_f² (unit²), random
+    walk² (unit²/s/Hz), by Whittle's likelihood of the first differences (module doc)."""
+    from scipy.signal.windows import tukey
+
+    columns = np.asarray(values, float).reshape(len(values), -1)
+    d = np.diff(columns, axis=0)
+    m = len(d)
+    taper = tukey(m, TAPER)
+    omega, basis = _spectral_basis(m, band)        # q², b², r²
+    count = len(omega)
+    terms = np.empty((columns.shape[1], 3))
+    for axis in range(columns.shape[1]):
+        periodogram = np.abs(np.fft.rfft(d[:, axis] * taper)[1:count + 1]) ** 2 / np.sum(taper ** 2)
+        without, loss = _whittle(periodogram, basis, np.array([True, False, True]))
+        theta, flicker_loss = _whittle(periodogram, basis, np.ones(3, bool), without)
+        if 2 * (loss - flicker_loss) <= FLICKER_LR:
+            theta = without
+        terms[axis] = theta[0] / rate, FLICKER_ALLAN * theta[1], theta[2] * rate
+    return terms
+
+
+def _spectral_basis(samples: int, band: float = SPECTRAL_BAND):
+    """Fourier frequencies ω_j (rad/sample) of ``samples`` differences up to ``band`` f_s, and the basis
+    (3, J) of S_d: white 4 sin²(ω/2), flicker 4 sin²(ω/2)/ω, random walk 1."""
+    count = min((samples - 1) // 2, max(3, int(band * samples)))
+    omega = 2 * np.pi * np.arange(1, count + 1) / samples
+    white = 4 * np.sin(omega / 2) ** 2
+    return omega, np.stack([white, white / omega, np.ones_like(omega)])
+
+
+def random_walk_bound(density: float, walk: float, duration: float, rate: float, flicker: bool = False,
+                      band: float = SPECTRAL_BAND) -> float:
+    """Cramér–Rao bound: the smallest 1σ relative error of K any unbiased estimator has from ``duration`` s at
+    ``rate`` Hz of white noise ``density`` + random walk ``walk`` (no flicker; ``flicker`` True: its level is
+    estimated too). Whittle's Fisher information F = Σ_j ∂S_j ∂S_jᵀ / S_j² of the differences' spectrum."""
+    _, basis = _spectral_basis(int(duration * rate) - 1, band)
+    theta = np.array([rate * density ** 2, 0.0, walk ** 2 / rate])
+    rows = basis if flicker else basis[[0, 2]]
+    weighted = rows / (theta @ basis)
+    covariance = np.linalg.inv(weighted @ weighted.T)
+    return float(0.5 * np.sqrt(covariance[-1, -1]) / theta[2])     # σ(K)/K = σ(K²)/(2K²)
+
+
+def _whittle(periodogram, basis, free, start=None, rounds: int = 50):
+    """θ ≥ 0 (the ``free`` entries; the others 0) minimising Σ log S + I/S, S = θ·basis, by Fisher scoring
+    with step halving; returns (θ, the minimum)."""
+    def loss(theta):
+        spectrum = theta @ basis
+        return np.inf if np.any(spectrum <= 0) else float(np.sum(np.log(spectrum) + periodogram / spectrum))
+
+    g = basis[free]
+    if start is None:       # least squares of I on the basis, clipped positive
+        theta = np.zeros(len(basis))
+        theta[free] = np.maximum(np.linalg.lstsq(g.T, periodogram, rcond=None)[0], 0)
+        theta[free] = np.where(theta[free] > 0, theta[free], 1e-6 * periodogram.mean() / g.mean(axis=1))
+    else:
+        theta = np.where(free, np.maximum(start, 1e-6 * periodogram.mean() / basis.mean(axis=1)), 0.0)
+    current = loss(theta)
+    for _ in range(rounds):
+        spectrum = theta @ basis
+        weighted = g / spectrum
+        step = np.zeros_like(theta)
+        step[free] = np.linalg.lstsq(weighted @ weighted.T, weighted @ (periodogram / spectrum - 1), rcond=None)[0]
+        scale = 1.0
+        while scale > 1e-6:
+            trial = np.maximum(theta + scale * step, 0.0)
+            value = loss(trial)
+            if value <= current:
+                break
+            scale /= 2
+        else:
+            break
+        done = current - value < 1e-10 * abs(current)
+        theta, current = trial, value
+        if done:
+            break
+    return theta, current
 
 
 def _terms(tau, sigma, dof):
@@ -211,7 +306,7 @@ def characterise(recording, per_decade: int = PER_DECADE) -> NoiseFit:
     allan, parts, quality = {}, {}, {"samples": int(len(time)), "duration": round(float(time[-1] - time[0]), 3)}
     for name, values in sensors.items():
         allan[name] = allan_deviation(values, rate, factors)
-        found = parameters(allan[name])
+        found = parameters(allan[name], spectral_terms(values, rate))
         for note in found.pop("notes"):
             verdict.add(FAIR, f"{name} {note}")
         parts[name] = found
