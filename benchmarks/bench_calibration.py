@@ -93,13 +93,25 @@ GRAVITY_METHODS = {"imutool --gravity": gravity, "--gravity, attitude as fused":
 Z_UP = Rotation.from_rotvec([np.pi, 0.0, 0.0])
 
 
-def mag_case(name, seeds, tilt, upright=False, with_attitude=False, **options):
+def flown_attitudes(sim):
+    """The true body → NED attitudes at the magnetometer samples (scipy ``Rotation``)."""
+    from scipy.spatial.transform import Slerp
+
+    from imutool import rotations
+
+    time = sim.recording.mag_time
+    time = time[(time >= sim.truth.time[0]) & (time <= sim.truth.time[-1])]
+    return Slerp(sim.truth.time, rotations.to_scipy(sim.truth.quat))(time)
+
+
+def mag_case(name, seeds, tilt, upright=False, with_attitude=False, first_seed=0, **options):
     errors = options.pop("errors")
     methods = {name: (lambda sim, f=f: f(sim.recording.mag)) for name, f in METHODS.items()}
     if with_attitude:
         methods.update(GRAVITY_METHODS)
     rows = {m: [] for m in methods}
-    for seed in range(seeds):
+    honesty = {m: [] for m in methods}      # (claimed heading σ, actual RMS heading error) at the attitudes flown
+    for seed in range(first_seed, first_seed + seeds):
         sim = simulate("mag-dance", seed=seed, errors=errors, **options)
         truth = sim.calibration.magnetometer
         for method, function in methods.items():
@@ -113,19 +125,30 @@ def mag_case(name, seeds, tilt, upright=False, with_attitude=False, **options):
             tilted = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field,
                                                    mag.evaluation_rotations(tilt) * turn)).max()
             rows[method].append((np.linalg.norm(result.hard_iron - truth.hard_iron), level, tilted))
-    print(f"\n{name}")
-    print(f"  {'method':30s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}")
+            if "heading_std_deg" in result.quality:
+                flown = mag.heading_errors_deg(result, truth, sim.earth_field, flown_attitudes(sim))
+                honesty[method].append((result.quality["heading_std_deg"], np.sqrt(np.mean(flown ** 2))))
+    print(f"\n{name} (seeds {first_seed}–{first_seed + seeds - 1})")
+    print(f"  {'method':30s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}"
+          f" {'mean ±' + f'{tilt:g}°':>9s}")
     for method, results in rows.items():
         refused = [r for r in results if r[0] == "refused"]
         fitted = np.array([r for r in results if r[0] != "refused"], float)
         if len(fitted):
             worst = fitted.max(axis=0)
-            line = f"  {method:30s} {worst[0]:17.3f} {worst[1]:16.3f} {worst[2]:17.3f}"
+            line = (f"  {method:30s} {worst[0]:17.3f} {worst[1]:16.3f} {worst[2]:17.3f} "
+                    f"{fitted[:, 2].mean():9.3f}")
         else:
-            line = f"  {method:30s} {'—':>17s} {'—':>16s} {'—':>17s}"
+            line = f"  {method:30s} {'—':>17s} {'—':>16s} {'—':>17s} {'—':>9s}"
         if refused:
             line += f"   refused {len(refused)}/{len(results)}: {refused[0][1]}"
         print(line)
+    for method, pairs in honesty.items():
+        if pairs:
+            claimed, actual = np.array(pairs).T
+            print(f"  {method}: heading σ claimed {claimed.min():.3f}–{claimed.max():.3f}°, actual RMS error at the "
+                  f"attitudes flown {actual.min():.3f}–{actual.max():.3f}°; RMS of actual/claimed "
+                  f"{np.sqrt(np.mean((actual / claimed) ** 2)):.2f} (1 = honest)")
 
 
 def accel_case(seeds):
@@ -288,6 +311,9 @@ def speed_case():
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="partial case: first seed (the dev seeds the method was developed on are 10–17; "
+                             "--first-seed 10 --seeds 20 runs 10–29)")
     parser.add_argument("--only", choices=("mag", "partial", "accel", "gyro", "noise", "speed"),
                         help="run one part (partial: the partial-coverage magnetometer case alone)")
     args = parser.parse_args()
@@ -301,7 +327,7 @@ def main():
     if run("mag") or args.only == "partial":
         mag_case("magnetometer, partial coverage: yaw + ±20° tilt, z up as in the dance (targets: plain ±20° "
                  "heading ≤ 1.5° or a refusal; --gravity ≤ 0.5°)", args.seeds, 20, upright=True,
-                 with_attitude=True, errors=errors, coverage="partial")
+                 with_attitude=True, first_seed=args.first_seed, errors=errors, coverage="partial")
     if run("accel"):
         accel_case(args.seeds)
     if run("gyro"):

@@ -15,11 +15,14 @@ bias β, rad/s) that the fused attitude inherits. An accelerometer offset tilts 
 amount that depends on the attitude (the vertical part o_z as a gain on the tilt, which also stands for the
 difference of the vertical and horizontal scale factors), and a horizontal gyroscope bias tilts it by the
 filter's lag; both are filtered by the fusion's own dynamics, so their effect is taken from the fusion
-itself: R_k(c) ≈ Exp(Φ_k c) R_k(c₀), Φ_k the (3 × 6) sensitivity of the fused attitude (NED rotation
-vector) to the correction c applied to the raw samples, by finite differences of six extra fusions (VQF's
-own bias estimation off). The fit is repeated about the new c (the fusion re-run, :data:`IMU_ITERATIONS`
-rounds; the fitted drift α₁ is handed to the z bias after each). A correction beyond any MEMS sensor's is
-not fused: the fit stops there and the verdict refuses it. The vertical
+itself: R_k(c) ≈ R_k(c₀) Exp(Φ_k c), Φ_k the (3 × 6) body-frame sensitivity of the fused attitude to the
+correction c applied to the raw samples, by finite differences of six extra fusions (VQF's own bias estimation
+off). The fit is repeated about the new c (the fusion re-run, :data:`TILT_TIME_CONSTANTS` rounds: VQF's tilt
+time constant 3 s while the gyroscope bias is unknown, then 10 s with it corrected, Φ taken again; the fitted
+drift α₁ is handed to the z bias after each round). What yaw and small tilts cannot determine is constrained:
+the z bias only through α₁ (its other effect on the attitude is the same heading offset and drift); the IMU
+errors have Gaussian priors of a consumer sensor's data-sheet tolerances (:data:`IMU_PRIOR`). A correction
+beyond any MEMS sensor's is not fused: the fit stops there and the verdict refuses it. The vertical
 field enters through M R_kᵀ e₃, which makes M's z column observable from yaw-only data, and the tilt
 variation separates M₃₃ from b_z.
 
@@ -28,7 +31,7 @@ given w the best (A, c) is linear least squares, and the unit w that leaves the 
 smallest eigenvector of the 3×3 Schur complement. ``scipy.optimize.least_squares`` then fits everything.
 The soft-iron shape (full, diagonal, hard-iron) is chosen by an F-test as in :mod:`imutool.calibration.mag`;
 the verdict by the yaw span, the condition number, the heading uncertainty propagated from the parameter
-covariance (inflated for the residuals' correlation in time) and the attitude error left beyond the sensor
+covariance (a block sandwich, which counts the fused attitude's slow errors) and the attitude error left beyond the sensor
 noise (an uncalibrated accelerometer or gyroscope: calibrate them first, ``calibration=``).
 """
 
@@ -58,8 +61,10 @@ FIT_SAMPLES = 6000
 #: IMU errors beyond any MEMS sensor's (offset ≈ 0.2 g, bias ≈ 11 °/s; the fitted vertical offset also carries
 #: the scale factors' tilt gain): the linearised attitude cannot explain the field, the fit is refused
 MAX_ACCELEROMETER_OFFSET, MAX_GYROSCOPE_BIAS = 2.0, 0.2      # m/s², rad/s
-#: outer rounds: the fusion re-run with the IMU correction found so far (its sensitivity is taken once)
-IMU_ITERATIONS = 4
+#: VQF's tilt time constant tauAcc (s) per round: the default 3 s while the gyroscope bias is unknown, then
+#: 10 s once it is corrected (the gyroscope can then be trusted longer, and linear acceleration, which the
+#: fusion takes for tilt, is filtered ~3× more); the sensitivity is taken again when it changes
+TILT_TIME_CONSTANTS = (3.0, 3.0, 3.0, 10.0, 10.0)
 #: finite-difference steps of the IMU correction c: accelerometer offset (m/s²), gyroscope bias (rad/s)
 IMU_STEPS = np.array([0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3])
 #: prior σ of the IMU errors (data-sheet tolerances of a consumer MEMS IMU, MPU-9250 class: zero-g offset
@@ -78,7 +83,7 @@ _PARAMS = {"vqf": {"offline": True, "motion_bias": False, "rest_bias": False}}
 _SHAPE_COUNT = {"full": 6, "diagonal": 3, "hard-iron": 1}
 
 
-def attitude_at(recording, times, algorithm: str = ALGORITHM):
+def attitude_at(recording, times, algorithm: str = ALGORITHM, tau_acc: float | None = None):
     """Body → NED attitude (scipy ``Rotation``) at ``times`` (s) from a 6D fusion (magnetometer off).
 
     Returns (rotations, mask): ``mask`` marks the times inside the fused IMU span (others are dropped).
@@ -88,7 +93,8 @@ def attitude_at(recording, times, algorithm: str = ALGORITHM):
     from imutool import rotations
     from imutool.fusion import fuse
 
-    orientation = fuse(recording, algorithm, frame="ned", mag=False, **_PARAMS.get(algorithm, {}))
+    params = dict(_PARAMS.get(algorithm, {}), **({"tau_acc": tau_acc} if tau_acc else {}))
+    orientation = fuse(recording, algorithm, frame="ned", mag=False, **params)
     known = np.all(np.isfinite(orientation.quat), axis=1)
     time, quat = orientation.time[known], orientation.quat[known]
     if len(time) < 2:
@@ -105,7 +111,7 @@ def _corrected(recording, correction):
     return replace(recording, acc=recording.acc - correction[:3], gyr=recording.gyr - correction[3:])
 
 
-def attitude_sensitivity(recording, times, base, algorithm: str = ALGORITHM):
+def attitude_sensitivity(recording, times, base, algorithm: str = ALGORITHM, tau_acc: float | None = None):
     """Φ (N, 3, 6): the body-frame rotation vector by which the fused attitude ``base`` (a scipy ``Rotation``
     at ``times``, inside the IMU span) moves per unit of the IMU correction c, R_k(c + δ) ≈ R_k(c) Exp(Φ_k δ),
     by forward differences of :data:`IMU_STEPS` (six fusions, taken once). In the body frame Φ does not change
@@ -114,7 +120,7 @@ def attitude_sensitivity(recording, times, base, algorithm: str = ALGORITHM):
     """
     phi = np.empty((len(base), 3, len(IMU_STEPS)))
     for j, step in enumerate(IMU_STEPS):
-        moved, _ = attitude_at(_corrected(recording, step * np.eye(len(IMU_STEPS))[j]), times, algorithm)
+        moved, _ = attitude_at(_corrected(recording, step * np.eye(len(IMU_STEPS))[j]), times, algorithm, tau_acc)
         phi[:, :, j] = (base.inv() * moved).as_rotvec() / step
     return phi
 
@@ -382,10 +388,14 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
     fitted = min(phi.shape[2], FITTED_IMU_ERRORS)
     step = -(-int(inside.sum()) // FIT_SAMPLES)
     weight = noise_sigma(raw_all[inside]) / IMU_PRIOR[:fitted]
-    for iteration in range(IMU_ITERATIONS if imu_errors else 1):
+    rounds = len(TILT_TIME_CONSTANTS) if imu_errors else 1
+    for iteration in range(rounds):
         if iteration and _plausible(proposed):   # the fusion again, with the IMU correction found so far
             correction = proposed
-            rotations, _ = attitude_at(_corrected(recording, correction), times, algorithm)
+            tau = TILT_TIME_CONSTANTS[iteration]
+            rotations, _ = attitude_at(_corrected(recording, correction), times, algorithm, tau)
+            if tau != TILT_TIME_CONSTANTS[iteration - 1]:
+                phi = attitude_sensitivity(_corrected(recording, correction), times, rotations, algorithm, tau)
         elif iteration:      # not a sensor's error: fit once more about the last fusion, the verdict refuses
             break
         every = (raw_all[inside], rotations.as_matrix(), phi[:, :, :fitted], times[inside])
@@ -393,7 +403,7 @@ def calibrate_mag_gravity(recording, field_strength: float | None = None, model:
         centre_time = time.mean()
         dt = time - centre_time
         a0, b0, w0 = linear_start(raw, matrices)
-        if iteration < IMU_ITERATIONS - 1 and imu_errors:     # the correction, with the most general soft iron
+        if iteration < rounds - 1:     # the correction, with the most general soft iron
             fit = _fit(raw, matrices, phi_fit, dt, names[-1], _start_theta(names[-1], a0, b0, w0, fitted),
                        (correction[:fitted], weight))
             *_, drift, found = _unpack(fit["theta"], names[-1])
