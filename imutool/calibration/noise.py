@@ -162,6 +162,7 @@ def spectral_terms(values, rate: float, band: float = SPECTRAL_BAND) -> np.ndarr
 
     columns = np.asarray(values, float).reshape(len(values), -1)
     d = np.diff(columns, axis=0)
+    d = d[:_fast_length(len(d))]
     m = len(d)
     taper = tukey(m, TAPER)
     omega, basis = _spectral_basis(m, band)        # q², b², r²
@@ -175,6 +176,21 @@ def spectral_terms(values, rate: float, band: float = SPECTRAL_BAND) -> np.ndarr
             theta = without
         terms[axis] = theta[0] / rate, FLICKER_ALLAN * theta[1], theta[2] * rate
     return terms
+
+
+def _fast_length(samples: int) -> int:
+    """The largest length ≤ ``samples`` with no prime factor above 7 (≤ 0.5 % shorter for any length above a
+    few thousand): the FFT of 1,439,999 samples takes 15× as long as that of 1,433,600."""
+    length = samples
+    while length > 1:
+        rest = length
+        for prime in (2, 3, 5, 7):
+            while rest % prime == 0:
+                rest //= prime
+        if rest == 1:
+            return length
+        length -= 1
+    return samples
 
 
 def _spectral_basis(samples: int, band: float = SPECTRAL_BAND):
