@@ -159,3 +159,40 @@ def test_real_bag_with_the_magnetometer_in_another_frame_is_refused():
     assert proc.returncode == 1 and not proc.stdout
     assert "the attitude misses the field" in proc.stderr
     assert "beyond any MEMS sensor's" in proc.stderr       # the IMU errors it would take are not physical
+
+
+def test_the_claimed_heading_uncertainty_matches_the_actual_error():
+    """Seed 13 (a dev seed where the covariance that took the rows as independent claimed ±0.064° while the
+    heading at the attitudes flown was 0.40° RMS off, hard iron 7σ): the block covariance's claim is within
+    a factor 2 of the actual RMS error, from the truth calibration at the simulator's true attitudes."""
+    from scipy.spatial.transform import Slerp
+
+    sim = _partial(13)
+    fit = magfit.calibrate_mag_gravity(sim.recording)
+    time = sim.recording.mag_time
+    flown = Slerp(sim.truth.time, rotations.to_scipy(sim.truth.quat))(time[time <= sim.truth.time[-1]])
+    actual = np.sqrt(np.mean(mag.heading_errors_deg(fit.calibration, sim.calibration.magnetometer,
+                                                    sim.earth_field, flown) ** 2))
+    claimed = fit.quality["heading_std_deg"]
+    assert 0.5 * claimed < actual < 2 * claimed, (actual, claimed)
+    z = (fit.calibration.hard_iron - sim.calibration.magnetometer.hard_iron) / fit.quality["hard_iron_std"]
+    assert np.abs(z).max() < 4
+
+
+def test_an_imu_error_the_data_cannot_see_is_held_by_its_prior(monkeypatch):
+    """With the accelerometer z offset's sensitivity removed the data say nothing about it: it stays at 0 with
+    its data-sheet σ, and the verdict says the prior holds it."""
+    original = magfit.attitude_sensitivity
+
+    def blind(*args, **kwargs):
+        phi = original(*args, **kwargs)
+        phi[:, :, 2] = 0.0
+        return phi
+
+    monkeypatch.setattr(magfit, "attitude_sensitivity", blind)
+    fit = magfit.calibrate_mag_gravity(_partial(1).recording)
+    assert fit.quality["accelerometer_offset"][2] == pytest.approx(0.0, abs=1e-3)
+    assert fit.quality["imu_error_std"][2] == pytest.approx(magfit.IMU_PRIOR[2], rel=0.05)
+    assert all(s < 0.5 * p for s, p in zip(np.delete(fit.quality["imu_error_std"], 2),
+                                            np.delete(fit.quality["imu_prior_std"], 2)))
+    assert "hardly determines the accelerometer z offset" in fit.verdict.summary()

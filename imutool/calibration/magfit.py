@@ -71,6 +71,8 @@ IMU_STEPS = np.array([0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3])
 #: ±60 mg on x, y and ±80 mg on z, with the ±3 % sensitivity tolerance of 1 g on z, which the z offset also
 #: carries; zero-rate offset ±5 °/s): accelerometer offset m/s², gyroscope bias rad/s
 IMU_PRIOR = np.array([0.6, 0.6, 0.85, 0.087, 0.087, 0.087])
+IMU_ERROR_NAMES = ("accelerometer x offset", "accelerometer y offset", "accelerometer z offset",
+                   "gyroscope x bias", "gyroscope y bias")
 #: IMU errors fitted as terms of their own: accelerometer offset, x and y gyroscope bias (not the z bias)
 FITTED_IMU_ERRORS = 5
 ALGORITHM = "vqf"
@@ -447,6 +449,7 @@ def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm, corr
     fit = fits[model]
     b, m, dip, yaw0, drift, found = _unpack(fit["theta"], model)
     correction = correction + _padded(found, len(correction))
+    imu_std = np.sqrt(np.diag(fit["covariance"]))[len(fit["theta"]) - len(found):]
     a = np.linalg.inv(m)
     fitted = abs(float(np.linalg.det(a))) ** (-1 / 3)
     strength = float(given) if given is not None else fitted
@@ -472,6 +475,10 @@ def _result(raw_all, raw, matrices, fits, model, given, inliers, algorithm, corr
         "imu_errors_fitted": bool(len(correction)),
         "accelerometer_offset": [round(float(v), 4) for v in correction[:3]],
         "gyroscope_bias": [round(float(v), 6) for v in correction[3:]],
+        # 1σ of the fitted IMU terms (accelerometer offset x y z, gyroscope bias x y; the z bias is the drift)
+        # and the data-sheet priors they were drawn to
+        "imu_error_std": [round(float(v), 6) for v in imu_std],
+        "imu_prior_std": [float(v) for v in IMU_PRIOR[:len(found)]],
         "heading_std_deg": round(fit["heading_std"], 4),
         "hard_iron_std": [round(float(v), 4) for v in np.sqrt(np.diag(fit["covariance"])[:3])],
         "condition": round(fit["condition"], 2),
@@ -521,6 +528,11 @@ def _judge(quality: dict, fitted: float, given) -> Verdict:
         verdict.add(POOR, f"the IMU errors the attitude would need (accelerometer offset {offset:.2g} m/s², "
                           f"gyroscope bias {np.degrees(bias):.2g} °/s) are beyond any MEMS sensor's: the attitude "
                           f"does not explain the field (magnetometer axes not the IMU's, or a disturbed field?)")
+    held = [name for name, std, prior in zip(IMU_ERROR_NAMES, quality["imu_error_std"], quality["imu_prior_std"])
+            if std > 0.5 * prior]
+    if held:
+        verdict.add(GOOD, f"the recording hardly determines the {', '.join(held)}: the data-sheet prior holds it "
+                          f"(imu_prior_std)")
     if quality["model"] != "full":
         verdict.add(GOOD, f"the data show no more soft iron than the {quality['model']} model")
     rms = quality["residual_rms_percent"]

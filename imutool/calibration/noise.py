@@ -22,7 +22,7 @@ differences under a 10 % split-cosine taper (Dahlhaus 1988), over the Fourier fr
 term is kept only when the data ask for it (likelihood ratio 2Δlog L > 2.71, the 5 % point of the boundary
 mixture ½χ²₀ + ½χ²₁): it shares the low frequencies with the random walk, and a term the data cannot tell from
 zero only widens K (Cramér–Rao bound of K for 2 h of the simulator's default gyroscope: 7.0 % without it,
-9.6 % with it). An efficient estimator of K reaches that bound; the weighted fit of σ²(τ) = N²/τ + C + K²τ/3 to
+9.2 % with it). An efficient estimator of K reaches that bound; the weighted fit of σ²(τ) = N²/τ + C + K²τ/3 to
 the Allan curve (:func:`_terms`, the earlier method) treats the overlapping, correlated σ²(τ) as independent.
 
 - bias instability B (unit): the minimum of the Allan curve / 0.664 (√(2 ln 2 / π)), IEEE Std 952's reading.
