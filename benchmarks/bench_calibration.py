@@ -93,13 +93,25 @@ GRAVITY_METHODS = {"imutool --gravity": gravity, "--gravity, attitude as fused":
 Z_UP = Rotation.from_rotvec([np.pi, 0.0, 0.0])
 
 
-def mag_case(name, seeds, tilt, upright=False, with_attitude=False, **options):
+def flown_attitudes(sim):
+    """The true body → NED attitudes at the magnetometer samples (scipy ``Rotation``)."""
+    from scipy.spatial.transform import Slerp
+
+    from imutool import rotations
+
+    time = sim.recording.mag_time
+    time = time[(time >= sim.truth.time[0]) & (time <= sim.truth.time[-1])]
+    return Slerp(sim.truth.time, rotations.to_scipy(sim.truth.quat))(time)
+
+
+def mag_case(name, seeds, tilt, upright=False, with_attitude=False, first_seed=0, **options):
     errors = options.pop("errors")
     methods = {name: (lambda sim, f=f: f(sim.recording.mag)) for name, f in METHODS.items()}
     if with_attitude:
         methods.update(GRAVITY_METHODS)
     rows = {m: [] for m in methods}
-    for seed in range(seeds):
+    honesty = {m: [] for m in methods}      # (claimed heading σ, actual RMS heading error) at the attitudes flown
+    for seed in range(first_seed, first_seed + seeds):
         sim = simulate("mag-dance", seed=seed, errors=errors, **options)
         truth = sim.calibration.magnetometer
         for method, function in methods.items():
@@ -113,19 +125,30 @@ def mag_case(name, seeds, tilt, upright=False, with_attitude=False, **options):
             tilted = np.abs(mag.heading_errors_deg(result, truth, sim.earth_field,
                                                    mag.evaluation_rotations(tilt) * turn)).max()
             rows[method].append((np.linalg.norm(result.hard_iron - truth.hard_iron), level, tilted))
-    print(f"\n{name}")
-    print(f"  {'method':30s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}")
+            if "heading_std_deg" in result.quality:
+                flown = mag.heading_errors_deg(result, truth, sim.earth_field, flown_attitudes(sim))
+                honesty[method].append((result.quality["heading_std_deg"], np.sqrt(np.mean(flown ** 2))))
+    print(f"\n{name} (seeds {first_seed}–{first_seed + seeds - 1})")
+    print(f"  {'method':30s} {'hard-iron err µT':>17s} {'level heading °':>16s} {f'±{tilt:g}° heading °':>17s}"
+          f" {'mean ±' + f'{tilt:g}°':>9s}")
     for method, results in rows.items():
         refused = [r for r in results if r[0] == "refused"]
         fitted = np.array([r for r in results if r[0] != "refused"], float)
         if len(fitted):
             worst = fitted.max(axis=0)
-            line = f"  {method:30s} {worst[0]:17.3f} {worst[1]:16.3f} {worst[2]:17.3f}"
+            line = (f"  {method:30s} {worst[0]:17.3f} {worst[1]:16.3f} {worst[2]:17.3f} "
+                    f"{fitted[:, 2].mean():9.3f}")
         else:
-            line = f"  {method:30s} {'—':>17s} {'—':>16s} {'—':>17s}"
+            line = f"  {method:30s} {'—':>17s} {'—':>16s} {'—':>17s} {'—':>9s}"
         if refused:
             line += f"   refused {len(refused)}/{len(results)}: {refused[0][1]}"
         print(line)
+    for method, pairs in honesty.items():
+        if pairs:
+            claimed, actual = np.array(pairs).T
+            print(f"  {method}: heading σ claimed {claimed.min():.3f}–{claimed.max():.3f}°, actual RMS error at the "
+                  f"attitudes flown {actual.min():.3f}–{actual.max():.3f}°; RMS of actual/claimed "
+                  f"{np.sqrt(np.mean((actual / claimed) ** 2)):.2f} (1 = honest)")
 
 
 def accel_case(seeds):
@@ -193,21 +216,14 @@ def slope_reading(allan):
     return np.array(values).T
 
 
-def cramer_rao_random_walk(density, walk, duration, rate):
-    """1σ relative error of K that ANY unbiased estimator has from ``duration`` s of white noise N plus a rate
-    random walk K (Whittle's Fisher information of the one-sided spectrum S(f) = N² + K²/(2πf)², IEEE 952)."""
-    f = np.arange(1, int(duration * rate / 2) + 1) / duration
-    spectrum = density ** 2 + walk ** 2 / (2 * np.pi * f) ** 2
-    d = np.stack([np.ones_like(f), 1 / (2 * np.pi * f) ** 2]) / spectrum
-    covariance = np.linalg.inv(d @ d.T)
-    return 0.5 * np.sqrt(covariance[1, 1]) / walk ** 2
-
-
 def noise_case(seeds):
-    """2 h still at 200 Hz: N and K per axis against the simulated densities, next to the slope reading it
-    replaces, the white noise from a still period's standard deviation (std/√rate, what `calibrate gyro`
+    """2 h still at 200 Hz: N and K per axis against the simulated densities (`calibrate noise`: maximum
+    likelihood of the spectrum), next to the methods it replaces (the weighted fit of the Allan curve, the slope
+    reading), the white noise from a still period's standard deviation (std/√rate, what `calibrate gyro`
     reports) and the Cramér–Rao bound of K for the recording (the statistics of 2 h)."""
     import os
+
+    from scipy.stats import norm
 
     cases = (("crossover ≈ 3 s: gyro K 1e-4, accel K 1.5e-3",
               SensorErrors(gyro_bias_walk=1e-4, acc_bias_walk=1.5e-3)),
@@ -215,7 +231,7 @@ def noise_case(seeds):
     for title, errors in cases:
         print(f"\nnoise, 2 h still at 200 Hz, {title} (target: N and K within 10 %; worst |error| over seeds and "
               f"axes)")
-        keys = ("N", "K", "N slopes", "K slopes")
+        keys = ("N", "K", "N allan", "K allan", "N slopes", "K slopes")
         worst = {(sensor, key): 0.0 for sensor in ("gyro", "acc") for key in keys}
         worst[("gyro", "N from std")] = 0.0
         seconds = []
@@ -228,7 +244,9 @@ def noise_case(seeds):
             for sensor, name, density, walk in (("gyro", "gyroscope", errors.gyro_noise_density, errors.gyro_bias_walk),
                                                 ("acc", "accelerometer", errors.acc_noise_density, errors.acc_bias_walk)):
                 slopes = slope_reading(fit.allan[name])
+                curve = noise.parameters(fit.allan[name])
                 found = {"N": getattr(cal, name)["noise_density"], "K": getattr(cal, name)["random_walk"],
+                         "N allan": curve["noise_density"], "K allan": curve["random_walk"],
                          "N slopes": slopes[0], "K slopes": slopes[1]}
                 for key, value in found.items():
                     truth = density if key.startswith("N") else walk
@@ -236,13 +254,21 @@ def noise_case(seeds):
             std = sim.recording.gyr[:2000].std(axis=0) / np.sqrt(200.0)
             worst[("gyro", "N from std")] = max(worst[("gyro", "N from std")],
                                                 float(np.max(np.abs(std / errors.gyro_noise_density - 1))))
+        axes = 3 * seeds
         for sensor, density, walk in (("gyro", errors.gyro_noise_density, errors.gyro_bias_walk),
                                       ("acc", errors.acc_noise_density, errors.acc_bias_walk)):
-            bound = cramer_rao_random_walk(density, walk, 7200.0, 200.0)
-            print(f"  {sensor:4s} full-model fit: N {100 * worst[(sensor, 'N')]:.1f} %  K {100 * worst[(sensor, 'K')]:.1f} %"
-                  f"   | slope reading (replaced): N {100 * worst[(sensor, 'N slopes')]:.1f} %  "
-                  f"K {100 * worst[(sensor, 'K slopes')]:.1f} %   | Cramér–Rao bound of K for 2 h: 1σ {100 * bound:.1f} %"
-                  f" (worst of {3 * seeds} axes ≈ {100 * 2.1 * bound:.0f} % for an ideal estimator)")
+            bound = noise.random_walk_bound(density, walk, 7200.0, 200.0)
+            with_flicker = noise.random_walk_bound(density, walk, 7200.0, 200.0, flicker=True)
+            # an efficient estimator's worst of `axes` independent axes: median and P(≤ 10 %)
+            median = norm.ppf(0.5 ** (1 / axes) / 2 + 0.5) * bound
+            reach = (2 * norm.cdf(0.1 / bound) - 1) ** axes
+            print(f"  {sensor:4s} spectral ML: N {100 * worst[(sensor, 'N')]:.1f} %  K {100 * worst[(sensor, 'K')]:.1f} %"
+                  f"   | Allan-curve fit (replaced): N {100 * worst[(sensor, 'N allan')]:.1f} %  "
+                  f"K {100 * worst[(sensor, 'K allan')]:.1f} %   | slope reading: N {100 * worst[(sensor, 'N slopes')]:.1f} %  "
+                  f"K {100 * worst[(sensor, 'K slopes')]:.1f} %")
+            print(f"       Cramér–Rao bound of K for 2 h: 1σ {100 * bound:.1f} % ({100 * with_flicker:.1f} % with a "
+                  f"flicker level fitted too); an efficient estimator's worst of {axes} axes: median "
+                  f"{100 * median:.0f} %, ≤ 10 % with probability {reach:.2f}")
         print(f"  gyro N from a still period's std/√rate (the plain estimate): {100 * worst[('gyro', 'N from std')]:.1f} %")
         wall, cpu = np.max(seconds, axis=0)
         print(f"  time for 1.44 M samples × 6 axes: {wall:.2f} s wall, {cpu:.2f} s CPU (worst; load average "
@@ -285,6 +311,9 @@ def speed_case():
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="partial case: first seed (the dev seeds the method was developed on are 10–17; "
+                             "--first-seed 10 --seeds 20 runs 10–29)")
     parser.add_argument("--only", choices=("mag", "partial", "accel", "gyro", "noise", "speed"),
                         help="run one part (partial: the partial-coverage magnetometer case alone)")
     args = parser.parse_args()
@@ -298,7 +327,7 @@ def main():
     if run("mag") or args.only == "partial":
         mag_case("magnetometer, partial coverage: yaw + ±20° tilt, z up as in the dance (targets: plain ±20° "
                  "heading ≤ 1.5° or a refusal; --gravity ≤ 0.5°)", args.seeds, 20, upright=True,
-                 with_attitude=True, errors=errors, coverage="partial")
+                 with_attitude=True, first_seed=args.first_seed, errors=errors, coverage="partial")
     if run("accel"):
         accel_case(args.seeds)
     if run("gyro"):
