@@ -140,10 +140,10 @@ def test_blocks_hold_what_the_whole_reader_reads(long_dance):
     from imutool.formats import ReadOptions, load
 
     path, _ = long_dance
-    iterator, count, has_imu = blocks.mag_blocks(path, ReadOptions())
-    parts = list(iterator)
+    found = blocks.mag_chunks(path, ReadOptions())
+    parts = list(found.blocks())
     whole = load(path)
-    assert count == len(whole.mag) and has_imu and len(parts) > 1
+    assert found.recorded == len(whole.mag) and found.has_imu and len(parts) > 1
     assert np.array_equal(np.concatenate([p[0] for p in parts]), whole.mag_time)
     assert np.array_equal(np.concatenate([p[1] for p in parts]), whole.mag)
 
@@ -178,4 +178,4 @@ def test_a_recording_without_summary_is_read_whole(tmp_path):
     from imutool.formats import save
     save(sim.recording, path)
     path.write_bytes(path.read_bytes()[:-200])
-    assert blocks.mag_blocks(path, ReadOptions()) is None
+    assert blocks.mag_chunks(path, ReadOptions()) is None

@@ -7,7 +7,7 @@ of records): each group's bytes are read from the file (not memory-mapped: touch
 it resident), walked with the MCAP reader's own scan and decoded with ``_mcapfast.decode_chunks``,
 magnetometer channel only. Anything else (CSV, bags, ULog, DataFlash, stdin, MCAP without a usable summary,
 a layout the fast decode does not take, a damaged chunk, a count that disagrees with the Statistics)
-is not streamed: :func:`mag_blocks` returns None, or the blocks raise :class:`NotStreamed`, and the
+is not streamed: :func:`mag_chunks` returns None, or the blocks raise :class:`NotStreamed`, and the
 caller reads the file whole, with every check and warning the reader gives.
 """
 
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import struct
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,7 +23,6 @@ from imutool.errors import ImutoolError
 
 _FOOTER = struct.Struct("<BQQQI")              # opcode, length 20, summary start, summary offset start, crc
 _RECORD_HEAD = struct.Struct("<BQ")
-_CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")    # start time, end time, chunk start, chunk length, map bytes
 _U64 = struct.Struct("<Q")
 OP_CHUNK_INDEX, OP_STATISTICS = 0x08, 0x0B
 
@@ -31,10 +31,25 @@ class NotStreamed(Exception):
     """The file cannot be streamed here after all (found while reading): read it whole instead."""
 
 
-def mag_blocks(path, options):
-    """(an iterator of (time (k,) s, mag (k, 3) µT) blocks of the magnetometer of ``path``, the number of
-    magnetometer samples the summary counts, whether it has IMU samples too) — or None when the file is
-    not streamed (see the module docstring)."""
+@dataclass
+class MagChunks:
+    """The chunks of an indexed MCAP file that hold its magnetometer channel, in file order."""
+    path: str
+    chunks: np.ndarray      # CHUNK rows
+    channel: int
+    recorded: int           # magnetometer samples the Statistics count
+    has_imu: bool
+
+    def blocks(self, numbers=None):
+        """(time (k,) s, mag (k, 3) µT) blocks of the chunks ``numbers`` (ascending; None: every chunk, and
+        then the samples read must be the ones the Statistics count), ≈ 4 MiB of records at a time."""
+        return _blocks(self.path, self.chunks, np.arange(len(self.chunks)) if numbers is None else numbers,
+                       self.channel, self.recorded if numbers is None else None)
+
+
+def mag_chunks(path, options) -> MagChunks | None:
+    """The magnetometer chunks of ``path`` — or None when the file is not streamed (see the module
+    docstring)."""
     from imutool.formats import MCAP_MAGIC
     from imutool.formats.mcap import fast
     from imutool.formats.mcap.reader import _IMU_TYPES, _MAG_TYPES, _pick
@@ -47,7 +62,7 @@ def mag_blocks(path, options):
         summary = _summary(stream, os.fstat(stream.fileno()).st_size)
     if summary is None:
         return None
-    scan, counts, chunks = summary
+    scan, counts, chunks, channels = summary
     try:
         mag = _pick(scan, _MAG_TYPES, options.mag_topic, "magnetometer", "--mag-topic", required=False)
         imu = _pick(scan, _IMU_TYPES, options.imu_topic, "IMU", "--imu-topic", required=False)
@@ -55,14 +70,18 @@ def mag_blocks(path, options):
         raise ImutoolError(f"{path}: {exc}") from None
     if mag is None or mag.id not in counts:
         return None
-    mine = [chunk for chunk in chunks if mag.id in chunk[2]]
-    return _blocks(path, mine, mag.id, counts[mag.id]), counts[mag.id], bool(imu and counts.get(imu.id))
+    mine = chunks[(channels == mag.id).any(axis=1)]
+    return MagChunks(str(path), mine, mag.id, counts[mag.id], bool(imu and counts.get(imu.id)))
+
+
+#: A chunk as streamed here: where its record begins, where its message indexes end, its uncompressed bytes.
+CHUNK = np.dtype([("start", "<u8"), ("end", "<u8"), ("usize", "<u8")])
 
 
 def _summary(stream, size: int):
-    """(a Scan with the summary's schemas and channels, message counts per channel, chunks as (start,
-    end of its message indexes, {channel: index offset}, uncompressed size)) — or None without a summary
-    holding Statistics and one ChunkIndex per chunk."""
+    """(a Scan with the summary's schemas and channels, message counts per channel, the chunks (CHUNK rows
+    in file order) and the channel ids whose message indexes each has (a row each, −1 padded)) — or None
+    without a summary holding Statistics and one ChunkIndex per chunk."""
     from imutool.formats.mcap.scan import Scan
     from imutool.formats.mcap.wire import MAGIC, OP_CHANNEL, OP_FOOTER, OP_SCHEMA, parse_record
 
@@ -76,73 +95,114 @@ def _summary(stream, size: int):
         return None
     stream.seek(start)
     data = stream.read(at - start)
-    scan, counts, chunks, statistics = Scan(), None, [], None
+    scan, counts, runs, statistics = Scan(), None, [], None
     try:
         pos = 0
         while pos + 9 <= len(data):
             opcode, length = _RECORD_HEAD.unpack_from(data, pos)
-            body, pos = pos + 9, pos + 9 + length
-            if pos > len(data):
+            body, end = pos + 9, pos + 9 + length
+            if end > len(data):
                 return None
-            if opcode in (OP_SCHEMA, OP_CHANNEL):
-                record = parse_record(opcode, data[body:pos], start + body - 9)
+            if opcode == OP_CHUNK_INDEX:
+                rows, channels, end = _chunk_indexes(data, pos)
+                runs.append((rows, channels))
+            elif opcode in (OP_SCHEMA, OP_CHANNEL):
+                record = parse_record(opcode, data[body:end], start + pos)
                 (scan.schemas if opcode == OP_SCHEMA else scan.channels)[record.id] = record
             elif opcode == OP_STATISTICS:
                 statistics = struct.unpack_from("<QHIIII", data, body)
                 (map_length,) = struct.unpack_from("<I", data, body + 42)
                 counts = {channel: count for channel, count in
                           struct.iter_unpack("<HQ", data[body + 46:body + 46 + map_length])}
-            elif opcode == OP_CHUNK_INDEX:
-                chunks.append(_chunk_index(data, body))
+            pos = end
     except (struct.error, ImutoolError, ValueError):
         return None
-    if counts is None or len(chunks) != statistics[5]:
+    if counts is None or sum(len(rows) for rows, _ in runs) != statistics[5]:
         return None
-    return scan, counts, sorted(chunks)
+    width = max((channels.shape[1] for _, channels in runs), default=0)
+    rows = np.concatenate([rows for rows, _ in runs]) if runs else np.zeros(0, CHUNK)
+    channels = np.concatenate([np.pad(c, ((0, 0), (0, width - c.shape[1])), constant_values=-1) for _, c in runs]) \
+        if runs else np.zeros((0, 0), np.int64)
+    order = np.argsort(rows["start"], kind="stable")
+    return scan, counts, rows[order], channels[order]
 
 
-def _chunk_index(data, body: int) -> tuple:
-    _, _, chunk_start, chunk_length, map_length = _CHUNK_INDEX_HEAD.unpack_from(data, body)
-    offsets = dict(struct.iter_unpack("<HQ", data[body + 36:body + 36 + map_length]))
-    pos = body + 36 + map_length
-    (index_length,) = _U64.unpack_from(data, pos)
-    (name_length,) = struct.unpack_from("<I", data, pos + 8)
-    (usize,) = _U64.unpack_from(data, pos + 12 + name_length + 8)
-    return chunk_start, chunk_start + chunk_length + index_length, offsets, usize
+def _chunk_indexes(data: bytes, pos: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """The ChunkIndex record at ``pos`` and the ones right after it of the same layout (record length and
+    message-index map length: imutool's and most writers' chunks all hold the same channels; ≤ 4096), read
+    as columns at once: (CHUNK rows, channel ids (k, map entries), the position after them)."""
+    _, length = _RECORD_HEAD.unpack_from(data, pos)
+    size = 9 + length
+    (map_length,) = struct.unpack_from("<I", data, pos + 41)
+    (name_length,) = struct.unpack_from("<I", data, pos + 53 + map_length)
+    if map_length % 10 or 65 + map_length + name_length + 8 > size:
+        raise ValueError("a ChunkIndex record is malformed")
+    count = min((len(data) - pos) // size, 4096)      # a window: records of other layouts are not compared
+    block = np.frombuffer(data, np.uint8, count * size, pos).reshape(count, size)
+    same = (block[:, :9] == block[0, :9]).all(axis=1) & (block[:, 41:45] == block[0, 41:45]).all(axis=1)
+    count = count if same.all() else int(np.argmin(same))
+    block = block[:count]
+
+    def column(at, dtype="<u8"):
+        width = np.dtype(dtype).itemsize
+        return np.ascontiguousarray(block[:, at:at + width]).view(dtype).ravel()
+
+    rows = np.zeros(count, CHUNK)
+    rows["start"] = column(25)
+    rows["end"] = rows["start"] + column(33) + column(45 + map_length)
+    rows["usize"] = column(65 + map_length + name_length)
+    channels = np.column_stack([column(45 + 10 * k, "<u2") for k in range(map_length // 10)]).astype(np.int64) \
+        if map_length else np.zeros((count, 0), np.int64)
+    return rows, channels, pos + count * size
 
 
-def _blocks(path, chunks: list, channel_id: int, said: int):
+def _blocks(path, chunks: list, numbers: np.ndarray, channel_id: int, said: int | None):
     from imutool.formats.mcap import fast
 
-    sizes = np.array([chunk[3] for chunk in chunks], dtype=np.uint64)
-    bounds = fast.group_bounds(sizes)
+    numbers = np.asarray(numbers, np.int64)
+    bounds = fast.group_bounds(chunks["usize"][numbers])
     read, stamps = 0, None
     with open(path, "rb") as stream:
         for i0, i1 in zip(bounds[:-1], bounds[1:]):
-            group = chunks[i0:i1]
-            time, values, stamped = _decode(stream, group, channel_id)
+            time, values, stamped = _decode(stream, chunks[numbers[i0:i1]], channel_id)
             if stamps is not None and stamped != stamps:    # the reader takes log_time only when no stamp is set
                 raise NotStreamed("stamps")
             stamps = stamped
             read += len(values)
             yield time, values
-    if read != said:
+    if said is not None and read != said:
         raise NotStreamed("count")
 
 
+def _read_ranges(stream, group: list) -> bytearray:
+    """MAGIC and the bytes of each chunk of ``group`` with its message indexes, one after the other (a
+    run of chunks adjacent in the file is one read)."""
+    from imutool.formats.mcap.wire import MAGIC
+
+    runs = []
+    for start, end in zip(group["start"].tolist(), group["end"].tolist()):
+        if runs and runs[-1][1] == start:
+            runs[-1][1] = end
+        else:
+            runs.append([start, end])
+    data = bytearray(len(MAGIC) + sum(end - start for start, end in runs))
+    data[:len(MAGIC)] = MAGIC
+    view, at = memoryview(data), len(MAGIC)
+    for start, end in runs:
+        stream.seek(start)
+        if stream.readinto(view[at:at + end - start]) != end - start:
+            raise NotStreamed("the file is shorter than its summary says")
+        at += end - start
+    return data
+
+
 def _decode(stream, group: list, channel_id: int):
-    """The magnetometer samples of the chunks ``group`` (consecutive in the file): (time, mag, stamped)."""
+    """The magnetometer samples of the chunks ``group`` (in file order): (time, mag, stamped)."""
     from imutool.formats import _mcapfast
     from imutool.formats.mcap import fast
     from imutool.formats.mcap.scan import CHUNK_ROW, ENTRY_ROW, CorruptChunk, Scan, decompress, zstd_context
-    from imutool.formats.mcap.wire import MAGIC
 
-    start, end = group[0][0], max(chunk[1] for chunk in group)
-    data = bytearray(len(MAGIC) + end - start)
-    data[:len(MAGIC)] = MAGIC
-    stream.seek(start)
-    if stream.readinto(memoryview(data)[len(MAGIC):]) != end - start:
-        raise NotStreamed("the file is shorter than its summary says")
+    data = _read_ranges(stream, group)
     chunks, entries, compressions, _, loose, _, truncated, error = _mcapfast.scan(data)
     chunks, entries = np.frombuffer(chunks, CHUNK_ROW), np.frombuffer(entries, ENTRY_ROW).copy()
     if loose or truncated is not None or error is not None or len(chunks) != len(group):

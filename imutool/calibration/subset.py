@@ -201,72 +201,196 @@ def direction_cells(vectors: np.ndarray) -> np.ndarray:
 SUBSET_FROM = 200_000
 
 
+#: A file's chunks are read as a growing stratified sample (:func:`stream_chunks`) from this many samples on.
+SAMPLE_FROM = 1_000_000
+#: Samples of the first stratified sample of chunks; each further round doubles what was read.
+FIRST_ROUND = 250_000
+#: Rounds stop when the last one moved the quick fit's corrected directions by at most this (degrees) …
+STABLE_DEG = 0.004
+#: … and added at most this share (or 3) of new occupied direction cells.
+STABLE_CELLS = 0.01
+
+
 @dataclass
 class Streamed:
     """What a pass over a recording's magnetometer blocks keeps: the subset (µT, s), the cube ``means``
-    (mean, count, weight: see :meth:`SphereSubset.means`), the samples seen and the NaN samples dropped."""
+    (mean, count, weight: see :meth:`SphereSubset.means`), the finite samples seen, the NaN samples dropped,
+    and (for a file's chunks) the samples the file records and how many of its chunks were read, of all."""
     values: np.ndarray
     time: np.ndarray
     means: tuple
     total: int
     dropped: int
+    recorded: int | None = None
+    chunks: tuple | None = None
+
+
+class _Stream:
+    """Blocks into a :class:`SphereSubset`, NaN samples dropped (one warning at the end), a saturated axis
+    looked for on the way."""
+
+    def __init__(self, name: str, unit: str):
+        self.name, self.subset, self.watch = name, SphereSubset(), _Saturation(unit)
+        self.dropped, self.first_bad, self.last_bad = 0, None, None
+
+    def feed(self, blocks) -> None:
+        from imutool.calibration.quality import check_samples
+
+        for time, values in blocks:
+            if not np.isfinite(values.sum()):      # (a sum of finite values that overflows is looked at too)
+                nan = np.isnan(values).any(axis=1)
+                if nan.any():
+                    self.dropped += int(nan.sum())
+                    self.first_bad = time[nan][0] if self.first_bad is None else self.first_bad
+                    self.last_bad = time[nan][-1]
+                    time, values = time[~nan], values[~nan]
+                check_samples(values, "magnetometer", time)        # an infinite value is an error, as before
+            self.watch.check(values, time)
+            self.subset.add(values, time)
+
+    def finish(self, of: str = "") -> Streamed:
+        if self.dropped and self.subset.total:
+            import warnings
+
+            from imutool.missing import DroppedSamplesWarning
+            warnings.warn(f"{self.name + ': ' if self.name else ''}dropped {self.dropped} of "
+                          f"{self.dropped + self.subset.total} magnetometer samples{of} with NaN "
+                          f"(t = {self.first_bad:.6g} s to {self.last_bad:.6g} s) before the fit",
+                          DroppedSamplesWarning, stacklevel=3)
+        values, time = self.subset.result()
+        return Streamed(values, time, self.subset.means(), self.subset.total, self.dropped)
 
 
 def stream(blocks, name: str = "", unit: str = "µT") -> Streamed:
     """Pass (time (k,) s, mag (k, 3)) ``blocks`` through a :class:`SphereSubset`, dropping NaN samples
     (one :class:`~imutool.missing.DroppedSamplesWarning`) and checking for a saturated axis on the way."""
-    from imutool.calibration.quality import check_samples
+    streaming = _Stream(name, unit)
+    streaming.feed(blocks)
+    return streaming.finish()
 
-    subset, watch = SphereSubset(), _Saturation(unit)
-    dropped, first_bad, last_bad = 0, None, None
-    for time, values in blocks:
-        if not np.isfinite(values.sum()):      # (a sum of finite values that overflows is looked at too)
-            nan = np.isnan(values).any(axis=1)
-            if nan.any():
-                dropped += int(nan.sum())
-                first_bad = time[nan][0] if first_bad is None else first_bad
-                last_bad = time[nan][-1]
-                time, values = time[~nan], values[~nan]
-            check_samples(values, "magnetometer", time)        # an infinite value is an error, as before
-        watch.check(values, time)
-        subset.add(values, time)
-    if dropped and subset.total:
-        import warnings
 
-        from imutool.missing import DroppedSamplesWarning
-        warnings.warn(f"{name + ': ' if name else ''}dropped {dropped} of {dropped + subset.total} magnetometer "
-                      f"samples with NaN (t = {first_bad:.6g} s to {last_bad:.6g} s) before the fit",
-                      DroppedSamplesWarning, stacklevel=2)
-    values, time = subset.result()
-    return Streamed(values, time, subset.means(), subset.total, dropped)
+def stream_chunks(found, name: str = "", unit: str = "µT") -> Streamed:
+    """The chunks of ``found`` (:class:`~imutool.calibration.blocks.MagChunks`) streamed in rounds of a
+    nested stratified sample over the whole recording (:func:`chunk_rounds`): ≈ :data:`FIRST_ROUND` samples,
+    then each round as many chunks again, until a round changes neither the coverage (occupied direction
+    cells, and no half-sphere left partial) nor the quick fit on the cube means (:func:`_stable`) — or
+    every chunk is read. Fewer than :data:`SAMPLE_FROM` samples: every chunk."""
+    streaming, done, before = _Stream(name, unit), 0, None
+    per_chunk = found.recorded / max(len(found.chunks), 1)
+    rounds = chunk_rounds(len(found.chunks), FIRST_ROUND / per_chunk if found.recorded >= SAMPLE_FROM else None)
+    for numbers in rounds:
+        streaming.feed(found.blocks(None if len(numbers) == len(found.chunks) else numbers))
+        done += len(numbers)
+        if done == len(found.chunks):
+            break
+        now = _progress(streaming.subset)
+        if before is not None and now is not None and _stable(before, now):
+            break
+        before = now
+    of = "" if done == len(found.chunks) else f" read (of {found.recorded})"
+    streamed = streaming.finish(of)
+    streamed.recorded, streamed.chunks = found.recorded, (done, len(found.chunks))
+    return streamed
+
+
+def chunk_rounds(count: int, first: float | None, seed: int = 0x5EED) -> list[np.ndarray]:
+    """Chunk numbers 0 … ``count`` − 1 in rounds (each ascending) of a nested jittered stratification:
+    the first round has one chunk drawn in each of ``2^j`` equal strata of the recording (the fewest strata
+    holding ≥ ``first`` chunks), each later round halves the strata and draws one chunk in every half that
+    has none yet, so every round together with those before it is spread evenly over the whole recording
+    and doubles what was read. ``first`` None: one round of every chunk. Drawn from a fixed seed."""
+    if first is None or count <= 1:
+        return [np.arange(count)]
+    depth = int(np.ceil(np.log2(count)))
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, count, 1)                   # one chunk in the one stratum of 2^depth
+    rounds, size = [picks], 1 << depth
+    while size > 1:
+        half = size // 2
+        lower = picks // size * size                    # each pick's stratum, split in halves
+        other = np.where(picks - lower < half, lower + half, lower)
+        other = other[other < count]
+        new = other + (rng.random(len(other)) * np.minimum(half, count - other)).astype(np.int64)
+        picks, size = np.sort(np.concatenate([picks, new])), half
+        rounds.append(np.sort(new))
+    start = next((k for k in range(len(rounds)) if sum(len(r) for r in rounds[:k + 1]) >= first), len(rounds) - 1)
+    return [np.sort(np.concatenate(rounds[:start + 1]))] + rounds[start + 1:]
+
+
+def _progress(subset: SphereSubset):
+    """(occupied direction cells, whether a half-sphere is partly covered, the quick fit (c, W) on the cube
+    means in raw units) of what ``subset`` holds — None when no ellipsoid fits it yet."""
+    from imutool.calibration import magfit
+    from imutool.calibration.mag import fit_ellipsoid, fit_sphere, polish
+    from imutool.errors import ImutoolError
+
+    values = subset._samples()[0]
+    if len(values) < 16:
+        return None
+    cells = len(np.unique(direction_cells(values - fit_sphere(values)[0])))
+    mean, _, weight = subset.means()
+    shift = mean.mean(axis=0)
+    size = float(np.sqrt(np.mean(np.sum((mean - shift) ** 2, axis=1))))
+    try:
+        centre, w = fit_ellipsoid((mean - shift) / size)
+    except ImutoolError:
+        return None
+    centre, w, _ = polish((mean - shift) / size, centre, w, weights=weight)
+    return cells, magfit.is_partial(values), (shift + size * centre, w / size)
+
+
+def _stable(before, now) -> bool:
+    """Whether the round from ``before`` to ``now`` (:func:`_progress`) changed nothing that matters: no
+    partial half-sphere, at most :data:`STABLE_CELLS` new cells, corrected directions within
+    :data:`STABLE_DEG`."""
+    (cells0, _, fit0), (cells1, partial, fit1) = before, now
+    return (not partial and cells1 - cells0 <= max(3, STABLE_CELLS * cells1)
+            and direction_change_deg(fit0, fit1) <= STABLE_DEG)
+
+
+def direction_change_deg(fit0, fit1, points: int = 2000) -> float:
+    """The largest angle (degrees) between the directions two fits (c, W) (|W (x − c)| = 1) give one
+    raw reading x, over readings on the first fit's ellipsoid in ``points`` spread directions."""
+    (c0, w0), (c1, w1) = fit0, fit1
+    k = np.arange(points) + 0.5
+    z = 1 - 2 * k / points
+    azimuth = np.pi * (1 + 5 ** 0.5) * k                # a Fibonacci sphere
+    u = np.column_stack([np.sqrt(1 - z * z) * np.cos(azimuth), np.sqrt(1 - z * z) * np.sin(azimuth), z])
+    v = (np.linalg.solve(w0, u.T).T + c0 - c1) @ w1.T
+    cosine = np.sum(u * v, axis=1) / np.linalg.norm(v, axis=1)
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))).max())
 
 
 def calibrate(streamed: Streamed, **options):
     """:func:`imutool.calibration.mag.calibrate_mag` on the subset, polished on the cube means; the quality
-    gets ``subset``: the samples recorded and how many were fitted."""
+    gets ``subset``: the samples recorded, read (finite ones: the cube means hold them) and fitted, the
+    cubes, and for a file's chunks how many were read of all."""
     from imutool.calibration.mag import calibrate_mag
 
     fit = calibrate_mag(streamed.values, time=streamed.time, means=streamed.means, **options)
-    fit.calibration.quality["subset"] = {"recorded": int(streamed.total), "fitted": int(len(streamed.values)),
-                                         "cubes": int(len(streamed.means[1]))}
+    recorded = streamed.total + streamed.dropped if streamed.recorded is None else streamed.recorded
+    fit.calibration.quality["subset"] = {"recorded": int(recorded), "read": int(streamed.total),
+                                         "fitted": int(len(streamed.values)), "cubes": int(len(streamed.means[1])),
+                                         **({"chunks": list(streamed.chunks)} if streamed.chunks else {})}
     return fit
 
 
 def fit_file(path, read_options, *, gravity=None, unit: str = "uT", **options):
     """``calibrate mag`` of a recording file in bounded memory: (fit, the samples fitted), or None when the
-    file is to be read whole — it is not streamed (:func:`imutool.calibration.blocks.mag_blocks`), has at
-    most :data:`SUBSET_FROM` magnetometer samples, or is for the attitude-aided fit (see :func:`_plain`)."""
+    file is to be read whole — it is not streamed (:func:`imutool.calibration.blocks.mag_chunks`), has at
+    most :data:`SUBSET_FROM` magnetometer samples, or is for the attitude-aided fit (see :func:`_plain`).
+    From :data:`SAMPLE_FROM` samples on its chunks are read as a growing stratified sample
+    (:func:`stream_chunks`)."""
     from imutool.calibration import blocks
 
-    found = None if gravity else blocks.mag_blocks(path, read_options)
-    if found is None or found[1] <= SUBSET_FROM:
+    found = None if gravity else blocks.mag_chunks(path, read_options)
+    if found is None or found.recorded <= SUBSET_FROM:
         return None
-    iterator, _, has_imu = found
     try:
-        streamed = stream(iterator, str(path), "counts" if unit == "counts" else "µT")
+        streamed = stream_chunks(found, str(path), "counts" if unit == "counts" else "µT")
     except blocks.NotStreamed:
         return None
-    if not _plain(streamed, gravity, has_imu, unit):
+    if not _plain(streamed, gravity, found.has_imu, unit):
         return None
     return calibrate(streamed, unit=unit, **options), streamed.values
 
