@@ -7,10 +7,11 @@ For each size a 200 Hz mag-dance MCAP (IMU + magnetometer at every sample) is si
 the true calibration is known. Two processes are timed on it (CPU = user + system of the child, peak RSS
 from `wait4`):
 
-- **subset**: `imutool calibrate mag FILE --json` (the magnetometer channel streamed chunk group by chunk
-  group into `imutool.calibration.subset`, fitted on the direction subset and polished on the cube means);
+- **subset**: `imutool calibrate mag FILE --json` (the magnetometer channel of a growing stratified sample
+  of the file's chunks streamed into `imutool.calibration.subset` until coverage and fit are stable, fitted
+  on the direction subset and polished on the cube means; "read" is the samples it read);
 - **floor**: every chunk of the file decompressed (Python + zstandard), nothing decoded: the magnetometer
-  messages share their chunks with the IMU's, so no reader can do with less;
+  messages share their chunks with the IMU's, so no reader of every sample can do with less;
 - **full**: what `calibrate mag` did before: `imutool.load` of the whole file and `calibrate_mag` on every
   sample (in a `python -c` child).
 
@@ -119,7 +120,7 @@ def main() -> None:
     folder = args.keep or tempfile.mkdtemp(prefix="bench_calsize-")
     os.makedirs(folder, exist_ok=True)
     print(f"load average {', '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
-    print(f"{'samples':>10} {'fit':>7} {'CPU s':>8} {'peak MiB':>9} {'fitted':>8} {'heading max °':>14} "
+    print(f"{'samples':>10} {'fit':>7} {'CPU s':>8} {'peak MiB':>9} {'read':>9} {'fitted':>8} {'heading max °':>14} "
           f"{'vs full °':>10}")
     for size in sizes:
         path = os.path.join(folder, f"dance-{size}.mcap")
@@ -130,15 +131,17 @@ def main() -> None:
         sub, sub_cpu, sub_rss = timed([sys.executable, "-m", "imutool", "calibrate", "mag", path, "--json"])
         sub_errors, sub_max = heading_max(sub, true_cal, field)
         fitted = sub["quality"].get("subset", {}).get("fitted", sub["quality"]["samples"])
+        read = sub["quality"].get("subset", {}).get("read", size)
         full_row = ""
         if size <= args.no_full_above:
             full, full_cpu, full_rss = timed([sys.executable, "-c", FULL_FIT, path])
             full_errors, full_max = heading_max(full, true_cal, field)
             diff = float(np.abs(sub_errors - full_errors).max())
-            full_row = f"{size:>10} {'full':>7} {full_cpu:>8.2f} {full_rss:>9.0f} {size:>8} {full_max:>14.4f}"
+            full_row = f"{size:>10} {'full':>7} {full_cpu:>8.2f} {full_rss:>9.0f} {size:>9} {size:>8} {full_max:>14.4f}"
         else:
             diff = float("nan")
-        print(f"{size:>10} {'subset':>7} {sub_cpu:>8.2f} {sub_rss:>9.0f} {fitted:>8} {sub_max:>14.4f} {diff:>10.4f}")
+        print(f"{size:>10} {'subset':>7} {sub_cpu:>8.2f} {sub_rss:>9.0f} {read:>9} {fitted:>8} {sub_max:>14.4f} "
+              f"{diff:>10.4f}")
         if full_row:
             print(full_row)
         sys.stdout.flush()

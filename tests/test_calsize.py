@@ -179,3 +179,81 @@ def test_a_recording_without_summary_is_read_whole(tmp_path):
     save(sim.recording, path)
     path.write_bytes(path.read_bytes()[:-200])
     assert blocks.mag_chunks(path, ReadOptions()) is None
+
+
+# ------------------------------------------------------------------- a long file's chunks, sampled in rounds
+
+def segments_file(path, segments, errors, rate=100.0):
+    """An imutool MCAP of simulated ``segments`` (scenario, duration s, seed) one after the other, with the
+    same sensor ``errors`` (or a list: each segment's, the same calibration); returns the true magnetometer calibration and earth field (NED µT)."""
+    from imutool.formats import open_writer
+
+    offset = 0.0
+    with open_writer(path, meta={"device": "test_calsize"}) as writer:
+        for k, (scenario, duration, seed) in enumerate(segments):
+            sim = simulate(scenario, duration=duration, rate=rate, seed=seed,
+                           errors=errors[k] if isinstance(errors, list) else errors)
+            writer.add_imu(sim.recording.time + offset, sim.recording.acc, sim.recording.gyr, sim.recording.mag)
+            offset += duration
+    return sim.calibration.magnetometer, sim.earth_field
+
+
+def sampled_and_full(path, monkeypatch):
+    """The sampled fit of ``path`` (rounds from 10 k samples on) and the full fit on every sample (the
+    whole reader, calibrate_mag): their calibrations and the sampled fit's quality."""
+    from imutool.formats import ReadOptions, load
+
+    monkeypatch.setattr(subset, "SAMPLE_FROM", 100_000)
+    monkeypatch.setattr(subset, "FIRST_ROUND", 10_000)
+    fit, _ = subset.fit_file(path, ReadOptions(), field_strength=None, model="auto", force=False)
+    full = mag.calibrate_mag(load(path).mag).calibration
+    return fit.calibration, full, fit.calibration.quality["subset"]
+
+
+QUIET = SensorErrors(mag_noise=0.05)      # 8 × less noise: the rounds stop within a test's 300 k samples
+
+
+def test_chunk_rounds_are_nested_strata_over_the_whole_recording():
+    rounds = subset.chunk_rounds(1000, 16)
+    assert np.array_equal(np.sort(np.concatenate(rounds)), np.arange(1000))      # each chunk once
+    assert len(rounds[0]) >= 16
+    for k in range(1, len(rounds) + 1):
+        read = np.sort(np.concatenate(rounds[:k]))
+        stratum = 1024 // 2 ** (int(np.ceil(np.log2(len(rounds[0])))) + k - 1)
+        assert np.array_equal(np.unique(read // stratum), np.arange(-(-1000 // stratum)))   # one in each
+    assert [len(r) for r in subset.chunk_rounds(5, None)] == [5]
+
+
+def test_a_long_recording_is_fitted_on_a_sample_of_its_chunks(tmp_path, monkeypatch):
+    path = tmp_path / "dance.mcap"
+    truth, field = segments_file(path, [("mag-dance", 1000.0, seed) for seed in range(3)], QUIET)
+    sampled, full, said = sampled_and_full(path, monkeypatch)
+    assert said["recorded"] == 300_000 and said["read"] < 0.6 * said["recorded"] and said["chunks"][0] < said["chunks"][1]
+    errors = [mag.heading_errors_deg(cal, truth, field, GRID) for cal in (sampled, full)]
+    assert np.abs(errors[1]).max() < 0.01                                 # the full fit, against the truth
+    assert np.abs(errors[0] - errors[1]).max() < 0.01
+
+
+def test_a_rotation_in_one_part_of_the_recording_is_not_missed(tmp_path, monkeypatch):
+    """Lying still for 47 minutes with a 3-minute dance in the middle: the first round's chunks barely
+    touch the dance, its coverage is partial, and the rounds go on until the dance's directions are in."""
+    path = tmp_path / "still.mcap"
+    truth, field = segments_file(path, [("static", 1400.0, 1), ("mag-dance", 200.0, 2), ("static", 1400.0, 3)],
+                                 QUIET)
+    sampled, full, said = sampled_and_full(path, monkeypatch)
+    errors = [mag.heading_errors_deg(cal, truth, field, GRID) for cal in (sampled, full)]
+    assert np.abs(errors[1]).max() < 0.02
+    assert np.abs(errors[0] - errors[1]).max() < 0.01
+    assert sampled.quality["coverage_percent"] >= full.quality["coverage_percent"] - 1
+
+
+def test_a_disturbed_stretch_weighs_as_in_the_full_fit(tmp_path, monkeypatch):
+    """A dance with two minutes near a steel desk (a 4 µT field added) in its second third: the rounds see
+    the fit move and read on, and the fit stays within 0.01° of the full fit's."""
+    path = tmp_path / "disturbed.mcap"
+    desk = SensorErrors(mag_noise=0.05, mag_disturbances=((400.0, 520.0, (3.0, -2.0, 1.5)),))
+    truth, field = segments_file(path, [("mag-dance", 1000.0, 4), ("mag-dance", 1000.0, 5), ("mag-dance", 1000.0, 6)],
+                                 [QUIET, desk, QUIET])
+    sampled, full, said = sampled_and_full(path, monkeypatch)
+    errors = [mag.heading_errors_deg(cal, truth, field, GRID) for cal in (sampled, full)]
+    assert np.abs(errors[0] - errors[1]).max() < 0.01

@@ -346,6 +346,14 @@ def _finish(sensor, calibration, verdict, output, force, as_json, rows, recordin
         click.echo(f"imutool: {sensor} {verdict.level}: {verdict.summary()}", err=True)
 
 
+def _subset_row(said: dict) -> str:
+    """How many samples a subset fit read and fitted, of those recorded."""
+    read = said.get("read", said["recorded"])
+    of = f"{read} read of {said['recorded']}" if read < said["recorded"] else f"of {said['recorded']}"
+    chunks = f", {said['chunks'][0]} of {said['chunks'][1]} chunks" if "chunks" in said and read < said["recorded"] else ""
+    return f"{said['fitted']} {of} (direction subset{chunks}, polished on {said['cubes']} cube means)"
+
+
 def _mag_rows(cal):
     q = cal.quality
     return [("model", q["model"]), ("hard iron µT", _vec(cal.hard_iron)), ("soft iron", _mat(cal.soft_iron)),
@@ -353,8 +361,7 @@ def _mag_rows(cal):
             ("residual rms", f"{q['residual_rms_percent']:.2f} % of the field"),
             ("coverage", f"{q['coverage_percent']:.0f} % of the sphere"),
             ("outliers", f"{q['outliers']} of {q['samples']}"),
-            *([("samples fitted", f"{q['subset']['fitted']} of {q['subset']['recorded']} (direction subset, "
-                                  f"polished on {q['subset']['cubes']} cube means)")] if "subset" in q else []),
+            *([("samples fitted", _subset_row(q["subset"]))] if "subset" in q else []),
             *_uncertainty_rows(q)]
 
 
