@@ -257,3 +257,51 @@ def test_a_disturbed_stretch_weighs_as_in_the_full_fit(tmp_path, monkeypatch):
     sampled, full, said = sampled_and_full(path, monkeypatch)
     errors = [mag.heading_errors_deg(cal, truth, field, GRID) for cal in (sampled, full)]
     assert np.abs(errors[0] - errors[1]).max() < 0.01
+
+
+# ------------------------------------------------------------------------ still segments, block by block
+
+def in_pieces(recording, size):
+    """A ``blocks()`` callable over ``recording`` in pieces of ``size`` samples."""
+    def blocks():
+        for start in range(0, len(recording.time), size):
+            part = slice(start, start + size)
+            yield recording.time[part], recording.acc[part], recording.gyr[part]
+    return blocks
+
+
+@pytest.mark.parametrize("scenario, seed", [("six-pose", 0), ("six-pose", 7), ("walk", 1), ("static", 2)])
+def test_streamed_still_segments_are_the_whole_arrays(scenario, seed):
+    """Block boundaries anywhere (a window crossing them, a run crossing them): the same segments as the
+    whole-array path, means and standard deviations to rounding."""
+    from imutool.calibration import stillness
+
+    rec = simulate(scenario, duration=None if scenario == "six-pose" else 60.0, rate=200.0, seed=seed).recording
+    whole = stillness.still_segments(rec.time, rec.acc, rec.gyr)
+    assert whole
+    for size in (997, 4096, len(rec.time)):
+        got = stillness.still_segments_streamed(in_pieces(rec, size))
+        assert [(s.start, s.stop, s.t0, s.t1) for s in got] == [(s.start, s.stop, s.t0, s.t1) for s in whole]
+        for a, b in zip(got, whole):
+            for name in ("acc_mean", "acc_std", "gyr_mean", "gyr_std"):
+                assert np.allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-12)
+
+
+def test_calibrate_accel_of_a_large_file_streams_its_poses(tmp_path, monkeypatch):
+    """A real six-pose MCAP read block by block (the stream reader, four passes) gives the poses and the
+    fit of the whole read, and both recover the simulated accelerometer errors."""
+    from imutool.calibration import accel
+    from imutool.formats import ReadOptions, load, save
+
+    sim = simulate("six-pose", rate=200.0, seed=3)
+    path = tmp_path / "six.mcap"
+    save(sim.recording, path)
+    assert accel.find_poses_file(path, ReadOptions()) is None                  # small: read whole
+    monkeypatch.setattr(accel, "STREAM_FROM_BYTES", 0)
+    poses = accel.find_poses_file(path, ReadOptions())
+    rec = load(path)
+    every = accel.find_poses(rec.time, rec.acc, rec.gyr)
+    assert [(p.t0, p.t1, p.samples) for p in poses] == [(p.t0, p.t1, p.samples) for p in every]
+    whole, streamed = accel.calibrate(rec), accel.calibrate(None, poses=poses)
+    assert np.allclose(streamed.calibration.offset, whole.calibration.offset, rtol=0, atol=1e-9)
+    assert np.allclose(streamed.calibration.offset, sim.calibration.accelerometer.offset, atol=0.02)

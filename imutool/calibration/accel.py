@@ -61,13 +61,58 @@ def find_poses(time, acc, gyr=None, min_duration: float = 1.0) -> list[Pose]:
     return poses
 
 
+#: Recording files larger than this (bytes) have their poses found block by block (:func:`find_poses_file`).
+STREAM_FROM_BYTES = 256 << 20
+
+
+def find_poses_file(path, read_options, min_duration: float = 1.0) -> list[Pose] | None:
+    """:func:`find_poses` of a large MCAP or CSV file read block by block (four passes,
+    :func:`~imutool.calibration.stillness.still_segments_streamed`; memory: a few blocks) — or None when
+    it is to be read whole: at most :data:`STREAM_FROM_BYTES`, or not streamed (``formats.stream``)."""
+    import os
+
+    from imutool.formats.stream import Fallback, open_stream
+
+    if str(path) == "-" or not os.path.isfile(path) or os.path.getsize(path) <= STREAM_FROM_BYTES:
+        return None
+    try:
+        stream = open_stream(path, read_options)
+    except Fallback:
+        return None
+
+    def blocks():
+        for block in stream:
+            if not np.all(np.isfinite(block.acc)):
+                raise Fallback("NaN samples: the whole read names them")
+            yield block.time, np.asarray(block.acc, float), block.gyr
+
+    try:
+        segments = stillness.still_segments_streamed(blocks, min_duration=min_duration)
+    except (Fallback, stillness.NotStreamed):
+        return None
+    return [Pose(seg.acc_mean, seg.acc_std, seg.samples, seg.t0, seg.t1) for seg in segments
+            if _not_stuck(seg)]
+
+
+def _not_stuck(seg) -> bool:
+    """check_stuck of a streamed segment: an axis without noise (std 0) beside one with noise (clipped)."""
+    if seg.samples >= 20 and seg.acc_std.max() > 0:
+        for axis, label in enumerate("xyz"):
+            if seg.acc_std[axis] == 0:
+                raise ImutoolError(f"accelerometer {label} is saturated: constant {seg.acc_mean[axis]:.6g} m/s² "
+                                   f"over {seg.samples} still samples; use a larger sensor range")
+    return True
+
+
 def calibrate(recording, method: str = "six-pose", gravity: float = STANDARD_GRAVITY,
-              min_duration: float = 1.0) -> AccelFit:
-    """Find the still poses of ``recording`` and fit them with ``method``."""
+              min_duration: float = 1.0, poses=None) -> AccelFit:
+    """Find the still poses of ``recording`` (or take ``poses``: :func:`find_poses_file`) and fit them
+    with ``method``."""
     if method not in METHODS:
         raise ImutoolError(f"unknown accelerometer method {method!r} (choose from {', '.join(METHODS)})")
-    gyr = recording.gyr if np.all(np.isfinite(recording.gyr)) else None
-    poses = find_poses(recording.time, recording.acc, gyr, min_duration)
+    if poses is None:
+        gyr = recording.gyr if np.all(np.isfinite(recording.gyr)) else None
+        poses = find_poses(recording.time, recording.acc, gyr, min_duration)
     if not poses:
         raise ImutoolError(f"accelerometer: no still segments found (each pose must be held still for "
                            f"≥ {min_duration:g} s): put the device down on each face in turn")

@@ -178,7 +178,10 @@ def accel(input, port, baud, protocol, output, force, as_json, read_options, met
     from imutool.calibration.model import Calibration
 
     recording = None
-    if input is not None:
+    poses = None if input is None else accelcal.find_poses_file(input, read_options, min(hold, 1.0))   # large
+    if poses is not None:
+        fit = accelcal.calibrate(None, method=method, gravity=gravity, poses=poses)
+    elif input is not None:
         recording = _load(input, read_options, ("acc",))
         fit = accelcal.calibrate(recording, method=method, gravity=gravity, min_duration=min(hold, 1.0))
     else:
