@@ -290,14 +290,14 @@ def test_streamed_still_segments_are_the_whole_arrays(scenario, seed):
 def test_calibrate_accel_of_a_large_file_streams_its_poses(tmp_path, monkeypatch):
     """A real six-pose MCAP read block by block (the stream reader, four passes) gives the poses and the
     fit of the whole read, and both recover the simulated accelerometer errors."""
-    from imutool.calibration import accel
+    from imutool.calibration import accel, stillness
     from imutool.formats import ReadOptions, load, save
 
     sim = simulate("six-pose", rate=200.0, seed=3)
     path = tmp_path / "six.mcap"
     save(sim.recording, path)
     assert accel.find_poses_file(path, ReadOptions()) is None                  # small: read whole
-    monkeypatch.setattr(accel, "STREAM_FROM_BYTES", 0)
+    monkeypatch.setattr(stillness, "STREAM_FROM_BYTES", 0)
     poses = accel.find_poses_file(path, ReadOptions())
     rec = load(path)
     every = accel.find_poses(rec.time, rec.acc, rec.gyr)
@@ -305,3 +305,30 @@ def test_calibrate_accel_of_a_large_file_streams_its_poses(tmp_path, monkeypatch
     whole, streamed = accel.calibrate(rec), accel.calibrate(None, poses=poses)
     assert np.allclose(streamed.calibration.offset, whole.calibration.offset, rtol=0, atol=1e-9)
     assert np.allclose(streamed.calibration.offset, sim.calibration.accelerometer.offset, atol=0.02)
+
+
+def test_calibrate_gyro_of_a_large_file_streams(tmp_path, monkeypatch):
+    """Still, then dancing: the streamed fit (bias, noise, the field's turn while still) is the whole
+    read's, and the bias the simulated one; a dance that never stands still is refused alike."""
+    from imutool.calibration import gyro, stillness
+    from imutool.errors import ImutoolError
+    from imutool.formats import ReadOptions, load
+
+    path = tmp_path / "still.mcap"
+    segments_file(path, [("static", 30.0, 1), ("mag-dance", 30.0, 2)], SensorErrors(), rate=200.0)
+    monkeypatch.setattr(stillness, "STREAM_FROM_BYTES", 0)
+    streamed, whole = gyro.calibrate_file(path, ReadOptions()), gyro.calibrate(load(path))
+    assert np.allclose(streamed.calibration.offset, whole.calibration.offset, rtol=0, atol=1e-12)
+    mine, theirs = streamed.calibration.quality, whole.calibration.quality
+    assert mine.keys() == theirs.keys() and mine["reasons"] == theirs["reasons"]
+    for key in ("samples", "duration", "t0", "t1", "mag_turn_deg", "noise_std", "bias_std"):
+        assert np.allclose(mine[key], theirs[key], rtol=1e-9, atol=0)
+    assert "mag_turn_deg" in streamed.calibration.quality
+    assert np.allclose(streamed.calibration.offset, SensorErrors().gyro_bias, atol=2e-3)
+    walk = tmp_path / "walk.mcap"
+    segments_file(walk, [("mag-dance", 30.0, 3)], SensorErrors(), rate=200.0)
+    with pytest.raises(ImutoolError) as streamed_error:
+        gyro.calibrate_file(walk, ReadOptions())
+    with pytest.raises(ImutoolError) as whole_error:
+        gyro.calibrate(load(walk))
+    assert str(streamed_error.value) == str(whole_error.value)

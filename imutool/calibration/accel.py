@@ -61,33 +61,17 @@ def find_poses(time, acc, gyr=None, min_duration: float = 1.0) -> list[Pose]:
     return poses
 
 
-#: Recording files larger than this (bytes) have their poses found block by block (:func:`find_poses_file`).
-STREAM_FROM_BYTES = 256 << 20
-
-
 def find_poses_file(path, read_options, min_duration: float = 1.0) -> list[Pose] | None:
-    """:func:`find_poses` of a large MCAP or CSV file read block by block (four passes,
-    :func:`~imutool.calibration.stillness.still_segments_streamed`; memory: a few blocks) — or None when
-    it is to be read whole: at most :data:`STREAM_FROM_BYTES`, or not streamed (``formats.stream``)."""
-    import os
+    """:func:`find_poses` of a large MCAP or CSV file read block by block
+    (:func:`~imutool.calibration.stillness.still_segments_streamed`; memory: a few blocks) — or None when
+    it is to be read whole (:func:`~imutool.calibration.stillness.file_blocks`)."""
+    from imutool.formats.stream import Fallback
 
-    from imutool.formats.stream import Fallback, open_stream
-
-    if str(path) == "-" or not os.path.isfile(path) or os.path.getsize(path) <= STREAM_FROM_BYTES:
+    found = stillness.file_blocks(path, read_options, ("acc",))
+    if found is None:
         return None
     try:
-        stream = open_stream(path, read_options)
-    except Fallback:
-        return None
-
-    def blocks():
-        for block in stream:
-            if not np.all(np.isfinite(block.acc)):
-                raise Fallback("NaN samples: the whole read names them")
-            yield block.time, np.asarray(block.acc, float), block.gyr
-
-    try:
-        segments = stillness.still_segments_streamed(blocks, min_duration=min_duration)
+        segments = stillness.still_segments_streamed(found[0], min_duration=min_duration)
     except (Fallback, stillness.NotStreamed):
         return None
     return [Pose(seg.acc_mean, seg.acc_std, seg.samples, seg.t0, seg.t1) for seg in segments

@@ -44,6 +44,37 @@ def calibrate(recording, min_duration: float = MIN_DURATION) -> GyroFit:
     gyr = check_samples(recording.gyr, "gyroscope", time, minimum=3)
     acc = check_samples(recording.acc, "accelerometer", time, minimum=3)
     segments = stillness.still_segments(time, acc, gyr, min_duration=0.0)
+    return _fit(segments, recording.duration, lambda seg: _mag_turn_deg(recording, seg), min_duration)
+
+
+def calibrate_file(path, read_options, min_duration: float = MIN_DURATION) -> GyroFit | None:
+    """:func:`calibrate` of a large MCAP or CSV file read block by block (memory: a few blocks) — or None
+    when it is to be read whole (:func:`~imutool.calibration.stillness.file_blocks`)."""
+    from imutool.formats.stream import Fallback
+
+    found = stillness.file_blocks(path, read_options, ("acc", "gyr"))
+    if found is None:
+        return None
+    blocks, stream = found
+    span = []
+
+    def timed():                          # the blocks, noting the first and last IMU time
+        for block in blocks():
+            if len(block[0]):
+                span[:] = [span[0] if span else block[0][0], block[0][-1]]
+            yield block
+
+    try:
+        segments = stillness.still_segments_streamed(timed, min_duration=0.0)
+        duration = float(span[1] - span[0]) if span else 0.0
+        return _fit(segments, duration, lambda seg: _streamed_mag_turn_deg(stream, seg), min_duration)
+    except (Fallback, stillness.NotStreamed):
+        return None
+
+
+def _fit(segments, duration: float, mag_turn, min_duration: float) -> GyroFit:
+    """The fit on the longest of the still ``segments`` of a recording lasting ``duration`` s;
+    ``mag_turn(segment)``: the field's turn during it (degrees, None without a magnetometer)."""
     if not segments or max(s.duration for s in segments) < min_duration:
         longest = max(segments, key=lambda s: s.duration) if segments else None
         seen = (f"the longest still period is {longest.duration:.1f} s at t = {longest.t0:.1f} s"
@@ -52,11 +83,11 @@ def calibrate(recording, min_duration: float = MIN_DURATION) -> GyroFit:
                            f"motion are needed: put it down on a solid surface and record again")
     seg = max(segments, key=lambda s: s.duration)
     verdict = Verdict()
-    turn = _mag_turn_deg(recording, seg)
+    turn = mag_turn(seg)
     if turn is not None and turn > MAX_MAG_TURN:
         raise ImutoolError(f"gyroscope: the device turned slowly during the still period t = {seg.t0:.1f}–"
                            f"{seg.t1:.1f} s (the magnetic field turned by {turn:.1f}°): keep it still")
-    if seg.duration < 0.5 * recording.duration:
+    if seg.duration < 0.5 * duration:
         verdict.add(FAIR, f"used the still period t = {seg.t0:.1f}–{seg.t1:.1f} s; the device moved during "
                           f"the rest of the recording")
     quality = {
@@ -84,6 +115,35 @@ def _mag_turn_deg(recording, seg):
         return None
     fifth = max(2, len(mag) // 5)
     first, last = mag[:fifth].mean(axis=0), mag[-fifth:].mean(axis=0)
+    cosine = first @ last / (np.linalg.norm(first) * np.linalg.norm(last))
+    return float(np.degrees(np.arccos(np.clip(cosine, -1, 1))))
+
+
+def _streamed_mag_turn_deg(stream, seg):
+    """:func:`_mag_turn_deg` of a ``formats.stream`` Stream (read up to the segment's end, twice: the
+    field samples in it are counted, then the first and last fifth summed)."""
+    if not stream.has_mag:
+        return None
+
+    def inside():
+        for block in stream:
+            if len(block.mag_time) and block.mag_time[0] > seg.t1:
+                break
+            keep = (block.mag_time >= seg.t0) & (block.mag_time <= seg.t1)
+            mag = block.mag[keep]
+            yield mag[np.all(np.isfinite(mag), axis=1)]
+
+    count = sum(len(mag) for mag in inside())
+    if count < 10:
+        return None
+    fifth, seen = max(2, count // 5), 0
+    first, last = np.zeros(3), np.zeros(3)
+    for mag in inside():
+        index = seen + np.arange(len(mag))
+        first += mag[index < fifth].sum(axis=0)
+        last += mag[index >= count - fifth].sum(axis=0)
+        seen += len(mag)
+    first, last = first / fifth, last / fifth
     cosine = first @ last / (np.linalg.norm(first) * np.linalg.norm(last))
     return float(np.degrees(np.arccos(np.clip(cosine, -1, 1))))
 

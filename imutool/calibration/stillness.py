@@ -124,8 +124,37 @@ def face_of(vector) -> tuple[str, float]:
 
 #: Geometric bins per threshold range of :class:`_Quantile` (relative resolution ≈ 4e-5).
 _QUANTILE_BINS = 1 << 16
-#: Linear bins of the gyro-bias median, rad/s: width and half range (a still gyro's bias is within it).
-_BIAS_BIN, _BIAS_RANGE = 1e-5, 0.5
+#: Linear bins of the gyro-bias median, rad/s: width and half range (the median rate of the quiet windows).
+_BIAS_BIN, _BIAS_RANGE = 1e-5, 4.0
+
+
+#: Recording files larger than this (bytes) are calibrated block by block (:func:`file_blocks`).
+STREAM_FROM_BYTES = 256 << 20
+
+
+def file_blocks(path, read_options, finite=("acc",)):
+    """(a ``blocks()`` callable of (time, acc, gyr) blocks, the file's ``formats.stream`` Stream) for a
+    large MCAP or CSV file, for :func:`still_segments_streamed` — or None when it is to be read whole: at
+    most :data:`STREAM_FROM_BYTES`, or not streamed. The blocks raise ``formats.stream.Fallback`` at a
+    NaN sample of the ``finite`` sensors (the whole read's check names it, counted over the file)."""
+    import os
+
+    from imutool.formats.stream import Fallback, open_stream
+
+    if str(path) == "-" or not os.path.isfile(path) or os.path.getsize(path) <= STREAM_FROM_BYTES:
+        return None
+    try:
+        stream = open_stream(path, read_options)
+    except Fallback:
+        return None
+
+    def blocks():
+        for block in stream:
+            if not all(np.all(np.isfinite(getattr(block, name))) for name in finite):
+                raise Fallback("NaN samples")
+            yield block.time, np.asarray(block.acc, float), np.asarray(block.gyr, float)
+
+    return blocks, stream
 
 
 class NotStreamed(Exception):
@@ -218,7 +247,8 @@ def still_segments_streamed(blocks, min_duration: float = 1.0, window: float = 0
     of (time (k,) s, acc (k, 3) m/s², gyr (k, 3) rad/s or None) blocks, read four times (memory: a few
     blocks and the runs found). The same segments within the resolution of its two medians-by-histogram
     (the stillness thresholds to ≈ 4e-5 relative, the gyro bias to 1e-5 rad/s); ``time`` must be ascending.
-    Raises :class:`NotStreamed` where it cannot give them (a bias beyond ±0.5 rad/s)."""
+    Raises :class:`NotStreamed` where it cannot give them (quiet windows turning at a median rate beyond
+    ±4 rad/s)."""
     rate, has_gyr, count = _survey(blocks())
     if count < 3:
         return []

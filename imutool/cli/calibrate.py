@@ -208,10 +208,11 @@ def gyro(input, port, baud, protocol, output, force, as_json, read_options, dura
     from imutool.calibration.model import Calibration
 
     recording = None
-    if input is not None:
+    fit = None if input is None else gyrocal.calibrate_file(input, read_options)     # a large file, streamed
+    if fit is None and input is not None:
         recording = _load(input, read_options, ("acc", "gyr"))
         fit = gyrocal.calibrate(recording)
-    else:
+    elif input is None:
         fit = _live_gyro(port, baud, protocol, read_options, duration)
     cal = fit.calibration
     rows = [("offset rad/s", _vec(cal.offset, 6)), ("noise std rad/s", _vec(cal.quality["noise_std"], 6)),
