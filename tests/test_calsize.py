@@ -185,7 +185,8 @@ def test_a_recording_without_summary_is_read_whole(tmp_path):
 
 def segments_file(path, segments, errors, rate=100.0):
     """An imutool MCAP of simulated ``segments`` (scenario, duration s, seed) one after the other, with the
-    same sensor ``errors`` (or a list: each segment's, the same calibration); returns the true magnetometer calibration and earth field (NED µT)."""
+    same sensor ``errors`` (or a list: each segment's, the same calibration); returns the true magnetometer
+    calibration and earth field (NED µT)."""
     from imutool.formats import open_writer
 
     offset = 0.0
@@ -228,7 +229,8 @@ def test_a_long_recording_is_fitted_on_a_sample_of_its_chunks(tmp_path, monkeypa
     path = tmp_path / "dance.mcap"
     truth, field = segments_file(path, [("mag-dance", 1000.0, seed) for seed in range(3)], QUIET)
     sampled, full, said = sampled_and_full(path, monkeypatch)
-    assert said["recorded"] == 300_000 and said["read"] < 0.6 * said["recorded"] and said["chunks"][0] < said["chunks"][1]
+    assert said["recorded"] == 300_000 and said["read"] < 0.6 * said["recorded"]
+    assert said["chunks"][0] < said["chunks"][1]
     errors = [mag.heading_errors_deg(cal, truth, field, GRID) for cal in (sampled, full)]
     assert np.abs(errors[1]).max() < 0.01                                 # the full fit, against the truth
     assert np.abs(errors[0] - errors[1]).max() < 0.01

@@ -67,7 +67,8 @@ def calibrate_file(path, read_options, min_duration: float = MIN_DURATION) -> Gy
     try:
         segments = stillness.still_segments_streamed(timed, min_duration=0.0)
         duration = float(span[1] - span[0]) if span else 0.0
-        return _fit(segments, duration, lambda seg: _streamed_mag_turn_deg(stream, seg), min_duration)
+        turn = (lambda seg: _streamed_mag_turn_deg(path, read_options, seg)) if stream.has_mag else lambda seg: None
+        return _fit(segments, duration, turn, min_duration)
     except (Fallback, stillness.NotStreamed):
         return None
 
@@ -119,14 +120,14 @@ def _mag_turn_deg(recording, seg):
     return float(np.degrees(np.arccos(np.clip(cosine, -1, 1))))
 
 
-def _streamed_mag_turn_deg(stream, seg):
-    """:func:`_mag_turn_deg` of a ``formats.stream`` Stream (read up to the segment's end, twice: the
-    field samples in it are counted, then the first and last fifth summed)."""
-    if not stream.has_mag:
-        return None
+def _streamed_mag_turn_deg(path, read_options, seg):
+    """:func:`_mag_turn_deg` of a file read block by block up to the segment's end, twice (the field
+    samples in it are counted, then the first and last fifth summed; a fresh ``formats.stream`` Stream
+    each time: one iterated again after a stop part-way keeps the pages it reads)."""
+    from imutool.formats.stream import open_stream
 
     def inside():
-        for block in stream:
+        for block in open_stream(path, read_options):
             if len(block.mag_time) and block.mag_time[0] > seg.t1:
                 break
             keep = (block.mag_time >= seg.t0) & (block.mag_time <= seg.t1)

@@ -354,7 +354,8 @@ def _subset_row(said: dict) -> str:
     """How many samples a subset fit read and fitted, of those recorded."""
     read = said.get("read", said["recorded"])
     of = f"{read} read of {said['recorded']}" if read < said["recorded"] else f"of {said['recorded']}"
-    chunks = f", {said['chunks'][0]} of {said['chunks'][1]} chunks" if "chunks" in said and read < said["recorded"] else ""
+    sampled = "chunks" in said and read < said["recorded"]
+    chunks = f", {said['chunks'][0]} of {said['chunks'][1]} chunks" if sampled else ""
     return f"{said['fitted']} {of} (direction subset{chunks}, polished on {said['cubes']} cube means)"
 
 
