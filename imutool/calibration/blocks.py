@@ -2,8 +2,9 @@
 not the recording.
 
 An indexed MCAP file (a summary with its Schema, Channel, Statistics and ChunkIndex records, as every
-writer of the mcap libraries and imutool write it) is read here in groups of consecutive chunks (≈ 4 MiB
-of records): each group's bytes are read from the file (not memory-mapped: touching a mapping makes all of
+writer of the mcap libraries and imutool write it) is read here in groups of chunks (≈ 4 MiB of records;
+every chunk holding the magnetometer, or the ones a caller draws: :meth:`MagChunks.blocks`): each group's
+chunks and their message indexes are read from the file (not memory-mapped: touching a mapping makes all of
 it resident), walked with the MCAP reader's own scan and decoded with ``_mcapfast.decode_chunks``,
 magnetometer channel only. Anything else (CSV, bags, ULog, DataFlash, stdin, MCAP without a usable summary,
 a layout the fast decode does not take, a damaged chunk, a count that disagrees with the Statistics)
@@ -23,7 +24,6 @@ from imutool.errors import ImutoolError
 
 _FOOTER = struct.Struct("<BQQQI")              # opcode, length 20, summary start, summary offset start, crc
 _RECORD_HEAD = struct.Struct("<BQ")
-_U64 = struct.Struct("<Q")
 OP_CHUNK_INDEX, OP_STATISTICS = 0x08, 0x0B
 
 
@@ -156,7 +156,7 @@ def _chunk_indexes(data: bytes, pos: int) -> tuple[np.ndarray, np.ndarray, int]:
     return rows, channels, pos + count * size
 
 
-def _blocks(path, chunks: list, numbers: np.ndarray, channel_id: int, said: int | None):
+def _blocks(path, chunks: np.ndarray, numbers: np.ndarray, channel_id: int, said: int | None):
     from imutool.formats.mcap import fast
 
     numbers = np.asarray(numbers, np.int64)
@@ -174,7 +174,7 @@ def _blocks(path, chunks: list, numbers: np.ndarray, channel_id: int, said: int 
         raise NotStreamed("count")
 
 
-def _read_ranges(stream, group: list) -> bytearray:
+def _read_ranges(stream, group: np.ndarray) -> bytearray:
     """MAGIC and the bytes of each chunk of ``group`` with its message indexes, one after the other (a
     run of chunks adjacent in the file is one read)."""
     from imutool.formats.mcap.wire import MAGIC
@@ -196,7 +196,7 @@ def _read_ranges(stream, group: list) -> bytearray:
     return data
 
 
-def _decode(stream, group: list, channel_id: int):
+def _decode(stream, group: np.ndarray, channel_id: int):
     """The magnetometer samples of the chunks ``group`` (in file order): (time, mag, stamped)."""
     from imutool.formats import _mcapfast
     from imutool.formats.mcap import fast

@@ -20,7 +20,8 @@ carries no more information than a quick one, yet in a least-squares fit over al
    by count, capped per direction cell.
 
 :func:`stream` and :func:`calibrate` run a recording's blocks through it into ``calibrate_mag``;
-:func:`fit_file` and :func:`fit_samples` are what ``calibrate mag`` calls.
+:func:`stream_chunks` reads a long file's chunks as a growing stratified sample until coverage and fit stop
+changing; :func:`fit_file` and :func:`fit_samples` are what ``calibrate mag`` calls.
 """
 
 from __future__ import annotations
