@@ -289,14 +289,15 @@ def test_streamed_still_segments_are_the_whole_arrays(scenario, seed):
                 assert np.allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-12)
 
 
-def test_calibrate_accel_of_a_large_file_streams_its_poses(tmp_path, monkeypatch):
-    """A real six-pose MCAP read block by block (the stream reader, four passes) gives the poses and the
-    fit of the whole read, and both recover the simulated accelerometer errors."""
+@pytest.mark.parametrize("suffix", [".mcap", ".csv"])
+def test_calibrate_accel_of_a_large_file_streams_its_poses(tmp_path, monkeypatch, suffix):
+    """A real six-pose MCAP or CSV read block by block (the stream reader, four passes) gives the poses and
+    the fit of the whole read, and both recover the simulated accelerometer errors."""
     from imutool.calibration import accel, stillness
     from imutool.formats import ReadOptions, load, save
 
     sim = simulate("six-pose", rate=200.0, seed=3)
-    path = tmp_path / "six.mcap"
+    path = tmp_path / f"six{suffix}"
     save(sim.recording, path)
     assert accel.find_poses_file(path, ReadOptions()) is None                  # small: read whole
     monkeypatch.setattr(stillness, "STREAM_FROM_BYTES", 0)
