@@ -65,14 +65,10 @@ def find_poses_file(path, read_options, min_duration: float = 1.0) -> list[Pose]
     """:func:`find_poses` of a large MCAP or CSV file read block by block
     (:func:`~imutool.calibration.stillness.still_segments_streamed`; memory: a few blocks) — or None when
     it is to be read whole (:func:`~imutool.calibration.stillness.file_blocks`)."""
-    from imutool.formats.stream import Fallback
-
     found = stillness.file_blocks(path, read_options, ("acc",))
-    if found is None:
-        return None
-    try:
-        segments = stillness.still_segments_streamed(found[0], min_duration=min_duration)
-    except (Fallback, stillness.NotStreamed):
+    segments = None if found is None else stillness.held(
+        lambda: stillness.still_segments_streamed(found[0], min_duration=min_duration))
+    if segments is None:
         return None
     return [Pose(seg.acc_mean, seg.acc_std, seg.samples, seg.t0, seg.t1) for seg in segments
             if _not_stuck(seg)]

@@ -50,8 +50,6 @@ def calibrate(recording, min_duration: float = MIN_DURATION) -> GyroFit:
 def calibrate_file(path, read_options, min_duration: float = MIN_DURATION) -> GyroFit | None:
     """:func:`calibrate` of a large MCAP or CSV file read block by block (memory: a few blocks) — or None
     when it is to be read whole (:func:`~imutool.calibration.stillness.file_blocks`)."""
-    from imutool.formats.stream import Fallback
-
     found = stillness.file_blocks(path, read_options, ("acc", "gyr"))
     if found is None:
         return None
@@ -64,13 +62,13 @@ def calibrate_file(path, read_options, min_duration: float = MIN_DURATION) -> Gy
                 span[:] = [span[0] if span else block[0][0], block[0][-1]]
             yield block
 
-    try:
+    def work():
         segments = stillness.still_segments_streamed(timed, min_duration=0.0)
         duration = float(span[1] - span[0]) if span else 0.0
         turn = (lambda seg: _streamed_mag_turn_deg(path, read_options, seg)) if stream.has_mag else lambda seg: None
         return _fit(segments, duration, turn, min_duration)
-    except (Fallback, stillness.NotStreamed):
-        return None
+
+    return stillness.held(work)
 
 
 def _fit(segments, duration: float, mag_turn, min_duration: float) -> GyroFit:

@@ -157,6 +157,23 @@ def file_blocks(path, read_options, finite=("acc",)):
     return blocks, stream
 
 
+def held(work):
+    """``work()`` over a file's blocks with the warnings of its passes raised once each when it is done
+    (``formats.stream.streamed``), or None — its warnings dropped — when the file is to be read whole after
+    all (``Fallback``, :class:`NotStreamed`): the whole read gives its own."""
+    from imutool.formats.stream import Fallback, streamed
+
+    out = []
+
+    def run():
+        try:
+            out.append(work())
+        except NotStreamed as exc:
+            raise Fallback(str(exc)) from None
+
+    return out[0] if streamed(run) else None
+
+
 class NotStreamed(Exception):
     """The blocks cannot give :func:`still_segments`' result (a statistic outside the streamed ranges)."""
 
