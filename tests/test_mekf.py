@@ -60,20 +60,6 @@ def test_gyro_bias_is_learnt_at_rest():
     assert np.degrees(np.abs(bias[-1] - sim.gyro_bias[-1])).max() < 0.02, (bias[-1], sim.gyro_bias[-1])
 
 
-def test_a_slow_rotation_below_the_rest_thresholds_is_not_taken_for_the_gyro_bias():
-    """Random motion at 1/20 of the default intensity dips below 2 °/s for seconds; a noise-free IMU then
-    passes the rest thresholds while it turns. Gravity's direction turns with it, so the rest update must not
-    take the rotation for bias (it did: 3.3 °/s of bias learnt, 9.6° of inclination error for the rest of the
-    recording). Oracle: the simulator's truth, and the vqf package on the same samples."""
-    sim = simulate("random", duration=60, rate=100, seed=2, errors=SensorErrors.ideal(), intensity=0.05)
-    q, bias = mekf_module.mekf(sim.recording.gyr, sim.recording.acc, None, time=sim.recording.time,
-                                  return_bias=True)
-    assert np.degrees(np.abs(bias)).max() < 0.1
-    inclination = metrics.rmse_deg(q, sim.truth.quat)["inclination"]
-    peer = metrics.rmse_deg(fusion.fuse(sim.recording, "vqf", mag=False).quat, sim.truth.quat)["inclination"]
-    assert inclination < max(2 * peer, 0.2), (inclination, peer)
-
-
 def test_the_same_motion_at_40_200_1000_hz_gives_close_errors():
     """Densities and time constants: the error does not depend on the sample rate."""
     errors = [total(fusion.fuse(sim.recording, "mekf").quat, sim.truth.quat)

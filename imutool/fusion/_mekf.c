@@ -53,7 +53,7 @@ typedef struct {
     double acc_psd, mag_psd;                              /* rad^2 s: tilt and heading noise densities^2 */
     double gravity, acc_tau, acc_norm_tol, acc_recovery;
     double mag_norm_tol, mag_dip_tol, mag_heading_tol, mag_recovery;
-    double rest_tau, rest_gyr, rest_acc, rest_time, rest_turn;
+    double rest_tau, rest_gyr, rest_acc, rest_time;
     double max_gap, init_tilt_var, init_heading_var, init_bias_var, init_cbias_var, reopen_cbias_var,
            init_field_var, mag_track;
     double direction;                                     /* +1 forward in time, -1 backward */
@@ -68,8 +68,6 @@ typedef struct {
     double disturbed;                        /* fraction of magnetometer samples skipped, low-passed */
     double acc_lp[3];                        /* earth-frame specific force, low-passed over acc_tau */
     double gyr_lp[3], accb_lp[3], gyr_dev;   /* rest detection: body-frame low passes, gyro variance */
-    double acc_dev, acc0[3], turn[3];        /* ... acc variance; the low-passed force at the start of the
-                                                still window and the gyro's turn since then (rad, body) */
     double tracked[3], tracked_age;          /* m - c in the body frame, rotated with the gyro; s of
                                                 accepted samples behind it */
     double have_field, have_lp, have_rest, still, have_tracked;
@@ -366,34 +364,13 @@ static int update_mag(Filter *f, const Params *p, const double m[3], double dt, 
     return flags | F_MAG;
 }
 
-/* A still device does not turn: the low-passed force (gravity) keeps its direction in the body frame. Below
- * the rest thresholds a slow rotation (a few deg/s) and a gyro bias look alike in the gyro; gravity tells
- * them apart for every axis but the vertical one. Steady: the force turned by no more than rest_turn (rad/s)
- * times the window (sway that averages out), or 3 sigma of its low-pass noise, or half of what the
- * bias-corrected gyro integrates over the window (the gyro's turn that gravity does not show is its bias). */
-static int gravity_steady(const Filter *f, const Params *p, double dt)
-{
-    const double *a0 = f->acc0, *a = f->accb_lp, *r = f->turn;
-    double n0 = sqrt(a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2]), n = sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]);
-    if (!(n0 > 0.0) || !(n > 0.0)) return 1;
-    double seen[3] = {a[1] * a0[2] - a[2] * a0[1], a[2] * a0[0] - a[0] * a0[2], a[0] * a0[1] - a[1] * a0[0]};
-    double told[3] = {r[1] * a0[2] - r[2] * a0[1], r[2] * a0[0] - r[0] * a0[2], r[0] * a0[1] - r[1] * a0[0]};
-    double angle = sqrt(seen[0] * seen[0] + seen[1] * seen[1] + seen[2] * seen[2]) / (n * n0);
-    double gyro = sqrt(told[0] * told[0] + told[1] * told[1] + told[2] * told[2]) / n0;
-    double noise = 3.0 * sqrt(f->acc_dev * dt / (2.0 * p->rest_tau)) / n0;
-    double slow = p->rest_turn * fabs(f->t - f->t_still);
-    return angle <= fmax(fmax(0.5 * gyro, noise), slow);
-}
-
 /* rest: low passes of the body-frame gyro and accelerometer over rest_tau; returns 1 when at rest */
 static int detect_rest(Filter *f, const Params *p, const double g[3], const double a[3], double dt)
 {
     if (f->have_rest == 0.0) {
         memcpy(f->gyr_lp, g, sizeof f->gyr_lp);
         memcpy(f->accb_lp, a, sizeof f->accb_lp);
-        f->gyr_dev = f->acc_dev = 0.0;
-        memcpy(f->acc0, a, sizeof f->acc0);
-        memset(f->turn, 0, sizeof f->turn);
+        f->gyr_dev = 0.0;
         f->have_rest = 1.0;
         f->t_still = f->t;
         return 0;
@@ -405,18 +382,14 @@ static int detect_rest(Filter *f, const Params *p, const double g[3], const doub
         dg += (g[i] - f->gyr_lp[i]) * (g[i] - f->gyr_lp[i]);
         da += (a[i] - f->accb_lp[i]) * (a[i] - f->accb_lp[i]);
         w += (f->gyr_lp[i] - f->b[i]) * (f->gyr_lp[i] - f->b[i]);
-        f->turn[i] += (g[i] - f->b[i]) * dt;
     }
     f->gyr_dev += alpha * (dg / 3.0 - f->gyr_dev);
-    f->acc_dev += alpha * (da / 3.0 - f->acc_dev);
     if (w > p->rest_gyr * p->rest_gyr || da > p->rest_acc * p->rest_acc) {
         f->t_still = f->t;
         f->still = 0.0;
-        memcpy(f->acc0, f->accb_lp, sizeof f->acc0);
-        memset(f->turn, 0, sizeof f->turn);
         return 0;
     }
-    f->still = fabs(f->t - f->t_still) >= p->rest_time && gravity_steady(f, p, dt);
+    f->still = fabs(f->t - f->t_still) >= p->rest_time;
     return f->still != 0.0;
 }
 
@@ -532,18 +505,18 @@ static PyObject *run(PyObject *self, PyObject *args, PyObject *kwargs)
                                "field_psd",
                                "acc_psd", "mag_psd", "gravity", "acc_tau", "acc_norm_tol", "acc_recovery",
                                "mag_norm_tol", "mag_dip_tol", "mag_heading_tol", "mag_recovery", "rest_tau",
-                               "rest_gyr", "rest_acc", "rest_time", "rest_turn", "max_gap", "init_tilt_var",
+                               "rest_gyr", "rest_acc", "rest_time", "max_gap", "init_tilt_var",
                                "init_heading_var", "init_bias_var", "init_cbias_var", "reopen_cbias_var",
                                "init_field_var", "mag_track",
                                "direction", NULL};
     PyObject *objs[NBUF];
     Params p;
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOOOOO$ddddddddddddddddddddddddddddd", keywords,
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOOOOOOOO$dddddddddddddddddddddddddddd", keywords,
             &objs[0], &objs[1], &objs[2], &objs[3], &objs[4], &objs[5], &objs[6], &objs[7], &objs[8], &objs[9],
             &objs[10], &objs[11], &p.orient_psd, &p.gyr_psd, &p.bias_psd, &p.cbias_psd, &p.field_psd, &p.acc_psd,
             &p.mag_psd,
             &p.gravity, &p.acc_tau, &p.acc_norm_tol, &p.acc_recovery, &p.mag_norm_tol, &p.mag_dip_tol,
-            &p.mag_heading_tol, &p.mag_recovery, &p.rest_tau, &p.rest_gyr, &p.rest_acc, &p.rest_time, &p.rest_turn,
+            &p.mag_heading_tol, &p.mag_recovery, &p.rest_tau, &p.rest_gyr, &p.rest_acc, &p.rest_time,
             &p.max_gap, &p.init_tilt_var, &p.init_heading_var, &p.init_bias_var, &p.init_cbias_var,
             &p.reopen_cbias_var, &p.init_field_var, &p.mag_track,
             &p.direction))

@@ -55,9 +55,6 @@ PARAMS = {
     "rest_gyr": Param(2.0, "at rest: bias-corrected low-passed rate below this, °/s", 0.0, 1000.0),
     "rest_acc": Param(0.5, "at rest: accelerometer deviation from its low pass below this, m/s²", 0.0, 100.0),
     "rest_time": Param(1.5, "at rest after this long below both thresholds, s", 0.0, 1e9),
-    "rest_turn": Param(0.2, "… and while gravity's direction in the body frame turned at most this fast (sway "
-                            "that averages out; a slow rotation below rest_gyr is motion, not bias), °/s",
-                       0.0, 1000.0),
     "gravity": Param(9.81, "local gravity, m/s²", 1.0, 100.0),
     "init_tilt": Param(20.0, "1σ of the initial inclination (first accelerometer sample; 20°: 3.5 m/s² of "
                              "motion), °", 1e-3, 180.0),
@@ -85,7 +82,7 @@ def settings(p: dict, heading_known: bool = True) -> dict:
         gravity=p["gravity"], acc_tau=p["acc_tau"], acc_norm_tol=p["acc_norm_tol"], acc_recovery=p["acc_recovery"],
         mag_norm_tol=p["mag_norm_tol"], mag_dip_tol=rad(p["mag_dip_tol"]), mag_heading_tol=rad(p["mag_heading_tol"]),
         mag_recovery=p["mag_recovery"], rest_tau=p["rest_tau"], rest_gyr=rad(p["rest_gyr"]),
-        rest_acc=p["rest_acc"], rest_time=p["rest_time"], rest_turn=rad(p["rest_turn"]), max_gap=p["max_gap"],
+        rest_acc=p["rest_acc"], rest_time=p["rest_time"], max_gap=p["max_gap"],
         init_tilt_var=rad(p["init_tilt"]) ** 2,
         init_heading_var=rad(p["init_heading"] if heading_known else 180.0) ** 2,
         init_bias_var=rad(p["gyr_bias_init"]) ** 2, init_cbias_var=p["mag_bias_init"] ** 2,
