@@ -5,7 +5,9 @@ the I/O floor and a pandas script.
     python benchmarks/bench_stream.py [--files 8] [--samples 100000] [--rss 1e6,1e7] [--csv-max 1e7]
                                       [--e2e 1e6] [--keep DIR]
 
-Many files (--files 0 skips): the wall time of each way, the speed-up of 2 workers over 1, and Dask's cost per
+Many files (--files 0 skips): the wall time of each way (in-process with each file's own helper threads, as one
+`imutool fuse` after another; in-process in one thread, as a Dask task runs; Dask LocalCluster of 1 and 2
+workers), the speed-up of 2 workers over 1 and over the in-process run with its threads, and Dask's cost per
 file: (wall of 1 worker − Σ the tasks' own wall times) / files. Memory (--rss '' skips): each command run
 alone in a fresh process on a 200 Hz figure-8 recording of each size (MCAP, and CSV up to --csv-max
 samples), its peak RSS (getrusage of the child), wall and CPU time, and bytes per sample. The recordings are
@@ -25,7 +27,7 @@ import tempfile
 import time
 
 import imutool
-from imutool import batch
+from imutool import batch, parallel
 
 IMUTOOL = [os.path.join(os.path.dirname(sys.executable), "imutool")]
 
@@ -71,9 +73,11 @@ def recordings(root, files, samples):
     return paths
 
 
-def timed(paths, out, client=None):
+def timed(paths, out, client=None, threads=None):
+    """(wall s, Σ of the tasks' own wall s) of fuse_many over ``paths``; ``threads``: the in-process run's limit."""
     start = time.perf_counter()
-    results = batch.fuse_many(paths, out, client=client)
+    with parallel.limited(threads):
+        results = batch.fuse_many(paths, out, client=client)
     wall = time.perf_counter() - start
     assert all(r.ok for r in results), [r.error for r in results if not r.ok]
     return wall, sum(r.seconds for r in results)
@@ -81,19 +85,22 @@ def timed(paths, out, client=None):
 
 def many_files(root, files, samples):
     paths = recordings(root, files, samples)
-    rows = [("in-process", *timed(paths, os.path.join(root, "seq")))]
+    timed(paths[:2], os.path.join(root, "warm"))
+    rows = [("in-process, its threads", *timed(paths, os.path.join(root, "seq"))),
+            ("in-process, one thread", *timed(paths, os.path.join(root, "one"), threads=1))]
     for workers in (1, 2):
         with batch.dask_client("local", workers) as client:    # the LocalCluster `--scheduler local` starts
             timed(paths[:workers], os.path.join(root, "warm"), client)  # imports on each worker
             rows.append((f"dask local, {workers} worker(s)", *timed(paths, os.path.join(root, f"w{workers}"), client)))
     print(f"{files} files × {samples} samples (200 Hz MCAP → CSV, default algorithm), {os.cpu_count()} CPUs, "
-          f"load {os.getloadavg()[0]:.1f}")
-    print(f"{'':28s} {'wall s':>8s} {'Σ task s':>9s} {'per file ms':>12s}")
+          f"load {os.getloadavg()[0]:.1f}; Dask tasks run in one thread each")
+    print(f"{'':28s} {'wall s':>8s} {'Σ task s':>9s} {'per file ms':>12s} {'files/s':>8s}")
     for name, wall, tasks in rows:
-        print(f"{name:28s} {wall:8.2f} {tasks:9.2f} {1000 * wall / files:12.1f}")
-    print(f"2 workers / 1 worker speed-up: {rows[1][1] / rows[2][1]:.2f}×;  Dask's cost per file (1 worker): "
-          f"{1000 * (rows[1][1] - rows[1][2]) / files:.1f} ms wall;  in-process: "
-          f"{1000 * (rows[0][1] - rows[0][2]) / files:.1f} ms")
+        print(f"{name:28s} {wall:8.2f} {tasks:9.2f} {1000 * wall / files:12.1f} {files / wall:8.2f}")
+    threaded, one, w1, w2 = (row[1] for row in rows)
+    print(f"2 workers / 1 worker speed-up: {w1 / w2:.2f}×;  2 workers / in-process with its threads (one `imutool "
+          f"fuse` after another): {threaded / w2:.2f}×;  Dask's cost per file (1 worker): "
+          f"{1000 * (w1 - rows[2][2]) / files:.1f} ms wall;  in-process: {1000 * (one - rows[1][2]) / files:.1f} ms")
 
 
 #: runs its arguments and prints their peak RSS (KiB): a fresh parent per command, so nothing else is counted

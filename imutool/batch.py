@@ -18,6 +18,7 @@ with ``jobs=N`` on a local process pool.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import time
 import warnings
@@ -52,10 +53,13 @@ class FileResult:
 
 def run_many(task, calls, *, client=None, jobs: int = 1, on_done=None) -> list:
     """``task(*args)`` for each ``args`` of ``calls`` (the first argument is the input's path) → FileResults
-    in the order of ``calls``. ``client``: a ``dask.distributed.Client`` (each call one task); else ``jobs``
-    local processes (1: in this process). ``on_done(result)`` is called as each one finishes."""
+    in the order of ``calls``. ``client``: a ``dask.distributed.Client`` (each call one task, run in one
+    thread); else ``jobs`` local processes (1: in this process, with its helper threads; more: each task in
+    one thread). ``on_done(result)`` is called as each one finishes."""
     calls = [tuple(args) for args in calls]
     on_done = on_done or (lambda result: None)
+    if client is not None or (jobs > 1 and len(calls) > 1):
+        task = functools.partial(_one_thread, task)
     if client is not None:
         finished = _on_dask(client, task, calls)
     elif jobs > 1 and len(calls) > 1:
@@ -67,6 +71,16 @@ def run_many(task, calls, *, client=None, jobs: int = 1, on_done=None) -> list:
         results[index] = result
         on_done(result)
     return results
+
+
+def _one_thread(task, *args):
+    """``task(*args)`` without helper threads (``parallel.limited(1)``): on a cluster or a process pool the
+    parallelism is across files, and each file's decoding, read-ahead and formatting threads would only
+    compete with the other files' tasks for the same cores."""
+    from imutool import parallel
+
+    with parallel.limited(1):
+        return task(*args)
 
 
 def _on_dask(client, task, calls):

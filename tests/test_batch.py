@@ -68,6 +68,24 @@ def test_fuse_many_on_two_workers_matches_each_file_fused_alone(files, client, t
         assert metrics.rmse_deg(ori.quat, sim.truth.quat)["inclination"] < 4.0  # uncalibrated simulated sensors
 
 
+def _threads_task(source):
+    """A task reporting how many threads imutool's work may use where it runs."""
+    from imutool import parallel
+    return batch.FileResult(source, value={"threads": parallel.threads(8)})
+
+
+def test_tasks_on_a_cluster_or_a_pool_run_in_one_thread_in_process_with_their_own(client):
+    # across files the parallelism is the workers': a task's helper threads would only compete with them
+    def on_worker(source):       # defined here: pickled by value for the workers, which cannot import this file
+        from imutool import batch, parallel
+        return batch.FileResult(source, value={"threads": parallel.threads(8)})
+
+    calls = [("a",), ("b",), ("c",)]
+    assert [r.value["threads"] for r in batch.run_many(on_worker, calls, client=client)] == [1, 1, 1]
+    assert [r.value["threads"] for r in batch.run_many(_threads_task, calls, jobs=2)] == [1, 1, 1]
+    assert [r.value["threads"] for r in batch.run_many(_threads_task, calls)] == [8, 8, 8]
+
+
 def test_a_readers_warning_on_a_worker_comes_back_with_its_file(files, client, tmp_path):
     root, _ = files
     whole = (root / "fig.mcap").read_bytes()

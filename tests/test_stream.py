@@ -421,3 +421,30 @@ def test_read_ahead_keeps_the_order_and_the_place_of_an_error_and_stops_with_its
             break
     assert not any(t.name == "imutool-read-ahead" and t.is_alive() for t in threading.enumerate())
     assert len(produced) <= 3 + 2 + 2     # the consumer's items, the queue, one waiting to be put
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv"])
+def test_one_thread_writes_the_same_bytes_and_starts_no_thread(files, kind, tmp_path, monkeypatch):
+    """parallel.limited(1) (a Dask task, a -j pool's process): no decoding, read-ahead or formatting thread
+    is started, and the output is the whole path's, byte for byte."""
+    import threading
+
+    from imutool import parallel
+
+    monkeypatch.setattr(fast, "GROUP_BYTES", 50_000)       # several windows, blocks and CSV jobs
+    monkeypatch.setattr(csvfmt, "CHUNK", 100_003)
+    started = []
+    start = threading.Thread.start
+
+    def counted(self):
+        started.append(self.name)
+        return start(self)
+    monkeypatch.setattr(threading.Thread, "start", counted)
+    for algorithm in ("vqf", "mekf"):
+        whole_fusion(files[kind], tmp_path / "w.csv", algorithm=algorithm)
+        started.clear()
+        with parallel.limited(1):
+            streamed_fusion(files[kind], tmp_path / "s.csv", algorithm)
+        assert started == [] and same_file(tmp_path / "s.csv", tmp_path / "w.csv")
+        streamed_fusion(files[kind], tmp_path / "s.csv", algorithm)
+        assert started, "the unlimited run starts its helper threads"

@@ -29,7 +29,7 @@ from functools import partial
 
 import numpy as np
 
-from imutool import units
+from imutool import parallel, units
 from imutool.errors import ImutoolError
 from imutool.fileio import InPlaceWriter, atomic_output, open_input
 from imutool.formats import _csvformat
@@ -671,7 +671,8 @@ def _in_order(jobs):
     if first is None:
         return
     second = next(jobs, None)
-    if second is None or WRITE_THREADS < 2:
+    workers = parallel.threads(WRITE_THREADS)
+    if second is None or workers < 2:
         yield first()
         if second is not None:
             yield second()
@@ -680,12 +681,12 @@ def _in_order(jobs):
     from concurrent.futures import ThreadPoolExecutor
     from itertools import chain
 
-    pool = ThreadPoolExecutor(WRITE_THREADS)
+    pool = ThreadPoolExecutor(workers)
     try:
         pending = []
         for job in chain((first, second), jobs):
             pending.append(pool.submit(job))
-            while pending and (len(pending) > 2 * WRITE_THREADS or pending[0].done()):
+            while pending and (len(pending) > 2 * workers or pending[0].done()):
                 yield pending.pop(0).result()   # written as soon as done: the next job may wait for its rows
         for future in pending:
             yield future.result()

@@ -26,6 +26,7 @@ import zlib
 
 import numpy as np
 
+from imutool import parallel
 from imutool.errors import ImutoolError
 from imutool.recording import Recording
 
@@ -280,14 +281,19 @@ class McapStream(Stream):
                     box["found"] = self._decode(self.windows[index], sets[index % 2], crc)
                 except BaseException as exc:    # raised in the consumer
                     box["error"] = exc
+            if not ahead:
+                work()
+                return None, box
             thread = threading.Thread(target=work, daemon=True)
             thread.start()
             return thread, box
 
+        ahead = parallel.threads(2) > 1     # the next window decoded in a thread while this one is used
         pending = start(0) if self.windows else None
         for index in range(len(self.windows)):
             thread, box = pending
-            thread.join()
+            if thread is not None:
+                thread.join()
             if "error" in box:
                 raise box["error"]
             buffers = sets[index % 2]

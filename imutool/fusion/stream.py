@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from imutool import parallel
 from imutool.errors import ImutoolError
 from imutool.exact import StepCounts as _StepCounts
 from imutool.exact import TooIrregular
@@ -325,9 +326,14 @@ KEEP_BYTES = 96 << 20
 def _ahead(items, depth: int = 2):
     """``items`` taken from their iterator by a thread, up to ``depth`` ahead: the next block is read,
     calibrated and split while the filter (whose kernel releases the GIL) runs over this one. An exception
-    of the iterator comes out where it was raised, after the items before it."""
+    of the iterator comes out where it was raised, after the items before it. Single-threaded work
+    (``parallel.limited(1)``): ``items`` themselves."""
     import queue
     import threading
+
+    if parallel.threads(2) < 2:
+        yield from items
+        return
 
     ready, stop, end = queue.Queue(depth), threading.Event(), object()
 

@@ -10,6 +10,7 @@ import threading
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from imutool import parallel
 from imutool.formats import cdr
 from imutool.formats.mcap.scan import U8, CorruptChunk, Scan, decompress, walk_records, zstd_context
 from imutool.formats.mcap.wire import MESSAGE_HEADER, OP_MESSAGE, UT_PER_TESLA
@@ -280,7 +281,8 @@ def in_threads(work, items) -> list:
     the first error in that order raised (no item is started after an error). Plain threads taking the
     next item: concurrent.futures would cost ~5 ms to import."""
     items = list(items)
-    if READ_THREADS < 2 or len(items) < 2:
+    count = parallel.threads(READ_THREADS)
+    if count < 2 or len(items) < 2:
         return [work(*item) for item in items]
     results, failed, lock = [None] * len(items), [], threading.Lock()
     take = iter(range(len(items)))
@@ -297,7 +299,7 @@ def in_threads(work, items) -> list:
                 results[i] = (None, exc)
                 failed.append(i)
 
-    threads = [threading.Thread(target=run, daemon=True) for _ in range(min(READ_THREADS, len(items)) - 1)]
+    threads = [threading.Thread(target=run, daemon=True) for _ in range(min(count, len(items)) - 1)]
     for thread in threads:
         thread.start()
     try:
