@@ -11,7 +11,8 @@
  *     2 = too many fields, 4 = an infinite value (1e400 overflows), 3 = a line longer than max_line bytes
  *     (never skipped; rows is then 0). Numbers of any length are read (CPython's conversion past 19 digits). ``delim`` is the byte code of the separator; 32 (space) means runs of blanks.
  *     Unless the separator is ',', a decimal comma ("9,81") is read as a decimal point. Fields may be
- *     quoted ("a, b" with "" for a quote); a quoted field does not span lines.
+ *     quoted ("a, b" with "" for a quote); a quoted field does not span lines. The GIL is released while
+ *     parsing (``data`` is an immutable bytes object), so threads can parse chunks in parallel.
  *
  * format_rows(values, ncols, specs, delim, out=None) -> bytes, or with ``out`` the number of bytes written
  *     Formats the float64 buffer ``values`` (rows x ncols, C order) as CSV lines, into a new bytes object
@@ -60,8 +61,10 @@ static long double half_gap(double ax, long double r) {
     return h;
 }
 
-/* Parse [s, end) as a number; with decimal_comma a ',' may stand for the decimal point. */
-static int parse_number(const char *s, const char *end, double *value, int decimal_comma) {
+/* Parse [s, end) as a number; with decimal_comma a ',' may stand for the decimal point. ``*unlocked``: the
+ * saved thread state while the GIL is released (NULL: held); the slow path takes the GIL back for its call. */
+static int parse_number(const char *s, const char *end, double *value, int decimal_comma,
+                        PyThreadState **unlocked) {
     const char *p = s;
     int negative = 0;
     if (p < end && (*p == '+' || *p == '-')) {
@@ -114,22 +117,25 @@ static int parse_number(const char *s, const char *end, double *value, int decim
     }
 slow: {
         /* any length (a line is at most max_line bytes): 200 digits are a valid float literal */
+        if (*unlocked) PyEval_RestoreThread(*unlocked); /* CPython's conversion needs the GIL */
         char small[128], *buffer = small;
+        int ok = 0;
         size_t n = (size_t)(end - s);
-        if (n >= sizeof small && !(buffer = PyMem_Malloc(n + 1))) { PyErr_Clear(); return -1; }
-        memcpy(buffer, s, n);
-        buffer[n] = 0;
-        if (decimal_comma)
-            for (size_t i = 0; i < n; i++)
-                if (buffer[i] == ',') buffer[i] = '.';
-        char *stop = NULL;
-        double d = PyOS_string_to_double(buffer, &stop, NULL);
-        int ok = !PyErr_Occurred() && stop == buffer + n;
+        if (n < sizeof small || (buffer = PyMem_Malloc(n + 1))) {
+            memcpy(buffer, s, n);
+            buffer[n] = 0;
+            if (decimal_comma)
+                for (size_t i = 0; i < n; i++)
+                    if (buffer[i] == ',') buffer[i] = '.';
+            char *stop = NULL;
+            double d = PyOS_string_to_double(buffer, &stop, NULL);
+            ok = !PyErr_Occurred() && stop == buffer + n;
+            if (ok) *value = d;
+            if (buffer != small) PyMem_Free(buffer);
+        }
         PyErr_Clear();
-        if (buffer != small) PyMem_Free(buffer);
-        if (!ok) return -1;
-        *value = d;
-        return 0;
+        if (*unlocked) *unlocked = PyEval_SaveThread();
+        return ok ? 0 : -1;
     }
 }
 
@@ -166,6 +172,12 @@ static PyObject *parse(PyObject *self, PyObject *args) {
     const double empty = empty_value();
     Py_ssize_t rows = 0, skipped = 0;
     int64_t line = -1;
+    /* the first bad line, kept as plain C values until the GIL is held again */
+    int bad_reason = -1, too_small = 0;
+    int64_t bad_line = 0;
+    Py_ssize_t bad_field = 0;
+    const char *bad_token = NULL, *bad_token_end = NULL;
+    PyThreadState *unlocked = PyEval_SaveThread(); /* pure C from here; parse_number's rare fallback relocks */
     while (p < stop) {
         const char *eol = memchr(p, '\n', (size_t)(stop - p));
         if (!eol) eol = stop;
@@ -173,16 +185,14 @@ static PyObject *parse(PyObject *self, PyObject *args) {
         const char *q = p, *line_end = eol;
         p = eol + 1;
         if (line_end - q > max_line) { /* never skipped: the limit protects memory, not a row's content */
-            Py_XDECREF(first_bad);
-            first_bad = Py_BuildValue("(Lny#i)", (long long)line, (Py_ssize_t)0, q, (Py_ssize_t)0, 3);
-            if (!first_bad) goto done;
+            bad_reason = 3; bad_line = line; bad_field = 0; bad_token = bad_token_end = q;
             rows = 0;
             break;
         }
         while (q < line_end && is_blank(*q)) q++;
         while (line_end > q && is_blank(line_end[-1])) line_end--;
         if (q == line_end || *q == '#') continue;
-        if (rows >= capacity) { PyErr_SetString(PyExc_ValueError, "output buffer too small"); goto done; }
+        if (rows >= capacity) { too_small = 1; break; }
         double *row = values + rows * nout;
         for (Py_ssize_t j = 0; j < nout; j++) row[j] = empty;
         Py_ssize_t field = 0;
@@ -211,7 +221,7 @@ static PyObject *parse(PyObject *self, PyObject *args) {
             if (field < nfields) {
                 Py_ssize_t column = colmap[field];
                 if (column >= 0 && fend > f) {
-                    if (parse_number(f, fend, &row[column], delim != ',') != 0) {
+                    if (parse_number(f, fend, &row[column], delim != ',', &unlocked) != 0) {
                         reason = 0; bad_start = f; bad_end = fend; break;
                     }
                     if (isinf(row[column])) { reason = 4; bad_start = f; bad_end = fend; break; }
@@ -225,10 +235,8 @@ static PyObject *parse(PyObject *self, PyObject *args) {
         }
         if (reason < 0 && field <= last_needed) { reason = 1; bad_start = bad_end = line_end; }
         if (reason >= 0) {
-            if (!first_bad) {
-                first_bad = Py_BuildValue("(Lny#i)", (long long)line, field, bad_start,
-                                          (Py_ssize_t)(bad_end - bad_start), reason);
-                if (!first_bad) goto done;
+            if (bad_reason < 0) {
+                bad_reason = reason; bad_line = line; bad_field = field; bad_token = bad_start; bad_token_end = bad_end;
             }
             if (!skip_bad) break;
             skipped++;
@@ -236,6 +244,13 @@ static PyObject *parse(PyObject *self, PyObject *args) {
         }
         line_of[rows] = line;
         rows++;
+    }
+    PyEval_RestoreThread(unlocked);
+    if (too_small) { PyErr_SetString(PyExc_ValueError, "output buffer too small"); goto done; }
+    if (bad_reason >= 0) {
+        first_bad = Py_BuildValue("(Lny#i)", (long long)bad_line, bad_field, bad_token,
+                                  (Py_ssize_t)(bad_token_end - bad_token), bad_reason);
+        if (!first_bad) goto done;
     }
     result = Py_BuildValue("(nnO)", rows, skipped, first_bad ? first_bad : Py_None);
 done:

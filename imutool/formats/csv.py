@@ -51,6 +51,7 @@ MAX_LINE = 1 << 16         # longest line accepted (bytes): memory stays within 
 PREAMBLE_MAX = 50          # lines before the header that may be skipped as a preamble
 WRITE_BLOCK = 1 << 15      # rows formatted per step (a job of a writer thread)
 WRITE_THREADS = min(4, os.cpu_count() or 1)   # threads formatting blocks
+PARSE_THREADS = min(4, os.cpu_count() or 1)   # threads parsing chunks
 SHORTEST = -1              # format spec: shortest repr that reads back to the same double
 _ORIENTATION_SPECS = [SHORTEST, 9, 9, 9, 9, 6, 6, 6]
 _EMPTY_BITS = np.uint64(0x7FF8DEAD00000000)  # the NaN the C parser puts in an empty field
@@ -119,8 +120,8 @@ class _Lines:
         a last line without newline comes on its own, flagged True."""
         while True:
             more = self.stream.read(CHUNK)
-            data = self.carry + more
             if not more:
+                data = self.carry
                 cut = data.rfind(b"\n") + 1
                 if cut:
                     yield data[:cut], self.line, data.count(b"\n", 0, cut), False
@@ -129,12 +130,18 @@ class _Lines:
                     self._check_length(data[cut:])
                     yield data[cut:], self.line, 0, True
                 return
-            cut = data.rfind(b"\n")
-            if cut < 0:
-                self._check_length(data)
-                self.carry = data
-                continue
-            block, self.carry = data[:cut + 1], data[cut + 1:]
+            cut = more.rfind(b"\n")
+            if cut >= 0:
+                block = b"".join((self.carry, memoryview(more)[:cut + 1]))     # one copy of the chunk
+                self.carry = more[cut + 1:]
+            else:
+                data = self.carry + more      # the carry may hold lines pushed back
+                cut = data.rfind(b"\n")
+                if cut < 0:
+                    self._check_length(data)
+                    self.carry = data
+                    continue
+                block, self.carry = data[:cut + 1], data[cut + 1:]
             newlines = block.count(b"\n")
             self._check_length(self.carry, self.line + newlines)
             yield block, self.line, newlines, False
@@ -335,36 +342,43 @@ class _Table:
         self.rows = 0
 
     def blocks(self, skip: bool):
-        """Yield (values (k, len(wanted)) with EMPTY for empty fields, 1-based line numbers (k,), skipped)."""
-        for data, first, newlines, unterminated in self.reader.chunks():
-            if unterminated and self._cut_off(data, first):
+        """Yield (values (k, len(wanted)) with EMPTY for empty fields, 1-based line numbers (k,), skipped); the
+        chunks are parsed in up to PARSE_THREADS threads a few ahead (the C parser releases the GIL), in order."""
+        def job(data, first, newlines, unterminated):
+            fields = self._cut_off(data) if unterminated else None
+            if fields is not None:
+                return first, fields
+            return _parse_block(data, first, newlines + 1, self.colmap, len(self.wanted), self.delimiter, skip,
+                                self.name, self.fields)
+
+        for parsed in _in_order((partial(job, *chunk) for chunk in self.reader.chunks()), PARSE_THREADS):
+            if len(parsed) == 2:
+                number, fields = parsed
+                warnings.warn(f"{self.name} line {number}: dropped an incomplete last line ({fields} of "
+                              f"{len(self.fields)} fields; was the writer killed?)", TruncatedLineWarning, stacklevel=3)
                 continue
-            values, lines, skipped = _parse_block(data, first, newlines + 1, self.colmap, len(self.wanted),
-                                                  self.delimiter, skip, self.name, self.fields)
+            values, lines, skipped = parsed
             self.rows += len(values) + skipped
             yield values, lines, skipped
         if not self.rows:
             raise ImutoolError(f"{self.name}: no data rows after the header (line {self.header_line})")
 
-    def _cut_off(self, line: bytes, number: int) -> bool:
-        """True (and a warning) when the unterminated last line has too few fields: a writer killed mid-row."""
+    def _cut_off(self, line: bytes) -> int | None:
+        """The number of fields of the unterminated last line when it has too few: a writer killed mid-row."""
         out, lines = np.empty((1, len(self.wanted))), np.empty(1, dtype=np.int64)
         _, _, bad = _csvformat.parse(line, out, lines, self.colmap, len(self.wanted), ord(self.delimiter), False,
                                      MAX_LINE)
-        if bad is None or bad[3] != 1:
-            return False
-        warnings.warn(f"{self.name} line {number}: dropped an incomplete last line ({bad[1]} of {len(self.fields)}"
-                      f" fields; was the writer killed?)", TruncatedLineWarning, stacklevel=4)
-        return True
+        return bad[1] if bad is not None and bad[3] == 1 else None
 
 
 def _is_empty(values) -> np.ndarray:
     return values.view(np.uint64) == _EMPTY_BITS
 
 
-def _check_rows(values, lines, found, name, skip):
-    """Rows a reader must refuse: empty time, no values, a partial magnetometer triple. Returns keep mask."""
-    empty = _is_empty(values)
+def _check_rows(values, lines, found, name, skip, empty=None):
+    """Rows a reader must refuse: empty time, no values, a partial magnetometer triple (``empty``: the
+    values' _is_empty). Returns keep mask."""
+    empty = _is_empty(values) if empty is None else empty
     problems = [(empty[:, _T], "column 'time' is empty")]
     problems.append((empty[:, 1:_NS].all(axis=1), "row has a time but no values"))
     if "mx" in found:
@@ -563,15 +577,16 @@ def split_blocks(table: "_Table", skip: bool, clock: _Clock, mag_order: "_Monoto
     imu_order = _Monotonic(table.name)
     for values, lines, n in table.blocks(skip):
         clock.fill(values)
-        keep = _check_rows(values, lines, table.found, table.name, skip)
+        empty = _is_empty(values)
+        keep = _check_rows(values, lines, table.found, table.name, skip, empty)
         if not keep.all():
             n += int((~keep).sum())
-            values, lines = values[keep], lines[keep]
-        empty = _is_empty(values)
-        values[empty] = np.nan
+            values, lines, empty = values[keep], lines[keep], empty[keep]
+        if empty.any():
+            values[empty] = np.nan
         clock.correct(values)
         imu = ~empty[:, 1:7].all(axis=1) | ~empty[:, _TEMP]
-        block = values[imu]
+        block, imu = (values, slice(None)) if imu.all() else (values[imu], imu)    # every row: no copy
         imu_order.check(block[:, _T], lines[imu])
         imu_part, mag_part = {}, {}
         for key, columns in (("time", _T), ("acc", _ACC), ("gyr", _GYR), ("temperature", _TEMP)):
@@ -579,7 +594,7 @@ def split_blocks(table: "_Table", skip: bool, clock: _Clock, mag_order: "_Monoto
                 imu_part[key] = np.ascontiguousarray(block[:, columns])  # compact: the block can go
         if "mx" in table.found:
             has_mag = ~empty[:, _MAG].all(axis=1)
-            block = values[has_mag]
+            block, has_mag = (values, slice(None)) if has_mag.all() else (values[has_mag], has_mag)
             mag_order.check(block[:, _T], lines[has_mag])
             mag_part["mag_time"] = np.ascontiguousarray(block[:, _T])
             mag_part["mag"] = np.ascontiguousarray(block[:, _MAG])
@@ -664,14 +679,15 @@ class _Buffers:
         self._free.put(buffer)
 
 
-def _in_order(jobs):
-    """job() of each job, computed by up to WRITE_THREADS threads at most 2 per thread ahead, in order."""
+def _in_order(jobs, threads: int | None = None):
+    """job() of each job, computed by up to ``threads`` (WRITE_THREADS) threads at most 2 per thread ahead, in
+    order."""
     jobs = iter(jobs)
     first = next(jobs, None)
     if first is None:
         return
     second = next(jobs, None)
-    workers = parallel.threads(WRITE_THREADS)
+    workers = parallel.threads(threads or WRITE_THREADS)
     if second is None or workers < 2:
         yield first()
         if second is not None:
