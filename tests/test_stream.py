@@ -448,3 +448,31 @@ def test_one_thread_writes_the_same_bytes_and_starts_no_thread(files, kind, tmp_
         assert started == [] and same_file(tmp_path / "s.csv", tmp_path / "w.csv")
         streamed_fusion(files[kind], tmp_path / "s.csv", algorithm)
         assert started, "the unlimited run starts its helper threads"
+
+
+def test_csv_chunks_parsed_in_threads_keep_the_rows_errors_and_warnings_in_file_order(files, tmp_path, monkeypatch):
+    """Chunks parsed a few ahead in threads (the C parser without the GIL): the same samples as one thread,
+    the first bad line named (not a later one parsed first), and a cut-off last line warned only when the
+    file got that far. The oracle: the file read in one thread, and the line numbers written."""
+    from imutool import parallel
+
+    monkeypatch.setattr(csvfmt, "CHUNK", 30011)
+    monkeypatch.setattr(csvfmt, "PARSE_THREADS", 4)
+    with parallel.limited(1):
+        alone = imutool.load(files["csv"])
+    threaded = imutool.load(files["csv"])
+    for name in ("time", "acc", "gyr", "mag"):
+        np.testing.assert_array_equal(getattr(threaded, name), getattr(alone, name))
+    lines = files["csv"].read_bytes().split(b"\n")
+    for bad in (5000, 9000):      # two bad lines in later chunks, and the last line cut off
+        lines[bad] = lines[bad].replace(b",", b",x", 1)
+    broken = tmp_path / "broken.csv"
+    broken.write_bytes(b"\n".join(lines[:-2]) + b"\n" + lines[-2][:20])
+    with warnings.catch_warnings(record=True) as caught, pytest.raises(imutool.ImutoolError, match="line 5001:"):
+        warnings.simplefilter("always")
+        imutool.load(broken)
+    assert not [w for w in caught if issubclass(w.category, csvfmt.TruncatedLineWarning)]
+    original = files["csv"].read_bytes().split(b"\n")
+    broken.write_bytes(b"\n".join(original[:-2]) + b"\n" + original[-2][:20])
+    with pytest.warns(csvfmt.TruncatedLineWarning, match=f"line {len(lines) - 1}: dropped an incomplete last line"):
+        assert len(imutool.load(broken).time) == len(alone.time) - 1
