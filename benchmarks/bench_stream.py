@@ -14,8 +14,8 @@ samples), its peak RSS (getrusage of the child), wall and CPU time, and bytes pe
 written a piece at a time (one simulated piece of at most 1 M samples, repeated with its times shifted), so
 that 100 M samples need no more memory than 1 M. End to end (--e2e N, 0 skips): `imutool fuse` of an N-sample
 MCAP → CSV with `-a mekf` and the default algorithm, next to the floor of the same run: `cat` of the file,
-`zstd -d` of its chunks' compressed bytes and `dd` of the output's size; CSV input next to a script of
-pandas.read_csv + the vqf package + numpy.savetxt. Wall times are the best of 3 runs.
+`zstd -d` of its chunks' compressed bytes and `dd` of the output's size; CSV input (the default and `-a mekf`)
+next to a script of pandas.read_csv + the vqf package + numpy.savetxt. Wall times are the best of 3 runs.
 """
 
 import argparse
@@ -143,12 +143,21 @@ def memory(root, sizes, csv_max):
 
 def wall(command, **kwargs) -> float:
     """Best wall time (s) of 3 runs of ``command`` (a list, or a shell string with shell=True)."""
-    best = float("inf")
+    return timed_runs(command, **kwargs)[0]
+
+
+def timed_runs(command, **kwargs) -> tuple:
+    """(best wall s, least CPU s: user + system of the command and its children) of 3 runs of ``command``; the
+    CPU time does not grow with the machine's load as the wall time does."""
+    best, cpu = float("inf"), float("inf")
     for _ in range(3):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         start = time.perf_counter()
         subprocess.run(command, check=True, stdout=subprocess.DEVNULL, **kwargs)
         best = min(best, time.perf_counter() - start)
-    return best
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = min(cpu, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+    return best, cpu
 
 
 _PANDAS_SCRIPT = """
@@ -199,13 +208,16 @@ def end_to_end(root, samples):
     for name, seconds in rows:
         print(f"{name:28s} {seconds:6.2f} s  {samples / seconds / 1e6:5.2f} M samples/s  {seconds / floor:4.2f}× floor")
     csv_in = generated(os.path.join(root, "e2e-in.csv"), samples)
-    ours = wall(IMUTOOL + ["fuse", csv_in, "-o", out])
     script = os.path.join(root, "pandas_vqf.py")
     with open(script, "w") as stream:
         stream.write(_PANDAS_SCRIPT)
-    theirs = wall([sys.executable, script, csv_in, os.path.join(root, "pandas.csv")])
-    print(f"CSV input ({os.path.getsize(csv_in) / 2 ** 20:.0f} MiB): imutool fuse (default) {ours:.2f} s, "
-          f"pandas.read_csv + vqf + savetxt {theirs:.2f} s: {theirs / ours:.1f}× faster")
+    theirs, their_cpu = timed_runs([sys.executable, script, csv_in, os.path.join(root, "pandas.csv")])
+    print(f"CSV input ({os.path.getsize(csv_in) / 2 ** 20:.0f} MiB): pandas.read_csv + vqf + savetxt {theirs:.2f} s "
+          f"wall, {their_cpu:.2f} s CPU")
+    for algorithm in (None, "mekf"):
+        ours, cpu = timed_runs(IMUTOOL + ["fuse", csv_in, "-o", out] + (["-a", algorithm] if algorithm else []))
+        print(f"  imutool fuse {'-a ' + algorithm if algorithm else '(default)':12s} {ours:.2f} s wall: "
+              f"{theirs / ours:.1f}× faster;  {cpu:.2f} s CPU: {their_cpu / cpu:.1f}× less")
 
 
 def main():
