@@ -351,7 +351,14 @@ class _Table:
             return _parse_block(data, first, newlines + 1, self.colmap, len(self.wanted), self.delimiter, skip,
                                 self.name, self.fields)
 
-        for parsed in _in_order((partial(job, *chunk) for chunk in self.reader.chunks()), PARSE_THREADS):
+        def jobs():
+            try:
+                for chunk in self.reader.chunks():
+                    yield partial(job, *chunk)
+            except (ImutoolError, OSError) as exc:   # a line too long: raised after the chunks before it
+                yield partial(_reraise, exc)
+
+        for parsed in _in_order(jobs(), PARSE_THREADS):
             if len(parsed) == 2:
                 number, fields = parsed
                 warnings.warn(f"{self.name} line {number}: dropped an incomplete last line ({fields} of "
@@ -369,6 +376,10 @@ class _Table:
         _, _, bad = _csvformat.parse(line, out, lines, self.colmap, len(self.wanted), ord(self.delimiter), False,
                                      MAX_LINE)
         return bad[1] if bad is not None and bad[3] == 1 else None
+
+
+def _reraise(exc):
+    raise exc
 
 
 def _is_empty(values) -> np.ndarray:
