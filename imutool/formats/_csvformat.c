@@ -61,10 +61,10 @@ static long double half_gap(double ax, long double r) {
     return h;
 }
 
-/* Parse [s, end) as a number; with decimal_comma a ',' may stand for the decimal point. ``*unlocked``: the
- * saved thread state while the GIL is released (NULL: held); the slow path takes the GIL back for its call. */
-static int parse_number(const char *s, const char *end, double *value, int decimal_comma,
-                        PyThreadState **unlocked) {
+/* The number at s (sign, digits, '.', digits, exponent) up to the first character that cannot continue it
+ * (*stop: there); with decimal_comma a ',' may stand for the decimal point. Returns 0 with *value when it
+ * converts exactly here, 1 when it needs CPython's conversion (*stop then unset), -1 when malformed. */
+static int scan_number(const char *s, const char *end, double *value, int decimal_comma, const char **stop) {
     const char *p = s;
     int negative = 0;
     if (p < end && (*p == '+' || *p == '-')) {
@@ -75,18 +75,18 @@ static int parse_number(const char *s, const char *end, double *value, int decim
     int digits = 0, exp10 = 0, any = 0;
     while (p < end && *p == '0') { p++; any = 1; }
     while (p < end && *p >= '0' && *p <= '9') {
-        if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; } else { exp10++; if (*p != '0') goto slow; }
+        if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; } else { exp10++; if (*p != '0') return 1; }
         p++; any = 1;
     }
     if (p < end && (*p == '.' || (decimal_comma && *p == ','))) {
         p++;
         if (digits == 0) while (p < end && *p == '0') { p++; exp10--; any = 1; }
         while (p < end && *p >= '0' && *p <= '9') {
-            if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; exp10--; } else if (*p != '0') goto slow;
+            if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); digits++; exp10--; } else if (*p != '0') return 1;
             p++; any = 1;
         }
     }
-    if (!any) goto slow;
+    if (!any) return 1;
     if (p < end && (*p == 'e' || *p == 'E')) {
         p++;
         int eneg = 0, e = 0, edigits = 0;
@@ -98,25 +98,35 @@ static int parse_number(const char *s, const char *end, double *value, int decim
         if (!edigits) return -1;
         exp10 += eneg ? -e : e;
     }
-    if (p != end) return -1;
+    *stop = p;
     if (m == 0) { *value = negative ? -0.0 : 0.0; return 0; }
     if (m < (1ULL << 53) && exp10 >= -22 && exp10 <= 22) { /* exact operands: one correct rounding */
         double d = exp10 >= 0 ? (double)m * POW10D[exp10] : (double)m / POW10D[-exp10];
         *value = negative ? -d : d;
         return 0;
     }
-    if (!EXTENDED || exp10 > 27 || exp10 < -27) goto slow;
+    if (!EXTENDED || exp10 > 27 || exp10 < -27) return 1;
     {
         long double r = exp10 >= 0 ? (long double)m * P10[exp10] : (long double)m / P10[-exp10];
         double d = (double)r;
-        if (!(d > 1e-280) || !isfinite(d)) goto slow;
+        if (!(d > 1e-280) || !isfinite(d)) return 1;
         long double gap = half_gap(d, r), off = fabsl(r - (long double)d);
-        if (gap - off < gap / 32) goto slow; /* too close to a tie for double rounding to be safe */
+        if (gap - off < gap / 32) return 1; /* too close to a tie for double rounding to be safe */
         *value = negative ? -d : d;
         return 0;
     }
-slow: {
-        /* any length (a line is at most max_line bytes): 200 digits are a valid float literal */
+}
+
+/* Parse [s, end) as a number; with decimal_comma a ',' may stand for the decimal point. ``*unlocked``: the
+ * saved thread state while the GIL is released (NULL: held); the slow path takes the GIL back for its call. */
+static int parse_number(const char *s, const char *end, double *value, int decimal_comma,
+                        PyThreadState **unlocked) {
+    const char *stop = NULL;
+    int scanned = scan_number(s, end, value, decimal_comma, &stop);
+    if (scanned == 0 && stop == end) return 0;
+    if (scanned != 1 || (stop && stop != end)) return -1;
+    {   /* CPython's conversion, for any length (a line is at most max_line bytes): 200 digits are a valid
+         * float literal */
         if (*unlocked) PyEval_RestoreThread(*unlocked); /* CPython's conversion needs the GIL */
         char small[128], *buffer = small;
         int ok = 0;
@@ -127,9 +137,9 @@ slow: {
             if (decimal_comma)
                 for (size_t i = 0; i < n; i++)
                     if (buffer[i] == ',') buffer[i] = '.';
-            char *stop = NULL;
-            double d = PyOS_string_to_double(buffer, &stop, NULL);
-            ok = !PyErr_Occurred() && stop == buffer + n;
+            char *parsed_end = NULL;
+            double d = PyOS_string_to_double(buffer, &parsed_end, NULL);
+            ok = !PyErr_Occurred() && parsed_end == buffer + n;
             if (ok) *value = d;
             if (buffer != small) PyMem_Free(buffer);
         }
@@ -200,6 +210,7 @@ static PyObject *parse(PyObject *self, PyObject *args) {
         const char *bad_start = q, *bad_end = q;
         for (;;) {
             const char *f = q, *fend;
+            int converted = 0;
             if (delim == ' ') {
                 while (q < line_end && *q != ' ' && *q != '\t') q++;
                 fend = q;
@@ -212,16 +223,24 @@ static PyObject *parse(PyObject *self, PyObject *args) {
                     fend = q;
                     while (q < line_end && *q != delim) q++;
                 } else {
-                    q = f;
-                    while (q < line_end && *q != delim) q++;
-                    fend = q;
-                    while (fend > f && is_blank(fend[-1])) fend--;
+                    Py_ssize_t column = field < nfields ? colmap[field] : -1;
+                    const char *stop;
+                    if (column >= 0 && scan_number(f, line_end, &row[column], delim != ',', &stop) == 0 &&
+                        (stop == line_end || *stop == delim)) {
+                        q = fend = stop; /* the usual field, a number up to the delimiter: read in one pass */
+                        converted = 1;
+                    } else {
+                        q = f;
+                        while (q < line_end && *q != delim) q++;
+                        fend = q;
+                        while (fend > f && is_blank(fend[-1])) fend--;
+                    }
                 }
             }
             if (field < nfields) {
                 Py_ssize_t column = colmap[field];
                 if (column >= 0 && fend > f) {
-                    if (parse_number(f, fend, &row[column], delim != ',', &unlocked) != 0) {
+                    if (!converted && parse_number(f, fend, &row[column], delim != ',', &unlocked) != 0) {
                         reason = 0; bad_start = f; bad_end = fend; break;
                     }
                     if (isinf(row[column])) { reason = 4; bad_start = f; bad_end = fend; break; }
