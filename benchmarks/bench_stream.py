@@ -8,7 +8,8 @@ the I/O floor and a pandas script.
 Many files (--files 0 skips): the wall time of each way (in-process with each file's own helper threads, as one
 `imutool fuse` after another; in-process in one thread, as a Dask task runs; Dask LocalCluster of 1 and 2
 workers), the speed-up of 2 workers over 1 and over the in-process run with its threads, and Dask's cost per
-file: (wall of 1 worker − Σ the tasks' own wall times) / files. Memory (--rss '' skips): each command run
+file: (wall of 1 worker − Σ the tasks' own wall times) / files, and in CPU: (CPU of this process — client and
+scheduler — and of the workers, minus the CPU of the same tasks run in-process in one thread) / files. Memory (--rss '' skips): each command run
 alone in a fresh process on a 200 Hz figure-8 recording of each size (MCAP, and CSV up to --csv-max
 samples), its peak RSS (getrusage of the child), wall and CPU time, and bytes per sample. The recordings are
 written a piece at a time (one simulated piece of at most 1 M samples, repeated with its times shifted), so
@@ -73,14 +74,24 @@ def recordings(root, files, samples):
     return paths
 
 
+def _cpu() -> float:
+    """CPU seconds (user + system) of the calling process, all its threads."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def timed(paths, out, client=None, threads=None):
-    """(wall s, Σ of the tasks' own wall s) of fuse_many over ``paths``; ``threads``: the in-process run's limit."""
+    """(wall s, Σ of the tasks' own wall s, CPU s of this process and the workers) of fuse_many over ``paths``;
+    ``threads``: the in-process run's limit."""
+    workers = (lambda: sum(client.run(_cpu).values())) if client is not None else (lambda: 0.0)
+    cpu = _cpu() + workers()
     start = time.perf_counter()
     with parallel.limited(threads):
         results = batch.fuse_many(paths, out, client=client)
     wall = time.perf_counter() - start
+    cpu = _cpu() + workers() - cpu
     assert all(r.ok for r in results), [r.error for r in results if not r.ok]
-    return wall, sum(r.seconds for r in results)
+    return wall, sum(r.seconds for r in results), cpu
 
 
 def many_files(root, files, samples):
@@ -94,13 +105,16 @@ def many_files(root, files, samples):
             rows.append((f"dask local, {workers} worker(s)", *timed(paths, os.path.join(root, f"w{workers}"), client)))
     print(f"{files} files × {samples} samples (200 Hz MCAP → CSV, default algorithm), {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}; Dask tasks run in one thread each")
-    print(f"{'':28s} {'wall s':>8s} {'Σ task s':>9s} {'per file ms':>12s} {'files/s':>8s}")
-    for name, wall, tasks in rows:
-        print(f"{name:28s} {wall:8.2f} {tasks:9.2f} {1000 * wall / files:12.1f} {files / wall:8.2f}")
-    threaded, one, w1, w2 = (row[1] for row in rows)
+    print(f"{'':28s} {'wall s':>8s} {'Σ task s':>9s} {'per file ms':>12s} {'files/s':>8s} {'CPU ms/file':>12s}")
+    for name, wall, tasks, cpu in rows:
+        print(f"{name:28s} {wall:8.2f} {tasks:9.2f} {1000 * wall / files:12.1f} {files / wall:8.2f} "
+              f"{1000 * cpu / files:12.1f}")
+    (_, threaded, *_), (_, one, one_tasks, one_cpu), (_, w1, w1_tasks, w1_cpu), (_, w2, _, w2_cpu) = rows
     print(f"2 workers / 1 worker speed-up: {w1 / w2:.2f}×;  2 workers / in-process with its threads (one `imutool "
           f"fuse` after another): {threaded / w2:.2f}×;  Dask's cost per file (1 worker): "
-          f"{1000 * (w1 - rows[2][2]) / files:.1f} ms wall;  in-process: {1000 * (one - rows[1][2]) / files:.1f} ms")
+          f"{1000 * (w1 - w1_tasks) / files:.1f} ms wall, {1000 * (w1_cpu - one_cpu) / files:.1f} ms CPU (client, "
+          f"scheduler and worker against the same tasks in-process; 2 workers: "
+          f"{1000 * (w2_cpu - one_cpu) / files:.1f} ms);  in-process: {1000 * (one - one_tasks) / files:.1f} ms wall")
 
 
 #: runs its arguments and prints their peak RSS (KiB): a fresh parent per command, so nothing else is counted

@@ -142,17 +142,31 @@ def _named(source, message: str) -> str:
     return message if str(source) in message else f"{source}: {message}"
 
 
-def _local_cluster(workers: int):
-    """A LocalCluster of ``workers`` single-threaded processes whose malloc keeps its own trim threshold:
-    Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536, which makes glibc hand every freed block above 64 KiB
-    back to the kernel, so that each block a task allocates is fresh pages to zero again."""
+#: Dask settings of the local cluster (its scheduler, workers and client): the event loops' 20 ms tick, the
+#: 10 ms statistical profiler, the 500 ms system and 100 ms memory monitors cost 25–30 ms of CPU per 150 ms
+#: task (measured: scheduler and client 15 ms, the worker's own threads 8–15 ms); a run without dashboard
+#: needs none of them that often.
+LOCAL_SETTINGS = {"distributed.admin.tick.interval": "1s", "distributed.admin.system-monitor.interval": "2s",
+                  "distributed.worker.memory.monitor-interval": "1s", "distributed.worker.profile.enabled": False}
+
+
+def _local_client(workers: int):
+    """(cluster, client) of a LocalCluster of ``workers`` single-threaded processes, with LOCAL_SETTINGS, whose
+    malloc keeps its own trim threshold: Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536, which makes glibc
+    hand every freed block above 64 KiB back to the kernel, so that each block a task allocates is fresh
+    pages to zero again."""
     import dask
-    from dask.distributed import LocalCluster
+    from dask.distributed import Client, LocalCluster
 
     environ = {key: value for key, value in dask.config.get("distributed.nanny.pre-spawn-environ").items()
                if key != "MALLOC_TRIM_THRESHOLD_"}
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **LOCAL_SETTINGS}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        try:
+            return cluster, Client(cluster)
+        except BaseException:
+            cluster.close()
+            raise
 
 
 @contextlib.contextmanager
@@ -166,8 +180,7 @@ def dask_client(scheduler: str, workers: int | None = None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # dask's start-up chatter (ports in use, …) is not the user's business
         if scheduler == "local":
-            cluster = _local_cluster(workers or os.cpu_count() or 1)
-            client = Client(cluster)
+            cluster, client = _local_client(workers or os.cpu_count() or 1)
         else:
             cluster = None
             try:

@@ -50,6 +50,27 @@ def test_local_workers_keep_mallocs_own_trim_threshold(client):
     assert all(env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"} for env in environments.values())
 
 
+def _dask_settings():
+    import dask
+    return {key: dask.config.get(key) for key in batch.LOCAL_SETTINGS}
+
+
+def _callback_seconds(dask_worker=None, dask_scheduler=None):
+    """The period (s) of the event-loop tick and the system monitor of a worker or the scheduler."""
+    server = dask_worker or dask_scheduler
+    return {name: server.periodic_callbacks[name].callback_time / 1000 for name in ("tick", "monitor")}
+
+
+def test_the_local_cluster_runs_its_monitors_seldom(client):
+    # the 20 ms event-loop tick, the 10 ms profiler and the 100/500 ms monitors cost 25–30 ms CPU per 150 ms
+    # task (benchmarks/bench_stream.py prints Dask's CPU per file): off or slowed in the workers and in the
+    # scheduler (which runs in this process, where the settings are not left set)
+    assert all(found == batch.LOCAL_SETTINGS for found in client.run(_dask_settings).values())
+    assert all(found == {"tick": 1.0, "monitor": 2.0} for found in client.run(_callback_seconds).values())
+    assert client.run_on_scheduler(_callback_seconds) == {"tick": 1.0, "monitor": 2.0}
+    assert _dask_settings() != batch.LOCAL_SETTINGS
+
+
 def test_fuse_many_on_two_workers_matches_each_file_fused_alone(files, client, tmp_path):
     root, sims = files
     paths = [root / name for name in sims] + [root / "broken.mcap"]
