@@ -9,14 +9,15 @@ Many files (--files 0 skips): the wall time of each way (in-process with each fi
 `imutool fuse` after another; in-process in one thread, as a Dask task runs; Dask LocalCluster of 1 and 2
 workers), the speed-up of 2 workers over 1 and over the in-process run with its threads, and Dask's cost per
 file: (wall of 1 worker − Σ the tasks' own wall times) / files, and in CPU: (CPU of this process — client and
-scheduler — and of the workers, minus the CPU of the same tasks run in-process in one thread) / files. Memory (--rss '' skips): each command run
-alone in a fresh process on a 200 Hz figure-8 recording of each size (MCAP, and CSV up to --csv-max
-samples), its peak RSS (getrusage of the child), wall and CPU time, and bytes per sample. The recordings are
-written a piece at a time (one simulated piece of at most 1 M samples, repeated with its times shifted), so
-that 100 M samples need no more memory than 1 M. End to end (--e2e N, 0 skips): `imutool fuse` of an N-sample
-MCAP → CSV with `-a mekf` and the default algorithm, next to the floor of the same run: `cat` of the file,
-`zstd -d` of its chunks' compressed bytes and `dd` of the output's size; CSV input (the default and `-a mekf`)
-next to a script of pandas.read_csv + the vqf package + numpy.savetxt. Wall times are the best of 3 runs.
+scheduler — and of the workers, minus the CPU of the same tasks run in-process in one thread) / files.
+Memory (--rss '' skips): each command run alone in a fresh process on a 200 Hz figure-8 recording of each
+size (MCAP, and CSV up to --csv-max samples), its peak RSS (getrusage of the child), wall and CPU time, and
+bytes per sample. The recordings are written a piece at a time (one simulated piece of at most 1 M samples,
+repeated with its times shifted), so that 100 M samples need no more memory than 1 M. End to end (--e2e N, 0
+skips): `imutool fuse` of an N-sample MCAP → CSV with `-a mekf` and `-a vqf` (the default marked), next to
+the floor of the same run: `cat` of the file, `zstd -d` of its chunks' compressed bytes and `dd` of the
+output's size; CSV input (both) next to a script of pandas.read_csv + the vqf package + numpy.savetxt. Wall
+times are the best of 3 runs, CPU times the least.
 """
 
 import argparse
@@ -207,10 +208,7 @@ def end_to_end(root, samples):
     out = os.path.join(root, "e2e.csv")
     frames = os.path.join(root, "chunks.zst")
     chunk_frames(path, frames)
-    rows = []
-    for algorithm in ("mekf", None):
-        args = IMUTOOL + ["fuse", path, "-o", out] + (["-a", algorithm] if algorithm else [])
-        rows.append((f"imutool fuse -a {algorithm}" if algorithm else "imutool fuse (default)", wall(args)))
+    rows = [(_named(algorithm), wall(IMUTOOL + ["fuse", path, "-o", out, "-a", algorithm])) for algorithm in ALGORITHMS]
     out_mib = os.path.getsize(out) / 2 ** 20
     cat = wall(f"cat {path} > /dev/null", shell=True)
     zstd = wall(["zstd", "-d", "-q", "-c", frames])
@@ -228,10 +226,19 @@ def end_to_end(root, samples):
     theirs, their_cpu = timed_runs([sys.executable, script, csv_in, os.path.join(root, "pandas.csv")])
     print(f"CSV input ({os.path.getsize(csv_in) / 2 ** 20:.0f} MiB): pandas.read_csv + vqf + savetxt {theirs:.2f} s "
           f"wall, {their_cpu:.2f} s CPU")
-    for algorithm in (None, "mekf"):
-        ours, cpu = timed_runs(IMUTOOL + ["fuse", csv_in, "-o", out] + (["-a", algorithm] if algorithm else []))
-        print(f"  imutool fuse {'-a ' + algorithm if algorithm else '(default)':12s} {ours:.2f} s wall: "
-              f"{theirs / ours:.1f}× faster;  {cpu:.2f} s CPU: {their_cpu / cpu:.1f}× less")
+    for algorithm in ALGORITHMS:
+        ours, cpu = timed_runs(IMUTOOL + ["fuse", csv_in, "-o", out, "-a", algorithm])
+        print(f"  {_named(algorithm):28s} {ours:.2f} s wall: {theirs / ours:.1f}× faster;  {cpu:.2f} s CPU: "
+              f"{their_cpu / cpu:.1f}× less")
+
+
+#: the algorithms fused end to end, each named (the default among them marked)
+ALGORITHMS = ("mekf", "vqf")
+
+
+def _named(algorithm: str) -> str:
+    from imutool.fusion import registry
+    return f"imutool fuse -a {algorithm}" + (" (default)" if registry.get(None).name == algorithm else "")
 
 
 def main():
