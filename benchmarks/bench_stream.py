@@ -95,6 +95,25 @@ def timed(paths, out, client=None, threads=None):
     return wall, sum(r.seconds for r in results), cpu
 
 
+def _spin(_=None) -> float:
+    """Wall seconds of a fixed pure-Python loop (no memory, no I/O)."""
+    start, total = time.perf_counter(), 0
+    for i in range(5_000_000):
+        total += i
+    return time.perf_counter() - start
+
+
+def machine_scaling() -> float:
+    """How much more work 2 processes get done at once than 1 right now (2.0: two free cores): the most 2
+    workers can give on this machine at this moment, whatever the software."""
+    import multiprocessing
+
+    alone = min(_spin() for _ in range(2))
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        both = max(pool.map(_spin, range(2)))
+    return 2 * alone / both
+
+
 def many_files(root, files, samples):
     paths = recordings(root, files, samples)
     timed(paths[:2], os.path.join(root, "warm"))
@@ -111,6 +130,8 @@ def many_files(root, files, samples):
         print(f"{name:28s} {wall:8.2f} {tasks:9.2f} {1000 * wall / files:12.1f} {files / wall:8.2f} "
               f"{1000 * cpu / files:12.1f}")
     (_, threaded, *_), (_, one, one_tasks, one_cpu), (_, w1, w1_tasks, w1_cpu), (_, w2, _, w2_cpu) = rows
+    print(f"2 processes of a pure-Python loop at once do {machine_scaling():.2f}× the work of one (the machine's "
+          f"own scaling now: the most 2 workers can give)")
     print(f"2 workers / 1 worker speed-up: {w1 / w2:.2f}×;  2 workers / in-process with its threads (one `imutool "
           f"fuse` after another): {threaded / w2:.2f}×;  Dask's cost per file (1 worker): "
           f"{1000 * (w1 - w1_tasks) / files:.1f} ms wall, {1000 * (w1_cpu - one_cpu) / files:.1f} ms CPU (client, "
