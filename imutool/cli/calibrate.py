@@ -178,7 +178,10 @@ def accel(input, port, baud, protocol, output, force, as_json, read_options, met
     from imutool.calibration.model import Calibration
 
     recording = None
-    if input is not None:
+    poses = None if input is None else accelcal.find_poses_file(input, read_options, min(hold, 1.0))   # large
+    if poses is not None:
+        fit = accelcal.calibrate(None, method=method, gravity=gravity, poses=poses)
+    elif input is not None:
         recording = _load(input, read_options, ("acc",))
         fit = accelcal.calibrate(recording, method=method, gravity=gravity, min_duration=min(hold, 1.0))
     else:
@@ -205,10 +208,11 @@ def gyro(input, port, baud, protocol, output, force, as_json, read_options, dura
     from imutool.calibration.model import Calibration
 
     recording = None
-    if input is not None:
+    fit = None if input is None else gyrocal.calibrate_file(input, read_options)     # a large file, streamed
+    if fit is None and input is not None:
         recording = _load(input, read_options, ("acc", "gyr"))
         fit = gyrocal.calibrate(recording)
-    else:
+    elif input is None:
         fit = _live_gyro(port, baud, protocol, read_options, duration)
     cal = fit.calibration
     rows = [("offset rad/s", _vec(cal.offset, 6)), ("noise std rad/s", _vec(cal.quality["noise_std"], 6)),
@@ -346,6 +350,15 @@ def _finish(sensor, calibration, verdict, output, force, as_json, rows, recordin
         click.echo(f"imutool: {sensor} {verdict.level}: {verdict.summary()}", err=True)
 
 
+def _subset_row(said: dict) -> str:
+    """How many samples a subset fit read and fitted, of those recorded."""
+    read = said.get("read", said["recorded"])
+    of = f"{read} read of {said['recorded']}" if read < said["recorded"] else f"of {said['recorded']}"
+    sampled = "chunks" in said and read < said["recorded"]
+    chunks = f", {said['chunks'][0]} of {said['chunks'][1]} chunks" if sampled else ""
+    return f"{said['fitted']} {of} (direction subset{chunks}, polished on {said['cubes']} cube means)"
+
+
 def _mag_rows(cal):
     q = cal.quality
     return [("model", q["model"]), ("hard iron µT", _vec(cal.hard_iron)), ("soft iron", _mat(cal.soft_iron)),
@@ -353,8 +366,7 @@ def _mag_rows(cal):
             ("residual rms", f"{q['residual_rms_percent']:.2f} % of the field"),
             ("coverage", f"{q['coverage_percent']:.0f} % of the sphere"),
             ("outliers", f"{q['outliers']} of {q['samples']}"),
-            *([("samples fitted", f"{q['subset']['fitted']} of {q['subset']['recorded']} (direction subset, "
-                                  f"polished on {q['subset']['cubes']} cube means)")] if "subset" in q else []),
+            *([("samples fitted", _subset_row(q["subset"]))] if "subset" in q else []),
             *_uncertainty_rows(q)]
 
 
