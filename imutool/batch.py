@@ -18,6 +18,7 @@ with ``jobs=N`` on a local process pool.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import time
 import warnings
@@ -52,10 +53,13 @@ class FileResult:
 
 def run_many(task, calls, *, client=None, jobs: int = 1, on_done=None) -> list:
     """``task(*args)`` for each ``args`` of ``calls`` (the first argument is the input's path) → FileResults
-    in the order of ``calls``. ``client``: a ``dask.distributed.Client`` (each call one task); else ``jobs``
-    local processes (1: in this process). ``on_done(result)`` is called as each one finishes."""
+    in the order of ``calls``. ``client``: a ``dask.distributed.Client`` (each call one task, run in one
+    thread); else ``jobs`` local processes (1: in this process, with its helper threads; more: each task in
+    one thread). ``on_done(result)`` is called as each one finishes."""
     calls = [tuple(args) for args in calls]
     on_done = on_done or (lambda result: None)
+    if client is not None or (jobs > 1 and len(calls) > 1):
+        task = functools.partial(_one_thread, task)
     if client is not None:
         finished = _on_dask(client, task, calls)
     elif jobs > 1 and len(calls) > 1:
@@ -67,6 +71,16 @@ def run_many(task, calls, *, client=None, jobs: int = 1, on_done=None) -> list:
         results[index] = result
         on_done(result)
     return results
+
+
+def _one_thread(task, *args):
+    """``task(*args)`` without helper threads (``parallel.limited(1)``): on a cluster or a process pool the
+    parallelism is across files, and each file's decoding, read-ahead and formatting threads would only
+    compete with the other files' tasks for the same cores."""
+    from imutool import parallel
+
+    with parallel.limited(1):
+        return task(*args)
 
 
 def _on_dask(client, task, calls):
@@ -128,17 +142,31 @@ def _named(source, message: str) -> str:
     return message if str(source) in message else f"{source}: {message}"
 
 
-def _local_cluster(workers: int):
-    """A LocalCluster of ``workers`` single-threaded processes whose malloc keeps its own trim threshold:
-    Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536, which makes glibc hand every freed block above 64 KiB
-    back to the kernel, so that each block a task allocates is fresh pages to zero again."""
+#: Dask settings of the local cluster (its scheduler, workers and client): the event loops' 20 ms tick, the
+#: 10 ms statistical profiler, the 500 ms system and 100 ms memory monitors cost 25–30 ms of CPU per 150 ms
+#: task (measured: scheduler and client 15 ms, the worker's own threads 8–15 ms); a run without dashboard
+#: needs none of them that often.
+LOCAL_SETTINGS = {"distributed.admin.tick.interval": "1s", "distributed.admin.system-monitor.interval": "2s",
+                  "distributed.worker.memory.monitor-interval": "1s", "distributed.worker.profile.enabled": False}
+
+
+def _local_client(workers: int):
+    """(cluster, client) of a LocalCluster of ``workers`` single-threaded processes, with LOCAL_SETTINGS, whose
+    malloc keeps its own trim threshold: Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536, which makes glibc
+    hand every freed block above 64 KiB back to the kernel, so that each block a task allocates is fresh
+    pages to zero again."""
     import dask
-    from dask.distributed import LocalCluster
+    from dask.distributed import Client, LocalCluster
 
     environ = {key: value for key, value in dask.config.get("distributed.nanny.pre-spawn-environ").items()
                if key != "MALLOC_TRIM_THRESHOLD_"}
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **LOCAL_SETTINGS}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        try:
+            return cluster, Client(cluster)
+        except BaseException:
+            cluster.close()
+            raise
 
 
 @contextlib.contextmanager
@@ -152,8 +180,7 @@ def dask_client(scheduler: str, workers: int | None = None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # dask's start-up chatter (ports in use, …) is not the user's business
         if scheduler == "local":
-            cluster = _local_cluster(workers or os.cpu_count() or 1)
-            client = Client(cluster)
+            cluster, client = _local_client(workers or os.cpu_count() or 1)
         else:
             cluster = None
             try:

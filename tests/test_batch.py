@@ -50,6 +50,27 @@ def test_local_workers_keep_mallocs_own_trim_threshold(client):
     assert all(env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"} for env in environments.values())
 
 
+def _dask_settings():
+    import dask
+    return {key: dask.config.get(key) for key in batch.LOCAL_SETTINGS}
+
+
+def _callback_seconds(dask_worker=None, dask_scheduler=None):
+    """The period (s) of the event-loop tick and the system monitor of a worker or the scheduler."""
+    server = dask_worker or dask_scheduler
+    return {name: server.periodic_callbacks[name].callback_time / 1000 for name in ("tick", "monitor")}
+
+
+def test_the_local_cluster_runs_its_monitors_seldom(client):
+    # the 20 ms event-loop tick, the 10 ms profiler and the 100/500 ms monitors cost 25–30 ms CPU per 150 ms
+    # task (benchmarks/bench_stream.py prints Dask's CPU per file): off or slowed in the workers and in the
+    # scheduler (which runs in this process, where the settings are not left set)
+    assert all(found == batch.LOCAL_SETTINGS for found in client.run(_dask_settings).values())
+    assert all(found == {"tick": 1.0, "monitor": 2.0} for found in client.run(_callback_seconds).values())
+    assert client.run_on_scheduler(_callback_seconds) == {"tick": 1.0, "monitor": 2.0}
+    assert _dask_settings() != batch.LOCAL_SETTINGS
+
+
 def test_fuse_many_on_two_workers_matches_each_file_fused_alone(files, client, tmp_path):
     root, sims = files
     paths = [root / name for name in sims] + [root / "broken.mcap"]
@@ -66,6 +87,24 @@ def test_fuse_many_on_two_workers_matches_each_file_fused_alone(files, client, t
         assert written.read_bytes() == alone.read_bytes()
         ori = imutool.load_orientation(written)
         assert metrics.rmse_deg(ori.quat, sim.truth.quat)["inclination"] < 4.0  # uncalibrated simulated sensors
+
+
+def _threads_task(source):
+    """A task reporting how many threads imutool's work may use where it runs."""
+    from imutool import parallel
+    return batch.FileResult(source, value={"threads": parallel.threads(8)})
+
+
+def test_tasks_on_a_cluster_or_a_pool_run_in_one_thread_in_process_with_their_own(client):
+    # across files the parallelism is the workers': a task's helper threads would only compete with them
+    def on_worker(source):       # defined here: pickled by value for the workers, which cannot import this file
+        from imutool import batch, parallel
+        return batch.FileResult(source, value={"threads": parallel.threads(8)})
+
+    calls = [("a",), ("b",), ("c",)]
+    assert [r.value["threads"] for r in batch.run_many(on_worker, calls, client=client)] == [1, 1, 1]
+    assert [r.value["threads"] for r in batch.run_many(_threads_task, calls, jobs=2)] == [1, 1, 1]
+    assert [r.value["threads"] for r in batch.run_many(_threads_task, calls)] == [8, 8, 8]
 
 
 def test_a_readers_warning_on_a_worker_comes_back_with_its_file(files, client, tmp_path):

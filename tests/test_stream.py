@@ -421,3 +421,58 @@ def test_read_ahead_keeps_the_order_and_the_place_of_an_error_and_stops_with_its
             break
     assert not any(t.name == "imutool-read-ahead" and t.is_alive() for t in threading.enumerate())
     assert len(produced) <= 3 + 2 + 2     # the consumer's items, the queue, one waiting to be put
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv"])
+def test_one_thread_writes_the_same_bytes_and_starts_no_thread(files, kind, tmp_path, monkeypatch):
+    """parallel.limited(1) (a Dask task, a -j pool's process): no decoding, read-ahead or formatting thread
+    is started, and the output is the whole path's, byte for byte."""
+    import threading
+
+    from imutool import parallel
+
+    monkeypatch.setattr(fast, "GROUP_BYTES", 50_000)       # several windows, blocks and CSV jobs
+    monkeypatch.setattr(csvfmt, "CHUNK", 100_003)
+    started = []
+    start = threading.Thread.start
+
+    def counted(self):
+        started.append(self.name)
+        return start(self)
+    monkeypatch.setattr(threading.Thread, "start", counted)
+    for algorithm in ("vqf", "mekf"):
+        whole_fusion(files[kind], tmp_path / "w.csv", algorithm=algorithm)
+        started.clear()
+        with parallel.limited(1):
+            streamed_fusion(files[kind], tmp_path / "s.csv", algorithm)
+        assert started == [] and same_file(tmp_path / "s.csv", tmp_path / "w.csv")
+        streamed_fusion(files[kind], tmp_path / "s.csv", algorithm)
+        assert started, "the unlimited run starts its helper threads"
+
+
+def test_csv_chunks_parsed_in_threads_keep_the_rows_errors_and_warnings_in_file_order(files, tmp_path, monkeypatch):
+    """Chunks parsed a few ahead in threads (the C parser without the GIL): the same samples as one thread,
+    the first bad line named (not a later one parsed first), and a cut-off last line warned only when the
+    file got that far. The oracle: the file read in one thread, and the line numbers written."""
+    from imutool import parallel
+
+    monkeypatch.setattr(csvfmt, "CHUNK", 30011)
+    monkeypatch.setattr(csvfmt, "PARSE_THREADS", 4)
+    with parallel.limited(1):
+        alone = imutool.load(files["csv"])
+    threaded = imutool.load(files["csv"])
+    for name in ("time", "acc", "gyr", "mag"):
+        np.testing.assert_array_equal(getattr(threaded, name), getattr(alone, name))
+    lines = files["csv"].read_bytes().split(b"\n")
+    for bad in (5000, 9000):      # two bad lines in later chunks, and the last line cut off
+        lines[bad] = lines[bad].replace(b",", b",x", 1)
+    broken = tmp_path / "broken.csv"
+    broken.write_bytes(b"\n".join(lines[:-2]) + b"\n" + lines[-2][:20])
+    with warnings.catch_warnings(record=True) as caught, pytest.raises(imutool.ImutoolError, match="line 5001:"):
+        warnings.simplefilter("always")
+        imutool.load(broken)
+    assert not [w for w in caught if issubclass(w.category, csvfmt.TruncatedLineWarning)]
+    original = files["csv"].read_bytes().split(b"\n")
+    broken.write_bytes(b"\n".join(original[:-2]) + b"\n" + original[-2][:20])
+    with pytest.warns(csvfmt.TruncatedLineWarning, match=f"line {len(lines) - 1}: dropped an incomplete last line"):
+        assert len(imutool.load(broken).time) == len(alone.time) - 1
