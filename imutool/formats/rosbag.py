@@ -332,6 +332,7 @@ class _Ros1Bag:
 
     def __init__(self, data, name: str):
         self.data, self.name = data, name
+        self.array = np.frombuffer(data, dtype=np.uint8)
         self.connections, self.chunks, self.truncated = {}, [], None
         for header, start, length in _records(data, len(ROS1_MAGIC), len(data)):
             if header is None:
@@ -360,7 +361,7 @@ class _Ros1Bag:
         raw = self.data[chunk.start:chunk.start + chunk.length]
         try:
             if chunk.compression == "none":
-                return np.frombuffer(self.data, dtype=np.uint8, count=chunk.length, offset=chunk.start)
+                return self.array[chunk.start:chunk.start + chunk.length]
             elif chunk.compression == "bz2":
                 out = bz2.decompress(raw)
             elif chunk.compression == "lz4":
@@ -373,8 +374,9 @@ class _Ros1Bag:
             raise ImutoolError(f"{self.name}: chunk at byte {chunk.start} is corrupt ({exc})") from None
         return np.frombuffer(out, dtype=np.uint8)
 
-    def walk_chunk(self, records: np.ndarray) -> dict:
-        """Message positions per connection of a chunk without an index (a cut bag); connections found on the way."""
+    def walk_positions(self, records: np.ndarray) -> dict:
+        """{connection: (sec, nsec, data start, data length) arrays} of a chunk without an index (a cut bag),
+        walked record by record; connections found on the way are added."""
         found = {}
         buffer = records.tobytes()
         for header, start, length in _records(buffer, 0, len(buffer)):
@@ -387,7 +389,7 @@ class _Ros1Bag:
                 time = header.get("time", bytes(8))
                 found.setdefault(_u32_field(header, "conn"), []).append(
                     (int.from_bytes(time[:4], "little"), int.from_bytes(time[4:8], "little"), start, length))
-        return found
+        return {conn: tuple(np.array(rows, dtype=np.int64).reshape(-1, 4).T) for conn, rows in found.items()}
 
 
 def read_ros1(path, options) -> "Recording":
@@ -404,11 +406,7 @@ def read_ros1(path, options) -> "Recording":
         raise ImutoolError(f"{name}: not a ROS 1 bag v2.0 (starts with {version!r}); "
                            f"ROS 1's 'rosbag filter IN OUT True' rewrites an old bag as v2.0")
     bag = _Ros1Bag(data, name)
-    compressed = any(chunk.compression != "none" for chunk in bag.chunks)
-    chunks = list(zip(bag.chunks, _in_threads(bag.chunk_bytes, bag.chunks) if compressed
-                      else [bag.chunk_bytes(chunk) for chunk in bag.chunks]))
-    positions = [_message_positions(bag, chunk, records) for chunk, records in chunks]
-    buffer, bases = _one_buffer(bag, chunks)
+    pieces = _sensor_messages(bag)
     if bag.truncated:
         warnings.warn(f"{name}: truncated bag ({bag.truncated}): read every complete chunk", stacklevel=3)
     conns, types = {}, {}
@@ -416,31 +414,103 @@ def read_ros1(path, options) -> "Recording":
         conns.setdefault(topic, []).append(conn)
         types.setdefault(topic, (msgtype, definition))
     return read_topics(name, "ros1-bag", "ros1", types,
-                       lambda topic: _gather_ros1(bag, buffer, bases, positions, topic, conns[topic]), options)
+                       lambda topic: _gather_ros1(bag, pieces, topic, conns[topic]), options)
 
 
 READ_THREADS = min(4, os.cpu_count() or 1)   # chunks decompressed in parallel (bz2, lz4: without the GIL)
+READ_AHEAD = 2                                # chunks in flight per thread (what bounds the memory)
 
 
-def _in_threads(work, items: list) -> list:
-    """``[work(item) for item in items]``, in READ_THREADS threads when there are several items."""
-    if READ_THREADS < 2 or len(items) < 2:
-        return [work(item) for item in items]
+@dataclass
+class _Piece:
+    """One chunk's messages of one connection: their bytes in ``data`` (uint8) at ``start`` (``length``
+    bytes each), and their receive times (ns)."""
+
+    data: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    log_time: np.ndarray
+
+
+def _sensor_messages(bag: _Ros1Bag) -> list:
+    """[{connection: _Piece}] per chunk, in chunk order, of the Imu and MagneticField connections.
+
+    Compressed chunks are decompressed in READ_THREADS threads, at most READ_AHEAD per thread ahead of the
+    one being read, and only their sensor messages are kept (copied out); uncompressed chunks are read in
+    place (the pieces point into the file). A chunk whose index or connections are missing (a cut bag) is
+    walked record by record."""
+    indexed = [bool(chunk.index) and all(conn in bag.connections for conn in chunk.index) for chunk in bag.chunks]
+
+    def work(item):
+        chunk, walk = item
+        records = bag.chunk_bytes(chunk)
+        if walk:
+            return chunk, records
+        return chunk, _keep_sensors(bag, chunk, records, _indexed_positions(bag, chunk, records))
+
+    out = []
+    compressed = any(chunk.compression != "none" for chunk in bag.chunks)
+    items = [(chunk, not ok) for chunk, ok in zip(bag.chunks, indexed)]
+    for chunk, result in (_in_order(work, items) if compressed else map(work, items)):
+        if isinstance(result, np.ndarray):       # walked here, in order: it may add connections
+            result = _keep_sensors(bag, chunk, result, bag.walk_positions(result))
+        out.append(result)
+    return out
+
+
+def _in_order(work, items: list):
+    """``work(item)`` of each item, in order, computed in READ_THREADS threads at most READ_AHEAD per thread
+    ahead of the one taken."""
+    from collections import deque
     from concurrent.futures import ThreadPoolExecutor
+    if READ_THREADS < 2 or len(items) < 2:
+        yield from map(work, items)
+        return
+    todo = iter(items)
     with ThreadPoolExecutor(READ_THREADS) as pool:
-        return list(pool.map(work, items))
+        pending = deque(pool.submit(work, item) for _, item in zip(range(READ_THREADS * READ_AHEAD), todo))
+        while pending:
+            result = pending.popleft().result()
+            for item in todo:
+                pending.append(pool.submit(work, item))
+                break
+            yield result
 
 
-def _message_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dict:
-    """{connection: (sec, nsec, data start, data length) arrays} of a chunk's messages, from its index
-    (vectorised: record header length, then data length, read at each indexed offset) or by walking it."""
+def _keep_sensors(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray, positions: dict) -> dict:
+    """{connection: _Piece} of the Imu and MagneticField connections among ``positions``
+    ({connection: (sec, nsec, data start, data length)} in ``records``, a chunk's records)."""
     out = {}
-    if not chunk.index or not all(conn in bag.connections for conn in chunk.index):
-        # a cut bag: no index after the chunk, or no connection records at the end of the file
-        for conn, rows in bag.walk_chunk(records).items():
-            rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
-            out[conn] = tuple(rows.T)
-        return out
+    for conn, (sec, nsec, start, length) in positions.items():
+        if bag.connections.get(conn, ("", ""))[1] not in IMU_TYPES + MAG_TYPES:
+            continue
+        log_time = sec * 1_000_000_000 + nsec
+        if chunk.compression == "none":          # records are the file's bytes: point into the file
+            out[conn] = _Piece(bag.array, start + chunk.start, length, log_time)
+        else:
+            data, new_start = _copy_out(records, start, length)
+            out[conn] = _Piece(data, new_start, length, log_time)
+    return out
+
+
+def _copy_out(records: np.ndarray, start: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The messages at ``start`` (``length`` bytes each) of ``records``, back to back, and where each starts
+    now: one gather per distinct length."""
+    new_start = np.zeros(len(start), np.int64)
+    np.cumsum(length[:-1], out=new_start[1:])
+    data = np.empty(int(length.sum()), np.uint8)
+    sizes = np.unique(length)
+    for size in sizes.tolist():
+        rows = np.flatnonzero(length == size) if len(sizes) > 1 else slice(None)
+        if size:
+            _at(data, f"V{size}")[new_start[rows]] = _at(records, f"V{size}")[start[rows]]
+    return data, new_start
+
+
+def _indexed_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dict:
+    """{connection: (sec, nsec, data start, data length) arrays} of a chunk's messages, from its index
+    (vectorised: record header length, then data length, read at each indexed offset)."""
+    out = {}
     for conn, entries in chunk.index.items():
         offset = entries[:, 2].astype(np.int64)
         if offset.size and offset.max() + 8 > len(records):
@@ -456,33 +526,25 @@ def _message_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dic
     return out
 
 
-def _one_buffer(bag: _Ros1Bag, chunks: list) -> tuple[np.ndarray, list]:
-    """All chunks' records in one uint8 array, and where each chunk starts in it: the file itself when no
-    chunk is compressed (no copy), else the decompressed chunks back to back."""
-    if all(chunk.compression == "none" for chunk, _ in chunks):
-        return np.frombuffer(bag.data, dtype=np.uint8), [chunk.start for chunk, _ in chunks]
-    sizes = [len(records) for _, records in chunks]
-    bases = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64).tolist() if sizes else []
-    return (np.concatenate([records for _, records in chunks]) if chunks else np.zeros(0, np.uint8)), bases
-
-
-def _gather_ros1(bag, buffer: np.ndarray, bases: list, positions: list, topic: str, conns: list) -> Messages:
+def _gather_ros1(bag: _Ros1Bag, pieces: list, topic: str, conns: list) -> Messages:
     """All messages of ``conns`` (one topic) as :class:`Messages`, in chunk order."""
-    starts, lengths, log = [], [], []
-    for base, found in zip(bases, positions):
-        for sec, nsec, start, length in (found[c] for c in conns if c in found):
-            starts.append(start + base)
-            lengths.append(length)
-            log.append(sec * 1_000_000_000 + nsec)
+    found = [chunk[conn] for chunk in pieces for conn in conns if conn in chunk]
     msgtype = bag.connections[conns[0]][1] if conns else ""
-    if not starts:
+    if not found:
         empty = np.zeros(0, np.int64)
-        return Messages(topic, msgtype, buffer, empty, empty, empty)
-    start, length, log_time = (np.concatenate(x) for x in (starts, lengths, log))
+        return Messages(topic, msgtype, np.zeros(0, np.uint8), empty, empty, empty)
+    if all(piece.data is found[0].data for piece in found):      # all in the file (uncompressed chunks)
+        data, bases = found[0].data, [0] * len(found)
+    else:
+        sizes = [len(piece.data) for piece in found]
+        data = np.concatenate([piece.data for piece in found])
+        bases = np.concatenate([[0], np.cumsum(sizes)[:-1]]).tolist()
+    start = np.concatenate([piece.start + base for piece, base in zip(found, bases)])
+    length, log_time = (np.concatenate([getattr(piece, key) for piece in found]) for key in ("length", "log_time"))
     if len(conns) > 1:   # several connections of one topic: interleave them by receive time
         order = np.argsort(log_time, kind="stable")
         start, length, log_time = start[order], length[order], log_time[order]
-    return Messages(topic, msgtype, buffer, start, length, log_time)
+    return Messages(topic, msgtype, data, start, length, log_time)
 
 
 # --- ROS 2 bags (rosbags) and ros1 MCAP ---------------------------------------------------------------------
