@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from imutool.errors import ImutoolError
-from imutool.formats import cdr
+from imutool.formats import _bunzip, cdr
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 IMU_TYPES = ("sensor_msgs/msg/Imu", "sensor_msgs/Imu")
@@ -358,12 +358,12 @@ class _Ros1Bag:
             fields.get("message_definition", b"").decode(errors="replace"))
 
     def chunk_bytes(self, chunk: _Chunk) -> np.ndarray:
-        raw = self.data[chunk.start:chunk.start + chunk.length]
+        raw = memoryview(self.data)[chunk.start:chunk.start + chunk.length]
         try:
             if chunk.compression == "none":
                 return self.array[chunk.start:chunk.start + chunk.length]
-            elif chunk.compression == "bz2":
-                out = bz2.decompress(raw)
+            elif chunk.compression == "bz2":     # imutool's decoder; the bz2 module for what it does not take
+                out = _bunzip.decompress(raw, chunk.size) or bz2.decompress(raw)
             elif chunk.compression == "lz4":
                 import lz4.frame
                 out = lz4.frame.decompress(bytes(raw))
