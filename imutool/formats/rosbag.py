@@ -105,7 +105,12 @@ def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
         raise _layout_error(messages, kind, name, "messages shorter than a header")
     frame_len = _u32(data, messages.start + 12) if k else np.zeros(0, np.int64)
     layouts, make = {}, (_ros1_layout if encoding == "ros1" else _cdr_layout)
-    kinds = np.unique(messages.length * (1 << 32) + frame_len) if k else []
+    if not k:
+        kinds = []
+    elif (messages.length == messages.length[0]).all() and (frame_len == frame_len[0]).all():
+        kinds = [int(messages.length[0]) * (1 << 32) + int(frame_len[0])]      # the usual case: one layout
+    else:
+        kinds = np.unique(messages.length * (1 << 32) + frame_len)
     for length, flen in ((int(key) >> 32, int(key) & 0xFFFFFFFF) for key in kinds):
         if flen > length:       # a damaged length field: no layout can hold it (nor should numpy try)
             raise _layout_error(messages, kind, name, f"a frame_id of {flen} bytes in a message of {length} bytes")
@@ -123,12 +128,12 @@ def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
     frame_id = ""
     for (length, flen), layout in layouts.items():
         rows = np.flatnonzero((messages.length == length) & (frame_len == flen)) if len(layouts) > 1 \
-            else np.arange(k)
-        block = _rows(data, messages.start[rows], layout.itemsize).view(layout)[:, 0]
+            else slice(None)
+        block = _rows(data, messages.start[rows], layout)
         sec[rows], nanosec[rows] = block["sec"], block["nanosec"]
         for field in vectors:
             values[field][rows] = block[field]
-        if rows.size and rows[0] == 0:
+        if len(block) and (len(layouts) == 1 or rows[0] == 0):
             frame_id = block["frame_id"][0].decode(errors="replace")
     time = cdr.seconds(sec, nanosec)
     if k and not time.any():
@@ -152,16 +157,16 @@ def first_frame(messages: Messages, encoding: str) -> str:
     return messages.data[first + 16:first + 16 + max(size, 0)].tobytes().decode(errors="replace")
 
 
-def _rows(data: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
-    """(k, size) bytes starting at ``starts``: one strided copy when the starts are evenly spaced, else a gather."""
+def _rows(data: np.ndarray, starts: np.ndarray, layout: np.dtype) -> np.ndarray:
+    """The ``layout`` items starting at ``starts`` of ``data`` (uint8): a view when the starts are evenly
+    spaced (messages back to back), else a gather."""
+    size = layout.itemsize
     if len(starts) > 1:
         step = int(starts[1] - starts[0])
         if step >= size and int(starts[-1] - starts[0]) == step * (len(starts) - 1) and \
                 (np.diff(starts) == step).all():
-            view = np.ndarray((len(starts),), dtype=f"V{size}", buffer=data, offset=int(starts[0]),
-                              strides=(step,))
-            return view.copy().view(np.uint8).reshape(len(starts), size)
-    return _at(data, f"V{size}")[starts].view(np.uint8).reshape(len(starts), size)
+            return np.ndarray((len(starts),), dtype=layout, buffer=data, offset=int(starts[0]), strides=(step,))
+    return _at(data, f"V{size}")[starts].view(layout)
 
 
 def _layout_error(messages: Messages, kind: str, name: str, what: str) -> ImutoolError:
