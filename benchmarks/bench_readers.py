@@ -1,12 +1,13 @@
 """Reading speed of bags, flight logs and MCAP: ``imutool.load`` next to the reference library's own loop.
 
-    python benchmarks/bench_readers.py [--copies 20] [--repeat 3] [--realdata ../shared/realdata]
+    python benchmarks/bench_readers.py [--copies 20] [--repeat 3] [--realdata ../shared/realdata] [--ros1]
 
-Each line: IMU samples, our wall time and samples/s, the reference's, and the ratio (best of --repeat runs,
-same process, same file). For bz2 bags a second line gives bz2 decompression alone (the chunks one after
-the other, the bz2 module), its share of imutool's time, and the ratio imutool would reach if nothing but
-decompressing were left, on one core and on every core (the floor of any reader of that bag). The
-references are what a user would write with each library:
+Each line: IMU samples, our wall time and samples/s, the reference's, the ratio (best of --repeat runs,
+same process, same file) and the load average. For bz2 bags two more lines give the decompression alone
+(the chunks one after the other, in one thread) by imutool's bzip2 decoder and by libbz2 (the bz2
+module), its share of imutool's time, and the ratio imutool would reach if nothing but decompressing were
+left, on one core and on every core imutool's threads use. The references are what a user would write with
+each library:
 
 - ROS 1 bag: rosbags ``rosbag1.Reader`` + ``Typestore.deserialize_ros1`` of every Imu and MagneticField
   message. Files: the real phidgets bag (bz2 chunks), and its messages ×--copies (each copy's stamps shifted
@@ -40,9 +41,15 @@ def best(call, repeat: int) -> float:
     return min(runs)
 
 
+def load_average() -> str:
+    import os
+    return "load " + " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
 def report(label: str, samples: int, ours: float, reference: float, peer: str) -> None:
     print(f"{label:<34} {samples:>9} IMU samples  imutool {ours * 1e3:8.1f} ms {samples / ours / 1e3:8.0f} k/s   "
-          f"{peer} {reference * 1e3:8.1f} ms {samples / reference / 1e3:7.0f} k/s   x{reference / ours:5.1f}")
+          f"{peer} {reference * 1e3:8.1f} ms {samples / reference / 1e3:7.0f} k/s   x{reference / ours:5.1f}   "
+          f"{load_average()}")
 
 
 def rosbags_loop(path: Path, ros2: bool = False) -> int:
@@ -87,14 +94,20 @@ def pyulog_parse(path: Path) -> None:
     ULog(str(path), sorted(set(ulog.IMU_TOPICS + ulog.MAG_TOPICS)))
 
 
-def bz2_alone(path: Path) -> None:
-    """Decompress every chunk of a bz2 ROS 1 bag, one after the other (nothing else)."""
+def bz2_alone(path: Path, ours: bool) -> None:
+    """Decompress every chunk of a bz2 ROS 1 bag, one after the other (nothing else), with imutool's decoder
+    (``ours``) or the bz2 module (libbz2)."""
     import bz2
 
+    from imutool.formats._bunzip import decompress
     from imutool.formats.rosbag import _Ros1Bag
     data = path.read_bytes()
     for chunk in _Ros1Bag(data, str(path)).chunks:
-        bz2.decompress(data[chunk.start:chunk.start + chunk.length])
+        raw = data[chunk.start:chunk.start + chunk.length]
+        if ours:
+            decompress(raw, chunk.size)
+        else:
+            bz2.decompress(raw)
 
 
 def pymavlink_loop(path: Path) -> int:
@@ -143,6 +156,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--copies", type=int, default=20, help="copies of the phidgets bag in the long bags")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--ros1", action="store_true", help="only the ROS 1 bags")
     parser.add_argument("--realdata", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared"
                         / "realdata")
     args = parser.parse_args()
@@ -151,16 +165,19 @@ def main() -> None:
 
     def row(label, path, peer_call, peer):
         samples = len(imutool.load(path))
-        ours, reference = best(lambda: imutool.load(path), repeat), best(lambda: peer_call(path), repeat)
-        report(label, samples, ours, reference, peer)
+        ours_time, reference = best(lambda: imutool.load(path), repeat), best(lambda: peer_call(path), repeat)
+        report(label, samples, ours_time, reference, peer)
         if "bz2" in label:
             import os
 
             from imutool.formats.rosbag import READ_THREADS
-            alone, cores = best(lambda: bz2_alone(path), repeat), min(READ_THREADS, os.cpu_count() or 1)
-            print(f"{'':<34} bz2 decompression alone {alone * 1e3:8.1f} ms = {alone / ours:4.0%} of imutool's "
-                  f"time ({READ_THREADS} threads); bound x{reference / alone:4.1f} on one core, "
-                  f"x{reference / (alone / cores):4.1f} on {cores} free ones")
+            cores = min(READ_THREADS, os.cpu_count() or 1)
+            for ours, decoder in ((True, "imutool's bzip2 decoder"), (False, "libbz2 (bz2 module)")):
+                alone = best(lambda: bz2_alone(path, ours), repeat)
+                print(f"{'':<34} {decoder:<23} alone, one thread {alone * 1e3:8.1f} ms "
+                      f"{samples / alone / 1e3:6.0f} k/s = {alone / ours_time:4.0%} of imutool's time; "
+                      f"bound x{reference / alone:4.1f} on one core, x{reference / (alone / cores):4.1f} on "
+                      f"{cores}   {load_average()}")
 
     import os
     print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
@@ -173,6 +190,8 @@ def main() -> None:
             path = tmp / f"long-{compression}.bag"
             longer_bag(phidgets, path, args.copies, compression)
             row(f"ROS 1 bag x{args.copies} ({compression or 'uncompressed'})", path, rosbags_loop, "rosbags")
+        if args.ros1:
+            return
         path = tmp / "phidgets-ros1.mcap"
         ros1_mcap(phidgets, path)
         row("MCAP ros1, phidgets", path, mcap_ros1_loop, "mcap+rosbags")

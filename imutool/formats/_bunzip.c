@@ -125,9 +125,9 @@ static inline int decode_symbol(Bits *b, const Huffman *h) {
     return -1;
 }
 
-/* ---- CRC-32 of bzip2 (polynomial 0x04C11DB7, most significant bit first), four bytes a step ---- */
+/* ---- CRC-32 of bzip2 (polynomial 0x04C11DB7, most significant bit first), eight bytes a step ---- */
 
-static uint32_t crc_table[4][256];
+static uint32_t crc_table[8][256];      /* [t][b]: the CRC step of byte b followed by t zero bytes */
 
 static void make_crc_tables(void) {
     for (uint32_t i = 0; i < 256; i++) {
@@ -135,16 +135,17 @@ static void make_crc_tables(void) {
         for (int k = 0; k < 8; k++) c = (c << 1) ^ ((c & 0x80000000u) ? 0x04C11DB7u : 0);
         crc_table[0][i] = c;
     }
-    for (int t = 1; t < 4; t++)
+    for (int t = 1; t < 8; t++)
         for (int i = 0; i < 256; i++)
             crc_table[t][i] = (crc_table[t - 1][i] << 8) ^ crc_table[0][crc_table[t - 1][i] >> 24];
 }
 
 static uint32_t crc_update(uint32_t crc, const uint8_t *p, size_t n) {
-    for (; n >= 4; n -= 4, p += 4) {
-        crc ^= (uint32_t)p[0] << 24 | (uint32_t)p[1] << 16 | (uint32_t)p[2] << 8 | p[3];
-        crc = crc_table[3][crc >> 24] ^ crc_table[2][(crc >> 16) & 0xFF] ^ crc_table[1][(crc >> 8) & 0xFF]
-              ^ crc_table[0][crc & 0xFF];
+    for (; n >= 8; n -= 8, p += 8) {
+        uint32_t hi = crc ^ ((uint32_t)p[0] << 24 | (uint32_t)p[1] << 16 | (uint32_t)p[2] << 8 | p[3]);
+        crc = crc_table[7][hi >> 24] ^ crc_table[6][(hi >> 16) & 0xFF] ^ crc_table[5][(hi >> 8) & 0xFF]
+              ^ crc_table[4][hi & 0xFF] ^ crc_table[3][p[4]] ^ crc_table[2][p[5]] ^ crc_table[1][p[6]]
+              ^ crc_table[0][p[7]];
     }
     for (; n; n--, p++) crc = (crc << 8) ^ crc_table[0][(crc >> 24) ^ *p];
     return crc;
