@@ -46,7 +46,17 @@ typedef struct {
     Py_ssize_t past;               /* zero bytes loaded past the end */
 } Bits;
 
-static inline void refill(Bits *b) {
+static inline void refill(Bits *b) {      /* called with count < 32 */
+    if (b->pos + 8 <= b->len) {                         /* whole bytes up to 56-63 bits, at once */
+        const uint8_t *p = b->data + b->pos;
+        uint64_t word = (uint64_t)p[0] << 56 | (uint64_t)p[1] << 48 | (uint64_t)p[2] << 40 | (uint64_t)p[3] << 32
+                        | (uint64_t)p[4] << 24 | (uint64_t)p[5] << 16 | (uint64_t)p[6] << 8 | p[7];
+        int bytes = (63 - b->count) >> 3;
+        b->buf = (b->buf << (bytes * 8)) | (word >> (64 - bytes * 8));
+        b->pos += bytes;
+        b->count += bytes * 8;
+        return;
+    }
     while (b->count <= 56) {
         uint8_t byte = 0;
         if (b->pos < b->len) byte = b->data[b->pos++]; else b->past++;
@@ -154,8 +164,8 @@ static uint32_t crc_update(uint32_t crc, const uint8_t *p, size_t n) {
 /* ---- one block ---- */
 
 typedef struct {
-    uint32_t *tt;            /* the block: byte in the low 8 bits, then the inverse BWT's next index */
-    uint8_t *bwt;            /* the block after the inverse BWT (before the run-length step) */
+    uint8_t *block;          /* the block's bytes: after move-to-front, then after the inverse BWT */
+    uint32_t *tt;            /* the inverse BWT's table: a byte in the low 8 bits, the next index above */
     uint8_t *pages;          /* the pieces of the chain, PAGE bytes a page */
     int32_t *page_next;
     int32_t max_block, max_pages;
@@ -163,7 +173,7 @@ typedef struct {
     Huffman tables[MAX_GROUPS];
 } Work;
 
-/* Huffman + move-to-front: the block's bytes into work->tt (low 8 bits); their count, or -1. */
+/* Huffman + move-to-front: the block's bytes into work->block; their count, or -1. */
 static int32_t read_symbols(Bits *b, Work *w, int32_t *orig_ptr, uint32_t counts[256]) {
     *orig_ptr = (int32_t)take(b, 24);
     uint8_t byte_of[256];
@@ -228,7 +238,8 @@ static int32_t read_symbols(Bits *b, Work *w, int32_t *orig_ptr, uint32_t counts
             if (run > (uint32_t)(max - n)) return -1;
             uint8_t byte = byte_of[mtf[0]];
             counts[byte] += run;
-            for (uint32_t k = 0; k < run; k++) w->tt[n++] = byte;
+            memset(w->block + n, byte, run);
+            n += (int32_t)run;
             run = 0;
             weight = 1;
         }
@@ -236,11 +247,12 @@ static int32_t read_symbols(Bits *b, Work *w, int32_t *orig_ptr, uint32_t counts
         if (n >= max) return -1;
         int index = s - 1;
         uint8_t value = mtf[index];
-        memmove(mtf + 1, mtf, (size_t)index);
+        if (index < 16) for (int k = index; k > 0; k--) mtf[k] = mtf[k - 1];     /* short moves inline */
+        else memmove(mtf + 1, mtf, (size_t)index);
         mtf[0] = value;
         uint8_t byte = byte_of[value];
         counts[byte]++;
-        w->tt[n++] = byte;
+        w->block[n++] = byte;
     }
     if (overrun(b) || *orig_ptr >= n) return -1;
     return n;
@@ -264,13 +276,17 @@ typedef struct {         /* a lane: the piece it walks, where it is in the chain
     int32_t at;
 } Lane;
 
-/* The inverse BWT of the n bytes in w->tt into w->bwt, the chain cut at seeds and walked LANES at once.
+/* The inverse BWT of the n bytes of w->block, in place, the chain cut at seeds and walked LANES at once.
  * 0 when the chain's cycle does not divide the block (a damaged block). */
 static int inverse_bwt(Work *w, int32_t n, int32_t orig_ptr, const uint32_t counts[256]) {
     uint32_t *tt = w->tt;
     uint32_t start[256], sum = 0;
     for (int c = 0; c < 256; c++) { start[c] = sum; sum += counts[c]; }
-    for (int32_t i = 0; i < n; i++) tt[start[tt[i] & 0xFF]++] |= (uint32_t)i << 8;
+    const uint8_t *last = w->block;           /* the BWT's last column: tt[j] gets its byte j and the next index */
+    for (int32_t i = 0; i < n; i++) {
+        uint32_t j = start[last[i]]++;
+        tt[j] = (uint32_t)i << 8 | last[j];
+    }
     /* seeds: the chain's first entry, then evenly spread ones (in chain order they fall anywhere) */
     int32_t seeds = n / SEED_SPACING + 1, count = 0, ok = 1;
     int32_t *seed = malloc(sizeof(int32_t) * (size_t)seeds * 4);
@@ -338,7 +354,7 @@ static int inverse_bwt(Work *w, int32_t n, int32_t orig_ptr, const uint32_t coun
         if (k == count || out + left > n) { ok = 0; break; }
         for (int32_t p = piece_page[s]; left > 0; p = w->page_next[p]) {
             int64_t part = left < PAGE ? left : PAGE;
-            memcpy(w->bwt + out, w->pages + (size_t)p * PAGE, (size_t)part);
+            memcpy(w->block + out, w->pages + (size_t)p * PAGE, (size_t)part);
             out += part;
             left -= part;
         }
@@ -347,7 +363,7 @@ static int inverse_bwt(Work *w, int32_t n, int32_t orig_ptr, const uint32_t coun
     }
     free(seed);
     if (!ok || n % out) return 0;
-    for (int64_t done = out; done < n; done += out) memcpy(w->bwt + done, w->bwt, (size_t)out);
+    for (int64_t done = out; done < n; done += out) memcpy(w->block + done, w->block, (size_t)out);
     return 1;
 }
 
@@ -375,6 +391,15 @@ static Py_ssize_t undo_runs(const uint8_t *bwt, int32_t n, uint8_t *out, Py_ssiz
     return o;
 }
 
+static void free_work(Work *w) {
+    if (!w) return;
+    free(w->tt);
+    free(w->block);
+    free(w->pages);
+    free(w->page_next);
+    free(w);
+}
+
 /* Every stream in data[0:len] into out (size bytes); 1 when it is decoded and exactly fills it. */
 static int decode_all(const uint8_t *data, Py_ssize_t len, uint8_t *out, Py_ssize_t size) {
     Bits b = {data, len, 0, 0, 0, 0};
@@ -389,16 +414,16 @@ static int decode_all(const uint8_t *data, Py_ssize_t len, uint8_t *out, Py_ssiz
         if (level < 1 || level > 9) goto done;
         if (100000 * level > block_max) {
             block_max = 100000 * level;
-            if (w) { free(w->tt); free(w->bwt); free(w->pages); free(w->page_next); free(w); }
+            free_work(w);
             w = calloc(1, sizeof(Work));
             if (!w) goto done;
             w->max_block = block_max;
             w->max_pages = block_max / PAGE + block_max / SEED_SPACING + 3;
             w->tt = malloc(sizeof(uint32_t) * (size_t)block_max);
-            w->bwt = malloc((size_t)block_max);
+            w->block = malloc((size_t)block_max);
             w->pages = malloc((size_t)w->max_pages * PAGE);
             w->page_next = malloc(sizeof(int32_t) * (size_t)w->max_pages);
-            if (!w->tt || !w->bwt || !w->pages || !w->page_next) goto done;
+            if (!w->tt || !w->block || !w->pages || !w->page_next) goto done;
         }
         w->max_block = 100000 * level;
         uint32_t combined = 0;
@@ -414,7 +439,7 @@ static int decode_all(const uint8_t *data, Py_ssize_t len, uint8_t *out, Py_ssiz
             uint32_t counts[256];
             int32_t orig_ptr, n = read_symbols(&b, w, &orig_ptr, counts);
             if (n <= 0 || !inverse_bwt(w, n, orig_ptr, counts)) goto done;
-            Py_ssize_t made = undo_runs(w->bwt, n, out + o, size - o);
+            Py_ssize_t made = undo_runs(w->block, n, out + o, size - o);
             if (made < 0 || ~crc_update(0xFFFFFFFFu, out + o, (size_t)made) != stored) goto done;
             o += made;
             combined = ((combined << 1) | (combined >> 31)) ^ stored;
@@ -426,7 +451,7 @@ static int decode_all(const uint8_t *data, Py_ssize_t len, uint8_t *out, Py_ssiz
     }
     ok = (o == size);
 done:
-    if (w) { free(w->tt); free(w->bwt); free(w->pages); free(w->page_next); free(w); }
+    free_work(w);
     return ok;
 }
 
