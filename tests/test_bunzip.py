@@ -49,6 +49,7 @@ def test_anything_else_is_none_for_the_bz2_module_to_judge():
     packed = bz2.compress(data)
     assert decompress(packed, len(data) - 1) is None          # not the size the chunk header says
     assert decompress(packed, len(data) + 1) is None
+    assert decompress(packed, 1 << 40) is None                # nothing allocated for a damaged size field
     assert decompress(packed[:len(packed) // 2], len(data)) is None      # cut
     assert decompress(packed + b"junk", len(data)) is None     # bytes after the stream
     assert decompress(b"BZh0" + packed[4:], len(data)) is None

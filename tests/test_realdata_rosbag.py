@@ -284,3 +284,64 @@ def test_a_damaged_frame_id_length_is_one_line(tmp_path):
     dest = tmp_path / "damaged.bag"
     copy_bag(SPARKFUN, dest, transform=damage)
     one_line_error(run_imutool("info", dest), str(dest), "/imu/data_raw", "frame_id of 2903628368 bytes")
+
+
+def test_a_damaged_bz2_chunk_is_one_line_naming_it(tmp_path):
+    """imutool's bzip2 decoder refuses the chunk (its CRC fails), libbz2 then says what is wrong."""
+    from imutool.formats.rosbag import _Ros1Bag
+    data = bytearray(PHIDGETS.read_bytes())
+    chunk = _Ros1Bag(bytes(data), "phidgets").chunks[3]
+    data[chunk.start + chunk.length // 2] ^= 0x10
+    dest = tmp_path / "damaged.bag"
+    dest.write_bytes(bytes(data))
+    one_line_error(run_imutool("info", dest), str(dest), f"chunk at byte {chunk.start} is corrupt")
+
+
+def test_chunks_come_in_order_with_a_bounded_read_ahead(monkeypatch):
+    """Decompression runs in threads ahead of the reader, but never more than READ_AHEAD chunks per thread
+    ahead of the one being read (what bounds the memory), and the reader gets them in bag order."""
+    import random
+    import threading
+    import time
+
+    from imutool.formats import rosbag
+    monkeypatch.setattr(rosbag, "READ_THREADS", 3)
+    started, lock, rng = [], threading.Lock(), random.Random(5)
+
+    def work(item):
+        with lock:
+            started.append(item)
+        time.sleep(rng.random() * 0.003)
+        return item * 10
+
+    taken, ahead = [], 0
+    for k, result in enumerate(rosbag._in_order(work, list(range(40)))):
+        ahead = max(ahead, len(started) - (k + 1))
+        assert len(started) <= k + 1 + 3 * rosbag.READ_AHEAD
+        taken.append(result)
+        time.sleep(0.002 * (k % 3))
+    assert taken == [10 * item for item in range(40)] and sorted(started) == list(range(40))
+    assert ahead > 0                          # the threads did run ahead of the reader
+
+
+def test_long_bz2_bag_equals_rosbags(tmp_path):
+    """Many bz2 chunks (each two bzip2 blocks), decompressed in threads: every value as rosbags reads it."""
+    from rosbags.rosbag1 import Reader, Writer
+    dest = tmp_path / "long.bag"
+    writer = Writer(dest)
+    writer.set_compression(Writer.CompressionFormat.BZ2)
+    with Reader(PHIDGETS) as reader, writer:
+        conns = {c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+                 for c in reader.connections}
+        messages = list(reader.messages())
+        for copy in range(3):
+            for c, timestamp, raw in messages:
+                sec = int.from_bytes(raw[4:8], "little") + copy * 1000
+                writer.write(conns[c.id], timestamp + copy * 10**12, raw[:4] + sec.to_bytes(4, "little") + raw[8:])
+    assert len([c for c in rosbag_chunks(dest) if c.compression == "bz2"]) > 20
+    assert_equal_to_rosbags(load(dest), rosbags_values(dest))
+
+
+def rosbag_chunks(path):
+    from imutool.formats.rosbag import _Ros1Bag
+    return _Ros1Bag(path.read_bytes(), str(path)).chunks

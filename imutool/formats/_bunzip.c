@@ -3,8 +3,9 @@
  * decompress(data, size) -> bytes | None
  *     The bzip2 stream(s) in ``data`` (any buffer) decompressed, expected to give ``size`` bytes (the
  *     chunk header's size). None when this decoder does not take the stream (randomised blocks, a size
- *     other than ``size``, a CRC or any other check failing, bytes after the last stream): the caller then
- *     asks Python's bz2 module, which decodes it or says what is wrong. The GIL is released.
+ *     other than ``size`` or above 256 times the data, a CRC or any other check failing, bytes after the
+ *     last stream): the caller then asks Python's bz2 module, which decodes it or says what is wrong.
+ *     The GIL is released.
  *
  * The format (Seward's bzip2 1.0): "BZh" + block size digit, then blocks (48-bit magic 0x314159265359,
  * CRC, origPtr, the used-byte map, 2-6 Huffman tables and their selectors every 50 symbols, the symbols:
@@ -459,7 +460,10 @@ static PyObject *decompress(PyObject *self, PyObject *args) {
     Py_buffer in;
     Py_ssize_t size;
     if (!PyArg_ParseTuple(args, "y*n", &in, &size)) return NULL;
-    if (size < 0) { PyBuffer_Release(&in); Py_RETURN_NONE; }
+    if (size < 0 || size > 256 * in.len + (1 << 20)) {     /* no allocation a damaged header asks for */
+        PyBuffer_Release(&in);
+        Py_RETURN_NONE;
+    }
     PyObject *result = PyBytes_FromStringAndSize(NULL, size);
     if (!result) { PyBuffer_Release(&in); return NULL; }
     int ok;
