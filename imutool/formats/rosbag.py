@@ -440,10 +440,11 @@ class _Piece:
 def _sensor_messages(bag: _Ros1Bag) -> list:
     """[{connection: _Piece}] per chunk, in chunk order, of the Imu and MagneticField connections.
 
-    Compressed chunks are decompressed in READ_THREADS threads, at most READ_AHEAD per thread ahead of the
-    one being read, and only their sensor messages are kept (copied out); uncompressed chunks are read in
-    place (the pieces point into the file). A chunk whose index or connections are missing (a cut bag) is
-    walked record by record."""
+    A bag with compressed chunks has them decompressed in READ_THREADS threads, at most READ_AHEAD per
+    thread ahead of the one being read, and only the sensor messages kept (copied out); a bag without is
+    read in place (the pieces point into the file). A chunk whose index or connections are missing (a cut
+    bag) is walked record by record."""
+    in_place = all(chunk.compression == "none" for chunk in bag.chunks)
     indexed = [bool(chunk.index) and all(conn in bag.connections for conn in chunk.index) for chunk in bag.chunks]
 
     def work(item):
@@ -451,14 +452,13 @@ def _sensor_messages(bag: _Ros1Bag) -> list:
         records = bag.chunk_bytes(chunk)
         if walk:
             return chunk, records
-        return chunk, _keep_sensors(bag, chunk, records, _indexed_positions(bag, chunk, records))
+        return chunk, _keep_sensors(bag, chunk, records, _indexed_positions(bag, chunk, records), in_place)
 
     out = []
-    compressed = any(chunk.compression != "none" for chunk in bag.chunks)
     items = [(chunk, not ok) for chunk, ok in zip(bag.chunks, indexed)]
-    for chunk, result in (_in_order(work, items) if compressed else map(work, items)):
-        if isinstance(result, np.ndarray):       # walked here, in order: it may add connections
-            result = _keep_sensors(bag, chunk, result, bag.walk_positions(result))
+    for chunk, result in (map(work, items) if in_place else _in_order(work, items)):
+        if isinstance(result, np.ndarray):       # to be walked here, in order: it may add connections
+            result = _keep_sensors(bag, chunk, result, bag.walk_positions(result), in_place)
         out.append(result)
     return out
 
@@ -471,26 +471,27 @@ def _in_order(work, items: list):
     if READ_THREADS < 2 or len(items) < 2:
         yield from map(work, items)
         return
-    todo = iter(items)
+    todo = deque(items)
     with ThreadPoolExecutor(READ_THREADS) as pool:
-        pending = deque(pool.submit(work, item) for _, item in zip(range(READ_THREADS * READ_AHEAD), todo))
+        first = min(READ_THREADS * READ_AHEAD, len(todo))
+        pending = deque(pool.submit(work, todo.popleft()) for _ in range(first))
         while pending:
             result = pending.popleft().result()
-            for item in todo:
-                pending.append(pool.submit(work, item))
-                break
+            if todo:
+                pending.append(pool.submit(work, todo.popleft()))
             yield result
 
 
-def _keep_sensors(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray, positions: dict) -> dict:
+def _keep_sensors(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray, positions: dict, in_place: bool) -> dict:
     """{connection: _Piece} of the Imu and MagneticField connections among ``positions``
-    ({connection: (sec, nsec, data start, data length)} in ``records``, a chunk's records)."""
+    ({connection: (sec, nsec, data start, data length)} in ``records``, a chunk's records): pointing into
+    the file (``in_place``: records are the file's bytes) or copied out."""
     out = {}
     for conn, (sec, nsec, start, length) in positions.items():
         if bag.connections.get(conn, ("", ""))[1] not in IMU_TYPES + MAG_TYPES:
             continue
         log_time = sec * 1_000_000_000 + nsec
-        if chunk.compression == "none":          # records are the file's bytes: point into the file
+        if in_place:
             out[conn] = _Piece(bag.array, start + chunk.start, length, log_time)
         else:
             data, new_start = _copy_out(records, start, length)
