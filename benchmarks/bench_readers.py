@@ -6,7 +6,8 @@ Each line: IMU samples, our wall time and samples/s, the reference's, the ratio 
 same process, same file) and the load average. For bz2 bags two more lines give the decompression alone
 (the chunks one after the other, in one thread) by imutool's bzip2 decoder and by libbz2 (the bz2
 module), its share of imutool's time, and the ratio imutool would reach if nothing but decompressing were
-left, on one core and on every core imutool's threads use. The references are what a user would write with
+left, on one core and on every core imutool's threads use; and imutool's CPU time (all its threads, less
+sensitive to the load than the wall clock) with the speed it gives on free cores. The references are what a user would write with
 each library:
 
 - ROS 1 bag: rosbags ``rosbag1.Reader`` + ``Typestore.deserialize_ros1`` of every Imu and MagneticField
@@ -32,12 +33,12 @@ import numpy as np
 IMU_MAG = ("sensor_msgs/msg/Imu", "sensor_msgs/msg/MagneticField")
 
 
-def best(call, repeat: int) -> float:
+def best(call, repeat: int, clock=time.perf_counter) -> float:
     runs = []
     for _ in range(repeat):
-        start = time.perf_counter()
+        start = clock()
         call()
-        runs.append(time.perf_counter() - start)
+        runs.append(clock() - start)
     return min(runs)
 
 
@@ -172,6 +173,10 @@ def main() -> None:
 
             from imutool.formats.rosbag import READ_THREADS
             cores = min(READ_THREADS, os.cpu_count() or 1)
+            cpu = best(lambda: imutool.load(path), repeat, time.process_time)
+            print(f"{'':<34} imutool's CPU time (every thread) {cpu * 1e3:8.1f} ms: {samples / cpu / 1e3:6.0f} k "
+                  f"samples per CPU-second, at most {samples / (cpu / cores) / 1e3:5.0f} k/s on {cores} free cores  "
+                  f"{load_average()}")
             for ours, decoder in ((True, "imutool's bzip2 decoder"), (False, "libbz2 (bz2 module)")):
                 alone = best(lambda: bz2_alone(path, ours), repeat)
                 print(f"{'':<34} {decoder:<23} alone, one thread {alone * 1e3:8.1f} ms "
