@@ -103,7 +103,7 @@ def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
     data = messages.data
     if k and (messages.length < 16).any():
         raise _layout_error(messages, kind, name, "messages shorter than a header")
-    frame_len = _u32(data, messages.start + 12) if k else np.zeros(0, np.int64)
+    frame_len = _rows(data, messages.start + 12, "<u4").astype(np.int64) if k else np.zeros(0, np.int64)
     layouts, make = {}, (_ros1_layout if encoding == "ros1" else _cdr_layout)
     if not k:
         kinds = []
@@ -157,16 +157,24 @@ def first_frame(messages: Messages, encoding: str) -> str:
     return messages.data[first + 16:first + 16 + max(size, 0)].tobytes().decode(errors="replace")
 
 
-def _rows(data: np.ndarray, starts: np.ndarray, layout: np.dtype) -> np.ndarray:
+def _rows(data: np.ndarray, starts: np.ndarray, layout) -> np.ndarray:
     """The ``layout`` items starting at ``starts`` of ``data`` (uint8): a view when the starts are evenly
     spaced (messages back to back), else a gather."""
-    size = layout.itemsize
-    if len(starts) > 1:
-        step = int(starts[1] - starts[0])
-        if step >= size and int(starts[-1] - starts[0]) == step * (len(starts) - 1) and \
-                (np.diff(starts) == step).all():
-            return np.ndarray((len(starts),), dtype=layout, buffer=data, offset=int(starts[0]), strides=(step,))
-    return _at(data, f"V{size}")[starts].view(layout)
+    layout = np.dtype(layout)
+    step = _spacing(starts)
+    if step is not None and step >= layout.itemsize:
+        return np.ndarray((len(starts),), dtype=layout, buffer=data, offset=int(starts[0]), strides=(step,))
+    return _at(data, f"V{layout.itemsize}")[starts].view(layout)
+
+
+def _spacing(starts: np.ndarray) -> int | None:
+    """The distance between consecutive ``starts`` when it is one and the same (and positive), else None."""
+    if len(starts) < 2:
+        return None
+    step = int(starts[1] - starts[0])
+    if step > 0 and int(starts[-1] - starts[0]) == step * (len(starts) - 1) and (np.diff(starts) == step).all():
+        return step
+    return None
 
 
 def _layout_error(messages: Messages, kind: str, name: str, what: str) -> ImutoolError:
