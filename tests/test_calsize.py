@@ -140,10 +140,10 @@ def test_blocks_hold_what_the_whole_reader_reads(long_dance):
     from imutool.formats import ReadOptions, load
 
     path, _ = long_dance
-    iterator, count, has_imu = blocks.mag_blocks(path, ReadOptions())
-    parts = list(iterator)
+    found = blocks.mag_chunks(path, ReadOptions())
+    parts = list(found.blocks())
     whole = load(path)
-    assert count == len(whole.mag) and has_imu and len(parts) > 1
+    assert found.recorded == len(whole.mag) and found.has_imu and len(parts) > 1
     assert np.array_equal(np.concatenate([p[0] for p in parts]), whole.mag_time)
     assert np.array_equal(np.concatenate([p[1] for p in parts]), whole.mag)
 
@@ -178,4 +178,160 @@ def test_a_recording_without_summary_is_read_whole(tmp_path):
     from imutool.formats import save
     save(sim.recording, path)
     path.write_bytes(path.read_bytes()[:-200])
-    assert blocks.mag_blocks(path, ReadOptions()) is None
+    assert blocks.mag_chunks(path, ReadOptions()) is None
+
+
+# ------------------------------------------------------------------- a long file's chunks, sampled in rounds
+
+def segments_file(path, segments, errors, rate=100.0):
+    """An imutool MCAP of simulated ``segments`` (scenario, duration s, seed) one after the other, with the
+    same sensor ``errors`` (or a list: each segment's, the same calibration); returns the true magnetometer
+    calibration and earth field (NED µT)."""
+    from imutool.formats import open_writer
+
+    offset = 0.0
+    with open_writer(path, meta={"device": "test_calsize"}) as writer:
+        for k, (scenario, duration, seed) in enumerate(segments):
+            sim = simulate(scenario, duration=duration, rate=rate, seed=seed,
+                           errors=errors[k] if isinstance(errors, list) else errors)
+            writer.add_imu(sim.recording.time + offset, sim.recording.acc, sim.recording.gyr, sim.recording.mag)
+            offset += duration
+    return sim.calibration.magnetometer, sim.earth_field
+
+
+def sampled_and_full(path, monkeypatch):
+    """The sampled fit of ``path`` (rounds from 10 k samples on) and the full fit on every sample (the
+    whole reader, calibrate_mag): their calibrations and the sampled fit's quality."""
+    from imutool.formats import ReadOptions, load
+
+    monkeypatch.setattr(subset, "SAMPLE_FROM", 100_000)
+    monkeypatch.setattr(subset, "FIRST_ROUND", 10_000)
+    fit, _ = subset.fit_file(path, ReadOptions(), field_strength=None, model="auto", force=False)
+    full = mag.calibrate_mag(load(path).mag).calibration
+    return fit.calibration, full, fit.calibration.quality["subset"]
+
+
+QUIET = SensorErrors(mag_noise=0.05)      # 8 × less noise: the rounds stop within a test's 300 k samples
+
+
+def test_chunk_rounds_are_nested_strata_over_the_whole_recording():
+    rounds = subset.chunk_rounds(1000, 16)
+    assert np.array_equal(np.sort(np.concatenate(rounds)), np.arange(1000))      # each chunk once
+    assert len(rounds[0]) >= 16
+    for k in range(1, len(rounds) + 1):
+        read = np.sort(np.concatenate(rounds[:k]))
+        stratum = 1024 // 2 ** (int(np.ceil(np.log2(len(rounds[0])))) + k - 1)
+        assert np.array_equal(np.unique(read // stratum), np.arange(-(-1000 // stratum)))   # one in each
+    assert [len(r) for r in subset.chunk_rounds(5, None)] == [5]
+
+
+def test_a_long_recording_is_fitted_on_a_sample_of_its_chunks(tmp_path, monkeypatch):
+    path = tmp_path / "dance.mcap"
+    truth, field = segments_file(path, [("mag-dance", 1000.0, seed) for seed in range(3)], QUIET)
+    sampled, full, said = sampled_and_full(path, monkeypatch)
+    assert said["recorded"] == 300_000 and said["read"] < 0.6 * said["recorded"]
+    assert said["chunks"][0] < said["chunks"][1]
+    errors = [mag.heading_errors_deg(cal, truth, field, GRID) for cal in (sampled, full)]
+    assert np.abs(errors[1]).max() < 0.01                                 # the full fit, against the truth
+    assert np.abs(errors[0] - errors[1]).max() < 0.01
+
+
+def test_a_rotation_in_one_part_of_the_recording_is_not_missed(tmp_path, monkeypatch):
+    """Lying still for 47 minutes with a 3-minute dance in the middle: the first round's chunks barely
+    touch the dance, its coverage is partial, and the rounds go on until the dance's directions are in."""
+    path = tmp_path / "still.mcap"
+    truth, field = segments_file(path, [("static", 1400.0, 1), ("mag-dance", 200.0, 2), ("static", 1400.0, 3)],
+                                 QUIET)
+    sampled, full, said = sampled_and_full(path, monkeypatch)
+    errors = [mag.heading_errors_deg(cal, truth, field, GRID) for cal in (sampled, full)]
+    assert np.abs(errors[1]).max() < 0.02
+    assert np.abs(errors[0] - errors[1]).max() < 0.01
+    assert sampled.quality["coverage_percent"] >= full.quality["coverage_percent"] - 1
+
+
+def test_a_disturbed_stretch_weighs_as_in_the_full_fit(tmp_path, monkeypatch):
+    """A dance with two minutes near a steel desk (a 4 µT field added) in its second third: the rounds see
+    the fit move and read on, and the fit stays within 0.01° of the full fit's."""
+    path = tmp_path / "disturbed.mcap"
+    desk = SensorErrors(mag_noise=0.05, mag_disturbances=((400.0, 520.0, (3.0, -2.0, 1.5)),))
+    truth, field = segments_file(path, [("mag-dance", 1000.0, 4), ("mag-dance", 1000.0, 5), ("mag-dance", 1000.0, 6)],
+                                 [QUIET, desk, QUIET])
+    sampled, full, said = sampled_and_full(path, monkeypatch)
+    errors = [mag.heading_errors_deg(cal, truth, field, GRID) for cal in (sampled, full)]
+    assert np.abs(errors[0] - errors[1]).max() < 0.01
+
+
+# ------------------------------------------------------------------------ still segments, block by block
+
+def in_pieces(recording, size):
+    """A ``blocks()`` callable over ``recording`` in pieces of ``size`` samples."""
+    def blocks():
+        for start in range(0, len(recording.time), size):
+            part = slice(start, start + size)
+            yield recording.time[part], recording.acc[part], recording.gyr[part]
+    return blocks
+
+
+@pytest.mark.parametrize("scenario, seed", [("six-pose", 0), ("six-pose", 7), ("walk", 1), ("static", 2)])
+def test_streamed_still_segments_are_the_whole_arrays(scenario, seed):
+    """Block boundaries anywhere (a window crossing them, a run crossing them): the same segments as the
+    whole-array path, means and standard deviations to rounding."""
+    from imutool.calibration import stillness
+
+    rec = simulate(scenario, duration=None if scenario == "six-pose" else 60.0, rate=200.0, seed=seed).recording
+    whole = stillness.still_segments(rec.time, rec.acc, rec.gyr)
+    assert whole
+    for size in (997, 4096, len(rec.time)):
+        got = stillness.still_segments_streamed(in_pieces(rec, size))
+        assert [(s.start, s.stop, s.t0, s.t1) for s in got] == [(s.start, s.stop, s.t0, s.t1) for s in whole]
+        for a, b in zip(got, whole):
+            for name in ("acc_mean", "acc_std", "gyr_mean", "gyr_std"):
+                assert np.allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("suffix", [".mcap", ".csv"])
+def test_calibrate_accel_of_a_large_file_streams_its_poses(tmp_path, monkeypatch, suffix):
+    """A real six-pose MCAP or CSV read block by block (the stream reader, four passes) gives the poses and
+    the fit of the whole read, and both recover the simulated accelerometer errors."""
+    from imutool.calibration import accel, stillness
+    from imutool.formats import ReadOptions, load, save
+
+    sim = simulate("six-pose", rate=200.0, seed=3)
+    path = tmp_path / f"six{suffix}"
+    save(sim.recording, path)
+    assert accel.find_poses_file(path, ReadOptions()) is None                  # small: read whole
+    monkeypatch.setattr(stillness, "STREAM_FROM_BYTES", 0)
+    poses = accel.find_poses_file(path, ReadOptions())
+    rec = load(path)
+    every = accel.find_poses(rec.time, rec.acc, rec.gyr)
+    assert [(p.t0, p.t1, p.samples) for p in poses] == [(p.t0, p.t1, p.samples) for p in every]
+    whole, streamed = accel.calibrate(rec), accel.calibrate(None, poses=poses)
+    assert np.allclose(streamed.calibration.offset, whole.calibration.offset, rtol=0, atol=1e-9)
+    assert np.allclose(streamed.calibration.offset, sim.calibration.accelerometer.offset, atol=0.02)
+
+
+def test_calibrate_gyro_of_a_large_file_streams(tmp_path, monkeypatch):
+    """Still, then dancing: the streamed fit (bias, noise, the field's turn while still) is the whole
+    read's, and the bias the simulated one; a dance that never stands still is refused alike."""
+    from imutool.calibration import gyro, stillness
+    from imutool.errors import ImutoolError
+    from imutool.formats import ReadOptions, load
+
+    path = tmp_path / "still.mcap"
+    segments_file(path, [("static", 30.0, 1), ("mag-dance", 30.0, 2)], SensorErrors(), rate=200.0)
+    monkeypatch.setattr(stillness, "STREAM_FROM_BYTES", 0)
+    streamed, whole = gyro.calibrate_file(path, ReadOptions()), gyro.calibrate(load(path))
+    assert np.allclose(streamed.calibration.offset, whole.calibration.offset, rtol=0, atol=1e-12)
+    mine, theirs = streamed.calibration.quality, whole.calibration.quality
+    assert mine.keys() == theirs.keys() and mine["reasons"] == theirs["reasons"]
+    for key in ("samples", "duration", "t0", "t1", "mag_turn_deg", "noise_std", "bias_std"):
+        assert np.allclose(mine[key], theirs[key], rtol=1e-9, atol=0)
+    assert "mag_turn_deg" in streamed.calibration.quality
+    assert np.allclose(streamed.calibration.offset, SensorErrors().gyro_bias, atol=2e-3)
+    walk = tmp_path / "walk.mcap"
+    segments_file(walk, [("mag-dance", 30.0, 3)], SensorErrors(), rate=200.0)
+    with pytest.raises(ImutoolError) as streamed_error:
+        gyro.calibrate_file(walk, ReadOptions())
+    with pytest.raises(ImutoolError) as whole_error:
+        gyro.calibrate(load(walk))
+    assert str(streamed_error.value) == str(whole_error.value)

@@ -61,13 +61,38 @@ def find_poses(time, acc, gyr=None, min_duration: float = 1.0) -> list[Pose]:
     return poses
 
 
+def find_poses_file(path, read_options, min_duration: float = 1.0) -> list[Pose] | None:
+    """:func:`find_poses` of a large MCAP or CSV file read block by block
+    (:func:`~imutool.calibration.stillness.still_segments_streamed`; memory: a few blocks) — or None when
+    it is to be read whole (:func:`~imutool.calibration.stillness.file_blocks`)."""
+    found = stillness.file_blocks(path, read_options, ("acc",))
+    segments = None if found is None else stillness.held(
+        lambda: stillness.still_segments_streamed(found[0], min_duration=min_duration))
+    if segments is None:
+        return None
+    return [Pose(seg.acc_mean, seg.acc_std, seg.samples, seg.t0, seg.t1) for seg in segments
+            if _not_stuck(seg)]
+
+
+def _not_stuck(seg) -> bool:
+    """check_stuck of a streamed segment: an axis without noise (std 0) beside one with noise (clipped)."""
+    if seg.samples >= 20 and seg.acc_std.max() > 0:
+        for axis, label in enumerate("xyz"):
+            if seg.acc_std[axis] == 0:
+                raise ImutoolError(f"accelerometer {label} is saturated: constant {seg.acc_mean[axis]:.6g} m/s² "
+                                   f"over {seg.samples} still samples; use a larger sensor range")
+    return True
+
+
 def calibrate(recording, method: str = "six-pose", gravity: float = STANDARD_GRAVITY,
-              min_duration: float = 1.0) -> AccelFit:
-    """Find the still poses of ``recording`` and fit them with ``method``."""
+              min_duration: float = 1.0, poses=None) -> AccelFit:
+    """Find the still poses of ``recording`` (or take ``poses``: :func:`find_poses_file`) and fit them
+    with ``method``."""
     if method not in METHODS:
         raise ImutoolError(f"unknown accelerometer method {method!r} (choose from {', '.join(METHODS)})")
-    gyr = recording.gyr if np.all(np.isfinite(recording.gyr)) else None
-    poses = find_poses(recording.time, recording.acc, gyr, min_duration)
+    if poses is None:
+        gyr = recording.gyr if np.all(np.isfinite(recording.gyr)) else None
+        poses = find_poses(recording.time, recording.acc, gyr, min_duration)
     if not poses:
         raise ImutoolError(f"accelerometer: no still segments found (each pose must be held still for "
                            f"≥ {min_duration:g} s): put the device down on each face in turn")
