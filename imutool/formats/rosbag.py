@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from imutool.errors import ImutoolError
-from imutool.formats import cdr
+from imutool.formats import _bunzip, cdr
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 IMU_TYPES = ("sensor_msgs/msg/Imu", "sensor_msgs/Imu")
@@ -103,9 +103,14 @@ def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
     data = messages.data
     if k and (messages.length < 16).any():
         raise _layout_error(messages, kind, name, "messages shorter than a header")
-    frame_len = _u32(data, messages.start + 12) if k else np.zeros(0, np.int64)
+    frame_len = _rows(data, messages.start + 12, "<u4").astype(np.int64) if k else np.zeros(0, np.int64)
     layouts, make = {}, (_ros1_layout if encoding == "ros1" else _cdr_layout)
-    kinds = np.unique(messages.length * (1 << 32) + frame_len) if k else []
+    if not k:
+        kinds = []
+    elif (messages.length == messages.length[0]).all() and (frame_len == frame_len[0]).all():
+        kinds = [int(messages.length[0]) * (1 << 32) + int(frame_len[0])]      # the usual case: one layout
+    else:
+        kinds = np.unique(messages.length * (1 << 32) + frame_len)
     for length, flen in ((int(key) >> 32, int(key) & 0xFFFFFFFF) for key in kinds):
         if flen > length:       # a damaged length field: no layout can hold it (nor should numpy try)
             raise _layout_error(messages, kind, name, f"a frame_id of {flen} bytes in a message of {length} bytes")
@@ -123,12 +128,12 @@ def decode(messages: Messages, kind: str, encoding: str, name: str) -> Decoded:
     frame_id = ""
     for (length, flen), layout in layouts.items():
         rows = np.flatnonzero((messages.length == length) & (frame_len == flen)) if len(layouts) > 1 \
-            else np.arange(k)
-        block = _rows(data, messages.start[rows], layout.itemsize).view(layout)[:, 0]
+            else slice(None)
+        block = _rows(data, messages.start[rows], layout)
         sec[rows], nanosec[rows] = block["sec"], block["nanosec"]
         for field in vectors:
             values[field][rows] = block[field]
-        if rows.size and rows[0] == 0:
+        if len(block) and (len(layouts) == 1 or rows[0] == 0):
             frame_id = block["frame_id"][0].decode(errors="replace")
     time = cdr.seconds(sec, nanosec)
     if k and not time.any():
@@ -152,16 +157,24 @@ def first_frame(messages: Messages, encoding: str) -> str:
     return messages.data[first + 16:first + 16 + max(size, 0)].tobytes().decode(errors="replace")
 
 
-def _rows(data: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
-    """(k, size) bytes starting at ``starts``: one strided copy when the starts are evenly spaced, else a gather."""
-    if len(starts) > 1:
-        step = int(starts[1] - starts[0])
-        if step >= size and int(starts[-1] - starts[0]) == step * (len(starts) - 1) and \
-                (np.diff(starts) == step).all():
-            view = np.ndarray((len(starts),), dtype=f"V{size}", buffer=data, offset=int(starts[0]),
-                              strides=(step,))
-            return view.copy().view(np.uint8).reshape(len(starts), size)
-    return _at(data, f"V{size}")[starts].view(np.uint8).reshape(len(starts), size)
+def _rows(data: np.ndarray, starts: np.ndarray, layout) -> np.ndarray:
+    """The ``layout`` items starting at ``starts`` of ``data`` (uint8): a view when the starts are evenly
+    spaced (messages back to back), else a gather."""
+    layout = np.dtype(layout)
+    step = _spacing(starts)
+    if step is not None and step >= layout.itemsize:
+        return np.ndarray((len(starts),), dtype=layout, buffer=data, offset=int(starts[0]), strides=(step,))
+    return _at(data, f"V{layout.itemsize}")[starts].view(layout)
+
+
+def _spacing(starts: np.ndarray) -> int | None:
+    """The distance between consecutive ``starts`` when it is one and the same (and positive), else None."""
+    if len(starts) < 2:
+        return None
+    step = int(starts[1] - starts[0])
+    if step > 0 and int(starts[-1] - starts[0]) == step * (len(starts) - 1) and (np.diff(starts) == step).all():
+        return step
+    return None
 
 
 def _layout_error(messages: Messages, kind: str, name: str, what: str) -> ImutoolError:
@@ -332,6 +345,7 @@ class _Ros1Bag:
 
     def __init__(self, data, name: str):
         self.data, self.name = data, name
+        self.array = np.frombuffer(data, dtype=np.uint8)
         self.connections, self.chunks, self.truncated = {}, [], None
         for header, start, length in _records(data, len(ROS1_MAGIC), len(data)):
             if header is None:
@@ -357,12 +371,12 @@ class _Ros1Bag:
             fields.get("message_definition", b"").decode(errors="replace"))
 
     def chunk_bytes(self, chunk: _Chunk) -> np.ndarray:
-        raw = self.data[chunk.start:chunk.start + chunk.length]
+        raw = memoryview(self.data)[chunk.start:chunk.start + chunk.length]
         try:
             if chunk.compression == "none":
-                return np.frombuffer(self.data, dtype=np.uint8, count=chunk.length, offset=chunk.start)
-            elif chunk.compression == "bz2":
-                out = bz2.decompress(raw)
+                return self.array[chunk.start:chunk.start + chunk.length]
+            elif chunk.compression == "bz2":     # imutool's decoder; the bz2 module for what it does not take
+                out = _bunzip.decompress(raw, chunk.size) or bz2.decompress(raw)
             elif chunk.compression == "lz4":
                 import lz4.frame
                 out = lz4.frame.decompress(bytes(raw))
@@ -373,8 +387,9 @@ class _Ros1Bag:
             raise ImutoolError(f"{self.name}: chunk at byte {chunk.start} is corrupt ({exc})") from None
         return np.frombuffer(out, dtype=np.uint8)
 
-    def walk_chunk(self, records: np.ndarray) -> dict:
-        """Message positions per connection of a chunk without an index (a cut bag); connections found on the way."""
+    def walk_positions(self, records: np.ndarray) -> dict:
+        """{connection: (sec, nsec, data start, data length) arrays} of a chunk without an index (a cut bag),
+        walked record by record; connections found on the way are added."""
         found = {}
         buffer = records.tobytes()
         for header, start, length in _records(buffer, 0, len(buffer)):
@@ -387,7 +402,7 @@ class _Ros1Bag:
                 time = header.get("time", bytes(8))
                 found.setdefault(_u32_field(header, "conn"), []).append(
                     (int.from_bytes(time[:4], "little"), int.from_bytes(time[4:8], "little"), start, length))
-        return found
+        return {conn: tuple(np.array(rows, dtype=np.int64).reshape(-1, 4).T) for conn, rows in found.items()}
 
 
 def read_ros1(path, options) -> "Recording":
@@ -404,11 +419,7 @@ def read_ros1(path, options) -> "Recording":
         raise ImutoolError(f"{name}: not a ROS 1 bag v2.0 (starts with {version!r}); "
                            f"ROS 1's 'rosbag filter IN OUT True' rewrites an old bag as v2.0")
     bag = _Ros1Bag(data, name)
-    compressed = any(chunk.compression != "none" for chunk in bag.chunks)
-    chunks = list(zip(bag.chunks, _in_threads(bag.chunk_bytes, bag.chunks) if compressed
-                      else [bag.chunk_bytes(chunk) for chunk in bag.chunks]))
-    positions = [_message_positions(bag, chunk, records) for chunk, records in chunks]
-    buffer, bases = _one_buffer(bag, chunks)
+    pieces = _sensor_messages(bag)
     if bag.truncated:
         warnings.warn(f"{name}: truncated bag ({bag.truncated}): read every complete chunk", stacklevel=3)
     conns, types = {}, {}
@@ -416,31 +427,104 @@ def read_ros1(path, options) -> "Recording":
         conns.setdefault(topic, []).append(conn)
         types.setdefault(topic, (msgtype, definition))
     return read_topics(name, "ros1-bag", "ros1", types,
-                       lambda topic: _gather_ros1(bag, buffer, bases, positions, topic, conns[topic]), options)
+                       lambda topic: _gather_ros1(bag, pieces, topic, conns[topic]), options)
 
 
 READ_THREADS = min(4, os.cpu_count() or 1)   # chunks decompressed in parallel (bz2, lz4: without the GIL)
+READ_AHEAD = 2                                # chunks in flight per thread (what bounds the memory)
 
 
-def _in_threads(work, items: list) -> list:
-    """``[work(item) for item in items]``, in READ_THREADS threads when there are several items."""
-    if READ_THREADS < 2 or len(items) < 2:
-        return [work(item) for item in items]
+@dataclass
+class _Piece:
+    """One chunk's messages of one connection: their bytes in ``data`` (uint8) at ``start`` (``length``
+    bytes each), and their receive times (ns)."""
+
+    data: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    log_time: np.ndarray
+
+
+def _sensor_messages(bag: _Ros1Bag) -> list:
+    """[{connection: _Piece}] per chunk, in chunk order, of the Imu and MagneticField connections.
+
+    A bag with compressed chunks has them decompressed in READ_THREADS threads, at most READ_AHEAD per
+    thread ahead of the one being read, and only the sensor messages kept (copied out); a bag without is
+    read in place (the pieces point into the file). A chunk whose index or connections are missing (a cut
+    bag) is walked record by record."""
+    in_place = all(chunk.compression == "none" for chunk in bag.chunks)
+    indexed = [bool(chunk.index) and all(conn in bag.connections for conn in chunk.index) for chunk in bag.chunks]
+
+    def work(item):
+        chunk, walk = item
+        records = bag.chunk_bytes(chunk)
+        if walk:
+            return chunk, records
+        return chunk, _keep_sensors(bag, chunk, records, _indexed_positions(bag, chunk, records), in_place)
+
+    out = []
+    items = [(chunk, not ok) for chunk, ok in zip(bag.chunks, indexed)]
+    for chunk, result in (map(work, items) if in_place else _in_order(work, items)):
+        if isinstance(result, np.ndarray):       # to be walked here, in order: it may add connections
+            result = _keep_sensors(bag, chunk, result, bag.walk_positions(result), in_place)
+        out.append(result)
+    return out
+
+
+def _in_order(work, items: list):
+    """``work(item)`` of each item, in order, computed in READ_THREADS threads at most READ_AHEAD per thread
+    ahead of the one taken."""
+    from collections import deque
     from concurrent.futures import ThreadPoolExecutor
+    if READ_THREADS < 2 or len(items) < 2:
+        yield from map(work, items)
+        return
+    todo = deque(items)
     with ThreadPoolExecutor(READ_THREADS) as pool:
-        return list(pool.map(work, items))
+        first = min(READ_THREADS * READ_AHEAD, len(todo))
+        pending = deque(pool.submit(work, todo.popleft()) for _ in range(first))
+        while pending:
+            result = pending.popleft().result()
+            if todo:
+                pending.append(pool.submit(work, todo.popleft()))
+            yield result
 
 
-def _message_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dict:
-    """{connection: (sec, nsec, data start, data length) arrays} of a chunk's messages, from its index
-    (vectorised: record header length, then data length, read at each indexed offset) or by walking it."""
+def _keep_sensors(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray, positions: dict, in_place: bool) -> dict:
+    """{connection: _Piece} of the Imu and MagneticField connections among ``positions``
+    ({connection: (sec, nsec, data start, data length)} in ``records``, a chunk's records): pointing into
+    the file (``in_place``: records are the file's bytes) or copied out."""
     out = {}
-    if not chunk.index or not all(conn in bag.connections for conn in chunk.index):
-        # a cut bag: no index after the chunk, or no connection records at the end of the file
-        for conn, rows in bag.walk_chunk(records).items():
-            rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
-            out[conn] = tuple(rows.T)
-        return out
+    for conn, (sec, nsec, start, length) in positions.items():
+        if bag.connections.get(conn, ("", ""))[1] not in IMU_TYPES + MAG_TYPES:
+            continue
+        log_time = sec * 1_000_000_000 + nsec
+        if in_place:
+            out[conn] = _Piece(bag.array, start + chunk.start, length, log_time)
+        else:
+            data, new_start = _copy_out(records, start, length)
+            out[conn] = _Piece(data, new_start, length, log_time)
+    return out
+
+
+def _copy_out(records: np.ndarray, start: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The messages at ``start`` (``length`` bytes each) of ``records``, back to back, and where each starts
+    now: one gather per distinct length."""
+    new_start = np.zeros(len(start), np.int64)
+    np.cumsum(length[:-1], out=new_start[1:])
+    data = np.empty(int(length.sum()), np.uint8)
+    sizes = np.unique(length)
+    for size in sizes.tolist():
+        rows = np.flatnonzero(length == size) if len(sizes) > 1 else slice(None)
+        if size:
+            _at(data, f"V{size}")[new_start[rows]] = _at(records, f"V{size}")[start[rows]]
+    return data, new_start
+
+
+def _indexed_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dict:
+    """{connection: (sec, nsec, data start, data length) arrays} of a chunk's messages, from its index
+    (vectorised: record header length, then data length, read at each indexed offset)."""
+    out = {}
     for conn, entries in chunk.index.items():
         offset = entries[:, 2].astype(np.int64)
         if offset.size and offset.max() + 8 > len(records):
@@ -456,33 +540,25 @@ def _message_positions(bag: _Ros1Bag, chunk: _Chunk, records: np.ndarray) -> dic
     return out
 
 
-def _one_buffer(bag: _Ros1Bag, chunks: list) -> tuple[np.ndarray, list]:
-    """All chunks' records in one uint8 array, and where each chunk starts in it: the file itself when no
-    chunk is compressed (no copy), else the decompressed chunks back to back."""
-    if all(chunk.compression == "none" for chunk, _ in chunks):
-        return np.frombuffer(bag.data, dtype=np.uint8), [chunk.start for chunk, _ in chunks]
-    sizes = [len(records) for _, records in chunks]
-    bases = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64).tolist() if sizes else []
-    return (np.concatenate([records for _, records in chunks]) if chunks else np.zeros(0, np.uint8)), bases
-
-
-def _gather_ros1(bag, buffer: np.ndarray, bases: list, positions: list, topic: str, conns: list) -> Messages:
+def _gather_ros1(bag: _Ros1Bag, pieces: list, topic: str, conns: list) -> Messages:
     """All messages of ``conns`` (one topic) as :class:`Messages`, in chunk order."""
-    starts, lengths, log = [], [], []
-    for base, found in zip(bases, positions):
-        for sec, nsec, start, length in (found[c] for c in conns if c in found):
-            starts.append(start + base)
-            lengths.append(length)
-            log.append(sec * 1_000_000_000 + nsec)
+    found = [chunk[conn] for chunk in pieces for conn in conns if conn in chunk]
     msgtype = bag.connections[conns[0]][1] if conns else ""
-    if not starts:
+    if not found:
         empty = np.zeros(0, np.int64)
-        return Messages(topic, msgtype, buffer, empty, empty, empty)
-    start, length, log_time = (np.concatenate(x) for x in (starts, lengths, log))
+        return Messages(topic, msgtype, np.zeros(0, np.uint8), empty, empty, empty)
+    if all(piece.data is found[0].data for piece in found):      # all in the file (uncompressed chunks)
+        data, bases = found[0].data, [0] * len(found)
+    else:
+        sizes = [len(piece.data) for piece in found]
+        data = np.concatenate([piece.data for piece in found])
+        bases = np.concatenate([[0], np.cumsum(sizes)[:-1]]).tolist()
+    start = np.concatenate([piece.start + base for piece, base in zip(found, bases)])
+    length, log_time = (np.concatenate([getattr(piece, key) for piece in found]) for key in ("length", "log_time"))
     if len(conns) > 1:   # several connections of one topic: interleave them by receive time
         order = np.argsort(log_time, kind="stable")
         start, length, log_time = start[order], length[order], log_time[order]
-    return Messages(topic, msgtype, buffer, start, length, log_time)
+    return Messages(topic, msgtype, data, start, length, log_time)
 
 
 # --- ROS 2 bags (rosbags) and ros1 MCAP ---------------------------------------------------------------------
