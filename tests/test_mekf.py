@@ -60,6 +60,22 @@ def test_gyro_bias_is_learnt_at_rest():
     assert np.degrees(np.abs(bias[-1] - sim.gyro_bias[-1])).max() < 0.02, (bias[-1], sim.gyro_bias[-1])
 
 
+def test_a_magnet_attached_to_a_still_device_moves_the_bias_not_the_heading():
+    """Lying still, a magnet appears at 30 s: with no rotation the offset cannot be told from a heading change,
+    and the gyroscope says the device did not turn. At rest the orientation walks only by the gyro's noise,
+    so the heading keeps what it had (oracle: the simulator's truth; with the motion's larger process noise
+    the heading slid 2–3.6° on these seeds)."""
+    from imutool.calibration.model import Calibration
+    for seed in (1, 4, 7):
+        errors = SensorErrors().with_preset("attached", seed)
+        sim = simulate("static", duration=60, rate=100, seed=seed, errors=errors)
+        rec = Calibration(**{name: getattr(sim.calibration, name)
+                             for name in ("accelerometer", "gyroscope", "magnetometer")}).apply(sim.recording)
+        q = mekf_module.mekf(rec.gyr, rec.acc, rec.mag, time=rec.time)
+        late = rec.time > 30
+        assert metrics.rmse_deg(q[late], sim.truth.quat[late])["heading"] < 1.0, seed
+
+
 def test_the_same_motion_at_40_200_1000_hz_gives_close_errors():
     """Densities and time constants: the error does not depend on the sample rate."""
     errors = [total(fusion.fuse(sim.recording, "mekf").quat, sim.truth.quat)
