@@ -222,16 +222,16 @@ def _windowed(blocks, half: int, *columns):
         start = first - max(0, first - half) if first else 0     # rows of left context in ``held``
         ready = total - half                                      # rows up to this one are complete
         if ready > first:
-            yield first, *_sums(held, columns, half, start, ready - first, final=False)
+            yield first, *_sums(held, columns, half, start, ready - first)
             keep = max(0, ready - half) - (first - start)
             held = tuple(h[keep:] for h in held)
             first = ready
     if held is not None and total > first:
         start = first - max(0, first - half) if first else 0
-        yield first, *_sums(held, columns, half, start, total - first, final=True)
+        yield first, *_sums(held, columns, half, start, total - first)
 
 
-def _sums(held, columns, half, start, count, final):
+def _sums(held, columns, half, start, count):
     """The windowed sums of rows ``start … start + count`` of ``held`` (see :func:`_windowed`)."""
     n = len(held[0])
     rows = np.arange(start, start + count)
